@@ -1,0 +1,830 @@
+//! Stage one: a resolved plan → rays → hits → colours → samples → shards and per-view files.
+//!
+//! Each scene is baked into a temporary folder beside its final place and renamed into place
+//! when complete (after fsync), so a killed bake leaves nothing half-written and a rerun
+//! finishes the rest. Work is split into tiles of rows of views, traced in parallel with rayon;
+//! every random number depends only on (seed, scene, view, pixel, sample), so the output is
+//! byte-identical for any thread count.
+
+pub mod outputs;
+
+use std::collections::BTreeMap;
+use std::panic::AssertUnwindSafe;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::camera::{pixel_ray, CameraList, Intrinsics};
+use crate::datagen;
+use crate::geom::{Aabb, Pose, Vec3};
+use crate::manifest::{
+    lock_key, FloatDtype, GeneratorStamp, Layout, Lock, LockEntry, Plan, SceneConfig, ScenePlan,
+};
+use crate::mesh::{Mesh, NormalisationTransform};
+use crate::raycast::{Hit, RayCaster};
+use crate::rng::{name_hash, Stream, RNG_NAME};
+use crate::shade::{shade, SurfaceShader};
+use crate::shard::{self, sha256_file, Tensor};
+use crate::supervision::{alpha, draw_samples, pack_bits};
+
+/// Bumped whenever the baker's output changes for the same inputs and configuration, so old
+/// scenes are rebaked instead of skipped.
+pub const BAKE_VERSION: u32 = 1;
+pub const SCENE_FORMAT: &str = "mesh2nerf-scene/1";
+/// Rows per tile: small enough to balance two cores on a 128² view, large enough to amortise.
+const TILE_ROWS: u32 = 16;
+
+/// Progress reports; the CLI draws them, libraries never print.
+pub trait Progress: Sync {
+    fn scene_start(&self, _index: usize, _n_scenes: usize, _name: &str, _n_views: usize) {}
+    fn rays_done(&self, _n_rays: u64) {}
+    fn views_done(&self, _n_views: usize) {}
+    fn scene_end(&self, _name: &str, _outcome: &SceneOutcome) {}
+}
+
+/// A progress sink that ignores everything.
+pub struct NoProgress;
+impl Progress for NoProgress {}
+
+#[derive(Clone, Debug, PartialEq)]
+pub enum SceneOutcome {
+    Baked { rays: u64, seconds: f64 },
+    UpToDate,
+    Failed(String),
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum BakeError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("generating the embedded dataset into {path}: {message}")]
+    Generate { path: PathBuf, message: String },
+}
+
+pub struct BakeOptions {
+    pub force: bool,
+    /// The lock file and its contents, when the plan's inputs must match it.
+    pub lock: Option<(PathBuf, Lock)>,
+}
+
+pub struct BakeReport {
+    pub scenes: Vec<(String, SceneOutcome)>,
+}
+
+impl BakeReport {
+    pub fn n_failed(&self) -> usize {
+        self.scenes
+            .iter()
+            .filter(|(_, o)| matches!(o, SceneOutcome::Failed(_)))
+            .count()
+    }
+}
+
+/// What `scene.json` holds.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct SceneRecord {
+    pub format: String,
+    pub scene: String,
+    pub mesh: String,
+    pub config: SceneConfig,
+    pub config_sha256: String,
+    /// Every input file and its sha256.
+    pub inputs: BTreeMap<String, String>,
+    pub normalisation: NormalisationTransform,
+    pub mesh_stats: MeshStats,
+    pub counts: Counts,
+    pub bytes: Bytes,
+    pub shards: Vec<ShardRecord>,
+    pub timings: Timings,
+    pub tool: String,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct MeshStats {
+    pub triangles: usize,
+    pub vertices: usize,
+    pub materials: usize,
+    pub textures: usize,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Counts {
+    pub views: usize,
+    pub rays: u64,
+    pub hit_rays: u64,
+    pub samples_per_ray: usize,
+    pub max_hits: u32,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct Bytes {
+    pub shards: u64,
+    pub per_ray: f64,
+    pub scene_total: u64,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+pub struct ShardRecord {
+    pub file: String,
+    pub first_view: usize,
+    pub n_views: usize,
+    pub rays: u64,
+    pub bytes: u64,
+    pub sha256: String,
+}
+
+#[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
+pub struct Timings {
+    pub load_s: f64,
+    pub bvh_s: f64,
+    pub trace_s: f64,
+    pub write_s: f64,
+    pub total_s: f64,
+    pub rays_per_s: f64,
+}
+
+/// Bakes every scene of a plan; one scene's failure never stops the others.
+pub fn bake_plan(
+    plan: &Plan,
+    opts: &BakeOptions,
+    progress: &dyn Progress,
+) -> Result<BakeReport, BakeError> {
+    if let Some((dir, spec)) = &plan.generate {
+        let spec = datagen::DatasetSpec {
+            seed: spec.seed,
+            n_cars: spec.n_cars,
+        };
+        datagen::generate(dir, &spec).map_err(|e| BakeError::Generate {
+            path: dir.clone(),
+            message: e.to_string(),
+        })?;
+    }
+    std::fs::create_dir_all(&plan.out).map_err(|source| BakeError::Io {
+        path: plan.out.clone(),
+        source,
+    })?;
+    remove_stale_temporaries(&plan.out).map_err(|source| BakeError::Io {
+        path: plan.out.clone(),
+        source,
+    })?;
+    let mut scenes = Vec::new();
+    for (i, scene) in plan.scenes.iter().enumerate() {
+        progress.scene_start(i, plan.scenes.len(), &scene.name, scene.poses.len());
+        let outcome = match bake_scene(scene, &plan.out, plan, opts, progress) {
+            Ok(o) => o,
+            Err(message) => SceneOutcome::Failed(message),
+        };
+        progress.scene_end(&scene.name, &outcome);
+        scenes.push((scene.name.clone(), outcome));
+    }
+    Ok(BakeReport { scenes })
+}
+
+/// Temporary folders of an interrupted run (`.tmp-*`, `.old-*`) are never valid output.
+fn remove_stale_temporaries(out: &Path) -> std::io::Result<()> {
+    for entry in std::fs::read_dir(out)? {
+        let entry = entry?;
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if name.starts_with(".tmp-") || name.starts_with(".old-") {
+            let p = entry.path();
+            if p.is_dir() {
+                std::fs::remove_dir_all(&p)?;
+            } else {
+                std::fs::remove_file(&p)?;
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The hash that decides whether a baked scene is up to date: baker version, mesh path and the
+/// resolved configuration (input file contents are compared separately).
+pub fn config_hash(scene: &ScenePlan) -> String {
+    use sha2::Digest;
+    let key = serde_json::json!({
+        "bake_version": BAKE_VERSION,
+        "shard_format": shard::FORMAT_VERSION,
+        "scene": scene.name,
+        "mesh": scene.mesh.display().to_string(),
+        "config": scene.config,
+    });
+    shard::hex(&sha2::Sha256::digest(key.to_string().as_bytes()))
+}
+
+fn hash_inputs(
+    files: &[PathBuf],
+    lock_dir: &Path,
+    data_root: Option<&Path>,
+) -> Result<BTreeMap<String, String>, String> {
+    let mut out = BTreeMap::new();
+    for f in files {
+        let h = sha256_file(f).map_err(|e| format!("{}: cannot hash input: {e}", f.display()))?;
+        out.insert(lock_key(f, lock_dir, data_root), h);
+    }
+    Ok(out)
+}
+
+fn is_up_to_date(
+    final_dir: &Path,
+    scene: &ScenePlan,
+    lock_dir: &Path,
+    data_root: Option<&Path>,
+) -> bool {
+    let Ok(text) = std::fs::read_to_string(final_dir.join("scene.json")) else {
+        return false;
+    };
+    let Ok(rec) = serde_json::from_str::<SceneRecord>(&text) else {
+        return false;
+    };
+    if rec.config_sha256 != config_hash(scene) {
+        return false;
+    }
+    // Every recorded input must still hash the same (keys are lock keys, files re-found by them).
+    let files: Vec<PathBuf> = rec
+        .inputs
+        .keys()
+        .map(|k| key_to_path(k, lock_dir, data_root))
+        .collect();
+    match hash_inputs(&files, lock_dir, data_root) {
+        Ok(now) => now == rec.inputs,
+        Err(_) => false,
+    }
+}
+
+fn key_to_path(key: &str, lock_dir: &Path, data_root: Option<&Path>) -> PathBuf {
+    match (key.strip_prefix("$DATA_ROOT/"), data_root) {
+        (Some(rest), Some(root)) => root.join(rest),
+        _ => lock_dir.join(key),
+    }
+}
+
+/// Per-scene state shared by every tile.
+struct SceneCtx<'a> {
+    config: &'a SceneConfig,
+    k: Intrinsics,
+    poses: &'a [Pose],
+    caster: &'a RayCaster,
+    shader: SurfaceShader<'a>,
+    cube: Aabb,
+    scene_key: u64,
+}
+
+/// What one tile of rows of one view produced, struct-of-arrays in ray order.
+#[derive(Default)]
+struct TileOut {
+    origins: Vec<f32>,
+    dirs: Vec<f32>,
+    pixel: Vec<u32>,
+    hit_t: Vec<f32>,
+    rgb: Vec<f32>,
+    normal: Vec<f32>,
+    alpha: Vec<u8>,
+    sample_t: Vec<f32>,
+    n_hit: u64,
+}
+
+impl SceneCtx<'_> {
+    /// Traces rows [y0, y1) of `view`: hits, shading, samples and alphas of every pixel.
+    fn trace_tile(&self, view: usize, y0: u32, y1: u32) -> TileOut {
+        let c = self.config;
+        let kmax = c.max_hits as usize;
+        let n_samples = c.schedule.n_samples();
+        let n = ((y1 - y0) * self.k.width) as usize;
+        let mut out = TileOut {
+            origins: Vec::with_capacity(3 * n),
+            dirs: Vec::with_capacity(3 * n),
+            pixel: Vec::with_capacity(3 * n),
+            hit_t: Vec::with_capacity(kmax * n),
+            rgb: Vec::with_capacity(3 * n),
+            normal: Vec::with_capacity(3 * n),
+            alpha: Vec::with_capacity(n_samples.div_ceil(8) * n),
+            ..Default::default()
+        };
+        let pose = &self.poses[view];
+        let eye = pose.eye().as_vec3();
+        let h = c.schedule.half_thickness();
+        let background = Vec3::from(c.background);
+        let mut hits: Vec<Hit> = Vec::with_capacity(2 * kmax);
+        let mut t_hits: Vec<f32> = Vec::with_capacity(kmax);
+        let mut samples: Vec<f32> = Vec::with_capacity(n_samples);
+        for y in y0..y1 {
+            for x in 0..self.k.width {
+                // 1. The pixel's ray and every hit along it, closest first.
+                let ray = pixel_ray(&self.k, pose, x, y);
+                self.caster
+                    .hits(ray.origin, ray.dir, f32::INFINITY, kmax, &mut hits);
+                t_hits.clear();
+                t_hits.extend(hits.iter().map(|h| h.t));
+                t_hits.resize(kmax, f32::INFINITY);
+                // 2. Shade the first hit; a miss sees the background.
+                let (rgb, normal) = match hits.first() {
+                    Some(hit) => {
+                        out.n_hit += 1;
+                        let s = self.shader.surface(hit);
+                        (shade(&c.shading, &s, eye), s.normal)
+                    }
+                    None => (background, Vec3::ZERO),
+                };
+                // 3. Samples between the ray's entry and exit of the cube, plus the shell.
+                let (t_near, t_far) = self.cube.intersect(&ray).unwrap_or((0.0, 0.0));
+                let pixel_index = (y * self.k.width + x) as u64;
+                let stream = Stream::new(c.sample_seed, self.scene_key, view as u64, pixel_index);
+                draw_samples(
+                    &c.schedule,
+                    &stream,
+                    t_near,
+                    t_far,
+                    hits.first().map(|h| h.t),
+                    &mut samples,
+                );
+                pack_bits(
+                    samples
+                        .iter()
+                        .map(|&t| alpha(t, &t_hits, h, c.schedule.alpha)),
+                    &mut out.alpha,
+                    n_samples,
+                );
+                if c.store_sample_t {
+                    out.sample_t.extend_from_slice(&samples);
+                }
+                out.origins.extend_from_slice(&ray.origin.to_array());
+                out.dirs.extend_from_slice(&ray.dir.to_array());
+                out.pixel.extend_from_slice(&[view as u32, x, y]);
+                out.hit_t.extend_from_slice(&t_hits);
+                out.rgb.extend_from_slice(&rgb.to_array());
+                out.normal.extend_from_slice(&normal.to_array());
+            }
+        }
+        out
+    }
+}
+
+fn write_file(path: &Path, bytes: &[u8]) -> Result<(), String> {
+    use std::io::Write;
+    let mut f = std::fs::File::create(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    f.write_all(bytes)
+        .and_then(|_| f.sync_all())
+        .map_err(|e| format!("{}: {e}", path.display()))
+}
+
+fn mkdir(path: &Path) -> Result<(), String> {
+    std::fs::create_dir_all(path).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+fn bake_scene(
+    scene: &ScenePlan,
+    out: &Path,
+    plan: &Plan,
+    opts: &BakeOptions,
+    progress: &dyn Progress,
+) -> Result<SceneOutcome, String> {
+    let t_start = Instant::now();
+    let final_dir = out.join(&scene.name);
+    let lock_dir = match &opts.lock {
+        Some((p, _)) => p.parent().unwrap_or(Path::new(".")).to_path_buf(),
+        None => plan
+            .manifest
+            .parent()
+            .and_then(Path::parent)
+            .unwrap_or(Path::new("."))
+            .to_path_buf(),
+    };
+    let data_root = plan.data_root.as_deref();
+    if !opts.force && is_up_to_date(&final_dir, scene, &lock_dir, data_root) {
+        return Ok(SceneOutcome::UpToDate);
+    }
+
+    // Load (a loader panic on a hostile file must not take the other scenes down).
+    let mut mesh = match std::panic::catch_unwind(AssertUnwindSafe(|| Mesh::load(&scene.mesh))) {
+        Ok(Ok(m)) => m,
+        Ok(Err(e)) => return Err(e.to_string()),
+        Err(_) => {
+            return Err(format!(
+                "{}: the loader crashed on this file (please report it)",
+                scene.mesh.display()
+            ))
+        }
+    };
+    let mut input_files = mesh.inputs.clone();
+    input_files.extend(scene.extra_inputs.iter().cloned());
+    let inputs = hash_inputs(&input_files, &lock_dir, data_root)?;
+    if let Some((lock_path, lock)) = &opts.lock {
+        check_against_lock(&inputs, lock, lock_path, &plan.manifest, &lock_dir)?;
+    }
+    let normalisation = mesh
+        .normalise(scene.config.normalisation)
+        .map_err(|e| e.to_string())?;
+    let load_s = t_start.elapsed().as_secs_f64();
+
+    // BVH, built on one thread so its layout (and so tie-breaking between equal hits) never
+    // depends on the thread count.
+    let t_bvh = Instant::now();
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(1)
+        .build()
+        .map_err(|e| e.to_string())?;
+    let caster =
+        pool.install(|| RayCaster::build(&mesh.positions, &mesh.triangles, scene.config.bvh));
+    let bvh_s = t_bvh.elapsed().as_secs_f64();
+
+    let config = &scene.config;
+    let ctx = SceneCtx {
+        config,
+        k: config.intrinsics,
+        poses: &scene.poses,
+        caster: &caster,
+        shader: SurfaceShader::new(&mesh, config.normals, config.texture_sampling),
+        cube: Aabb::cube(config.bound),
+        scene_key: name_hash(&scene.name),
+    };
+
+    let tmp = out.join(format!(".tmp-{}-{}", scene.name, std::process::id()));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(|e| format!("{}: {e}", tmp.display()))?;
+    }
+    let result = write_scene(&ctx, scene, &mesh, &tmp, progress).and_then(
+        |(shards, counts, trace_s, write_s)| {
+            let shard_bytes: u64 = shards.iter().map(|s| s.bytes).sum();
+            let mut record = SceneRecord {
+                format: SCENE_FORMAT.into(),
+                scene: scene.name.clone(),
+                mesh: scene.mesh.display().to_string(),
+                config: config.clone(),
+                config_sha256: config_hash(scene),
+                inputs: inputs.clone(),
+                normalisation,
+                mesh_stats: MeshStats {
+                    triangles: mesh.triangles.len(),
+                    vertices: mesh.positions.len(),
+                    materials: mesh.materials.len(),
+                    textures: mesh.textures.len(),
+                },
+                bytes: Bytes {
+                    shards: shard_bytes,
+                    per_ray: shard_bytes as f64 / counts.rays.max(1) as f64,
+                    scene_total: 0,
+                },
+                counts,
+                shards,
+                timings: Timings {
+                    load_s,
+                    bvh_s,
+                    trace_s,
+                    write_s,
+                    total_s: 0.0,
+                    rays_per_s: 0.0,
+                },
+                tool: format!("mesh2nerf {}", env!("CARGO_PKG_VERSION")),
+            };
+            record.bytes.scene_total = dir_size(&tmp);
+            record.timings.total_s = t_start.elapsed().as_secs_f64();
+            record.timings.rays_per_s = record.counts.rays as f64 / trace_s.max(1e-9);
+            let json =
+                serde_json::to_string_pretty(&record).expect("scene record serialises") + "\n";
+            write_file(&tmp.join("scene.json"), json.as_bytes())?;
+            Ok(record)
+        },
+    );
+    let record = match result {
+        Ok(r) => r,
+        Err(e) => {
+            let _ = std::fs::remove_dir_all(&tmp);
+            return Err(e);
+        }
+    };
+    publish(&tmp, &final_dir, out)?;
+    Ok(SceneOutcome::Baked {
+        rays: record.counts.rays,
+        seconds: record.timings.total_s,
+    })
+}
+
+fn check_against_lock(
+    inputs: &BTreeMap<String, String>,
+    lock: &Lock,
+    lock_path: &Path,
+    manifest: &Path,
+    lock_dir: &Path,
+) -> Result<(), String> {
+    let key = lock_key(manifest, lock_dir, None);
+    let pinned = lock.manifests.get(&key);
+    for (file, sha) in inputs {
+        match pinned.and_then(|m| m.get(file)) {
+            Some(e) if &e.sha256 == sha => {}
+            Some(e) => {
+                return Err(format!(
+                    "input {file} has sha256 {sha}, but {} pins {}; if the change is intended, run `mesh2nerf lock --update`",
+                    lock_path.display(),
+                    e.sha256
+                ))
+            }
+            None => return Err(format!("input {file} is not pinned in {} (manifest {key}); run `mesh2nerf lock --update`", lock_path.display())),
+        }
+    }
+    Ok(())
+}
+
+/// Moves a complete temporary folder into place, replacing an older bake of the scene.
+fn publish(tmp: &Path, final_dir: &Path, out: &Path) -> Result<(), String> {
+    let sync_dir = |d: &Path| std::fs::File::open(d).and_then(|f| f.sync_all());
+    sync_dir(tmp).map_err(|e| format!("{}: {e}", tmp.display()))?;
+    if final_dir.exists() {
+        let name = final_dir
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let old = out.join(format!(".old-{name}-{}", std::process::id()));
+        std::fs::rename(final_dir, &old).map_err(|e| format!("{}: {e}", final_dir.display()))?;
+        std::fs::rename(tmp, final_dir).map_err(|e| format!("{}: {e}", final_dir.display()))?;
+        std::fs::remove_dir_all(&old).map_err(|e| format!("{}: {e}", old.display()))?;
+    } else {
+        std::fs::rename(tmp, final_dir).map_err(|e| format!("{}: {e}", final_dir.display()))?;
+    }
+    sync_dir(out).map_err(|e| format!("{}: {e}", out.display()))
+}
+
+fn dir_size(dir: &Path) -> u64 {
+    let mut total = 0;
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
+            match e.metadata() {
+                Ok(m) if m.is_dir() => stack.push(e.path()),
+                Ok(m) => total += m.len(),
+                Err(_) => {}
+            }
+        }
+    }
+    total
+}
+
+/// Traces all views shard by shard and writes every file of the scene into `tmp`.
+fn write_scene(
+    ctx: &SceneCtx,
+    scene: &ScenePlan,
+    mesh: &Mesh,
+    tmp: &Path,
+    progress: &dyn Progress,
+) -> Result<(Vec<ShardRecord>, Counts, f64, f64), String> {
+    let c = ctx.config;
+    let k = ctx.k;
+    let n_views = scene.poses.len();
+    let depth_renderer = c.layouts.contains(&Layout::DepthRenderer);
+    let srn = c.layouts.contains(&Layout::Srn);
+    mkdir(&tmp.join("shards"))?;
+    if srn {
+        mkdir(&tmp.join("rgb"))?;
+        mkdir(&tmp.join("pose"))?;
+        write_file(
+            &tmp.join("intrinsics.txt"),
+            outputs::srn_intrinsics_text(&k).as_bytes(),
+        )?;
+    }
+    if depth_renderer {
+        write_file(&tmp.join("cam_K.txt"), outputs::cam_k_text(&k).as_bytes())?;
+    }
+    // The camera list in the `--cameras` format, so a Blender script can render the same views.
+    let cams = serde_json::to_string_pretty(&CameraList::from_poses(&k, &scene.poses))
+        .expect("cameras serialise");
+    write_file(&tmp.join("cameras.json"), cams.as_bytes())?;
+
+    let mesh_sha = mesh
+        .inputs
+        .first()
+        .map(|p| sha256_file(p).unwrap_or_default())
+        .unwrap_or_default();
+    let views_per_shard = (c.shard_max_rays / k.n_pixels().max(1)).max(1);
+    let (mut trace_s, mut write_s) = (0.0, 0.0);
+    let mut shards = Vec::new();
+    let mut counts = Counts {
+        views: n_views,
+        rays: 0,
+        hit_rays: 0,
+        samples_per_ray: c.schedule.n_samples(),
+        max_hits: c.max_hits,
+    };
+    for (shard_index, first_view) in (0..n_views).step_by(views_per_shard).enumerate() {
+        let views = first_view..(first_view + views_per_shard).min(n_views);
+        // 1. Trace every tile of the shard's views in parallel; order is kept by collect.
+        let t0 = Instant::now();
+        let tiles: Vec<(usize, u32, u32)> = views
+            .clone()
+            .flat_map(|v| {
+                (0..k.height)
+                    .step_by(TILE_ROWS as usize)
+                    .map(move |y| (v, y, (y + TILE_ROWS).min(k.height)))
+            })
+            .collect();
+        let outs: Vec<TileOut> = tiles
+            .par_iter()
+            .map(|&(v, y0, y1)| {
+                let o = ctx.trace_tile(v, y0, y1);
+                progress.rays_done(((y1 - y0) * k.width) as u64);
+                o
+            })
+            .collect();
+        trace_s += t0.elapsed().as_secs_f64();
+
+        // 2. Per-view files, in parallel over views.
+        let t1 = Instant::now();
+        let tiles_per_view = k.height.div_ceil(TILE_ROWS) as usize;
+        views
+            .clone()
+            .into_par_iter()
+            .map(|v| {
+                let i = v - first_view;
+                let view_tiles = &outs[i * tiles_per_view..(i + 1) * tiles_per_view];
+                let rgb: Vec<f32> = view_tiles
+                    .iter()
+                    .flat_map(|t| t.rgb.iter().copied())
+                    .collect();
+                let kmax = c.max_hits as usize;
+                let depth: Vec<f32> = view_tiles
+                    .iter()
+                    .flat_map(|t| t.hit_t.chunks_exact(kmax).map(|h| h[0]))
+                    .collect();
+                let pose = &scene.poses[v];
+                let png = outputs::png16(k.width, k.height, &rgb)?;
+                if depth_renderer {
+                    write_file(&tmp.join(format!("color_{v:03}.png")), &png)?;
+                    let exr = tmp.join(format!("depth_{v:03}.exr"));
+                    outputs::write_depth_exr(&exr, k.width, k.height, &depth)
+                        .map_err(|e| format!("{}: {e}", exr.display()))?;
+                    write_file(
+                        &tmp.join(format!("cam_RT_{v:03}.txt")),
+                        outputs::cam_rt_text(pose).as_bytes(),
+                    )?;
+                }
+                if srn {
+                    write_file(&tmp.join("rgb").join(format!("{v:06}.png")), &png)?;
+                    write_file(
+                        &tmp.join("pose").join(format!("{v:06}.txt")),
+                        outputs::srn_pose_text(pose).as_bytes(),
+                    )?;
+                }
+                Ok(())
+            })
+            .collect::<Result<Vec<()>, String>>()?;
+
+        // 3. The shard: tensors concatenated in ray order.
+        let cat_f = |f: fn(&TileOut) -> &Vec<f32>| -> Vec<f32> {
+            outs.iter().flat_map(|t| f(t).iter().copied()).collect()
+        };
+        let n_rays: usize = outs.iter().map(|t| t.pixel.len() / 3).sum();
+        let kmax = c.max_hits as usize;
+        let float = |name: &str, cols: usize, v: &[f32]| match c.color_dtype {
+            FloatDtype::F16 => Tensor::f16(name, &[n_rays, cols], v),
+            FloatDtype::F32 => Tensor::f32(name, &[n_rays, cols], v),
+        };
+        let mut tensors = vec![
+            Tensor::f32("origins", &[n_rays, 3], &cat_f(|t| &t.origins)),
+            Tensor::f32("dirs", &[n_rays, 3], &cat_f(|t| &t.dirs)),
+            Tensor::u32(
+                "pixel",
+                &[n_rays, 3],
+                &outs
+                    .iter()
+                    .flat_map(|t| t.pixel.iter().copied())
+                    .collect::<Vec<_>>(),
+            ),
+            Tensor::f32("hit_t", &[n_rays, kmax], &cat_f(|t| &t.hit_t)),
+            float("hit_rgb", 3, &cat_f(|t| &t.rgb)),
+            float("hit_normal", 3, &cat_f(|t| &t.normal)),
+            Tensor::u8(
+                "sample_alpha",
+                &[n_rays, c.schedule.n_samples().div_ceil(8)],
+                outs.iter().flat_map(|t| t.alpha.iter().copied()).collect(),
+            ),
+        ];
+        if c.store_sample_t {
+            tensors.push(Tensor::f32(
+                "sample_t",
+                &[n_rays, c.schedule.n_samples()],
+                &cat_f(|t| &t.sample_t),
+            ));
+        }
+        let meta = shard_metadata(ctx, scene, &mesh_sha, views.start, views.len());
+        let bytes = shard::encode(&tensors, meta);
+        let file = format!("shards/shard_{shard_index:04}.safetensors");
+        write_file(&tmp.join(&file), &bytes)?;
+        write_s += t1.elapsed().as_secs_f64();
+        use sha2::Digest;
+        shards.push(ShardRecord {
+            file,
+            first_view: views.start,
+            n_views: views.len(),
+            rays: n_rays as u64,
+            bytes: bytes.len() as u64,
+            sha256: shard::hex(&sha2::Sha256::digest(&bytes)),
+        });
+        counts.rays += n_rays as u64;
+        counts.hit_rays += outs.iter().map(|t| t.n_hit).sum::<u64>();
+        progress.views_done(views.len());
+    }
+    Ok((shards, counts, trace_s, write_s))
+}
+
+/// The shard header's metadata: everything a consumer needs to interpret and regenerate it.
+fn shard_metadata(
+    ctx: &SceneCtx,
+    scene: &ScenePlan,
+    mesh_sha: &str,
+    first_view: usize,
+    n_views: usize,
+) -> BTreeMap<String, String> {
+    let c = ctx.config;
+    let json = |v: serde_json::Value| v.to_string();
+    let mut m = BTreeMap::new();
+    m.insert("scene".into(), scene.name.clone());
+    m.insert("mesh".into(), scene.mesh.display().to_string());
+    m.insert("mesh_sha256".into(), mesh_sha.to_string());
+    m.insert(
+        "config".into(),
+        json(serde_json::to_value(c).expect("config serialises")),
+    );
+    m.insert(
+        "views".into(),
+        json(serde_json::json!({"first": first_view, "count": n_views})),
+    );
+    m.insert(
+        "intrinsics".into(),
+        json(serde_json::to_value(ctx.k).expect("intrinsics serialise")),
+    );
+    m.insert("thickness".into(), c.schedule.thickness.to_string());
+    m.insert(
+        "schedule".into(),
+        json(serde_json::to_value(c.schedule).expect("schedule serialises")),
+    );
+    m.insert(
+        "shading".into(),
+        json(serde_json::to_value(c.shading).expect("shading serialises")),
+    );
+    m.insert(
+        "background".into(),
+        json(serde_json::to_value(c.background).expect("serialises")),
+    );
+    m.insert("rng".into(), RNG_NAME.into());
+    m.insert(
+        "rng_key".into(),
+        json(serde_json::json!({"seed": c.sample_seed, "scene": ctx.scene_key.to_string(), "scene_hash": "fnv1a64(scene name)", "view": "pixel[0]", "pixel": "y * width + x"})),
+    );
+    m.insert("bound".into(), c.bound.to_string());
+    m.insert("alpha_bit_order".into(), "little".into());
+    m
+}
+
+/// Lock entries for the files a plan reads (used by `mesh2nerf lock`). Scenes whose mesh fails
+/// to load are returned as errors so the caller can name them.
+pub fn plan_inputs(plan: &Plan, lock_dir: &Path) -> (BTreeMap<String, LockEntry>, Vec<String>) {
+    let mut entries = BTreeMap::new();
+    let mut errors = Vec::new();
+    let gen_dir = plan
+        .generate
+        .as_ref()
+        .map(|(d, s)| (crate::manifest::normalize_lexically(d), s.clone()));
+    for scene in &plan.scenes {
+        let mesh = match std::panic::catch_unwind(AssertUnwindSafe(|| Mesh::load(&scene.mesh))) {
+            Ok(Ok(m)) => m,
+            Ok(Err(e)) => {
+                errors.push(format!("scene {}: {e}", scene.name));
+                continue;
+            }
+            Err(_) => {
+                errors.push(format!("scene {}: the loader crashed", scene.name));
+                continue;
+            }
+        };
+        for f in mesh.inputs.iter().chain(&scene.extra_inputs) {
+            let sha = match sha256_file(f) {
+                Ok(s) => s,
+                Err(e) => {
+                    errors.push(format!("{}: {e}", f.display()));
+                    continue;
+                }
+            };
+            let generator = gen_dir.as_ref().and_then(|(d, s)| {
+                crate::manifest::normalize_lexically(f)
+                    .starts_with(d)
+                    .then(|| GeneratorStamp {
+                        name: "mesh2nerf datagen".into(),
+                        version: datagen::GENERATOR_VERSION,
+                        seed: s.seed,
+                    })
+            });
+            entries.insert(
+                lock_key(f, lock_dir, plan.data_root.as_deref()),
+                LockEntry {
+                    sha256: sha,
+                    generator,
+                },
+            );
+        }
+    }
+    (entries, errors)
+}

@@ -1,0 +1,105 @@
+//! The per-view files the Blender depth renderer writes (`color_###.png`, `depth_###.exr`,
+//! `cam_RT_###.txt`, `cam_K.txt`) and the SRN layout (`rgb/`, `pose/`, `intrinsics.txt`).
+//! PNGs are 16-bit RGB, linear values clamped to [0, 1] (no gamma); depth is ray distance
+//! with +inf for background, one f32 channel `Y`, ZIP compressed.
+
+use std::io::Cursor;
+use std::path::Path;
+
+use crate::camera::Intrinsics;
+use crate::geom::Pose;
+
+/// 16-bit RGB PNG bytes of linear colours in [0, 1] (row-major, RGB interleaved).
+pub fn png16(width: u32, height: u32, rgb: &[f32]) -> Result<Vec<u8>, String> {
+    let px: Vec<u16> = rgb
+        .iter()
+        .map(|&c| (c.clamp(0.0, 1.0) * 65535.0).round() as u16)
+        .collect();
+    let img = image::ImageBuffer::<image::Rgb<u16>, Vec<u16>>::from_raw(width, height, px)
+        .ok_or("pixel buffer has the wrong size")?;
+    let mut out = Cursor::new(Vec::new());
+    img.write_to(&mut out, image::ImageFormat::Png)
+        .map_err(|e| e.to_string())?;
+    Ok(out.into_inner())
+}
+
+/// A one-channel f32 EXR written to `path`.
+pub fn write_depth_exr(path: &Path, width: u32, height: u32, depth: &[f32]) -> Result<(), String> {
+    use exr::prelude::*;
+    let channel = AnyChannel::new("Y", FlatSamples::F32(depth.to_vec()));
+    let layer = Layer::new(
+        (width as usize, height as usize),
+        LayerAttributes::default(),
+        Encoding {
+            compression: Compression::ZIP16,
+            ..Encoding::FAST_LOSSLESS
+        },
+        AnyChannels::sort(SmallVec::from_vec(vec![channel])),
+    );
+    Image::from_layer(layer)
+        .write()
+        .non_parallel()
+        .to_file(path)
+        .map_err(|e| e.to_string())
+}
+
+/// Reads a one-channel f32 EXR (as written by [`write_depth_exr`]).
+pub fn read_depth_exr(path: &Path) -> Result<(u32, u32, Vec<f32>), String> {
+    use exr::prelude::*;
+    let image = read()
+        .no_deep_data()
+        .largest_resolution_level()
+        .all_channels()
+        .first_valid_layer()
+        .all_attributes()
+        .non_parallel()
+        .from_file(path)
+        .map_err(|e| e.to_string())?;
+    let layer = image.layer_data;
+    let size = layer.size;
+    let channel = layer.channel_data.list.first().ok_or("no channels")?;
+    let values: Vec<f32> = channel.sample_data.values_as_f32().collect();
+    Ok((size.0 as u32, size.1 as u32, values))
+}
+
+fn rows_text<const C: usize>(rows: &[[f64; C]]) -> String {
+    rows.iter()
+        .map(|r| {
+            r.iter()
+                .map(|v| format!("{v:.9}"))
+                .collect::<Vec<_>>()
+                .join(" ")
+                + "\n"
+        })
+        .collect()
+}
+
+/// `cam_RT_###.txt`: the 3x4 world→camera matrix [R | t] in OpenCV axes.
+pub fn cam_rt_text(pose: &Pose) -> String {
+    let m = pose.camera_from_world().transpose().to_cols_array_2d();
+    rows_text(&[m[0], m[1], m[2]])
+}
+
+/// `cam_K.txt`: the 3x3 intrinsics.
+pub fn cam_k_text(k: &Intrinsics) -> String {
+    rows_text(&k.k_rows())
+}
+
+/// SRN `pose/NNNNNN.txt`: the 4x4 cam2world matrix, row-major on one line.
+pub fn srn_pose_text(pose: &Pose) -> String {
+    let r = pose.rows();
+    r.iter()
+        .flatten()
+        .map(|v| format!("{v:.9}"))
+        .collect::<Vec<_>>()
+        .join(" ")
+        + "\n"
+}
+
+/// SRN `intrinsics.txt`: `f cx cy 0.`, `0. 0. 0.`, `1.`, `H W` (square pixels assumed, fx used).
+pub fn srn_intrinsics_text(k: &Intrinsics) -> String {
+    format!(
+        "{:.6} {:.6} {:.6} 0.\n0. 0. 0.\n1.\n{} {}\n",
+        k.fx, k.cx, k.cy, k.height, k.width
+    )
+}

@@ -1,0 +1,269 @@
+//! Cameras: pinhole intrinsics, pixel rays (OpenCV axes, pixel centres at +0.5) and the rigs
+//! the datasets use: Fibonacci sphere, seeded random sphere, the SRN test spiral, the Blender
+//! depth renderer's dodecahedron, and explicit camera lists (REFERENCE §5).
+
+use serde::{Deserialize, Serialize};
+
+use crate::geom::{DMat3, DVec3, Pose, Ray};
+use crate::rng::Stream;
+
+/// Pinhole intrinsics in pixels.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Intrinsics {
+    pub width: u32,
+    pub height: u32,
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+}
+
+impl Intrinsics {
+    /// Square pixels, principal point at the image centre, horizontal field of view in degrees.
+    pub fn from_fov(width: u32, height: u32, fov_x_deg: f64) -> Intrinsics {
+        let fx = 0.5 * width as f64 / (0.5 * fov_x_deg.to_radians()).tan();
+        Intrinsics {
+            width,
+            height,
+            fx,
+            fy: fx,
+            cx: 0.5 * width as f64,
+            cy: 0.5 * height as f64,
+        }
+    }
+
+    pub fn n_pixels(&self) -> usize {
+        self.width as usize * self.height as usize
+    }
+
+    /// Rows of K.
+    pub fn k_rows(&self) -> [[f64; 3]; 3] {
+        [
+            [self.fx, 0.0, self.cx],
+            [0.0, self.fy, self.cy],
+            [0.0, 0.0, 1.0],
+        ]
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        if self.width == 0 || self.height == 0 {
+            return Err(format!(
+                "image size {}x{} is empty",
+                self.width, self.height
+            ));
+        }
+        if !(self.fx.is_finite() && self.fy.is_finite() && self.fx > 0.0 && self.fy > 0.0) {
+            return Err(format!(
+                "focal lengths fx={} fy={} must be positive",
+                self.fx, self.fy
+            ));
+        }
+        if !(self.cx.is_finite() && self.cy.is_finite()) {
+            return Err("principal point is not finite".into());
+        }
+        Ok(())
+    }
+}
+
+/// The world-space ray through the centre of pixel (x, y):
+/// direction = normalise(R · K⁻¹ · [x + 0.5, y + 0.5, 1]), origin = the camera centre.
+#[inline]
+pub fn pixel_ray(k: &Intrinsics, pose: &Pose, x: u32, y: u32) -> Ray {
+    let d_cam = DVec3::new(
+        (x as f64 + 0.5 - k.cx) / k.fx,
+        (y as f64 + 0.5 - k.cy) / k.fy,
+        1.0,
+    );
+    let r = DMat3::from_mat4(pose.world_from_camera);
+    Ray {
+        origin: pose.eye().as_vec3(),
+        dir: (r * d_cam).normalize().as_vec3(),
+    }
+}
+
+/// Cameras on a Fibonacci lattice of the sphere of `radius`, looking at the origin, Y up.
+pub fn sphere(n: usize, radius: f64) -> Vec<Pose> {
+    let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
+    (0..n)
+        .map(|i| {
+            let y = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
+            let r = (1.0 - y * y).sqrt();
+            let phi = golden * i as f64;
+            let eye = DVec3::new(r * phi.cos(), y, r * phi.sin()) * radius;
+            Pose::look_at(eye, DVec3::ZERO, DVec3::Y)
+        })
+        .collect()
+}
+
+/// Cameras uniform on the sphere of `radius` (seeded; view i depends only on seed and i).
+pub fn random(n: usize, radius: f64, seed: u64) -> Vec<Pose> {
+    (0..n)
+        .map(|i| {
+            let s = Stream::new(seed, 0x7261_6e64, i as u64, 0);
+            let y = 1.0 - 2.0 * s.uniform_f64(0);
+            let phi = std::f64::consts::TAU * s.uniform_f64(1);
+            let r = (1.0 - y * y).max(0.0).sqrt();
+            let eye = DVec3::new(r * phi.cos(), y, r * phi.sin()) * radius;
+            Pose::look_at(eye, DVec3::ZERO, DVec3::Y)
+        })
+        .collect()
+}
+
+/// The SRN world is Z up (Blender's), the project's Y up: SRN (x, y, z) = project (x, −z, y),
+/// the mapping Blender's OBJ importer applies to ShapeNet's Y-up files.
+pub fn srn_from_project() -> DMat3 {
+    DMat3::from_cols(
+        DVec3::new(1.0, 0.0, 0.0),
+        DVec3::new(0.0, 0.0, 1.0),
+        DVec3::new(0.0, -1.0, 0.0),
+    )
+}
+
+/// The SRN test spiral (as SSDNeRF ships it, `../shared/srn-spiral/`): view i of n at elevation
+/// 90°·i/(n−1) and azimuth 0.08 rad·(n−1−i) in SRN's Z-up world, looking at the origin; the last
+/// view sits at the pole, where SSDNeRF's files put the camera's x axis along −x. Returned in the
+/// project's Y-up world; `radius` in project units (SRN distance × 2 for the SRN normalisation).
+pub fn srn_spiral(n: usize, radius: f64) -> Vec<Pose> {
+    let project_from_srn = srn_from_project().transpose();
+    (0..n)
+        .map(|i| {
+            let last = (n.max(2) - 1) as f64;
+            let el = std::f64::consts::FRAC_PI_2 * i as f64 / last;
+            let az = 0.08 * (last - i as f64);
+            let eye = DVec3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin()) * radius;
+            let forward = -eye.normalize();
+            let right = if forward.cross(DVec3::Z).length() < 1e-9 {
+                -DVec3::X
+            } else {
+                forward.cross(DVec3::Z).normalize()
+            };
+            let down = forward.cross(right);
+            let m = DMat3::from_cols(right, down, forward);
+            let r = project_from_srn * m;
+            let e = project_from_srn * eye;
+            Pose {
+                world_from_camera: crate::geom::DMat4::from_cols(
+                    r.x_axis.extend(0.0),
+                    r.y_axis.extend(0.0),
+                    r.z_axis.extend(0.0),
+                    e.extend(1.0),
+                ),
+            }
+        })
+        .collect()
+}
+
+/// The Blender depth renderer's 20 views on the vertices of a regular dodecahedron at distance
+/// `radius` (2.078 there), looking at the origin, Y up.
+pub fn dodecahedron(radius: f64) -> Vec<Pose> {
+    let phi = (1.0 + 5f64.sqrt()) / 2.0;
+    let inv = 1.0 / phi;
+    let mut v = Vec::with_capacity(20);
+    for &x in &[-1.0, 1.0] {
+        for &y in &[-1.0, 1.0] {
+            for &z in &[-1.0, 1.0] {
+                v.push(DVec3::new(x, y, z));
+            }
+        }
+    }
+    for &a in &[-1.0, 1.0] {
+        for &b in &[-1.0, 1.0] {
+            v.push(DVec3::new(0.0, a * inv, b * phi));
+            v.push(DVec3::new(a * inv, b * phi, 0.0));
+            v.push(DVec3::new(a * phi, 0.0, b * inv));
+        }
+    }
+    v.into_iter()
+        .map(|p| Pose::look_at(p.normalize() * radius, DVec3::ZERO, DVec3::Y))
+        .collect()
+}
+
+/// An explicit camera list, the JSON a Blender script writes:
+/// `{"width", "height", "fx", "fy", "cx", "cy", "cam2world_opencv": [[4x4 rows], ...]}`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CameraList {
+    pub width: u32,
+    pub height: u32,
+    pub fx: f64,
+    pub fy: f64,
+    pub cx: f64,
+    pub cy: f64,
+    pub cam2world_opencv: Vec<[[f64; 4]; 4]>,
+}
+
+impl CameraList {
+    pub fn intrinsics(&self) -> Intrinsics {
+        Intrinsics {
+            width: self.width,
+            height: self.height,
+            fx: self.fx,
+            fy: self.fy,
+            cx: self.cx,
+            cy: self.cy,
+        }
+    }
+
+    /// Checks the intrinsics and that every matrix is a rigid transform.
+    pub fn poses(&self) -> Result<Vec<Pose>, String> {
+        self.intrinsics().validate()?;
+        if self.cam2world_opencv.is_empty() {
+            return Err("cam2world_opencv is empty".into());
+        }
+        self.cam2world_opencv
+            .iter()
+            .enumerate()
+            .map(|(i, m)| Pose::from_rows(*m).map_err(|e| format!("cam2world_opencv[{i}]: {e}")))
+            .collect()
+    }
+
+    pub fn from_poses(k: &Intrinsics, poses: &[Pose]) -> CameraList {
+        CameraList {
+            width: k.width,
+            height: k.height,
+            fx: k.fx,
+            fy: k.fy,
+            cx: k.cx,
+            cy: k.cy,
+            cam2world_opencv: poses.iter().map(Pose::rows).collect(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn centre_pixel_looks_forward_and_corners_match_k() {
+        let k = Intrinsics::from_fov(4, 4, 90.0);
+        let pose = Pose::look_at(DVec3::new(0.0, 0.0, -2.0), DVec3::ZERO, DVec3::Y);
+        // Pixel (2, 2)'s centre is at (2.5, 2.5): direction (0.25, 0.25, 1) in the camera.
+        let r = pixel_ray(&k, &pose, 2, 2);
+        let expected_cam = DVec3::new(0.5 / 2.0, 0.5 / 2.0, 1.0).normalize();
+        let expected = (DMat3::from_mat4(pose.world_from_camera) * expected_cam).as_vec3();
+        assert!((r.dir - expected).length() < 1e-6);
+        // y down in the image is world -Y for this camera.
+        assert!(r.dir.y < 0.0 && r.dir.z > 0.0);
+    }
+
+    #[test]
+    fn rigs_look_at_the_origin_from_the_radius() {
+        for poses in [
+            sphere(50, 2.7),
+            random(50, 2.0, 3),
+            dodecahedron(2.078),
+            srn_spiral(251, 2.6),
+        ] {
+            for p in &poses {
+                let eye = p.eye();
+                let fwd = p.world_from_camera.z_axis.truncate();
+                assert!((fwd + eye.normalize()).length() < 1e-9);
+                let r = DMat3::from_mat4(p.world_from_camera);
+                assert!((r.transpose() * r).abs_diff_eq(DMat3::IDENTITY, 1e-9));
+                assert!(r.determinant() > 0.0);
+            }
+        }
+        assert_eq!(dodecahedron(1.0).len(), 20);
+    }
+}

@@ -1,0 +1,674 @@
+//! The `mesh2nerf` command line: argument parsing, progress bars and exit codes. Everything
+//! else lives in the library; this file only decides what to print and how to exit.
+//!
+//! Exit codes: 0 all scenes baked or up to date (or the check passed), 1 some scenes failed
+//! (or the lock check found differences), 2 usage or manifest error.
+
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Mutex;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+use rayon::prelude::*;
+
+use mesh2nerf::bake::{self, BakeOptions, Progress, SceneOutcome};
+use mesh2nerf::manifest::{
+    self, CliOverrides, Lock, Plan, SceneOverrides, ScenePlan, ShadingModel, ShadingSpec,
+};
+use mesh2nerf::mesh::Mesh;
+use mesh2nerf::raycast::{BvhPreset, RayCaster};
+use mesh2nerf::{datagen, npy, shard};
+
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+#[derive(Parser)]
+#[command(
+    name = "mesh2nerf",
+    version,
+    about = "Mesh2NeRF: bake meshes into NeRF supervision"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Bake the scenes of a manifest (or one mesh with a camera list) into shards and per-view files.
+    Bake(BakeArgs),
+    /// Closest hits of rays from a .npy file (the interface for oracles and benchmarks).
+    Raycast(RaycastArgs),
+    /// Summarise a shard or a baked scene folder, verifying checksums.
+    Inspect { path: PathBuf },
+    /// Check or update datasets.lock against the inputs of every manifest.
+    Lock(LockArgs),
+    /// Write the embedded procedural dataset.
+    Generate {
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 2024)]
+        seed: u64,
+        #[arg(long, default_value_t = 4)]
+        n_cars: usize,
+    },
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum ShadingArg {
+    Phong,
+    Unlit,
+}
+
+#[derive(clap::Args)]
+struct BakeArgs {
+    #[arg(long, conflicts_with_all = ["mesh", "cameras"])]
+    manifest: Option<PathBuf>,
+    /// One mesh to bake with `--cameras`.
+    #[arg(long, requires = "cameras")]
+    mesh: Option<PathBuf>,
+    /// A camera-list JSON: {"width", "height", "fx", "fy", "cx", "cy", "cam2world_opencv": [...]}.
+    #[arg(long, requires = "mesh")]
+    cameras: Option<PathBuf>,
+    #[arg(long)]
+    out: Option<PathBuf>,
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Rebake scenes that are up to date.
+    #[arg(long)]
+    force: bool,
+    #[arg(long)]
+    quiet: bool,
+    /// Root of external datasets (`$DATA_ROOT` in manifests).
+    #[arg(long)]
+    data_root: Option<PathBuf>,
+    /// Shading for `--mesh` bakes.
+    #[arg(long, value_enum, requires = "mesh")]
+    shading: Option<ShadingArg>,
+    /// The lock file to check inputs against (default: datasets.lock beside or above the manifest).
+    #[arg(long)]
+    lock: Option<PathBuf>,
+}
+
+#[derive(clap::Args)]
+struct RaycastArgs {
+    #[arg(long)]
+    mesh: PathBuf,
+    /// float32 [N, 6]: origin, direction (in the mesh's own coordinates).
+    #[arg(long)]
+    rays: PathBuf,
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long)]
+    threads: Option<usize>,
+    #[arg(long, value_enum, default_value = "medium-build")]
+    bvh: BvhArg,
+    /// Also write the triangle soup that was traced (vertices.npy, faces.npy).
+    #[arg(long)]
+    write_mesh: bool,
+    /// Trace the rays this many times and report the fastest pass.
+    #[arg(long, default_value_t = 1)]
+    repeat: usize,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum BvhArg {
+    FastestBuild,
+    VeryFastBuild,
+    FastBuild,
+    MediumBuild,
+    SlowBuild,
+    VerySlowBuild,
+}
+
+impl BvhArg {
+    fn preset(self) -> BvhPreset {
+        match self {
+            BvhArg::FastestBuild => BvhPreset::FastestBuild,
+            BvhArg::VeryFastBuild => BvhPreset::VeryFastBuild,
+            BvhArg::FastBuild => BvhPreset::FastBuild,
+            BvhArg::MediumBuild => BvhPreset::MediumBuild,
+            BvhArg::SlowBuild => BvhPreset::SlowBuild,
+            BvhArg::VerySlowBuild => BvhPreset::VerySlowBuild,
+        }
+    }
+}
+
+#[derive(clap::Args)]
+struct LockArgs {
+    #[arg(long, conflicts_with = "update", required_unless_present = "update")]
+    check: bool,
+    #[arg(long)]
+    update: bool,
+    #[arg(long, default_value = "datasets.lock")]
+    lock: PathBuf,
+    /// Folder of manifests (default: `manifests/` beside the lock file).
+    #[arg(long)]
+    manifests: Option<PathBuf>,
+    #[arg(long)]
+    data_root: Option<PathBuf>,
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Bake(a) => cmd_bake(a),
+        Command::Raycast(a) => cmd_raycast(a).map(|_| ExitCode::SUCCESS),
+        Command::Inspect { path } => cmd_inspect(&path).map(|_| ExitCode::SUCCESS),
+        Command::Lock(a) => cmd_lock(a),
+        Command::Generate { out, seed, n_cars } => {
+            datagen::generate(&out, &datagen::DatasetSpec { seed, n_cars })
+                .map(|files| {
+                    eprintln!("wrote {} files under {}", files.len(), out.display());
+                    ExitCode::SUCCESS
+                })
+                .map_err(anyhow::Error::from)
+        }
+    };
+    match result {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            if e.downcast_ref::<UsageErrorMarker>().is_some()
+                || e.chain()
+                    .any(|c| c.downcast_ref::<manifest::ManifestError>().is_some())
+            {
+                ExitCode::from(2)
+            } else {
+                ExitCode::from(1)
+            }
+        }
+    }
+}
+
+/// Marks an error as a usage error (exit code 2).
+#[derive(Debug, thiserror::Error)]
+#[error("usage error")]
+struct UsageErrorMarker;
+
+fn thread_pool(threads: Option<usize>) -> Result<rayon::ThreadPool> {
+    let mut b = rayon::ThreadPoolBuilder::new();
+    if let Some(n) = threads {
+        if n == 0 {
+            bail!("--threads must be at least 1");
+        }
+        b = b.num_threads(n);
+    }
+    b.build().context("cannot start the thread pool")
+}
+
+/// indicatif bars on a terminal, one plain line per scene otherwise, nothing with --quiet.
+struct CliProgress {
+    quiet: bool,
+    tty: bool,
+    bar: Mutex<Option<ProgressBar>>,
+    rays: AtomicU64,
+    started: Mutex<Instant>,
+}
+
+impl Progress for CliProgress {
+    fn scene_start(&self, index: usize, n_scenes: usize, name: &str, n_views: usize) {
+        *self.started.lock().expect("progress lock") = Instant::now();
+        self.rays.store(0, Ordering::Relaxed);
+        if self.quiet || !self.tty {
+            return;
+        }
+        let bar = ProgressBar::new(n_views as u64);
+        bar.set_style(
+            ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} views  {msg}  ETA {eta}")
+                .expect("valid template")
+                .progress_chars("=> "),
+        );
+        bar.set_prefix(format!("[{}/{}] {name}", index + 1, n_scenes));
+        *self.bar.lock().expect("progress lock") = Some(bar);
+    }
+
+    fn rays_done(&self, n: u64) {
+        let total = self.rays.fetch_add(n, Ordering::Relaxed) + n;
+        if let Some(bar) = self.bar.lock().expect("progress lock").as_ref() {
+            let secs = self
+                .started
+                .lock()
+                .expect("progress lock")
+                .elapsed()
+                .as_secs_f64()
+                .max(1e-6);
+            bar.set_message(format!("{:.2} Mrays/s", total as f64 / secs / 1e6));
+        }
+    }
+
+    fn views_done(&self, n: usize) {
+        if let Some(bar) = self.bar.lock().expect("progress lock").as_ref() {
+            bar.inc(n as u64);
+        }
+    }
+
+    fn scene_end(&self, name: &str, outcome: &SceneOutcome) {
+        if let Some(bar) = self.bar.lock().expect("progress lock").take() {
+            bar.finish_and_clear();
+        }
+        if self.quiet {
+            return;
+        }
+        match outcome {
+            SceneOutcome::Baked { rays, seconds } => {
+                eprintln!(
+                    "baked {name}: {rays} rays in {seconds:.2} s ({:.2} Mrays/s)",
+                    *rays as f64 / seconds.max(1e-9) / 1e6
+                )
+            }
+            SceneOutcome::UpToDate => eprintln!(
+                "up to date {name}: inputs and configuration unchanged (use --force to rebake)"
+            ),
+            SceneOutcome::Failed(m) => eprintln!("FAILED {name}: {m}"),
+        }
+    }
+}
+
+fn scene_name_from(path: &Path) -> String {
+    let stem = path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "scene".into());
+    let clean: String = stem
+        .chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '-' || c == '_' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect();
+    if clean.is_empty() || clean.starts_with('.') {
+        "scene".into()
+    } else {
+        clean
+    }
+}
+
+/// A one-scene plan for `bake --mesh FILE --cameras FILE`.
+fn single_mesh_plan(
+    mesh: &Path,
+    cameras: &Path,
+    out: &Path,
+    shading: Option<ShadingArg>,
+) -> Result<Plan> {
+    let mut o = SceneOverrides {
+        cameras: Some(manifest::CameraSpec::List {
+            file: cameras.display().to_string(),
+        }),
+        ..Default::default()
+    };
+    if let Some(s) = shading {
+        o.shading = Some(ShadingSpec {
+            model: match s {
+                ShadingArg::Phong => ShadingModel::Phong,
+                ShadingArg::Unlit => ShadingModel::Unlit,
+            },
+            preset: None,
+            light: None,
+            ambient: None,
+            diffuse: None,
+            specular: None,
+            shininess: None,
+        });
+    }
+    let (config, poses, extra_inputs) =
+        manifest::resolve_config(&o, Path::new(""), cameras, "cameras")?;
+    Ok(Plan {
+        manifest: cameras.to_path_buf(),
+        name: scene_name_from(mesh),
+        out: out.to_path_buf(),
+        generate: None,
+        data_root: None,
+        scenes: vec![ScenePlan {
+            name: scene_name_from(mesh),
+            mesh: mesh.to_path_buf(),
+            config,
+            poses,
+            extra_inputs,
+        }],
+    })
+}
+
+fn cmd_bake(a: BakeArgs) -> Result<ExitCode> {
+    let (plan, lock) = match (&a.manifest, &a.mesh, &a.cameras) {
+        (Some(m), None, None) => {
+            let cli = CliOverrides {
+                out: a.out.clone(),
+                data_root: a.data_root.clone(),
+            };
+            let plan = manifest::resolve_file(m, &cli)?;
+            let lock_path = a.lock.clone().or_else(|| manifest::find_lock(m));
+            let lock = match lock_path {
+                Some(p) => Some((p.clone(), Lock::load(&p)?)),
+                None => {
+                    if !a.quiet {
+                        eprintln!("warning: no datasets.lock found beside or above {}; inputs are not checked", m.display());
+                    }
+                    None
+                }
+            };
+            (plan, lock)
+        }
+        (None, Some(mesh), Some(cams)) => {
+            let out = a.out.clone().ok_or_else(|| {
+                anyhow::Error::new(UsageErrorMarker).context("bake --mesh needs --out DIR")
+            })?;
+            (single_mesh_plan(mesh, cams, &out, a.shading)?, None)
+        }
+        _ => {
+            return Err(anyhow::Error::new(UsageErrorMarker)
+                .context("give either --manifest FILE or --mesh FILE --cameras FILE"))
+        }
+    };
+    let pool = thread_pool(a.threads)?;
+    let progress = CliProgress {
+        quiet: a.quiet,
+        tty: std::io::stderr().is_terminal(),
+        bar: Mutex::new(None),
+        rays: AtomicU64::new(0),
+        started: Mutex::new(Instant::now()),
+    };
+    let opts = BakeOptions {
+        force: a.force,
+        lock,
+    };
+    let report = pool.install(|| bake::bake_plan(&plan, &opts, &progress))?;
+    let failed = report.n_failed();
+    let up_to_date = report
+        .scenes
+        .iter()
+        .filter(|(_, o)| *o == SceneOutcome::UpToDate)
+        .count();
+    let baked = report.scenes.len() - failed - up_to_date;
+    if !a.quiet {
+        eprintln!(
+            "{baked} baked, {up_to_date} up to date, {failed} failed; output in {}",
+            plan.out.display()
+        );
+        for (name, o) in &report.scenes {
+            if let SceneOutcome::Failed(m) = o {
+                eprintln!("  failed {name}: {m}");
+            }
+        }
+    }
+    Ok(if failed > 0 {
+        ExitCode::from(1)
+    } else {
+        ExitCode::SUCCESS
+    })
+}
+
+fn cmd_raycast(a: RaycastArgs) -> Result<()> {
+    let mesh = Mesh::load(&a.mesh)?;
+    let (shape, rays) = npy::read_f32(&a.rays)?;
+    if shape.len() != 2 || shape[1] != 6 {
+        bail!(
+            "{}: expected float32 [N, 6] rays (origin, direction), got shape {shape:?}",
+            a.rays.display()
+        );
+    }
+    let n = shape[0];
+    let pool = thread_pool(a.threads)?;
+    let t0 = Instant::now();
+    let caster =
+        pool.install(|| RayCaster::build(&mesh.positions, &mesh.triangles, a.bvh.preset()));
+    let build_s = t0.elapsed().as_secs_f64();
+    let mut t = vec![f32::INFINITY; n];
+    let mut tri = vec![-1i64; n];
+    let mut bary = vec![0f32; 2 * n];
+    let mut best = f64::INFINITY;
+    for _ in 0..a.repeat.max(1) {
+        let start = Instant::now();
+        pool.install(|| {
+            t.par_chunks_mut(1024)
+                .zip(tri.par_chunks_mut(1024))
+                .zip(bary.par_chunks_mut(2048))
+                .enumerate()
+                .for_each(|(c, ((t, tri), bary))| {
+                    for i in 0..t.len() {
+                        let r = &rays[6 * (c * 1024 + i)..6 * (c * 1024 + i) + 6];
+                        let o = mesh2nerf::geom::Vec3::new(r[0], r[1], r[2]);
+                        let d = mesh2nerf::geom::Vec3::new(r[3], r[4], r[5]);
+                        if let Some(h) = caster.closest(o, d, f32::INFINITY) {
+                            t[i] = h.t;
+                            tri[i] = h.tri as i64;
+                            bary[2 * i] = h.u;
+                            bary[2 * i + 1] = h.v;
+                        }
+                    }
+                })
+        });
+        best = best.min(start.elapsed().as_secs_f64());
+    }
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("cannot create {}", a.out.display()))?;
+    npy::write_f32(&a.out.join("t.npy"), &[n], &t)?;
+    npy::write_i64(&a.out.join("tri.npy"), &[n], &tri)?;
+    npy::write_f32(&a.out.join("bary.npy"), &[n, 2], &bary)?;
+    if a.write_mesh {
+        let v: Vec<f32> = mesh.positions.iter().flat_map(|p| p.to_array()).collect();
+        let f: Vec<i32> = mesh
+            .triangles
+            .iter()
+            .flat_map(|t| t.map(|i| i as i32))
+            .collect();
+        npy::write_f32(&a.out.join("vertices.npy"), &[mesh.positions.len(), 3], &v)?;
+        npy::write_i32(&a.out.join("faces.npy"), &[mesh.triangles.len(), 3], &f)?;
+    }
+    let summary = serde_json::json!({
+        "rays": n, "hits": t.iter().filter(|x| x.is_finite()).count(), "triangles": mesh.triangles.len(),
+        "threads": pool.current_num_threads(), "bvh": a.bvh.preset().name(), "build_s": build_s,
+        "trace_s": best, "rays_per_s": n as f64 / best.max(1e-12),
+    });
+    println!("{summary}");
+    eprintln!(
+        "{:.3} Mrays/s ({n} rays, {} threads, best of {})",
+        n as f64 / best.max(1e-12) / 1e6,
+        pool.current_num_threads(),
+        a.repeat.max(1)
+    );
+    Ok(())
+}
+
+fn inspect_shard(path: &Path) -> Result<()> {
+    let mut r = shard::ShardReader::open(path)?;
+    println!("{}", path.display());
+    for (name, info) in &r.tensors {
+        println!("  {name:14} {:4} {:?}", info.dtype.name(), info.shape);
+    }
+    for key in ["format", "scene", "views", "rng", "thickness", "schedule"] {
+        if let Some(v) = r.metadata.get(key) {
+            println!("  {key}: {v}");
+        }
+    }
+    r.verify()?;
+    println!("  checksum ok");
+    Ok(())
+}
+
+fn cmd_inspect(path: &Path) -> Result<()> {
+    if path.is_file() {
+        return inspect_shard(path);
+    }
+    let scene_json = path.join("scene.json");
+    let text = std::fs::read_to_string(&scene_json).with_context(|| {
+        format!(
+            "{} is neither a shard nor a baked scene folder",
+            path.display()
+        )
+    })?;
+    let rec: bake::SceneRecord = serde_json::from_str(&text)
+        .with_context(|| format!("{}: not a scene record", scene_json.display()))?;
+    println!("scene {} ({})", rec.scene, rec.mesh);
+    println!(
+        "  {} triangles, {} materials, {} textures",
+        rec.mesh_stats.triangles, rec.mesh_stats.materials, rec.mesh_stats.textures
+    );
+    println!(
+        "  {} views {}x{}, {} rays, {:.1}% hit, {} samples/ray, up to {} hits/ray",
+        rec.counts.views,
+        rec.config.intrinsics.width,
+        rec.config.intrinsics.height,
+        rec.counts.rays,
+        100.0 * rec.counts.hit_rays as f64 / rec.counts.rays.max(1) as f64,
+        rec.counts.samples_per_ray,
+        rec.counts.max_hits
+    );
+    println!(
+        "  {} shards, {} bytes ({:.1} bytes/ray), {} bytes in all",
+        rec.shards.len(),
+        rec.bytes.shards,
+        rec.bytes.per_ray,
+        rec.bytes.scene_total
+    );
+    println!(
+        "  {:.0} rays/s tracing, {:.2} s total",
+        rec.timings.rays_per_s, rec.timings.total_s
+    );
+    for s in &rec.shards {
+        let p = path.join(&s.file);
+        let sha = shard::sha256_file(&p).with_context(|| format!("{}", p.display()))?;
+        if sha != s.sha256 {
+            bail!(
+                "{}: sha256 {sha} does not match scene.json's {}",
+                p.display(),
+                s.sha256
+            );
+        }
+        shard::ShardReader::open(&p)?.verify()?;
+    }
+    println!("  all shard checksums ok");
+    Ok(())
+}
+
+fn cmd_lock(a: LockArgs) -> Result<ExitCode> {
+    let lock_dir = a
+        .lock
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."))
+        .to_path_buf();
+    let dir = a
+        .manifests
+        .clone()
+        .unwrap_or_else(|| lock_dir.join("manifests"));
+    let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .with_context(|| format!("cannot list manifests in {}", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|e| e == "json"))
+        .collect();
+    files.sort();
+    let old = if a.lock.exists() {
+        Lock::load(&a.lock)?
+    } else {
+        Lock {
+            version: 1,
+            ..Default::default()
+        }
+    };
+    let mut new = Lock {
+        version: 1,
+        manifests: Default::default(),
+    };
+    let mut problems = Vec::new();
+    for m in &files {
+        let key = manifest::lock_key(m, &lock_dir, None);
+        let cli = CliOverrides {
+            out: None,
+            data_root: a.data_root.clone(),
+        };
+        let plan = match manifest::resolve_file(m, &cli) {
+            Ok(p) => p,
+            Err(manifest::ManifestError::Invalid { message, .. })
+                if message.contains("$DATA_ROOT") =>
+            {
+                eprintln!("skipped {key}: {message}");
+                if let Some(prev) = old.manifests.get(&key) {
+                    new.manifests.insert(key, prev.clone());
+                }
+                continue;
+            }
+            Err(e) => return Err(e.into()),
+        };
+        if let Some((gdir, spec)) = &plan.generate {
+            datagen::generate(
+                gdir,
+                &datagen::DatasetSpec {
+                    seed: spec.seed,
+                    n_cars: spec.n_cars,
+                },
+            )?;
+        }
+        let (entries, errors) = bake::plan_inputs(&plan, &lock_dir);
+        for e in errors {
+            problems.push(format!("{key}: {e}"));
+        }
+        new.manifests.insert(key, entries);
+    }
+    if a.update {
+        shard::write_atomic(&a.lock, new.to_json().as_bytes())
+            .with_context(|| format!("cannot write {}", a.lock.display()))?;
+        let n: usize = new.manifests.values().map(|m| m.len()).sum();
+        eprintln!(
+            "wrote {} ({} files in {} manifests)",
+            a.lock.display(),
+            n,
+            new.manifests.len()
+        );
+        for p in &problems {
+            eprintln!("  could not pin: {p}");
+        }
+        return Ok(if problems.is_empty() {
+            ExitCode::SUCCESS
+        } else {
+            ExitCode::from(1)
+        });
+    }
+    let mut diffs = problems;
+    for (m, entries) in &new.manifests {
+        let pinned = old.manifests.get(m);
+        for (file, e) in entries {
+            match pinned.and_then(|p| p.get(file)) {
+                Some(p) if p.sha256 == e.sha256 => {}
+                Some(p) => diffs.push(format!(
+                    "{m}: {file} has sha256 {} but the lock pins {}",
+                    e.sha256, p.sha256
+                )),
+                None => diffs.push(format!("{m}: {file} is not in the lock")),
+            }
+        }
+        if let Some(p) = pinned {
+            for file in p.keys().filter(|f| !entries.contains_key(*f)) {
+                diffs.push(format!(
+                    "{m}: the lock pins {file}, which the manifest no longer reads"
+                ));
+            }
+        }
+    }
+    if diffs.is_empty() {
+        eprintln!(
+            "{} matches every input of {} manifests",
+            a.lock.display(),
+            new.manifests.len()
+        );
+        Ok(ExitCode::SUCCESS)
+    } else {
+        for d in &diffs {
+            eprintln!("  {d}");
+        }
+        eprintln!(
+            "{}: {} differences; run `mesh2nerf lock --update` if they are intended",
+            a.lock.display(),
+            diffs.len()
+        );
+        Ok(ExitCode::from(1))
+    }
+}

@@ -1,0 +1,450 @@
+//! glTF 2.0 / GLB loading: the whole node hierarchy with its transforms, every mesh and
+//! primitive, `baseColorFactor` × `baseColorTexture` on its own `texCoord` set, sampler wrap
+//! modes and `KHR_texture_transform`, buffers and images embedded, in data URIs or in files
+//! beside the model (never outside its folder).
+
+use std::collections::HashMap;
+use std::path::{Component, Path, PathBuf};
+
+use gltf::mesh::Mode;
+use gltf::texture::WrappingMode;
+
+use super::{decode_texture, Material, Mesh, MeshError, Texture, Wrap};
+use crate::geom::{DMat3, DMat4, DVec3, Vec2, Vec3};
+
+pub(super) fn load(path: &Path) -> Result<Mesh, MeshError> {
+    let parse = |message: String| MeshError::Parse {
+        path: path.to_path_buf(),
+        format: "glTF",
+        message,
+    };
+    let bytes = std::fs::read(path).map_err(|source| MeshError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let gltf = gltf::Gltf::from_slice(&bytes).map_err(|e| parse(e.to_string()))?;
+    let dir = path.parent().unwrap_or(Path::new(""));
+    let doc = &gltf.document;
+
+    let mut inputs = vec![path.to_path_buf()];
+    // Buffers, each checked against its declared length so accessor reads stay in bounds.
+    let mut buffers: Vec<Vec<u8>> = Vec::new();
+    for buffer in doc.buffers() {
+        let data = match buffer.source() {
+            gltf::buffer::Source::Bin => gltf.blob.clone().ok_or_else(|| {
+                parse(format!(
+                    "buffer {} refers to the GLB binary chunk, which is missing",
+                    buffer.index()
+                ))
+            })?,
+            gltf::buffer::Source::Uri(uri) => read_uri(path, dir, uri, &mut inputs)
+                .map_err(|m| parse(format!("buffer {}: {m}", buffer.index())))?,
+        };
+        if data.len() < buffer.length() {
+            return Err(parse(format!(
+                "buffer {} is truncated: {} bytes, but the file declares {}",
+                buffer.index(),
+                data.len(),
+                buffer.length()
+            )));
+        }
+        buffers.push(data);
+    }
+
+    // Textures are decoded lazily, once per image, when a material uses them.
+    let mut textures: Vec<Texture> = Vec::new();
+    let mut texture_of_image: HashMap<usize, usize> = HashMap::new();
+    let mut load_image = |image: gltf::Image| -> Result<usize, MeshError> {
+        if let Some(&t) = texture_of_image.get(&image.index()) {
+            return Ok(t);
+        }
+        let (name, encoded) = match image.source() {
+            gltf::image::Source::View { view, .. } => {
+                let buf = &buffers[view.buffer().index()];
+                let end = view.offset() + view.length();
+                let name = format!("image {} (embedded)", image.index());
+                let bytes = buf
+                    .get(view.offset()..end)
+                    .ok_or_else(|| MeshError::Texture {
+                        path: path.to_path_buf(),
+                        texture: name.clone(),
+                        message: "its buffer view lies outside the buffer".into(),
+                    })?;
+                (name, bytes.to_vec())
+            }
+            gltf::image::Source::Uri { uri, .. } => {
+                let name = if uri.starts_with("data:") {
+                    format!("image {} (data URI)", image.index())
+                } else {
+                    uri.to_string()
+                };
+                let bytes = read_uri(path, dir, uri, &mut inputs).map_err(|message| {
+                    MeshError::Texture {
+                        path: path.to_path_buf(),
+                        texture: name.clone(),
+                        message,
+                    }
+                })?;
+                (name, bytes)
+            }
+        };
+        let tex = decode_texture(&encoded, &name).map_err(|message| MeshError::Texture {
+            path: path.to_path_buf(),
+            texture: name.clone(),
+            message,
+        })?;
+        textures.push(tex);
+        texture_of_image.insert(image.index(), textures.len() - 1);
+        Ok(textures.len() - 1)
+    };
+
+    // Materials: index i of the document is material i here; the last one is glTF's default.
+    let mut materials = Vec::new();
+    let mut material_uv: Vec<(u32, Option<UvTransform>)> = Vec::new();
+    for m in doc.materials() {
+        let pbr = m.pbr_metallic_roughness();
+        let f = pbr.base_color_factor();
+        let mut material = Material::plain(
+            m.name()
+                .unwrap_or(&format!("material{}", m.index().unwrap_or(0))),
+            Vec3::new(f[0], f[1], f[2]),
+        );
+        let mut uv = (0, None);
+        if let Some(info) = pbr.base_color_texture() {
+            let texture = info.texture();
+            material.texture = Some(load_image(texture.source())?);
+            let sampler = texture.sampler();
+            material.wrap_s = wrap(sampler.wrap_s());
+            material.wrap_t = wrap(sampler.wrap_t());
+            uv.0 = info.tex_coord();
+            if let Some(t) = info.texture_transform() {
+                // The extension's own texCoord overrides the texture info's.
+                uv.0 = t.tex_coord().unwrap_or(uv.0);
+                uv.1 = Some(UvTransform::new(t.offset(), t.rotation(), t.scale()));
+            }
+        }
+        materials.push(material);
+        material_uv.push(uv);
+    }
+    let default_material = materials.len() as u32;
+    materials.push(Material::plain("default", Vec3::ONE));
+    material_uv.push((0, None));
+
+    let mut mesh = Mesh {
+        source: path.to_path_buf(),
+        positions: Vec::new(),
+        triangles: Vec::new(),
+        corner_uvs: Vec::new(),
+        corner_normals: Vec::new(),
+        tri_material: Vec::new(),
+        materials,
+        textures,
+        inputs,
+    };
+
+    // Walk the scene graph (the default scene, else the first, else every root node).
+    let roots: Vec<gltf::Node> = match doc.default_scene().or_else(|| doc.scenes().next()) {
+        Some(scene) => scene.nodes().collect(),
+        None => {
+            let mut is_child = vec![false; doc.nodes().len()];
+            for n in doc.nodes() {
+                for c in n.children() {
+                    is_child[c.index()] = true;
+                }
+            }
+            doc.nodes().filter(|n| !is_child[n.index()]).collect()
+        }
+    };
+    let mut stack: Vec<(gltf::Node, DMat4, usize)> =
+        roots.into_iter().map(|n| (n, DMat4::IDENTITY, 0)).collect();
+    while let Some((node, parent, depth)) = stack.pop() {
+        if depth > 256 {
+            return Err(parse(
+                "the node hierarchy is deeper than 256 levels (a cycle?)".into(),
+            ));
+        }
+        let local = DMat4::from_cols_array_2d(&node.transform().matrix().map(|c| c.map(f64::from)));
+        let world = parent * local;
+        if let Some(gmesh) = node.mesh() {
+            for prim in gmesh.primitives() {
+                let material = prim
+                    .material()
+                    .index()
+                    .map(|i| i as u32)
+                    .unwrap_or(default_material);
+                let (uv_set, uv_transform) = material_uv[material as usize];
+                add_primitive(
+                    &mut mesh,
+                    &prim,
+                    &buffers,
+                    world,
+                    material,
+                    uv_set,
+                    uv_transform,
+                )
+                .map_err(|m| {
+                    parse(format!(
+                        "mesh {} primitive {}: {m}",
+                        gmesh.index(),
+                        prim.index()
+                    ))
+                })?;
+            }
+        }
+        for child in node.children() {
+            stack.push((child, world, depth + 1));
+        }
+    }
+    Ok(mesh)
+}
+
+fn wrap(mode: WrappingMode) -> Wrap {
+    match mode {
+        WrappingMode::ClampToEdge => Wrap::ClampToEdge,
+        WrappingMode::MirroredRepeat => Wrap::MirroredRepeat,
+        WrappingMode::Repeat => Wrap::Repeat,
+    }
+}
+
+/// `KHR_texture_transform`: uv' = T · R · S · uv, in glTF's UV space (v down).
+#[derive(Clone, Copy, Debug)]
+struct UvTransform {
+    m: [[f32; 3]; 2],
+}
+
+impl UvTransform {
+    fn new(offset: [f32; 2], rotation: f32, scale: [f32; 2]) -> UvTransform {
+        let (s, c) = rotation.sin_cos();
+        // Rows of the 2x3 matrix T·R·S from the extension's specification.
+        UvTransform {
+            m: [
+                [c * scale[0], s * scale[1], offset[0]],
+                [-s * scale[0], c * scale[1], offset[1]],
+            ],
+        }
+    }
+
+    fn apply(&self, uv: [f32; 2]) -> [f32; 2] {
+        let m = &self.m;
+        [
+            m[0][0] * uv[0] + m[0][1] * uv[1] + m[0][2],
+            m[1][0] * uv[0] + m[1][1] * uv[1] + m[1][2],
+        ]
+    }
+}
+
+fn add_primitive(
+    mesh: &mut Mesh,
+    prim: &gltf::Primitive,
+    buffers: &[Vec<u8>],
+    world_from_object: DMat4,
+    material: u32,
+    uv_set: u32,
+    uv_transform: Option<UvTransform>,
+) -> Result<(), String> {
+    let reader = prim.reader(|b| buffers.get(b.index()).map(Vec::as_slice));
+    let positions: Vec<[f32; 3]> = match reader.read_positions() {
+        Some(p) => p.collect(),
+        None => return Err("has no POSITION attribute".into()),
+    };
+    let n = positions.len() as u32;
+    let indices: Vec<u32> = match reader.read_indices() {
+        Some(i) => i.into_u32().collect(),
+        None => (0..n).collect(),
+    };
+    if let Some(&i) = indices.iter().find(|&&i| i >= n) {
+        return Err(format!("index {i} is out of range for {n} vertices"));
+    }
+    let tris: Vec<[u32; 3]> = match prim.mode() {
+        Mode::Triangles => indices
+            .chunks_exact(3)
+            .map(|c| [c[0], c[1], c[2]])
+            .collect(),
+        Mode::TriangleStrip => (2..indices.len())
+            .map(|i| {
+                // Every other triangle of a strip is flipped to keep the winding.
+                if i % 2 == 0 {
+                    [indices[i - 2], indices[i - 1], indices[i]]
+                } else {
+                    [indices[i - 1], indices[i - 2], indices[i]]
+                }
+            })
+            .collect(),
+        Mode::TriangleFan => (2..indices.len())
+            .map(|i| [indices[0], indices[i - 1], indices[i]])
+            .collect(),
+        // Points and lines have no surface to hit.
+        _ => return Ok(()),
+    };
+    let normals: Option<Vec<[f32; 3]>> = reader.read_normals().map(|r| r.collect());
+    let uvs: Option<Vec<[f32; 2]>> = reader
+        .read_tex_coords(uv_set)
+        .map(|r| r.into_f32().collect());
+    if normals.as_ref().is_some_and(|v| v.len() != positions.len())
+        || uvs.as_ref().is_some_and(|v| v.len() != positions.len())
+    {
+        return Err("attribute counts differ from the POSITION count".into());
+    }
+
+    let linear = DMat3::from_mat4(world_from_object);
+    let normal_matrix = linear.inverse().transpose();
+    // A mirroring transform flips the winding; swap two corners so faces still face outwards.
+    let mirrored = linear.determinant() < 0.0;
+    let base = mesh.positions.len() as u32;
+    mesh.positions.extend(positions.iter().map(|p| {
+        world_from_object
+            .transform_point3(DVec3::from(p.map(f64::from)))
+            .as_vec3()
+    }));
+    for tri in tris {
+        let tri = if mirrored {
+            [tri[0], tri[2], tri[1]]
+        } else {
+            tri
+        };
+        mesh.triangles.push(tri.map(|i| i + base));
+        mesh.tri_material.push(material);
+        mesh.corner_uvs.push(uvs.as_ref().map(|uv| {
+            tri.map(|i| {
+                let raw = uv[i as usize];
+                let t = uv_transform.map_or(raw, |x| x.apply(raw));
+                // glTF's v runs down the image; the mesh keeps OBJ's v-up convention.
+                Vec2::new(t[0], 1.0 - t[1])
+            })
+        }));
+        mesh.corner_normals.push(normals.as_ref().map(|nr| {
+            tri.map(|i| {
+                (normal_matrix * DVec3::from(nr[i as usize].map(f64::from)))
+                    .normalize_or_zero()
+                    .as_vec3()
+            })
+        }));
+    }
+    Ok(())
+}
+
+/// Reads a buffer or image URI: a base64 `data:` URI, or a relative file inside the model's folder.
+fn read_uri(
+    model: &Path,
+    dir: &Path,
+    uri: &str,
+    inputs: &mut Vec<PathBuf>,
+) -> Result<Vec<u8>, String> {
+    if let Some(rest) = uri.strip_prefix("data:") {
+        let (header, payload) = rest
+            .split_once(',')
+            .ok_or("malformed data URI (no comma)")?;
+        if !header.ends_with(";base64") {
+            return Err("data URI is not base64-encoded".into());
+        }
+        return base64_decode(payload).ok_or_else(|| "data URI holds invalid base64".into());
+    }
+    if uri.contains("://") {
+        return Err(format!(
+            "URI {uri} is not a relative file path (remote files are not fetched)"
+        ));
+    }
+    let decoded = percent_decode(uri);
+    let rel = Path::new(&decoded);
+    let mut depth: i32 = 0;
+    for c in rel.components() {
+        match c {
+            Component::Normal(_) => depth += 1,
+            Component::CurDir => {}
+            Component::ParentDir => depth -= 1,
+            Component::RootDir | Component::Prefix(_) => depth = -1,
+        }
+        if depth < 0 {
+            return Err(format!(
+                "URI {uri} escapes the folder of {}; refusing to read it",
+                model.display()
+            ));
+        }
+    }
+    let full: PathBuf = dir.join(rel);
+    let bytes = std::fs::read(&full).map_err(|e| format!("cannot read {}: {e}", full.display()))?;
+    inputs.push(full);
+    Ok(bytes)
+}
+
+fn percent_decode(s: &str) -> String {
+    let bytes = s.as_bytes();
+    let mut out = Vec::with_capacity(bytes.len());
+    let mut i = 0;
+    while i < bytes.len() {
+        if bytes[i] == b'%' && i + 2 < bytes.len() + 0 && i + 2 <= bytes.len() - 1 {
+            if let Ok(v) = u8::from_str_radix(&s[i + 1..i + 3], 16) {
+                out.push(v);
+                i += 3;
+                continue;
+            }
+        }
+        out.push(bytes[i]);
+        i += 1;
+    }
+    String::from_utf8_lossy(&out).into_owned()
+}
+
+fn base64_decode(s: &str) -> Option<Vec<u8>> {
+    let mut out = Vec::with_capacity(s.len() * 3 / 4);
+    let mut acc: u32 = 0;
+    let mut bits = 0;
+    for c in s.bytes() {
+        let v = match c {
+            b'A'..=b'Z' => c - b'A',
+            b'a'..=b'z' => c - b'a' + 26,
+            b'0'..=b'9' => c - b'0' + 52,
+            b'+' | b'-' => 62,
+            b'/' | b'_' => 63,
+            b'=' => break,
+            b' ' | b'\n' | b'\r' | b'\t' => continue,
+            _ => return None,
+        };
+        acc = (acc << 6) | v as u32;
+        bits += 6;
+        if bits >= 8 {
+            bits -= 8;
+            out.push((acc >> bits) as u8);
+            acc &= (1 << bits) - 1;
+        }
+    }
+    Some(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn base64_round_trip() {
+        assert_eq!(base64_decode("aGVsbG8gd29ybGQ=").unwrap(), b"hello world");
+        assert_eq!(base64_decode("AAEC").unwrap(), vec![0, 1, 2]);
+        assert!(base64_decode("a*b").is_none());
+    }
+
+    #[test]
+    fn uris_may_not_escape_the_model_folder() {
+        let model = Path::new("/x/m.gltf");
+        for bad in ["../secret.bin", "a/../../b.bin", "/etc/passwd"] {
+            let e = read_uri(model, Path::new("/x"), bad, &mut Vec::new()).unwrap_err();
+            assert!(e.contains("escapes"), "{bad}: {e}");
+        }
+        assert!(
+            read_uri(model, Path::new("/x"), "http://host/b.bin", &mut Vec::new())
+                .unwrap_err()
+                .contains("remote")
+        );
+        assert_eq!(percent_decode("a%20b.png"), "a b.png");
+    }
+
+    #[test]
+    fn texture_transform_matches_the_specification() {
+        // Scale 2, then rotate 90°, then offset (0.5, 0): (1, 0) → (2, 0) → (0, -2) → (0.5, -2).
+        let t = UvTransform::new([0.5, 0.0], std::f32::consts::FRAC_PI_2, [2.0, 2.0]);
+        let p = t.apply([1.0, 0.0]);
+        assert!(
+            (p[0] - 0.5).abs() < 1e-6 && (p[1] + 2.0).abs() < 1e-6,
+            "{p:?}"
+        );
+    }
+}

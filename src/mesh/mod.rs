@@ -1,0 +1,403 @@
+//! One in-memory triangle mesh for every input format (OBJ + MTL, glTF / GLB), its validation,
+//! normalisation and area-weighted vertex normals (REFERENCE §4, PyTorch3D's convention).
+//!
+//! UVs are stored in the OBJ / PyTorch3D convention: v = 0 is the image's bottom row. The glTF
+//! loader flips v when it reads a file, so shading never needs to know where a mesh came from.
+//! Texel values are kept as stored in the file (no sRGB decoding), as PyTorch3D does.
+
+mod gltf_load;
+mod obj;
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::geom::{Aabb, DVec3, Vec2, Vec3};
+
+/// What went wrong while reading or checking a mesh; every variant names the file.
+#[derive(Debug, thiserror::Error)]
+pub enum MeshError {
+    #[error("{path}: cannot read: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: not a valid {format} file: {message}")]
+    Parse {
+        path: PathBuf,
+        format: &'static str,
+        message: String,
+    },
+    #[error("{path}: texture {texture}: {message}")]
+    Texture {
+        path: PathBuf,
+        texture: String,
+        message: String,
+    },
+    #[error("{path}: {message}")]
+    Invalid { path: PathBuf, message: String },
+    #[error("{path}: unsupported mesh format (expected .obj, .gltf or .glb)")]
+    UnknownFormat { path: PathBuf },
+}
+
+/// How texture coordinates outside [0, 1] are mapped back (glTF sampler wrap modes; OBJ repeats).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Wrap {
+    Repeat,
+    MirroredRepeat,
+    ClampToEdge,
+}
+
+/// An RGB texture, texels as stored in the file scaled to [0, 1], row 0 at the image's top.
+#[derive(Clone, Debug)]
+pub struct Texture {
+    /// Where it came from, for messages (`file.png`, or `model.glb#image3`).
+    pub name: String,
+    pub width: u32,
+    pub height: u32,
+    pub texels: Vec<[f32; 3]>,
+}
+
+impl Texture {
+    pub fn texel(&self, x: u32, y: u32) -> [f32; 3] {
+        self.texels[(y * self.width + x) as usize]
+    }
+}
+
+/// A surface material: colour = texel × `base_color` (or `base_color` alone without UVs or texture).
+#[derive(Clone, Debug)]
+pub struct Material {
+    pub name: String,
+    pub base_color: Vec3,
+    pub texture: Option<usize>,
+    pub wrap_s: Wrap,
+    pub wrap_t: Wrap,
+}
+
+impl Material {
+    pub fn plain(name: &str, base_color: Vec3) -> Material {
+        Material {
+            name: name.to_string(),
+            base_color,
+            texture: None,
+            wrap_s: Wrap::Repeat,
+            wrap_t: Wrap::Repeat,
+        }
+    }
+}
+
+/// Which normals shading interpolates.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NormalSource {
+    /// Area-weighted vertex normals from the geometry (PyTorch3D's `verts_normals`), always.
+    #[default]
+    AreaWeighted,
+    /// The file's normals where it has them, area-weighted vertex normals elsewhere.
+    File,
+}
+
+/// How a mesh is scaled into the render volume (DESIGN.md).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Normalisation {
+    /// Bounding-box centre to the origin, largest half-extent to 1: the object fills `[-1,1]^3`.
+    #[default]
+    UnitCube,
+    /// SRN / SSDNeRF: bounding-box centre to the origin, diagonal 1, then scaled by 2.
+    Srn,
+    /// Longest bounding-box side 1, centred (the Blender depth renderer's rescaling).
+    UnitLongestSide,
+    /// Keep the file's coordinates.
+    None,
+}
+
+/// The similarity transform `p' = scale · (p − center)` that normalisation applied.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct NormalisationTransform {
+    pub center: [f64; 3],
+    pub scale: f64,
+}
+
+/// A triangle mesh with per-corner attributes.
+#[derive(Clone, Debug)]
+pub struct Mesh {
+    pub source: PathBuf,
+    pub positions: Vec<Vec3>,
+    /// Vertex indices of each triangle, counter-clockwise seen from outside.
+    pub triangles: Vec<[u32; 3]>,
+    /// UVs of each triangle's corners (OBJ convention, v up); `None` where the face has none.
+    pub corner_uvs: Vec<Option<[Vec2; 3]>>,
+    /// Normals the file gave for each corner; `None` where it gave none.
+    pub corner_normals: Vec<Option<[Vec3; 3]>>,
+    pub tri_material: Vec<u32>,
+    pub materials: Vec<Material>,
+    pub textures: Vec<Texture>,
+    /// Every file the loader read (the mesh, MTL files, textures, external buffers), in read order.
+    pub inputs: Vec<PathBuf>,
+}
+
+impl Mesh {
+    /// Loads an OBJ (with its MTL files and textures) or a glTF / GLB file.
+    pub fn load(path: &Path) -> Result<Mesh, MeshError> {
+        let ext = path
+            .extension()
+            .and_then(|e| e.to_str())
+            .map(|e| e.to_ascii_lowercase())
+            .unwrap_or_default();
+        let mesh = match ext.as_str() {
+            "obj" => obj::load(path)?,
+            "gltf" | "glb" => gltf_load::load(path)?,
+            _ => {
+                return Err(MeshError::UnknownFormat {
+                    path: path.to_path_buf(),
+                })
+            }
+        };
+        mesh.validate()?;
+        Ok(mesh)
+    }
+
+    pub fn n_triangles(&self) -> usize {
+        self.triangles.len()
+    }
+
+    /// Checks what every later stage relies on: at least one triangle, finite positions, indices in
+    /// range, one attribute entry per triangle, material and texture indices in range.
+    pub fn validate(&self) -> Result<(), MeshError> {
+        let invalid = |message: String| MeshError::Invalid {
+            path: self.source.clone(),
+            message,
+        };
+        if self.triangles.is_empty() {
+            return Err(invalid("the mesh has no triangles".into()));
+        }
+        if let Some(i) = self.positions.iter().position(|p| !p.is_finite()) {
+            return Err(invalid(format!(
+                "vertex {i} has a non-finite coordinate {:?}",
+                self.positions[i]
+            )));
+        }
+        let n = self.positions.len() as u32;
+        if let Some(t) = self
+            .triangles
+            .iter()
+            .position(|tri| tri.iter().any(|&i| i >= n))
+        {
+            return Err(invalid(format!(
+                "triangle {t} refers to vertex {:?}, but there are only {n} vertices",
+                self.triangles[t]
+            )));
+        }
+        let nt = self.triangles.len();
+        if self.corner_uvs.len() != nt
+            || self.corner_normals.len() != nt
+            || self.tri_material.len() != nt
+        {
+            return Err(invalid(
+                "per-triangle attribute arrays disagree in length".into(),
+            ));
+        }
+        if let Some(t) = self
+            .tri_material
+            .iter()
+            .position(|&m| m as usize >= self.materials.len())
+        {
+            return Err(invalid(format!(
+                "triangle {t} uses a material that does not exist"
+            )));
+        }
+        if let Some(m) = self
+            .materials
+            .iter()
+            .find(|m| m.texture.is_some_and(|t| t >= self.textures.len()))
+        {
+            return Err(invalid(format!(
+                "material {} uses a texture that does not exist",
+                m.name
+            )));
+        }
+        let bad_uv = self
+            .corner_uvs
+            .iter()
+            .flatten()
+            .any(|c| c.iter().any(|uv| !uv.is_finite()));
+        if bad_uv {
+            return Err(invalid("a texture coordinate is not finite".into()));
+        }
+        Ok(())
+    }
+
+    pub fn bounds(&self) -> Aabb {
+        let mut b = Aabb::EMPTY;
+        for &p in &self.positions {
+            b.grow(p);
+        }
+        b
+    }
+
+    /// Scales the mesh into the render volume; returns the transform applied. Computed in f64
+    /// so the result does not depend on the order of vertices.
+    pub fn normalise(&mut self, mode: Normalisation) -> Result<NormalisationTransform, MeshError> {
+        let b = self.bounds();
+        let (min, max) = (b.min.as_dvec3(), b.max.as_dvec3());
+        let center = (min + max) * 0.5;
+        let extent = max - min;
+        let scale = match mode {
+            Normalisation::UnitCube => 2.0 / extent.max_element(),
+            Normalisation::Srn => 2.0 / extent.length(),
+            Normalisation::UnitLongestSide => 1.0 / extent.max_element(),
+            Normalisation::None => {
+                return Ok(NormalisationTransform {
+                    center: [0.0; 3],
+                    scale: 1.0,
+                });
+            }
+        };
+        if !scale.is_finite() || scale <= 0.0 {
+            return Err(MeshError::Invalid {
+                path: self.source.clone(),
+                message: format!("the mesh has zero extent {extent:?} and cannot be normalised"),
+            });
+        }
+        for p in &mut self.positions {
+            *p = ((p.as_dvec3() - center) * scale).as_vec3();
+        }
+        Ok(NormalisationTransform {
+            center: center.to_array(),
+            scale,
+        })
+    }
+
+    /// Area-weighted vertex normals: the sum of the unnormalised face normals
+    /// `(v1 − v0) × (v2 − v0)` of the faces around each vertex, then normalised
+    /// (PyTorch3D `Meshes.verts_normals_packed`). A vertex with no area around it gets zero.
+    pub fn area_weighted_vertex_normals(&self) -> Vec<Vec3> {
+        let mut sums = vec![DVec3::ZERO; self.positions.len()];
+        for tri in &self.triangles {
+            let [a, b, c] = tri.map(|i| self.positions[i as usize].as_dvec3());
+            let n = (b - a).cross(c - a);
+            for &i in tri {
+                sums[i as usize] += n;
+            }
+        }
+        sums.into_iter()
+            .map(|s| {
+                // PyTorch3D normalises with eps 1e-6 on the norm; a zero sum stays zero.
+                let len = s.length();
+                if len > 1e-6 {
+                    (s / len).as_vec3()
+                } else {
+                    Vec3::ZERO
+                }
+            })
+            .collect()
+    }
+
+    /// The three corner normals that shading interpolates for every triangle.
+    pub fn shading_normals(&self, source: NormalSource) -> Vec<[Vec3; 3]> {
+        let vertex = self.area_weighted_vertex_normals();
+        self.triangles
+            .iter()
+            .zip(&self.corner_normals)
+            .map(|(tri, file)| match (source, file) {
+                (NormalSource::File, Some(n)) => *n,
+                _ => tri.map(|i| vertex[i as usize]),
+            })
+            .collect()
+    }
+}
+
+/// Decodes an image into a texture. `name` is used in messages.
+pub(crate) fn decode_texture(bytes: &[u8], name: &str) -> Result<Texture, String> {
+    let img = image::load_from_memory(bytes).map_err(|e| format!("cannot decode image: {e}"))?;
+    let rgb = img.to_rgb32f();
+    let (width, height) = rgb.dimensions();
+    if width == 0 || height == 0 {
+        return Err("image is empty".into());
+    }
+    let texels = rgb.pixels().map(|p| p.0).collect();
+    Ok(Texture {
+        name: name.to_string(),
+        width,
+        height,
+        texels,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tetra() -> Mesh {
+        let positions = vec![
+            Vec3::new(0.0, 0.0, 0.0),
+            Vec3::new(4.0, 0.0, 0.0),
+            Vec3::new(0.0, 2.0, 0.0),
+            Vec3::new(0.0, 0.0, 1.0),
+        ];
+        let triangles = vec![[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]];
+        let n = triangles.len();
+        Mesh {
+            source: "tetra".into(),
+            positions,
+            triangles,
+            corner_uvs: vec![None; n],
+            corner_normals: vec![None; n],
+            tri_material: vec![0; n],
+            materials: vec![Material::plain("m", Vec3::ONE)],
+            textures: vec![],
+            inputs: vec![],
+        }
+    }
+
+    #[test]
+    fn unit_cube_normalisation_fills_the_cube() {
+        let mut m = tetra();
+        let t = m.normalise(Normalisation::UnitCube).unwrap();
+        let b = m.bounds();
+        assert!((b.max.x - 1.0).abs() < 1e-6 && (b.min.x + 1.0).abs() < 1e-6);
+        assert!((b.max.y - 0.5).abs() < 1e-6 && (b.min.y + 0.5).abs() < 1e-6);
+        assert_eq!(t.scale, 0.5);
+    }
+
+    #[test]
+    fn srn_normalisation_has_diagonal_two() {
+        let mut m = tetra();
+        m.normalise(Normalisation::Srn).unwrap();
+        let d = m.bounds().extent().length();
+        assert!((d - 2.0).abs() < 1e-5, "{d}");
+    }
+
+    #[test]
+    fn area_weighted_normals_match_hand_sum() {
+        // Vertex 0 touches three faces with area-weighted normals (0,0,-8), (0,-4,0), (-2,0,0).
+        let m = tetra();
+        let n = m.area_weighted_vertex_normals();
+        let expected = Vec3::new(-2.0, -4.0, -8.0).normalize();
+        assert!((n[0] - expected).length() < 1e-6, "{:?}", n[0]);
+    }
+
+    #[test]
+    fn validation_names_the_problem() {
+        let mut m = tetra();
+        m.positions[2].y = f32::NAN;
+        let e = m.validate().unwrap_err().to_string();
+        assert!(
+            e.contains("tetra") && e.contains("vertex 2") && e.contains("non-finite"),
+            "{e}"
+        );
+        let mut m = tetra();
+        m.triangles.clear();
+        m.corner_uvs.clear();
+        m.corner_normals.clear();
+        m.tri_material.clear();
+        assert!(m
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("no triangles"));
+    }
+}

@@ -1,0 +1,219 @@
+//! Wavefront OBJ + MTL loading through tobj: polygons fan-triangulated, per-face materials,
+//! `Kd` × `map_Kd` colour, file normals and UVs kept per corner.
+
+use std::cell::RefCell;
+use std::collections::HashMap;
+use std::io::BufReader;
+use std::path::{Path, PathBuf};
+
+use super::{decode_texture, Material, Mesh, MeshError, Texture, Wrap};
+use crate::geom::{Vec2, Vec3};
+
+pub(super) fn load(path: &Path) -> Result<Mesh, MeshError> {
+    let dir = path.parent().unwrap_or(Path::new("")).to_path_buf();
+    let file = std::fs::File::open(path).map_err(|source| MeshError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let options = tobj::LoadOptions {
+        triangulate: true,
+        single_index: false,
+        ignore_points: true,
+        ignore_lines: true,
+        ..Default::default()
+    };
+    // tobj reports a failed material library without its name: remember what was asked for.
+    let mtl_files: RefCell<Vec<(PathBuf, Option<String>)>> = RefCell::new(Vec::new());
+    let (models, materials) = tobj::load_obj_buf(&mut BufReader::new(file), &options, |mtl_path| {
+        let full = dir.join(mtl_path);
+        let result = match std::fs::read(&full) {
+            Ok(bytes) => tobj::load_mtl_buf(&mut bytes.as_slice()),
+            Err(_) => Err(tobj::LoadError::OpenFileFailed),
+        };
+        let problem = result.as_ref().err().map(|e| e.to_string());
+        mtl_files.borrow_mut().push((full, problem));
+        result
+    })
+    .map_err(|e| MeshError::Parse {
+        path: path.to_path_buf(),
+        format: "OBJ",
+        message: e.to_string(),
+    })?;
+    let mtl_files = mtl_files.into_inner();
+    if let Some((mtl, Some(problem))) = mtl_files.iter().find(|(_, p)| p.is_some()) {
+        return Err(MeshError::Parse {
+            path: path.to_path_buf(),
+            format: "OBJ",
+            message: format!(
+                "its material library {} cannot be loaded: {problem}",
+                mtl.display()
+            ),
+        });
+    }
+    let obj_materials = materials.map_err(|e| MeshError::Parse {
+        path: path.to_path_buf(),
+        format: "OBJ",
+        message: format!("materials: {e}"),
+    })?;
+    // Textures are named relative to the MTL file that names them (usually beside the OBJ).
+    let tex_dir = mtl_files
+        .first()
+        .and_then(|(p, _)| p.parent().map(Path::to_path_buf))
+        .unwrap_or(dir.clone());
+
+    let mut textures: Vec<Texture> = Vec::new();
+    let mut texture_index: HashMap<PathBuf, usize> = HashMap::new();
+    let mut texture_paths: Vec<PathBuf> = Vec::new();
+    let mut materials = Vec::with_capacity(obj_materials.len() + 1);
+    for m in &obj_materials {
+        let texture = match &m.diffuse_texture {
+            Some(spec) => {
+                let file = texture_file_name(spec);
+                let tex_path = tex_dir.join(&file);
+                let index = match texture_index.get(&tex_path) {
+                    Some(&i) => i,
+                    None => {
+                        let texture_error = |message: String| MeshError::Texture {
+                            path: path.to_path_buf(),
+                            texture: tex_path.display().to_string(),
+                            message,
+                        };
+                        let bytes = std::fs::read(&tex_path).map_err(|e| {
+                            texture_error(format!(
+                                "cannot read it ({e}), named by material {}",
+                                m.name
+                            ))
+                        })?;
+                        let tex = decode_texture(&bytes, &tex_path.display().to_string())
+                            .map_err(texture_error)?;
+                        textures.push(tex);
+                        texture_paths.push(tex_path.clone());
+                        texture_index.insert(tex_path, textures.len() - 1);
+                        textures.len() - 1
+                    }
+                };
+                Some(index)
+            }
+            None => None,
+        };
+        let kd = m.diffuse.unwrap_or([1.0; 3]);
+        materials.push(Material {
+            name: m.name.clone(),
+            base_color: Vec3::from(kd),
+            texture,
+            wrap_s: Wrap::Repeat,
+            wrap_t: Wrap::Repeat,
+        });
+    }
+    // Faces without `usemtl` get a white default material.
+    let default_material = materials.len() as u32;
+    materials.push(Material::plain("default", Vec3::ONE));
+
+    let mut mesh = Mesh {
+        source: path.to_path_buf(),
+        positions: Vec::new(),
+        triangles: Vec::new(),
+        corner_uvs: Vec::new(),
+        corner_normals: Vec::new(),
+        tri_material: Vec::new(),
+        materials,
+        textures,
+        inputs: std::iter::once(path.to_path_buf())
+            .chain(mtl_files.iter().map(|(p, _)| p.clone()))
+            .chain(texture_paths)
+            .collect(),
+    };
+    for model in &models {
+        let m = &model.mesh;
+        let base = mesh.positions.len() as u32;
+        let n_pos = m.positions.len() / 3;
+        mesh.positions.extend(
+            m.positions
+                .chunks_exact(3)
+                .map(|p| Vec3::new(p[0], p[1], p[2])),
+        );
+        let material = match m.material_id {
+            Some(id) if id < obj_materials.len() => id as u32,
+            Some(id) => {
+                return Err(MeshError::Invalid {
+                    path: path.to_path_buf(),
+                    message: format!(
+                        "object {} uses material #{id}, which no MTL file defines",
+                        model.name
+                    ),
+                })
+            }
+            None => default_material,
+        };
+        let has_uv = !m.texcoord_indices.is_empty() && m.texcoord_indices.len() == m.indices.len();
+        let has_normals = !m.normal_indices.is_empty() && m.normal_indices.len() == m.indices.len();
+        let n_uv = m.texcoords.len() / 2;
+        let n_normals = m.normals.len() / 3;
+        for (f, corners) in m.indices.chunks_exact(3).enumerate() {
+            if let Some(&i) = corners.iter().find(|&&i| i as usize >= n_pos) {
+                return Err(MeshError::Invalid {
+                    path: path.to_path_buf(),
+                    message: format!(
+                        "object {}: face {f} refers to vertex {i} of {n_pos}",
+                        model.name
+                    ),
+                });
+            }
+            mesh.triangles
+                .push([corners[0] + base, corners[1] + base, corners[2] + base]);
+            mesh.tri_material.push(material);
+            let uv = has_uv.then(|| {
+                let ti = &m.texcoord_indices[3 * f..3 * f + 3];
+                ti.iter().all(|&i| (i as usize) < n_uv).then(|| {
+                    [0, 1, 2].map(|k| {
+                        let i = ti[k] as usize;
+                        Vec2::new(m.texcoords[2 * i], m.texcoords[2 * i + 1])
+                    })
+                })
+            });
+            mesh.corner_uvs.push(uv.flatten());
+            let normals = has_normals.then(|| {
+                let ni = &m.normal_indices[3 * f..3 * f + 3];
+                ni.iter().all(|&i| (i as usize) < n_normals).then(|| {
+                    [0, 1, 2].map(|k| {
+                        let i = ni[k] as usize;
+                        Vec3::new(m.normals[3 * i], m.normals[3 * i + 1], m.normals[3 * i + 2])
+                            .normalize_or_zero()
+                    })
+                })
+            });
+            mesh.corner_normals.push(normals.flatten());
+        }
+    }
+    Ok(mesh)
+}
+
+/// `map_Kd` may carry options before the file name (`-bm 1.0 tex.png`, `-s 1 1 1 tex.png`):
+/// the file name is what follows the last option. Windows separators are accepted.
+fn texture_file_name(spec: &str) -> String {
+    let spec = spec.trim();
+    let name = if spec.starts_with('-') {
+        spec.split_whitespace().last().unwrap_or(spec)
+    } else {
+        spec
+    };
+    name.replace('\\', "/")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn texture_options_are_stripped() {
+        assert_eq!(
+            texture_file_name("Textures/colormap.png"),
+            "Textures/colormap.png"
+        );
+        assert_eq!(
+            texture_file_name("-bm 1.000000 textures/a.exr"),
+            "textures/a.exr"
+        );
+        assert_eq!(texture_file_name("tex\\b.png"), "tex/b.png");
+    }
+}

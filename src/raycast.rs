@@ -1,0 +1,518 @@
+//! Ray casting against a triangle mesh: an obvhs compressed wide BVH (CWBVH8) traversed with a
+//! watertight ray/triangle test (Woop, Benthin, Wald, "Watertight Ray/Triangle Intersection",
+//! JCGT 2013), closest hit with triangle id and barycentrics, and the first K hits along a ray.
+//!
+//! obvhs's own triangle test is not watertight and its `Triangle::compute_barycentric` is scaled
+//! wrongly in 0.4.0 (CRATES.md), so the BVH is only used for traversal: the triangles are stored
+//! here in BVH order and intersected by [`intersect_watertight`].
+
+use std::time::Duration;
+
+use obvhs::aabb::Aabb as BvhAabb;
+use obvhs::bvh2::reinsertion::ReinsertionOptimizer;
+use obvhs::cwbvh::bvh2_to_cwbvh::bvh2_to_cwbvh;
+use obvhs::cwbvh::CwBvh;
+use obvhs::ploc::PlocBuilder;
+use obvhs::ray::RayHit;
+use obvhs::splits::split_aabbs_preset;
+use obvhs::triangle::Triangle;
+use obvhs::BvhBuildParams;
+use serde::{Deserialize, Serialize};
+
+use crate::geom::{Vec3, Vec3A};
+
+/// One intersection: distance along the ray's direction (in units of `|dir|`), the triangle's
+/// index in the mesh, and Embree's barycentrics: hit = (1 − u − v)·v0 + u·v1 + v·v2.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Hit {
+    pub t: f32,
+    pub tri: u32,
+    pub u: f32,
+    pub v: f32,
+}
+
+/// BVH build presets, obvhs's names (build time against traversal speed).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BvhPreset {
+    FastestBuild,
+    VeryFastBuild,
+    FastBuild,
+    #[default]
+    MediumBuild,
+    SlowBuild,
+    VerySlowBuild,
+}
+
+impl BvhPreset {
+    pub const ALL: [BvhPreset; 6] = [
+        BvhPreset::FastestBuild,
+        BvhPreset::VeryFastBuild,
+        BvhPreset::FastBuild,
+        BvhPreset::MediumBuild,
+        BvhPreset::SlowBuild,
+        BvhPreset::VerySlowBuild,
+    ];
+
+    fn params(self) -> BvhBuildParams {
+        match self {
+            BvhPreset::FastestBuild => BvhBuildParams::fastest_build(),
+            BvhPreset::VeryFastBuild => BvhBuildParams::very_fast_build(),
+            BvhPreset::FastBuild => BvhBuildParams::fast_build(),
+            BvhPreset::MediumBuild => BvhBuildParams::medium_build(),
+            BvhPreset::SlowBuild => BvhBuildParams::slow_build(),
+            BvhPreset::VerySlowBuild => BvhBuildParams::very_slow_build(),
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            BvhPreset::FastestBuild => "fastest_build",
+            BvhPreset::VeryFastBuild => "very_fast_build",
+            BvhPreset::FastBuild => "fast_build",
+            BvhPreset::MediumBuild => "medium_build",
+            BvhPreset::SlowBuild => "slow_build",
+            BvhPreset::VerySlowBuild => "very_slow_build",
+        }
+    }
+}
+
+/// A BVH over a triangle soup, ready for queries from many threads.
+pub struct RayCaster {
+    bvh: CwBvh,
+    /// Triangle corners in BVH primitive order (a triangle appears more than once with splits).
+    corners: Vec<[Vec3A; 3]>,
+    /// The mesh's triangle index of each BVH primitive.
+    tri_ids: Vec<u32>,
+    pub build_time: Duration,
+}
+
+/// Per-ray constants of the watertight test: the dominant axis and the shear that maps the ray
+/// onto +z (Woop et al., section 3).
+#[derive(Clone, Copy)]
+struct Shear {
+    origin: Vec3A,
+    kx: usize,
+    ky: usize,
+    kz: usize,
+    sx: f32,
+    sy: f32,
+    sz: f32,
+}
+
+/// obvhs picks a box's near and far planes by `direction < 0` but scales by `1/direction`'s
+/// sign, so a component of −0.0 (not < 0, yet with a negative inverse) makes every box look
+/// empty along that axis. Adding +0.0 turns −0.0 into +0.0 and changes nothing else.
+#[inline(always)]
+fn definite_direction(d: Vec3A) -> Vec3A {
+    d + Vec3A::ZERO
+}
+
+impl Shear {
+    #[inline(always)]
+    fn new(origin: Vec3A, dir: Vec3A) -> Shear {
+        let a = dir.abs();
+        let kz = if a.x >= a.y && a.x >= a.z {
+            0
+        } else if a.y >= a.z {
+            1
+        } else {
+            2
+        };
+        let mut kx = (kz + 1) % 3;
+        let mut ky = (kx + 1) % 3;
+        // Keep the triangle's winding after the axis permutation.
+        if dir[kz] < 0.0 {
+            std::mem::swap(&mut kx, &mut ky);
+        }
+        Shear {
+            origin,
+            kx,
+            ky,
+            kz,
+            sx: dir[kx] / dir[kz],
+            sy: dir[ky] / dir[kz],
+            sz: 1.0 / dir[kz],
+        }
+    }
+}
+
+/// The watertight test: returns (t, u, v) when the ray meets the triangle with t in (t_min, t_max).
+/// Both faces count. Edge functions that come out exactly zero in f32 are recomputed in f64, so a
+/// ray through a shared edge or vertex hits at least one of the triangles that share it.
+#[inline(always)]
+fn intersect_watertight(
+    s: &Shear,
+    tri: &[Vec3A; 3],
+    t_min: f32,
+    t_max: f32,
+) -> Option<(f32, f32, f32)> {
+    let a = tri[0] - s.origin;
+    let b = tri[1] - s.origin;
+    let c = tri[2] - s.origin;
+    let (ax, ay) = (a[s.kx] - s.sx * a[s.kz], a[s.ky] - s.sy * a[s.kz]);
+    let (bx, by) = (b[s.kx] - s.sx * b[s.kz], b[s.ky] - s.sy * b[s.kz]);
+    let (cx, cy) = (c[s.kx] - s.sx * c[s.kz], c[s.ky] - s.sy * c[s.kz]);
+    let mut eu = cx * by - cy * bx;
+    let mut ev = ax * cy - ay * cx;
+    let mut ew = bx * ay - by * ax;
+    if eu == 0.0 || ev == 0.0 || ew == 0.0 {
+        let (ax, ay, bx, by, cx, cy) = (
+            ax as f64, ay as f64, bx as f64, by as f64, cx as f64, cy as f64,
+        );
+        eu = (cx * by - cy * bx) as f32;
+        ev = (ax * cy - ay * cx) as f32;
+        ew = (bx * ay - by * ax) as f32;
+    }
+    if (eu < 0.0 || ev < 0.0 || ew < 0.0) && (eu > 0.0 || ev > 0.0 || ew > 0.0) {
+        return None;
+    }
+    let det = eu + ev + ew;
+    if det == 0.0 {
+        return None;
+    }
+    let (az, bz, cz) = (s.sz * a[s.kz], s.sz * b[s.kz], s.sz * c[s.kz]);
+    let t_scaled = eu * az + ev * bz + ew * cz;
+    // Compare before dividing, keeping the sign of det in mind (both faces are hit).
+    let inv = 1.0 / det;
+    let t = t_scaled * inv;
+    if !(t > t_min && t < t_max) {
+        return None;
+    }
+    Some((t, ev * inv, ew * inv))
+}
+
+impl RayCaster {
+    /// Builds the BVH over `triangles` (indices into `positions`).
+    pub fn build(positions: &[Vec3], triangles: &[[u32; 3]], preset: BvhPreset) -> RayCaster {
+        let tris: Vec<Triangle> = triangles
+            .iter()
+            .map(|t| {
+                let [v0, v1, v2] = t.map(|i| Vec3A::from(positions[i as usize]));
+                Triangle { v0, v1, v2 }
+            })
+            .collect();
+        let start = std::time::Instant::now();
+        let bvh = build_padded_cwbvh(&tris, preset.params());
+        let corners = bvh.primitive_indices.iter().map(|&i| {
+            let t = &tris[i as usize];
+            [t.v0, t.v1, t.v2]
+        });
+        let corners = corners.collect();
+        let tri_ids = bvh.primitive_indices.clone();
+        RayCaster {
+            bvh,
+            corners,
+            tri_ids,
+            build_time: start.elapsed(),
+        }
+    }
+
+    pub fn n_primitives(&self) -> usize {
+        self.corners.len()
+    }
+
+    /// The closest hit with t in (0, t_max), or `None`.
+    #[inline]
+    pub fn closest(&self, origin: Vec3, dir: Vec3, t_max: f32) -> Option<Hit> {
+        let (o, d) = (Vec3A::from(origin), definite_direction(Vec3A::from(dir)));
+        let shear = Shear::new(o, d);
+        let ray = obvhs::ray::Ray::new(o, d, 0.0, t_max);
+        let mut hit = RayHit::none();
+        let mut best = (0.0f32, 0.0f32);
+        self.bvh.ray_traverse(ray, &mut hit, |r, id| {
+            match intersect_watertight(&shear, &self.corners[id], r.tmin, r.tmax) {
+                Some((t, u, v)) => {
+                    best = (u, v);
+                    t
+                }
+                None => f32::INFINITY,
+            }
+        });
+        (hit.t < t_max).then(|| Hit {
+            t: hit.t,
+            tri: self.tri_ids[hit.primitive_id as usize],
+            u: best.0,
+            v: best.1,
+        })
+    }
+
+    /// The first `k` distinct hits with t in (0, t_max), ascending, written into `out` (cleared
+    /// first). Hits of the same triangle or at the same distance (a ray through a shared edge
+    /// meets both triangles) are counted once.
+    pub fn hits(&self, origin: Vec3, dir: Vec3, t_max: f32, k: usize, out: &mut Vec<Hit>) {
+        out.clear();
+        if k == 0 {
+            return;
+        }
+        if k == 1 {
+            out.extend(self.closest(origin, dir, t_max));
+            return;
+        }
+        let (o, d) = (Vec3A::from(origin), definite_direction(Vec3A::from(dir)));
+        let shear = Shear::new(o, d);
+        let ray = obvhs::ray::Ray::new(o, d, 0.0, t_max);
+        self.bvh.ray_traverse_anyhit(ray, |r, id| {
+            if let Some((t, u, v)) = intersect_watertight(&shear, &self.corners[id], r.tmin, r.tmax)
+            {
+                out.push(Hit {
+                    t,
+                    tri: self.tri_ids[id],
+                    u,
+                    v,
+                });
+            }
+        });
+        // Ties broken by triangle id so the result does not depend on traversal order.
+        out.sort_unstable_by(|a, b| a.t.total_cmp(&b.t).then(a.tri.cmp(&b.tri)));
+        out.dedup_by(|next, prev| {
+            next.tri == prev.tri || next.t <= prev.t * (1.0 + 4.0 * f32::EPSILON)
+        });
+        out.truncate(k);
+    }
+}
+
+/// obvhs's `build_cwbvh_from_tris`, except that every primitive box is padded by a millionth of
+/// the scene's extent before the build. The CWBVH slab test rounds like any float code, so a
+/// ray lying (to rounding) in the plane of a box face can be culled from a box that holds the
+/// triangle it hits on an edge; the padding makes the box test conservative, so only the
+/// watertight triangle test decides. It costs no measurable speed.
+fn build_padded_cwbvh(tris: &[Triangle], params: BvhBuildParams) -> CwBvh {
+    let mut scene = BvhAabb::empty();
+    for t in tris {
+        scene = scene.union(&t.aabb());
+    }
+    let extent = (scene.max - scene.min).max_element();
+    let pad = Vec3A::splat(1e-6 * extent.max(f32::MIN_POSITIVE) + 1e-30);
+    let mut aabbs: Vec<BvhAabb> = tris.iter().map(|t| t.aabb()).collect();
+    let mut indices: Vec<u32> = (0..tris.len() as u32).collect();
+    if params.pre_split {
+        let half_areas = aabbs.iter().map(|a| a.half_area());
+        let largest = half_areas.clone().fold(0.0f32, f32::max);
+        let average = half_areas.sum::<f32>() / tris.len().max(1) as f32;
+        split_aabbs_preset(&mut aabbs, &mut indices, tris, average, largest);
+    }
+    for a in &mut aabbs {
+        a.min -= pad;
+        a.max += pad;
+    }
+    let mut bvh2 = PlocBuilder::with_capacity(aabbs.len()).build(
+        params.ploc_search_distance,
+        &aabbs,
+        indices,
+        params.sort_precision,
+        params.search_depth_threshold,
+    );
+    bvh2.uses_spatial_splits = params.pre_split;
+    ReinsertionOptimizer::default().run(&mut bvh2, params.reinsertion_batch_ratio, None);
+    bvh2_to_cwbvh(&bvh2, params.max_prims_per_leaf.clamp(1, 3), true, false)
+}
+
+/// Brute-force reference: every triangle tested with the same watertight test. For tests only.
+pub fn brute_force_closest(
+    positions: &[Vec3],
+    triangles: &[[u32; 3]],
+    origin: Vec3,
+    dir: Vec3,
+) -> Option<Hit> {
+    let shear = Shear::new(Vec3A::from(origin), definite_direction(Vec3A::from(dir)));
+    let mut best: Option<Hit> = None;
+    for (i, t) in triangles.iter().enumerate() {
+        let c = t.map(|i| Vec3A::from(positions[i as usize]));
+        let t_max = best.map_or(f32::INFINITY, |h| h.t);
+        if let Some((t, u, v)) = intersect_watertight(&shear, &c, 0.0, t_max) {
+            best = Some(Hit {
+                t,
+                tri: i as u32,
+                u,
+                v,
+            });
+        }
+    }
+    best
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// splitmix64, enough for seeded test cases.
+    fn rng(state: &mut u64) -> f32 {
+        *state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = *state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        ((z ^ (z >> 31)) >> 40) as f32 / (1u64 << 24) as f32
+    }
+
+    /// A closed UV sphere: every edge shared by exactly two triangles.
+    pub(crate) fn sphere(n_lat: u32, n_lon: u32) -> (Vec<Vec3>, Vec<[u32; 3]>) {
+        let mut p = vec![Vec3::Y];
+        for i in 1..n_lat {
+            let th = std::f32::consts::PI * i as f32 / n_lat as f32;
+            for j in 0..n_lon {
+                let ph = std::f32::consts::TAU * j as f32 / n_lon as f32;
+                p.push(Vec3::new(
+                    th.sin() * ph.cos(),
+                    th.cos(),
+                    th.sin() * ph.sin(),
+                ));
+            }
+        }
+        p.push(-Vec3::Y);
+        let south = p.len() as u32 - 1;
+        let ring = |i: u32, j: u32| 1 + (i - 1) * n_lon + (j % n_lon);
+        let mut t = Vec::new();
+        for j in 0..n_lon {
+            t.push([0, ring(1, j + 1), ring(1, j)]);
+            t.push([south, ring(n_lat - 1, j), ring(n_lat - 1, j + 1)]);
+        }
+        for i in 1..n_lat - 1 {
+            for j in 0..n_lon {
+                t.push([ring(i, j), ring(i, j + 1), ring(i + 1, j + 1)]);
+                t.push([ring(i, j), ring(i + 1, j + 1), ring(i + 1, j)]);
+            }
+        }
+        (p, t)
+    }
+
+    #[test]
+    fn bvh_matches_brute_force_on_random_rays() {
+        let (p, t) = sphere(12, 24);
+        let mut s = 7u64;
+        // Add random triangles inside the sphere so rays see several surfaces.
+        let mut pos = p.clone();
+        let mut tris = t.clone();
+        for _ in 0..200 {
+            let base = pos.len() as u32;
+            let c = Vec3::new(rng(&mut s), rng(&mut s), rng(&mut s)) * 1.2 - 0.6;
+            for _ in 0..3 {
+                pos.push(c + Vec3::new(rng(&mut s), rng(&mut s), rng(&mut s)) * 0.3 - 0.15);
+            }
+            tris.push([base, base + 1, base + 2]);
+        }
+        for preset in BvhPreset::ALL {
+            let rc = RayCaster::build(&pos, &tris, preset);
+            let mut hits = Vec::new();
+            for _ in 0..2000 {
+                let o = Vec3::new(rng(&mut s), rng(&mut s), rng(&mut s)) * 6.0 - 3.0;
+                let d = (Vec3::new(rng(&mut s), rng(&mut s), rng(&mut s)) * 2.0 - 1.0).normalize();
+                let got = rc.closest(o, d, f32::INFINITY);
+                let want = brute_force_closest(&pos, &tris, o, d);
+                assert_eq!(
+                    got.map(|h| h.t),
+                    want.map(|h| h.t),
+                    "{preset:?} o={o} d={d}"
+                );
+                rc.hits(o, d, f32::INFINITY, 8, &mut hits);
+                assert_eq!(hits.first().map(|h| h.t), want.map(|h| h.t));
+                assert!(
+                    hits.windows(2).all(|w| w[0].t < w[1].t),
+                    "ascending, distinct"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn barycentrics_reconstruct_the_hit_point() {
+        let (p, t) = sphere(8, 16);
+        let rc = RayCaster::build(&p, &t, BvhPreset::MediumBuild);
+        let mut s = 3u64;
+        for _ in 0..500 {
+            let o =
+                Vec3::new(rng(&mut s), rng(&mut s), rng(&mut s)) * 0.2 + Vec3::new(0.0, 0.0, -4.0);
+            let target = Vec3::new(rng(&mut s), rng(&mut s), rng(&mut s)) - 0.5;
+            let d = (target - o).normalize();
+            let h = rc
+                .closest(o, d, f32::INFINITY)
+                .expect("aimed inside the sphere");
+            let [a, b, c] = t[h.tri as usize].map(|i| p[i as usize]);
+            let q = a * (1.0 - h.u - h.v) + b * h.u + c * h.v;
+            assert!(
+                (q - (o + d * h.t)).length() < 1e-5,
+                "{q} vs {}",
+                o + d * h.t
+            );
+        }
+    }
+
+    #[test]
+    fn rays_through_vertices_and_edges_never_slip_through() {
+        // Rays aimed exactly at every vertex and edge midpoint of a closed mesh, from axis-aligned
+        // and oblique directions, must hit: the watertight guarantee.
+        let (p, t) = sphere(10, 20);
+        let rc = RayCaster::build(&p, &t, BvhPreset::MediumBuild);
+        let mut targets: Vec<Vec3> = p.clone();
+        for tri in &t {
+            for k in 0..3 {
+                targets.push((p[tri[k] as usize] + p[tri[(k + 1) % 3] as usize]) * 0.5);
+            }
+        }
+        let dirs = [
+            Vec3::X,
+            Vec3::Y,
+            Vec3::Z,
+            -Vec3::X,
+            Vec3::new(1.0, 1.0, 0.0).normalize(),
+            Vec3::new(0.3, -0.5, 0.8).normalize(),
+        ];
+        let mut misses = 0;
+        for &target in &targets {
+            for &d in &dirs {
+                // Through an interior point, along (often exactly) axis-plane directions.
+                let o = target * 0.5 - d * 3.0;
+                let d1 = (target * 0.5 - o).normalize();
+                if rc.closest(o, d1, f32::INFINITY).is_none() {
+                    misses += 1;
+                }
+                // Exactly through the vertex or edge point itself, from outside.
+                let o = target + target.normalize() * 2.0 + d * 0.5;
+                let d2 = (target - o).normalize();
+                if rc.closest(o, d2, f32::INFINITY).is_none() {
+                    misses += 1;
+                }
+            }
+        }
+        assert_eq!(misses, 0);
+    }
+
+    #[test]
+    fn grid_terrain_rays_in_axis_planes_hit() {
+        // The case that broke obvhs's own test: a flat grid, camera rays lying exactly in the
+        // axis planes through its vertices.
+        let n = 16;
+        let mut p = Vec::new();
+        for i in 0..=n {
+            for j in 0..=n {
+                p.push(Vec3::new(
+                    i as f32 / n as f32 * 2.0 - 1.0,
+                    0.0,
+                    j as f32 / n as f32 * 2.0 - 1.0,
+                ));
+            }
+        }
+        let id = |i: u32, j: u32| i * (n + 1) + j;
+        let mut t = Vec::new();
+        for i in 0..n {
+            for j in 0..n {
+                t.push([id(i, j), id(i, j + 1), id(i + 1, j + 1)]);
+                t.push([id(i, j), id(i + 1, j + 1), id(i + 1, j)]);
+            }
+        }
+        let rc = RayCaster::build(&p, &t, BvhPreset::MediumBuild);
+        let mut misses = 0;
+        for i in 1..n {
+            for j in 1..4 * n {
+                let x = i as f32 / n as f32 * 2.0 - 1.0;
+                let z = j as f32 / (4 * n) as f32 * 2.0 - 1.0;
+                let o = Vec3::new(x, 2.0, -3.0);
+                let d = (Vec3::new(x, 0.0, z) - o).normalize();
+                if rc.closest(o, d, f32::INFINITY).is_none() {
+                    misses += 1;
+                }
+            }
+        }
+        assert_eq!(misses, 0);
+    }
+}

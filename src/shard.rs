@@ -1,0 +1,436 @@
+//! The shard format: safetensors files (readable with `safetensors.numpy` or PyTorch without this
+//! project) holding the rays of a range of views of one scene. Tensors, dtypes and metadata are
+//! documented in `docs/shard-format.md`; [`FORMAT_VERSION`] changes whenever they do.
+//!
+//! The writer lays tensors out contiguously in the order given, 8-byte aligned header, and records
+//! the sha256 of the data section in the metadata so a reader can detect corruption.
+
+use std::collections::BTreeMap;
+use std::io::{Read, Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
+
+use sha2::{Digest, Sha256};
+
+pub const FORMAT_VERSION: &str = "mesh2nerf-shard/1";
+/// Largest header a reader accepts (safetensors' own limit is 100 MB).
+const MAX_HEADER: u64 = 100 << 20;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ShardError {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: corrupt shard: {message}")]
+    Corrupt { path: PathBuf, message: String },
+    #[error("{path}: no tensor named {name}")]
+    Missing { path: PathBuf, name: String },
+}
+
+/// Element types the project writes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Dtype {
+    F32,
+    F16,
+    U32,
+    U8,
+}
+
+impl Dtype {
+    pub fn name(self) -> &'static str {
+        match self {
+            Dtype::F32 => "F32",
+            Dtype::F16 => "F16",
+            Dtype::U32 => "U32",
+            Dtype::U8 => "U8",
+        }
+    }
+
+    pub fn size(self) -> usize {
+        match self {
+            Dtype::F32 | Dtype::U32 => 4,
+            Dtype::F16 => 2,
+            Dtype::U8 => 1,
+        }
+    }
+
+    fn parse(s: &str) -> Option<Dtype> {
+        Some(match s {
+            "F32" => Dtype::F32,
+            "F16" => Dtype::F16,
+            "U32" => Dtype::U32,
+            "U8" => Dtype::U8,
+            _ => return None,
+        })
+    }
+}
+
+/// A tensor to write: little-endian bytes of `shape` elements of `dtype`.
+pub struct Tensor {
+    pub name: String,
+    pub dtype: Dtype,
+    pub shape: Vec<usize>,
+    pub data: Vec<u8>,
+}
+
+impl Tensor {
+    pub fn f32(name: &str, shape: &[usize], values: &[f32]) -> Tensor {
+        Tensor {
+            name: name.into(),
+            dtype: Dtype::F32,
+            shape: shape.to_vec(),
+            data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        }
+    }
+
+    pub fn f16(name: &str, shape: &[usize], values: &[f32]) -> Tensor {
+        let data = values
+            .iter()
+            .flat_map(|&v| half::f16::from_f32(v).to_le_bytes())
+            .collect();
+        Tensor {
+            name: name.into(),
+            dtype: Dtype::F16,
+            shape: shape.to_vec(),
+            data,
+        }
+    }
+
+    pub fn u32(name: &str, shape: &[usize], values: &[u32]) -> Tensor {
+        Tensor {
+            name: name.into(),
+            dtype: Dtype::U32,
+            shape: shape.to_vec(),
+            data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        }
+    }
+
+    pub fn u8(name: &str, shape: &[usize], values: Vec<u8>) -> Tensor {
+        Tensor {
+            name: name.into(),
+            dtype: Dtype::U8,
+            shape: shape.to_vec(),
+            data: values,
+        }
+    }
+}
+
+/// Serialises tensors and string metadata into safetensors bytes. Output is a pure function of the
+/// arguments (metadata is a sorted map; tensors keep the given order).
+pub fn encode(tensors: &[Tensor], mut metadata: BTreeMap<String, String>) -> Vec<u8> {
+    let mut hasher = Sha256::new();
+    for t in tensors {
+        debug_assert_eq!(
+            t.data.len(),
+            t.shape.iter().product::<usize>() * t.dtype.size(),
+            "{}",
+            t.name
+        );
+        hasher.update(&t.data);
+    }
+    metadata.insert("data_sha256".into(), hex(&hasher.finalize()));
+    metadata.insert("format".into(), FORMAT_VERSION.into());
+    let mut header = serde_json::Map::new();
+    header.insert(
+        "__metadata__".into(),
+        serde_json::to_value(&metadata).expect("string map serialises"),
+    );
+    let mut offset = 0usize;
+    for t in tensors {
+        let end = offset + t.data.len();
+        header.insert(
+            t.name.clone(),
+            serde_json::json!({"dtype": t.dtype.name(), "shape": t.shape, "data_offsets": [offset, end]}),
+        );
+        offset = end;
+    }
+    let mut header = serde_json::to_vec(&header).expect("json serialises");
+    // Pad with spaces so the data section starts 8-byte aligned, as the reference writer does.
+    while (8 + header.len()) % 8 != 0 {
+        header.push(b' ');
+    }
+    let mut out = Vec::with_capacity(8 + header.len() + offset);
+    out.extend_from_slice(&(header.len() as u64).to_le_bytes());
+    out.extend_from_slice(&header);
+    for t in tensors {
+        out.extend_from_slice(&t.data);
+    }
+    out
+}
+
+pub fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// sha256 of a file, streamed.
+pub fn sha256_file(path: &Path) -> std::io::Result<String> {
+    let mut f = std::fs::File::open(path)?;
+    let mut h = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = f.read(&mut buf)?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+    }
+    Ok(hex(&h.finalize()))
+}
+
+/// Writes `bytes` to `path` durably: a temporary name beside it, fsync, rename.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    let dir = path.parent().unwrap_or(Path::new("."));
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
+    {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+    }
+    std::fs::rename(&tmp, path)
+}
+
+/// One tensor's entry in a shard header.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TensorInfo {
+    pub dtype: Dtype,
+    pub shape: Vec<usize>,
+    pub begin: u64,
+    pub end: u64,
+}
+
+/// A shard opened for reading: the header is parsed and checked; tensors are read on demand,
+/// whole or by row ranges, so a trainer streams a scene larger than memory.
+pub struct ShardReader {
+    path: PathBuf,
+    file: std::fs::File,
+    data_start: u64,
+    pub metadata: BTreeMap<String, String>,
+    pub tensors: BTreeMap<String, TensorInfo>,
+}
+
+impl ShardReader {
+    pub fn open(path: &Path) -> Result<ShardReader, ShardError> {
+        let io = |source| ShardError::Io {
+            path: path.to_path_buf(),
+            source,
+        };
+        let corrupt = |message: String| ShardError::Corrupt {
+            path: path.to_path_buf(),
+            message,
+        };
+        let mut file = std::fs::File::open(path).map_err(io)?;
+        let file_len = file.metadata().map_err(io)?.len();
+        let mut len = [0u8; 8];
+        file.read_exact(&mut len)
+            .map_err(|_| corrupt("shorter than the 8-byte header length".into()))?;
+        let n = u64::from_le_bytes(len);
+        if n > MAX_HEADER || 8 + n > file_len {
+            return Err(corrupt(format!(
+                "header length {n} does not fit the file ({file_len} bytes)"
+            )));
+        }
+        let mut header = vec![0u8; n as usize];
+        file.read_exact(&mut header).map_err(io)?;
+        let header: serde_json::Map<String, serde_json::Value> = serde_json::from_slice(&header)
+            .map_err(|e| corrupt(format!("header is not JSON: {e}")))?;
+        let mut metadata = BTreeMap::new();
+        let mut tensors = BTreeMap::new();
+        for (name, v) in header {
+            if name == "__metadata__" {
+                metadata =
+                    serde_json::from_value(v).map_err(|e| corrupt(format!("metadata: {e}")))?;
+                continue;
+            }
+            let dtype = v["dtype"]
+                .as_str()
+                .and_then(Dtype::parse)
+                .ok_or_else(|| corrupt(format!("tensor {name}: bad dtype")))?;
+            let shape: Vec<usize> = serde_json::from_value(v["shape"].clone())
+                .map_err(|e| corrupt(format!("tensor {name}: shape: {e}")))?;
+            let offs: [u64; 2] = serde_json::from_value(v["data_offsets"].clone())
+                .map_err(|e| corrupt(format!("tensor {name}: data_offsets: {e}")))?;
+            let expected = shape.iter().product::<usize>() as u64 * dtype.size() as u64;
+            if offs[1] < offs[0] || offs[1] - offs[0] != expected || 8 + n + offs[1] > file_len {
+                return Err(corrupt(format!(
+                    "tensor {name}: offsets {offs:?} disagree with its shape or the file size"
+                )));
+            }
+            tensors.insert(
+                name,
+                TensorInfo {
+                    dtype,
+                    shape,
+                    begin: offs[0],
+                    end: offs[1],
+                },
+            );
+        }
+        match metadata.get("format") {
+            Some(f) if f == FORMAT_VERSION => {}
+            other => {
+                return Err(corrupt(format!(
+                    "format is {other:?}, this reader understands {FORMAT_VERSION}"
+                )))
+            }
+        }
+        Ok(ShardReader {
+            path: path.to_path_buf(),
+            file,
+            data_start: 8 + n,
+            metadata,
+            tensors,
+        })
+    }
+
+    pub fn info(&self, name: &str) -> Result<&TensorInfo, ShardError> {
+        self.tensors.get(name).ok_or_else(|| ShardError::Missing {
+            path: self.path.clone(),
+            name: name.into(),
+        })
+    }
+
+    /// Raw bytes of rows `[row, row + n_rows)` of a tensor (rows along the first axis).
+    pub fn read_rows_raw(
+        &mut self,
+        name: &str,
+        row: usize,
+        n_rows: usize,
+    ) -> Result<Vec<u8>, ShardError> {
+        let info = self.info(name)?.clone();
+        let rows = info.shape.first().copied().unwrap_or(1);
+        if row + n_rows > rows {
+            return Err(ShardError::Corrupt {
+                path: self.path.clone(),
+                message: format!("{name}: rows {row}..{} of {rows}", row + n_rows),
+            });
+        }
+        let row_bytes = (info.end - info.begin) / rows.max(1) as u64;
+        let start = self.data_start + info.begin + row as u64 * row_bytes;
+        let mut buf = vec![0u8; (n_rows as u64 * row_bytes) as usize];
+        let io = |source| ShardError::Io {
+            path: self.path.clone(),
+            source,
+        };
+        self.file.seek(SeekFrom::Start(start)).map_err(io)?;
+        self.file.read_exact(&mut buf).map_err(io)?;
+        Ok(buf)
+    }
+
+    pub fn read_raw(&mut self, name: &str) -> Result<Vec<u8>, ShardError> {
+        let rows = self.info(name)?.shape.first().copied().unwrap_or(1);
+        self.read_rows_raw(name, 0, rows)
+    }
+
+    /// A tensor as f32 values (F32 and F16 tensors).
+    pub fn read_f32(&mut self, name: &str) -> Result<Vec<f32>, ShardError> {
+        let dtype = self.info(name)?.dtype;
+        let raw = self.read_raw(name)?;
+        Ok(match dtype {
+            Dtype::F32 => raw
+                .chunks_exact(4)
+                .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .collect(),
+            Dtype::F16 => raw
+                .chunks_exact(2)
+                .map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32())
+                .collect(),
+            _ => {
+                return Err(ShardError::Corrupt {
+                    path: self.path.clone(),
+                    message: format!("{name} is not a float tensor"),
+                })
+            }
+        })
+    }
+
+    pub fn read_u32(&mut self, name: &str) -> Result<Vec<u32>, ShardError> {
+        let raw = self.read_raw(name)?;
+        Ok(raw
+            .chunks_exact(4)
+            .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+            .collect())
+    }
+
+    /// Recomputes the data section's sha256 and compares it with the metadata's.
+    pub fn verify(&mut self) -> Result<(), ShardError> {
+        let expected = self
+            .metadata
+            .get("data_sha256")
+            .cloned()
+            .unwrap_or_default();
+        let io = |source| ShardError::Io {
+            path: self.path.clone(),
+            source,
+        };
+        self.file
+            .seek(SeekFrom::Start(self.data_start))
+            .map_err(io)?;
+        let mut h = Sha256::new();
+        let mut buf = vec![0u8; 1 << 20];
+        loop {
+            let n = self.file.read(&mut buf).map_err(io)?;
+            if n == 0 {
+                break;
+            }
+            h.update(&buf[..n]);
+        }
+        let got = hex(&h.finalize());
+        if got != expected {
+            return Err(ShardError::Corrupt {
+                path: self.path.clone(),
+                message: format!("data checksum {got} does not match the recorded {expected}"),
+            });
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trip_and_corruption_is_detected() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("s.safetensors");
+        let t = vec![
+            Tensor::f32("a", &[2, 3], &[1.0, 2.0, 3.0, 4.0, 5.0, f32::INFINITY]),
+            Tensor::f16("b", &[2], &[0.5, -1.0]),
+            Tensor::u32("c", &[1, 3], &[7, 8, 9]),
+            Tensor::u8("d", &[3], vec![1, 2, 3]),
+        ];
+        let mut meta = BTreeMap::new();
+        meta.insert("k".into(), "v".into());
+        let bytes = encode(&t, meta);
+        write_atomic(&p, &bytes).unwrap();
+        let mut r = ShardReader::open(&p).unwrap();
+        r.verify().unwrap();
+        assert_eq!(r.read_f32("a").unwrap()[5], f32::INFINITY);
+        assert_eq!(r.read_f32("b").unwrap(), vec![0.5, -1.0]);
+        assert_eq!(r.read_u32("c").unwrap(), vec![7, 8, 9]);
+        assert_eq!(r.read_rows_raw("a", 1, 1).unwrap().len(), 12);
+        assert_eq!(r.metadata["k"], "v");
+        assert!(matches!(r.info("zz"), Err(ShardError::Missing { .. })));
+        // Flip one data byte: the checksum catches it.
+        let mut bad = bytes.clone();
+        let last = bad.len() - 1;
+        bad[last] ^= 1;
+        std::fs::write(&p, &bad).unwrap();
+        let e = ShardReader::open(&p)
+            .unwrap()
+            .verify()
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("s.safetensors") && e.contains("checksum"), "{e}");
+        // Truncate: the header no longer fits.
+        std::fs::write(&p, &bytes[..bytes.len() - 5]).unwrap();
+        let e = ShardReader::open(&p).err().unwrap().to_string();
+        assert!(e.contains("corrupt shard"), "{e}");
+    }
+}
