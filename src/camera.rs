@@ -38,25 +38,15 @@ impl Intrinsics {
 
     /// Rows of K.
     pub fn k_rows(&self) -> [[f64; 3]; 3] {
-        [
-            [self.fx, 0.0, self.cx],
-            [0.0, self.fy, self.cy],
-            [0.0, 0.0, 1.0],
-        ]
+        [[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]]
     }
 
     pub fn validate(&self) -> Result<(), String> {
         if self.width == 0 || self.height == 0 {
-            return Err(format!(
-                "image size {}x{} is empty",
-                self.width, self.height
-            ));
+            return Err(format!("image size {}x{} is empty", self.width, self.height));
         }
         if !(self.fx.is_finite() && self.fy.is_finite() && self.fx > 0.0 && self.fy > 0.0) {
-            return Err(format!(
-                "focal lengths fx={} fy={} must be positive",
-                self.fx, self.fy
-            ));
+            return Err(format!("focal lengths fx={} fy={} must be positive", self.fx, self.fy));
         }
         if !(self.cx.is_finite() && self.cy.is_finite()) {
             return Err("principal point is not finite".into());
@@ -69,11 +59,7 @@ impl Intrinsics {
 /// direction = normalise(R · K⁻¹ · [x + 0.5, y + 0.5, 1]), origin = the camera centre.
 #[inline]
 pub fn pixel_ray(k: &Intrinsics, pose: &Pose, x: u32, y: u32) -> Ray {
-    let d_cam = DVec3::new(
-        (x as f64 + 0.5 - k.cx) / k.fx,
-        (y as f64 + 0.5 - k.cy) / k.fy,
-        1.0,
-    );
+    let d_cam = DVec3::new((x as f64 + 0.5 - k.cx) / k.fx, (y as f64 + 0.5 - k.cy) / k.fy, 1.0);
     let r = DMat3::from_mat4(pose.world_from_camera);
     Ray {
         origin: pose.eye().as_vec3(),

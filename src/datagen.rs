@@ -48,10 +48,7 @@ pub struct DatasetSpec {
 
 impl Default for DatasetSpec {
     fn default() -> Self {
-        Self {
-            seed: 2024,
-            n_cars: 4,
-        }
+        Self { seed: 2024, n_cars: 4 }
     }
 }
 
@@ -70,10 +67,7 @@ pub fn generate(out_dir: &Path, spec: &DatasetSpec) -> Result<Vec<GeneratedFile>
 }
 
 /// Every output file as (rel_path, bytes), built in memory before anything touches the disk.
-fn dataset_files(
-    out_dir: &Path,
-    spec: &DatasetSpec,
-) -> Result<Vec<(String, Vec<u8>)>, DatagenError> {
+fn dataset_files(out_dir: &Path, spec: &DatasetSpec) -> Result<Vec<(String, Vec<u8>)>, DatagenError> {
     let encode_err = |rel: &str, message: String| DatagenError::Encode {
         path: out_dir.join(rel),
         message,
@@ -86,10 +80,7 @@ fn dataset_files(
         let png_rel = format!("cars/{stem}_palette.png");
         let png = encode_png(&palette_image(&params)).map_err(|m| encode_err(&png_rel, m))?;
         if index % 2 == 0 {
-            let header = format!(
-                "mesh2nerf datagen v{GENERATOR_VERSION} seed {} car {index}",
-                spec.seed
-            );
+            let header = format!("mesh2nerf datagen v{GENERATOR_VERSION} seed {} car {index}", spec.seed);
             let mtl = mtl_text(
                 &header,
                 &CAR_MATERIALS.map(|name| (name, [1.0; 3], Some(format!("{stem}_palette.png")))),
@@ -112,10 +103,7 @@ fn dataset_files(
                 root_scale: [0.5, 0.5, 0.5],
                 wide_indices: false,
             };
-            files.push((
-                glb_rel.clone(),
-                glb_bytes(&desc).map_err(|m| encode_err(&glb_rel, m))?,
-            ));
+            files.push((glb_rel.clone(), glb_bytes(&desc).map_err(|m| encode_err(&glb_rel, m))?));
         }
     }
 
@@ -171,9 +159,7 @@ fn write_atomic(out_dir: &Path, rel_path: &str, bytes: &[u8]) -> Result<(), Data
     };
     let mut path = out_dir.to_path_buf();
     path.extend(rel_path.split('/'));
-    let dir = path
-        .parent()
-        .expect("a joined relative path has a parent folder");
+    let dir = path.parent().expect("a joined relative path has a parent folder");
     std::fs::create_dir_all(dir).map_err(io_err(dir))?;
     let file_name = path
         .file_name()
@@ -342,13 +328,7 @@ impl Mesh {
     fn quad_uvs(&mut self, paint: Paint, cell: Option<u32>) -> [u32; 4] {
         match (paint, cell) {
             (Paint::Cell(_), Some(t)) => [t; 4],
-            _ => [
-                Vec2::new(0.0, 1.0),
-                Vec2::ONE,
-                Vec2::new(1.0, 0.0),
-                Vec2::ZERO,
-            ]
-            .map(|uv| self.uv(uv)),
+            _ => [Vec2::new(0.0, 1.0), Vec2::ONE, Vec2::new(1.0, 0.0), Vec2::ZERO].map(|uv| self.uv(uv)),
         }
     }
 
@@ -402,12 +382,8 @@ impl Mesh {
             }));
         }
         self.add_cap(&t, &top, paint, cell);
-        let (b_rev, bottom_rev): (Vec<u32>, Vec<Vec3>) = b
-            .iter()
-            .rev()
-            .zip(bottom.iter().rev())
-            .map(|(&i, &p)| (i, p))
-            .unzip();
+        let (b_rev, bottom_rev): (Vec<u32>, Vec<Vec3>) =
+            b.iter().rev().zip(bottom.iter().rev()).map(|(&i, &p)| (i, p)).unzip();
         self.add_cap(&b_rev, &bottom_rev, paint, cell);
     }
 
@@ -449,14 +425,7 @@ impl Mesh {
     }
 
     /// Cylinder along X around `centre`, `segments` around, with closed caps.
-    fn add_cylinder_x(
-        &mut self,
-        centre: Vec3,
-        half_width: f32,
-        radius: f32,
-        segments: usize,
-        paint: Paint,
-    ) {
+    fn add_cylinder_x(&mut self, centre: Vec3, half_width: f32, radius: f32, segments: usize, paint: Paint) {
         let ring = |x: f32| -> Vec<Vec3> {
             (0..segments)
                 .map(|k| {
@@ -633,8 +602,7 @@ fn build_car(p: &CarParams) -> Vec<Part> {
     ];
     let ring = |x: f32| profile.map(|(z, y)| Vec3::new(x, y, z));
     let mut body = Part::at("body", MAT_BODY, Vec3::new(0.0, yb, 0.0), true);
-    body.mesh
-        .add_loft(&ring(-hw), &ring(hw), cell_uv(Cell::Body), false);
+    body.mesh.add_loft(&ring(-hw), &ring(hw), cell_uv(Cell::Body), false);
     parts.push(body);
 
     // Cabin: tapered box sunk 2 cm into the body so no faces are coplanar.
@@ -668,39 +636,19 @@ fn build_car(p: &CarParams) -> Vec<Part> {
     let faces = [
         (
             "window_front",
-            [
-                v(-bw, yc0, bz1),
-                v(bw, yc0, bz1),
-                v(tw, yc1, tz1),
-                v(-tw, yc1, tz1),
-            ],
+            [v(-bw, yc0, bz1), v(bw, yc0, bz1), v(tw, yc1, tz1), v(-tw, yc1, tz1)],
         ),
         (
             "window_rear",
-            [
-                v(bw, yc0, bz0),
-                v(-bw, yc0, bz0),
-                v(-tw, yc1, tz0),
-                v(tw, yc1, tz0),
-            ],
+            [v(bw, yc0, bz0), v(-bw, yc0, bz0), v(-tw, yc1, tz0), v(tw, yc1, tz0)],
         ),
         (
             "window_left",
-            [
-                v(bw, yc0, bz1),
-                v(bw, yc0, bz0),
-                v(tw, yc1, tz0),
-                v(tw, yc1, tz1),
-            ],
+            [v(bw, yc0, bz1), v(bw, yc0, bz0), v(tw, yc1, tz0), v(tw, yc1, tz1)],
         ),
         (
             "window_right",
-            [
-                v(-bw, yc0, bz0),
-                v(-bw, yc0, bz1),
-                v(-tw, yc1, tz1),
-                v(-tw, yc1, tz0),
-            ],
+            [v(-bw, yc0, bz0), v(-bw, yc0, bz1), v(-tw, yc1, tz1), v(-tw, yc1, tz0)],
         ),
     ];
     for (name, [a, b, c, d]) in faces {
@@ -724,15 +672,9 @@ fn build_car(p: &CarParams) -> Vec<Part> {
     for (name, side) in [("l", 1.0f32), ("r", -1.0)] {
         let x = side * (hw - 0.3);
         let y1 = yt - hood_drop - 0.04;
-        let head = (
-            v(x - 0.14, y1 - 0.1, hl - 0.02),
-            v(x + 0.14, y1, hl + 0.015),
-        );
+        let head = (v(x - 0.14, y1 - 0.1, hl - 0.02), v(x + 0.14, y1, hl + 0.015));
         let y1 = yt - trunk.1 - 0.04;
-        let tail = (
-            v(x - 0.14, y1 - 0.1, -hl - 0.015),
-            v(x + 0.14, y1, -hl + 0.02),
-        );
+        let tail = (v(x - 0.14, y1 - 0.1, -hl - 0.015), v(x + 0.14, y1, -hl + 0.02));
         for (kind, cell, (lo, hi)) in [
             ("headlight", Cell::Headlight, head),
             ("taillight", Cell::Taillight, tail),
@@ -783,8 +725,7 @@ fn build_car(p: &CarParams) -> Vec<Part> {
 /// face), 6 face normals.
 fn checker_cube() -> Part {
     let mut cube = Part::at("checker_cube", 0, Vec3::ZERO, false);
-    cube.mesh
-        .add_box(Vec3::splat(-0.5), Vec3::splat(0.5), Paint::FaceUnit);
+    cube.mesh.add_box(Vec3::splat(-0.5), Vec3::splat(0.5), Paint::FaceUnit);
     cube
 }
 
@@ -964,12 +905,7 @@ fn encode_png(img: &RgbImage) -> Result<Vec<u8>, String> {
     let mut buf = Vec::new();
     // Fixed settings: the bytes depend only on the pixels and the pinned png crate.
     PngEncoder::new_with_quality(&mut buf, CompressionType::Default, FilterType::Adaptive)
-        .write_image(
-            img.as_raw(),
-            img.width(),
-            img.height(),
-            ExtendedColorType::Rgb8,
-        )
+        .write_image(img.as_raw(), img.width(), img.height(), ExtendedColorType::Rgb8)
         .map_err(|e| e.to_string())?;
     Ok(buf)
 }
@@ -1019,12 +955,8 @@ fn glb_primitive(mesh: &Mesh) -> GlbPrimitive {
                             .expect("GLB meshes carry normals")
                             .to_array(),
                     );
-                    prim.uvs.push(
-                        mesh.uvs
-                            .get(c.t as usize)
-                            .expect("GLB meshes carry UVs")
-                            .to_array(),
-                    );
+                    prim.uvs
+                        .push(mesh.uvs.get(c.t as usize).expect("GLB meshes carry UVs").to_array());
                     (prim.positions.len() - 1) as u32
                 })
             })
@@ -1050,8 +982,7 @@ impl BinChunk {
         while self.data.len() % 4 != 0 {
             self.data.push(0);
         }
-        let mut view =
-            json!({ "buffer": 0, "byteOffset": self.data.len(), "byteLength": bytes.len() });
+        let mut view = json!({ "buffer": 0, "byteOffset": self.data.len(), "byteLength": bytes.len() });
         if let Some(target) = target {
             view["target"] = json!(target);
         }
@@ -1060,17 +991,12 @@ impl BinChunk {
         self.views.len() - 1
     }
     fn accessor(&mut self, view: usize, component: u32, count: usize, kind: &str) -> usize {
-        self.accessors.push(
-            json!({ "bufferView": view, "componentType": component, "count": count, "type": kind }),
-        );
+        self.accessors
+            .push(json!({ "bufferView": view, "componentType": component, "count": count, "type": kind }));
         self.accessors.len() - 1
     }
     fn floats<const N: usize>(&mut self, data: &[[f32; N]], kind: &str) -> usize {
-        let bytes: Vec<u8> = data
-            .iter()
-            .flatten()
-            .flat_map(|f| f.to_le_bytes())
-            .collect();
+        let bytes: Vec<u8> = data.iter().flatten().flat_map(|f| f.to_le_bytes()).collect();
         let view = self.view(&bytes, Some(34962));
         self.accessor(view, 5126, data.len(), kind)
     }
@@ -1087,9 +1013,7 @@ fn glb_bytes(d: &GlbDesc) -> Result<Vec<u8>, String> {
     let mut mesh_of_part = Vec::new();
     for part in d.parts {
         let prim = glb_primitive(&part.mesh);
-        let found = unique
-            .iter()
-            .position(|(p, m)| *p == prim && *m == part.material);
+        let found = unique.iter().position(|(p, m)| *p == prim && *m == part.material);
         mesh_of_part.push(found.unwrap_or_else(|| {
             unique.push((prim, part.material));
             unique.len() - 1
@@ -1115,10 +1039,7 @@ fn glb_bytes(d: &GlbDesc) -> Result<Vec<u8>, String> {
         let nrm = bin.floats(&prim.normals, "VEC3");
         let uv = bin.floats(&prim.uvs, "VEC2");
         let (bytes, component): (Vec<u8>, u32) = if d.wide_indices {
-            (
-                prim.indices.iter().flat_map(|i| i.to_le_bytes()).collect(),
-                5125,
-            )
+            (prim.indices.iter().flat_map(|i| i.to_le_bytes()).collect(), 5125)
         } else {
             let narrow = |&i: &u32| {
                 u16::try_from(i)
@@ -1126,11 +1047,7 @@ fn glb_bytes(d: &GlbDesc) -> Result<Vec<u8>, String> {
                     .map_err(|_| format!("{name}: index {i} needs u32"))
             };
             (
-                prim.indices
-                    .iter()
-                    .map(narrow)
-                    .collect::<Result<Vec<_>, _>>()?
-                    .concat(),
+                prim.indices.iter().map(narrow).collect::<Result<Vec<_>, _>>()?.concat(),
                 5123,
             )
         };
@@ -1155,9 +1072,7 @@ fn glb_bytes(d: &GlbDesc) -> Result<Vec<u8>, String> {
         "children": (1..=d.parts.len()).collect::<Vec<_>>()
     })];
     for (part, mesh) in d.parts.iter().zip(&mesh_of_part) {
-        nodes.push(
-            json!({ "name": part.name, "mesh": mesh, "translation": part.origin.to_array() }),
-        );
+        nodes.push(json!({ "name": part.name, "mesh": mesh, "translation": part.origin.to_array() }));
     }
     let materials: Vec<Value> = d
         .materials
@@ -1186,8 +1101,8 @@ fn glb_bytes(d: &GlbDesc) -> Result<Vec<u8>, String> {
     while json_chunk.len() % 4 != 0 {
         json_chunk.push(b' ');
     }
-    let total = u32::try_from(12 + 8 + json_chunk.len() + 8 + bin.data.len())
-        .map_err(|_| "GLB over 4 GiB".to_string())?;
+    let total =
+        u32::try_from(12 + 8 + json_chunk.len() + 8 + bin.data.len()).map_err(|_| "GLB over 4 GiB".to_string())?;
     let mut out = Vec::with_capacity(total as usize);
     for word in [0x4654_6C67, 2, total, json_chunk.len() as u32, 0x4E4F_534A] {
         out.extend_from_slice(&u32::to_le_bytes(word));
@@ -1218,9 +1133,7 @@ mod tests {
     }
 
     fn all_meshes(seed: u64) -> Vec<Part> {
-        let mut parts: Vec<Part> = (0..6)
-            .flat_map(|i| build_car(&car_params(seed, i)))
-            .collect();
+        let mut parts: Vec<Part> = (0..6).flat_map(|i| build_car(&car_params(seed, i))).collect();
         parts.extend([checker_cube(), uv_sphere(), plain_torus()]);
         parts
     }
@@ -1299,11 +1212,7 @@ mod tests {
                     let pts: Vec<Vec3> = face.iter().map(|c| m.positions[c.p as usize]).collect();
                     if pts.len() == 4 {
                         let n = (pts[1] - pts[0]).cross(pts[2] - pts[0]).normalize();
-                        assert!(
-                            n.dot(pts[3] - pts[0]).abs() < 1e-5,
-                            "{}: non-planar quad",
-                            part.name
-                        );
+                        assert!(n.dot(pts[3] - pts[0]).abs() < 1e-5, "{}: non-planar quad", part.name);
                     }
                     for k in 1..face.len() - 1 {
                         let (a, b, c) = (pts[0], pts[k], pts[k + 1]);
@@ -1320,26 +1229,11 @@ mod tests {
                 // Each directed edge once and its twin once: closed, manifold, consistently wound.
                 for (&(a, b), &count) in &directed {
                     assert_eq!(count, 1, "{}: edge {a}->{b} used {count} times", part.name);
-                    assert_eq!(
-                        directed.get(&(b, a)),
-                        Some(&1),
-                        "{}: edge {a}-{b} is open",
-                        part.name
-                    );
+                    assert_eq!(directed.get(&(b, a)), Some(&1), "{}: edge {a}-{b} is open", part.name);
                 }
-                assert!(
-                    volume > 1e-5,
-                    "{}: inward winding (volume {volume})",
-                    part.name
-                );
-                let used: std::collections::BTreeSet<u32> =
-                    m.faces.iter().flatten().map(|c| c.p).collect();
-                assert_eq!(
-                    used.len(),
-                    m.positions.len(),
-                    "{}: unused positions",
-                    part.name
-                );
+                assert!(volume > 1e-5, "{}: inward winding (volume {volume})", part.name);
+                let used: std::collections::BTreeSet<u32> = m.faces.iter().flatten().map(|c| c.p).collect();
+                assert_eq!(used.len(), m.positions.len(), "{}: unused positions", part.name);
             }
         }
     }
@@ -1363,12 +1257,8 @@ mod tests {
         let mut checked = 0;
         for f in files.iter().filter(|f| f.rel_path.ends_with(".glb")) {
             let bytes = std::fs::read(dir.path().join(&f.rel_path)).expect("glb");
-            let word =
-                |at: usize| u32::from_le_bytes(bytes[at..at + 4].try_into().expect("4 bytes"));
-            assert_eq!(
-                (word(0), word(4), word(8) as usize),
-                (0x46546C67, 2, bytes.len())
-            );
+            let word = |at: usize| u32::from_le_bytes(bytes[at..at + 4].try_into().expect("4 bytes"));
+            assert_eq!((word(0), word(4), word(8) as usize), (0x46546C67, 2, bytes.len()));
             let json_len = word(12) as usize;
             assert_eq!((json_len % 4, word(16)), (0, 0x4E4F534A));
             let bin_at = 20 + json_len;
@@ -1377,12 +1267,7 @@ mod tests {
             assert_eq!(bin_at + 8 + bin_len, bytes.len());
             let doc: Value = serde_json::from_slice(&bytes[20..bin_at]).expect("JSON chunk parses");
             assert_eq!(doc["asset"]["version"], "2.0");
-            assert!(
-                doc["buffers"][0]["byteLength"]
-                    .as_u64()
-                    .expect("byteLength") as usize
-                    <= bin_len
-            );
+            assert!(doc["buffers"][0]["byteLength"].as_u64().expect("byteLength") as usize <= bin_len);
             for view in doc["bufferViews"].as_array().expect("views") {
                 let (off, len) = (
                     view["byteOffset"].as_u64().expect("offset"),
@@ -1392,10 +1277,7 @@ mod tests {
                 assert!((off + len) as usize <= bin_len);
             }
             let root = &doc["nodes"][0];
-            assert!(
-                root["children"].as_array().expect("children").len() >= 1
-                    && root["scale"].is_array()
-            );
+            assert!(root["children"].as_array().expect("children").len() >= 1 && root["scale"].is_array());
             let wrap = if f.rel_path.contains("sphere") {
                 REPEAT
             } else {
@@ -1403,29 +1285,21 @@ mod tests {
             };
             assert_eq!(doc["samplers"][0]["wrapS"], wrap);
             // The real loader dependency must accept it too (validation included).
-            let gdoc =
-                gltf::Gltf::from_slice(&bytes).expect("gltf crate parses and validates the GLB");
+            let gdoc = gltf::Gltf::from_slice(&bytes).expect("gltf crate parses and validates the GLB");
             let blob = gdoc.blob.as_deref().expect("GLB has a BIN chunk");
             let image = gdoc.images().next().expect("one image");
             let gltf::image::Source::View { view, mime_type } = image.source() else {
                 panic!("image must live in a bufferView")
             };
             assert_eq!(mime_type, "image/png");
-            image::load_from_memory(&blob[view.offset()..view.offset() + view.length()])
-                .expect("embedded PNG decodes");
+            image::load_from_memory(&blob[view.offset()..view.offset() + view.length()]).expect("embedded PNG decodes");
             for mesh in gdoc.meshes() {
                 for prim in mesh.primitives() {
                     let reader = prim.reader(|_| Some(blob));
                     let n = reader.read_positions().expect("positions").count();
                     assert_eq!(reader.read_normals().expect("normals").count(), n);
-                    assert_eq!(
-                        reader.read_tex_coords(0).expect("uvs").into_f32().count(),
-                        n
-                    );
-                    assert_eq!(
-                        reader.read_indices().expect("indices").into_u32().count() % 3,
-                        0
-                    );
+                    assert_eq!(reader.read_tex_coords(0).expect("uvs").into_f32().count(), n);
+                    assert_eq!(reader.read_indices().expect("indices").into_u32().count() % 3, 0);
                 }
             }
             checked += 1;
@@ -1460,29 +1334,23 @@ mod tests {
                 .len()
                 >= 4
         );
-        let torus =
-            std::fs::read_to_string(dir.path().join("primitives/plain_torus.obj")).expect("torus");
-        assert!(!torus
-            .lines()
-            .any(|l| l.starts_with("vn") || l.starts_with("vt")));
+        let torus = std::fs::read_to_string(dir.path().join("primitives/plain_torus.obj")).expect("torus");
+        assert!(!torus.lines().any(|l| l.starts_with("vn") || l.starts_with("vt")));
         let opts = tobj::LoadOptions {
             triangulate: true,
             single_index: true,
             ..Default::default()
         };
-        let (models, mats) =
-            tobj::load_obj(dir.path().join("cars/car_000.obj"), &opts).expect("obj loads");
+        let (models, mats) = tobj::load_obj(dir.path().join("cars/car_000.obj"), &opts).expect("obj loads");
         let mats = mats.expect("mtl loads");
         assert_eq!(mats.len(), CAR_MATERIALS.len());
         assert!(mats
             .iter()
             .all(|m| m.diffuse_texture.as_deref() == Some("car_000_palette.png")));
         assert!(models.len() >= 5);
-        let (cube, _) = tobj::load_obj(dir.path().join("primitives/checker_cube.obj"), &opts)
-            .expect("cube loads");
+        let (cube, _) = tobj::load_obj(dir.path().join("primitives/checker_cube.obj"), &opts).expect("cube loads");
         assert_eq!(cube[0].mesh.positions.len(), 24 * 3);
-        let png =
-            image::open(dir.path().join("cars/car_000_palette.png")).expect("palette decodes");
+        let png = image::open(dir.path().join("cars/car_000_palette.png")).expect("palette decodes");
         assert_eq!(
             (png.width(), png.height(), png.color()),
             (64, 64, image::ColorType::Rgb8)

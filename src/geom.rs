@@ -135,11 +135,7 @@ impl Pose {
             return Err("matrix has non-finite entries".into());
         }
         let last = m.row(3);
-        if (last - glam::DVec4::new(0.0, 0.0, 0.0, 1.0))
-            .abs()
-            .max_element()
-            > 1e-6
-        {
+        if (last - glam::DVec4::new(0.0, 0.0, 0.0, 1.0)).abs().max_element() > 1e-6 {
             return Err(format!("last row is {last:?}, expected [0, 0, 0, 1]"));
         }
         let r = DMat3::from_mat4(m);
@@ -152,9 +148,7 @@ impl Pose {
                 "rotation part is not a proper rotation (orthonormality error {err:.2e})"
             ));
         }
-        Ok(Pose {
-            world_from_camera: m,
-        })
+        Ok(Pose { world_from_camera: m })
     }
 }
 

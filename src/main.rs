@@ -17,9 +17,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 
 use mesh2nerf::bake::{self, BakeOptions, Progress, SceneOutcome};
-use mesh2nerf::manifest::{
-    self, CliOverrides, Lock, Plan, SceneOverrides, ScenePlan, ShadingModel, ShadingSpec,
-};
+use mesh2nerf::manifest::{self, CliOverrides, Lock, Plan, SceneOverrides, ScenePlan, ShadingModel, ShadingSpec};
 use mesh2nerf::mesh::Mesh;
 use mesh2nerf::raycast::{BvhPreset, RayCaster};
 use mesh2nerf::{datagen, npy, shard};
@@ -28,11 +26,7 @@ use mesh2nerf::{datagen, npy, shard};
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 #[derive(Parser)]
-#[command(
-    name = "mesh2nerf",
-    version,
-    about = "Mesh2NeRF: bake meshes into NeRF supervision"
-)]
+#[command(name = "mesh2nerf", version, about = "Mesh2NeRF: bake meshes into NeRF supervision")]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -161,22 +155,19 @@ fn main() -> ExitCode {
         Command::Raycast(a) => cmd_raycast(a).map(|_| ExitCode::SUCCESS),
         Command::Inspect { path } => cmd_inspect(&path).map(|_| ExitCode::SUCCESS),
         Command::Lock(a) => cmd_lock(a),
-        Command::Generate { out, seed, n_cars } => {
-            datagen::generate(&out, &datagen::DatasetSpec { seed, n_cars })
-                .map(|files| {
-                    eprintln!("wrote {} files under {}", files.len(), out.display());
-                    ExitCode::SUCCESS
-                })
-                .map_err(anyhow::Error::from)
-        }
+        Command::Generate { out, seed, n_cars } => datagen::generate(&out, &datagen::DatasetSpec { seed, n_cars })
+            .map(|files| {
+                eprintln!("wrote {} files under {}", files.len(), out.display());
+                ExitCode::SUCCESS
+            })
+            .map_err(anyhow::Error::from),
     };
     match result {
         Ok(code) => code,
         Err(e) => {
             eprintln!("error: {e:#}");
             if e.downcast_ref::<UsageErrorMarker>().is_some()
-                || e.chain()
-                    .any(|c| c.downcast_ref::<manifest::ManifestError>().is_some())
+                || e.chain().any(|c| c.downcast_ref::<manifest::ManifestError>().is_some())
             {
                 ExitCode::from(2)
             } else {
@@ -262,9 +253,9 @@ impl Progress for CliProgress {
                     *rays as f64 / seconds.max(1e-9) / 1e6
                 )
             }
-            SceneOutcome::UpToDate => eprintln!(
-                "up to date {name}: inputs and configuration unchanged (use --force to rebake)"
-            ),
+            SceneOutcome::UpToDate => {
+                eprintln!("up to date {name}: inputs and configuration unchanged (use --force to rebake)")
+            }
             SceneOutcome::Failed(m) => eprintln!("FAILED {name}: {m}"),
         }
     }
@@ -293,12 +284,7 @@ fn scene_name_from(path: &Path) -> String {
 }
 
 /// A one-scene plan for `bake --mesh FILE --cameras FILE`.
-fn single_mesh_plan(
-    mesh: &Path,
-    cameras: &Path,
-    out: &Path,
-    shading: Option<ShadingArg>,
-) -> Result<Plan> {
+fn single_mesh_plan(mesh: &Path, cameras: &Path, out: &Path, shading: Option<ShadingArg>) -> Result<Plan> {
     let mut o = SceneOverrides {
         cameras: Some(manifest::CameraSpec::List {
             file: cameras.display().to_string(),
@@ -319,8 +305,7 @@ fn single_mesh_plan(
             shininess: None,
         });
     }
-    let (config, poses, extra_inputs) =
-        manifest::resolve_config(&o, Path::new(""), cameras, "cameras")?;
+    let (config, poses, extra_inputs) = manifest::resolve_config(&o, Path::new(""), cameras, "")?;
     Ok(Plan {
         manifest: cameras.to_path_buf(),
         name: scene_name_from(mesh),
@@ -350,7 +335,10 @@ fn cmd_bake(a: BakeArgs) -> Result<ExitCode> {
                 Some(p) => Some((p.clone(), Lock::load(&p)?)),
                 None => {
                     if !a.quiet {
-                        eprintln!("warning: no datasets.lock found beside or above {}; inputs are not checked", m.display());
+                        eprintln!(
+                            "warning: no datasets.lock found beside or above {}; inputs are not checked",
+                            m.display()
+                        );
                     }
                     None
                 }
@@ -358,9 +346,10 @@ fn cmd_bake(a: BakeArgs) -> Result<ExitCode> {
             (plan, lock)
         }
         (None, Some(mesh), Some(cams)) => {
-            let out = a.out.clone().ok_or_else(|| {
-                anyhow::Error::new(UsageErrorMarker).context("bake --mesh needs --out DIR")
-            })?;
+            let out = a
+                .out
+                .clone()
+                .ok_or_else(|| anyhow::Error::new(UsageErrorMarker).context("bake --mesh needs --out DIR"))?;
             (single_mesh_plan(mesh, cams, &out, a.shading)?, None)
         }
         _ => {
@@ -376,10 +365,7 @@ fn cmd_bake(a: BakeArgs) -> Result<ExitCode> {
         rays: AtomicU64::new(0),
         started: Mutex::new(Instant::now()),
     };
-    let opts = BakeOptions {
-        force: a.force,
-        lock,
-    };
+    let opts = BakeOptions { force: a.force, lock };
     let report = pool.install(|| bake::bake_plan(&plan, &opts, &progress))?;
     let failed = report.n_failed();
     let up_to_date = report
@@ -418,8 +404,7 @@ fn cmd_raycast(a: RaycastArgs) -> Result<()> {
     let n = shape[0];
     let pool = thread_pool(a.threads)?;
     let t0 = Instant::now();
-    let caster =
-        pool.install(|| RayCaster::build(&mesh.positions, &mesh.triangles, a.bvh.preset()));
+    let caster = pool.install(|| RayCaster::build(&mesh.positions, &mesh.triangles, a.bvh.preset()));
     let build_s = t0.elapsed().as_secs_f64();
     let mut t = vec![f32::INFINITY; n];
     let mut tri = vec![-1i64; n];
@@ -448,18 +433,13 @@ fn cmd_raycast(a: RaycastArgs) -> Result<()> {
         });
         best = best.min(start.elapsed().as_secs_f64());
     }
-    std::fs::create_dir_all(&a.out)
-        .with_context(|| format!("cannot create {}", a.out.display()))?;
+    std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
     npy::write_f32(&a.out.join("t.npy"), &[n], &t)?;
     npy::write_i64(&a.out.join("tri.npy"), &[n], &tri)?;
     npy::write_f32(&a.out.join("bary.npy"), &[n, 2], &bary)?;
     if a.write_mesh {
         let v: Vec<f32> = mesh.positions.iter().flat_map(|p| p.to_array()).collect();
-        let f: Vec<i32> = mesh
-            .triangles
-            .iter()
-            .flat_map(|t| t.map(|i| i as i32))
-            .collect();
+        let f: Vec<i32> = mesh.triangles.iter().flat_map(|t| t.map(|i| i as i32)).collect();
         npy::write_f32(&a.out.join("vertices.npy"), &[mesh.positions.len(), 3], &v)?;
         npy::write_i32(&a.out.join("faces.npy"), &[mesh.triangles.len(), 3], &f)?;
     }
@@ -499,14 +479,10 @@ fn cmd_inspect(path: &Path) -> Result<()> {
         return inspect_shard(path);
     }
     let scene_json = path.join("scene.json");
-    let text = std::fs::read_to_string(&scene_json).with_context(|| {
-        format!(
-            "{} is neither a shard nor a baked scene folder",
-            path.display()
-        )
-    })?;
-    let rec: bake::SceneRecord = serde_json::from_str(&text)
-        .with_context(|| format!("{}: not a scene record", scene_json.display()))?;
+    let text = std::fs::read_to_string(&scene_json)
+        .with_context(|| format!("{} is neither a shard nor a baked scene folder", path.display()))?;
+    let rec: bake::SceneRecord =
+        serde_json::from_str(&text).with_context(|| format!("{}: not a scene record", scene_json.display()))?;
     println!("scene {} ({})", rec.scene, rec.mesh);
     println!(
         "  {} triangles, {} materials, {} textures",
@@ -537,11 +513,7 @@ fn cmd_inspect(path: &Path) -> Result<()> {
         let p = path.join(&s.file);
         let sha = shard::sha256_file(&p).with_context(|| format!("{}", p.display()))?;
         if sha != s.sha256 {
-            bail!(
-                "{}: sha256 {sha} does not match scene.json's {}",
-                p.display(),
-                s.sha256
-            );
+            bail!("{}: sha256 {sha} does not match scene.json's {}", p.display(), s.sha256);
         }
         shard::ShardReader::open(&p)?.verify()?;
     }
@@ -556,10 +528,7 @@ fn cmd_lock(a: LockArgs) -> Result<ExitCode> {
         .filter(|p| !p.as_os_str().is_empty())
         .unwrap_or(Path::new("."))
         .to_path_buf();
-    let dir = a
-        .manifests
-        .clone()
-        .unwrap_or_else(|| lock_dir.join("manifests"));
+    let dir = a.manifests.clone().unwrap_or_else(|| lock_dir.join("manifests"));
     let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
         .with_context(|| format!("cannot list manifests in {}", dir.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -587,9 +556,7 @@ fn cmd_lock(a: LockArgs) -> Result<ExitCode> {
         };
         let plan = match manifest::resolve_file(m, &cli) {
             Ok(p) => p,
-            Err(manifest::ManifestError::Invalid { message, .. })
-                if message.contains("$DATA_ROOT") =>
-            {
+            Err(manifest::ManifestError::Invalid { message, .. }) if message.contains("$DATA_ROOT") => {
                 eprintln!("skipped {key}: {message}");
                 if let Some(prev) = old.manifests.get(&key) {
                     new.manifests.insert(key, prev.clone());
@@ -647,9 +614,7 @@ fn cmd_lock(a: LockArgs) -> Result<ExitCode> {
         }
         if let Some(p) = pinned {
             for file in p.keys().filter(|f| !entries.contains_key(*f)) {
-                diffs.push(format!(
-                    "{m}: the lock pins {file}, which the manifest no longer reads"
-                ));
+                diffs.push(format!("{m}: the lock pins {file}, which the manifest no longer reads"));
             }
         }
     }

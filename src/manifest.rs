@@ -373,7 +373,13 @@ pub fn resolve_config(
     field: &str,
 ) -> Result<(SceneConfig, Vec<Pose>, Vec<PathBuf>), ManifestError> {
     let full = builtin_defaults().overlay(o);
-    let f = |name: &str| format!("{field}.{name}");
+    let f = |name: &str| {
+        if field.is_empty() {
+            name.to_string()
+        } else {
+            format!("{field}.{name}")
+        }
+    };
     let cameras = full.cameras.clone().expect("defaults set cameras");
     let mut extra_inputs = Vec::new();
     let (intrinsics, poses) = match &cameras {
@@ -383,8 +389,7 @@ pub fn resolve_config(
             extra_inputs.push(p);
             (
                 list.intrinsics(),
-                list.poses()
-                    .map_err(|m| invalid(manifest, f("cameras.file"), m))?,
+                list.poses().map_err(|m| invalid(manifest, f("cameras.file"), m))?,
             )
         }
         rig => {
@@ -395,11 +400,7 @@ pub fn resolve_config(
                     check_rig(n_views, radius).map_err(|m| invalid(manifest, f("cameras"), m))?;
                     camera::sphere(n_views, radius)
                 }
-                CameraSpec::Random {
-                    n_views,
-                    radius,
-                    seed,
-                } => {
+                CameraSpec::Random { n_views, radius, seed } => {
                     check_rig(n_views, radius).map_err(|m| invalid(manifest, f("cameras"), m))?;
                     camera::random(n_views, radius, seed)
                 }
@@ -567,8 +568,7 @@ fn resolve_shading(s: &ShadingSpec) -> Result<Shading, String> {
 }
 
 pub fn load_camera_list(path: &Path) -> Result<CameraList, String> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| format!("cannot read camera list {}: {e}", path.display()))?;
+    let text = std::fs::read_to_string(path).map_err(|e| format!("cannot read camera list {}: {e}", path.display()))?;
     serde_json::from_str(&text).map_err(|e| format!("camera list {}: {e}", path.display()))
 }
 
@@ -590,15 +590,12 @@ pub fn check_scene_name(name: &str) -> Result<(), String> {
 }
 
 /// Resolves `$DATA_ROOT/...` or a path relative to the manifest's folder.
-fn resolve_path(
-    raw: &str,
-    base_dir: &Path,
-    data_root: Option<&Path>,
-    env: &str,
-) -> Result<PathBuf, String> {
+fn resolve_path(raw: &str, base_dir: &Path, data_root: Option<&Path>, env: &str) -> Result<PathBuf, String> {
     match raw.strip_prefix("$DATA_ROOT") {
         Some(rest) => {
-            let root = data_root.ok_or_else(|| format!("{raw} uses $DATA_ROOT, but no data root is set: pass --data-root DIR or set {env}"))?;
+            let root = data_root.ok_or_else(|| {
+                format!("{raw} uses $DATA_ROOT, but no data root is set: pass --data-root DIR or set {env}")
+            })?;
             Ok(root.join(rest.trim_start_matches('/')))
         }
         None => Ok(base_dir.join(raw)),
@@ -608,10 +605,7 @@ fn resolve_path(
 pub fn resolve(m: &Manifest, path: &Path, cli: &CliOverrides) -> Result<Plan, ManifestError> {
     let base_dir = path.parent().unwrap_or(Path::new("")).to_path_buf();
     check_scene_name(&m.name).map_err(|e| invalid(path, "name", e))?;
-    let env = m
-        .data_root_env
-        .clone()
-        .unwrap_or_else(|| DATA_ROOT_ENV.to_string());
+    let env = m.data_root_env.clone().unwrap_or_else(|| DATA_ROOT_ENV.to_string());
     let data_root = cli
         .data_root
         .clone()
@@ -630,26 +624,17 @@ pub fn resolve(m: &Manifest, path: &Path, cli: &CliOverrides) -> Result<Plan, Ma
         (None, Some(o)) => base_dir.join(o),
         (None, None) => base_dir.join("..").join("out").join(&m.name),
     };
-    let generate = m
-        .generate
-        .as_ref()
-        .map(|g| (base_dir.join(&g.dir), g.clone()));
+    let generate = m.generate.as_ref().map(|g| (base_dir.join(&g.dir), g.clone()));
 
     let mut entries: Vec<(String, String, SceneOverrides, String)> = Vec::new();
     for (i, s) in m.scenes.iter().enumerate() {
-        entries.push((
-            s.name.clone(),
-            s.mesh.clone(),
-            s.config.clone(),
-            format!("scenes[{i}]"),
-        ));
+        entries.push((s.name.clone(), s.mesh.clone(), s.config.clone(), format!("scenes[{i}]")));
     }
     for (i, g) in m.scene_globs.iter().enumerate() {
         let field = format!("scene_globs[{i}]");
         let pattern = resolve_path(&g.pattern, &base_dir, data_root.as_deref(), &env)
             .map_err(|e| invalid(path, format!("{field}.pattern"), e))?;
-        let mut matches =
-            expand_glob(&pattern).map_err(|e| invalid(path, format!("{field}.pattern"), e))?;
+        let mut matches = expand_glob(&pattern).map_err(|e| invalid(path, format!("{field}.pattern"), e))?;
         if matches.is_empty() {
             return Err(invalid(
                 path,
@@ -665,12 +650,7 @@ pub fn resolve(m: &Manifest, path: &Path, cli: &CliOverrides) -> Result<Plan, Ma
             for (k, c) in captures.iter().enumerate() {
                 name = name.replace(&format!("{{{k}}}"), c);
             }
-            entries.push((
-                name,
-                file.display().to_string(),
-                g.config.clone(),
-                field.clone(),
-            ));
+            entries.push((name, file.display().to_string(), g.config.clone(), field.clone()));
         }
     }
     if entries.is_empty() {
@@ -694,8 +674,7 @@ pub fn resolve(m: &Manifest, path: &Path, cli: &CliOverrides) -> Result<Plan, Ma
                 .map_err(|e| invalid(path, format!("{field}.mesh"), e))?
         };
         let layered = m.defaults.overlay(&overrides);
-        let (config, poses, extra_inputs) =
-            resolve_config(&layered, &base_dir, path, &format!("{field}.config"))?;
+        let (config, poses, extra_inputs) = resolve_config(&layered, &base_dir, path, &format!("{field}.config"))?;
         scenes.push(ScenePlan {
             name,
             mesh: normalize_lexically(&mesh),
@@ -755,8 +734,7 @@ fn expand_glob(pattern: &Path) -> Result<Vec<(PathBuf, Vec<String>)>, String> {
                     .collect();
                 names.sort();
                 for n in names {
-                    if n.len() >= pre.len() + post.len() && n.starts_with(pre) && n.ends_with(post)
-                    {
+                    if n.len() >= pre.len() + post.len() && n.starts_with(pre) && n.ends_with(post) {
                         let mut c = caps.clone();
                         c.push(n[pre.len()..n.len() - post.len()].to_string());
                         next.push((base.join(&n), c));
@@ -879,7 +857,9 @@ mod tests {
             .contains("unknown field `bogus`"));
         let e = parse(r#"{"name": "a", "defaults": {"samples": {"tickness": 0.1}}}"#).unwrap_err();
         assert!(e.contains("unknown field `tickness`"), "{e}");
-        let e = parse(r#"{"name": "a", "defaults": {"cameras": {"rig": "sphere", "n_views": 3, "radius": 2, "fov": 1}}}"#).unwrap_err();
+        let e =
+            parse(r#"{"name": "a", "defaults": {"cameras": {"rig": "sphere", "n_views": 3, "radius": 2, "fov": 1}}}"#)
+                .unwrap_err();
         assert!(e.contains("unknown field `fov`"), "{e}");
         let e = parse(r#"{"name": "a", "defaults": {"cameras": {"rig": "orbit"}}}"#).unwrap_err();
         assert!(e.contains("orbit"), "{e}");
@@ -892,17 +872,9 @@ mod tests {
                 "scenes": [{"name": "s", "mesh": "m.obj", "config": {"samples": {"n_shell": 4}, "shading": {"model": "unlit"}}}]}"#,
         )
         .unwrap();
-        let plan = resolve(
-            &m,
-            Path::new("/tmp/x/manifest.json"),
-            &CliOverrides::default(),
-        )
-        .unwrap();
+        let plan = resolve(&m, Path::new("/tmp/x/manifest.json"), &CliOverrides::default()).unwrap();
         let c = &plan.scenes[0].config;
-        assert_eq!(
-            (c.schedule.n_strat, c.schedule.n_shell, c.max_hits),
-            (8, 4, 2)
-        );
+        assert_eq!((c.schedule.n_strat, c.schedule.n_shell, c.max_hits), (8, 4, 2));
         assert_eq!(c.shading, Shading::Unlit);
         assert_eq!(c.schedule.thickness, 0.005);
         assert_eq!(plan.scenes[0].mesh, PathBuf::from("/tmp/x/m.obj"));
@@ -911,14 +883,12 @@ mod tests {
 
     #[test]
     fn invalid_values_name_the_field() {
-        let m = parse(r#"{"name": "a", "scenes": [{"name": "s", "mesh": "m.obj", "config": {"max_hits": 0}}]}"#).unwrap();
+        let m =
+            parse(r#"{"name": "a", "scenes": [{"name": "s", "mesh": "m.obj", "config": {"max_hits": 0}}]}"#).unwrap();
         let e = resolve(&m, Path::new("m.json"), &CliOverrides::default())
             .unwrap_err()
             .to_string();
-        assert!(
-            e.contains("m.json") && e.contains("scenes[0].config.max_hits"),
-            "{e}"
-        );
+        assert!(e.contains("m.json") && e.contains("scenes[0].config.max_hits"), "{e}");
         let m = parse(r#"{"name": "a", "scenes": [{"name": "../x", "mesh": "m.obj"}]}"#).unwrap();
         assert!(resolve(&m, Path::new("m.json"), &CliOverrides::default())
             .unwrap_err()
@@ -928,10 +898,7 @@ mod tests {
         let e = resolve(&m, Path::new("m.json"), &CliOverrides::default())
             .unwrap_err()
             .to_string();
-        assert!(
-            e.contains("--data-root") && e.contains("M2N_TEST_UNSET_VAR"),
-            "{e}"
-        );
+        assert!(e.contains("--data-root") && e.contains("M2N_TEST_UNSET_VAR"), "{e}");
     }
 
     #[test]
@@ -941,25 +908,12 @@ mod tests {
             "../a/b.obj"
         );
         assert_eq!(
-            lock_key(
-                Path::new("/d/x/b.obj"),
-                Path::new("/r"),
-                Some(Path::new("/d"))
-            ),
+            lock_key(Path::new("/d/x/b.obj"), Path::new("/r"), Some(Path::new("/d"))),
             "$DATA_ROOT/x/b.obj"
         );
-        assert_eq!(
-            normalize_lexically(Path::new("a/./b/../c")),
-            PathBuf::from("a/c")
-        );
-        assert_eq!(
-            normalize_lexically(Path::new("m/../d/x")),
-            PathBuf::from("d/x")
-        );
-        assert_eq!(
-            normalize_lexically(Path::new("../../x")),
-            PathBuf::from("../../x")
-        );
+        assert_eq!(normalize_lexically(Path::new("a/./b/../c")), PathBuf::from("a/c"));
+        assert_eq!(normalize_lexically(Path::new("m/../d/x")), PathBuf::from("d/x"));
+        assert_eq!(normalize_lexically(Path::new("../../x")), PathBuf::from("../../x"));
         assert_eq!(normalize_lexically(Path::new("/../x")), PathBuf::from("/x"));
     }
 }

@@ -101,15 +101,10 @@ fn write(path: &Path, descr: &str, shape: &[usize], data: &[u8]) -> Result<(), N
         [n] => format!("({n},)"),
         _ => format!(
             "({})",
-            shape
-                .iter()
-                .map(|s| s.to_string())
-                .collect::<Vec<_>>()
-                .join(", ")
+            shape.iter().map(|s| s.to_string()).collect::<Vec<_>>().join(", ")
         ),
     };
-    let mut header =
-        format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape_text}, }}");
+    let mut header = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape_text}, }}");
     // Pad so the data starts 64-byte aligned; the header ends with a newline.
     while (10 + header.len() + 1) % 64 != 0 {
         header.push(' ');

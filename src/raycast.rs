@@ -141,12 +141,7 @@ impl Shear {
 /// Both faces count. Edge functions that come out exactly zero in f32 are recomputed in f64, so a
 /// ray through a shared edge or vertex hits at least one of the triangles that share it.
 #[inline(always)]
-fn intersect_watertight(
-    s: &Shear,
-    tri: &[Vec3A; 3],
-    t_min: f32,
-    t_max: f32,
-) -> Option<(f32, f32, f32)> {
+fn intersect_watertight(s: &Shear, tri: &[Vec3A; 3], t_min: f32, t_max: f32) -> Option<(f32, f32, f32)> {
     let a = tri[0] - s.origin;
     let b = tri[1] - s.origin;
     let c = tri[2] - s.origin;
@@ -157,9 +152,7 @@ fn intersect_watertight(
     let mut ev = ax * cy - ay * cx;
     let mut ew = bx * ay - by * ax;
     if eu == 0.0 || ev == 0.0 || ew == 0.0 {
-        let (ax, ay, bx, by, cx, cy) = (
-            ax as f64, ay as f64, bx as f64, by as f64, cx as f64, cy as f64,
-        );
+        let (ax, ay, bx, by, cx, cy) = (ax as f64, ay as f64, bx as f64, by as f64, cx as f64, cy as f64);
         eu = (cx * by - cy * bx) as f32;
         ev = (ax * cy - ay * cx) as f32;
         ew = (bx * ay - by * ax) as f32;
@@ -253,8 +246,7 @@ impl RayCaster {
         let shear = Shear::new(o, d);
         let ray = obvhs::ray::Ray::new(o, d, 0.0, t_max);
         self.bvh.ray_traverse_anyhit(ray, |r, id| {
-            if let Some((t, u, v)) = intersect_watertight(&shear, &self.corners[id], r.tmin, r.tmax)
-            {
+            if let Some((t, u, v)) = intersect_watertight(&shear, &self.corners[id], r.tmin, r.tmax) {
                 out.push(Hit {
                     t,
                     tri: self.tri_ids[id],
@@ -265,9 +257,7 @@ impl RayCaster {
         });
         // Ties broken by triangle id so the result does not depend on traversal order.
         out.sort_unstable_by(|a, b| a.t.total_cmp(&b.t).then(a.tri.cmp(&b.tri)));
-        out.dedup_by(|next, prev| {
-            next.tri == prev.tri || next.t <= prev.t * (1.0 + 4.0 * f32::EPSILON)
-        });
+        out.dedup_by(|next, prev| next.tri == prev.tri || next.t <= prev.t * (1.0 + 4.0 * f32::EPSILON));
         out.truncate(k);
     }
 }
@@ -309,24 +299,14 @@ fn build_padded_cwbvh(tris: &[Triangle], params: BvhBuildParams) -> CwBvh {
 }
 
 /// Brute-force reference: every triangle tested with the same watertight test. For tests only.
-pub fn brute_force_closest(
-    positions: &[Vec3],
-    triangles: &[[u32; 3]],
-    origin: Vec3,
-    dir: Vec3,
-) -> Option<Hit> {
+pub fn brute_force_closest(positions: &[Vec3], triangles: &[[u32; 3]], origin: Vec3, dir: Vec3) -> Option<Hit> {
     let shear = Shear::new(Vec3A::from(origin), definite_direction(Vec3A::from(dir)));
     let mut best: Option<Hit> = None;
     for (i, t) in triangles.iter().enumerate() {
         let c = t.map(|i| Vec3A::from(positions[i as usize]));
         let t_max = best.map_or(f32::INFINITY, |h| h.t);
         if let Some((t, u, v)) = intersect_watertight(&shear, &c, 0.0, t_max) {
-            best = Some(Hit {
-                t,
-                tri: i as u32,
-                u,
-                v,
-            });
+            best = Some(Hit { t, tri: i as u32, u, v });
         }
     }
     best
@@ -352,11 +332,7 @@ mod tests {
             let th = std::f32::consts::PI * i as f32 / n_lat as f32;
             for j in 0..n_lon {
                 let ph = std::f32::consts::TAU * j as f32 / n_lon as f32;
-                p.push(Vec3::new(
-                    th.sin() * ph.cos(),
-                    th.cos(),
-                    th.sin() * ph.sin(),
-                ));
+                p.push(Vec3::new(th.sin() * ph.cos(), th.cos(), th.sin() * ph.sin()));
             }
         }
         p.push(-Vec3::Y);
@@ -399,17 +375,10 @@ mod tests {
                 let d = (Vec3::new(rng(&mut s), rng(&mut s), rng(&mut s)) * 2.0 - 1.0).normalize();
                 let got = rc.closest(o, d, f32::INFINITY);
                 let want = brute_force_closest(&pos, &tris, o, d);
-                assert_eq!(
-                    got.map(|h| h.t),
-                    want.map(|h| h.t),
-                    "{preset:?} o={o} d={d}"
-                );
+                assert_eq!(got.map(|h| h.t), want.map(|h| h.t), "{preset:?} o={o} d={d}");
                 rc.hits(o, d, f32::INFINITY, 8, &mut hits);
                 assert_eq!(hits.first().map(|h| h.t), want.map(|h| h.t));
-                assert!(
-                    hits.windows(2).all(|w| w[0].t < w[1].t),
-                    "ascending, distinct"
-                );
+                assert!(hits.windows(2).all(|w| w[0].t < w[1].t), "ascending, distinct");
             }
         }
     }
@@ -420,20 +389,13 @@ mod tests {
         let rc = RayCaster::build(&p, &t, BvhPreset::MediumBuild);
         let mut s = 3u64;
         for _ in 0..500 {
-            let o =
-                Vec3::new(rng(&mut s), rng(&mut s), rng(&mut s)) * 0.2 + Vec3::new(0.0, 0.0, -4.0);
+            let o = Vec3::new(rng(&mut s), rng(&mut s), rng(&mut s)) * 0.2 + Vec3::new(0.0, 0.0, -4.0);
             let target = Vec3::new(rng(&mut s), rng(&mut s), rng(&mut s)) - 0.5;
             let d = (target - o).normalize();
-            let h = rc
-                .closest(o, d, f32::INFINITY)
-                .expect("aimed inside the sphere");
+            let h = rc.closest(o, d, f32::INFINITY).expect("aimed inside the sphere");
             let [a, b, c] = t[h.tri as usize].map(|i| p[i as usize]);
             let q = a * (1.0 - h.u - h.v) + b * h.u + c * h.v;
-            assert!(
-                (q - (o + d * h.t)).length() < 1e-5,
-                "{q} vs {}",
-                o + d * h.t
-            );
+            assert!((q - (o + d * h.t)).length() < 1e-5, "{q} vs {}", o + d * h.t);
         }
     }
 

@@ -66,22 +66,13 @@ mod tests {
             assert!((0.0..1.0).contains(&u));
             bins[(u * 10.0) as usize] += 1;
         }
-        assert!(
-            bins.iter().all(|&b| (9_500..10_500).contains(&b)),
-            "{bins:?}"
-        );
+        assert!(bins.iter().all(|&b| (9_500..10_500).contains(&b)), "{bins:?}");
     }
 
     #[test]
     fn keys_are_independent_of_each_other() {
-        assert_ne!(
-            Stream::new(1, 2, 3, 4).uniform(0),
-            Stream::new(1, 2, 4, 3).uniform(0)
-        );
-        assert_eq!(
-            Stream::new(9, 8, 7, 6).uniform(5),
-            Stream::new(9, 8, 7, 6).uniform(5)
-        );
+        assert_ne!(Stream::new(1, 2, 3, 4).uniform(0), Stream::new(1, 2, 4, 3).uniform(0));
+        assert_eq!(Stream::new(9, 8, 7, 6).uniform(5), Stream::new(9, 8, 7, 6).uniform(5));
         assert_eq!(name_hash(""), 0xcbf2_9ce4_8422_2325);
     }
 }

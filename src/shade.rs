@@ -79,11 +79,7 @@ pub struct Surface {
 }
 
 impl<'a> SurfaceShader<'a> {
-    pub fn new(
-        mesh: &'a Mesh,
-        normals: NormalSource,
-        sampling: TextureSampling,
-    ) -> SurfaceShader<'a> {
+    pub fn new(mesh: &'a Mesh, normals: NormalSource, sampling: TextureSampling) -> SurfaceShader<'a> {
         SurfaceShader {
             mesh,
             normals: mesh.shading_normals(normals),
@@ -122,11 +118,7 @@ impl<'a> SurfaceShader<'a> {
             }
             _ => material.base_color,
         };
-        Surface {
-            point,
-            normal,
-            albedo,
-        }
+        Surface { point, normal, albedo }
     }
 }
 
@@ -139,11 +131,7 @@ pub fn phong(light: &PhongLight, s: &Surface, camera: Vec3) -> Vec3 {
     let cos = s.normal.dot(l);
     let diffuse = Vec3::from(light.diffuse) * cos.max(0.0);
     let reflect = -l + 2.0 * cos * s.normal;
-    let spec_base = if cos > 0.0 {
-        v.dot(reflect).max(0.0)
-    } else {
-        0.0
-    };
+    let spec_base = if cos > 0.0 { v.dot(reflect).max(0.0) } else { 0.0 };
     let specular = Vec3::from(light.specular) * spec_base.powf(light.shininess);
     (Vec3::from(light.ambient) + diffuse) * s.albedo + specular
 }
@@ -190,13 +178,7 @@ fn wrap_index(i: i64, n: u32, mode: Wrap) -> u32 {
 }
 
 /// Bilinear texture lookup with v flipped (v = 0 is the image's bottom row).
-pub fn sample_bilinear(
-    tex: &Texture,
-    uv: Vec2,
-    wrap_s: Wrap,
-    wrap_t: Wrap,
-    sampling: TextureSampling,
-) -> [f32; 3] {
+pub fn sample_bilinear(tex: &Texture, uv: Vec2, wrap_s: Wrap, wrap_t: Wrap, sampling: TextureSampling) -> [f32; 3] {
     let (w, h) = (tex.width, tex.height);
     let (x, y, xw, yw) = match sampling {
         // PyTorch3D wraps UVs into [0, 1] first (border padding), then spans corner to corner.
@@ -210,12 +192,7 @@ pub fn sample_bilinear(
                 Wrap::ClampToEdge,
             )
         }
-        TextureSampling::PixelCenters => (
-            uv.x * w as f32 - 0.5,
-            (1.0 - uv.y) * h as f32 - 0.5,
-            wrap_s,
-            wrap_t,
-        ),
+        TextureSampling::PixelCenters => (uv.x * w as f32 - 0.5, (1.0 - uv.y) * h as f32 - 0.5, wrap_s, wrap_t),
     };
     let (x0, y0) = (x.floor(), y.floor());
     let (fx, fy) = (x - x0, y - y0);
@@ -223,20 +200,10 @@ pub fn sample_bilinear(
     let xs = [wrap_index(x0, w, xw), wrap_index(x0 + 1, w, xw)];
     let ys = [wrap_index(y0, h, yw), wrap_index(y0 + 1, h, yw)];
     let mut out = [0.0f32; 3];
-    let weights = [
-        (1.0 - fx) * (1.0 - fy),
-        fx * (1.0 - fy),
-        (1.0 - fx) * fy,
-        fx * fy,
-    ];
-    for (k, (xi, yi)) in [
-        (xs[0], ys[0]),
-        (xs[1], ys[0]),
-        (xs[0], ys[1]),
-        (xs[1], ys[1]),
-    ]
-    .into_iter()
-    .enumerate()
+    let weights = [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy];
+    for (k, (xi, yi)) in [(xs[0], ys[0]), (xs[1], ys[0]), (xs[0], ys[1]), (xs[1], ys[1])]
+        .into_iter()
+        .enumerate()
     {
         let t = tex.texel(xi, yi);
         for c in 0..3 {
@@ -342,10 +309,7 @@ mod tests {
         let c = phong(&light, &s, Vec3::new(0.0, 5.0, 0.0));
         assert!((c - (Vec3::new(0.5, 0.25, 1.0) * 1.1 + 0.2)).length() < 1e-6);
         // Light behind the surface: ambient only, and no specular (n·L ≤ 0).
-        let below = Surface {
-            normal: -Vec3::Y,
-            ..s
-        };
+        let below = Surface { normal: -Vec3::Y, ..s };
         let c = phong(&light, &below, Vec3::new(0.0, -5.0, 0.0));
         assert!((c - Vec3::new(0.5, 0.25, 1.0) * 0.8).length() < 1e-6);
     }

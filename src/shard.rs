@@ -237,14 +237,13 @@ impl ShardReader {
         }
         let mut header = vec![0u8; n as usize];
         file.read_exact(&mut header).map_err(io)?;
-        let header: serde_json::Map<String, serde_json::Value> = serde_json::from_slice(&header)
-            .map_err(|e| corrupt(format!("header is not JSON: {e}")))?;
+        let header: serde_json::Map<String, serde_json::Value> =
+            serde_json::from_slice(&header).map_err(|e| corrupt(format!("header is not JSON: {e}")))?;
         let mut metadata = BTreeMap::new();
         let mut tensors = BTreeMap::new();
         for (name, v) in header {
             if name == "__metadata__" {
-                metadata =
-                    serde_json::from_value(v).map_err(|e| corrupt(format!("metadata: {e}")))?;
+                metadata = serde_json::from_value(v).map_err(|e| corrupt(format!("metadata: {e}")))?;
                 continue;
             }
             let dtype = v["dtype"]
@@ -296,12 +295,7 @@ impl ShardReader {
     }
 
     /// Raw bytes of rows `[row, row + n_rows)` of a tensor (rows along the first axis).
-    pub fn read_rows_raw(
-        &mut self,
-        name: &str,
-        row: usize,
-        n_rows: usize,
-    ) -> Result<Vec<u8>, ShardError> {
+    pub fn read_rows_raw(&mut self, name: &str, row: usize, n_rows: usize) -> Result<Vec<u8>, ShardError> {
         let info = self.info(name)?.clone();
         let rows = info.shape.first().copied().unwrap_or(1);
         if row + n_rows > rows {
@@ -359,18 +353,12 @@ impl ShardReader {
 
     /// Recomputes the data section's sha256 and compares it with the metadata's.
     pub fn verify(&mut self) -> Result<(), ShardError> {
-        let expected = self
-            .metadata
-            .get("data_sha256")
-            .cloned()
-            .unwrap_or_default();
+        let expected = self.metadata.get("data_sha256").cloned().unwrap_or_default();
         let io = |source| ShardError::Io {
             path: self.path.clone(),
             source,
         };
-        self.file
-            .seek(SeekFrom::Start(self.data_start))
-            .map_err(io)?;
+        self.file.seek(SeekFrom::Start(self.data_start)).map_err(io)?;
         let mut h = Sha256::new();
         let mut buf = vec![0u8; 1 << 20];
         loop {
@@ -422,11 +410,7 @@ mod tests {
         let last = bad.len() - 1;
         bad[last] ^= 1;
         std::fs::write(&p, &bad).unwrap();
-        let e = ShardReader::open(&p)
-            .unwrap()
-            .verify()
-            .unwrap_err()
-            .to_string();
+        let e = ShardReader::open(&p).unwrap().verify().unwrap_err().to_string();
         assert!(e.contains("s.safetensors") && e.contains("checksum"), "{e}");
         // Truncate: the header no longer fits.
         std::fs::write(&p, &bytes[..bytes.len() - 5]).unwrap();

@@ -46,14 +46,7 @@ impl Schedule {
 /// Draws the samples of one ray into `out` (cleared first), ascending.
 /// Random draw n of the ray's stream: stratified sample i uses n = i, shell sample j uses
 /// n = n_strat + j. A ray that misses the cube (`t_near >= t_far`) gets all samples at t_near.
-pub fn draw_samples(
-    s: &Schedule,
-    stream: &Stream,
-    t_near: f32,
-    t_far: f32,
-    t_hit: Option<f32>,
-    out: &mut Vec<f32>,
-) {
+pub fn draw_samples(s: &Schedule, stream: &Stream, t_near: f32, t_far: f32, t_hit: Option<f32>, out: &mut Vec<f32>) {
     out.clear();
     let span = (t_far - t_near).max(0.0);
     let n = s.n_strat as f32;
@@ -119,14 +112,7 @@ mod tests {
         assert!((32..=34).contains(&in_shell), "{in_shell}");
         // Each stratum holds exactly one stratified sample.
         let mut strat = Vec::new();
-        draw_samples(
-            &Schedule { n_shell: 0, ..s },
-            &st,
-            1.0,
-            3.0,
-            Some(2.0),
-            &mut strat,
-        );
+        draw_samples(&Schedule { n_shell: 0, ..s }, &st, 1.0, 3.0, Some(2.0), &mut strat);
         for (i, x) in strat.iter().enumerate() {
             let lo = 1.0 + 2.0 * i as f32 / 32.0;
             assert!(*x >= lo && *x < lo + 2.0 / 32.0 + 1e-6);

@@ -19,9 +19,7 @@ use serde::{Deserialize, Serialize};
 use crate::camera::{pixel_ray, CameraList, Intrinsics};
 use crate::datagen;
 use crate::geom::{Aabb, Pose, Vec3};
-use crate::manifest::{
-    lock_key, FloatDtype, GeneratorStamp, Layout, Lock, LockEntry, Plan, SceneConfig, ScenePlan,
-};
+use crate::manifest::{lock_key, FloatDtype, GeneratorStamp, Layout, Lock, LockEntry, Plan, SceneConfig, ScenePlan};
 use crate::mesh::{Mesh, NormalisationTransform};
 use crate::raycast::{Hit, RayCaster};
 use crate::rng::{name_hash, Stream, RNG_NAME};
@@ -150,11 +148,7 @@ pub struct Timings {
 }
 
 /// Bakes every scene of a plan; one scene's failure never stops the others.
-pub fn bake_plan(
-    plan: &Plan,
-    opts: &BakeOptions,
-    progress: &dyn Progress,
-) -> Result<BakeReport, BakeError> {
+pub fn bake_plan(plan: &Plan, opts: &BakeOptions, progress: &dyn Progress) -> Result<BakeReport, BakeError> {
     if let Some((dir, spec)) = &plan.generate {
         let spec = datagen::DatasetSpec {
             seed: spec.seed,
@@ -230,12 +224,7 @@ fn hash_inputs(
     Ok(out)
 }
 
-fn is_up_to_date(
-    final_dir: &Path,
-    scene: &ScenePlan,
-    lock_dir: &Path,
-    data_root: Option<&Path>,
-) -> bool {
+fn is_up_to_date(final_dir: &Path, scene: &ScenePlan, lock_dir: &Path, data_root: Option<&Path>) -> bool {
     let Ok(text) = std::fs::read_to_string(final_dir.join("scene.json")) else {
         return false;
     };
@@ -246,11 +235,7 @@ fn is_up_to_date(
         return false;
     }
     // Every recorded input must still hash the same (keys are lock keys, files re-found by them).
-    let files: Vec<PathBuf> = rec
-        .inputs
-        .keys()
-        .map(|k| key_to_path(k, lock_dir, data_root))
-        .collect();
+    let files: Vec<PathBuf> = rec.inputs.keys().map(|k| key_to_path(k, lock_dir, data_root)).collect();
     match hash_inputs(&files, lock_dir, data_root) {
         Ok(now) => now == rec.inputs,
         Err(_) => false,
@@ -317,8 +302,7 @@ impl SceneCtx<'_> {
             for x in 0..self.k.width {
                 // 1. The pixel's ray and every hit along it, closest first.
                 let ray = pixel_ray(&self.k, pose, x, y);
-                self.caster
-                    .hits(ray.origin, ray.dir, f32::INFINITY, kmax, &mut hits);
+                self.caster.hits(ray.origin, ray.dir, f32::INFINITY, kmax, &mut hits);
                 t_hits.clear();
                 t_hits.extend(hits.iter().map(|h| h.t));
                 t_hits.resize(kmax, f32::INFINITY);
@@ -344,9 +328,7 @@ impl SceneCtx<'_> {
                     &mut samples,
                 );
                 pack_bits(
-                    samples
-                        .iter()
-                        .map(|&t| alpha(t, &t_hits, h, c.schedule.alpha)),
+                    samples.iter().map(|&t| alpha(t, &t_hits, h, c.schedule.alpha)),
                     &mut out.alpha,
                     n_samples,
                 );
@@ -417,9 +399,7 @@ fn bake_scene(
     if let Some((lock_path, lock)) = &opts.lock {
         check_against_lock(&inputs, lock, lock_path, &plan.manifest, &lock_dir)?;
     }
-    let normalisation = mesh
-        .normalise(scene.config.normalisation)
-        .map_err(|e| e.to_string())?;
+    let normalisation = mesh.normalise(scene.config.normalisation).map_err(|e| e.to_string())?;
     let load_s = t_start.elapsed().as_secs_f64();
 
     // BVH, built on one thread so its layout (and so tie-breaking between equal hits) never
@@ -429,8 +409,7 @@ fn bake_scene(
         .num_threads(1)
         .build()
         .map_err(|e| e.to_string())?;
-    let caster =
-        pool.install(|| RayCaster::build(&mesh.positions, &mesh.triangles, scene.config.bvh));
+    let caster = pool.install(|| RayCaster::build(&mesh.positions, &mesh.triangles, scene.config.bvh));
     let bvh_s = t_bvh.elapsed().as_secs_f64();
 
     let config = &scene.config;
@@ -448,49 +427,46 @@ fn bake_scene(
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp).map_err(|e| format!("{}: {e}", tmp.display()))?;
     }
-    let result = write_scene(&ctx, scene, &mesh, &tmp, progress).and_then(
-        |(shards, counts, trace_s, write_s)| {
-            let shard_bytes: u64 = shards.iter().map(|s| s.bytes).sum();
-            let mut record = SceneRecord {
-                format: SCENE_FORMAT.into(),
-                scene: scene.name.clone(),
-                mesh: scene.mesh.display().to_string(),
-                config: config.clone(),
-                config_sha256: config_hash(scene),
-                inputs: inputs.clone(),
-                normalisation,
-                mesh_stats: MeshStats {
-                    triangles: mesh.triangles.len(),
-                    vertices: mesh.positions.len(),
-                    materials: mesh.materials.len(),
-                    textures: mesh.textures.len(),
-                },
-                bytes: Bytes {
-                    shards: shard_bytes,
-                    per_ray: shard_bytes as f64 / counts.rays.max(1) as f64,
-                    scene_total: 0,
-                },
-                counts,
-                shards,
-                timings: Timings {
-                    load_s,
-                    bvh_s,
-                    trace_s,
-                    write_s,
-                    total_s: 0.0,
-                    rays_per_s: 0.0,
-                },
-                tool: format!("mesh2nerf {}", env!("CARGO_PKG_VERSION")),
-            };
-            record.bytes.scene_total = dir_size(&tmp);
-            record.timings.total_s = t_start.elapsed().as_secs_f64();
-            record.timings.rays_per_s = record.counts.rays as f64 / trace_s.max(1e-9);
-            let json =
-                serde_json::to_string_pretty(&record).expect("scene record serialises") + "\n";
-            write_file(&tmp.join("scene.json"), json.as_bytes())?;
-            Ok(record)
-        },
-    );
+    let result = write_scene(&ctx, scene, &mesh, &tmp, progress).and_then(|(shards, counts, trace_s, write_s)| {
+        let shard_bytes: u64 = shards.iter().map(|s| s.bytes).sum();
+        let mut record = SceneRecord {
+            format: SCENE_FORMAT.into(),
+            scene: scene.name.clone(),
+            mesh: scene.mesh.display().to_string(),
+            config: config.clone(),
+            config_sha256: config_hash(scene),
+            inputs: inputs.clone(),
+            normalisation,
+            mesh_stats: MeshStats {
+                triangles: mesh.triangles.len(),
+                vertices: mesh.positions.len(),
+                materials: mesh.materials.len(),
+                textures: mesh.textures.len(),
+            },
+            bytes: Bytes {
+                shards: shard_bytes,
+                per_ray: shard_bytes as f64 / counts.rays.max(1) as f64,
+                scene_total: 0,
+            },
+            counts,
+            shards,
+            timings: Timings {
+                load_s,
+                bvh_s,
+                trace_s,
+                write_s,
+                total_s: 0.0,
+                rays_per_s: 0.0,
+            },
+            tool: format!("mesh2nerf {}", env!("CARGO_PKG_VERSION")),
+        };
+        record.bytes.scene_total = dir_size(&tmp);
+        record.timings.total_s = t_start.elapsed().as_secs_f64();
+        record.timings.rays_per_s = record.counts.rays as f64 / trace_s.max(1e-9);
+        let json = serde_json::to_string_pretty(&record).expect("scene record serialises") + "\n";
+        write_file(&tmp.join("scene.json"), json.as_bytes())?;
+        Ok(record)
+    });
     let record = match result {
         Ok(r) => r,
         Err(e) => {
@@ -581,17 +557,13 @@ fn write_scene(
     if srn {
         mkdir(&tmp.join("rgb"))?;
         mkdir(&tmp.join("pose"))?;
-        write_file(
-            &tmp.join("intrinsics.txt"),
-            outputs::srn_intrinsics_text(&k).as_bytes(),
-        )?;
+        write_file(&tmp.join("intrinsics.txt"), outputs::srn_intrinsics_text(&k).as_bytes())?;
     }
     if depth_renderer {
         write_file(&tmp.join("cam_K.txt"), outputs::cam_k_text(&k).as_bytes())?;
     }
     // The camera list in the `--cameras` format, so a Blender script can render the same views.
-    let cams = serde_json::to_string_pretty(&CameraList::from_poses(&k, &scene.poses))
-        .expect("cameras serialise");
+    let cams = serde_json::to_string_pretty(&CameraList::from_poses(&k, &scene.poses)).expect("cameras serialise");
     write_file(&tmp.join("cameras.json"), cams.as_bytes())?;
 
     let mesh_sha = mesh
@@ -640,10 +612,7 @@ fn write_scene(
             .map(|v| {
                 let i = v - first_view;
                 let view_tiles = &outs[i * tiles_per_view..(i + 1) * tiles_per_view];
-                let rgb: Vec<f32> = view_tiles
-                    .iter()
-                    .flat_map(|t| t.rgb.iter().copied())
-                    .collect();
+                let rgb: Vec<f32> = view_tiles.iter().flat_map(|t| t.rgb.iter().copied()).collect();
                 let kmax = c.max_hits as usize;
                 let depth: Vec<f32> = view_tiles
                     .iter()
@@ -673,9 +642,8 @@ fn write_scene(
             .collect::<Result<Vec<()>, String>>()?;
 
         // 3. The shard: tensors concatenated in ray order.
-        let cat_f = |f: fn(&TileOut) -> &Vec<f32>| -> Vec<f32> {
-            outs.iter().flat_map(|t| f(t).iter().copied()).collect()
-        };
+        let cat_f =
+            |f: fn(&TileOut) -> &Vec<f32>| -> Vec<f32> { outs.iter().flat_map(|t| f(t).iter().copied()).collect() };
         let n_rays: usize = outs.iter().map(|t| t.pixel.len() / 3).sum();
         let kmax = c.max_hits as usize;
         let float = |name: &str, cols: usize, v: &[f32]| match c.color_dtype {
@@ -688,10 +656,7 @@ fn write_scene(
             Tensor::u32(
                 "pixel",
                 &[n_rays, 3],
-                &outs
-                    .iter()
-                    .flat_map(|t| t.pixel.iter().copied())
-                    .collect::<Vec<_>>(),
+                &outs.iter().flat_map(|t| t.pixel.iter().copied()).collect::<Vec<_>>(),
             ),
             Tensor::f32("hit_t", &[n_rays, kmax], &cat_f(|t| &t.hit_t)),
             float("hit_rgb", 3, &cat_f(|t| &t.rgb)),
@@ -819,10 +784,7 @@ pub fn plan_inputs(plan: &Plan, lock_dir: &Path) -> (BTreeMap<String, LockEntry>
             });
             entries.insert(
                 lock_key(f, lock_dir, plan.data_root.as_deref()),
-                LockEntry {
-                    sha256: sha,
-                    generator,
-                },
+                LockEntry { sha256: sha, generator },
             );
         }
     }

@@ -64,13 +64,7 @@ pub fn read_depth_exr(path: &Path) -> Result<(u32, u32, Vec<f32>), String> {
 
 fn rows_text<const C: usize>(rows: &[[f64; C]]) -> String {
     rows.iter()
-        .map(|r| {
-            r.iter()
-                .map(|v| format!("{v:.9}"))
-                .collect::<Vec<_>>()
-                .join(" ")
-                + "\n"
-        })
+        .map(|r| r.iter().map(|v| format!("{v:.9}")).collect::<Vec<_>>().join(" ") + "\n")
         .collect()
 }
 

@@ -37,8 +37,9 @@ pub(super) fn load(path: &Path) -> Result<Mesh, MeshError> {
                     buffer.index()
                 ))
             })?,
-            gltf::buffer::Source::Uri(uri) => read_uri(path, dir, uri, &mut inputs)
-                .map_err(|m| parse(format!("buffer {}: {m}", buffer.index())))?,
+            gltf::buffer::Source::Uri(uri) => {
+                read_uri(path, dir, uri, &mut inputs).map_err(|m| parse(format!("buffer {}: {m}", buffer.index())))?
+            }
         };
         if data.len() < buffer.length() {
             return Err(parse(format!(
@@ -63,13 +64,11 @@ pub(super) fn load(path: &Path) -> Result<Mesh, MeshError> {
                 let buf = &buffers[view.buffer().index()];
                 let end = view.offset() + view.length();
                 let name = format!("image {} (embedded)", image.index());
-                let bytes = buf
-                    .get(view.offset()..end)
-                    .ok_or_else(|| MeshError::Texture {
-                        path: path.to_path_buf(),
-                        texture: name.clone(),
-                        message: "its buffer view lies outside the buffer".into(),
-                    })?;
+                let bytes = buf.get(view.offset()..end).ok_or_else(|| MeshError::Texture {
+                    path: path.to_path_buf(),
+                    texture: name.clone(),
+                    message: "its buffer view lies outside the buffer".into(),
+                })?;
                 (name, bytes.to_vec())
             }
             gltf::image::Source::Uri { uri, .. } => {
@@ -78,12 +77,10 @@ pub(super) fn load(path: &Path) -> Result<Mesh, MeshError> {
                 } else {
                     uri.to_string()
                 };
-                let bytes = read_uri(path, dir, uri, &mut inputs).map_err(|message| {
-                    MeshError::Texture {
-                        path: path.to_path_buf(),
-                        texture: name.clone(),
-                        message,
-                    }
+                let bytes = read_uri(path, dir, uri, &mut inputs).map_err(|message| MeshError::Texture {
+                    path: path.to_path_buf(),
+                    texture: name.clone(),
+                    message,
                 })?;
                 (name, bytes)
             }
@@ -105,8 +102,7 @@ pub(super) fn load(path: &Path) -> Result<Mesh, MeshError> {
         let pbr = m.pbr_metallic_roughness();
         let f = pbr.base_color_factor();
         let mut material = Material::plain(
-            m.name()
-                .unwrap_or(&format!("material{}", m.index().unwrap_or(0))),
+            m.name().unwrap_or(&format!("material{}", m.index().unwrap_or(0))),
             Vec3::new(f[0], f[1], f[2]),
         );
         let mut uv = (0, None);
@@ -155,40 +151,19 @@ pub(super) fn load(path: &Path) -> Result<Mesh, MeshError> {
             doc.nodes().filter(|n| !is_child[n.index()]).collect()
         }
     };
-    let mut stack: Vec<(gltf::Node, DMat4, usize)> =
-        roots.into_iter().map(|n| (n, DMat4::IDENTITY, 0)).collect();
+    let mut stack: Vec<(gltf::Node, DMat4, usize)> = roots.into_iter().map(|n| (n, DMat4::IDENTITY, 0)).collect();
     while let Some((node, parent, depth)) = stack.pop() {
         if depth > 256 {
-            return Err(parse(
-                "the node hierarchy is deeper than 256 levels (a cycle?)".into(),
-            ));
+            return Err(parse("the node hierarchy is deeper than 256 levels (a cycle?)".into()));
         }
         let local = DMat4::from_cols_array_2d(&node.transform().matrix().map(|c| c.map(f64::from)));
         let world = parent * local;
         if let Some(gmesh) = node.mesh() {
             for prim in gmesh.primitives() {
-                let material = prim
-                    .material()
-                    .index()
-                    .map(|i| i as u32)
-                    .unwrap_or(default_material);
+                let material = prim.material().index().map(|i| i as u32).unwrap_or(default_material);
                 let (uv_set, uv_transform) = material_uv[material as usize];
-                add_primitive(
-                    &mut mesh,
-                    &prim,
-                    &buffers,
-                    world,
-                    material,
-                    uv_set,
-                    uv_transform,
-                )
-                .map_err(|m| {
-                    parse(format!(
-                        "mesh {} primitive {}: {m}",
-                        gmesh.index(),
-                        prim.index()
-                    ))
-                })?;
+                add_primitive(&mut mesh, &prim, &buffers, world, material, uv_set, uv_transform)
+                    .map_err(|m| parse(format!("mesh {} primitive {}: {m}", gmesh.index(), prim.index())))?;
             }
         }
         for child in node.children() {
@@ -256,10 +231,7 @@ fn add_primitive(
         return Err(format!("index {i} is out of range for {n} vertices"));
     }
     let tris: Vec<[u32; 3]> = match prim.mode() {
-        Mode::Triangles => indices
-            .chunks_exact(3)
-            .map(|c| [c[0], c[1], c[2]])
-            .collect(),
+        Mode::Triangles => indices.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
         Mode::TriangleStrip => (2..indices.len())
             .map(|i| {
                 // Every other triangle of a strip is flipped to keep the winding.
@@ -277,9 +249,7 @@ fn add_primitive(
         _ => return Ok(()),
     };
     let normals: Option<Vec<[f32; 3]>> = reader.read_normals().map(|r| r.collect());
-    let uvs: Option<Vec<[f32; 2]>> = reader
-        .read_tex_coords(uv_set)
-        .map(|r| r.into_f32().collect());
+    let uvs: Option<Vec<[f32; 2]>> = reader.read_tex_coords(uv_set).map(|r| r.into_f32().collect());
     if normals.as_ref().is_some_and(|v| v.len() != positions.len())
         || uvs.as_ref().is_some_and(|v| v.len() != positions.len())
     {
@@ -297,11 +267,7 @@ fn add_primitive(
             .as_vec3()
     }));
     for tri in tris {
-        let tri = if mirrored {
-            [tri[0], tri[2], tri[1]]
-        } else {
-            tri
-        };
+        let tri = if mirrored { [tri[0], tri[2], tri[1]] } else { tri };
         mesh.triangles.push(tri.map(|i| i + base));
         mesh.tri_material.push(material);
         mesh.corner_uvs.push(uvs.as_ref().map(|uv| {
@@ -324,16 +290,9 @@ fn add_primitive(
 }
 
 /// Reads a buffer or image URI: a base64 `data:` URI, or a relative file inside the model's folder.
-fn read_uri(
-    model: &Path,
-    dir: &Path,
-    uri: &str,
-    inputs: &mut Vec<PathBuf>,
-) -> Result<Vec<u8>, String> {
+fn read_uri(model: &Path, dir: &Path, uri: &str, inputs: &mut Vec<PathBuf>) -> Result<Vec<u8>, String> {
     if let Some(rest) = uri.strip_prefix("data:") {
-        let (header, payload) = rest
-            .split_once(',')
-            .ok_or("malformed data URI (no comma)")?;
+        let (header, payload) = rest.split_once(',').ok_or("malformed data URI (no comma)")?;
         if !header.ends_with(";base64") {
             return Err("data URI is not base64-encoded".into());
         }
@@ -429,11 +388,9 @@ mod tests {
             let e = read_uri(model, Path::new("/x"), bad, &mut Vec::new()).unwrap_err();
             assert!(e.contains("escapes"), "{bad}: {e}");
         }
-        assert!(
-            read_uri(model, Path::new("/x"), "http://host/b.bin", &mut Vec::new())
-                .unwrap_err()
-                .contains("remote")
-        );
+        assert!(read_uri(model, Path::new("/x"), "http://host/b.bin", &mut Vec::new())
+            .unwrap_err()
+            .contains("remote"));
         assert_eq!(percent_decode("a%20b.png"), "a b.png");
     }
 
@@ -442,9 +399,6 @@ mod tests {
         // Scale 2, then rotate 90°, then offset (0.5, 0): (1, 0) → (2, 0) → (0, -2) → (0.5, -2).
         let t = UvTransform::new([0.5, 0.0], std::f32::consts::FRAC_PI_2, [2.0, 2.0]);
         let p = t.apply([1.0, 0.0]);
-        assert!(
-            (p[0] - 0.5).abs() < 1e-6 && (p[1] + 2.0).abs() < 1e-6,
-            "{p:?}"
-        );
+        assert!((p[0] - 0.5).abs() < 1e-6 && (p[1] + 2.0).abs() < 1e-6, "{p:?}");
     }
 }

@@ -181,33 +181,22 @@ impl Mesh {
             )));
         }
         let n = self.positions.len() as u32;
-        if let Some(t) = self
-            .triangles
-            .iter()
-            .position(|tri| tri.iter().any(|&i| i >= n))
-        {
+        if let Some(t) = self.triangles.iter().position(|tri| tri.iter().any(|&i| i >= n)) {
             return Err(invalid(format!(
                 "triangle {t} refers to vertex {:?}, but there are only {n} vertices",
                 self.triangles[t]
             )));
         }
         let nt = self.triangles.len();
-        if self.corner_uvs.len() != nt
-            || self.corner_normals.len() != nt
-            || self.tri_material.len() != nt
-        {
-            return Err(invalid(
-                "per-triangle attribute arrays disagree in length".into(),
-            ));
+        if self.corner_uvs.len() != nt || self.corner_normals.len() != nt || self.tri_material.len() != nt {
+            return Err(invalid("per-triangle attribute arrays disagree in length".into()));
         }
         if let Some(t) = self
             .tri_material
             .iter()
             .position(|&m| m as usize >= self.materials.len())
         {
-            return Err(invalid(format!(
-                "triangle {t} uses a material that does not exist"
-            )));
+            return Err(invalid(format!("triangle {t} uses a material that does not exist")));
         }
         if let Some(m) = self
             .materials
@@ -394,10 +383,6 @@ mod tests {
         m.corner_uvs.clear();
         m.corner_normals.clear();
         m.tri_material.clear();
-        assert!(m
-            .validate()
-            .unwrap_err()
-            .to_string()
-            .contains("no triangles"));
+        assert!(m.validate().unwrap_err().to_string().contains("no triangles"));
     }
 }

@@ -11,7 +11,7 @@ use crate::geom::{Vec2, Vec3};
 
 pub(super) fn load(path: &Path) -> Result<Mesh, MeshError> {
     let dir = path.parent().unwrap_or(Path::new("")).to_path_buf();
-    let file = std::fs::File::open(path).map_err(|source| MeshError::Io {
+    let bytes = std::fs::read(path).map_err(|source| MeshError::Io {
         path: path.to_path_buf(),
         source,
     })?;
@@ -24,7 +24,7 @@ pub(super) fn load(path: &Path) -> Result<Mesh, MeshError> {
     };
     // tobj reports a failed material library without its name: remember what was asked for.
     let mtl_files: RefCell<Vec<(PathBuf, Option<String>)>> = RefCell::new(Vec::new());
-    let (models, materials) = tobj::load_obj_buf(&mut BufReader::new(file), &options, |mtl_path| {
+    let (models, materials) = tobj::load_obj_buf(&mut BufReader::new(bytes.as_slice()), &options, |mtl_path| {
         let full = dir.join(mtl_path);
         let result = match std::fs::read(&full) {
             Ok(bytes) => tobj::load_mtl_buf(&mut bytes.as_slice()),
@@ -44,10 +44,7 @@ pub(super) fn load(path: &Path) -> Result<Mesh, MeshError> {
         return Err(MeshError::Parse {
             path: path.to_path_buf(),
             format: "OBJ",
-            message: format!(
-                "its material library {} cannot be loaded: {problem}",
-                mtl.display()
-            ),
+            message: format!("its material library {} cannot be loaded: {problem}", mtl.display()),
         });
     }
     let obj_materials = materials.map_err(|e| MeshError::Parse {
@@ -79,13 +76,9 @@ pub(super) fn load(path: &Path) -> Result<Mesh, MeshError> {
                             message,
                         };
                         let bytes = std::fs::read(&tex_path).map_err(|e| {
-                            texture_error(format!(
-                                "cannot read it ({e}), named by material {}",
-                                m.name
-                            ))
+                            texture_error(format!("cannot read it ({e}), named by material {}", m.name))
                         })?;
-                        let tex = decode_texture(&bytes, &tex_path.display().to_string())
-                            .map_err(texture_error)?;
+                        let tex = decode_texture(&bytes, &tex_path.display().to_string()).map_err(texture_error)?;
                         textures.push(tex);
                         texture_paths.push(tex_path.clone());
                         texture_index.insert(tex_path, textures.len() - 1);
@@ -127,20 +120,14 @@ pub(super) fn load(path: &Path) -> Result<Mesh, MeshError> {
         let m = &model.mesh;
         let base = mesh.positions.len() as u32;
         let n_pos = m.positions.len() / 3;
-        mesh.positions.extend(
-            m.positions
-                .chunks_exact(3)
-                .map(|p| Vec3::new(p[0], p[1], p[2])),
-        );
+        mesh.positions
+            .extend(m.positions.chunks_exact(3).map(|p| Vec3::new(p[0], p[1], p[2])));
         let material = match m.material_id {
             Some(id) if id < obj_materials.len() => id as u32,
             Some(id) => {
                 return Err(MeshError::Invalid {
                     path: path.to_path_buf(),
-                    message: format!(
-                        "object {} uses material #{id}, which no MTL file defines",
-                        model.name
-                    ),
+                    message: format!("object {} uses material #{id}, which no MTL file defines", model.name),
                 })
             }
             None => default_material,
@@ -153,10 +140,7 @@ pub(super) fn load(path: &Path) -> Result<Mesh, MeshError> {
             if let Some(&i) = corners.iter().find(|&&i| i as usize >= n_pos) {
                 return Err(MeshError::Invalid {
                     path: path.to_path_buf(),
-                    message: format!(
-                        "object {}: face {f} refers to vertex {i} of {n_pos}",
-                        model.name
-                    ),
+                    message: format!("object {}: face {f} refers to vertex {i} of {n_pos}", model.name),
                 });
             }
             mesh.triangles
@@ -177,8 +161,7 @@ pub(super) fn load(path: &Path) -> Result<Mesh, MeshError> {
                 ni.iter().all(|&i| (i as usize) < n_normals).then(|| {
                     [0, 1, 2].map(|k| {
                         let i = ni[k] as usize;
-                        Vec3::new(m.normals[3 * i], m.normals[3 * i + 1], m.normals[3 * i + 2])
-                            .normalize_or_zero()
+                        Vec3::new(m.normals[3 * i], m.normals[3 * i + 1], m.normals[3 * i + 2]).normalize_or_zero()
                     })
                 })
             });
@@ -206,14 +189,8 @@ mod tests {
 
     #[test]
     fn texture_options_are_stripped() {
-        assert_eq!(
-            texture_file_name("Textures/colormap.png"),
-            "Textures/colormap.png"
-        );
-        assert_eq!(
-            texture_file_name("-bm 1.000000 textures/a.exr"),
-            "textures/a.exr"
-        );
+        assert_eq!(texture_file_name("Textures/colormap.png"), "Textures/colormap.png");
+        assert_eq!(texture_file_name("-bm 1.000000 textures/a.exr"), "textures/a.exr");
         assert_eq!(texture_file_name("tex\\b.png"), "tex/b.png");
     }
 }

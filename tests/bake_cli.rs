@@ -1,0 +1,578 @@
+//! The `bake`, `inspect` and `lock` commands end to end on temporary folders: outputs, the
+//! depth-renderer and SRN layouts, determinism across thread counts, incremental reruns,
+//! atomicity under `kill -9`, and a clear message for every kind of bad input.
+
+mod common;
+
+use std::path::Path;
+use std::time::Duration;
+
+use common::*;
+use mesh2nerf::bake::outputs::read_depth_exr;
+use mesh2nerf::shard::ShardReader;
+
+const CUBE_OBJ: &str = "v -1 -1 -1\nv 1 -1 -1\nv 1 1 -1\nv -1 1 -1\nv -1 -1 1\nv 1 -1 1\nv 1 1 1\nv -1 1 1\n\
+f 1 4 3 2\nf 5 6 7 8\nf 1 2 6 5\nf 2 3 7 6\nf 3 4 8 7\nf 4 1 5 8\n";
+
+fn generated(dir: &Path) -> std::path::PathBuf {
+    let data = dir.join("data");
+    let o = run(&["generate", "--out", data.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    data
+}
+
+#[test]
+fn default_manifest_bakes_every_scene_with_consistent_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out");
+    let manifest = repo().join("manifests/default.json");
+    // The real default manifest, generated data included, into a temporary output folder.
+    let o = run(&[
+        "bake",
+        "--manifest",
+        manifest.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    for scene in [
+        "car_000",
+        "car_001",
+        "car_002",
+        "car_003",
+        "checker_cube",
+        "uv_sphere",
+        "plain_torus",
+    ] {
+        let s = out.join(scene);
+        let rec: serde_json::Value = serde_json::from_slice(&std::fs::read(s.join("scene.json")).unwrap()).unwrap();
+        assert_eq!(rec["counts"]["views"], 50);
+        assert_eq!(rec["counts"]["rays"], 50 * 128 * 128);
+        assert!(
+            rec["counts"]["hit_rays"].as_u64().unwrap() > 50 * 1000,
+            "{scene} hardly hits"
+        );
+        assert!(!rec["inputs"].as_object().unwrap().is_empty());
+        for v in [0, 49] {
+            for f in [
+                format!("color_{v:03}.png"),
+                format!("depth_{v:03}.exr"),
+                format!("cam_RT_{v:03}.txt"),
+                format!("rgb/{v:06}.png"),
+                format!("pose/{v:06}.txt"),
+            ] {
+                assert!(s.join(&f).is_file(), "{scene}/{f} missing");
+            }
+        }
+        assert!(
+            s.join("cam_K.txt").is_file() && s.join("intrinsics.txt").is_file() && s.join("cameras.json").is_file()
+        );
+    }
+    // Per-view files agree with the shard: depth EXR = hit_t[:, 0], PNG = clamped hit_rgb.
+    let s = out.join("car_000");
+    let mut shard = ShardReader::open(&s.join("shards/shard_0000.safetensors")).unwrap();
+    shard.verify().unwrap();
+    let hit_t = shard.read_f32("hit_t").unwrap();
+    let rgb = shard.read_f32("hit_rgb").unwrap();
+    let pixel = shard.read_u32("pixel").unwrap();
+    let k = shard.info("hit_t").unwrap().shape[1];
+    let (w, h, depth) = read_depth_exr(&s.join("depth_000.exr")).unwrap();
+    assert_eq!((w, h), (128, 128));
+    let png = image::open(s.join("color_000.png")).unwrap().to_rgb16();
+    for i in 0..(128 * 128) {
+        assert_eq!(pixel[3 * i], 0);
+        let (x, y) = (pixel[3 * i + 1], pixel[3 * i + 2]);
+        assert_eq!((y * 128 + x) as usize, i, "rays are in row-major pixel order");
+        assert_eq!(depth[i].to_bits(), hit_t[k * i].to_bits(), "depth pixel {i}");
+        let p = png.get_pixel(x, y).0;
+        for c in 0..3 {
+            // hit_rgb is f16 in the shard; the PNG was quantised from the f32 colour.
+            let v = p[c] as f32 / 65535.0;
+            assert!(
+                (v - rgb[3 * i + c].clamp(0.0, 1.0)).abs() < 2e-3,
+                "pixel {i} channel {c}: {v} vs {}",
+                rgb[3 * i + c]
+            );
+        }
+    }
+    // The background of the SRN+depth-renderer default is white, as the manifest says.
+    let miss = (0..128 * 128)
+        .find(|&i| hit_t[k * i].is_infinite())
+        .expect("some background");
+    assert_eq!(png.get_pixel(pixel[3 * miss + 1], pixel[3 * miss + 2]).0, [65535; 3]);
+    // `inspect` summarises the folder and verifies every checksum.
+    let o = run(&["inspect", s.to_str().unwrap()]);
+    assert!(
+        o.status.success() && stdout(&o).contains("all shard checksums ok"),
+        "{}",
+        stdout(&o)
+    );
+    // The shard is readable by safetensors + numpy alone, and self-consistent.
+    let r = python_json(
+        "read_shard.py",
+        &[s.join("shards/shard_0000.safetensors").to_str().unwrap()],
+    );
+    assert_eq!(r["rays"], 16 * 128 * 128, "16 views of 128² fill a 2^18-ray shard");
+    assert_eq!(r["failed"], serde_json::json!([]));
+}
+
+#[test]
+fn python_recomputes_the_baked_alphas_from_sample_t() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = generated(dir.path());
+    let m = write_manifest(
+        dir.path(),
+        "m",
+        &[("car", &data.join("cars/car_000.obj"))],
+        r#"{"samples": {"store_sample_t": true, "alpha": "first_hit"}}"#,
+    );
+    let o = run(&["bake", "--manifest", m.to_str().unwrap(), "--quiet"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let r = python_json(
+        "read_shard.py",
+        &[dir
+            .path()
+            .join("out/car/shards/shard_0000.safetensors")
+            .to_str()
+            .unwrap()],
+    );
+    assert!(r["checked"]
+        .as_array()
+        .unwrap()
+        .contains(&serde_json::json!("alpha_recomputed")));
+    assert_eq!(r["failed"], serde_json::json!([]));
+    assert!(
+        r["alpha_fraction"].as_f64().unwrap() > 0.05,
+        "shell samples are opaque: {r}"
+    );
+}
+
+#[test]
+fn output_is_identical_for_one_and_two_threads() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = generated(dir.path());
+    let scenes = [
+        ("car", data.join("cars/car_001.glb")),
+        ("cube", data.join("primitives/checker_cube.obj")),
+    ];
+    let refs: Vec<(&str, &Path)> = scenes.iter().map(|(n, p)| (*n, p.as_path())).collect();
+    let m = write_manifest(
+        dir.path(),
+        "m",
+        &refs,
+        r#"{"layouts": ["depth_renderer", "srn"], "shard_max_rays": 1000, "samples": {"store_sample_t": true}}"#,
+    );
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    for (out, threads) in [(&a, "1"), (&b, "2")] {
+        let o = run(&[
+            "bake",
+            "--manifest",
+            m.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--threads",
+            threads,
+            "--quiet",
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+    }
+    // Several shards per scene (1000 rays each: one 32x24 view per shard).
+    assert!(a.join("car/shards/shard_0002.safetensors").is_file());
+    assert_same_output(&a, &b);
+}
+
+#[test]
+fn reruns_skip_unchanged_scenes_and_rebake_changed_ones() {
+    let dir = tempfile::tempdir().unwrap();
+    let obj = dir.path().join("cube.obj");
+    std::fs::write(&obj, CUBE_OBJ).unwrap();
+    let tex_obj = dir.path().join("tex.obj");
+    std::fs::write(&tex_obj, format!("mtllib tex.mtl\nusemtl m\n{CUBE_OBJ}")).unwrap();
+    std::fs::write(dir.path().join("tex.mtl"), "newmtl m\nKd 0.5 0.5 0.5\n").unwrap();
+    let m = write_manifest(dir.path(), "m", &[("a", &obj), ("b", &tex_obj)], "");
+    let bake = |extra: &[&str]| {
+        let mut args = vec!["bake", "--manifest", m.to_str().unwrap()];
+        args.extend_from_slice(extra);
+        let o = run(&args);
+        assert!(o.status.success(), "{}", stderr(&o));
+        stderr(&o)
+    };
+    let first = bake(&[]);
+    assert!(first.contains("baked a") && first.contains("baked b"), "{first}");
+    let second = bake(&[]);
+    assert!(
+        second.contains("up to date a") && second.contains("up to date b"),
+        "{second}"
+    );
+    // A changed MTL (an input the mesh pulled in) rebakes only its scene.
+    std::fs::write(dir.path().join("tex.mtl"), "newmtl m\nKd 0.25 0.5 0.5\n").unwrap();
+    let third = bake(&[]);
+    assert!(third.contains("up to date a") && third.contains("baked b"), "{third}");
+    let forced = bake(&["--force"]);
+    assert!(forced.contains("baked a") && forced.contains("baked b"), "{forced}");
+    // --quiet prints nothing at all.
+    let o = run(&["bake", "--manifest", m.to_str().unwrap(), "--quiet"]);
+    assert!(o.status.success() && o.stderr.is_empty() && o.stdout.is_empty());
+}
+
+#[test]
+fn killed_bakes_leave_no_partial_scene_and_a_rerun_completes_it_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = generated(dir.path());
+    let names: Vec<String> = (0..4).map(|i| format!("car_{i:03}")).collect();
+    let files: Vec<std::path::PathBuf> = (0..4)
+        .map(|i| data.join(format!("cars/car_{i:03}.{}", if i % 2 == 0 { "obj" } else { "glb" })))
+        .collect();
+    let scenes: Vec<(&str, &Path)> = names
+        .iter()
+        .map(String::as_str)
+        .zip(files.iter().map(|p| p.as_path()))
+        .collect();
+    let m = write_manifest(
+        dir.path(),
+        "m",
+        &scenes,
+        r#"{"cameras": {"rig": "sphere", "n_views": 12, "radius": 2.7}, "intrinsics": {"width": 96, "height": 96, "fov_deg": 50}}"#,
+    );
+    let reference = dir.path().join("reference");
+    let o = run(&[
+        "bake",
+        "--manifest",
+        m.to_str().unwrap(),
+        "--out",
+        reference.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let target = dir.path().join("killed");
+    for delay_ms in [30u64, 120, 250, 400, 600, 900] {
+        let mut child = std::process::Command::new(bin())
+            .args([
+                "bake",
+                "--manifest",
+                m.to_str().unwrap(),
+                "--out",
+                target.to_str().unwrap(),
+                "--quiet",
+                "--force",
+            ])
+            .spawn()
+            .unwrap();
+        std::thread::sleep(Duration::from_millis(delay_ms));
+        let _ = child.kill(); // SIGKILL
+        let _ = child.wait();
+        // Whatever is there is complete: every scene folder has its scene.json and every shard
+        // it lists, with the recorded checksum.
+        for entry in std::fs::read_dir(&target).into_iter().flatten().flatten() {
+            let name = entry.file_name().to_string_lossy().into_owned();
+            if name.starts_with('.') {
+                continue; // temporaries are never read and are swept by the next run
+            }
+            let rec: mesh2nerf::bake::SceneRecord =
+                serde_json::from_slice(&std::fs::read(entry.path().join("scene.json")).unwrap()).unwrap();
+            for s in &rec.shards {
+                assert_eq!(
+                    mesh2nerf::shard::sha256_file(&entry.path().join(&s.file)).unwrap(),
+                    s.sha256
+                );
+            }
+        }
+    }
+    let o = run(&[
+        "bake",
+        "--manifest",
+        m.to_str().unwrap(),
+        "--out",
+        target.to_str().unwrap(),
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_same_output(&reference, &target);
+}
+
+#[test]
+fn single_mesh_bake_with_a_camera_list() {
+    let dir = tempfile::tempdir().unwrap();
+    let obj = dir.path().join("cube.obj");
+    std::fs::write(&obj, CUBE_OBJ).unwrap();
+    // Two cameras on +z and +x looking at the origin, OpenCV axes (y down).
+    let cams = r#"{"width": 16, "height": 16, "fx": 20, "fy": 20, "cx": 8, "cy": 8, "cam2world_opencv": [
+        [[1, 0, 0, 0], [0, -1, 0, 0], [0, 0, -1, 3], [0, 0, 0, 1]],
+        [[0, 0, -1, 3], [0, -1, 0, 0], [-1, 0, 0, 0], [0, 0, 0, 1]]]}"#;
+    std::fs::write(dir.path().join("cams.json"), cams).unwrap();
+    let out = dir.path().join("out");
+    let o = run(&[
+        "bake",
+        "--mesh",
+        obj.to_str().unwrap(),
+        "--cameras",
+        dir.path().join("cams.json").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--shading",
+        "unlit",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    // The cube normalises to [-1, 1]^3; the camera at distance 3 sees its face at distance 2.
+    let (_, _, depth) = read_depth_exr(&out.join("cube/depth_000.exr")).unwrap();
+    let centre = depth[8 * 16 + 8];
+    let d = mesh2nerf::camera::Intrinsics {
+        width: 16,
+        height: 16,
+        fx: 20.0,
+        fy: 20.0,
+        cx: 8.0,
+        cy: 8.0,
+    };
+    let ray = mesh2nerf::camera::pixel_ray(
+        &d,
+        &mesh2nerf::geom::Pose::from_rows([
+            [1.0, 0.0, 0.0, 0.0],
+            [0.0, -1.0, 0.0, 0.0],
+            [0.0, 0.0, -1.0, 3.0],
+            [0.0, 0.0, 0.0, 1.0],
+        ])
+        .unwrap(),
+        8,
+        8,
+    );
+    assert!((centre - 2.0 / ray.dir.z.abs()).abs() < 1e-5, "{centre}");
+    let rt = std::fs::read_to_string(out.join("cube/cam_RT_001.txt")).unwrap();
+    assert_eq!(rt.lines().count(), 3);
+    // Unlit with no material: white where it hits.
+    let png = image::open(out.join("cube/color_000.png")).unwrap().to_rgb16();
+    assert_eq!(png.get_pixel(8, 8).0, [65535; 3]);
+    // A camera list with a non-rigid matrix is refused with a message naming it.
+    std::fs::write(
+        dir.path().join("bad.json"),
+        cams.replace("[1, 0, 0, 0], [0, -1", "[2, 0, 0, 0], [0, -1"),
+    )
+    .unwrap();
+    let o = run(&[
+        "bake",
+        "--mesh",
+        obj.to_str().unwrap(),
+        "--cameras",
+        dir.path().join("bad.json").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        stderr(&o).contains("bad.json")
+            && stderr(&o).contains("cam2world_opencv[0]")
+            && stderr(&o).contains("rotation"),
+        "{}",
+        stderr(&o)
+    );
+}
+
+/// One bad input of each kind beside a good scene: each bad scene fails with a message naming
+/// its file and problem, the good one bakes, the exit code is 1, and no partial output remains.
+#[test]
+fn every_kind_of_bad_input_gets_a_clear_error_and_the_rest_bakes() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let w = |name: &str, bytes: &[u8]| {
+        let p = d.join(name);
+        std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+        std::fs::write(&p, bytes).unwrap();
+        p
+    };
+    let good = w("good.obj", CUBE_OBJ.as_bytes());
+    let out_of_range = w("out_of_range.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n");
+    let garbage = w("garbage.obj", b"v 0 0 0\nv 1 0 zz\nf 1 2 3\n");
+    let nan = w("nan.obj", b"v 0 0 0\nv 1 0 0\nv 0 NaN 0\nf 1 2 3\n");
+    let inf = w("inf.obj", b"v 0 0 0\nv 1 0 0\nv 0 inf 0\nf 1 2 3\n");
+    let empty = w("empty.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\n");
+    let no_mtl = w("no_mtl.obj", format!("mtllib missing.mtl\n{CUBE_OBJ}").as_bytes());
+    w("missing_tex.mtl", b"newmtl m\nmap_Kd textures/nothere.png\n");
+    let missing_tex = w(
+        "missing_tex.obj",
+        format!("mtllib missing_tex.mtl\nusemtl m\n{CUBE_OBJ}").as_bytes(),
+    );
+    w("corrupt_tex.mtl", b"newmtl m\nmap_Kd corrupt.png\n");
+    w("corrupt.png", b"\x89PNG\r\n\x1a\nthis is not really a png");
+    let corrupt_tex = w(
+        "corrupt_tex.obj",
+        format!("mtllib corrupt_tex.mtl\nusemtl m\n{CUBE_OBJ}").as_bytes(),
+    );
+    let unreadable = d.join("a_folder.obj");
+    std::fs::create_dir_all(&unreadable).unwrap();
+    let missing = d.join("does_not_exist.obj");
+    // glTF: a URI escaping the folder, a truncated GLB, a broken JSON, a short buffer.
+    w("secret.bin", &[0u8; 36]);
+    let escape = w(
+        "gltf/escape.gltf",
+        br#"{"asset": {"version": "2.0"}, "buffers": [{"uri": "../secret.bin", "byteLength": 36}]}"#,
+    );
+    let glb = std::fs::read(shared_meshes().join("khronos-BoxTextured/glTF-Binary/BoxTextured.glb")).unwrap();
+    let truncated = w("truncated.glb", &glb[..glb.len() / 2]);
+    let broken_json = w("broken.gltf", br#"{"asset": {"version": "2.0"}, "meshes": [ "#);
+    w("short.bin", &[0u8; 10]);
+    let short = w(
+        "short.gltf",
+        br#"{"asset": {"version": "2.0"}, "buffers": [{"uri": "short.bin", "byteLength": 36}]}"#,
+    );
+    let unknown_ext = w("model.ply", b"ply\n");
+
+    let cases: Vec<(&str, &Path, Vec<&str>)> = vec![
+        ("out_of_range", &out_of_range, vec!["out_of_range.obj"]),
+        ("garbage", &garbage, vec!["garbage.obj", "not a valid OBJ"]),
+        ("nan", &nan, vec!["nan.obj", "vertex 2", "non-finite"]),
+        ("inf", &inf, vec!["inf.obj", "vertex 2", "non-finite"]),
+        ("empty", &empty, vec!["empty.obj", "no triangles"]),
+        ("no_mtl", &no_mtl, vec!["no_mtl.obj", "missing.mtl", "cannot be loaded"]),
+        (
+            "missing_tex",
+            &missing_tex,
+            vec!["missing_tex.obj", "nothere.png", "cannot read"],
+        ),
+        (
+            "corrupt_tex",
+            &corrupt_tex,
+            vec!["corrupt_tex.obj", "corrupt.png", "cannot decode"],
+        ),
+        ("unreadable", &unreadable, vec!["a_folder.obj", "cannot read"]),
+        ("missing", &missing, vec!["does_not_exist.obj", "No such file"]),
+        ("escape", &escape, vec!["escape.gltf", "../secret.bin", "escapes"]),
+        ("truncated", &truncated, vec!["truncated.glb", "not a valid glTF"]),
+        ("broken_json", &broken_json, vec!["broken.gltf", "not a valid glTF"]),
+        ("short", &short, vec!["short.gltf", "truncated"]),
+        (
+            "unknown_ext",
+            &unknown_ext,
+            vec!["model.ply", "unsupported mesh format"],
+        ),
+    ];
+    let mut scenes: Vec<(&str, &Path)> = vec![("good", good.as_path())];
+    scenes.extend(cases.iter().map(|(n, p, _)| (*n, *p)));
+    let m = write_manifest(d, "m", &scenes, "");
+    let o = run(&["bake", "--manifest", m.to_str().unwrap()]);
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("baked good"), "{err}");
+    assert!(
+        err.contains(&format!("1 baked, 0 up to date, {} failed", cases.len())),
+        "{err}"
+    );
+    for (name, _, needles) in &cases {
+        let line = err
+            .lines()
+            .find(|l| l.starts_with(&format!("FAILED {name}:")))
+            .unwrap_or_else(|| panic!("no failure line for {name}:\n{err}"));
+        for n in needles {
+            assert!(line.contains(n), "{name}: {line:?} should mention {n:?}");
+        }
+        assert!(!d.join("out").join(name).exists(), "{name} left output behind");
+    }
+    let leftovers: Vec<_> = std::fs::read_dir(d.join("out"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name())
+        .collect();
+    assert_eq!(leftovers.len(), 1, "only the good scene's folder: {leftovers:?}");
+}
+
+#[test]
+fn manifest_errors_exit_2_and_name_the_field() {
+    let dir = tempfile::tempdir().unwrap();
+    let obj = dir.path().join("c.obj");
+    std::fs::write(&obj, CUBE_OBJ).unwrap();
+    let m = write_manifest(
+        dir.path(),
+        "m",
+        &[("c", &obj)],
+        r#"{"samples": {"thickness": 0.01, "tickness": 2}}"#,
+    );
+    let o = run(&["bake", "--manifest", m.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        stderr(&o).contains("m.json") && stderr(&o).contains("unknown field `tickness`"),
+        "{}",
+        stderr(&o)
+    );
+    let m = write_manifest(dir.path(), "n", &[("c", &obj)], r#"{"samples": {"thickness": -1}}"#);
+    let o = run(&["bake", "--manifest", m.to_str().unwrap()]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        stderr(&o).contains("n.json") && stderr(&o).contains("samples.thickness"),
+        "{}",
+        stderr(&o)
+    );
+    // An external-dataset manifest without its data root says how to give one.
+    let o = run(&[
+        "bake",
+        "--manifest",
+        repo().join("manifests/shapenet-cars-srn.json").to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        stderr(&o).contains("--data-root") && stderr(&o).contains("MESH2NERF_DATA_ROOT"),
+        "{}",
+        stderr(&o)
+    );
+    // Usage errors are exit code 2 too.
+    assert_eq!(run(&["bake"]).status.code(), Some(2));
+    assert_eq!(run(&["bake", "--mesh", obj.to_str().unwrap()]).status.code(), Some(2));
+}
+
+#[test]
+fn the_lock_pins_inputs_and_bake_refuses_a_changed_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    std::fs::create_dir_all(d.join("manifests")).unwrap();
+    std::fs::write(d.join("cube.obj"), format!("mtllib cube.mtl\nusemtl m\n{CUBE_OBJ}")).unwrap();
+    std::fs::write(d.join("cube.mtl"), "newmtl m\nKd 1 0 0\n").unwrap();
+    write_manifest(&d.join("manifests"), "m", &[("cube", &d.join("cube.obj"))], "");
+    let lock = d.join("datasets.lock");
+    let o = run_in(d, &["lock", "--update"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = std::fs::read_to_string(&lock).unwrap();
+    assert!(text.contains("cube.obj") && text.contains("cube.mtl"), "{text}");
+    assert!(run_in(d, &["lock", "--check"]).status.success());
+    let o = run_in(d, &["bake", "--manifest", "manifests/m.json", "--quiet"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    // Change the MTL: the check names it, and bake refuses the scene.
+    std::fs::write(d.join("cube.mtl"), "newmtl m\nKd 0 1 0\n").unwrap();
+    let o = run_in(d, &["lock", "--check"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("cube.mtl"), "{}", stderr(&o));
+    let o = run_in(d, &["bake", "--manifest", "manifests/m.json"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr(&o).contains("cube.mtl") && stderr(&o).contains("pins"),
+        "{}",
+        stderr(&o)
+    );
+}
+
+#[test]
+fn inspect_reports_a_corrupt_shard() {
+    let dir = tempfile::tempdir().unwrap();
+    let obj = dir.path().join("c.obj");
+    std::fs::write(&obj, CUBE_OBJ).unwrap();
+    let m = write_manifest(dir.path(), "m", &[("c", &obj)], "");
+    assert!(run(&["bake", "--manifest", m.to_str().unwrap(), "--quiet"])
+        .status
+        .success());
+    let shard = dir.path().join("out/c/shards/shard_0000.safetensors");
+    let o = run(&["inspect", shard.to_str().unwrap()]);
+    assert!(
+        o.status.success() && stdout(&o).contains("checksum ok"),
+        "{}",
+        stdout(&o)
+    );
+    let mut bytes = std::fs::read(&shard).unwrap();
+    let n = bytes.len();
+    bytes[n - 3] ^= 0xff;
+    std::fs::write(&shard, bytes).unwrap();
+    let o = run(&["inspect", shard.to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("shard_0000.safetensors") && stderr(&o).contains("checksum"),
+        "{}",
+        stderr(&o)
+    );
+}

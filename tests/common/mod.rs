@@ -1,0 +1,135 @@
+//! Helpers shared by the integration tests: run the real binary, find the shared meshes and the
+//! Python oracles, write temporary inputs.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+pub fn bin() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_mesh2nerf"))
+}
+
+pub fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// `../shared/meshes` beside the checkout; the tests that use it fail (not skip) without it.
+pub fn shared_meshes() -> PathBuf {
+    let p = repo().join("../shared/meshes");
+    assert!(p.is_dir(), "the shared meshes are missing: expected {}", p.display());
+    p
+}
+
+/// The Python with the oracles installed (`make venv`): $MESH2NERF_PYTHON or .venv/bin/python.
+pub fn python() -> PathBuf {
+    let p = std::env::var_os("MESH2NERF_PYTHON")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| repo().join(".venv/bin/python"));
+    assert!(
+        p.exists(),
+        "no Python with the oracles at {}: run `make venv` (or use `make test`)",
+        p.display()
+    );
+    p
+}
+
+pub fn run(args: &[&str]) -> Output {
+    Command::new(bin()).args(args).output().expect("the binary runs")
+}
+
+pub fn run_in(dir: &Path, args: &[&str]) -> Output {
+    Command::new(bin())
+        .current_dir(dir)
+        .args(args)
+        .output()
+        .expect("the binary runs")
+}
+
+pub fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+pub fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+/// Runs a Python script from tests/crosscheck and parses its one JSON line.
+pub fn python_json(script: &str, args: &[&str]) -> serde_json::Value {
+    let out = Command::new(python())
+        .arg(repo().join("tests/crosscheck").join(script))
+        .args(args)
+        .output()
+        .expect("python runs");
+    let text = stdout(&out);
+    assert!(out.status.success(), "{script} failed:\n{}\n{}", text, stderr(&out));
+    serde_json::from_str(text.trim().lines().last().unwrap_or(""))
+        .unwrap_or_else(|e| panic!("{script} printed no JSON ({e}): {text}"))
+}
+
+/// Every file under a folder with its bytes, keyed by relative path.
+pub fn tree(dir: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
+    let mut out = std::collections::BTreeMap::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.insert(
+                    p.strip_prefix(dir).unwrap().display().to_string(),
+                    std::fs::read(&p).unwrap(),
+                );
+            }
+        }
+    }
+    out
+}
+
+/// A scene.json with its run-dependent parts (timings, folder sizes that include them) removed.
+pub fn scene_json_stable(bytes: &[u8]) -> serde_json::Value {
+    let mut v: serde_json::Value = serde_json::from_slice(bytes).unwrap();
+    v.as_object_mut().unwrap().remove("timings");
+    v["bytes"].as_object_mut().unwrap().remove("scene_total");
+    v
+}
+
+/// Asserts two bake outputs are identical, byte for byte except scene.json's timings.
+pub fn assert_same_output(a: &Path, b: &Path) {
+    let (ta, tb) = (tree(a), tree(b));
+    assert_eq!(
+        ta.keys().collect::<Vec<_>>(),
+        tb.keys().collect::<Vec<_>>(),
+        "different file sets"
+    );
+    for (k, va) in &ta {
+        if k.ends_with("scene.json") {
+            assert_eq!(scene_json_stable(va), scene_json_stable(&tb[k]), "{k} differs");
+        } else {
+            assert!(va == &tb[k], "{k} differs");
+        }
+    }
+}
+
+/// Writes a small manifest baking `scenes` (name, mesh path): 3 views of 32x24 unless
+/// `defaults` (a JSON object) overrides those or adds settings.
+pub fn write_manifest(dir: &Path, name: &str, scenes: &[(&str, &Path)], defaults: &str) -> PathBuf {
+    let mut d = serde_json::json!({
+        "cameras": {"rig": "sphere", "n_views": 3, "radius": 2.7},
+        "intrinsics": {"width": 32, "height": 24, "fov_deg": 50},
+    });
+    if !defaults.is_empty() {
+        let extra: serde_json::Value = serde_json::from_str(defaults).expect("test defaults are JSON");
+        for (k, v) in extra.as_object().expect("an object") {
+            d[k] = v.clone();
+        }
+    }
+    let list: Vec<serde_json::Value> = scenes
+        .iter()
+        .map(|(n, m)| serde_json::json!({"name": n, "mesh": m.display().to_string()}))
+        .collect();
+    let m = serde_json::json!({"name": name, "out": "out", "defaults": d, "scenes": list});
+    let p = dir.join(format!("{name}.json"));
+    std::fs::write(&p, serde_json::to_string_pretty(&m).unwrap()).unwrap();
+    p
+}
