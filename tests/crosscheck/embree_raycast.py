@@ -49,6 +49,7 @@ def main() -> None:
         "max_abs_dt": float(dt.max()) if dt.size else 0.0,
         "same_triangle": float(same_tri.mean()) if same_tri.size else 1.0,
         "max_abs_dbary": float(db.max()) if db.size else 0.0,
+        "p99_abs_dbary": float(np.quantile(db, 0.99)) if db.size else 0.0,
         "embree_seconds": seconds,
         "embree_rays_per_s": len(rays) / seconds,
     }

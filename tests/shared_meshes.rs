@@ -1,0 +1,296 @@
+//! The real meshes of `../shared/meshes/`: every one loads with the triangle and texture counts
+//! its README table gives, `KHR_texture_transform` is applied as its specification says, the
+//! ray caster agrees with Embree on all of them, and the `srn_spiral` rig reproduces SSDNeRF's
+//! shipped spiral poses.
+
+mod common;
+
+use std::path::Path;
+
+use common::*;
+use mesh2nerf::camera::{self, Intrinsics};
+use mesh2nerf::geom::{DMat3, Vec3};
+use mesh2nerf::mesh::Mesh;
+use mesh2nerf::rng::Stream;
+
+/// (path under ../shared/meshes, triangles, textures used by base colours)
+const MESHES: &[(&str, usize, usize)] = &[
+    ("spot/spot_triangulated_mtl.obj", 5856, 1),
+    ("spot/spot_quadrangulated.obj", 5856, 0),
+    ("common-3d-test-models/teapot.obj", 6320, 0),
+    ("common-3d-test-models/suzanne.obj", 968, 0),
+    ("common-3d-test-models/stanford-bunny.obj", 69451, 0),
+    ("common-3d-test-models/cow.obj", 5804, 0),
+    ("kenney-car-kit/obj/sedan.obj", 2032, 1),
+    ("kenney-car-kit/obj/garbage-truck.obj", 3124, 1),
+    ("kenney-car-kit/obj/race.obj", 1952, 1),
+    ("kenney-car-kit/glb/sedan.glb", 2032, 1),
+    ("kenney-car-kit/glb/tractor.glb", 2044, 1),
+    ("polyhaven-concrete_cat_statue/concrete_cat_statue_1k.obj", 11950, 1),
+    ("khronos-CesiumMilkTruck/glTF/CesiumMilkTruck.gltf", 3624, 1),
+    ("khronos-CesiumMilkTruck/glTF-Binary/CesiumMilkTruck.glb", 3624, 1),
+    ("khronos-SheenChair/glTF/SheenChair.gltf", 39936, 3),
+    ("khronos-GlamVelvetSofa/glTF-Binary/GlamVelvetSofa.glb", 4196, 0),
+    ("khronos-Avocado/glTF/Avocado.gltf", 682, 1),
+    ("khronos-Suzanne/glTF/Suzanne.gltf", 3936, 1),
+    ("khronos-BoxTextured/glTF/BoxTextured.gltf", 12, 1),
+    ("khronos-BoxTextured/glTF-Binary/BoxTextured.glb", 12, 1),
+    ("polyhaven-painted_wooden_stool/painted_wooden_stool_1k.gltf", 676, 1),
+    ("polyhaven-sofa_03/sofa_03_1k.gltf", 8004, 2),
+    ("polyhaven-wooden_table_02/wooden_table_02_1k.gltf", 196, 1),
+    (
+        "polyhaven-painted_wooden_cabinet/painted_wooden_cabinet_1k.gltf",
+        2227,
+        1,
+    ),
+    ("polyhaven-potted_plant_04/potted_plant_04.gltf", 8929, 1),
+];
+
+#[test]
+fn every_shared_mesh_loads_with_its_published_counts() {
+    let root = shared_meshes();
+    for &(rel, tris, textures) in MESHES {
+        let m = Mesh::load(&root.join(rel)).unwrap_or_else(|e| panic!("{rel}: {e}"));
+        assert_eq!(m.n_triangles(), tris, "{rel}");
+        assert_eq!(m.textures.len(), textures, "{rel}");
+        for t in &m.textures {
+            assert!(t.width > 0 && t.texels.iter().all(|c| c.iter().all(|v| (0.0..=1.0).contains(v))));
+        }
+        // Textured meshes have UVs where their materials have textures.
+        for (i, &mat) in m.tri_material.iter().enumerate() {
+            if m.materials[mat as usize].texture.is_some() {
+                assert!(
+                    m.corner_uvs[i].is_some(),
+                    "{rel}: triangle {i} is textured but has no UVs"
+                );
+            }
+        }
+        assert_eq!(m.inputs[0], root.join(rel), "{rel}: the mesh file comes first");
+        assert!(m.inputs.iter().all(|p| p.is_file()), "{rel}: inputs {:?}", m.inputs);
+    }
+    // The two copies of the milk truck (external buffer vs GLB) load to the same geometry.
+    let a = Mesh::load(&root.join("khronos-CesiumMilkTruck/glTF/CesiumMilkTruck.gltf")).unwrap();
+    let b = Mesh::load(&root.join("khronos-CesiumMilkTruck/glTF-Binary/CesiumMilkTruck.glb")).unwrap();
+    assert_eq!(a.positions, b.positions);
+    assert_eq!(a.triangles, b.triangles);
+}
+
+/// KHR_texture_transform (glTF spec, column-major GLSL): uv' = T · R · S · uv with
+/// R = mat3(cos, sin, 0, −sin, cos, 0, 0, 0, 1), i.e. u' = cos·sx·u + sin·sy·v + ox,
+/// v' = −sin·sx·u + cos·sy·v + oy; the loader then flips v into OBJ's convention.
+#[test]
+fn sheen_chair_texture_transforms_follow_the_specification() {
+    let path = shared_meshes().join("khronos-SheenChair/glTF/SheenChair.gltf");
+    let mesh = Mesh::load(&path).unwrap();
+    let g = gltf::Gltf::open(&path).unwrap();
+    let bin = std::fs::read(path.parent().unwrap().join(match g.buffers().next().unwrap().source() {
+        gltf::buffer::Source::Uri(u) => u,
+        gltf::buffer::Source::Bin => unreachable!("the .gltf has an external buffer"),
+    }))
+    .unwrap();
+    // The chair's nodes carry no scaling of UVs; walk primitives in the loader's order.
+    let mut expected: Vec<[f32; 2]> = Vec::new();
+    let mut checked_rotation = false;
+    for node in g
+        .scenes()
+        .next()
+        .unwrap()
+        .nodes()
+        .collect::<Vec<_>>()
+        .into_iter()
+        .rev()
+        .flat_map(all_nodes)
+    {
+        let Some(m) = node.mesh() else { continue };
+        for prim in m.primitives() {
+            let info = prim.material().pbr_metallic_roughness().base_color_texture();
+            let reader = prim.reader(|_| Some(&bin[..]));
+            let uvs: Vec<[f32; 2]> = reader.read_tex_coords(0).unwrap().into_f32().collect();
+            let idx: Vec<u32> = reader.read_indices().unwrap().into_u32().collect();
+            let (o, r, s) = info
+                .as_ref()
+                .and_then(|i| i.texture_transform())
+                .map_or(([0.0, 0.0], 0.0, [1.0, 1.0]), |t| (t.offset(), t.rotation(), t.scale()));
+            checked_rotation |= r != 0.0;
+            for &i in &idx {
+                let [u, v] = uvs[i as usize];
+                let (sin, cos) = r.sin_cos();
+                let tu = cos * s[0] * u + sin * s[1] * v + o[0];
+                let tv = -sin * s[0] * u + cos * s[1] * v + o[1];
+                expected.push([tu, 1.0 - tv]);
+            }
+        }
+    }
+    assert!(checked_rotation, "the chair has a rotated transform");
+    let got: Vec<[f32; 2]> = mesh
+        .corner_uvs
+        .iter()
+        .flat_map(|c| c.unwrap().map(|p| [p.x, p.y]))
+        .collect();
+    assert_eq!(got.len(), expected.len());
+    for (k, (a, b)) in got.iter().zip(&expected).enumerate() {
+        assert!(
+            (a[0] - b[0]).abs() < 1e-4 && (a[1] - b[1]).abs() < 1e-4,
+            "corner {k}: {a:?} vs {b:?}"
+        );
+    }
+}
+
+fn all_nodes(n: gltf::Node) -> Vec<gltf::Node> {
+    // The loader walks depth-first with a stack: a node, then its children in reverse order.
+    let mut out = vec![n.clone()];
+    for c in n.children().collect::<Vec<_>>().into_iter().rev() {
+        out.extend(all_nodes(c));
+    }
+    out
+}
+
+/// Camera rays around the mesh's bounds plus incoherent rays from inside and around it, in the
+/// mesh's own coordinates (f32 [N, 6]).
+fn oracle_rays(mesh: &Mesh, seed: u64) -> Vec<f32> {
+    let b = mesh.bounds();
+    let c = b.center();
+    let r = 0.5 * b.extent().length();
+    let k = Intrinsics::from_fov(64, 64, 50.0);
+    let mut rays = Vec::new();
+    for pose in camera::sphere(16, (2.5 * r) as f64) {
+        let pose = mesh2nerf::geom::Pose {
+            world_from_camera: mesh2nerf::geom::DMat4::from_translation(c.as_dvec3()) * pose.world_from_camera,
+        };
+        for y in 0..64 {
+            for x in 0..64 {
+                let ray = camera::pixel_ray(&k, &pose, x, y);
+                rays.extend_from_slice(&ray.origin.to_array());
+                rays.extend_from_slice(&ray.dir.to_array());
+            }
+        }
+    }
+    for i in 0..40_000u64 {
+        let s = Stream::new(seed, 1, 2, i);
+        let o = c + (Vec3::new(s.uniform(0), s.uniform(1), s.uniform(2)) * 2.0 - 1.0) * 1.5 * r;
+        let z = 2.0 * s.uniform(3) - 1.0;
+        let phi = std::f32::consts::TAU * s.uniform(4);
+        let q = (1.0 - z * z).max(0.0).sqrt();
+        rays.extend_from_slice(&o.to_array());
+        rays.extend_from_slice(&[q * phi.cos(), q * phi.sin(), z]);
+    }
+    rays
+}
+
+#[test]
+fn ray_casting_agrees_with_embree_on_every_shared_mesh() {
+    let root = shared_meshes();
+    let mut report = Vec::new();
+    for (i, &(rel, _, _)) in MESHES.iter().enumerate() {
+        let path = root.join(rel);
+        let mesh = Mesh::load(&path).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let rays = oracle_rays(&mesh, i as u64);
+        mesh2nerf::npy::write_f32(&dir.path().join("rays.npy"), &[rays.len() / 6, 6], &rays).unwrap();
+        let o = run(&[
+            "raycast",
+            "--mesh",
+            path.to_str().unwrap(),
+            "--rays",
+            dir.path().join("rays.npy").to_str().unwrap(),
+            "--out",
+            dir.path().to_str().unwrap(),
+            "--write-mesh",
+        ]);
+        assert!(o.status.success(), "{rel}: {}", stderr(&o));
+        let ours: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
+        let e = python_json("embree_raycast.py", &[dir.path().to_str().unwrap()]);
+        let agreement = e["hit_agreement"].as_f64().unwrap();
+        let median = e["median_abs_dt"].as_f64().unwrap();
+        report.push(format!(
+            "{rel}: hits {} / {}, agreement {agreement:.6}, median |dt| {median:.2e}, p99 {:.2e}, same tri {:.5}",
+            e["hits_ours"],
+            e["rays"],
+            e["p99_abs_dt"].as_f64().unwrap(),
+            e["same_triangle"].as_f64().unwrap()
+        ));
+        assert!(
+            ours["hits"].as_u64().unwrap() > 1000,
+            "{rel}: the rays must actually hit: {ours}"
+        );
+        assert!(
+            agreement >= 0.9999,
+            "{rel}: hit/miss agreement {agreement} < 99.99%: {e}"
+        );
+        assert!(median <= 1e-5, "{rel}: median |dt| {median} > 1e-5: {e}");
+        // Where both hit at the same distance on a shared edge or on duplicated faces (the
+        // Kenney cars have coplanar overlaps), either triangle is right: only ties may differ.
+        assert!(e["same_triangle"].as_f64().unwrap() > 0.99, "{rel}: {e}");
+        // Barycentrics of slivers are ill-conditioned, so bound the bulk tightly and the worst loosely.
+        assert!(
+            e["p99_abs_dbary"].as_f64().unwrap() < 1e-4,
+            "{rel}: barycentrics disagree: {e}"
+        );
+        assert!(
+            e["max_abs_dbary"].as_f64().unwrap() < 1e-2,
+            "{rel}: barycentrics disagree: {e}"
+        );
+    }
+    eprintln!("{}", report.join("\n"));
+}
+
+fn read_pose(path: &Path) -> [[f64; 4]; 4] {
+    let v: Vec<f64> = std::fs::read_to_string(path)
+        .unwrap()
+        .split_whitespace()
+        .map(|s| s.parse().unwrap())
+        .collect();
+    assert_eq!(v.len(), 16, "{}", path.display());
+    [
+        [v[0], v[1], v[2], v[3]],
+        [v[4], v[5], v[6], v[7]],
+        [v[8], v[9], v[10], v[11]],
+        [v[12], v[13], v[14], v[15]],
+    ]
+}
+
+#[test]
+fn srn_spiral_reproduces_ssdnerfs_shipped_poses() {
+    let srn_dir = repo().join("../shared/srn-spiral");
+    // SRN distance 1.3 (cars) and 2.0 (chairs); the project works at twice SRN's scale.
+    for (category, srn_radius) in [("cars", 1.3), ("chairs", 2.0)] {
+        let poses = camera::srn_spiral(251, 2.0 * srn_radius);
+        let srn_from_project = camera::srn_from_project();
+        let mut worst = (0.0f64, 0.0f64);
+        for (i, pose) in poses.iter().enumerate() {
+            let file = read_pose(&srn_dir.join(category).join(format!("pose/{i:06}.txt")));
+            let m = pose.world_from_camera;
+            let r = srn_from_project * DMat3::from_mat4(m);
+            let t = srn_from_project * pose.eye() * 0.5;
+            for row in 0..3 {
+                for col in 0..3 {
+                    worst.0 = worst.0.max((r.col(col)[row] - file[row][col]).abs());
+                }
+                worst.1 = worst.1.max((t[row] - file[row][3]).abs());
+            }
+        }
+        assert!(
+            worst.0 < 1e-5 && worst.1 < 1e-5,
+            "{category}: rotation error {:.2e}, position error {:.2e}",
+            worst.0,
+            worst.1
+        );
+    }
+    // The intrinsics file the SRN layout writes matches the shipped one's numbers.
+    let shipped = std::fs::read_to_string(srn_dir.join("cars/intrinsics.txt")).unwrap();
+    let k = Intrinsics {
+        width: 128,
+        height: 128,
+        fx: 131.25,
+        fy: 131.25,
+        cx: 64.0,
+        cy: 64.0,
+    };
+    let ours = mesh2nerf::bake::outputs::srn_intrinsics_text(&k);
+    let nums = |s: &str| {
+        s.split_whitespace()
+            .map(|x| x.parse::<f64>().unwrap())
+            .collect::<Vec<_>>()
+    };
+    assert_eq!(nums(&ours), nums(&shipped));
+}
