@@ -394,6 +394,52 @@ mod tests {
         assert_eq!(percent_decode("a%20b.png"), "a b.png");
     }
 
+    fn base64(bytes: &[u8]) -> String {
+        const A: &[u8] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789+/";
+        let mut out = String::new();
+        for c in bytes.chunks(3) {
+            let n = (c[0] as u32) << 16 | (*c.get(1).unwrap_or(&0) as u32) << 8 | *c.get(2).unwrap_or(&0) as u32;
+            for k in 0..4 {
+                out.push(if k <= c.len() { A[(n >> (18 - 6 * k) & 63) as usize] as char } else { '=' });
+            }
+        }
+        out
+    }
+
+    /// A non-indexed triangle in a data-URI buffer, instanced by a scaled parent with a
+    /// translated child and by a mirroring node: transforms compose parent·child, and the
+    /// mirrored copy keeps outward winding.
+    #[test]
+    fn node_hierarchy_non_indexed_primitives_and_data_uris() {
+        let tri: [f32; 9] = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0];
+        let bytes: Vec<u8> = tri.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let json = format!(
+            r#"{{"asset": {{"version": "2.0"}}, "scene": 0, "scenes": [{{"nodes": [0, 2]}}],
+            "nodes": [{{"scale": [2, 2, 2], "children": [1]}}, {{"translation": [1, 0, 0], "mesh": 0}},
+                      {{"scale": [-1, 1, 1], "mesh": 0}}],
+            "meshes": [{{"primitives": [{{"attributes": {{"POSITION": 0}}}}]}}],
+            "accessors": [{{"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3",
+                            "min": [0, 0, 0], "max": [1, 1, 0]}}],
+            "bufferViews": [{{"buffer": 0, "byteLength": 36}}],
+            "buffers": [{{"byteLength": 36, "uri": "data:application/octet-stream;base64,{}"}}]}}"#,
+            base64(&bytes)
+        );
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("t.gltf");
+        std::fs::write(&p, json).unwrap();
+        let m = load(&p).unwrap();
+        assert_eq!(m.n_triangles(), 2);
+        let tri_of = |t: usize| m.triangles[t].map(|i| m.positions[i as usize]);
+        // The stack pops the mirroring node first; find each instance by its x range.
+        let (a, b) = if tri_of(0)[1].x > 0.0 { (0, 1) } else { (1, 0) };
+        assert_eq!(tri_of(a), [Vec3::new(2.0, 0.0, 0.0), Vec3::new(4.0, 0.0, 0.0), Vec3::new(2.0, 2.0, 0.0)]);
+        let n = |t: [Vec3; 3]| (t[1] - t[0]).cross(t[2] - t[0]).normalize();
+        assert_eq!(n(tri_of(a)), Vec3::Z);
+        assert_eq!(n(tri_of(b)), Vec3::Z, "the mirrored instance keeps its outward side");
+        assert!(m.corner_uvs.iter().all(Option::is_none));
+        assert_eq!(m.inputs, vec![p.clone()]);
+    }
+
     #[test]
     fn texture_transform_matches_the_specification() {
         // Scale 2, then rotate 90°, then offset (0.5, 0): (1, 0) → (2, 0) → (0, -2) → (0.5, -2).
