@@ -59,6 +59,12 @@ enum ShadingArg {
     Unlit,
 }
 
+#[derive(Clone, Copy, ValueEnum)]
+enum SamplingArg {
+    AlignCorners,
+    PixelCenters,
+}
+
 #[derive(clap::Args)]
 struct BakeArgs {
     #[arg(long, conflicts_with_all = ["mesh", "cameras"])]
@@ -84,6 +90,9 @@ struct BakeArgs {
     /// Shading for `--mesh` bakes.
     #[arg(long, value_enum, requires = "mesh")]
     shading: Option<ShadingArg>,
+    /// Texture-sampling convention for `--mesh` bakes (Blender's is `pixel-centers`).
+    #[arg(long, value_enum, requires = "mesh")]
+    texture_sampling: Option<SamplingArg>,
     /// The lock file to check inputs against (default: datasets.lock beside or above the manifest).
     #[arg(long)]
     lock: Option<PathBuf>,
@@ -284,7 +293,13 @@ fn scene_name_from(path: &Path) -> String {
 }
 
 /// A one-scene plan for `bake --mesh FILE --cameras FILE`.
-fn single_mesh_plan(mesh: &Path, cameras: &Path, out: &Path, shading: Option<ShadingArg>) -> Result<Plan> {
+fn single_mesh_plan(
+    mesh: &Path,
+    cameras: &Path,
+    out: &Path,
+    shading: Option<ShadingArg>,
+    sampling: Option<SamplingArg>,
+) -> Result<Plan> {
     let mut o = SceneOverrides {
         cameras: Some(manifest::CameraSpec::List {
             file: cameras.display().to_string(),
@@ -305,6 +320,10 @@ fn single_mesh_plan(mesh: &Path, cameras: &Path, out: &Path, shading: Option<Sha
             shininess: None,
         });
     }
+    o.texture_sampling = sampling.map(|s| match s {
+        SamplingArg::AlignCorners => mesh2nerf::shade::TextureSampling::AlignCorners,
+        SamplingArg::PixelCenters => mesh2nerf::shade::TextureSampling::PixelCenters,
+    });
     let (config, poses, extra_inputs) = manifest::resolve_config(&o, Path::new(""), cameras, "")?;
     Ok(Plan {
         manifest: cameras.to_path_buf(),
@@ -350,7 +369,7 @@ fn cmd_bake(a: BakeArgs) -> Result<ExitCode> {
                 .out
                 .clone()
                 .ok_or_else(|| anyhow::Error::new(UsageErrorMarker).context("bake --mesh needs --out DIR"))?;
-            (single_mesh_plan(mesh, cams, &out, a.shading)?, None)
+            (single_mesh_plan(mesh, cams, &out, a.shading, a.texture_sampling)?, None)
         }
         _ => {
             return Err(anyhow::Error::new(UsageErrorMarker)

@@ -400,7 +400,11 @@ mod tests {
         for c in bytes.chunks(3) {
             let n = (c[0] as u32) << 16 | (*c.get(1).unwrap_or(&0) as u32) << 8 | *c.get(2).unwrap_or(&0) as u32;
             for k in 0..4 {
-                out.push(if k <= c.len() { A[(n >> (18 - 6 * k) & 63) as usize] as char } else { '=' });
+                out.push(if k <= c.len() {
+                    A[(n >> (18 - 6 * k) & 63) as usize] as char
+                } else {
+                    '='
+                });
             }
         }
         out
@@ -432,7 +436,14 @@ mod tests {
         let tri_of = |t: usize| m.triangles[t].map(|i| m.positions[i as usize]);
         // The stack pops the mirroring node first; find each instance by its x range.
         let (a, b) = if tri_of(0)[1].x > 0.0 { (0, 1) } else { (1, 0) };
-        assert_eq!(tri_of(a), [Vec3::new(2.0, 0.0, 0.0), Vec3::new(4.0, 0.0, 0.0), Vec3::new(2.0, 2.0, 0.0)]);
+        assert_eq!(
+            tri_of(a),
+            [
+                Vec3::new(2.0, 0.0, 0.0),
+                Vec3::new(4.0, 0.0, 0.0),
+                Vec3::new(2.0, 2.0, 0.0)
+            ]
+        );
         let n = |t: [Vec3; 3]| (t[1] - t[0]).cross(t[2] - t[0]).normalize();
         assert_eq!(n(tri_of(a)), Vec3::Z);
         assert_eq!(n(tri_of(b)), Vec3::Z, "the mirrored instance keeps its outward side");
