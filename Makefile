@@ -5,7 +5,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 BIN    := target/release/mesh2nerf
 
-.PHONY: all build bake bake-shared test venv lock-check lock-update clean
+.PHONY: all build bake bake-shared test venv lock-check lock-update clean fixtures
 
 all: build
 
@@ -39,3 +39,47 @@ lock-update: build
 
 clean:
 	rm -rf target out data $(VENV)
+
+## Blender oracle fixtures (tests/fixtures/blender/, committed): Blender 5.0.1 as a Python module
+## renders planar depth + Diffuse Color of a few shared meshes from 8 seeded 96x96 cameras.
+## Blender is only a test oracle; nothing else needs this venv (about 1 GB).
+BLENDER_PYTHON   ?= python3.11
+BLENDER_VENV     := .venv-blender
+BPY              := $(BLENDER_VENV)/bin/python
+BLENDER_FIXTURES := tests/fixtures/blender
+FIXTURE_MESH_DIR := ../shared/meshes
+# name:camera-seed:mesh (relative to FIXTURE_MESH_DIR)
+FIXTURE_MESHES := \
+	kenney-sedan:1:kenney-car-kit/obj/sedan.obj \
+	kenney-suv-glb:2:kenney-car-kit/glb/suv.glb \
+	milk-truck-glb:3:khronos-CesiumMilkTruck/glTF-Binary/CesiumMilkTruck.glb \
+	sheen-chair:4:khronos-SheenChair/glTF/SheenChair.gltf \
+	cat-statue:5:polyhaven-concrete_cat_statue/concrete_cat_statue_1k.obj \
+	wooden-table:6:polyhaven-wooden_table_02/wooden_table_02_1k.gltf \
+	spot:7:spot/spot_triangulated_mtl.obj
+
+$(BLENDER_VENV): $(BLENDER_VENV)/.stamp
+$(BLENDER_VENV)/.stamp:
+	$(BLENDER_PYTHON) -c 'import sys; assert sys.version_info[:2] == (3, 11), "bpy 5.0.1 needs Python 3.11: set BLENDER_PYTHON"'
+	$(BLENDER_PYTHON) -m venv $(BLENDER_VENV)
+	$(BLENDER_VENV)/bin/pip install --quiet --disable-pip-version-check bpy==5.0.1 numpy==1.26.4
+	touch $@
+
+## Re-renders every fixture (about 5 s on 2 cores once the venv exists).
+fixtures: $(BLENDER_VENV)/.stamp
+	@set -e; for f in $(FIXTURE_MESHES); do \
+	  name=$${f%%:*}; rest=$${f#*:}; seed=$${rest%%:*}; mesh=$(FIXTURE_MESH_DIR)/$${rest#*:}; \
+	  dir=$(BLENDER_FIXTURES)/$$name; \
+	  echo "fixture $$name <- $$mesh"; \
+	  rm -rf $$dir; mkdir -p $$dir; \
+	  $(BPY) tests/crosscheck/make_cameras.py --out $$dir/cameras.json \
+	    --n 8 --radius 2.7 --size 96 --fov 50 --seed $$seed; \
+	  $(BPY) tests/crosscheck/blender_render.py --mesh $$mesh --cameras $$dir/cameras.json \
+	    --out $$dir > $$dir.log 2>&1 || { cat $$dir.log; exit 1; }; \
+	  tail -n 1 $$dir.log; rm -f $$dir.log; \
+	done; du -sh $(BLENDER_FIXTURES)
+
+## Bakes the fixtures' meshes and cameras and compares with Blender (one JSON line each).
+.PHONY: fixtures-compare
+fixtures-compare: build $(BLENDER_VENV)/.stamp
+	$(BPY) tests/crosscheck/compare_blender.py --fixtures $(BLENDER_FIXTURES) --bin $(BIN)

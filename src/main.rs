@@ -530,11 +530,16 @@ fn cmd_inspect(path: &Path) -> Result<()> {
     );
     for s in &rec.shards {
         let p = path.join(&s.file);
-        let sha = shard::sha256_file(&p).with_context(|| format!("{}", p.display()))?;
-        if sha != s.sha256 {
-            bail!("{}: sha256 {sha} does not match scene.json's {}", p.display(), s.sha256);
+        let mut reader = shard::ShardReader::open(&p)?;
+        let recorded = reader.metadata.get("data_sha256").cloned().unwrap_or_default();
+        if recorded != s.data_sha256 {
+            bail!(
+                "{}: data checksum {recorded} does not match scene.json's {}",
+                p.display(),
+                s.data_sha256
+            );
         }
-        shard::ShardReader::open(&p)?.verify()?;
+        reader.verify()?;
     }
     println!("  all shard checksums ok");
     Ok(())

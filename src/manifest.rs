@@ -426,7 +426,7 @@ pub fn resolve_config(
         thickness: s.thickness.expect("default"),
         alpha: s.alpha.expect("default"),
     };
-    if schedule.n_strat + schedule.n_shell == 0 || schedule.n_strat + schedule.n_shell > 4096 {
+    if schedule.n_strat + schedule.n_shell == 0 || schedule.n_samples() > crate::supervision::MAX_SAMPLES {
         return Err(invalid(
             manifest,
             f("samples"),

@@ -232,7 +232,11 @@ impl RayCaster {
 
     /// The first `k` distinct hits with t in (0, t_max), ascending, written into `out` (cleared
     /// first). Hits of the same triangle or at the same distance (a ray through a shared edge
-    /// meets both triangles) are counted once.
+    /// meets both triangles) are counted once, the one with the smaller triangle id kept.
+    ///
+    /// A closest-hit traversal whose closure keeps the k best hits and reports the k-th distance
+    /// as "the hit", so the traversal prunes everything beyond it (instead of visiting every
+    /// primitive along the ray and sorting).
     pub fn hits(&self, origin: Vec3, dir: Vec3, t_max: f32, k: usize, out: &mut Vec<Hit>) {
         out.clear();
         if k == 0 {
@@ -245,21 +249,56 @@ impl RayCaster {
         let (o, d) = (Vec3A::from(origin), definite_direction(Vec3A::from(dir)));
         let shear = Shear::new(o, d);
         let ray = obvhs::ray::Ray::new(o, d, 0.0, t_max);
-        self.bvh.ray_traverse_anyhit(ray, |r, id| {
+        let mut hit = RayHit::none();
+        self.bvh.ray_traverse(ray, &mut hit, |r, id| {
             if let Some((t, u, v)) = intersect_watertight(&shear, &self.corners[id], r.tmin, r.tmax) {
-                out.push(Hit {
-                    t,
-                    tri: self.tri_ids[id],
-                    u,
-                    v,
-                });
+                insert_distinct(
+                    out,
+                    Hit {
+                        t,
+                        tri: self.tri_ids[id],
+                        u,
+                        v,
+                    },
+                    k,
+                );
+            }
+            if out.len() == k {
+                // Slightly beyond the k-th distance, so exact ties still reach the closure.
+                out[k - 1].t * (1.0 + 8.0 * f32::EPSILON)
+            } else {
+                f32::INFINITY
             }
         });
-        // Ties broken by triangle id so the result does not depend on traversal order.
-        out.sort_unstable_by(|a, b| a.t.total_cmp(&b.t).then(a.tri.cmp(&b.tri)));
-        out.dedup_by(|next, prev| next.tri == prev.tri || next.t <= prev.t * (1.0 + 4.0 * f32::EPSILON));
-        out.truncate(k);
     }
+}
+
+/// Two hits closer than this are one surface seen twice (a shared edge, a split primitive).
+#[inline(always)]
+fn same_surface(a: &Hit, b: &Hit) -> bool {
+    a.tri == b.tri || (a.t - b.t).abs() <= 4.0 * f32::EPSILON * a.t.max(b.t)
+}
+
+/// Inserts `h` into the ascending list `out` of at most `k` distinct hits, ordered by
+/// (t, triangle id): a duplicate of an earlier entry is dropped, later duplicates of `h` go.
+#[inline]
+fn insert_distinct(out: &mut Vec<Hit>, h: Hit, k: usize) {
+    let key = |x: &Hit| (x.t, x.tri);
+    let pos = out.partition_point(|x| key(x).0 < h.t || (key(x).0 == h.t && x.tri < h.tri));
+    if pos > 0 && same_surface(&out[pos - 1], &h) {
+        return;
+    }
+    if out.iter().any(|x| x.tri == h.tri) {
+        // The same triangle further along (a split primitive): keep the nearer copy.
+        out.retain(|x| x.tri != h.tri);
+        return insert_distinct(out, h, k);
+    }
+    let mut end = pos;
+    while end < out.len() && same_surface(&h, &out[end]) {
+        end += 1;
+    }
+    out.splice(pos..end, std::iter::once(h));
+    out.truncate(k);
 }
 
 /// obvhs's `build_cwbvh_from_tris`, except that every primitive box is padded by a millionth of
@@ -310,6 +349,28 @@ pub fn brute_force_closest(positions: &[Vec3], triangles: &[[u32; 3]], origin: V
         }
     }
     best
+}
+
+/// Brute-force reference for [`RayCaster::hits`]: every candidate, sorted, then distinct. For tests.
+pub fn brute_force_hits(positions: &[Vec3], triangles: &[[u32; 3]], origin: Vec3, dir: Vec3, k: usize) -> Vec<Hit> {
+    let shear = Shear::new(Vec3A::from(origin), definite_direction(Vec3A::from(dir)));
+    let mut all: Vec<Hit> = triangles
+        .iter()
+        .enumerate()
+        .filter_map(|(i, t)| {
+            let c = t.map(|i| Vec3A::from(positions[i as usize]));
+            intersect_watertight(&shear, &c, 0.0, f32::INFINITY).map(|(t, u, v)| Hit { t, tri: i as u32, u, v })
+        })
+        .collect();
+    all.sort_unstable_by(|a, b| a.t.total_cmp(&b.t).then(a.tri.cmp(&b.tri)));
+    let mut out: Vec<Hit> = Vec::new();
+    for h in all {
+        if out.last().is_none_or(|p| !same_surface(p, &h)) {
+            out.push(h);
+        }
+    }
+    out.truncate(k);
+    out
 }
 
 #[cfg(test)]
@@ -376,8 +437,8 @@ mod tests {
                 let got = rc.closest(o, d, f32::INFINITY);
                 let want = brute_force_closest(&pos, &tris, o, d);
                 assert_eq!(got.map(|h| h.t), want.map(|h| h.t), "{preset:?} o={o} d={d}");
-                rc.hits(o, d, f32::INFINITY, 8, &mut hits);
-                assert_eq!(hits.first().map(|h| h.t), want.map(|h| h.t));
+                rc.hits(o, d, f32::INFINITY, 4, &mut hits);
+                assert_eq!(hits, brute_force_hits(&pos, &tris, o, d, 4), "{preset:?} o={o} d={d}");
                 assert!(hits.windows(2).all(|w| w[0].t < w[1].t), "ascending, distinct");
             }
         }

@@ -117,9 +117,10 @@ impl Tensor {
     }
 }
 
-/// Serialises tensors and string metadata into safetensors bytes. Output is a pure function of the
-/// arguments (metadata is a sorted map; tensors keep the given order).
-pub fn encode(tensors: &[Tensor], mut metadata: BTreeMap<String, String>) -> Vec<u8> {
+/// Serialises tensors and string metadata into safetensors bytes; returns them with the data
+/// section's sha256 (also recorded in the metadata). Output is a pure function of the arguments
+/// (metadata is a sorted map; tensors keep the given order).
+pub fn encode(tensors: &[Tensor], mut metadata: BTreeMap<String, String>) -> (Vec<u8>, String) {
     let mut hasher = Sha256::new();
     for t in tensors {
         debug_assert_eq!(
@@ -130,7 +131,8 @@ pub fn encode(tensors: &[Tensor], mut metadata: BTreeMap<String, String>) -> Vec
         );
         hasher.update(&t.data);
     }
-    metadata.insert("data_sha256".into(), hex(&hasher.finalize()));
+    let data_sha256 = hex(&hasher.finalize());
+    metadata.insert("data_sha256".into(), data_sha256.clone());
     metadata.insert("format".into(), FORMAT_VERSION.into());
     let mut header = serde_json::Map::new();
     header.insert(
@@ -157,7 +159,7 @@ pub fn encode(tensors: &[Tensor], mut metadata: BTreeMap<String, String>) -> Vec
     for t in tensors {
         out.extend_from_slice(&t.data);
     }
-    out
+    (out, data_sha256)
 }
 
 pub fn hex(bytes: &[u8]) -> String {
@@ -395,7 +397,7 @@ mod tests {
         ];
         let mut meta = BTreeMap::new();
         meta.insert("k".into(), "v".into());
-        let bytes = encode(&t, meta);
+        let (bytes, data_sha) = encode(&t, meta);
         write_atomic(&p, &bytes).unwrap();
         let mut r = ShardReader::open(&p).unwrap();
         r.verify().unwrap();
@@ -404,6 +406,7 @@ mod tests {
         assert_eq!(r.read_u32("c").unwrap(), vec![7, 8, 9]);
         assert_eq!(r.read_rows_raw("a", 1, 1).unwrap().len(), 12);
         assert_eq!(r.metadata["k"], "v");
+        assert_eq!(r.metadata["data_sha256"], data_sha);
         assert!(matches!(r.info("zz"), Err(ShardError::Missing { .. })));
         // Flip one data byte: the checksum catches it.
         let mut bad = bytes.clone();

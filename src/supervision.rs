@@ -44,25 +44,102 @@ impl Schedule {
 }
 
 /// Draws the samples of one ray into `out` (cleared first), ascending.
-/// Random draw n of the ray's stream: stratified sample i uses n = i, shell sample j uses
-/// n = n_strat + j. A ray that misses the cube (`t_near >= t_far`) gets all samples at t_near.
+///
+/// Both groups are stratified, so each is ascending by construction and every sample is uniform
+/// within its own sub-interval (the union covers its interval uniformly, with less variance
+/// than independent draws and no sort):
+/// - stratified sample i: `t_near + (i + u_i) · (span / n_strat)`, span = t_far − t_near;
+/// - shell sample j of a hit ray: `(t_hit − h) + (j + u_j) · (2h / n_shell)`;
+/// - shell sample j of a miss: `t_near + (j + u_j) · (span / n_shell)`.
+///
+/// `u_i` is draw i of the ray's stream and `u_j` draw n_strat + j. A ray that misses the cube
+/// (`t_near >= t_far`) gets all samples at t_near.
 pub fn draw_samples(s: &Schedule, stream: &Stream, t_near: f32, t_far: f32, t_hit: Option<f32>, out: &mut Vec<f32>) {
     out.clear();
     let span = (t_far - t_near).max(0.0);
-    let n = s.n_strat as f32;
-    for i in 0..s.n_strat {
-        out.push(t_near + (i as f32 + stream.uniform(i as u64)) / n * span);
+    let step = span / s.n_strat.max(1) as f32;
+    let (start, shell_step) = match t_hit {
+        Some(t) => (t - s.half_thickness(), s.thickness / s.n_shell.max(1) as f32),
+        None => (t_near, span / s.n_shell.max(1) as f32),
+    };
+    let strat = |i: u32| t_near + (i as f32 + stream.uniform(i as u64)) * step;
+    let shell = |j: u32| start + (j as f32 + stream.uniform((s.n_strat + j) as u64)) * shell_step;
+    // Merge the two ascending sequences as they are generated: no buffer, no sort.
+    let (mut i, mut j) = (0, 0);
+    let (mut a, mut b) = (strat(0), shell(0));
+    while i < s.n_strat && j < s.n_shell {
+        if a <= b {
+            out.push(a);
+            i += 1;
+            a = strat(i);
+        } else {
+            out.push(b);
+            j += 1;
+            b = shell(j);
+        }
     }
-    let h = s.half_thickness();
-    for j in 0..s.n_shell {
-        let u = stream.uniform((s.n_strat + j) as u64);
-        out.push(match t_hit {
-            Some(t) => t + (2.0 * u - 1.0) * h,
-            None => t_near + u * span,
-        });
+    while i < s.n_strat {
+        out.push(a);
+        i += 1;
+        a = strat(i);
     }
-    out.sort_unstable_by(f32::total_cmp);
+    while j < s.n_shell {
+        out.push(b);
+        j += 1;
+        b = shell(j);
+    }
 }
+
+/// The opaque samples of a ray whose only surface is its first hit form one contiguous run in
+/// ascending order (alpha is 1 exactly on an interval of t). Returns (first index, count) of
+/// that run, equal to evaluating [`alpha`] on every sample of [`draw_samples`], but it draws
+/// random numbers only for the few strata that straddle the shell's ends: a stratum's sample is
+/// bounded by its stratum's ends computed with the same (monotone) rounding, so a stratum that
+/// lies wholly inside or outside the shell decides its sample without drawing it.
+pub fn first_hit_alpha_run(s: &Schedule, stream: &Stream, t_near: f32, t_far: f32, t_hit: f32) -> (usize, usize) {
+    let h = s.half_thickness();
+    let inside = |t: f32| (t - t_hit).abs() < h;
+    // Counts of (below the shell, inside it) samples for one stratified group.
+    let count = |n: u32, first_draw: u32, origin: f32, step: f32| -> (usize, usize) {
+        let (mut below, mut opaque) = (0, 0);
+        for i in 0..n {
+            let lo = origin + i as f32 * step;
+            let hi = origin + (i + 1) as f32 * step;
+            let (lo_in, hi_in) = (inside(lo), inside(hi));
+            if hi < t_hit && !hi_in {
+                below += 1; // the whole stratum is below the shell
+            } else if lo > t_hit && !lo_in {
+                // the whole stratum is above the shell
+            } else if lo_in && hi_in {
+                opaque += 1;
+            } else {
+                let t = origin + (i as f32 + stream.uniform((first_draw + i) as u64)) * step;
+                if inside(t) {
+                    opaque += 1;
+                } else if t < t_hit {
+                    below += 1;
+                }
+            }
+        }
+        (below, opaque)
+    };
+    let span = (t_far - t_near).max(0.0);
+    let (b1, o1) = count(s.n_strat, 0, t_near, span / s.n_strat.max(1) as f32);
+    let (b2, o2) = count(s.n_shell, s.n_strat, t_hit - h, s.thickness / s.n_shell.max(1) as f32);
+    (b1 + b2, o1 + o2)
+}
+
+/// Packs a run of ones `[first, first + count)` among `n` bits, as [`pack_bits`] would.
+pub fn pack_run(first: usize, count: usize, out: &mut Vec<u8>, n: usize) {
+    let start = out.len();
+    out.resize(start + n.div_ceil(8), 0);
+    for i in first..(first + count).min(n) {
+        out[start + i / 8] |= 1 << (i % 8);
+    }
+}
+
+/// The most samples a schedule may have (manifests are checked against it).
+pub const MAX_SAMPLES: usize = 4096;
 
 /// Ground-truth alpha of a sample at distance t, given the ray's ascending hit distances
 /// (`inf`-padded). Empty or all-`inf` hits: a miss, α = 0.
@@ -116,6 +193,70 @@ mod tests {
         for (i, x) in strat.iter().enumerate() {
             let lo = 1.0 + 2.0 * i as f32 / 32.0;
             assert!(*x >= lo && *x < lo + 2.0 / 32.0 + 1e-6);
+        }
+    }
+
+    #[test]
+    fn samples_follow_the_documented_formulas_in_ascending_order() {
+        let s = schedule();
+        let mut t = Vec::new();
+        for pixel in 0..500 {
+            let st = Stream::new(3, 1, 4, pixel);
+            let hit = (pixel % 3 != 0).then_some(1.0 + (pixel as f32) * 0.003);
+            draw_samples(&s, &st, 0.4, 3.1, hit, &mut t);
+            let step = (3.1f32 - 0.4f32) / 32.0;
+            let mut want: Vec<f32> = (0..32).map(|i| 0.4 + (i as f32 + st.uniform(i)) * step).collect();
+            want.extend((0..32u64).map(|j| {
+                let u = st.uniform(32 + j);
+                match hit {
+                    Some(th) => (th - 0.005) + (j as f32 + u) * (0.01 / 32.0),
+                    None => 0.4 + (j as f32 + u) * step,
+                }
+            }));
+            want.sort_by(f32::total_cmp);
+            assert_eq!(t, want);
+        }
+    }
+
+    #[test]
+    fn the_alpha_run_equals_alpha_of_every_drawn_sample() {
+        // Random rays and hits, shells at the cube's edges, thick and thin shells, few and
+        // many samples: the shortcut must agree bit for bit with the definition.
+        let mut t = Vec::new();
+        for (n_strat, n_shell, thickness) in [
+            (32, 32, 0.005),
+            (8, 3, 0.3),
+            (64, 0, 0.01),
+            (0, 16, 0.02),
+            (128, 64, 1e-4),
+        ] {
+            let s = Schedule {
+                n_strat,
+                n_shell,
+                thickness,
+                alpha: AlphaMode::FirstHit,
+            };
+            for pixel in 0..3000u64 {
+                let st = Stream::new(11, 5, 2, pixel);
+                let t_near = st.uniform(900) * 2.0;
+                let t_far = t_near + st.uniform(901) * 3.0;
+                let th = match pixel % 4 {
+                    0 => t_near,
+                    1 => t_far,
+                    _ => t_near + st.uniform(902) * (t_far - t_near),
+                };
+                draw_samples(&s, &st, t_near, t_far, Some(th), &mut t);
+                let (mut want, mut got) = (Vec::new(), Vec::new());
+                pack_bits(
+                    t.iter()
+                        .map(|&x| alpha(x, &[th], s.half_thickness(), AlphaMode::FirstHit)),
+                    &mut want,
+                    t.len(),
+                );
+                let (first, count) = first_hit_alpha_run(&s, &st, t_near, t_far, th);
+                pack_run(first, count, &mut got, t.len());
+                assert_eq!(got, want, "schedule {s:?} pixel {pixel}");
+            }
         }
     }
 

@@ -149,6 +149,35 @@ fn python_recomputes_the_baked_alphas_from_sample_t() {
 }
 
 #[test]
+fn the_alpha_shortcut_bakes_the_same_bits_as_drawing_every_sample() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = generated(dir.path());
+    let mesh = data.join("cars/car_002.obj");
+    let mut bits = Vec::new();
+    for store in [false, true] {
+        let name = format!("m{store}");
+        let defaults = format!(
+            r#"{{"samples": {{"store_sample_t": {store}}}, "intrinsics": {{"width": 64, "height": 64, "fov_deg": 50}}}}"#
+        );
+        let m = write_manifest(dir.path(), &name, &[("car", &mesh)], &defaults);
+        let out = dir.path().join(&name);
+        let o = run(&[
+            "bake",
+            "--manifest",
+            m.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--quiet",
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let mut r = ShardReader::open(&out.join("car/shards/shard_0000.safetensors")).unwrap();
+        bits.push(r.read_raw("sample_alpha").unwrap());
+    }
+    assert!(bits[0].iter().any(|&b| b != 0));
+    assert_eq!(bits[0], bits[1]);
+}
+
+#[test]
 fn output_is_identical_for_one_and_two_threads() {
     let dir = tempfile::tempdir().unwrap();
     let data = generated(dir.path());
@@ -272,10 +301,9 @@ fn killed_bakes_leave_no_partial_scene_and_a_rerun_completes_it_exactly() {
             let rec: mesh2nerf::bake::SceneRecord =
                 serde_json::from_slice(&std::fs::read(entry.path().join("scene.json")).unwrap()).unwrap();
             for s in &rec.shards {
-                assert_eq!(
-                    mesh2nerf::shard::sha256_file(&entry.path().join(&s.file)).unwrap(),
-                    s.sha256
-                );
+                let mut r = ShardReader::open(&entry.path().join(&s.file)).unwrap();
+                assert_eq!(r.metadata["data_sha256"], s.data_sha256);
+                r.verify().unwrap();
             }
         }
     }

@@ -25,11 +25,11 @@ use crate::raycast::{Hit, RayCaster};
 use crate::rng::{name_hash, Stream, RNG_NAME};
 use crate::shade::{shade, SurfaceShader};
 use crate::shard::{self, sha256_file, Tensor};
-use crate::supervision::{alpha, draw_samples, pack_bits};
+use crate::supervision::{alpha, draw_samples, first_hit_alpha_run, pack_bits, pack_run, AlphaMode};
 
 /// Bumped whenever the baker's output changes for the same inputs and configuration, so old
 /// scenes are rebaked instead of skipped.
-pub const BAKE_VERSION: u32 = 1;
+pub const BAKE_VERSION: u32 = 2;
 pub const SCENE_FORMAT: &str = "mesh2nerf-scene/1";
 /// Rows per tile: small enough to balance two cores on a 128² view, large enough to amortise.
 const TILE_ROWS: u32 = 16;
@@ -134,7 +134,8 @@ pub struct ShardRecord {
     pub n_views: usize,
     pub rays: u64,
     pub bytes: u64,
-    pub sha256: String,
+    /// sha256 of the shard's data section, as its header records it (`ShardReader::verify`).
+    pub data_sha256: String,
 }
 
 #[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
@@ -319,21 +320,24 @@ impl SceneCtx<'_> {
                 let (t_near, t_far) = self.cube.intersect(&ray).unwrap_or((0.0, 0.0));
                 let pixel_index = (y * self.k.width + x) as u64;
                 let stream = Stream::new(c.sample_seed, self.scene_key, view as u64, pixel_index);
-                draw_samples(
-                    &c.schedule,
-                    &stream,
-                    t_near,
-                    t_far,
-                    hits.first().map(|h| h.t),
-                    &mut samples,
-                );
-                pack_bits(
-                    samples.iter().map(|&t| alpha(t, &t_hits, h, c.schedule.alpha)),
-                    &mut out.alpha,
-                    n_samples,
-                );
-                if c.store_sample_t {
-                    out.sample_t.extend_from_slice(&samples);
+                let full = c.store_sample_t || (c.schedule.alpha == AlphaMode::AllHits && hits.len() > 1);
+                match hits.first() {
+                    _ if full => {
+                        let t_hit = hits.first().map(|h| h.t);
+                        draw_samples(&c.schedule, &stream, t_near, t_far, t_hit, &mut samples);
+                        let alphas = samples.iter().map(|&t| alpha(t, &t_hits, h, c.schedule.alpha));
+                        pack_bits(alphas, &mut out.alpha, n_samples);
+                        if c.store_sample_t {
+                            out.sample_t.extend_from_slice(&samples);
+                        }
+                    }
+                    // One surface: the opaque samples are one run, found without drawing them all.
+                    Some(hit) => {
+                        let (first, count) = first_hit_alpha_run(&c.schedule, &stream, t_near, t_far, hit.t);
+                        pack_run(first, count, &mut out.alpha, n_samples);
+                    }
+                    // A miss is transparent everywhere, whatever its samples.
+                    None => pack_run(0, 0, &mut out.alpha, n_samples),
                 }
                 out.origins.extend_from_slice(&ray.origin.to_array());
                 out.dirs.extend_from_slice(&ray.dir.to_array());
@@ -675,18 +679,17 @@ fn write_scene(
             ));
         }
         let meta = shard_metadata(ctx, scene, &mesh_sha, views.start, views.len());
-        let bytes = shard::encode(&tensors, meta);
+        let (bytes, data_sha256) = shard::encode(&tensors, meta);
         let file = format!("shards/shard_{shard_index:04}.safetensors");
         write_file(&tmp.join(&file), &bytes)?;
         write_s += t1.elapsed().as_secs_f64();
-        use sha2::Digest;
         shards.push(ShardRecord {
             file,
             first_view: views.start,
             n_views: views.len(),
             rays: n_rays as u64,
             bytes: bytes.len() as u64,
-            sha256: shard::hex(&sha2::Sha256::digest(&bytes)),
+            data_sha256,
         });
         counts.rays += n_rays as u64;
         counts.hit_rays += outs.iter().map(|t| t.n_hit).sum::<u64>();
