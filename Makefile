@@ -5,7 +5,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 BIN    := target/release/mesh2nerf
 
-.PHONY: all build bake bake-shared test venv lock-check lock-update clean fixtures
+.PHONY: all build bake bake-shared test venv lock-check lock-update bench bench-bake clean fixtures
 
 all: build
 
@@ -30,6 +30,13 @@ $(VENV)/.stamp: tests/requirements.txt
 ## Unit and integration tests, including the Embree agreement on the shared meshes.
 test: venv
 	MESH2NERF_PYTHON=$(abspath $(PY)) $(CARGO) test --release --locked
+	$(BIN) lock --check
+
+## Benchmarks (numbers go to BENCHMARKS.md with the command that produced them).
+bench: bench-bake
+
+bench-bake:
+	$(CARGO) bench --locked --bench bake
 
 lock-check: build
 	$(BIN) lock --check
