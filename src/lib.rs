@@ -15,3 +15,4 @@ pub mod rng;
 pub mod shade;
 pub mod shard;
 pub mod supervision;
+pub mod eval;

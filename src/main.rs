@@ -42,6 +42,13 @@ enum Command {
     Inspect { path: PathBuf },
     /// Check or update datasets.lock against the inputs of every manifest.
     Lock(LockArgs),
+    /// Draw a figure (a JSON `Figure` of measured series) as STEM.png and STEM.svg.
+    Chart {
+        #[arg(long)]
+        figure: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Write the embedded procedural dataset.
     Generate {
         #[arg(long)]
@@ -164,6 +171,7 @@ fn main() -> ExitCode {
         Command::Raycast(a) => cmd_raycast(a).map(|_| ExitCode::SUCCESS),
         Command::Inspect { path } => cmd_inspect(&path).map(|_| ExitCode::SUCCESS),
         Command::Lock(a) => cmd_lock(a),
+        Command::Chart { figure, out } => cmd_chart(&figure, &out).map(|_| ExitCode::SUCCESS),
         Command::Generate { out, seed, n_cars } => datagen::generate(&out, &datagen::DatasetSpec { seed, n_cars })
             .map(|files| {
                 eprintln!("wrote {} files under {}", files.len(), out.display());
@@ -542,6 +550,15 @@ fn cmd_inspect(path: &Path) -> Result<()> {
         reader.verify()?;
     }
     println!("  all shard checksums ok");
+    Ok(())
+}
+
+fn cmd_chart(figure: &Path, out: &Path) -> Result<()> {
+    let text = std::fs::read_to_string(figure).with_context(|| format!("cannot read {}", figure.display()))?;
+    let f: mesh2nerf::eval::chart::Figure =
+        serde_json::from_str(&text).with_context(|| format!("{}: not a figure", figure.display()))?;
+    let (svg, png) = mesh2nerf::eval::chart::draw(&f, out)?;
+    eprintln!("wrote {} and {}", svg.display(), png.display());
     Ok(())
 }
 

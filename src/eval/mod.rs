@@ -1,0 +1,3 @@
+//! Evaluation, reports and charts. For now: charts of measured data (benchmarks).
+
+pub mod chart;
