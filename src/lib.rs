@@ -6,6 +6,7 @@
 pub mod bake;
 pub mod camera;
 pub mod datagen;
+pub mod eval;
 pub mod geom;
 pub mod manifest;
 pub mod mesh;
@@ -15,4 +16,3 @@ pub mod rng;
 pub mod shade;
 pub mod shard;
 pub mod supervision;
-pub mod eval;

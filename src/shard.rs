@@ -76,6 +76,23 @@ pub struct Tensor {
 }
 
 impl Tensor {
+    /// A float tensor of `dtype` (F32 or F16) from values, converted straight into bytes.
+    pub fn floats(name: &str, shape: &[usize], dtype: Dtype, values: impl Iterator<Item = f32>) -> Tensor {
+        let n: usize = shape.iter().product();
+        let mut data = Vec::with_capacity(n * dtype.size());
+        match dtype {
+            Dtype::F32 => values.for_each(|v| data.extend_from_slice(&v.to_le_bytes())),
+            Dtype::F16 => values.for_each(|v| data.extend_from_slice(&half::f16::from_f32(v).to_le_bytes())),
+            other => panic!("Tensor::floats needs a float dtype, got {other:?}"),
+        }
+        Tensor {
+            name: name.into(),
+            dtype,
+            shape: shape.to_vec(),
+            data,
+        }
+    }
+
     pub fn f32(name: &str, shape: &[usize], values: &[f32]) -> Tensor {
         Tensor {
             name: name.into(),
@@ -117,16 +134,16 @@ impl Tensor {
     }
 }
 
-/// Serialises tensors and string metadata into safetensors bytes; returns them with the data
-/// section's sha256 (also recorded in the metadata). Output is a pure function of the arguments
-/// (metadata is a sorted map; tensors keep the given order).
-pub fn encode(tensors: &[Tensor], mut metadata: BTreeMap<String, String>) -> (Vec<u8>, String) {
+/// The safetensors header (length prefix included) for `tensors` and `metadata`, and the data
+/// section's sha256, which the header records. A pure function of the arguments (metadata is a
+/// sorted map; tensors keep the given order).
+pub fn encode_header(tensors: &[Tensor], mut metadata: BTreeMap<String, String>) -> (Vec<u8>, String) {
     let mut hasher = Sha256::new();
     for t in tensors {
-        debug_assert_eq!(
+        assert_eq!(
             t.data.len(),
             t.shape.iter().product::<usize>() * t.dtype.size(),
-            "{}",
+            "tensor {} has the wrong size",
             t.name
         );
         hasher.update(&t.data);
@@ -148,18 +165,38 @@ pub fn encode(tensors: &[Tensor], mut metadata: BTreeMap<String, String>) -> (Ve
         );
         offset = end;
     }
-    let mut header = serde_json::to_vec(&header).expect("json serialises");
+    let mut json = serde_json::to_vec(&header).expect("json serialises");
     // Pad with spaces so the data section starts 8-byte aligned, as the reference writer does.
-    while (8 + header.len()) % 8 != 0 {
-        header.push(b' ');
+    while (8 + json.len()) % 8 != 0 {
+        json.push(b' ');
     }
-    let mut out = Vec::with_capacity(8 + header.len() + offset);
-    out.extend_from_slice(&(header.len() as u64).to_le_bytes());
-    out.extend_from_slice(&header);
+    let mut out = Vec::with_capacity(8 + json.len());
+    out.extend_from_slice(&(json.len() as u64).to_le_bytes());
+    out.extend_from_slice(&json);
+    (out, data_sha256)
+}
+
+/// The whole file in memory (tests and small shards).
+pub fn encode(tensors: &[Tensor], metadata: BTreeMap<String, String>) -> (Vec<u8>, String) {
+    let (mut out, sha) = encode_header(tensors, metadata);
     for t in tensors {
         out.extend_from_slice(&t.data);
     }
-    (out, data_sha256)
+    (out, sha)
+}
+
+/// Writes a shard to `path` without assembling it in memory; returns its size and data sha256.
+/// Not synced: callers publish whole folders atomically.
+pub fn write(path: &Path, tensors: &[Tensor], metadata: BTreeMap<String, String>) -> std::io::Result<(u64, String)> {
+    let (header, sha) = encode_header(tensors, metadata);
+    let mut f = std::fs::File::create(path)?;
+    f.write_all(&header)?;
+    let mut len = header.len() as u64;
+    for t in tensors {
+        f.write_all(&t.data)?;
+        len += t.data.len() as u64;
+    }
+    Ok((len, sha))
 }
 
 pub fn hex(bytes: &[u8]) -> String {
@@ -399,6 +436,16 @@ mod tests {
         meta.insert("k".into(), "v".into());
         let (bytes, data_sha) = encode(&t, meta);
         write_atomic(&p, &bytes).unwrap();
+        let streamed = dir.path().join("streamed.safetensors");
+        let mut meta2 = BTreeMap::new();
+        meta2.insert("k".into(), "v".into());
+        let (len, sha2) = write(&streamed, &t, meta2).unwrap();
+        assert_eq!(
+            std::fs::read(&streamed).unwrap(),
+            bytes,
+            "streamed and in-memory shards are identical"
+        );
+        assert_eq!((len, sha2), (bytes.len() as u64, data_sha.clone()));
         let mut r = ShardReader::open(&p).unwrap();
         r.verify().unwrap();
         assert_eq!(r.read_f32("a").unwrap()[5], f32::INFINITY);

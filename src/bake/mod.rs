@@ -351,12 +351,22 @@ impl SceneCtx<'_> {
     }
 }
 
+/// Writes a file inside a scene's temporary folder. Not synced one by one: [`publish`] flushes the
+/// whole file system once (`syncfs`) before the folder is renamed into place, which costs one
+/// flush per scene instead of one per file.
 fn write_file(path: &Path, bytes: &[u8]) -> Result<(), String> {
-    use std::io::Write;
-    let mut f = std::fs::File::create(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    f.write_all(bytes)
-        .and_then(|_| f.sync_all())
-        .map_err(|e| format!("{}: {e}", path.display()))
+    std::fs::write(path, bytes).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+/// Flushes every dirty page of the file system that holds `dir` (Linux `syncfs`).
+fn sync_file_system(dir: &Path) -> std::io::Result<()> {
+    use std::os::fd::AsRawFd;
+    let f = std::fs::File::open(dir)?;
+    // SAFETY: a valid, open file descriptor for the duration of the call.
+    if unsafe { libc::syncfs(f.as_raw_fd()) } != 0 {
+        return Err(std::io::Error::last_os_error());
+    }
+    f.sync_all()
 }
 
 fn mkdir(path: &Path) -> Result<(), String> {
@@ -513,7 +523,7 @@ fn check_against_lock(
 /// Moves a complete temporary folder into place, replacing an older bake of the scene.
 fn publish(tmp: &Path, final_dir: &Path, out: &Path) -> Result<(), String> {
     let sync_dir = |d: &Path| std::fs::File::open(d).and_then(|f| f.sync_all());
-    sync_dir(tmp).map_err(|e| format!("{}: {e}", tmp.display()))?;
+    sync_file_system(tmp).map_err(|e| format!("{}: {e}", tmp.display()))?;
     if final_dir.exists() {
         let name = final_dir
             .file_name()
@@ -645,26 +655,25 @@ fn write_scene(
             })
             .collect::<Result<Vec<()>, String>>()?;
 
-        // 3. The shard: tensors concatenated in ray order.
-        let cat_f =
-            |f: fn(&TileOut) -> &Vec<f32>| -> Vec<f32> { outs.iter().flat_map(|t| f(t).iter().copied()).collect() };
+        // 3. The shard: tensors concatenated in ray order, converted to bytes in one pass.
         let n_rays: usize = outs.iter().map(|t| t.pixel.len() / 3).sum();
         let kmax = c.max_hits as usize;
-        let float = |name: &str, cols: usize, v: &[f32]| match c.color_dtype {
-            FloatDtype::F16 => Tensor::f16(name, &[n_rays, cols], v),
-            FloatDtype::F32 => Tensor::f32(name, &[n_rays, cols], v),
+        let cat = |f: fn(&TileOut) -> &Vec<f32>| outs.iter().flat_map(move |t| f(t).iter().copied());
+        let color = match c.color_dtype {
+            FloatDtype::F16 => shard::Dtype::F16,
+            FloatDtype::F32 => shard::Dtype::F32,
         };
         let mut tensors = vec![
-            Tensor::f32("origins", &[n_rays, 3], &cat_f(|t| &t.origins)),
-            Tensor::f32("dirs", &[n_rays, 3], &cat_f(|t| &t.dirs)),
+            Tensor::floats("origins", &[n_rays, 3], shard::Dtype::F32, cat(|t| &t.origins)),
+            Tensor::floats("dirs", &[n_rays, 3], shard::Dtype::F32, cat(|t| &t.dirs)),
             Tensor::u32(
                 "pixel",
                 &[n_rays, 3],
                 &outs.iter().flat_map(|t| t.pixel.iter().copied()).collect::<Vec<_>>(),
             ),
-            Tensor::f32("hit_t", &[n_rays, kmax], &cat_f(|t| &t.hit_t)),
-            float("hit_rgb", 3, &cat_f(|t| &t.rgb)),
-            float("hit_normal", 3, &cat_f(|t| &t.normal)),
+            Tensor::floats("hit_t", &[n_rays, kmax], shard::Dtype::F32, cat(|t| &t.hit_t)),
+            Tensor::floats("hit_rgb", &[n_rays, 3], color, cat(|t| &t.rgb)),
+            Tensor::floats("hit_normal", &[n_rays, 3], color, cat(|t| &t.normal)),
             Tensor::u8(
                 "sample_alpha",
                 &[n_rays, c.schedule.n_samples().div_ceil(8)],
@@ -672,23 +681,24 @@ fn write_scene(
             ),
         ];
         if c.store_sample_t {
-            tensors.push(Tensor::f32(
+            tensors.push(Tensor::floats(
                 "sample_t",
                 &[n_rays, c.schedule.n_samples()],
-                &cat_f(|t| &t.sample_t),
+                shard::Dtype::F32,
+                cat(|t| &t.sample_t),
             ));
         }
         let meta = shard_metadata(ctx, scene, &mesh_sha, views.start, views.len());
-        let (bytes, data_sha256) = shard::encode(&tensors, meta);
         let file = format!("shards/shard_{shard_index:04}.safetensors");
-        write_file(&tmp.join(&file), &bytes)?;
+        let (bytes, data_sha256) = shard::write(&tmp.join(&file), &tensors, meta)
+            .map_err(|e| format!("{}: {e}", tmp.join(&file).display()))?;
         write_s += t1.elapsed().as_secs_f64();
         shards.push(ShardRecord {
             file,
             first_view: views.start,
             n_views: views.len(),
             rays: n_rays as u64,
-            bytes: bytes.len() as u64,
+            bytes,
             data_sha256,
         });
         counts.rays += n_rays as u64;

@@ -66,18 +66,24 @@ const COLORS: [RGBColor; 6] = [
 fn register_font() -> Result<(), ChartError> {
     static DONE: std::sync::OnceLock<Result<(), String>> = std::sync::OnceLock::new();
     DONE.get_or_init(|| {
-        let path = std::env::var("MESH2NERF_FONT").unwrap_or_else(|_| "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf".into());
+        let path = std::env::var("MESH2NERF_FONT")
+            .unwrap_or_else(|_| "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf".into());
         let bytes = std::fs::read(&path).map_err(|e| format!("{path}: {e} (set MESH2NERF_FONT to a .ttf file)"))?;
         plotters::style::register_font("sans-serif", FontStyle::Normal, Box::leak(bytes.into_boxed_slice()))
             .map_err(|_| format!("{path}: not a usable TrueType font"))
     })
     .clone()
-    .map_err(|message| ChartError::Io { path: PathBuf::from("font"), message })
+    .map_err(|message| ChartError::Io {
+        path: PathBuf::from("font"),
+        message,
+    })
 }
 
 fn range(values: impl Iterator<Item = f64>, log: bool) -> Option<(f64, f64)> {
     let v: Vec<f64> = values.filter(|x| x.is_finite() && (!log || *x > 0.0)).collect();
-    let (lo, hi) = v.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| (a.min(x), b.max(x)));
+    let (lo, hi) = v
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| (a.min(x), b.max(x)));
     if !lo.is_finite() {
         return None;
     }
@@ -95,7 +101,11 @@ fn draw_panel<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, c: &Chart) -> R
     let (x0, x1) = range(xs, c.log_x).ok_or("no finite x values")?;
     let (y0, y1) = range(ys, c.log_y).ok_or("no finite y values")?;
     let mut builder = ChartBuilder::on(area);
-    builder.caption(&c.title, ("sans-serif", 18)).margin(12).x_label_area_size(40).y_label_area_size(70);
+    builder
+        .caption(&c.title, ("sans-serif", 18))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(70);
     macro_rules! body {
         ($chart:expr) => {{
             let mut chart = $chart.map_err(|e| e.to_string())?;
@@ -110,7 +120,9 @@ fn draw_panel<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, c: &Chart) -> R
                 let color = COLORS[i % COLORS.len()];
                 let pts: Vec<(f64, f64)> = s.points.iter().map(|p| (p[0], p[1])).collect();
                 if !s.points_only {
-                    chart.draw_series(LineSeries::new(pts.clone(), color.stroke_width(2))).map_err(|e| e.to_string())?;
+                    chart
+                        .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))
+                        .map_err(|e| e.to_string())?;
                 }
                 chart
                     .draw_series(pts.iter().map(|&p| Circle::new(p, 4, color.filled())))
@@ -119,7 +131,11 @@ fn draw_panel<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, c: &Chart) -> R
                     .legend(move |(x, y)| Circle::new((x + 10, y), 4, color.filled()));
                 for (p, label) in pts.iter().zip(&s.labels) {
                     chart
-                        .draw_series(std::iter::once(Text::new(label.clone(), *p, ("sans-serif", 11).into_font().color(&color))))
+                        .draw_series(std::iter::once(Text::new(
+                            label.clone(),
+                            *p,
+                            ("sans-serif", 11).into_font().color(&color),
+                        )))
                         .map_err(|e| e.to_string())?;
                 }
             }
@@ -142,17 +158,28 @@ fn draw_panel<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, c: &Chart) -> R
 }
 
 fn draw_figure<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, f: &Figure) -> Result<(), ChartError> {
-    let err = |message: String| ChartError::Data { title: f.title.clone(), message };
+    let err = |message: String| ChartError::Data {
+        title: f.title.clone(),
+        message,
+    };
     root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
     let (top, body) = root.split_vertically(if f.caption.is_some() { 56 } else { 36 });
-    top.draw(&Text::new(f.title.clone(), (12, 8), ("sans-serif", 20))).map_err(|e| err(e.to_string()))?;
+    top.draw(&Text::new(f.title.clone(), (12, 8), ("sans-serif", 20)))
+        .map_err(|e| err(e.to_string()))?;
     if let Some(c) = &f.caption {
-        top.draw(&Text::new(c.clone(), (12, 34), ("sans-serif", 12).into_font().color(&RGBColor(90, 90, 90))))
-            .map_err(|e| err(e.to_string()))?;
+        top.draw(&Text::new(
+            c.clone(),
+            (12, 34),
+            ("sans-serif", 12).into_font().color(&RGBColor(90, 90, 90)),
+        ))
+        .map_err(|e| err(e.to_string()))?;
     }
     let panels = body.split_evenly((1, f.panels.len().max(1)));
     for (area, c) in panels.iter().zip(&f.panels) {
-        draw_panel(area, c).map_err(|m| ChartError::Data { title: c.title.clone(), message: m })?;
+        draw_panel(area, c).map_err(|m| ChartError::Data {
+            title: c.title.clone(),
+            message: m,
+        })?;
     }
     root.present().map_err(|e| err(e.to_string()))
 }
@@ -160,7 +187,10 @@ fn draw_figure<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, f: &Figure) -> 
 /// Draws `figure` to `<stem>.svg` and `<stem>.png` (about 560 px per panel).
 pub fn draw(figure: &Figure, stem: &Path) -> Result<(PathBuf, PathBuf), ChartError> {
     if figure.panels.is_empty() {
-        return Err(ChartError::Data { title: figure.title.clone(), message: "no panels".into() });
+        return Err(ChartError::Data {
+            title: figure.title.clone(),
+            message: "no panels".into(),
+        });
     }
     register_font()?;
     let size = (560 * figure.panels.len() as u32, 460);
@@ -170,7 +200,10 @@ pub fn draw(figure: &Figure, stem: &Path) -> Result<(PathBuf, PathBuf), ChartErr
     let mut buf = vec![0u8; (size.0 * size.1 * 3) as usize];
     draw_figure(BitMapBackend::with_buffer(&mut buf, size).into_drawing_area(), figure)?;
     let img = image::RgbImage::from_raw(size.0, size.1, buf).expect("buffer matches the size");
-    img.save(&png).map_err(|e| ChartError::Io { path: png.clone(), message: e.to_string() })?;
+    img.save(&png).map_err(|e| ChartError::Io {
+        path: png.clone(),
+        message: e.to_string(),
+    })?;
     Ok((svg, png))
 }
 
@@ -191,7 +224,12 @@ mod tests {
                     y_label: "y".into(),
                     log_x: true,
                     log_y: false,
-                    series: vec![Series { name: "s".into(), points: vec![[1.0, 2.0], [10.0, 3.0]], labels: vec!["p".into(), "q".into()], points_only: false }],
+                    series: vec![Series {
+                        name: "s".into(),
+                        points: vec![[1.0, 2.0], [10.0, 3.0]],
+                        labels: vec!["p".into(), "q".into()],
+                        points_only: false,
+                    }],
                 },
                 Chart {
                     title: "b".into(),
@@ -199,7 +237,12 @@ mod tests {
                     y_label: "y".into(),
                     log_x: false,
                     log_y: true,
-                    series: vec![Series { name: "t".into(), points: vec![[0.0, 1e-5], [1.0, 1e-3]], labels: vec![], points_only: true }],
+                    series: vec![Series {
+                        name: "t".into(),
+                        points: vec![[0.0, 1e-5], [1.0, 1e-3]],
+                        labels: vec![],
+                        points_only: true,
+                    }],
                 },
             ],
         };

@@ -300,14 +300,22 @@ impl Mesh {
 }
 
 /// Decodes an image into a texture. `name` is used in messages.
+///
+/// JPEGs go through libjpeg-turbo (vendored by the `mozjpeg` crate, ISLOW DCT, fancy upsampling),
+/// which gives exactly the texels PIL (and so PyTorch3D and Blender) sees; the `image` crate's
+/// zune-jpeg differs in 12-30% of texels by up to 5/255. Everything else goes through `image`.
 pub(crate) fn decode_texture(bytes: &[u8], name: &str) -> Result<Texture, String> {
-    let img = image::load_from_memory(bytes).map_err(|e| format!("cannot decode image: {e}"))?;
-    let rgb = img.to_rgb32f();
-    let (width, height) = rgb.dimensions();
+    let (width, height, texels) = if bytes.starts_with(&[0xFF, 0xD8, 0xFF]) {
+        decode_jpeg(bytes)?
+    } else {
+        let img = image::load_from_memory(bytes).map_err(|e| format!("cannot decode image: {e}"))?;
+        let rgb = img.to_rgb32f();
+        let (w, h) = rgb.dimensions();
+        (w, h, rgb.pixels().map(|p| p.0).collect())
+    };
     if width == 0 || height == 0 {
         return Err("image is empty".into());
     }
-    let texels = rgb.pixels().map(|p| p.0).collect();
     Ok(Texture {
         name: name.to_string(),
         width,
@@ -316,9 +324,58 @@ pub(crate) fn decode_texture(bytes: &[u8], name: &str) -> Result<Texture, String
     })
 }
 
+/// libjpeg reports errors by unwinding out of its callback; catch that and return the message.
+fn decode_jpeg(bytes: &[u8]) -> Result<(u32, u32, Vec<[f32; 3]>), String> {
+    let result = std::panic::catch_unwind(|| -> std::io::Result<(usize, usize, Vec<[u8; 3]>)> {
+        let mut started = mozjpeg::Decompress::new_mem(bytes)?.rgb()?;
+        let (w, h) = (started.width(), started.height());
+        let px: Vec<[u8; 3]> = started.read_scanlines()?;
+        started.finish()?;
+        Ok((w, h, px))
+    });
+    let (w, h, px) = match result {
+        Ok(Ok(v)) => v,
+        Ok(Err(e)) => return Err(format!("cannot decode JPEG: {e}")),
+        Err(panic) => {
+            let msg = panic
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()));
+            return Err(format!(
+                "cannot decode JPEG: {}",
+                msg.unwrap_or_else(|| "corrupt data".into())
+            ));
+        }
+    };
+    if px.len() != w * h {
+        return Err(format!("cannot decode JPEG: {} pixels for {w}x{h}", px.len()));
+    }
+    let texels = px.iter().map(|p| p.map(|c| c as f32 / 255.0)).collect();
+    Ok((w as u32, h as u32, texels))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn corrupt_and_truncated_jpegs_are_errors_not_crashes() {
+        let cat = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../shared/meshes/polyhaven-concrete_cat_statue/textures/concrete_cat_statue_diff_1k.jpg");
+        let bytes = std::fs::read(&cat).expect("the shared cat texture");
+        let ok = decode_texture(&bytes, "cat").unwrap();
+        assert_eq!((ok.width, ok.height), (1024, 1024));
+        // A JPEG header and nothing else, and one whose entropy-coded data is garbage.
+        let e = decode_texture(&bytes[..600], "cut").unwrap_err();
+        assert!(e.contains("JPEG"), "{e}");
+        let mut garbled = bytes.clone();
+        for b in &mut garbled[2000..] {
+            *b = 0xFF;
+        }
+        // libjpeg may accept garbled scans with warnings; it must not crash either way.
+        let _ = decode_texture(&garbled, "garbled");
+        assert!(decode_texture(&[0xFF, 0xD8, 0xFF, 0xE0, 0, 0], "tiny").is_err());
+    }
 
     fn tetra() -> Mesh {
         let positions = vec![
