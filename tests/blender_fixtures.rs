@@ -8,33 +8,11 @@
 
 mod common;
 
-use std::collections::BTreeMap;
 use std::path::Path;
 
 use common::*;
-use mesh2nerf::bake::outputs::read_depth_exr;
+use mesh2nerf::bake::outputs::{read_depth_exr, read_exr_channels};
 use mesh2nerf::camera::CameraList;
-
-/// Every channel of a (multi-part) EXR by its full name, e.g. `ViewLayer.Depth.Z`.
-fn read_exr_channels(path: &Path) -> (usize, usize, BTreeMap<String, Vec<f32>>) {
-    use exr::prelude::*;
-    let image = read_all_flat_layers_from_file(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let mut out = BTreeMap::new();
-    let (mut w, mut h) = (0, 0);
-    for layer in &image.layer_data {
-        (w, h) = (layer.size.0, layer.size.1);
-        let prefix = layer.attributes.layer_name.as_ref().map(|n| n.to_string());
-        for ch in &layer.channel_data.list {
-            let name = ch.name.to_string();
-            let full = match &prefix {
-                Some(p) if !name.starts_with(p.as_str()) => format!("{p}.{name}"),
-                _ => name,
-            };
-            out.insert(full, ch.sample_data.values_as_f32().collect());
-        }
-    }
-    (w, h, out)
-}
 
 fn quantile(v: &mut [f64], q: f64) -> f64 {
     if v.is_empty() {
@@ -78,7 +56,7 @@ fn compare(fixture: &Path) -> Stats {
     let (mut agree, mut total) = (0usize, 0usize);
     let (mut depth_err, mut color_err) = (Vec::new(), Vec::new());
     for v in 0..cams.cam2world_opencv.len() {
-        let (w, h, ch) = read_exr_channels(&fixture.join(format!("view_{v:03}.exr")));
+        let (w, h, ch) = read_exr_channels(&fixture.join(format!("view_{v:03}.exr"))).unwrap();
         assert_eq!((w as u32, h as u32), (k.width, k.height));
         let z = &ch["ViewLayer.Depth.Z"];
         let diff: Vec<&Vec<f32>> = ["R", "G", "B"]

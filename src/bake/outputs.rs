@@ -65,6 +65,28 @@ pub fn read_depth_exr(path: &Path) -> Result<(u32, u32, Vec<f32>), String> {
     Ok((size.0 as u32, size.1 as u32, values))
 }
 
+/// Every channel of a (multi-part) EXR by its full name, e.g. `ViewLayer.Depth.Z` in Blender's
+/// multilayer files; returns (width, height, channels).
+pub fn read_exr_channels(path: &Path) -> Result<(usize, usize, std::collections::BTreeMap<String, Vec<f32>>), String> {
+    use exr::prelude::*;
+    let image = read_all_flat_layers_from_file(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let mut out = std::collections::BTreeMap::new();
+    let (mut w, mut h) = (0, 0);
+    for layer in &image.layer_data {
+        (w, h) = (layer.size.0, layer.size.1);
+        let prefix = layer.attributes.layer_name.as_ref().map(|n| n.to_string());
+        for ch in &layer.channel_data.list {
+            let name = ch.name.to_string();
+            let full = match &prefix {
+                Some(p) if !name.starts_with(p.as_str()) => format!("{p}.{name}"),
+                _ => name,
+            };
+            out.insert(full, ch.sample_data.values_as_f32().collect());
+        }
+    }
+    Ok((w, h, out))
+}
+
 fn rows_text<const C: usize>(rows: &[[f64; C]]) -> String {
     rows.iter()
         .map(|r| r.iter().map(|v| format!("{v:.9}")).collect::<Vec<_>>().join(" ") + "\n")

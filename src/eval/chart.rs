@@ -95,6 +95,23 @@ fn range(values: impl Iterator<Item = f64>, log: bool) -> Option<(f64, f64)> {
     })
 }
 
+/// Tick labels that stay readable from 1e-6 to 1e6.
+fn tick(v: f64) -> String {
+    let a = v.abs();
+    if a == 0.0 {
+        "0".into()
+    } else if !(1e-2..1e5).contains(&a) {
+        format!("{v:.1e}")
+    } else if a >= 100.0 {
+        format!("{v:.0}")
+    } else {
+        format!("{:.3}", v)
+            .trim_end_matches('0')
+            .trim_end_matches('.')
+            .to_string()
+    }
+}
+
 fn draw_panel<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, c: &Chart) -> Result<(), String> {
     let xs = c.series.iter().flat_map(|s| s.points.iter().map(|p| p[0]));
     let ys = c.series.iter().flat_map(|s| s.points.iter().map(|p| p[1]));
@@ -113,6 +130,8 @@ fn draw_panel<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, c: &Chart) -> R
                 .configure_mesh()
                 .x_desc(&c.x_label)
                 .y_desc(&c.y_label)
+                .x_label_formatter(&|v| tick(*v))
+                .y_label_formatter(&|v| tick(*v))
                 .label_style(("sans-serif", 12))
                 .draw()
                 .map_err(|e| e.to_string())?;
