@@ -294,3 +294,60 @@ fn srn_spiral_reproduces_ssdnerfs_shipped_poses() {
     };
     assert_eq!(nums(&ours), nums(&shipped));
 }
+
+/// Every scene of the shipped manifests resolves (paths exist, fields valid), and every mesh of
+/// `manifests/shared-real.json` bakes (one small view each) with its own configuration.
+#[test]
+fn the_shipped_manifests_resolve_and_every_shared_scene_bakes() {
+    use mesh2nerf::manifest::{resolve_file, CliOverrides};
+    let cli = CliOverrides::default();
+    let default = resolve_file(&repo().join("manifests/default.json"), &cli).unwrap();
+    assert_eq!(default.scenes.len(), 7);
+    let shared = resolve_file(&repo().join("manifests/shared-real.json"), &cli).unwrap();
+    assert_eq!(shared.scenes.len(), 44);
+    for s in &shared.scenes {
+        assert!(s.mesh.is_file(), "{}: {}", s.name, s.mesh.display());
+    }
+    // The same scenes with one 24² view each: a quick proof that each loads, normalises and bakes.
+    let mut manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(repo().join("manifests/shared-real.json")).unwrap()).unwrap();
+    for scene in manifest["scenes"].as_array_mut().unwrap() {
+        let mesh = repo().join("manifests").join(scene["mesh"].as_str().unwrap());
+        scene["mesh"] = serde_json::json!(mesh.display().to_string());
+        let config = scene["config"].as_object_mut().unwrap();
+        let radius = config
+            .get("cameras")
+            .map(|c| c["radius"].clone())
+            .unwrap_or(serde_json::json!(2.7));
+        config.insert(
+            "cameras".into(),
+            serde_json::json!({"rig": "sphere", "n_views": 1, "radius": radius}),
+        );
+        config.insert(
+            "intrinsics".into(),
+            serde_json::json!({"width": 24, "height": 24, "fov_deg": 60}),
+        );
+    }
+    // In a folder of its own (no datasets.lock above it pins this variant's name).
+    let dir = tempfile::tempdir().unwrap();
+    let m = dir.path().join("shared-small.json");
+    std::fs::write(&m, serde_json::to_string(&manifest).unwrap()).unwrap();
+    let o = run(&[
+        "bake",
+        "--manifest",
+        m.to_str().unwrap(),
+        "--out",
+        dir.path().to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    for s in &shared.scenes {
+        let rec: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(dir.path().join(&s.name).join("scene.json")).unwrap()).unwrap();
+        assert!(
+            rec["counts"]["hit_rays"].as_u64().unwrap() > 20,
+            "{} barely hits: {}",
+            s.name,
+            rec["counts"]
+        );
+    }
+}
