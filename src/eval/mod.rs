@@ -1,3 +1,4 @@
-//! Evaluation, reports and charts. For now: charts of measured data (benchmarks).
+//! Evaluation: image metrics (PSNR, SSIM as scikit-image computes them) and charts of measured data.
 
 pub mod chart;
+pub mod metrics;
