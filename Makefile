@@ -5,7 +5,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 BIN    := target/release/mesh2nerf
 
-.PHONY: all build bake bake-shared test venv lock-check lock-update bench bench-bake clean fixtures
+.PHONY: ssim-fixtures all build bake bake-shared test venv lock-check lock-update bench bench-bake bench-chart bench-blender clean fixtures bench-raycast
 
 all: build
 
@@ -33,16 +33,29 @@ test: venv
 	$(BIN) lock --check
 
 ## Benchmarks (numbers go to BENCHMARKS.md with the command that produced them).
-bench: bench-bake
+bench: bench-bake bench-chart bench-blender bench-raycast
 
 bench-bake:
 	$(CARGO) bench --locked --bench bake
+
+## The speed-vs-accuracy chart, docs/speed-accuracy.{png,svg}, from the Blender fixtures.
+bench-chart:
+	$(CARGO) bench --locked --bench speed_accuracy
+
+## Whole bake per view against Blender's render of the same views (installs bpy: ~1 GB).
+bench-blender: build $(BLENDER_VENV)/.stamp
+	$(BPY) benches/bake_vs_blender.py --bin $(BIN) --out docs/bench-data/bake_vs_blender.json
 
 lock-check: build
 	$(BIN) lock --check
 
 lock-update: build
 	$(BIN) lock --update
+
+## SSIM/PSNR reference values from scikit-image (committed in tests/fixtures/ssim/).
+ssim-fixtures: venv
+	$(VENV)/bin/pip install --quiet --disable-pip-version-check scikit-image==0.25.2 pillow==13.0.0
+	$(PY) tests/crosscheck/ssim_reference.py
 
 clean:
 	rm -rf target out data $(VENV)
@@ -90,3 +103,14 @@ fixtures: $(BLENDER_VENV)/.stamp
 .PHONY: fixtures-compare
 fixtures-compare: build $(BLENDER_VENV)/.stamp
 	$(BPY) tests/crosscheck/compare_blender.py --fixtures $(BLENDER_FIXTURES) --bin $(BIN)
+
+## Ray casting against Embree, same mesh and rays: ours vs native Embree (benches/embree_native.c on
+## Debian's libembree-dev, Embree 3) vs embreex, camera and incoherent rays, 1 and 2 threads
+## (1-4 minutes on 2 cores: it waits for other processes to go idle; JSON to
+## docs/bench-data/raycast.json, Markdown table on stdout).
+bench-raycast: build venv
+	@if [ ! -d /usr/include/embree3 ] && [ ! -d /usr/include/embree4 ]; then \
+	  echo "installing libembree-dev"; \
+	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libembree-dev; \
+	fi
+	$(PY) benches/raycast_compare.py --out docs/bench-data/raycast.json

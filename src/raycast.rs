@@ -108,6 +108,17 @@ fn definite_direction(d: Vec3A) -> Vec3A {
     d + Vec3A::ZERO
 }
 
+/// obvhs's box test clamps a box's entry distance to at least 1e-4 (an absolute `EPSILON` in
+/// `cwbvh/node.rs`), so a surface closer than that to the origin is never reached. Tracing
+/// from a point [`LEAD`] (in units of t) behind the origin and subtracting it again moves every
+/// hit past that clamp; the shifted origin is the ray the watertight test then sees exactly.
+const LEAD: f32 = 1e-3;
+
+#[inline(always)]
+fn lead_in(o: Vec3A, d: Vec3A) -> (Vec3A, f32) {
+    (o - d * LEAD, LEAD)
+}
+
 impl Shear {
     #[inline(always)]
     fn new(origin: Vec3A, dir: Vec3A) -> Shear {
@@ -209,8 +220,9 @@ impl RayCaster {
     #[inline]
     pub fn closest(&self, origin: Vec3, dir: Vec3, t_max: f32) -> Option<Hit> {
         let (o, d) = (Vec3A::from(origin), definite_direction(Vec3A::from(dir)));
+        let (o, lead) = lead_in(o, d);
         let shear = Shear::new(o, d);
-        let ray = obvhs::ray::Ray::new(o, d, 0.0, t_max);
+        let ray = obvhs::ray::Ray::new(o, d, lead, t_max + lead);
         let mut hit = RayHit::none();
         let mut best = (0.0f32, 0.0f32);
         self.bvh.ray_traverse(ray, &mut hit, |r, id| {
@@ -222,8 +234,8 @@ impl RayCaster {
                 None => f32::INFINITY,
             }
         });
-        (hit.t < t_max).then(|| Hit {
-            t: hit.t,
+        (hit.t < t_max + lead).then(|| Hit {
+            t: hit.t - lead,
             tri: self.tri_ids[hit.primitive_id as usize],
             u: best.0,
             v: best.1,
@@ -247,15 +259,16 @@ impl RayCaster {
             return;
         }
         let (o, d) = (Vec3A::from(origin), definite_direction(Vec3A::from(dir)));
+        let (o, lead) = lead_in(o, d);
         let shear = Shear::new(o, d);
-        let ray = obvhs::ray::Ray::new(o, d, 0.0, t_max);
+        let ray = obvhs::ray::Ray::new(o, d, lead, t_max + lead);
         let mut hit = RayHit::none();
         self.bvh.ray_traverse(ray, &mut hit, |r, id| {
             if let Some((t, u, v)) = intersect_watertight(&shear, &self.corners[id], r.tmin, r.tmax) {
                 insert_distinct(
                     out,
                     Hit {
-                        t,
+                        t: t - lead,
                         tri: self.tri_ids[id],
                         u,
                         v,
@@ -265,7 +278,7 @@ impl RayCaster {
             }
             if out.len() == k {
                 // Slightly beyond the k-th distance, so exact ties still reach the closure.
-                out[k - 1].t * (1.0 + 8.0 * f32::EPSILON)
+                (out[k - 1].t + lead) * (1.0 + 8.0 * f32::EPSILON)
             } else {
                 f32::INFINITY
             }
@@ -339,13 +352,20 @@ fn build_padded_cwbvh(tris: &[Triangle], params: BvhBuildParams) -> CwBvh {
 
 /// Brute-force reference: every triangle tested with the same watertight test. For tests only.
 pub fn brute_force_closest(positions: &[Vec3], triangles: &[[u32; 3]], origin: Vec3, dir: Vec3) -> Option<Hit> {
-    let shear = Shear::new(Vec3A::from(origin), definite_direction(Vec3A::from(dir)));
+    let d = definite_direction(Vec3A::from(dir));
+    let (o, lead) = lead_in(Vec3A::from(origin), d);
+    let shear = Shear::new(o, d);
     let mut best: Option<Hit> = None;
     for (i, t) in triangles.iter().enumerate() {
         let c = t.map(|i| Vec3A::from(positions[i as usize]));
-        let t_max = best.map_or(f32::INFINITY, |h| h.t);
-        if let Some((t, u, v)) = intersect_watertight(&shear, &c, 0.0, t_max) {
-            best = Some(Hit { t, tri: i as u32, u, v });
+        let t_max = best.map_or(f32::INFINITY, |h| h.t + lead);
+        if let Some((t, u, v)) = intersect_watertight(&shear, &c, lead, t_max) {
+            best = Some(Hit {
+                t: t - lead,
+                tri: i as u32,
+                u,
+                v,
+            });
         }
     }
     best
@@ -353,13 +373,20 @@ pub fn brute_force_closest(positions: &[Vec3], triangles: &[[u32; 3]], origin: V
 
 /// Brute-force reference for [`RayCaster::hits`]: every candidate, sorted, then distinct. For tests.
 pub fn brute_force_hits(positions: &[Vec3], triangles: &[[u32; 3]], origin: Vec3, dir: Vec3, k: usize) -> Vec<Hit> {
-    let shear = Shear::new(Vec3A::from(origin), definite_direction(Vec3A::from(dir)));
+    let d = definite_direction(Vec3A::from(dir));
+    let (o, lead) = lead_in(Vec3A::from(origin), d);
+    let shear = Shear::new(o, d);
     let mut all: Vec<Hit> = triangles
         .iter()
         .enumerate()
         .filter_map(|(i, t)| {
             let c = t.map(|i| Vec3A::from(positions[i as usize]));
-            intersect_watertight(&shear, &c, 0.0, f32::INFINITY).map(|(t, u, v)| Hit { t, tri: i as u32, u, v })
+            intersect_watertight(&shear, &c, lead, f32::INFINITY).map(|(t, u, v)| Hit {
+                t: t - lead,
+                tri: i as u32,
+                u,
+                v,
+            })
         })
         .collect();
     all.sort_unstable_by(|a, b| a.t.total_cmp(&b.t).then(a.tri.cmp(&b.tri)));
@@ -498,6 +525,43 @@ mod tests {
             }
         }
         assert_eq!(misses, 0);
+    }
+
+    #[test]
+    fn surfaces_next_to_the_origin_are_found() {
+        // obvhs skips boxes that end within 1e-4 (absolute) of the origin: a flat patch of tiny
+        // triangles closer than that must still be hit, by closest and k-hit queries alike.
+        let n = 20u32;
+        let mut p = Vec::new();
+        for i in 0..=n {
+            for j in 0..=n {
+                p.push(Vec3::new(
+                    (i as f32 / n as f32 - 0.5) * 2e-4,
+                    (j as f32 / n as f32 - 0.5) * 2e-4,
+                    0.0,
+                ));
+            }
+        }
+        let id = |i: u32, j: u32| i * (n + 1) + j;
+        let t: Vec<[u32; 3]> = (0..n)
+            .flat_map(|i| {
+                (0..n).flat_map(move |j| {
+                    [
+                        [id(i, j), id(i + 1, j), id(i + 1, j + 1)],
+                        [id(i, j), id(i + 1, j + 1), id(i, j + 1)],
+                    ]
+                })
+            })
+            .collect();
+        let rc = RayCaster::build(&p, &t, BvhPreset::MediumBuild);
+        let mut hits = Vec::new();
+        for gap in [1e-6f32, 1e-5, 5e-5, 2e-4] {
+            let o = Vec3::new(3.3e-6, -1.7e-6, -gap);
+            let h = rc.closest(o, Vec3::Z, f32::INFINITY).expect("the patch is right ahead");
+            assert!((h.t - gap).abs() < 1e-8, "gap {gap}: t {}", h.t);
+            rc.hits(o, Vec3::Z, f32::INFINITY, 4, &mut hits);
+            assert_eq!(hits.len(), 1, "gap {gap}");
+        }
     }
 
     #[test]
