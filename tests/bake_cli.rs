@@ -27,15 +27,7 @@ fn default_manifest_bakes_every_scene_with_consistent_files() {
     let out = dir.path().join("out");
     let manifest = repo().join("manifests/default.json");
     // The real default manifest, generated data included, into a temporary output folder.
-    let o = run(&[
-        "bake",
-        "--manifest",
-        manifest.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--quiet",
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    bake_ok(&manifest, Some(&out), &[]);
     for scene in [
         "car_000",
         "car_001",
@@ -127,8 +119,7 @@ fn python_recomputes_the_baked_alphas_from_sample_t() {
         &[("car", &data.join("cars/car_000.obj"))],
         r#"{"samples": {"store_sample_t": true, "alpha": "first_hit"}}"#,
     );
-    let o = run(&["bake", "--manifest", m.to_str().unwrap(), "--quiet"]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    bake_ok(&m, None, &[]);
     let r = python_json(
         "read_shard.py",
         &[dir
@@ -161,15 +152,7 @@ fn the_alpha_shortcut_bakes_the_same_bits_as_drawing_every_sample() {
         );
         let m = write_manifest(dir.path(), &name, &[("car", &mesh)], &defaults);
         let out = dir.path().join(&name);
-        let o = run(&[
-            "bake",
-            "--manifest",
-            m.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--quiet",
-        ]);
-        assert!(o.status.success(), "{}", stderr(&o));
+        bake_ok(&m, Some(&out), &[]);
         let mut r = ShardReader::open(&out.join("car/shards/shard_0000.safetensors")).unwrap();
         bits.push(r.read_raw("sample_alpha").unwrap());
     }
@@ -265,15 +248,7 @@ fn killed_bakes_leave_no_partial_scene_and_a_rerun_completes_it_exactly() {
         r#"{"cameras": {"rig": "sphere", "n_views": 12, "radius": 2.7}, "intrinsics": {"width": 96, "height": 96, "fov_deg": 50}}"#,
     );
     let reference = dir.path().join("reference");
-    let o = run(&[
-        "bake",
-        "--manifest",
-        m.to_str().unwrap(),
-        "--out",
-        reference.to_str().unwrap(),
-        "--quiet",
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    bake_ok(&m, Some(&reference), &[]);
     let target = dir.path().join("killed");
     for delay_ms in [30u64, 120, 250, 400, 600, 900] {
         let mut child = std::process::Command::new(bin())
@@ -307,15 +282,7 @@ fn killed_bakes_leave_no_partial_scene_and_a_rerun_completes_it_exactly() {
             }
         }
     }
-    let o = run(&[
-        "bake",
-        "--manifest",
-        m.to_str().unwrap(),
-        "--out",
-        target.to_str().unwrap(),
-        "--quiet",
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    bake_ok(&m, Some(&target), &[]);
     assert_same_output(&reference, &target);
 }
 

@@ -126,17 +126,7 @@ pub(super) fn load(path: &Path) -> Result<Mesh, MeshError> {
     materials.push(Material::plain("default", Vec3::ONE));
     material_uv.push((0, None));
 
-    let mut mesh = Mesh {
-        source: path.to_path_buf(),
-        positions: Vec::new(),
-        triangles: Vec::new(),
-        corner_uvs: Vec::new(),
-        corner_normals: Vec::new(),
-        tri_material: Vec::new(),
-        materials,
-        textures,
-        inputs,
-    };
+    let mut mesh = Mesh::with_materials(path, materials, textures, inputs);
 
     // Walk the scene graph (the default scene, else the first, else every root node).
     let roots: Vec<gltf::Node> = match doc.default_scene().or_else(|| doc.scenes().next()) {

@@ -140,6 +140,26 @@ pub struct Mesh {
 }
 
 impl Mesh {
+    /// A mesh with materials and textures but no geometry yet, for loaders to fill.
+    pub(crate) fn with_materials(
+        path: &Path,
+        materials: Vec<Material>,
+        textures: Vec<Texture>,
+        inputs: Vec<PathBuf>,
+    ) -> Mesh {
+        Mesh {
+            source: path.to_path_buf(),
+            positions: Vec::new(),
+            triangles: Vec::new(),
+            corner_uvs: Vec::new(),
+            corner_normals: Vec::new(),
+            tri_material: Vec::new(),
+            materials,
+            textures,
+            inputs,
+        }
+    }
+
     /// Loads an OBJ (with its MTL files and textures) or a glTF / GLB file.
     pub fn load(path: &Path) -> Result<Mesh, MeshError> {
         let ext = path

@@ -102,20 +102,11 @@ pub(super) fn load(path: &Path) -> Result<Mesh, MeshError> {
     let default_material = materials.len() as u32;
     materials.push(Material::plain("default", Vec3::ONE));
 
-    let mut mesh = Mesh {
-        source: path.to_path_buf(),
-        positions: Vec::new(),
-        triangles: Vec::new(),
-        corner_uvs: Vec::new(),
-        corner_normals: Vec::new(),
-        tri_material: Vec::new(),
-        materials,
-        textures,
-        inputs: std::iter::once(path.to_path_buf())
-            .chain(mtl_files.iter().map(|(p, _)| p.clone()))
-            .chain(texture_paths)
-            .collect(),
-    };
+    let inputs = std::iter::once(path.to_path_buf())
+        .chain(mtl_files.iter().map(|(p, _)| p.clone()))
+        .chain(texture_paths)
+        .collect();
+    let mut mesh = Mesh::with_materials(path, materials, textures, inputs);
     for model in &models {
         let m = &model.mesh;
         let base = mesh.positions.len() as u32;

@@ -45,6 +45,19 @@ pub fn run_in(dir: &Path, args: &[&str]) -> Output {
         .expect("the binary runs")
 }
 
+/// `mesh2nerf bake --manifest M [--out DIR] --quiet EXTRA...`, asserting success.
+pub fn bake_ok(manifest: &Path, out: Option<&Path>, extra: &[&str]) -> Output {
+    let mut args = vec!["bake", "--manifest", manifest.to_str().expect("utf-8 path")];
+    if let Some(o) = out {
+        args.extend(["--out", o.to_str().expect("utf-8 path")]);
+    }
+    args.push("--quiet");
+    args.extend_from_slice(extra);
+    let o = run(&args);
+    assert!(o.status.success(), "bake {} failed: {}", manifest.display(), stderr(&o));
+    o
+}
+
 pub fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }
