@@ -137,7 +137,7 @@ impl Tensor {
 /// The safetensors header (length prefix included) for `tensors` and `metadata`, and the data
 /// section's sha256, which the header records. A pure function of the arguments (metadata is a
 /// sorted map; tensors keep the given order).
-pub fn encode_header(tensors: &[Tensor], mut metadata: BTreeMap<String, String>) -> (Vec<u8>, String) {
+pub fn encode_header(tensors: &[Tensor], metadata: BTreeMap<String, String>) -> (Vec<u8>, String) {
     let mut hasher = Sha256::new();
     for t in tensors {
         assert_eq!(
@@ -149,7 +149,18 @@ pub fn encode_header(tensors: &[Tensor], mut metadata: BTreeMap<String, String>)
         hasher.update(&t.data);
     }
     let data_sha256 = hex(&hasher.finalize());
-    metadata.insert("data_sha256".into(), data_sha256.clone());
+    let sizes: Vec<usize> = tensors.iter().map(|t| t.data.len()).collect();
+    (header_bytes(tensors, &sizes, metadata, &data_sha256), data_sha256)
+}
+
+/// The length-prefixed JSON header for tensors of the given byte sizes.
+fn header_bytes(
+    tensors: &[Tensor],
+    sizes: &[usize],
+    mut metadata: BTreeMap<String, String>,
+    data_sha256: &str,
+) -> Vec<u8> {
+    metadata.insert("data_sha256".into(), data_sha256.to_string());
     metadata.insert("format".into(), FORMAT_VERSION.into());
     let mut header = serde_json::Map::new();
     header.insert(
@@ -157,8 +168,8 @@ pub fn encode_header(tensors: &[Tensor], mut metadata: BTreeMap<String, String>)
         serde_json::to_value(&metadata).expect("string map serialises"),
     );
     let mut offset = 0usize;
-    for t in tensors {
-        let end = offset + t.data.len();
+    for (t, size) in tensors.iter().zip(sizes) {
+        let end = offset + size;
         header.insert(
             t.name.clone(),
             serde_json::json!({"dtype": t.dtype.name(), "shape": t.shape, "data_offsets": [offset, end]}),
@@ -173,7 +184,73 @@ pub fn encode_header(tensors: &[Tensor], mut metadata: BTreeMap<String, String>)
     let mut out = Vec::with_capacity(8 + json.len());
     out.extend_from_slice(&(json.len() as u64).to_le_bytes());
     out.extend_from_slice(&json);
-    (out, data_sha256)
+    out
+}
+
+/// A tensor whose bytes are produced on demand, chunk by chunk, so a shard can be written
+/// without ever holding its data in one buffer (the writer asks twice: once to hash, once to
+/// write, and the chunks must be the same both times).
+pub struct TensorSource<'a> {
+    pub name: String,
+    pub dtype: Dtype,
+    pub shape: Vec<usize>,
+    #[allow(clippy::type_complexity)]
+    pub chunks: Box<dyn Fn(&mut dyn FnMut(&[u8])) + Sync + 'a>,
+}
+
+impl TensorSource<'_> {
+    fn n_bytes(&self) -> usize {
+        self.shape.iter().product::<usize>() * self.dtype.size()
+    }
+}
+
+/// Writes a shard from streamed tensors; returns its size and data sha256. The bytes are
+/// identical to [`encode`] of the same tensors. Not synced: callers publish folders atomically.
+pub fn write_streamed(
+    path: &Path,
+    tensors: &[TensorSource],
+    metadata: BTreeMap<String, String>,
+) -> std::io::Result<(u64, String)> {
+    // Pass 1: hash and check sizes, to write the header (which records the hash) first.
+    let mut hasher = Sha256::new();
+    let mut layout = Vec::with_capacity(tensors.len());
+    for t in tensors {
+        let mut n = 0usize;
+        (t.chunks)(&mut |b| {
+            hasher.update(b);
+            n += b.len();
+        });
+        assert_eq!(
+            n,
+            t.n_bytes(),
+            "tensor {} produced {n} bytes for shape {:?}",
+            t.name,
+            t.shape
+        );
+        layout.push(Tensor {
+            name: t.name.clone(),
+            dtype: t.dtype,
+            shape: t.shape.clone(),
+            data: Vec::new(),
+        });
+    }
+    let data_sha256 = hex(&hasher.finalize());
+    let sizes: Vec<usize> = tensors.iter().map(TensorSource::n_bytes).collect();
+    let header = header_bytes(&layout, &sizes, metadata, &data_sha256);
+    // Pass 2: write.
+    let mut f = std::io::BufWriter::with_capacity(1 << 20, std::fs::File::create(path)?);
+    f.write_all(&header)?;
+    let mut result = Ok(());
+    for t in tensors {
+        (t.chunks)(&mut |b| {
+            if result.is_ok() {
+                result = f.write_all(b);
+            }
+        });
+    }
+    result?;
+    f.flush()?;
+    Ok((header.len() as u64 + sizes.iter().sum::<usize>() as u64, data_sha256))
 }
 
 /// The whole file in memory (tests and small shards).

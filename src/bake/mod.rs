@@ -24,7 +24,7 @@ use crate::mesh::{Mesh, NormalisationTransform};
 use crate::raycast::{Hit, RayCaster};
 use crate::rng::{name_hash, Stream, RNG_NAME};
 use crate::shade::{shade, SurfaceShader};
-use crate::shard::{self, sha256_file, Tensor};
+use crate::shard::{self, sha256_file};
 use crate::supervision::{alpha, draw_samples, first_hit_alpha_run, pack_bits, pack_run, AlphaMode};
 
 /// Bumped whenever the baker's output changes for the same inputs and configuration, so old
@@ -655,42 +655,54 @@ fn write_scene(
             })
             .collect::<Result<Vec<()>, String>>()?;
 
-        // 3. The shard: tensors concatenated in ray order, converted to bytes in one pass.
+        // 3. The shard, streamed from the tiles in ray order: no shard-sized buffer is built.
         let n_rays: usize = outs.iter().map(|t| t.pixel.len() / 3).sum();
         let kmax = c.max_hits as usize;
-        let cat = |f: fn(&TileOut) -> &Vec<f32>| outs.iter().flat_map(move |t| f(t).iter().copied());
         let color = match c.color_dtype {
             FloatDtype::F16 => shard::Dtype::F16,
             FloatDtype::F32 => shard::Dtype::F32,
         };
+        let outs = &outs;
+        let source =
+            |name: &str, cols: usize, dtype: shard::Dtype, field: fn(&TileOut) -> &[f32]| shard::TensorSource {
+                name: name.into(),
+                dtype,
+                shape: vec![n_rays, cols],
+                chunks: Box::new(move |emit: &mut dyn FnMut(&[u8])| {
+                    for t in outs {
+                        tile_bytes(field(t), dtype, emit);
+                    }
+                }),
+            };
         let mut tensors = vec![
-            Tensor::floats("origins", &[n_rays, 3], shard::Dtype::F32, cat(|t| &t.origins)),
-            Tensor::floats("dirs", &[n_rays, 3], shard::Dtype::F32, cat(|t| &t.dirs)),
-            Tensor::u32(
-                "pixel",
-                &[n_rays, 3],
-                &outs.iter().flat_map(|t| t.pixel.iter().copied()).collect::<Vec<_>>(),
-            ),
-            Tensor::floats("hit_t", &[n_rays, kmax], shard::Dtype::F32, cat(|t| &t.hit_t)),
-            Tensor::floats("hit_rgb", &[n_rays, 3], color, cat(|t| &t.rgb)),
-            Tensor::floats("hit_normal", &[n_rays, 3], color, cat(|t| &t.normal)),
-            Tensor::u8(
-                "sample_alpha",
-                &[n_rays, c.schedule.n_samples().div_ceil(8)],
-                outs.iter().flat_map(|t| t.alpha.iter().copied()).collect(),
-            ),
+            source("origins", 3, shard::Dtype::F32, |t| &t.origins),
+            source("dirs", 3, shard::Dtype::F32, |t| &t.dirs),
+            shard::TensorSource {
+                name: "pixel".into(),
+                dtype: shard::Dtype::U32,
+                shape: vec![n_rays, 3],
+                chunks: Box::new(move |emit: &mut dyn FnMut(&[u8])| {
+                    outs.iter().for_each(|t| emit(bytemuck::cast_slice(&t.pixel)))
+                }),
+            },
+            source("hit_t", kmax, shard::Dtype::F32, |t| &t.hit_t),
+            source("hit_rgb", 3, color, |t| &t.rgb),
+            source("hit_normal", 3, color, |t| &t.normal),
+            shard::TensorSource {
+                name: "sample_alpha".into(),
+                dtype: shard::Dtype::U8,
+                shape: vec![n_rays, c.schedule.n_samples().div_ceil(8)],
+                chunks: Box::new(move |emit: &mut dyn FnMut(&[u8])| outs.iter().for_each(|t| emit(&t.alpha))),
+            },
         ];
         if c.store_sample_t {
-            tensors.push(Tensor::floats(
-                "sample_t",
-                &[n_rays, c.schedule.n_samples()],
-                shard::Dtype::F32,
-                cat(|t| &t.sample_t),
-            ));
+            tensors.push(source("sample_t", c.schedule.n_samples(), shard::Dtype::F32, |t| {
+                &t.sample_t
+            }));
         }
         let meta = shard_metadata(ctx, scene, &mesh_sha, views.start, views.len());
         let file = format!("shards/shard_{shard_index:04}.safetensors");
-        let (bytes, data_sha256) = shard::write(&tmp.join(&file), &tensors, meta)
+        let (bytes, data_sha256) = shard::write_streamed(&tmp.join(&file), &tensors, meta)
             .map_err(|e| format!("{}: {e}", tmp.join(&file).display()))?;
         write_s += t1.elapsed().as_secs_f64();
         shards.push(ShardRecord {
@@ -706,6 +718,19 @@ fn write_scene(
         progress.views_done(views.len());
     }
     Ok((shards, counts, trace_s, write_s))
+}
+
+/// Little-endian bytes of one tile's values as `dtype` (F32 is the memory itself, F16 converted).
+fn tile_bytes(values: &[f32], dtype: shard::Dtype, emit: &mut dyn FnMut(&[u8])) {
+    const _: () = assert!(cfg!(target_endian = "little"), "shards are little-endian");
+    match dtype {
+        shard::Dtype::F32 => emit(bytemuck::cast_slice(values)),
+        shard::Dtype::F16 => {
+            let halves: Vec<u16> = values.iter().map(|&v| half::f16::from_f32(v).to_bits()).collect();
+            emit(bytemuck::cast_slice(&halves));
+        }
+        other => unreachable!("float tensors only, got {other:?}"),
+    }
 }
 
 /// The shard header's metadata: everything a consumer needs to interpret and regenerate it.
