@@ -4,7 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::geom::{DMat3, DVec3, Pose, Ray};
+use crate::geom::{DMat3, DVec3, Pose, Ray, Vec3};
 use crate::rng::Stream;
 
 /// Pinhole intrinsics in pixels.
@@ -59,11 +59,34 @@ impl Intrinsics {
 /// direction = normalise(R · K⁻¹ · [x + 0.5, y + 0.5, 1]), origin = the camera centre.
 #[inline]
 pub fn pixel_ray(k: &Intrinsics, pose: &Pose, x: u32, y: u32) -> Ray {
-    let d_cam = DVec3::new((x as f64 + 0.5 - k.cx) / k.fx, (y as f64 + 0.5 - k.cy) / k.fy, 1.0);
-    let r = DMat3::from_mat4(pose.world_from_camera);
-    Ray {
-        origin: pose.eye().as_vec3(),
-        dir: (r * d_cam).normalize().as_vec3(),
+    PixelRays::new(k, pose).ray(x, y)
+}
+
+/// [`pixel_ray`] for many pixels of one view, with the per-view work done once.
+#[derive(Clone, Copy, Debug)]
+pub struct PixelRays {
+    k: Intrinsics,
+    world_from_camera: DMat3,
+    origin: Vec3,
+}
+
+impl PixelRays {
+    pub fn new(k: &Intrinsics, pose: &Pose) -> PixelRays {
+        PixelRays {
+            k: *k,
+            world_from_camera: DMat3::from_mat4(pose.world_from_camera),
+            origin: pose.eye().as_vec3(),
+        }
+    }
+
+    #[inline]
+    pub fn ray(&self, x: u32, y: u32) -> Ray {
+        let k = &self.k;
+        let d_cam = DVec3::new((x as f64 + 0.5 - k.cx) / k.fx, (y as f64 + 0.5 - k.cy) / k.fy, 1.0);
+        Ray {
+            origin: self.origin,
+            dir: (self.world_from_camera * d_cam).normalize().as_vec3(),
+        }
     }
 }
 

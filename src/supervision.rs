@@ -99,26 +99,40 @@ pub fn draw_samples(s: &Schedule, stream: &Stream, t_near: f32, t_far: f32, t_hi
 pub fn first_hit_alpha_run(s: &Schedule, stream: &Stream, t_near: f32, t_far: f32, t_hit: f32) -> (usize, usize) {
     let h = s.half_thickness();
     let inside = |t: f32| (t - t_hit).abs() < h;
-    // Counts of (below the shell, inside it) samples for one stratified group.
+    // Counts of (below the shell, inside it) samples for one stratified group. The strata's
+    // ends are monotone in i and the shell is an interval, so "wholly below" holds for a prefix
+    // of the strata, "wholly above" for a suffix and "wholly inside" for a middle run: binary
+    // searches find them, and only the few strata that straddle a shell end are drawn.
     let count = |n: u32, first_draw: u32, origin: f32, step: f32| -> (usize, usize) {
-        let (mut below, mut opaque) = (0, 0);
-        for i in 0..n {
-            let lo = origin + i as f32 * step;
-            let hi = origin + (i + 1) as f32 * step;
-            let (lo_in, hi_in) = (inside(lo), inside(hi));
-            if hi < t_hit && !hi_in {
-                below += 1; // the whole stratum is below the shell
-            } else if lo > t_hit && !lo_in {
-                // the whole stratum is above the shell
-            } else if lo_in && hi_in {
-                opaque += 1;
-            } else {
-                let t = origin + (i as f32 + stream.uniform((first_draw + i) as u64)) * step;
-                if inside(t) {
-                    opaque += 1;
-                } else if t < t_hit {
-                    below += 1;
+        let lo = |i: u32| origin + i as f32 * step;
+        let hi = |i: u32| origin + (i + 1) as f32 * step;
+        let wholly_below = |i: u32| hi(i) < t_hit && !inside(hi(i));
+        let wholly_above = |i: u32| lo(i) > t_hit && !inside(lo(i));
+        let wholly_inside = |i: u32| inside(lo(i)) && inside(hi(i));
+        let first_false = |mut a: u32, mut b: u32, pred: &dyn Fn(u32) -> bool| {
+            // pred is true on a prefix of [a, b): the first index where it fails.
+            while a < b {
+                let m = a + (b - a) / 2;
+                if pred(m) {
+                    a = m + 1;
+                } else {
+                    b = m;
                 }
+            }
+            a
+        };
+        let i0 = first_false(0, n, &wholly_below);
+        let i1 = first_false(i0, n, &|i| !wholly_above(i));
+        // Within [i0, i1): leading straddlers, a wholly-inside run, trailing straddlers.
+        let j0 = first_false(i0, i1, &|i| !wholly_inside(i));
+        let j1 = first_false(j0, i1, &wholly_inside);
+        let (mut below, mut opaque) = (i0 as usize, (j1 - j0) as usize);
+        for i in (i0..j0).chain(j1..i1) {
+            let t = origin + (i as f32 + stream.uniform((first_draw + i) as u64)) * step;
+            if inside(t) {
+                opaque += 1;
+            } else if t < t_hit {
+                below += 1;
             }
         }
         (below, opaque)

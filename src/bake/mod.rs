@@ -16,7 +16,7 @@ use std::time::Instant;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::camera::{pixel_ray, CameraList, Intrinsics};
+use crate::camera::{CameraList, Intrinsics, PixelRays};
 use crate::datagen;
 use crate::geom::{Aabb, Pose, Vec3};
 use crate::manifest::{lock_key, FloatDtype, GeneratorStamp, Layout, Lock, LockEntry, Plan, SceneConfig, ScenePlan};
@@ -275,25 +275,36 @@ struct TileOut {
     n_hit: u64,
 }
 
+impl TileOut {
+    fn clear(&mut self) {
+        for v in [
+            &mut self.origins,
+            &mut self.dirs,
+            &mut self.hit_t,
+            &mut self.rgb,
+            &mut self.normal,
+            &mut self.sample_t,
+        ] {
+            v.clear();
+        }
+        self.pixel.clear();
+        self.alpha.clear();
+        self.n_hit = 0;
+    }
+}
+
 impl SceneCtx<'_> {
     /// Traces rows [y0, y1) of `view`: hits, shading, samples and alphas of every pixel.
-    fn trace_tile(&self, view: usize, y0: u32, y1: u32) -> TileOut {
+    /// `out` is cleared first and keeps its capacity, so buffers recycled from the previous shard
+    /// are filled without fresh page faults.
+    fn trace_tile(&self, view: usize, y0: u32, y1: u32, out: &mut TileOut) {
         let c = self.config;
         let kmax = c.max_hits as usize;
         let n_samples = c.schedule.n_samples();
-        let n = ((y1 - y0) * self.k.width) as usize;
-        let mut out = TileOut {
-            origins: Vec::with_capacity(3 * n),
-            dirs: Vec::with_capacity(3 * n),
-            pixel: Vec::with_capacity(3 * n),
-            hit_t: Vec::with_capacity(kmax * n),
-            rgb: Vec::with_capacity(3 * n),
-            normal: Vec::with_capacity(3 * n),
-            alpha: Vec::with_capacity(n_samples.div_ceil(8) * n),
-            ..Default::default()
-        };
+        out.clear();
         let pose = &self.poses[view];
         let eye = pose.eye().as_vec3();
+        let rays = PixelRays::new(&self.k, pose);
         let h = c.schedule.half_thickness();
         let background = Vec3::from(c.background);
         let mut hits: Vec<Hit> = Vec::with_capacity(2 * kmax);
@@ -302,7 +313,7 @@ impl SceneCtx<'_> {
         for y in y0..y1 {
             for x in 0..self.k.width {
                 // 1. The pixel's ray and every hit along it, closest first.
-                let ray = pixel_ray(&self.k, pose, x, y);
+                let ray = rays.ray(x, y);
                 self.caster.hits(ray.origin, ray.dir, f32::INFINITY, kmax, &mut hits);
                 t_hits.clear();
                 t_hits.extend(hits.iter().map(|h| h.t));
@@ -347,7 +358,6 @@ impl SceneCtx<'_> {
                 out.normal.extend_from_slice(&normal.to_array());
             }
         }
-        out
     }
 }
 
@@ -595,6 +605,8 @@ fn write_scene(
         samples_per_ray: c.schedule.n_samples(),
         max_hits: c.max_hits,
     };
+    // Tile buffers live across shards: refilled in place rather than reallocated.
+    let mut outs: Vec<TileOut> = Vec::new();
     for (shard_index, first_view) in (0..n_views).step_by(views_per_shard).enumerate() {
         let views = first_view..(first_view + views_per_shard).min(n_views);
         // 1. Trace every tile of the shard's views in parallel; order is kept by collect.
@@ -607,14 +619,11 @@ fn write_scene(
                     .map(move |y| (v, y, (y + TILE_ROWS).min(k.height)))
             })
             .collect();
-        let outs: Vec<TileOut> = tiles
-            .par_iter()
-            .map(|&(v, y0, y1)| {
-                let o = ctx.trace_tile(v, y0, y1);
-                progress.rays_done(((y1 - y0) * k.width) as u64);
-                o
-            })
-            .collect();
+        outs.resize_with(tiles.len(), TileOut::default);
+        outs.par_iter_mut().zip(tiles.par_iter()).for_each(|(o, &(v, y0, y1))| {
+            ctx.trace_tile(v, y0, y1, o);
+            progress.rays_done(((y1 - y0) * k.width) as u64);
+        });
         trace_s += t0.elapsed().as_secs_f64();
 
         // 2. Per-view files, in parallel over views.
