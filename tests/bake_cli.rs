@@ -381,6 +381,9 @@ fn every_kind_of_bad_input_gets_a_clear_error_and_the_rest_bakes() {
     let nan = w("nan.obj", b"v 0 0 0\nv 1 0 0\nv 0 NaN 0\nf 1 2 3\n");
     let inf = w("inf.obj", b"v 0 0 0\nv 1 0 0\nv 0 inf 0\nf 1 2 3\n");
     let empty = w("empty.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\n");
+    // Files cut off mid-vertex and mid-face, as a truncated download would be.
+    let cut_vertex = w("cut_vertex.obj", b"v 0 0 0\nv 1 0 0\nv 0 1");
+    let cut_face = w("cut_face.obj", b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2");
     let no_mtl = w("no_mtl.obj", format!("mtllib missing.mtl\n{CUBE_OBJ}").as_bytes());
     w("missing_tex.mtl", b"newmtl m\nmap_Kd textures/nothere.png\n");
     let missing_tex = w(
@@ -418,6 +421,12 @@ fn every_kind_of_bad_input_gets_a_clear_error_and_the_rest_bakes() {
         ("nan", &nan, vec!["nan.obj", "vertex 2", "non-finite"]),
         ("inf", &inf, vec!["inf.obj", "vertex 2", "non-finite"]),
         ("empty", &empty, vec!["empty.obj", "no triangles"]),
+        (
+            "cut_vertex",
+            &cut_vertex,
+            vec!["cut_vertex.obj", "not a valid OBJ", "position"],
+        ),
+        ("cut_face", &cut_face, vec!["cut_face.obj", "no triangles"]),
         ("no_mtl", &no_mtl, vec!["no_mtl.obj", "missing.mtl", "cannot be loaded"]),
         (
             "missing_tex",
