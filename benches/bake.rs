@@ -5,7 +5,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use mesh2nerf::bake::{bake_plan, BakeOptions, NoProgress, SceneRecord};
+use mesh2nerf::bake::{bake_plan_on, BakeOptions, NoProgress, SceneRecord};
 use mesh2nerf::manifest::{resolve, CliOverrides, Manifest, SceneEntry};
 
 #[global_allocator]
@@ -60,23 +60,17 @@ fn main() {
             data_root: None,
         };
         let plan = resolve(&manifest, &repo.join("manifests/bench.json"), &cli).expect("plan resolves");
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .expect("pool");
         let start = Instant::now();
-        let report = pool
-            .install(|| {
-                bake_plan(
-                    &plan,
-                    &BakeOptions {
-                        force: true,
-                        lock: None,
-                    },
-                    &NoProgress,
-                )
-            })
-            .expect("bake");
+        let report = bake_plan_on(
+            &plan,
+            threads,
+            &BakeOptions {
+                force: true,
+                lock: None,
+            },
+            &NoProgress,
+        )
+        .expect("bake");
         let wall = start.elapsed().as_secs_f64();
         assert_eq!(report.n_failed(), 0);
         let (mut rays, mut views, mut trace, mut bytes) = (0u64, 0usize, 0.0, 0u64);

@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use mesh2nerf::bake::outputs::read_exr_channels;
-use mesh2nerf::bake::{bake_plan, BakeOptions, NoProgress, SceneRecord};
+use mesh2nerf::bake::{bake_plan_on, BakeOptions, NoProgress, SceneRecord};
 use mesh2nerf::camera::{pixel_ray, CameraList};
 use mesh2nerf::eval::chart::{draw, Chart, Figure, Series};
 use mesh2nerf::geom::DVec3;
@@ -148,19 +148,16 @@ fn samples_run(repo: &Path, fixtures: &[Fixture], s: u32) -> (f64, f64, f64, f64
                 data_root: None,
             };
             let plan = resolve(&m, &repo.join("manifests/speed.json"), &cli).unwrap();
-            let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
-            let report = pool
-                .install(|| {
-                    bake_plan(
-                        &plan,
-                        &BakeOptions {
-                            force: true,
-                            lock: None,
-                        },
-                        &NoProgress,
-                    )
-                })
-                .unwrap();
+            let report = bake_plan_on(
+                &plan,
+                1,
+                &BakeOptions {
+                    force: true,
+                    lock: None,
+                },
+                &NoProgress,
+            )
+            .unwrap();
             assert_eq!(report.n_failed(), 0);
             let dir = out.path().join(format!("f{i}"));
             let rec: SceneRecord = serde_json::from_slice(&std::fs::read(dir.join("scene.json")).unwrap()).unwrap();

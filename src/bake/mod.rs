@@ -63,6 +63,8 @@ pub enum BakeError {
     },
     #[error("generating the embedded dataset into {path}: {message}")]
     Generate { path: PathBuf, message: String },
+    #[error("cannot start {threads} threads: {message}")]
+    Threads { threads: usize, message: String },
 }
 
 pub struct BakeOptions {
@@ -179,6 +181,23 @@ pub fn bake_plan(plan: &Plan, opts: &BakeOptions, progress: &dyn Progress) -> Re
         scenes.push((scene.name.clone(), outcome));
     }
     Ok(BakeReport { scenes })
+}
+
+/// [`bake_plan`] on a pool of its own with `threads` threads (`--threads` in the CLI).
+pub fn bake_plan_on(
+    plan: &Plan,
+    threads: usize,
+    opts: &BakeOptions,
+    progress: &dyn Progress,
+) -> Result<BakeReport, BakeError> {
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .map_err(|e| BakeError::Threads {
+            threads,
+            message: e.to_string(),
+        })?;
+    pool.install(|| bake_plan(plan, opts, progress))
 }
 
 /// Temporary folders of an interrupted run (`.tmp-*`, `.old-*`) are never valid output.
