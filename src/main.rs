@@ -216,19 +216,38 @@ struct CliProgress {
     tty: bool,
     bar: Mutex<Option<ProgressBar>>,
     rays: AtomicU64,
+    views: AtomicU64,
+    n_views: AtomicU64,
     started: Mutex<Instant>,
 }
 
+impl CliProgress {
+    fn new(quiet: bool) -> CliProgress {
+        CliProgress {
+            quiet,
+            tty: std::io::stderr().is_terminal(),
+            bar: Mutex::new(None),
+            rays: AtomicU64::new(0),
+            views: AtomicU64::new(0),
+            n_views: AtomicU64::new(0),
+            started: Mutex::new(Instant::now()),
+        }
+    }
+}
+
 impl Progress for CliProgress {
-    fn scene_start(&self, index: usize, n_scenes: usize, name: &str, n_views: usize) {
+    fn scene_start(&self, index: usize, n_scenes: usize, name: &str, n_views: usize, n_rays: u64) {
         *self.started.lock().expect("progress lock") = Instant::now();
         self.rays.store(0, Ordering::Relaxed);
+        self.views.store(0, Ordering::Relaxed);
+        self.n_views.store(n_views as u64, Ordering::Relaxed);
         if self.quiet || !self.tty {
             return;
         }
-        let bar = ProgressBar::new(n_views as u64);
+        // The bar counts rays (they arrive tile by tile), the message views and speed.
+        let bar = ProgressBar::new(n_rays);
         bar.set_style(
-            ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} views  {msg}  ETA {eta}")
+            ProgressStyle::with_template("{prefix} [{bar:30}] {msg}  ETA {eta}")
                 .expect("valid template")
                 .progress_chars("=> "),
         );
@@ -246,14 +265,18 @@ impl Progress for CliProgress {
                 .elapsed()
                 .as_secs_f64()
                 .max(1e-6);
-            bar.set_message(format!("{:.2} Mrays/s", total as f64 / secs / 1e6));
+            let views = self.views.load(Ordering::Relaxed);
+            let n_views = self.n_views.load(Ordering::Relaxed);
+            bar.set_position(total);
+            bar.set_message(format!(
+                "{views}/{n_views} views  {:.2} Mrays/s",
+                total as f64 / secs / 1e6
+            ));
         }
     }
 
     fn views_done(&self, n: usize) {
-        if let Some(bar) = self.bar.lock().expect("progress lock").as_ref() {
-            bar.inc(n as u64);
-        }
+        self.views.fetch_add(n as u64, Ordering::Relaxed);
     }
 
     fn scene_end(&self, name: &str, outcome: &SceneOutcome) {
@@ -385,13 +408,7 @@ fn cmd_bake(a: BakeArgs) -> Result<ExitCode> {
         }
     };
     let pool = thread_pool(a.threads)?;
-    let progress = CliProgress {
-        quiet: a.quiet,
-        tty: std::io::stderr().is_terminal(),
-        bar: Mutex::new(None),
-        rays: AtomicU64::new(0),
-        started: Mutex::new(Instant::now()),
-    };
+    let progress = CliProgress::new(a.quiet);
     let opts = BakeOptions { force: a.force, lock };
     let report = pool.install(|| bake::bake_plan(&plan, &opts, &progress))?;
     let failed = report.n_failed();

@@ -36,7 +36,7 @@ const TILE_ROWS: u32 = 16;
 
 /// Progress reports; the CLI draws them, libraries never print.
 pub trait Progress: Sync {
-    fn scene_start(&self, _index: usize, _n_scenes: usize, _name: &str, _n_views: usize) {}
+    fn scene_start(&self, _index: usize, _n_scenes: usize, _name: &str, _n_views: usize, _n_rays: u64) {}
     fn rays_done(&self, _n_rays: u64) {}
     fn views_done(&self, _n_views: usize) {}
     fn scene_end(&self, _name: &str, _outcome: &SceneOutcome) {}
@@ -172,7 +172,8 @@ pub fn bake_plan(plan: &Plan, opts: &BakeOptions, progress: &dyn Progress) -> Re
     })?;
     let mut scenes = Vec::new();
     for (i, scene) in plan.scenes.iter().enumerate() {
-        progress.scene_start(i, plan.scenes.len(), &scene.name, scene.poses.len());
+        let n_rays = scene.poses.len() as u64 * scene.config.intrinsics.n_pixels() as u64;
+        progress.scene_start(i, plan.scenes.len(), &scene.name, scene.poses.len(), n_rays);
         let outcome = match bake_scene(scene, &plan.out, plan, opts, progress) {
             Ok(o) => o,
             Err(message) => SceneOutcome::Failed(message),
