@@ -12,6 +12,7 @@ pub mod manifest;
 pub mod mesh;
 pub mod npy;
 pub mod raycast;
+pub mod render;
 pub mod rng;
 pub mod shade;
 pub mod shard;

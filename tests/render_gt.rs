@@ -1,0 +1,73 @@
+//! Rendering the ground-truth field a baked shard defines (binary alpha in the shell, the hit's
+//! colour) with the paper's 800 uniform inference samples reproduces the baked colours: exactly
+//! where a sample lands in the shell, with the share of rays whose 0.005 shell every sample
+//! misses measured and bounded.
+
+mod common;
+
+use common::*;
+use mesh2nerf::geom::{Aabb, Ray, Vec3};
+use mesh2nerf::render::{render_uniform, MeshField};
+use mesh2nerf::shard::ShardReader;
+use mesh2nerf::supervision::AlphaMode;
+
+#[test]
+fn the_analytic_field_renders_the_baked_colours() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    assert!(run(&["generate", "--out", data.to_str().unwrap()]).status.success());
+    let defaults = r#"{"cameras": {"rig": "sphere", "n_views": 4, "radius": 2.7}, "intrinsics": {"width": 64, "height": 64, "fov_deg": 50},
+                       "color_dtype": "f32", "background": [1, 1, 1]}"#;
+    let m = write_manifest(dir.path(), "m", &[("car", &data.join("cars/car_000.obj"))], defaults);
+    bake_ok(&m, None, &[]);
+    let mut r = ShardReader::open(&dir.path().join("out/car/shards/shard_0000.safetensors")).unwrap();
+    let (o, d) = (r.read_f32("origins").unwrap(), r.read_f32("dirs").unwrap());
+    let (hit_t, rgb) = (r.read_f32("hit_t").unwrap(), r.read_f32("hit_rgb").unwrap());
+    let k = r.info("hit_t").unwrap().shape[1];
+    let cube = Aabb::cube(1.0);
+    let (mut hits, mut missed, mut exact) = (0usize, 0usize, 0usize);
+    for i in 0..o.len() / 3 {
+        let ray = Ray {
+            origin: Vec3::new(o[3 * i], o[3 * i + 1], o[3 * i + 2]),
+            dir: Vec3::new(d[3 * i], d[3 * i + 1], d[3 * i + 2]),
+        };
+        let (t0, t1) = cube.intersect(&ray).unwrap_or((0.0, 0.0));
+        let field = MeshField {
+            hit_t: &hit_t[k * i..k * i + k],
+            hit_rgb: [rgb[3 * i], rgb[3 * i + 1], rgb[3 * i + 2]],
+            half_thickness: 0.0025,
+            mode: AlphaMode::FirstHit,
+        };
+        let c = render_uniform(&field, &ray, t0, t1, 800, [1.0; 3]);
+        if hit_t[k * i].is_finite() {
+            hits += 1;
+            if c.opacity == 0.0 {
+                missed += 1;
+                assert_eq!(c.color, [1.0; 3]);
+            } else {
+                assert_eq!(
+                    c.color, field.hit_rgb,
+                    "ray {i}: an opaque sample shows the hit colour exactly"
+                );
+                assert!(
+                    (c.depth - hit_t[k * i]).abs() < 0.0025,
+                    "ray {i}: depth {} vs hit {}",
+                    c.depth,
+                    hit_t[k * i]
+                );
+                exact += 1;
+            }
+        } else {
+            assert_eq!((c.color, c.opacity), ([1.0; 3], 0.0), "ray {i} misses: background");
+        }
+    }
+    let share = missed as f64 / hits as f64;
+    eprintln!(
+        "{hits} hit rays: {exact} rendered exactly, {missed} ({:.2}%) with the shell between samples",
+        100.0 * share
+    );
+    assert!(
+        hits > 2000 && share < 0.01,
+        "{missed} of {hits} shells missed by 800 samples"
+    );
+}
