@@ -94,6 +94,99 @@ pub fn render_uniform(
     composite(&t, &a, &c, background)
 }
 
+/// Which cells of the cube `[-bound, bound]^3` can hold anything: built from the baked hits
+/// (every surface point a training ray sees), dilated so that every sample within the shell's
+/// half-thickness of a hit falls in a marked cell. Renderers skip samples in empty cells, which
+/// the mesh lets us know exactly instead of learning it from the density.
+#[derive(Clone, Debug)]
+pub struct OccupancyGrid {
+    pub resolution: usize,
+    pub bound: f32,
+    cells: Vec<bool>,
+}
+
+impl OccupancyGrid {
+    pub fn empty(resolution: usize, bound: f32) -> OccupancyGrid {
+        assert!(
+            resolution > 0 && bound > 0.0,
+            "an occupancy grid needs cells and extent"
+        );
+        OccupancyGrid {
+            resolution,
+            bound,
+            cells: vec![false; resolution.pow(3)],
+        }
+    }
+
+    fn cell(&self, p: crate::geom::Vec3) -> Option<[usize; 3]> {
+        let r = self.resolution as f32;
+        let q = (p + self.bound) / (2.0 * self.bound) * r;
+        (q.min_element() >= 0.0 && q.max_element() < r).then(|| [q.x as usize, q.y as usize, q.z as usize])
+    }
+
+    /// Marks the cells within `margin` (world units) of point `p`.
+    pub fn mark(&mut self, p: crate::geom::Vec3, margin: f32) {
+        let cell = 2.0 * self.bound / self.resolution as f32;
+        // One extra cell absorbs the rounding of the cell lookup.
+        let reach = (margin / cell).ceil() as isize + 1;
+        let Some(c) = self.cell(p.clamp(
+            crate::geom::Vec3::splat(-self.bound),
+            crate::geom::Vec3::splat(self.bound * 0.999_999),
+        )) else {
+            return;
+        };
+        let n = self.resolution as isize;
+        for dz in -reach..=reach {
+            for dy in -reach..=reach {
+                for dx in -reach..=reach {
+                    let (x, y, z) = (c[0] as isize + dx, c[1] as isize + dy, c[2] as isize + dz);
+                    if (0..n).contains(&x) && (0..n).contains(&y) && (0..n).contains(&z) {
+                        self.cells[((z * n + y) * n + x) as usize] = true;
+                    }
+                }
+            }
+        }
+    }
+
+    pub fn occupied(&self, p: crate::geom::Vec3) -> bool {
+        match self.cell(p) {
+            Some([x, y, z]) => self.cells[(z * self.resolution + y) * self.resolution + x],
+            None => false,
+        }
+    }
+
+    pub fn fraction_occupied(&self) -> f64 {
+        self.cells.iter().filter(|&&c| c).count() as f64 / self.cells.len() as f64
+    }
+
+    /// Bytes the grid takes (one per cell here; a bitfield would take an eighth).
+    pub fn n_bytes(&self) -> usize {
+        self.cells.len()
+    }
+}
+
+/// [`render_uniform`] that evaluates the field only at samples in occupied cells (the others
+/// have α = 0 and contribute nothing). Returns the composite and how many samples it evaluated.
+pub fn render_uniform_skipping(
+    field: &dyn RadianceField,
+    grid: &OccupancyGrid,
+    ray: &Ray,
+    t_near: f32,
+    t_far: f32,
+    n: usize,
+    background: [f32; 3],
+) -> (Composite, usize) {
+    let step = (t_far - t_near).max(0.0) / n.max(1) as f32;
+    let t: Vec<f32> = (0..n)
+        .map(|i| t_near + (i as f32 + 0.5) * step)
+        .filter(|&t| grid.occupied(ray.at(t)))
+        .collect();
+    let mut a = vec![0.0; t.len()];
+    let mut c = vec![[0.0; 3]; t.len()];
+    field.alpha_and_color(ray, &t, &mut a, &mut c);
+    (composite(&t, &a, &c, background), t.len())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -7,7 +7,7 @@ mod common;
 
 use common::*;
 use mesh2nerf::geom::{Aabb, Ray, Vec3};
-use mesh2nerf::render::{render_uniform, MeshField};
+use mesh2nerf::render::{render_uniform, render_uniform_skipping, MeshField, OccupancyGrid};
 use mesh2nerf::shard::ShardReader;
 use mesh2nerf::supervision::AlphaMode;
 
@@ -61,6 +61,51 @@ fn the_analytic_field_renders_the_baked_colours() {
             assert_eq!((c.color, c.opacity), ([1.0; 3], 0.0), "ray {i} misses: background");
         }
     }
+    // Empty-space skipping with an occupancy grid built from the shard's own hits: identical
+    // images, a fraction of the samples evaluated.
+    let mut grid = OccupancyGrid::empty(128, 1.0);
+    for i in 0..o.len() / 3 {
+        for j in 0..k {
+            let t = hit_t[k * i + j];
+            if t.is_finite() {
+                grid.mark(
+                    Vec3::new(o[3 * i], o[3 * i + 1], o[3 * i + 2])
+                        + Vec3::new(d[3 * i], d[3 * i + 1], d[3 * i + 2]) * t,
+                    0.0025,
+                );
+            }
+        }
+    }
+    let (mut evaluated, mut total) = (0usize, 0usize);
+    for i in 0..o.len() / 3 {
+        let ray = Ray {
+            origin: Vec3::new(o[3 * i], o[3 * i + 1], o[3 * i + 2]),
+            dir: Vec3::new(d[3 * i], d[3 * i + 1], d[3 * i + 2]),
+        };
+        let (t0, t1) = cube.intersect(&ray).unwrap_or((0.0, 0.0));
+        let field = MeshField {
+            hit_t: &hit_t[k * i..k * i + k],
+            hit_rgb: [rgb[3 * i], rgb[3 * i + 1], rgb[3 * i + 2]],
+            half_thickness: 0.0025,
+            mode: AlphaMode::FirstHit,
+        };
+        let full = render_uniform(&field, &ray, t0, t1, 800, [1.0; 3]);
+        let (skipped, n) = render_uniform_skipping(&field, &grid, &ray, t0, t1, 800, [1.0; 3]);
+        assert_eq!(skipped.color, full.color, "ray {i}");
+        assert_eq!(skipped.opacity, full.opacity, "ray {i}");
+        evaluated += n;
+        total += if t1 > t0 { 800 } else { 0 };
+    }
+    eprintln!(
+        "occupancy 128³ from hits: {:.2}% of cells occupied, {evaluated} of {total} samples evaluated ({:.1}% saved), {} bytes",
+        100.0 * grid.fraction_occupied(),
+        100.0 * (1.0 - evaluated as f64 / total as f64),
+        grid.n_bytes()
+    );
+    assert!(
+        evaluated * 10 < total,
+        "skipping empty space should save over 90% of the samples"
+    );
     let share = missed as f64 / hits as f64;
     eprintln!(
         "{hits} hit rays: {exact} rendered exactly, {missed} ({:.2}%) with the shell between samples",
