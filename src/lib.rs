@@ -17,3 +17,4 @@ pub mod rng;
 pub mod shade;
 pub mod shard;
 pub mod supervision;
+pub mod train;

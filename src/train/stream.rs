@@ -1,0 +1,182 @@
+//! Rays out of a baked scene's shards for training: every ray once per epoch, shuffled across
+//! views, with bounded memory. The epoch's order is a seeded permutation of fixed-size chunks
+//! of shard rows; `buffer_chunks` chunks are read at a time and their rays permuted together.
+//! Memory holds at most `buffer_chunks × chunk_rays` rays, whatever the scene's size; the order
+//! is a pure function of (seed, epoch).
+
+use std::path::{Path, PathBuf};
+
+use crate::bake::SceneRecord;
+use crate::rng::Stream;
+use crate::shard::{ShardError, ShardReader};
+
+#[derive(Debug, thiserror::Error)]
+pub enum StreamError {
+    #[error("{path}: {message}")]
+    Scene { path: PathBuf, message: String },
+    #[error(transparent)]
+    Shard(#[from] ShardError),
+}
+
+/// A batch of rays, struct of arrays.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct RayBatch {
+    pub origins: Vec<[f32; 3]>,
+    pub dirs: Vec<[f32; 3]>,
+    /// [R × K] hit distances, +inf padded.
+    pub hit_t: Vec<f32>,
+    pub hit_rgb: Vec<[f32; 3]>,
+    /// (view, x, y) of each ray.
+    pub pixel: Vec<[u32; 3]>,
+}
+
+impl RayBatch {
+    pub fn len(&self) -> usize {
+        self.origins.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.origins.is_empty()
+    }
+}
+
+pub struct RayStream {
+    shards: Vec<(PathBuf, usize)>,
+    pub max_hits: usize,
+    chunk_rays: usize,
+    buffer_chunks: usize,
+    seed: u64,
+}
+
+/// Seeded Fisher–Yates.
+fn permute<T>(v: &mut [T], s: &Stream) {
+    for i in (1..v.len()).rev() {
+        let j = (s.uniform_f64(i as u64) * (i + 1) as f64) as usize;
+        v.swap(i, j.min(i));
+    }
+}
+
+impl RayStream {
+    pub fn open(
+        scene_dir: &Path,
+        chunk_rays: usize,
+        buffer_chunks: usize,
+        seed: u64,
+    ) -> Result<RayStream, StreamError> {
+        let path = scene_dir.join("scene.json");
+        let err = |message: String| StreamError::Scene {
+            path: path.clone(),
+            message,
+        };
+        let text = std::fs::read_to_string(&path).map_err(|e| err(e.to_string()))?;
+        let rec: SceneRecord = serde_json::from_str(&text).map_err(|e| err(format!("not a scene record: {e}")))?;
+        if chunk_rays == 0 || buffer_chunks == 0 {
+            return Err(err("chunk_rays and buffer_chunks must be positive".into()));
+        }
+        let shards = rec
+            .shards
+            .iter()
+            .map(|s| (scene_dir.join(&s.file), s.rays as usize))
+            .collect();
+        Ok(RayStream {
+            shards,
+            max_hits: rec.counts.max_hits as usize,
+            chunk_rays,
+            buffer_chunks,
+            seed,
+        })
+    }
+
+    pub fn n_rays(&self) -> usize {
+        self.shards.iter().map(|s| s.1).sum()
+    }
+
+    /// The most rays held in memory at once.
+    pub fn buffer_rays(&self) -> usize {
+        self.chunk_rays * self.buffer_chunks
+    }
+
+    /// Calls `f` with batches of `batch_rays` rays (the last may be shorter) covering every ray
+    /// once, in the epoch's shuffled order.
+    pub fn for_each_batch(
+        &self,
+        epoch: u64,
+        batch_rays: usize,
+        mut f: impl FnMut(&RayBatch),
+    ) -> Result<(), StreamError> {
+        let mut chunks: Vec<(usize, usize)> = Vec::new();
+        for (s, (_, n)) in self.shards.iter().enumerate() {
+            chunks.extend((0..*n).step_by(self.chunk_rays).map(|start| (s, start)));
+        }
+        permute(&mut chunks, &Stream::new(self.seed, 0x7374_7265_616d, epoch, 0));
+        let mut readers: Vec<Option<ShardReader>> = (0..self.shards.len()).map(|_| None).collect();
+        let mut pending = RayBatch::default();
+        for (group_index, group) in chunks.chunks(self.buffer_chunks).enumerate() {
+            let mut buf = RayBatch::default();
+            for &(s, start) in group {
+                let n = self.chunk_rays.min(self.shards[s].1 - start);
+                if readers[s].is_none() {
+                    readers[s] = Some(ShardReader::open(&self.shards[s].0)?);
+                }
+                let r = readers[s].as_mut().expect("opened above");
+                read_rows(r, start, n, self.max_hits, &mut buf)?;
+            }
+            // Shuffle the buffer's rays together (an index permutation applied to every field).
+            let mut order: Vec<usize> = (0..buf.len()).collect();
+            permute(
+                &mut order,
+                &Stream::new(self.seed, 0x6275_6666, epoch, group_index as u64 + 1),
+            );
+            for i in order {
+                pending.origins.push(buf.origins[i]);
+                pending.dirs.push(buf.dirs[i]);
+                pending
+                    .hit_t
+                    .extend_from_slice(&buf.hit_t[i * self.max_hits..(i + 1) * self.max_hits]);
+                pending.hit_rgb.push(buf.hit_rgb[i]);
+                pending.pixel.push(buf.pixel[i]);
+                if pending.len() == batch_rays {
+                    f(&pending);
+                    pending = RayBatch::default();
+                }
+            }
+        }
+        if !pending.is_empty() {
+            f(&pending);
+        }
+        Ok(())
+    }
+}
+
+fn read_rows(r: &mut ShardReader, start: usize, n: usize, k: usize, out: &mut RayBatch) -> Result<(), StreamError> {
+    let f32s = |b: Vec<u8>| {
+        b.chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect::<Vec<f32>>()
+    };
+    let origins = f32s(r.read_rows_raw("origins", start, n)?);
+    let dirs = f32s(r.read_rows_raw("dirs", start, n)?);
+    let hit_t = f32s(r.read_rows_raw("hit_t", start, n)?);
+    let rgb_raw = r.read_rows_raw("hit_rgb", start, n)?;
+    let rgb: Vec<f32> = match r.info("hit_rgb")?.dtype {
+        crate::shard::Dtype::F16 => rgb_raw
+            .chunks_exact(2)
+            .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
+            .collect(),
+        _ => f32s(rgb_raw),
+    };
+    let pixel: Vec<u32> = r
+        .read_rows_raw("pixel", start, n)?
+        .chunks_exact(4)
+        .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
+    for i in 0..n {
+        out.origins
+            .push([origins[3 * i], origins[3 * i + 1], origins[3 * i + 2]]);
+        out.dirs.push([dirs[3 * i], dirs[3 * i + 1], dirs[3 * i + 2]]);
+        out.hit_rgb.push([rgb[3 * i], rgb[3 * i + 1], rgb[3 * i + 2]]);
+        out.pixel.push([pixel[3 * i], pixel[3 * i + 1], pixel[3 * i + 2]]);
+    }
+    out.hit_t.extend_from_slice(&hit_t[..n * k]);
+    Ok(())
+}
