@@ -76,23 +76,6 @@ pub struct Tensor {
 }
 
 impl Tensor {
-    /// A float tensor of `dtype` (F32 or F16) from values, converted straight into bytes.
-    pub fn floats(name: &str, shape: &[usize], dtype: Dtype, values: impl Iterator<Item = f32>) -> Tensor {
-        let n: usize = shape.iter().product();
-        let mut data = Vec::with_capacity(n * dtype.size());
-        match dtype {
-            Dtype::F32 => values.for_each(|v| data.extend_from_slice(&v.to_le_bytes())),
-            Dtype::F16 => values.for_each(|v| data.extend_from_slice(&half::f16::from_f32(v).to_le_bytes())),
-            other => panic!("Tensor::floats needs a float dtype, got {other:?}"),
-        }
-        Tensor {
-            name: name.into(),
-            dtype,
-            shape: shape.to_vec(),
-            data,
-        }
-    }
-
     pub fn f32(name: &str, shape: &[usize], values: &[f32]) -> Tensor {
         Tensor {
             name: name.into(),
@@ -253,27 +236,13 @@ pub fn write_streamed(
     Ok((header.len() as u64 + sizes.iter().sum::<usize>() as u64, data_sha256))
 }
 
-/// The whole file in memory (tests and small shards).
+/// The whole file in memory: the reference the streamed writer is tested against.
 pub fn encode(tensors: &[Tensor], metadata: BTreeMap<String, String>) -> (Vec<u8>, String) {
     let (mut out, sha) = encode_header(tensors, metadata);
     for t in tensors {
         out.extend_from_slice(&t.data);
     }
     (out, sha)
-}
-
-/// Writes a shard to `path` without assembling it in memory; returns its size and data sha256.
-/// Not synced: callers publish whole folders atomically.
-pub fn write(path: &Path, tensors: &[Tensor], metadata: BTreeMap<String, String>) -> std::io::Result<(u64, String)> {
-    let (header, sha) = encode_header(tensors, metadata);
-    let mut f = std::fs::File::create(path)?;
-    f.write_all(&header)?;
-    let mut len = header.len() as u64;
-    for t in tensors {
-        f.write_all(&t.data)?;
-        len += t.data.len() as u64;
-    }
-    Ok((len, sha))
 }
 
 pub fn hex(bytes: &[u8]) -> String {
@@ -516,7 +485,17 @@ mod tests {
         let streamed = dir.path().join("streamed.safetensors");
         let mut meta2 = BTreeMap::new();
         meta2.insert("k".into(), "v".into());
-        let (len, sha2) = write(&streamed, &t, meta2).unwrap();
+        // Streamed in uneven chunks, the way the baker writes: the same bytes as in memory.
+        let sources: Vec<TensorSource> = t
+            .iter()
+            .map(|x| TensorSource {
+                name: x.name.clone(),
+                dtype: x.dtype,
+                shape: x.shape.clone(),
+                chunks: Box::new(move |f: &mut dyn FnMut(&[u8])| x.data.chunks(5).for_each(&mut *f)),
+            })
+            .collect();
+        let (len, sha2) = write_streamed(&streamed, &sources, meta2).unwrap();
         assert_eq!(
             std::fs::read(&streamed).unwrap(),
             bytes,
