@@ -25,8 +25,8 @@ fn the_analytic_field_renders_the_baked_colours() {
     let (hit_t, rgb) = (r.read_f32("hit_t").unwrap(), r.read_f32("hit_rgb").unwrap());
     let k = r.info("hit_t").unwrap().shape[1];
     let cube = Aabb::cube(1.0);
-    let (mut hits, mut missed, mut exact) = (0usize, 0usize, 0usize);
-    for i in 0..o.len() / 3 {
+    // Ray i, its span through the cube, and the ground-truth field along it.
+    let ray_and_field = |i: usize| {
         let ray = Ray {
             origin: Vec3::new(o[3 * i], o[3 * i + 1], o[3 * i + 2]),
             dir: Vec3::new(d[3 * i], d[3 * i + 1], d[3 * i + 2]),
@@ -38,6 +38,11 @@ fn the_analytic_field_renders_the_baked_colours() {
             half_thickness: 0.0025,
             mode: AlphaMode::FirstHit,
         };
+        (ray, t0, t1, field)
+    };
+    let (mut hits, mut missed, mut exact) = (0usize, 0usize, 0usize);
+    for i in 0..o.len() / 3 {
+        let (ray, t0, t1, field) = ray_and_field(i);
         let c = render_uniform(&field, &ray, t0, t1, 800, [1.0; 3]);
         if hit_t[k * i].is_finite() {
             hits += 1;
@@ -78,17 +83,7 @@ fn the_analytic_field_renders_the_baked_colours() {
     }
     let (mut evaluated, mut total) = (0usize, 0usize);
     for i in 0..o.len() / 3 {
-        let ray = Ray {
-            origin: Vec3::new(o[3 * i], o[3 * i + 1], o[3 * i + 2]),
-            dir: Vec3::new(d[3 * i], d[3 * i + 1], d[3 * i + 2]),
-        };
-        let (t0, t1) = cube.intersect(&ray).unwrap_or((0.0, 0.0));
-        let field = MeshField {
-            hit_t: &hit_t[k * i..k * i + k],
-            hit_rgb: [rgb[3 * i], rgb[3 * i + 1], rgb[3 * i + 2]],
-            half_thickness: 0.0025,
-            mode: AlphaMode::FirstHit,
-        };
+        let (ray, t0, t1, field) = ray_and_field(i);
         let full = render_uniform(&field, &ray, t0, t1, 800, [1.0; 3]);
         let (skipped, n) = render_uniform_skipping(&field, &grid, &ray, t0, t1, 800, [1.0; 3]);
         assert_eq!(skipped.color, full.color, "ray {i}");
