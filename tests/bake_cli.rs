@@ -65,6 +65,11 @@ fn default_manifest_bakes_every_scene_with_consistent_files() {
     let s = out.join("car_000");
     let mut shard = ShardReader::open(&s.join("shards/shard_0000.safetensors")).unwrap();
     shard.verify().unwrap();
+    let mesh_sha = mesh2nerf::shard::sha256_file(&repo().join("data/default/cars/car_000.obj")).unwrap();
+    assert_eq!(
+        shard.metadata["mesh_sha256"], mesh_sha,
+        "the shard names the mesh file it was baked from"
+    );
     let hit_t = shard.read_f32("hit_t").unwrap();
     let rgb = shard.read_f32("hit_rgb").unwrap();
     let pixel = shard.read_u32("pixel").unwrap();

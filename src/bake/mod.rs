@@ -471,7 +471,14 @@ fn bake_scene(
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp).map_err(|e| format!("{}: {e}", tmp.display()))?;
     }
-    let result = write_scene(&ctx, scene, &mesh, &tmp, progress).and_then(|(shards, counts, trace_s, write_s)| {
+    // The mesh file's hash, from the input hashes already taken (the mesh is read first).
+    let mesh_sha = mesh
+        .inputs
+        .first()
+        .and_then(|p| inputs.get(&lock_key(p, &lock_dir, data_root)))
+        .cloned()
+        .unwrap_or_default();
+    let result = write_scene(&ctx, scene, &mesh_sha, &tmp, progress).and_then(|(shards, counts, trace_s, write_s)| {
         let shard_bytes: u64 = shards.iter().map(|s| s.bytes).sum();
         let mut record = SceneRecord {
             format: SCENE_FORMAT.into(),
@@ -588,7 +595,7 @@ fn dir_size(dir: &Path) -> u64 {
 fn write_scene(
     ctx: &SceneCtx,
     scene: &ScenePlan,
-    mesh: &Mesh,
+    mesh_sha: &str,
     tmp: &Path,
     progress: &dyn Progress,
 ) -> Result<(Vec<ShardRecord>, Counts, f64, f64), String> {
@@ -610,11 +617,6 @@ fn write_scene(
     let cams = serde_json::to_string_pretty(&CameraList::from_poses(&k, &scene.poses)).expect("cameras serialise");
     write_file(&tmp.join("cameras.json"), cams.as_bytes())?;
 
-    let mesh_sha = mesh
-        .inputs
-        .first()
-        .map(|p| sha256_file(p).unwrap_or_default())
-        .unwrap_or_default();
     let views_per_shard = (c.shard_max_rays / k.n_pixels().max(1)).max(1);
     let (mut trace_s, mut write_s) = (0.0, 0.0);
     let mut shards = Vec::new();
@@ -729,7 +731,7 @@ fn write_scene(
                 &t.sample_t
             }));
         }
-        let meta = shard_metadata(ctx, scene, &mesh_sha, views.start, views.len());
+        let meta = shard_metadata(ctx, scene, mesh_sha, views.start, views.len());
         let file = format!("shards/shard_{shard_index:04}.safetensors");
         let (bytes, data_sha256) = shard::write_streamed(&tmp.join(&file), &tensors, meta)
             .map_err(|e| format!("{}: {e}", tmp.join(&file).display()))?;
