@@ -7,6 +7,7 @@ pub mod bake;
 pub mod camera;
 pub mod datagen;
 pub mod eval;
+pub mod field;
 pub mod geom;
 pub mod manifest;
 pub mod mesh;
