@@ -5,7 +5,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 BIN    := target/release/mesh2nerf
 
-.PHONY: ssim-fixtures all build bake bake-shared test venv lock-check lock-update bench bench-bake bench-chart bench-blender clean fixtures bench-raycast
+.PHONY: ssim-fixtures bench-hashgrid all build bake bake-shared test venv lock-check lock-update bench bench-bake bench-chart bench-blender clean fixtures bench-raycast
 
 all: build
 
@@ -33,10 +33,14 @@ test: venv
 	$(BIN) lock --check
 
 ## Benchmarks (numbers go to BENCHMARKS.md with the command that produced them).
-bench: bench-bake bench-chart bench-blender bench-raycast
+bench: bench-bake bench-chart bench-blender bench-raycast bench-hashgrid
 
 bench-bake:
 	$(CARGO) bench --locked --bench bake
+
+## The hash-grid encoding kernel alone (forward and backward throughput).
+bench-hashgrid:
+	$(CARGO) bench --locked --bench hashgrid
 
 ## The speed-vs-accuracy chart, docs/speed-accuracy.{png,svg}, from the Blender fixtures.
 bench-chart:

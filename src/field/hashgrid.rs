@@ -126,12 +126,15 @@ impl HashGrid {
     #[inline(always)]
     pub fn index(level: &Level, v: [u32; 3]) -> u32 {
         let local = if level.hashed {
-            (v[0].wrapping_mul(PRIMES[0]) ^ v[1].wrapping_mul(PRIMES[1]) ^ v[2].wrapping_mul(PRIMES[2])) % level.size
+            // Hashed levels hold exactly 2^log2_hashmap_size entries: the modulo is a mask.
+            (v[0].wrapping_mul(PRIMES[0]) ^ v[1].wrapping_mul(PRIMES[1]) ^ v[2].wrapping_mul(PRIMES[2]))
+                & (level.size - 1)
         } else {
             let r = level.resolution;
             // Vertices on the far face (v = resolution) clamp, as the dense grid has no more.
             let c = v.map(|x| x.min(r - 1));
-            (c[0] + c[1] * r + c[2] * r * r) % level.size
+            // Clamped vertices index inside the r³ ≤ size dense entries.
+            c[0] + c[1] * r + c[2] * r * r
         };
         level.offset + local
     }
@@ -172,11 +175,13 @@ impl HashGrid {
         let dims = self.n_output_dims();
         assert_eq!(table.len(), self.n_params(), "table has the wrong size");
         assert_eq!(out.len(), points.len() * dims, "output has the wrong size");
-        out.par_chunks_mut(dims * 256)
-            .zip(points.par_chunks(256))
+        // Blocks of points, levels outer within a block, so one level's table is hot at a time.
+        const BLOCK: usize = 2048;
+        out.par_chunks_mut(dims * BLOCK)
+            .zip(points.par_chunks(BLOCK))
             .for_each(|(out, pts)| {
-                for (o, x) in out.chunks_exact_mut(dims).zip(pts) {
-                    for (l, level) in self.levels.iter().enumerate() {
+                for (l, level) in self.levels.iter().enumerate() {
+                    for (o, x) in out.chunks_exact_mut(dims).zip(pts) {
                         let acc = &mut o[l * f..(l + 1) * f];
                         acc.iter_mut().for_each(|a| *a = 0.0);
                         for (entry, w) in Self::corners(level, *x) {
