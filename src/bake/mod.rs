@@ -657,12 +657,14 @@ fn write_scene(
             .map(|v| {
                 let i = v - first_view;
                 let view_tiles = &outs[i * tiles_per_view..(i + 1) * tiles_per_view];
-                let rgb: Vec<f32> = view_tiles.iter().flat_map(|t| t.rgb.iter().copied()).collect();
+                // Sized up front: flat_map gives no exact size, and growing reallocates and faults.
                 let kmax = c.max_hits as usize;
-                let depth: Vec<f32> = view_tiles
-                    .iter()
-                    .flat_map(|t| t.hit_t.chunks_exact(kmax).map(|h| h[0]))
-                    .collect();
+                let mut rgb: Vec<f32> = Vec::with_capacity(3 * k.n_pixels());
+                let mut depth: Vec<f32> = Vec::with_capacity(k.n_pixels());
+                for t in view_tiles {
+                    rgb.extend_from_slice(&t.rgb);
+                    depth.extend(t.hit_t.chunks_exact(kmax).map(|h| h[0]));
+                }
                 let pose = &scene.poses[v];
                 let png = outputs::png16(k.width, k.height, &rgb)?;
                 if depth_renderer {

@@ -20,7 +20,7 @@ pub fn png16(width: u32, height: u32, rgb: &[f32]) -> Result<Vec<u8>, String> {
     let img = image::ImageBuffer::<image::Rgb<u16>, Vec<u16>>::from_raw(width, height, px)
         .ok_or("pixel buffer has the wrong size")?;
     // Fast deflate: a third of the default level's encode time for about 10% more bytes.
-    let mut out = Cursor::new(Vec::new());
+    let mut out = Cursor::new(Vec::with_capacity(rgb.len() * 2 + 4096));
     let encoder = PngEncoder::new_with_quality(&mut out, CompressionType::Fast, FilterType::Adaptive);
     img.write_with_encoder(encoder).map_err(|e| e.to_string())?;
     Ok(out.into_inner())
