@@ -206,7 +206,7 @@ fn remove_stale_temporaries(out: &Path) -> std::io::Result<()> {
     for entry in std::fs::read_dir(out)? {
         let entry = entry?;
         let name = entry.file_name().to_string_lossy().into_owned();
-        if name.starts_with(".tmp-") || name.starts_with(".old-") {
+        if (name.starts_with(".tmp-") || name.starts_with(".old-")) && !owned_by_another_live_bake(&name) {
             let p = entry.path();
             if p.is_dir() {
                 std::fs::remove_dir_all(&p)?;
@@ -216,6 +216,15 @@ fn remove_stale_temporaries(out: &Path) -> std::io::Result<()> {
         }
     }
     Ok(())
+}
+
+/// Temporaries end in `-<pid>`: one of a bake still running in another process (another scene
+/// set baking into the same folder) must be left alone; a dead process's is stale.
+fn owned_by_another_live_bake(name: &str) -> bool {
+    let Some(pid) = name.rsplit('-').next().and_then(|p| p.parse::<u32>().ok()) else {
+        return false;
+    };
+    pid != std::process::id() && Path::new(&format!("/proc/{pid}")).exists()
 }
 
 /// The hash that decides whether a baked scene is up to date: baker version, mesh path and the
@@ -860,4 +869,25 @@ pub fn plan_inputs(plan: &Plan, lock_dir: &Path) -> (BTreeMap<String, LockEntry>
         }
     }
     (entries, errors)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stale_temporaries_go_but_a_live_bakes_stay() {
+        let dir = tempfile::tempdir().unwrap();
+        // pid 1 is always alive (init); a huge pid is not; our own pid is ours to sweep.
+        let live = dir.path().join(".tmp-a-1");
+        let dead = dir.path().join(".tmp-b-4000000000");
+        let ours = dir.path().join(format!(".old-c-{}", std::process::id()));
+        let scene = dir.path().join("scene");
+        for p in [&live, &dead, &ours, &scene] {
+            std::fs::create_dir(p).unwrap();
+        }
+        remove_stale_temporaries(dir.path()).unwrap();
+        assert!(live.exists() && scene.exists());
+        assert!(!dead.exists() && !ours.exists());
+    }
 }
