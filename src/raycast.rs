@@ -114,9 +114,13 @@ fn definite_direction(d: Vec3A) -> Vec3A {
 /// hit past that clamp; the shifted origin is the ray the watertight test then sees exactly.
 const LEAD: f32 = 1e-3;
 
+/// The ray every query traverses and intersects: −0.0 made +0.0, the origin moved [`LEAD`]
+/// behind, and the watertight test's per-ray shear. Hits come back at t + LEAD.
 #[inline(always)]
-fn lead_in(o: Vec3A, d: Vec3A) -> (Vec3A, f32) {
-    (o - d * LEAD, LEAD)
+fn traced_ray(origin: Vec3, dir: Vec3) -> (Vec3A, Vec3A, Shear) {
+    let d = definite_direction(Vec3A::from(dir));
+    let o = Vec3A::from(origin) - d * LEAD;
+    (o, d, Shear::new(o, d))
 }
 
 impl Shear {
@@ -219,9 +223,8 @@ impl RayCaster {
     /// The closest hit with t in (0, t_max), or `None`.
     #[inline]
     pub fn closest(&self, origin: Vec3, dir: Vec3, t_max: f32) -> Option<Hit> {
-        let (o, d) = (Vec3A::from(origin), definite_direction(Vec3A::from(dir)));
-        let (o, lead) = lead_in(o, d);
-        let shear = Shear::new(o, d);
+        let (o, d, shear) = traced_ray(origin, dir);
+        let lead = LEAD;
         let ray = obvhs::ray::Ray::new(o, d, lead, t_max + lead);
         let mut hit = RayHit::none();
         let mut best = (0.0f32, 0.0f32);
@@ -258,9 +261,8 @@ impl RayCaster {
             out.extend(self.closest(origin, dir, t_max));
             return;
         }
-        let (o, d) = (Vec3A::from(origin), definite_direction(Vec3A::from(dir)));
-        let (o, lead) = lead_in(o, d);
-        let shear = Shear::new(o, d);
+        let (o, d, shear) = traced_ray(origin, dir);
+        let lead = LEAD;
         let ray = obvhs::ray::Ray::new(o, d, lead, t_max + lead);
         let mut hit = RayHit::none();
         self.bvh.ray_traverse(ray, &mut hit, |r, id| {
@@ -352,9 +354,8 @@ fn build_padded_cwbvh(tris: &[Triangle], params: BvhBuildParams) -> CwBvh {
 
 /// Brute-force reference: every triangle tested with the same watertight test. For tests only.
 pub fn brute_force_closest(positions: &[Vec3], triangles: &[[u32; 3]], origin: Vec3, dir: Vec3) -> Option<Hit> {
-    let d = definite_direction(Vec3A::from(dir));
-    let (o, lead) = lead_in(Vec3A::from(origin), d);
-    let shear = Shear::new(o, d);
+    let (_, _, shear) = traced_ray(origin, dir);
+    let lead = LEAD;
     let mut best: Option<Hit> = None;
     for (i, t) in triangles.iter().enumerate() {
         let c = t.map(|i| Vec3A::from(positions[i as usize]));
@@ -373,9 +374,8 @@ pub fn brute_force_closest(positions: &[Vec3], triangles: &[[u32; 3]], origin: V
 
 /// Brute-force reference for [`RayCaster::hits`]: every candidate, sorted, then distinct. For tests.
 pub fn brute_force_hits(positions: &[Vec3], triangles: &[[u32; 3]], origin: Vec3, dir: Vec3, k: usize) -> Vec<Hit> {
-    let d = definite_direction(Vec3A::from(dir));
-    let (o, lead) = lead_in(Vec3A::from(origin), d);
-    let shear = Shear::new(o, d);
+    let (_, _, shear) = traced_ray(origin, dir);
+    let lead = LEAD;
     let mut all: Vec<Hit> = triangles
         .iter()
         .enumerate()

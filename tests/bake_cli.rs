@@ -182,17 +182,7 @@ fn output_is_identical_for_one_and_two_threads() {
     );
     let (a, b) = (dir.path().join("a"), dir.path().join("b"));
     for (out, threads) in [(&a, "1"), (&b, "2")] {
-        let o = run(&[
-            "bake",
-            "--manifest",
-            m.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--threads",
-            threads,
-            "--quiet",
-        ]);
-        assert!(o.status.success(), "{}", stderr(&o));
+        bake_ok(&m, Some(out), &["--threads", threads]);
     }
     // Several shards per scene (1000 rays each: one 32x24 view per shard).
     assert!(a.join("car/shards/shard_0002.safetensors").is_file());
@@ -563,9 +553,7 @@ fn inspect_reports_a_corrupt_shard() {
     let obj = dir.path().join("c.obj");
     std::fs::write(&obj, CUBE_OBJ).unwrap();
     let m = write_manifest(dir.path(), "m", &[("c", &obj)], "");
-    assert!(run(&["bake", "--manifest", m.to_str().unwrap(), "--quiet"])
-        .status
-        .success());
+    bake_ok(&m, None, &[]);
     let shard = dir.path().join("out/c/shards/shard_0000.safetensors");
     let o = run(&["inspect", shard.to_str().unwrap()]);
     assert!(
