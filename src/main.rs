@@ -22,6 +22,8 @@ use mesh2nerf::mesh::Mesh;
 use mesh2nerf::raycast::{BvhPreset, RayCaster};
 use mesh2nerf::{datagen, npy, shard};
 
+mod train_cli;
+
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
@@ -49,6 +51,12 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Fit an Instant-NGP model to baked scenes, from the mesh or from images.
+    TrainScene(train_cli::TrainSceneArgs),
+    /// Render a checkpoint's views from a camera list into PNGs.
+    Render(train_cli::RenderArgs),
+    /// PSNR and SSIM of a checkpoint on a baked scene's held-out views (JSON on stdout).
+    Eval(train_cli::EvalArgs),
     /// Write the embedded procedural dataset.
     Generate {
         #[arg(long)]
@@ -171,6 +179,9 @@ fn main() -> ExitCode {
         Command::Raycast(a) => cmd_raycast(a).map(|_| ExitCode::SUCCESS),
         Command::Inspect { path } => cmd_inspect(&path).map(|_| ExitCode::SUCCESS),
         Command::Lock(a) => cmd_lock(a),
+        Command::TrainScene(a) => train_cli::cmd_train_scene(a).map(|_| ExitCode::SUCCESS),
+        Command::Render(a) => train_cli::cmd_render(a).map(|_| ExitCode::SUCCESS),
+        Command::Eval(a) => train_cli::cmd_eval(a).map(|_| ExitCode::SUCCESS),
         Command::Chart { figure, out } => cmd_chart(&figure, &out).map(|_| ExitCode::SUCCESS),
         Command::Generate { out, seed, n_cars } => datagen::generate(&out, &datagen::DatasetSpec { seed, n_cars })
             .map(|files| {

@@ -148,6 +148,13 @@ impl OccupancyGrid {
         }
     }
 
+    /// Marks the one cell that holds `p` (nothing when `p` is outside).
+    pub fn set(&mut self, p: crate::geom::Vec3) {
+        if let Some([x, y, z]) = self.cell(p) {
+            self.cells[(z * self.resolution + y) * self.resolution + x] = true;
+        }
+    }
+
     pub fn occupied(&self, p: crate::geom::Vec3) -> bool {
         match self.cell(p) {
             Some([x, y, z]) => self.cells[(z * self.resolution + y) * self.resolution + x],
@@ -157,6 +164,26 @@ impl OccupancyGrid {
 
     pub fn fraction_occupied(&self) -> f64 {
         self.cells.iter().filter(|&&c| c).count() as f64 / self.cells.len() as f64
+    }
+
+    /// The cells, x fastest, then y, then z.
+    pub fn cells(&self) -> &[bool] {
+        &self.cells
+    }
+
+    /// A grid from its cells (x fastest); `None` when the count is not resolution³.
+    pub fn from_cells(resolution: usize, bound: f32, cells: Vec<bool>) -> Option<OccupancyGrid> {
+        (resolution > 0 && bound > 0.0 && cells.len() == resolution.pow(3)).then_some(OccupancyGrid {
+            resolution,
+            bound,
+            cells,
+        })
+    }
+
+    /// Centre of cell (x, y, z) in world units.
+    pub fn cell_center(&self, x: usize, y: usize, z: usize) -> [f32; 3] {
+        let size = 2.0 * self.bound / self.resolution as f32;
+        [x, y, z].map(|i| -self.bound + (i as f32 + 0.5) * size)
     }
 
     /// Bytes the grid takes (one per cell here; a bitfield would take an eighth).
@@ -212,4 +239,81 @@ mod tests {
         assert!(c.depth.is_infinite());
         assert!((alpha_from_density(2.0, 0.5) - (1.0 - (-1.0f32).exp())).abs() < 1e-7);
     }
+}
+
+/// A field evaluated at many points at once (a learned model runs in batches).
+pub trait BatchField {
+    /// Density σ ≥ 0 and colour at `points`, each seen along the unit direction in `dirs`.
+    /// # Shapes
+    /// `points`, `dirs`: [M]; returns ([M], [M] RGB).
+    fn density_and_color(&self, points: &[[f32; 3]], dirs: &[[f32; 3]]) -> (Vec<f32>, Vec<[f32; 3]>);
+}
+
+/// Evaluation's sampling: `n_samples` at the centres of equal steps between the ray's entry to
+/// and exit from the cube `[-bound, bound]³` (the paper: 800), over `background`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct UniformSampling {
+    pub n_samples: usize,
+    pub bound: f32,
+    pub background: [f32; 3],
+    /// Samples per field call (bounds memory).
+    pub chunk_samples: usize,
+}
+
+/// Renders `rays` through a batched field with uniform samples, skipping samples in cells the
+/// grid marks empty (they add nothing: α = 0). Returns the composites and the number of samples
+/// the field evaluated.
+pub fn render_rays(
+    field: &dyn BatchField,
+    grid: Option<&OccupancyGrid>,
+    rays: &[Ray],
+    s: &UniformSampling,
+) -> (Vec<Composite>, usize) {
+    let cube = crate::geom::Aabb::cube(s.bound);
+    let mut out = Vec::with_capacity(rays.len());
+    let mut evaluated = 0;
+    let mut start = 0;
+    while start < rays.len() {
+        // Gather the kept samples of as many rays as fit in one chunk.
+        let (mut pts, mut dirs, mut ts, mut owner) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let mut steps = Vec::new();
+        let mut end = start;
+        while end < rays.len() && (pts.len() + s.n_samples <= s.chunk_samples.max(s.n_samples)) {
+            let ray = &rays[end];
+            let (t0, t1) = cube.intersect(ray).unwrap_or((0.0, 0.0));
+            let step = (t1 - t0).max(0.0) / s.n_samples.max(1) as f32;
+            steps.push(step);
+            if step > 0.0 {
+                for i in 0..s.n_samples {
+                    let t = t0 + (i as f32 + 0.5) * step;
+                    let p = ray.at(t);
+                    if grid.is_none_or(|g| g.occupied(p)) {
+                        pts.push(p.to_array());
+                        dirs.push(ray.dir.to_array());
+                        ts.push(t);
+                        owner.push(end - start);
+                    }
+                }
+            }
+            end += 1;
+        }
+        let (sigma, color) = if pts.is_empty() {
+            (Vec::new(), Vec::new())
+        } else {
+            field.density_and_color(&pts, &dirs)
+        };
+        evaluated += pts.len();
+        // Composite each ray's kept samples (they are contiguous and ascending).
+        let mut k = 0;
+        for r in 0..end - start {
+            let first = k;
+            while k < owner.len() && owner[k] == r {
+                k += 1;
+            }
+            let alpha: Vec<f32> = sigma[first..k].iter().map(|&sg| alpha_from_density(sg, steps[r])).collect();
+            out.push(composite(&ts[first..k], &alpha, &color[first..k], s.background));
+        }
+        start = end;
+    }
+    (out, evaluated)
 }

@@ -2,6 +2,8 @@
 //! (burn) comes with the radiance fields; these parts need no tensors and are the reference the
 //! tensor versions are tested against.
 
+pub mod config;
+pub mod fit;
 pub mod losses;
 pub mod schedule;
 pub mod stream;

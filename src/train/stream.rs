@@ -46,6 +46,8 @@ pub struct RayStream {
     chunk_rays: usize,
     buffer_chunks: usize,
     seed: u64,
+    /// Views whose rays are kept (`None`: all); indexed by view.
+    views: Option<Vec<bool>>,
 }
 
 /// Seeded Fisher–Yates.
@@ -84,7 +86,14 @@ impl RayStream {
             chunk_rays,
             buffer_chunks,
             seed,
+            views: None,
         })
+    }
+
+    /// Keeps only the rays of the views marked true (held-out views are left out of training).
+    pub fn with_views(mut self, keep: Vec<bool>) -> RayStream {
+        self.views = Some(keep);
+        self
     }
 
     pub fn n_rays(&self) -> usize {
@@ -128,6 +137,11 @@ impl RayStream {
                 &Stream::new(self.seed, 0x6275_6666, epoch, group_index as u64 + 1),
             );
             for i in order {
+                if let Some(keep) = &self.views {
+                    if !keep.get(buf.pixel[i][0] as usize).copied().unwrap_or(false) {
+                        continue;
+                    }
+                }
                 pending.origins.push(buf.origins[i]);
                 pending.dirs.push(buf.dirs[i]);
                 pending

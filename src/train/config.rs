@@ -1,0 +1,201 @@
+//! The configuration of one scene fit, as a manifest writes it and a checkpoint records it.
+//! Every field has a default; unknown fields are rejected.
+
+use serde::{Deserialize, Serialize};
+
+use crate::field::ngp::EncodingImpl;
+use crate::train::losses::LossWeights;
+
+/// What the model learns from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Supervision {
+    /// Mesh2NeRF: alpha and colour of every sample from the mesh (L_alpha + L_color + L_integral).
+    Mesh,
+    /// Instant-NGP style: the colour of each pixel of the training images (optionally its depth).
+    Image,
+}
+
+impl Supervision {
+    pub fn name(self) -> &'static str {
+        match self {
+            Supervision::Mesh => "mesh",
+            Supervision::Image => "image",
+        }
+    }
+}
+
+/// How big a model to fit.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ModelSize {
+    /// REFERENCE §6: finest level 2048, 2^19 entries per level.
+    Default,
+    /// Sized to the scene: finest resolution from the views' pixel footprint, table from the
+    /// surface area the occupancy grid measures (see `train::fit::auto_size`).
+    Auto,
+    /// Given explicitly.
+    Explicit { finest_resolution: f64, log2_table: u32 },
+}
+
+/// The interval δ in α̂ = 1 − exp(−σ δ) of a mesh-supervised sample. The paper writes the
+/// sample spacing but its shell samples lie ~1e-5 apart, where α̂ ≈ σ δ and the gradient of the
+/// shell's α = 1 vanishes against the stratified samples' α = 0 beside it (measured: L_alpha does
+/// not fall). `Inference` supervises the opacity the model shows at inference instead, with the
+/// step of `eval_samples` uniform samples over the ray's chord of the cube.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AlphaInterval {
+    /// δ_i = t_{i+1} − t_i (the paper's formula).
+    Spacing,
+    /// δ = chord / eval_samples for every sample of the ray.
+    Inference,
+}
+
+/// The occupancy grid the image-supervised model learns from its density (Instant-NGP's).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct OccupancyConfig {
+    pub resolution: usize,
+    pub update_every: u64,
+    /// Steps before the first update (everything counts as occupied until then).
+    pub warmup_steps: u64,
+    pub decay: f32,
+    /// A cell is occupied while the α its density gives over one training step exceeds this.
+    pub threshold: f32,
+}
+
+impl Default for OccupancyConfig {
+    fn default() -> Self {
+        OccupancyConfig {
+            resolution: 64,
+            update_every: 16,
+            warmup_steps: 128,
+            decay: 0.95,
+            threshold: 0.01,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    pub supervision: Supervision,
+    /// Optimiser steps (the schedule's length).
+    pub steps: u64,
+    /// Stop early after this much training time (seconds, evaluation excluded).
+    pub max_seconds: Option<f64>,
+    pub batch_rays: usize,
+    /// Mesh supervision: fresh stratified samples per ray every step.
+    pub n_strat: u32,
+    /// Mesh supervision: fresh samples in the shell (hit rays) or along the ray (misses).
+    pub n_shell: u32,
+    /// Shell thickness 2h; `None` takes the one the scene was baked with.
+    pub thickness: Option<f32>,
+    /// Mesh supervision: which δ turns density into a sample's alpha.
+    pub alpha_interval: AlphaInterval,
+    /// Image supervision: samples per ray, placed in occupied space.
+    pub image_samples: usize,
+    /// Image supervision: weight of the depth loss (0 = colour only; REFERENCE §7, Table 5).
+    pub depth_weight: f32,
+    pub weights: LossWeights,
+    /// One-cycle schedule (REFERENCE §3: max 1e-3, pct_start 0.001).
+    pub max_lr: f64,
+    pub pct_start: f64,
+    pub adam_beta1: f32,
+    pub adam_beta2: f32,
+    pub adam_epsilon: f32,
+    pub model: ModelSize,
+    pub encoding: EncodingImpl,
+    pub seed: u64,
+    /// Every `test_every`-th view (starting at `test_every / 2`) is held out for evaluation.
+    pub test_every: usize,
+    /// Train on this many of the remaining views (evenly spread); `None`: all of them.
+    pub train_views: Option<usize>,
+    pub checkpoint_every: u64,
+    /// Evaluate the held-out views every this many steps (0: only at the end).
+    pub eval_every: u64,
+    /// Samples per ray when evaluating (the paper: 800 inside the cube).
+    pub eval_samples: usize,
+    /// Evaluate on at most this many held-out views (`None`: all).
+    pub eval_views: Option<usize>,
+    pub occupancy: OccupancyConfig,
+    /// The run diverged when a step's loss exceeds this multiple of its first steps' mean.
+    pub divergence_factor: f32,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            supervision: Supervision::Mesh,
+            steps: 2000,
+            max_seconds: None,
+            batch_rays: 512,
+            n_strat: 64,
+            n_shell: 64,
+            thickness: None,
+            alpha_interval: AlphaInterval::Inference,
+            image_samples: 128,
+            depth_weight: 0.0,
+            weights: LossWeights::single_scene(),
+            max_lr: 1e-2,
+            pct_start: 0.001,
+            adam_beta1: 0.9,
+            adam_beta2: 0.99,
+            adam_epsilon: 1e-15,
+            model: ModelSize::Auto,
+            encoding: EncodingImpl::Fused,
+            seed: 0,
+            test_every: 10,
+            train_views: None,
+            checkpoint_every: 500,
+            eval_every: 0,
+            eval_samples: 800,
+            eval_views: None,
+            occupancy: OccupancyConfig::default(),
+            divergence_factor: 1e3,
+        }
+    }
+}
+
+impl TrainConfig {
+    pub fn validate(&self) -> Result<(), String> {
+        let positive = [
+            ("steps", self.steps as f64),
+            ("batch_rays", self.batch_rays as f64),
+            ("image_samples", self.image_samples as f64),
+            ("eval_samples", self.eval_samples as f64),
+            ("test_every", self.test_every as f64),
+            ("checkpoint_every", self.checkpoint_every as f64),
+            ("max_lr", self.max_lr),
+            ("occupancy.resolution", self.occupancy.resolution as f64),
+            ("occupancy.update_every", self.occupancy.update_every as f64),
+        ];
+        for (name, v) in positive {
+            if !(v > 0.0) {
+                return Err(format!("{name} must be positive"));
+            }
+        }
+        if self.supervision == Supervision::Mesh && self.n_strat + self.n_shell == 0 {
+            return Err("n_strat + n_shell must be positive".into());
+        }
+        if let Some(t) = self.thickness {
+            if !(t > 0.0 && t < 1.0) {
+                return Err(format!("thickness {t} must lie in (0, 1)"));
+            }
+        }
+        if !(0.0..1.0).contains(&self.pct_start) {
+            return Err("pct_start must lie in [0, 1)".into());
+        }
+        if let ModelSize::Explicit {
+            finest_resolution,
+            log2_table,
+        } = self.model
+        {
+            if !(finest_resolution >= 16.0) || !(10..=24).contains(&log2_table) {
+                return Err("model.explicit needs finest_resolution >= 16 and log2_table in 10..=24".into());
+            }
+        }
+        Ok(())
+    }
+}

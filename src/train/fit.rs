@@ -1,0 +1,1027 @@
+//! Fitting one Instant-NGP model to one baked scene, from the mesh (Mesh2NeRF) or from images.
+//!
+//! - Rays stream out of the scene's shards (bounded memory, shuffled across views) on a reader
+//!   thread; held-out views never reach training.
+//! - Mesh supervision draws fresh samples every step with the same `supervision` code that
+//!   baked the shards (stratified + shell samples, ground-truth alpha from `hit_t`), and
+//!   minimises L_alpha + w_color·L_color + w_integral·L_integral (REFERENCE §2).
+//! - Image supervision minimises the photometric error of each pixel's colour (optionally plus
+//!   a depth term), with samples placed in the space an occupancy grid learned from the
+//!   model's own density marks occupied (Instant-NGP's scheme).
+//! - Checkpoints (burn records, optimiser state, the resolved configuration and the occupancy
+//!   grid) are written atomically every N steps and at the end; a resumed run continues the
+//!   same run. A non-finite or diverging loss stops the run and keeps the last good checkpoint.
+
+use std::path::{Path, PathBuf};
+use std::sync::mpsc;
+use std::time::Instant;
+
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::store::ModuleRecord;
+use burn::tensor::{Device, Tensor, TensorData};
+use serde::{Deserialize, Serialize};
+
+use crate::bake::SceneRecord;
+use crate::camera::{CameraList, Intrinsics, PixelRays};
+use crate::eval::metrics::{psnr, ssim, Image, SsimSettings};
+use crate::field::ngp::{points_tensor, sh4, to_vec, Ngp, NgpConfig, SH_COEFFS};
+use crate::geom::{Aabb, Ray, Vec3};
+use crate::render::{render_rays, BatchField, OccupancyGrid, UniformSampling};
+use crate::rng::{mix64, name_hash, Stream};
+use crate::supervision::{alpha, draw_samples, Schedule};
+use crate::train::config::{AlphaInterval, ModelSize, Supervision, TrainConfig};
+use crate::train::schedule::OneCycle;
+use crate::train::stream::{RayBatch, RayStream};
+
+pub const CHECKPOINT_FORMAT: &str = "mesh2nerf-checkpoint/1";
+
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error("{path}: {message}")]
+    Input { path: PathBuf, message: String },
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error(
+        "training diverged at step {step}: loss {loss} ({why}); the last good checkpoint is {}",
+        checkpoint.as_ref().map(|p| p.display().to_string()).unwrap_or_else(|| "none (no checkpoint was written yet)".into())
+    )]
+    Diverged {
+        step: u64,
+        loss: f32,
+        why: String,
+        checkpoint: Option<PathBuf>,
+    },
+}
+
+fn input(path: &Path, message: impl Into<String>) -> TrainError {
+    TrainError::Input {
+        path: path.to_path_buf(),
+        message: message.into(),
+    }
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> TrainError + '_ {
+    move |source| TrainError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// Progress reports; the CLI draws them.
+pub trait TrainProgress {
+    fn start(&self, _first_step: u64, _steps: u64) {}
+    fn step(&self, _step: u64, _loss: &StepLoss) {}
+    fn eval(&self, _step: u64, _eval: &EvalResult) {}
+}
+
+pub struct NoTrainProgress;
+impl TrainProgress for NoTrainProgress {}
+
+/// The loss terms of one step (batch means).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct StepLoss {
+    pub total: f32,
+    /// Mesh: L_alpha; image: 0.
+    pub alpha: f32,
+    /// Mesh: L_color; image: the photometric MSE.
+    pub color: f32,
+    /// Mesh: L_integral; image: the depth term.
+    pub integral: f32,
+    pub lr: f64,
+}
+
+/// Held-out evaluation.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EvalResult {
+    pub psnr: f64,
+    /// scikit-image defaults: 7×7 uniform window, sample covariance (SSDNeRF's setting).
+    pub ssim: f64,
+    /// Gaussian 11×11, σ 1.5 (most NeRF papers).
+    pub ssim_gaussian: f64,
+    pub views: usize,
+    /// Field evaluations per pixel after empty-space skipping (of `eval_samples`).
+    pub samples_per_pixel: f64,
+    pub seconds: f64,
+}
+
+/// One point of the training curve.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct HistoryPoint {
+    pub step: u64,
+    /// Training wall time so far (evaluation and checkpoints excluded).
+    pub train_seconds: f64,
+    pub loss: StepLoss,
+    pub eval: Option<EvalResult>,
+}
+
+/// What a checkpoint records besides the tensors.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CheckpointState {
+    pub format: String,
+    pub scene_dir: PathBuf,
+    pub scene: String,
+    pub config: TrainConfig,
+    pub model: NgpConfig,
+    pub model_bytes: usize,
+    /// Views trained on and held out.
+    pub train_views: Vec<usize>,
+    pub test_views: Vec<usize>,
+    pub background: [f32; 3],
+    pub step: u64,
+    pub train_seconds: f64,
+    /// Mean loss of the first steps (the divergence test's reference).
+    pub reference_loss: Option<f32>,
+    pub history: Vec<HistoryPoint>,
+    pub occupancy_resolution: usize,
+    pub occupancy_bound: f32,
+}
+
+/// A baked scene as training sees it.
+pub struct Scene {
+    pub dir: PathBuf,
+    pub record: SceneRecord,
+    pub cameras: CameraList,
+    pub background: [f32; 3],
+    pub bound: f32,
+}
+
+impl Scene {
+    pub fn open(dir: &Path) -> Result<Scene, TrainError> {
+        let path = dir.join("scene.json");
+        let text = std::fs::read_to_string(&path).map_err(io(&path))?;
+        let record: SceneRecord =
+            serde_json::from_str(&text).map_err(|e| input(&path, format!("not a baked scene record: {e}")))?;
+        let cam_path = dir.join("cameras.json");
+        let text = std::fs::read_to_string(&cam_path).map_err(io(&cam_path))?;
+        let cameras: CameraList =
+            serde_json::from_str(&text).map_err(|e| input(&cam_path, format!("not a camera list: {e}")))?;
+        cameras.poses().map_err(|e| input(&cam_path, e))?;
+        if cameras.cam2world_opencv.len() != record.counts.views {
+            return Err(input(
+                &cam_path,
+                format!(
+                    "{} cameras but scene.json records {} views",
+                    cameras.cam2world_opencv.len(),
+                    record.counts.views
+                ),
+            ));
+        }
+        let background = record.config.background;
+        let bound = record.config.bound;
+        Ok(Scene {
+            dir: dir.to_path_buf(),
+            record,
+            cameras,
+            background,
+            bound,
+        })
+    }
+
+    pub fn n_views(&self) -> usize {
+        self.record.counts.views
+    }
+
+    /// (train, test) views: every `test_every`-th view from `test_every / 2` is held out; of the
+    /// rest, `train_views` evenly spread ones (all when `None`).
+    pub fn split(&self, test_every: usize, train_views: Option<usize>) -> (Vec<usize>, Vec<usize>) {
+        let n = self.n_views();
+        let test: Vec<usize> = (0..n).filter(|v| v % test_every == test_every / 2 % test_every).collect();
+        let rest: Vec<usize> = (0..n).filter(|v| !test.contains(v)).collect();
+        let train = match train_views {
+            Some(k) if k < rest.len() => (0..k).map(|i| rest[i * rest.len() / k.max(1)]).collect(),
+            _ => rest,
+        };
+        (train, test)
+    }
+
+    fn view_mask(&self, views: &[usize]) -> Vec<bool> {
+        let mut m = vec![false; self.n_views()];
+        for &v in views {
+            m[v] = true;
+        }
+        m
+    }
+
+    /// The baked colour image of `view` (16-bit PNG, linear values in [0, 1]).
+    pub fn image(&self, view: usize) -> Result<Image, TrainError> {
+        let path = self.dir.join(format!("color_{view:03}.png"));
+        let img = image::open(&path)
+            .map_err(|e| input(&path, format!("cannot read the ground-truth image: {e}")))?
+            .to_rgb32f();
+        let (w, h) = img.dimensions();
+        Ok(Image::new(
+            w as usize,
+            h as usize,
+            3,
+            img.into_raw().into_iter().map(|v| v as f64).collect(),
+        ))
+    }
+}
+
+/// The model size `auto` picks (REFERENCE §6 keeps 16 levels × 2 features and base 16):
+/// - finest resolution: the cube's side over the smallest pixel footprint on the object (the
+///   nearest camera's distance to the cube, over fx), rounded up to a power of two, so the finest
+///   level is as fine as one pixel and no finer;
+/// - table: the number of finest-level vertices near the surface, estimated from the occupied
+///   cells that hold a hit at a coarse resolution (surface area scales with the square of the
+///   resolution),
+///   rounded up to a power of two in [2^14, 2^19].
+pub fn auto_size(scene: &Scene, surface: &SurfaceCells) -> (f64, u32) {
+    let k = scene.cameras.intrinsics();
+    let nearest = scene
+        .cameras
+        .poses()
+        .expect("checked when opened")
+        .iter()
+        .map(|p| {
+            let c = p.world_from_camera.w_axis.truncate();
+            // Distance from the camera to the cube's surface (at least a tenth of the bound).
+            let d = (c.abs() - glam::DVec3::splat(scene.bound as f64)).max(glam::DVec3::ZERO).length();
+            d.max(0.1 * scene.bound as f64)
+        })
+        .fold(f64::INFINITY, f64::min);
+    let footprint = nearest / k.fx.max(k.fy);
+    let finest = (2.0 * scene.bound as f64 / footprint).clamp(32.0, 4096.0);
+    let finest = finest.log2().ceil().exp2();
+    let occupied = surface.cells as f64;
+    let ratio = finest / surface.resolution as f64;
+    let surface_vertices = occupied * ratio * ratio;
+    let log2 = surface_vertices.max(1.0).log2().ceil().clamp(14.0, 19.0) as u32;
+    (finest, log2)
+}
+
+/// How many cells of a `resolution`³ grid over the cube hold a training ray's first hit.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SurfaceCells {
+    pub resolution: usize,
+    pub cells: usize,
+}
+
+/// The model configuration a training configuration resolves to.
+pub fn model_config(config: &TrainConfig, scene: &Scene, surface: &SurfaceCells) -> NgpConfig {
+    let (finest, log2) = match config.model {
+        ModelSize::Default => (2048.0, 19),
+        ModelSize::Auto => auto_size(scene, surface),
+        ModelSize::Explicit {
+            finest_resolution,
+            log2_table,
+        } => (finest_resolution, log2_table),
+    };
+    let mut m = NgpConfig::ngp(finest, log2, scene.bound);
+    m.encoding = config.encoding;
+    m
+}
+
+/// The occupancy grid the mesh gives: every first hit of the training views' rays, dilated by
+/// the shell's half-thickness (one pass over the shards).
+pub fn mesh_occupancy(
+    scene: &Scene,
+    train_views: &[usize],
+    resolution: usize,
+    margin: f32,
+) -> Result<(OccupancyGrid, SurfaceCells), TrainError> {
+    let stream = RayStream::open(&scene.dir, 65_536, 1, 0)
+        .map_err(|e| input(&scene.dir, e.to_string()))?
+        .with_views(scene.view_mask(train_views));
+    let k = stream.max_hits;
+    let mut grid = OccupancyGrid::empty(resolution, scene.bound);
+    let mut surface = OccupancyGrid::empty(resolution, scene.bound);
+    stream
+        .for_each_batch(0, 65_536, |b| {
+            for i in 0..b.len() {
+                let t = b.hit_t[i * k];
+                if t.is_finite() {
+                    let o = Vec3::from_array(b.origins[i]);
+                    let d = Vec3::from_array(b.dirs[i]);
+                    grid.mark(o + d * t, margin);
+                    surface.set(o + d * t);
+                }
+            }
+        })
+        .map_err(|e| input(&scene.dir, e.to_string()))?;
+    let cells = surface.cells().iter().filter(|c| **c).count();
+    Ok((grid, SurfaceCells { resolution, cells }))
+}
+
+/// Tensors of one step's samples, [B, S] layout.
+struct StepInputs {
+    b: usize,
+    s: usize,
+    points: Vec<[f32; 3]>,
+    sh: Vec<f32>,
+    delta: Vec<f32>,
+    /// Sample distances (image supervision's depth term).
+    t: Vec<f32>,
+    /// Mesh: ground-truth alpha per sample.
+    gt_alpha: Vec<f32>,
+    /// [B, 3]: mesh: the first hit's colour; image: the pixel's colour.
+    gt_rgb: Vec<f32>,
+    /// [B, 3] mesh: the ground-truth ray colour Σ T α c (no background).
+    gt_ray: Vec<f32>,
+    /// [B] image: the depth target and whether the ray has one.
+    depth: Vec<f32>,
+    depth_mask: Vec<f32>,
+}
+
+impl StepInputs {
+    fn with_capacity(b: usize, s: usize) -> StepInputs {
+        StepInputs {
+            b,
+            s,
+            points: Vec::with_capacity(b * s),
+            sh: Vec::with_capacity(b * s * SH_COEFFS),
+            delta: Vec::with_capacity(b * s),
+            t: Vec::with_capacity(b * s),
+            gt_alpha: Vec::with_capacity(b * s),
+            gt_rgb: Vec::with_capacity(b * 3),
+            gt_ray: Vec::with_capacity(b * 3),
+            depth: Vec::with_capacity(b),
+            depth_mask: Vec::with_capacity(b),
+        }
+    }
+
+    fn push_ray_samples(&mut self, ray: &Ray, t: &[f32], t_far: f32, sh: &[f32; SH_COEFFS]) {
+        for (i, &ti) in t.iter().enumerate() {
+            self.points.push(ray.at(ti).to_array());
+            self.sh.extend_from_slice(sh);
+            let next = t.get(i + 1).copied().unwrap_or(t_far.max(ti));
+            self.delta.push((next - ti).max(0.0));
+            self.t.push(ti);
+        }
+    }
+}
+
+fn ray_of(b: &RayBatch, i: usize) -> Ray {
+    Ray {
+        origin: Vec3::from_array(b.origins[i]),
+        dir: Vec3::from_array(b.dirs[i]),
+    }
+}
+
+/// Mesh supervision: the supervision schedule's fresh samples and their ground truth.
+fn mesh_inputs(
+    batch: &RayBatch,
+    k: usize,
+    sched: &Schedule,
+    interval: Option<usize>,
+    seed: u64,
+    scene_key: u64,
+    cube: &Aabb,
+) -> StepInputs {
+    let s = sched.n_samples();
+    let mut inp = StepInputs::with_capacity(batch.len(), s);
+    let h = sched.half_thickness();
+    let mut t = Vec::with_capacity(s);
+    for i in 0..batch.len() {
+        let ray = ray_of(batch, i);
+        let hits: Vec<f32> = batch.hit_t[i * k..(i + 1) * k].iter().copied().filter(|t| t.is_finite()).collect();
+        let (t_near, t_far) = cube.intersect(&ray).unwrap_or((0.0, 0.0));
+        let [view, x, y] = batch.pixel[i];
+        let stream = Stream::new(seed, scene_key, view as u64, ((y as u64) << 32) | x as u64);
+        draw_samples(sched, &stream, t_near, t_far, hits.first().copied(), &mut t);
+        inp.push_ray_samples(&ray, &t, t_far, &sh4(batch.dirs[i]));
+        if let Some(n) = interval {
+            let d = (t_far - t_near).max(0.0) / n as f32;
+            let m = inp.delta.len();
+            inp.delta[m - t.len()..].iter_mut().for_each(|x| *x = d);
+        }
+        let mut any = false;
+        for &ti in &t {
+            let a = alpha(ti, &hits, h, sched.alpha);
+            any |= a;
+            inp.gt_alpha.push(a as u8 as f32);
+        }
+        // With binary alpha the composite of the ground truth is the hit colour once any sample
+        // is opaque (the first opaque sample takes all the weight), else nothing.
+        let c = batch.hit_rgb[i];
+        inp.gt_rgb.extend_from_slice(&c);
+        inp.gt_ray.extend_from_slice(&if any { c } else { [0.0; 3] });
+    }
+    inp
+}
+
+/// Image supervision: `n` stratified samples per ray over the part of [t_near, t_far] the
+/// learned grid marks occupied (the whole interval while nothing is marked).
+fn image_inputs(batch: &RayBatch, k: usize, n: usize, grid: &OccupancyGrid, seed: u64, scene_key: u64, cube: &Aabb) -> StepInputs {
+    let mut inp = StepInputs::with_capacity(batch.len(), n);
+    // Occupancy is looked up on a fine march of 4 bins per sample.
+    let bins = 4 * n;
+    let mut occupied = Vec::with_capacity(bins);
+    let mut t = Vec::with_capacity(n);
+    for i in 0..batch.len() {
+        let ray = ray_of(batch, i);
+        let (t_near, t_far) = cube.intersect(&ray).unwrap_or((0.0, 0.0));
+        let [view, x, y] = batch.pixel[i];
+        let stream = Stream::new(seed, scene_key, view as u64, ((y as u64) << 32) | x as u64);
+        let width = (t_far - t_near).max(0.0) / bins as f32;
+        occupied.clear();
+        for j in 0..bins {
+            if grid.occupied(ray.at(t_near + (j as f32 + 0.5) * width)) {
+                occupied.push(j);
+            }
+        }
+        if occupied.is_empty() {
+            occupied.extend(0..bins);
+        }
+        // Stratified over the concatenated occupied bins; δ is the occupied length per sample.
+        let length = occupied.len() as f32 * width;
+        t.clear();
+        for j in 0..n {
+            let u = (j as f32 + stream.uniform(j as u64)) / n as f32 * occupied.len() as f32;
+            let bin = (u as usize).min(occupied.len() - 1);
+            t.push(t_near + (occupied[bin] as f32 + (u - bin as f32)) * width);
+        }
+        let sh = sh4(batch.dirs[i]);
+        for &ti in &t {
+            inp.points.push(ray.at(ti).to_array());
+            inp.sh.extend_from_slice(&sh);
+            inp.delta.push(length / n as f32);
+            inp.t.push(ti);
+        }
+        inp.gt_rgb.extend_from_slice(&batch.hit_rgb[i]);
+        let hit = batch.hit_t[i * k];
+        inp.depth.push(if hit.is_finite() { hit } else { 0.0 });
+        inp.depth_mask.push(hit.is_finite() as u8 as f32);
+    }
+    inp
+}
+
+fn tensor2(v: Vec<f32>, shape: [usize; 2], device: &Device) -> Tensor<2> {
+    Tensor::from_data(TensorData::new(v, shape), device)
+}
+
+/// Compositing weights of [B, S] densities over [B, S] intervals: (α, w = T·α, T after the last).
+/// T_i = exp(−Σ_{j<i} σ_j δ_j) exactly, with no log of 1 − α.
+fn weights(sigma: Tensor<2>, delta: Tensor<2>) -> (Tensor<2>, Tensor<2>, Tensor<2>) {
+    let sd = sigma * delta;
+    let cum = sd.clone().cumsum(1);
+    let [b, s] = cum.dims();
+    let alpha = -(sd.clone().neg().exp()) + 1.0;
+    let t_before = (-(cum.clone() - sd)).exp();
+    let t_after = (-cum.narrow(1, s - 1, 1)).exp().reshape([b, 1]);
+    (alpha.clone(), t_before * alpha, t_after)
+}
+
+/// The loss of one step and its terms (a [4] tensor of the scalars, read once).
+fn step_loss(model: &Ngp, inp: StepInputs, config: &TrainConfig, background: [f32; 3], device: &Device) -> (Tensor<1>, Tensor<1>) {
+    let (b, s) = (inp.b, inp.s);
+    let points = points_tensor(&inp.points, device);
+    let sh = tensor2(inp.sh, [b * s, SH_COEFFS], device);
+    let out = model.forward(points, sh);
+    let sigma = out.sigma.reshape([b, s]);
+    let rgb: Tensor<3> = out.rgb.reshape([b, s, 3]);
+    let delta = tensor2(inp.delta, [b, s], device);
+    let (alpha, w, t_after) = weights(sigma, delta);
+    let ray_rgb: Tensor<2> = (w.clone().unsqueeze_dim::<3>(2) * rgb.clone()).sum_dim(1).reshape([b, 3]);
+    let gt_rgb = tensor2(inp.gt_rgb, [b, 3], device);
+    let inv_b = 1.0 / b as f32;
+    match config.supervision {
+        Supervision::Mesh => {
+            let gt_alpha = tensor2(inp.gt_alpha, [b, s], device);
+            let gt_ray = tensor2(inp.gt_ray, [b, 3], device);
+            let l_alpha = (alpha - gt_alpha.clone()).powi_scalar(2).sum() * inv_b;
+            let diff: Tensor<3> = rgb - gt_rgb.unsqueeze_dim::<3>(1);
+            let l_color = (diff.powi_scalar(2) * gt_alpha.unsqueeze_dim::<3>(2)).sum() * inv_b;
+            let l_int = (ray_rgb - gt_ray).powi_scalar(2).sum() * inv_b;
+            let total = l_alpha.clone()
+                + l_color.clone() * config.weights.w_color
+                + l_int.clone() * config.weights.w_integral;
+            let terms = Tensor::cat(vec![total.clone(), l_alpha, l_color, l_int], 0);
+            (total, terms)
+        }
+        Supervision::Image => {
+            let bg = Tensor::<2>::from_data(TensorData::new(background.to_vec(), [1, 3]), device);
+            let pred = ray_rgb + t_after * bg;
+            let l_color = (pred - gt_rgb).powi_scalar(2).sum() * (inv_b / 3.0);
+            let mut total = l_color.clone();
+            let mut l_depth = Tensor::<1>::zeros([1], device);
+            if config.depth_weight > 0.0 {
+                let t = tensor2(inp.t, [b, s], device);
+                let depth = (w * t).sum_dim(1);
+                let target = tensor2(inp.depth, [b, 1], device);
+                let mask = tensor2(inp.depth_mask, [b, 1], device);
+                l_depth = ((depth - target).powi_scalar(2) * mask).sum() * inv_b;
+                total = total + l_depth.clone() * config.depth_weight;
+            }
+            let zero = Tensor::<1>::zeros([1], device);
+            let terms = Tensor::cat(vec![total.clone(), zero, l_color, l_depth], 0);
+            (total, terms)
+        }
+    }
+}
+
+/// The model as a batched field for rendering (inference: no autodiff).
+pub struct NgpField<'a> {
+    pub model: &'a Ngp,
+    pub device: Device,
+}
+
+impl BatchField for NgpField<'_> {
+    fn density_and_color(&self, points: &[[f32; 3]], dirs: &[[f32; 3]]) -> (Vec<f32>, Vec<[f32; 3]>) {
+        let sh: Vec<f32> = dirs.iter().flat_map(|d| sh4(*d)).collect();
+        let out = self.model.forward(
+            points_tensor(points, &self.device),
+            tensor2(sh, [dirs.len(), SH_COEFFS], &self.device),
+        );
+        let rgb = to_vec(out.rgb);
+        (to_vec(out.sigma), rgb.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
+    }
+}
+
+/// Renders view `pose` at intrinsics `k`: RGB floats (row-major) and samples evaluated.
+pub fn render_view(
+    field: &dyn BatchField,
+    grid: Option<&OccupancyGrid>,
+    k: &Intrinsics,
+    pose: &crate::geom::Pose,
+    sampling: &UniformSampling,
+) -> (Vec<f32>, usize) {
+    let px = PixelRays::new(k, pose);
+    let rays: Vec<Ray> = (0..k.height).flat_map(|y| (0..k.width).map(move |x| (x, y))).map(|(x, y)| px.ray(x, y)).collect();
+    let (comps, n) = render_rays(field, grid, &rays, sampling);
+    (comps.iter().flat_map(|c| c.color).collect(), n)
+}
+
+/// PSNR and both SSIMs of the model's renders of `views` against the baked images.
+pub fn evaluate(
+    model: &Ngp,
+    grid: &OccupancyGrid,
+    scene: &Scene,
+    views: &[usize],
+    n_samples: usize,
+) -> Result<EvalResult, TrainError> {
+    let start = Instant::now();
+    let device = model.table.val().device();
+    let field = NgpField { model, device };
+    let k = scene.cameras.intrinsics();
+    let poses = scene.cameras.poses().map_err(|e| input(&scene.dir, e))?;
+    let sampling = UniformSampling {
+        n_samples,
+        bound: scene.bound,
+        background: scene.background,
+        chunk_samples: 1 << 18,
+    };
+    let (mut p, mut s1, mut s2, mut evaluated) = (0.0, 0.0, 0.0, 0usize);
+    for &v in views {
+        let gt = scene.image(v)?;
+        let (rgb, n) = render_view(&field, Some(grid), &k, &poses[v], &sampling);
+        evaluated += n;
+        let pred = Image::new(
+            k.width as usize,
+            k.height as usize,
+            3,
+            rgb.iter().map(|&c| c.clamp(0.0, 1.0) as f64).collect(),
+        );
+        if (gt.width, gt.height) != (pred.width, pred.height) {
+            return Err(input(&scene.dir, format!("view {v}: the image is not {}x{}", k.width, k.height)));
+        }
+        p += psnr(&pred, &gt, 1.0);
+        s1 += ssim(&pred, &gt, 1.0, SsimSettings::Uniform7);
+        s2 += ssim(&pred, &gt, 1.0, SsimSettings::Gaussian11);
+    }
+    let n = views.len().max(1) as f64;
+    Ok(EvalResult {
+        psnr: p / n,
+        ssim: s1 / n,
+        ssim_gaussian: s2 / n,
+        views: views.len(),
+        samples_per_pixel: evaluated as f64 / (n * k.n_pixels() as f64),
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// Where the checkpoints of a run live.
+pub fn checkpoint_dir(out: &Path) -> PathBuf {
+    out.join("checkpoints")
+}
+
+/// The latest complete checkpoint of a run folder (or the folder itself when it is one).
+pub fn latest_checkpoint(out: &Path) -> Option<PathBuf> {
+    if out.join("state.json").is_file() {
+        return Some(out.to_path_buf());
+    }
+    let name = std::fs::read_to_string(checkpoint_dir(out).join("latest")).ok()?;
+    let p = checkpoint_dir(out).join(name.trim());
+    p.join("state.json").is_file().then_some(p)
+}
+
+/// A loaded checkpoint: the model on `device`, its occupancy grid and its state.
+pub struct Checkpoint {
+    pub dir: PathBuf,
+    pub state: CheckpointState,
+    pub model: Ngp,
+    pub occupancy: OccupancyGrid,
+}
+
+pub fn load_checkpoint(path: &Path, device: &Device) -> Result<Checkpoint, TrainError> {
+    let dir = latest_checkpoint(path).ok_or_else(|| input(path, "no checkpoint here (no state.json, no checkpoints/latest)"))?;
+    let sp = dir.join("state.json");
+    let text = std::fs::read_to_string(&sp).map_err(io(&sp))?;
+    let state: CheckpointState = serde_json::from_str(&text).map_err(|e| input(&sp, format!("not a checkpoint state: {e}")))?;
+    if state.format != CHECKPOINT_FORMAT {
+        return Err(input(&sp, format!("format {} is not {CHECKPOINT_FORMAT}", state.format)));
+    }
+    let mp = dir.join("model.bpk");
+    let record = ModuleRecord::load(&mp).map_err(|e| input(&mp, format!("cannot read the model record: {e}")))?;
+    let model = Ngp::new(state.model.clone(), device).load_record(record);
+    let op = dir.join("occupancy.bin");
+    let bytes = std::fs::read(&op).map_err(io(&op))?;
+    let occupancy = OccupancyGrid::from_cells(
+        state.occupancy_resolution,
+        state.occupancy_bound,
+        bytes.iter().map(|&b| b != 0).collect(),
+    )
+    .ok_or_else(|| input(&op, "the occupancy grid has the wrong number of cells"))?;
+    Ok(Checkpoint {
+        dir,
+        state,
+        model,
+        occupancy,
+    })
+}
+
+fn save_checkpoint(
+    out: &Path,
+    state: &CheckpointState,
+    model: &Ngp,
+    optim: &ModuleOptimizer,
+    occupancy: &OccupancyGrid,
+) -> Result<PathBuf, TrainError> {
+    let root = checkpoint_dir(out);
+    std::fs::create_dir_all(&root).map_err(io(&root))?;
+    let name = format!("step_{:08}", state.step);
+    let tmp = root.join(format!(".{name}.tmp-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+    let mp = tmp.join("model.bpk");
+    model
+        .clone()
+        .into_record()
+        .save(&mp)
+        .map_err(|e| input(&mp, format!("cannot write the model record: {e}")))?;
+    let op = tmp.join("optim.bpk");
+    optim.save(&op).map_err(|e| input(&op, format!("cannot write the optimiser state: {e}")))?;
+    let gp = tmp.join("occupancy.bin");
+    let cells: Vec<u8> = occupancy.cells().iter().map(|&c| c as u8).collect();
+    crate::shard::write_atomic(&gp, &cells).map_err(io(&gp))?;
+    let sp = tmp.join("state.json");
+    let json = serde_json::to_vec_pretty(state).expect("state serialises");
+    crate::shard::write_atomic(&sp, &json).map_err(io(&sp))?;
+    let dest = root.join(&name);
+    let _ = std::fs::remove_dir_all(&dest);
+    std::fs::rename(&tmp, &dest).map_err(io(&dest))?;
+    let lp = root.join("latest");
+    let previous = std::fs::read_to_string(&lp).ok();
+    crate::shard::write_atomic(&lp, name.as_bytes()).map_err(io(&lp))?;
+    // Keep the newest two.
+    if let Some(prev) = previous {
+        let prev = prev.trim().to_string();
+        if prev != name {
+            let mut all: Vec<String> = std::fs::read_dir(&root)
+                .map_err(io(&root))?
+                .filter_map(|e| e.ok()?.file_name().into_string().ok())
+                .filter(|n| n.starts_with("step_") && *n != name && *n != prev)
+                .collect();
+            all.sort();
+            for old in all {
+                let _ = std::fs::remove_dir_all(root.join(old));
+            }
+        }
+    }
+    Ok(dest)
+}
+
+fn finite_params(model: &Ngp) -> bool {
+    let mut ok = model.table.val().sum().into_scalar::<f32>().is_finite();
+    for l in model.density.iter().chain(&model.color) {
+        ok &= l.weight.val().sum().into_scalar::<f32>().is_finite();
+    }
+    ok
+}
+
+/// Updates the learned occupancy grid from the model's density at one jittered point per cell
+/// (EMA with `decay`, Instant-NGP's max-of-decayed rule).
+fn update_learned_occupancy(
+    model: &Ngp,
+    density: &mut [f32],
+    grid: &mut OccupancyGrid,
+    config: &TrainConfig,
+    step: u64,
+    step_length: f32,
+    device: &Device,
+) {
+    let r = grid.resolution;
+    let cell = 2.0 * grid.bound / r as f32;
+    let s = Stream::new(config.seed, 0x6f63_63, step, 0);
+    let mut values = Vec::with_capacity(density.len());
+    const CHUNK: usize = 1 << 17;
+    let mut start = 0;
+    while start < density.len() {
+        let end = (start + CHUNK).min(density.len());
+        let pts: Vec<[f32; 3]> = (start..end)
+            .map(|i| {
+                let (x, y, z) = (i % r, (i / r) % r, i / (r * r));
+                let c = grid.cell_center(x, y, z);
+                [0, 1, 2].map(|d| c[d] + (s.uniform((3 * i + d) as u64) - 0.5) * cell)
+            })
+            .collect();
+        let (sigma, _) = model.density(points_tensor(&pts, device));
+        values.extend(to_vec(sigma));
+        start = end;
+    }
+    let o = config.occupancy;
+    let cells: Vec<bool> = density
+        .iter_mut()
+        .zip(values)
+        .map(|(d, v)| {
+            *d = (*d * o.decay).max(v);
+            1.0 - (-*d * step_length).exp() > o.threshold
+        })
+        .collect();
+    *grid = OccupancyGrid::from_cells(r, grid.bound, cells).expect("same size");
+}
+
+/// What a finished fit reports.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct FitReport {
+    pub scene: String,
+    pub supervision: Supervision,
+    pub steps: u64,
+    pub train_seconds: f64,
+    pub model: NgpConfig,
+    pub model_bytes: usize,
+    pub final_loss: StepLoss,
+    pub eval: EvalResult,
+    pub checkpoint: PathBuf,
+    pub history: Vec<HistoryPoint>,
+}
+
+/// Fits a model to the baked scene in `scene_dir`, writing checkpoints under `out`. With
+/// `resume`, continues from the latest checkpoint in `out` (its recorded configuration wins).
+pub fn fit(
+    scene_dir: &Path,
+    out: &Path,
+    config: &TrainConfig,
+    resume: bool,
+    progress: &dyn TrainProgress,
+) -> Result<FitReport, TrainError> {
+    let device = Device::flex().autodiff();
+    let scene = Scene::open(scene_dir)?;
+    std::fs::create_dir_all(out).map_err(io(out))?;
+    let resumed = if resume { latest_checkpoint(out) } else { None };
+    let (config, mut model, mut optim, mut state, mut occupancy) = match resumed {
+        Some(dir) => {
+            let ck = load_checkpoint(&dir, &device)?;
+            if ck.state.scene != scene.record.scene {
+                return Err(input(&dir, format!("checkpoint is of scene {}, not {}", ck.state.scene, scene.record.scene)));
+            }
+            let op = ck.dir.join("optim.bpk");
+            let optim = adam(&ck.state.config)
+                .load(&op)
+                .map_err(|e| input(&op, format!("cannot read the optimiser state: {e}")))?;
+            (ck.state.config.clone(), ck.model, optim, ck.state, ck.occupancy)
+        }
+        None => {
+            config.validate().map_err(|e| input(out, format!("training configuration: {e}")))?;
+            let (train_views, test_views) = scene.split(config.test_every, config.train_views);
+            if train_views.is_empty() || test_views.is_empty() {
+                return Err(input(scene_dir, "the view split leaves no training or no held-out views"));
+            }
+            let thickness = config.thickness.unwrap_or(scene.record.config.schedule.thickness);
+            let (mesh_grid, surface) = mesh_occupancy(&scene, &train_views, 128, 0.5 * thickness)?;
+            let model_config = model_config(config, &scene, &surface);
+            let occupancy = match config.supervision {
+                Supervision::Mesh => mesh_grid,
+                Supervision::Image => {
+                    let r = config.occupancy.resolution;
+                    OccupancyGrid::from_cells(r, scene.bound, vec![true; r * r * r]).expect("sized")
+                }
+            };
+            let model = Ngp::new(model_config.clone(), &device);
+            let state = CheckpointState {
+                format: CHECKPOINT_FORMAT.into(),
+                scene_dir: scene_dir.to_path_buf(),
+                scene: scene.record.scene.clone(),
+                config: config.clone(),
+                model_bytes: model_config.n_bytes(),
+                model: model_config,
+                train_views,
+                test_views,
+                background: scene.background,
+                step: 0,
+                train_seconds: 0.0,
+                reference_loss: None,
+                history: Vec::new(),
+                occupancy_resolution: occupancy.resolution,
+                occupancy_bound: occupancy.bound,
+            };
+            (config.clone(), model, adam(config), state, occupancy)
+        }
+    };
+    let thickness = config.thickness.unwrap_or(scene.record.config.schedule.thickness);
+    let sched = Schedule {
+        n_strat: config.n_strat,
+        n_shell: config.n_shell,
+        thickness,
+        alpha: scene.record.config.schedule.alpha,
+    };
+    let one_cycle = OneCycle {
+        max_lr: config.max_lr,
+        total_steps: config.steps,
+        pct_start: config.pct_start,
+        div_factor: 25.0,
+        final_div_factor: 1e4,
+    };
+    let cube = Aabb::cube(scene.bound);
+    let scene_key = name_hash(&scene.record.scene);
+    let eval_views: Vec<usize> = match config.eval_views {
+        Some(n) => state.test_views.iter().copied().take(n.max(1)).collect(),
+        None => state.test_views.clone(),
+    };
+    // The learned grid's densities (image supervision), rebuilt from zero on resume: the grid
+    // itself is restored, and the EMA refills within a few updates.
+    let mut learned_density = vec![0.0f32; occupancy.cells().len()];
+    let step_length = 2.0 * 3f32.sqrt() * scene.bound / config.image_samples as f32;
+
+    // The reader thread: batches in the order of (epoch, position), the first `state.step`
+    // skipped, so a resumed run sees what the uninterrupted one would have.
+    let stream = RayStream::open(&scene.dir, 4096, 64, config.seed)
+        .map_err(|e| input(&scene.dir, e.to_string()))?
+        .with_views(scene.view_mask(&state.train_views));
+    let k = stream.max_hits;
+    let (tx, rx) = mpsc::sync_channel::<Result<RayBatch, String>>(4);
+    let skip = state.step;
+    let batch_rays = config.batch_rays;
+    let reader = std::thread::spawn(move || {
+        let mut produced = 0u64;
+        for epoch in 0.. {
+            let mut closed = false;
+            let r = stream.for_each_batch(epoch, batch_rays, |b| {
+                if closed || b.len() < batch_rays {
+                    return;
+                }
+                produced += 1;
+                if produced <= skip {
+                    return;
+                }
+                closed = tx.send(Ok(b.clone())).is_err();
+            });
+            if let Err(e) = r {
+                let _ = tx.send(Err(e.to_string()));
+                return;
+            }
+            if closed || produced == 0 {
+                return;
+            }
+        }
+    });
+
+    let fault_step: Option<u64> = std::env::var("MESH2NERF_FAULT_NAN_AT_STEP").ok().and_then(|v| v.parse().ok());
+    progress.start(state.step, config.steps);
+    let mut last_ckpt = latest_checkpoint(out).filter(|_| state.step > 0);
+    let mut first_losses: Vec<f32> = Vec::new();
+    let mut last_loss = StepLoss::default();
+    let infer = Device::flex();
+    let result = loop {
+        if state.step >= config.steps || config.max_seconds.is_some_and(|m| state.train_seconds >= m) {
+            break Ok(());
+        }
+        let batch = match rx.recv() {
+            Ok(Ok(b)) => b,
+            Ok(Err(e)) => break Err(input(&scene.dir, e)),
+            Err(_) => break Err(input(&scene.dir, "the scene has no full batch of training rays")),
+        };
+        let t0 = Instant::now();
+        let step = state.step;
+        let seed = mix64(config.seed ^ mix64(step + 1));
+        let inputs = match config.supervision {
+            Supervision::Mesh => {
+                let interval = (config.alpha_interval == AlphaInterval::Inference).then_some(config.eval_samples);
+                mesh_inputs(&batch, k, &sched, interval, seed, scene_key, &cube)
+            }
+            Supervision::Image => image_inputs(&batch, k, config.image_samples, &occupancy, seed, scene_key, &cube),
+        };
+        let (mut total, terms) = step_loss(&model, inputs, &config, scene.background, &device);
+        if fault_step == Some(step) {
+            total = total * f32::NAN;
+        }
+        let t: Vec<f32> = terms.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
+        let lr = one_cycle.lr(step);
+        let loss = StepLoss {
+            total: if fault_step == Some(step) { f32::NAN } else { t[0] },
+            alpha: t[1],
+            color: t[2],
+            integral: t[3],
+            lr,
+        };
+        // The guard: a non-finite loss, or one far above where the run started.
+        if !loss.total.is_finite() {
+            break Err(TrainError::Diverged {
+                step,
+                loss: loss.total,
+                why: "not finite".into(),
+                checkpoint: last_ckpt.clone(),
+            });
+        }
+        if let Some(r) = state.reference_loss {
+            if loss.total > config.divergence_factor * r {
+                break Err(TrainError::Diverged {
+                    step,
+                    loss: loss.total,
+                    why: format!("over {} times the first steps' mean {r}", config.divergence_factor),
+                    checkpoint: last_ckpt.clone(),
+                });
+            }
+        } else {
+            first_losses.push(loss.total);
+            if first_losses.len() == 10 {
+                state.reference_loss = Some(first_losses.iter().sum::<f32>() / 10.0);
+            }
+        }
+        let grads = GradientsParams::from_grads(total.backward(), &model);
+        model = optim.step(lr, model, grads);
+        if config.supervision == Supervision::Image
+            && step + 1 >= config.occupancy.warmup_steps
+            && (step + 1) % config.occupancy.update_every == 0
+        {
+            let valid = model.valid();
+            update_learned_occupancy(&valid, &mut learned_density, &mut occupancy, &config, step, step_length, &infer);
+        }
+        state.step += 1;
+        state.train_seconds += t0.elapsed().as_secs_f64();
+        last_loss = loss;
+        progress.step(state.step, &loss);
+        let last = state.step >= config.steps || config.max_seconds.is_some_and(|m| state.train_seconds >= m);
+        let eval = if config.eval_every > 0 && state.step % config.eval_every == 0 && !last {
+            let e = evaluate(&model.valid(), &occupancy, &scene, &eval_views, config.eval_samples)?;
+            progress.eval(state.step, &e);
+            Some(e)
+        } else {
+            None
+        };
+        if eval.is_some() || state.step % 50 == 0 || state.step == 1 {
+            state.history.push(HistoryPoint {
+                step: state.step,
+                train_seconds: state.train_seconds,
+                loss,
+                eval,
+            });
+        }
+        if state.step % config.checkpoint_every == 0 && !last {
+            if !finite_params(&model) {
+                break Err(TrainError::Diverged {
+                    step: state.step,
+                    loss: loss.total,
+                    why: "the parameters are no longer finite".into(),
+                    checkpoint: last_ckpt.clone(),
+                });
+            }
+            last_ckpt = Some(save_checkpoint(out, &state, &model, &optim, &occupancy)?);
+        }
+    };
+    drop(rx);
+    let _ = reader.join();
+    result?;
+    if !finite_params(&model) {
+        return Err(TrainError::Diverged {
+            step: state.step,
+            loss: last_loss.total,
+            why: "the parameters are no longer finite".into(),
+            checkpoint: last_ckpt,
+        });
+    }
+    let eval = evaluate(&model.valid(), &occupancy, &scene, &eval_views, config.eval_samples)?;
+    progress.eval(state.step, &eval);
+    state.history.push(HistoryPoint {
+        step: state.step,
+        train_seconds: state.train_seconds,
+        loss: last_loss,
+        eval: Some(eval.clone()),
+    });
+    let checkpoint = save_checkpoint(out, &state, &model, &optim, &occupancy)?;
+    let report = FitReport {
+        scene: state.scene.clone(),
+        supervision: config.supervision,
+        steps: state.step,
+        train_seconds: state.train_seconds,
+        model: state.model.clone(),
+        model_bytes: state.model_bytes,
+        final_loss: last_loss,
+        eval,
+        checkpoint,
+        history: state.history.clone(),
+    };
+    let rp = out.join("report.json");
+    crate::shard::write_atomic(&rp, &serde_json::to_vec_pretty(&report).expect("serialises")).map_err(io(&rp))?;
+    Ok(report)
+}
+
+fn adam(config: &TrainConfig) -> ModuleOptimizer {
+    AdamConfig::new()
+        .with_beta_1(config.adam_beta1)
+        .with_beta_2(config.adam_beta2)
+        .with_epsilon(config.adam_epsilon)
+        .init()
+}
