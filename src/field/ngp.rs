@@ -7,7 +7,9 @@
 use burn::module::{Module, Param};
 use burn::nn::LinearConfig;
 use burn::nn::Linear;
-use burn::tensor::{Device, Distribution, Tensor, TensorData};
+use burn::tensor::{Device, Tensor, TensorData};
+
+use crate::rng::Stream;
 use serde::{Deserialize, Serialize};
 
 use super::encoding::{encode, encode_plain};
@@ -114,14 +116,24 @@ pub struct Ngp {
     pub config: NgpConfig,
 }
 
-fn mlp(inp: usize, hidden: usize, layers: usize, out: usize, device: &Device) -> Vec<Linear> {
+/// A bias-free layer with burn's default initialisation (uniform in ±1/√fan_in) drawn from our
+/// counter-based stream, so a seed fixes the model whatever the threads do.
+fn layer(d_in: usize, d_out: usize, stream: &Stream, device: &Device) -> Linear {
+    let mut l = LinearConfig::new(d_in, d_out).with_bias(false).init(device);
+    let bound = 1.0 / (d_in as f32).sqrt();
+    let w: Vec<f32> = (0..d_in * d_out).map(|i| (2.0 * stream.uniform(i as u64) - 1.0) * bound).collect();
+    l.weight = Param::from_tensor(Tensor::from_data(TensorData::new(w, [d_in, d_out]), device));
+    l
+}
+
+fn mlp(inp: usize, hidden: usize, layers: usize, out: usize, seed: u64, which: u64, device: &Device) -> Vec<Linear> {
     let mut v = Vec::new();
     let mut d = inp;
-    for _ in 0..layers {
-        v.push(LinearConfig::new(d, hidden).with_bias(false).init(device));
+    for i in 0..=layers {
+        let o = if i == layers { out } else { hidden };
+        v.push(layer(d, o, &Stream::new(seed, which, i as u64, 0), device));
         d = hidden;
     }
-    v.push(LinearConfig::new(d, out).with_bias(false).init(device));
     v
 }
 
@@ -145,11 +157,13 @@ pub struct FieldOut {
 }
 
 impl Ngp {
-    pub fn new(config: NgpConfig, device: &Device) -> Ngp {
+    /// A model with parameters drawn from `seed`.
+    pub fn new(config: NgpConfig, seed: u64, device: &Device) -> Ngp {
         let grid = HashGrid::new(config.grid);
-        let table = Tensor::<2>::random(
-            [grid.n_entries as usize, config.grid.n_features_per_level as usize],
-            Distribution::Uniform(-1e-4, 1e-4),
+        let s = Stream::new(seed, 0x7461_626c_65, 0, 0);
+        let values: Vec<f32> = (0..grid.n_params()).map(|i| (2.0 * s.uniform(i as u64) - 1.0) * 1e-4).collect();
+        let table = Tensor::<2>::from_data(
+            TensorData::new(values, [grid.n_entries as usize, config.grid.n_features_per_level as usize]),
             device,
         );
         Ngp {
@@ -159,6 +173,8 @@ impl Ngp {
                 config.hidden,
                 config.density_hidden_layers,
                 1 + config.geo_features,
+                seed,
+                1,
                 device,
             ),
             color: mlp(
@@ -166,6 +182,8 @@ impl Ngp {
                 config.hidden,
                 config.color_hidden_layers,
                 3,
+                seed,
+                2,
                 device,
             ),
             config,

@@ -625,7 +625,7 @@ pub fn load_checkpoint(path: &Path, device: &Device) -> Result<Checkpoint, Train
     }
     let mp = dir.join("model.bpk");
     let record = ModuleRecord::load(&mp).map_err(|e| input(&mp, format!("cannot read the model record: {e}")))?;
-    let model = Ngp::new(state.model.clone(), device).load_record(record);
+    let model = Ngp::new(state.model.clone(), 0, device).load_record(record);
     let op = dir.join("occupancy.bin");
     let bytes = std::fs::read(&op).map_err(io(&op))?;
     let occupancy = OccupancyGrid::from_cells(
@@ -732,14 +732,15 @@ fn update_learned_occupancy(
         start = end;
     }
     let o = config.occupancy;
-    let cells: Vec<bool> = density
-        .iter_mut()
-        .zip(values)
-        .map(|(d, v)| {
-            *d = (*d * o.decay).max(v);
-            1.0 - (-*d * step_length).exp() > o.threshold
-        })
-        .collect();
+    for (d, v) in density.iter_mut().zip(values) {
+        *d = (*d * o.decay).max(v);
+    }
+    // Instant-NGP's rule: the threshold is the configured one or the grid's mean, whichever is
+    // lower, so a young model whose density is still small everywhere does not empty the grid.
+    let alpha = |d: f32| 1.0 - (-d * step_length).exp();
+    let mean = density.iter().map(|&d| alpha(d) as f64).sum::<f64>() / density.len() as f64;
+    let threshold = o.threshold.min(mean as f32);
+    let cells: Vec<bool> = density.iter().map(|&d| alpha(d) > threshold).collect();
     *grid = OccupancyGrid::from_cells(r, grid.bound, cells).expect("same size");
 }
 
@@ -799,7 +800,7 @@ pub fn fit(
                     OccupancyGrid::from_cells(r, scene.bound, vec![true; r * r * r]).expect("sized")
                 }
             };
-            let model = Ngp::new(model_config.clone(), &device);
+            let model = Ngp::new(model_config.clone(), config.seed, &device);
             let state = CheckpointState {
                 format: CHECKPOINT_FORMAT.into(),
                 scene_dir: scene_dir.to_path_buf(),

@@ -1,0 +1,188 @@
+//! `train-scene`, `eval` and `render` end to end on a small baked scene: both supervisions
+//! train (the loss falls, the held-out PSNR beats the untrained model), `eval` reproduces the
+//! run's own evaluation, a NaN stops the run and keeps the last good checkpoint, and resuming
+//! from it gives exactly the uninterrupted run.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use common::*;
+use mesh2nerf::field::ngp::to_vec;
+use mesh2nerf::train::fit::load_checkpoint;
+
+/// Bakes the generated checker cube: 20 views at 32×32 (the test scene of this file).
+fn baked_scene(dir: &Path) -> PathBuf {
+    let data = dir.join("data");
+    let o = run(&["generate", "--out", data.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let manifest = write_manifest(
+        dir,
+        "small",
+        &[("cube", &data.join("primitives/checker_cube.obj"))],
+        r#"{"cameras": {"rig": "sphere", "n_views": 20, "radius": 2.7},
+            "intrinsics": {"width": 32, "height": 32, "fov_deg": 50},
+            "background": [1, 1, 1]}"#,
+    );
+    bake_ok(&manifest, None, &[]);
+    dir.join("out/cube")
+}
+
+fn write_config(dir: &Path, name: &str, json: &str) -> PathBuf {
+    let p = dir.join(format!("{name}.json"));
+    std::fs::write(&p, json).unwrap();
+    p
+}
+
+/// A small model and short schedule that train in seconds.
+const SMALL: &str = r#""model": {"explicit": {"finest_resolution": 64, "log2_table": 14}},
+    "batch_rays": 256, "n_strat": 32, "n_shell": 32, "image_samples": 64, "eval_samples": 128,
+    "test_every": 5, "occupancy": {"warmup_steps": 20, "update_every": 10, "resolution": 32}"#;
+
+fn train(scene: &Path, out: &Path, supervision: &str, config: &Path, extra: &[&str]) -> std::process::Output {
+    let mut args = vec![
+        "train-scene",
+        "--scene",
+        scene.to_str().unwrap(),
+        "--supervision",
+        supervision,
+        "--config",
+        config.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--quiet",
+    ];
+    args.extend_from_slice(extra);
+    run(&args)
+}
+
+fn report(out: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn both_supervisions_train_and_eval_reproduces_the_runs_numbers() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scene = baked_scene(tmp.path());
+    for sup in ["mesh", "image"] {
+        let cfg = write_config(tmp.path(), sup, &format!("{{{SMALL}, \"steps\": 150}}"));
+        let untrained_cfg = write_config(tmp.path(), &format!("{sup}0"), &format!("{{{SMALL}, \"steps\": 1}}"));
+        let out = tmp.path().join(format!("run_{sup}"));
+        let o = train(&scene, &out, sup, &cfg, &[]);
+        assert!(o.status.success(), "{sup}: {}", stderr(&o));
+        let r = report(&out);
+        let hist = r["history"].as_array().unwrap();
+        let first = hist.first().unwrap()["loss"]["total"].as_f64().unwrap();
+        let last = r["final_loss"]["total"].as_f64().unwrap();
+        assert!(last < 0.5 * first, "{sup}: the loss must fall: {first} -> {last}");
+        // One step of training is the untrained model's score; 150 must beat it clearly.
+        let out0 = tmp.path().join(format!("run_{sup}0"));
+        assert!(train(&scene, &out0, sup, &untrained_cfg, &[]).status.success());
+        let (p, p0) = (r["eval"]["psnr"].as_f64().unwrap(), report(&out0)["eval"]["psnr"].as_f64().unwrap());
+        assert!(p > p0 + 2.0, "{sup}: held-out PSNR {p0} -> {p}");
+        // The JSON line on stdout, and `eval` on the checkpoint gives the same numbers.
+        let line: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
+        assert_eq!(line["psnr"], r["eval"]["psnr"]);
+        let e = run(&["eval", "--checkpoint", out.to_str().unwrap(), "--scene", scene.to_str().unwrap()]);
+        assert!(e.status.success(), "{}", stderr(&e));
+        let ej: serde_json::Value = serde_json::from_str(stdout(&e).trim()).unwrap();
+        assert_eq!(ej["views"], 4);
+        assert!((ej["psnr"].as_f64().unwrap() - p).abs() < 1e-9, "{ej} vs {p}");
+        assert!((ej["ssim"].as_f64().unwrap() - r["eval"]["ssim"].as_f64().unwrap()).abs() < 1e-9);
+        // Rendering at another resolution writes one PNG per camera.
+        let renders = tmp.path().join(format!("renders_{sup}"));
+        let g = run(&[
+            "render",
+            "--checkpoint",
+            out.to_str().unwrap(),
+            "--cameras",
+            scene.join("cameras.json").to_str().unwrap(),
+            "--out",
+            renders.to_str().unwrap(),
+            "--res",
+            "48",
+            "--samples",
+            "64",
+        ]);
+        assert!(g.status.success(), "{}", stderr(&g));
+        let img = image::open(renders.join("render_019.png")).unwrap();
+        assert_eq!((img.width(), img.height()), (48, 48));
+    }
+}
+
+#[test]
+fn a_nan_stops_the_run_keeps_the_last_checkpoint_and_resume_matches_the_uninterrupted_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scene = baked_scene(tmp.path());
+    let cfg = write_config(tmp.path(), "c", &format!("{{{SMALL}, \"steps\": 40, \"checkpoint_every\": 20}}"));
+    let straight = tmp.path().join("straight");
+    assert!(train(&scene, &straight, "mesh", &cfg, &[]).status.success());
+
+    // A NaN injected into step 25's loss: the run stops, says where, keeps step 20.
+    let crashed = tmp.path().join("crashed");
+    let mut args = vec!["train-scene", "--scene", scene.to_str().unwrap(), "--supervision", "mesh"];
+    args.extend(["--config", cfg.to_str().unwrap(), "--out", crashed.to_str().unwrap(), "--quiet"]);
+    let o = std::process::Command::new(bin())
+        .args(&args)
+        .env("MESH2NERF_FAULT_NAN_AT_STEP", "25")
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    let err = stderr(&o);
+    assert!(err.contains("diverged at step 25") && err.contains("not finite"), "{err}");
+    assert!(err.contains("step_00000020"), "the message names the last good checkpoint: {err}");
+    assert!(!crashed.join("report.json").exists());
+    let latest = std::fs::read_to_string(crashed.join("checkpoints/latest")).unwrap();
+    assert_eq!(latest.trim(), "step_00000020");
+
+    // Resuming continues the same run: the final model is bit-identical to the straight run's.
+    let o = train(&scene, &crashed, "mesh", &cfg, &["--resume"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    // (The record files hold random parameter ids, so the tensors are compared, not the bytes.)
+    let device = burn::tensor::Device::flex();
+    let params = |dir: &Path| {
+        let ck = load_checkpoint(&dir.join("checkpoints/step_00000040"), &device).unwrap();
+        let mut v = to_vec(ck.model.table.val());
+        for l in ck.model.density.iter().chain(&ck.model.color) {
+            v.extend(to_vec(l.weight.val()));
+        }
+        v
+    };
+    let (a, b) = (params(&straight), params(&crashed));
+    assert_eq!(a.len(), b.len());
+    assert!(a == b, "resumed model differs from the uninterrupted one");
+    assert_eq!(report(&straight)["eval"]["psnr"], report(&crashed)["eval"]["psnr"]);
+}
+
+#[test]
+fn bad_training_inputs_get_clear_errors() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scene = baked_scene(tmp.path());
+    let out = tmp.path().join("run");
+    // An unknown option.
+    let cfg = write_config(tmp.path(), "typo", r#"{"stepz": 10}"#);
+    let o = train(&scene, &out, "mesh", &cfg, &[]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("typo.json") && stderr(&o).contains("unknown field `stepz`"), "{}", stderr(&o));
+    // An invalid value.
+    let cfg = write_config(tmp.path(), "zero", r#"{"batch_rays": 0}"#);
+    let o = train(&scene, &out, "mesh", &cfg, &[]);
+    assert!(stderr(&o).contains("batch_rays must be positive"), "{}", stderr(&o));
+    // A folder that is not a baked scene.
+    let cfg = write_config(tmp.path(), "ok", &format!("{{{SMALL}, \"steps\": 2}}"));
+    let o = train(tmp.path(), &out, "mesh", &cfg, &[]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("scene.json"), "{}", stderr(&o));
+    // A corrupt shard is named.
+    let shard = scene.join("shards/shard_0000.safetensors");
+    let mut bytes = std::fs::read(&shard).unwrap();
+    bytes.truncate(bytes.len() / 2);
+    std::fs::write(&shard, bytes).unwrap();
+    let o = train(&scene, &out, "mesh", &cfg, &[]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("shard_0000.safetensors"), "{}", stderr(&o));
+    // eval on a folder without a checkpoint.
+    let o = run(&["eval", "--checkpoint", tmp.path().to_str().unwrap(), "--scene", scene.to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("no checkpoint here"), "{}", stderr(&o));
+}
