@@ -65,6 +65,10 @@ pub struct TrainManifest {
 pub struct TrainRun {
     pub name: String,
     pub config: TrainConfig,
+    /// Repeat the run with each of these seeds (outputs `<name>/seed_<s>`); the comparison then
+    /// reports each run's mean and spread over its seeds.
+    #[serde(default)]
+    pub seeds: Vec<u64>,
 }
 
 struct Bar {
@@ -93,8 +97,8 @@ impl TrainProgress for Bar {
             self.name, e.psnr, e.ssim, e.views
         );
         match &self.bar {
-            Some(b) => b.println(line),
-            None => eprintln!("{line}"),
+            Some(b) if !b.is_hidden() => b.println(line),
+            _ => eprintln!("{line}"),
         }
     }
 }
@@ -144,14 +148,28 @@ pub fn cmd_train_scene(a: TrainSceneArgs) -> Result<()> {
             let scene = base.join(s);
             let name = s.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
             for r in &man.runs {
-                let mut c = r.config.clone();
-                if let Some(n) = a.steps {
-                    c.steps = n;
+                let seeds: Vec<Option<u64>> = if r.seeds.is_empty() {
+                    vec![None]
+                } else {
+                    r.seeds.iter().copied().map(Some).collect()
+                };
+                for seed in seeds {
+                    let mut c = r.config.clone();
+                    if let Some(n) = a.steps {
+                        c.steps = n;
+                    }
+                    if a.seconds.is_some() {
+                        c.max_seconds = a.seconds;
+                    }
+                    let (dir, label) = match seed {
+                        Some(sd) => {
+                            c.seed = sd;
+                            (out.join(&name).join(&r.name).join(format!("seed_{sd}")), format!("{name}/{}/seed_{sd}", r.name))
+                        }
+                        None => (out.join(&name).join(&r.name), format!("{name}/{}", r.name)),
+                    };
+                    jobs.push((scene.clone(), dir, c, label));
                 }
-                if a.seconds.is_some() {
-                    c.max_seconds = a.seconds;
-                }
-                jobs.push((scene.clone(), out.join(&name).join(&r.name), c, format!("{name}/{}", r.name)));
             }
         }
     } else {
@@ -180,6 +198,7 @@ pub fn cmd_train_scene(a: TrainSceneArgs) -> Result<()> {
         bail!("nothing to train: the manifest lists no scenes or no runs");
     }
     let mut failed = 0;
+    let mut reports: Vec<(String, PathBuf, FitReport)> = Vec::new();
     for (scene, out, config, name) in jobs {
         let label = if name.is_empty() {
             config.supervision.name().to_string()
@@ -192,15 +211,109 @@ pub fn cmd_train_scene(a: TrainSceneArgs) -> Result<()> {
             b.finish_and_clear();
         }
         match r {
-            Ok(report) => println!("{}", summary(&report)),
+            Ok(report) => {
+                println!("{}", summary(&report));
+                reports.push((name.clone(), out.clone(), report));
+            }
             Err(e) => {
                 eprintln!("error: {label}: {e}");
                 failed += 1;
             }
         }
     }
+    if a.manifest.is_some() {
+        compare_runs(&reports)?;
+    }
     if failed > 0 {
         bail!("{failed} training run(s) failed");
+    }
+    Ok(())
+}
+
+/// Per scene of a manifest: the held-out PSNR against training time of every run, drawn as
+/// `<scene>/psnr_vs_time.{png,svg}`, and `<scene>/comparison.json` with each run's final numbers
+/// and when each run first reached every other run's final PSNR.
+fn compare_runs(reports: &[(String, PathBuf, FitReport)]) -> Result<()> {
+    use mesh2nerf::eval::chart::{draw, Chart, Figure, Series};
+    let mut scenes: Vec<&str> = reports.iter().map(|r| r.2.scene.as_str()).collect();
+    scenes.dedup();
+    for scene in scenes {
+        let runs: Vec<&(String, PathBuf, FitReport)> = reports.iter().filter(|r| r.2.scene == scene).collect();
+        // OUT/<scene>/<run>[/seed_<s>]: the scene folder is the one above the run's.
+        let run_dir = |r: &(String, PathBuf, FitReport)| {
+            if r.0.rsplit('/').next().is_some_and(|l| l.starts_with("seed_")) {
+                r.1.parent().map(Path::to_path_buf).unwrap_or_default()
+            } else {
+                r.1.clone()
+            }
+        };
+        let dir = run_dir(runs[0]).parent().unwrap_or(Path::new(".")).to_path_buf();
+        if runs.iter().any(|r| r.0.contains("/seed_")) {
+            seeded_summary(scene, &dir, &runs)?;
+            continue;
+        }
+        let curve = |r: &FitReport| -> Vec<[f64; 2]> {
+            r.history
+                .iter()
+                .filter_map(|h| h.eval.as_ref().map(|e| [h.train_seconds, e.psnr]))
+                .collect()
+        };
+        let series: Vec<Series> = runs
+            .iter()
+            .map(|(name, _, r)| Series {
+                name: format!("{} ({} steps, {:.1} MB model)", name.rsplit('/').next().unwrap_or(name), r.steps, r.model_bytes as f64 / 1e6),
+                points: curve(r),
+                labels: Vec::new(),
+                points_only: false,
+            })
+            .collect();
+        let fig = Figure {
+            title: format!("{scene}: held-out PSNR against training time"),
+            caption: Some("mesh2nerf train-scene --manifest (one CPU run each; evaluation time excluded)".into()),
+            panels: vec![
+                Chart {
+                    title: "test PSNR (dB) vs training seconds".into(),
+                    x_label: "training time (s)".into(),
+                    y_label: "PSNR (dB)".into(),
+                    log_x: false,
+                    log_y: false,
+                    series,
+                },
+                Chart {
+                    title: "final test PSNR (dB) vs model bytes".into(),
+                    x_label: "model size (MB, f32 parameters)".into(),
+                    y_label: "PSNR (dB)".into(),
+                    log_x: true,
+                    log_y: false,
+                    series: vec![Series {
+                        name: "runs".into(),
+                        points: runs.iter().map(|(_, _, r)| [r.model_bytes as f64 / 1e6, r.eval.psnr]).collect(),
+                        labels: runs.iter().map(|(n, _, _)| n.rsplit('/').next().unwrap_or(n).to_string()).collect(),
+                        points_only: true,
+                    }],
+                },
+            ],
+        };
+        draw(&fig, &dir.join("psnr_vs_time")).map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
+        let mut reach = serde_json::Map::new();
+        for (a_name, _, a_r) in &runs {
+            for (b_name, _, b_r) in &runs {
+                if a_name == b_name {
+                    continue;
+                }
+                let target = b_r.eval.psnr;
+                let when = curve(a_r).into_iter().find(|p| p[1] >= target).map(|p| p[0]);
+                reach.insert(
+                    format!("{a_name} reaches {b_name}'s final {target:.2} dB after (s)"),
+                    when.map(serde_json::Value::from).unwrap_or(serde_json::Value::Null),
+                );
+            }
+        }
+        let finals: Vec<serde_json::Value> = runs.iter().map(|(_, _, r)| summary(r)).collect();
+        let json = serde_json::json!({"scene": scene, "runs": finals, "time_to_reach": reach});
+        let p = dir.join("comparison.json");
+        std::fs::write(&p, serde_json::to_string_pretty(&json)?).with_context(|| format!("{}: cannot write", p.display()))?;
+        eprintln!("{}: {}", scene, serde_json::to_string(&json["time_to_reach"])?);
     }
     Ok(())
 }
@@ -306,5 +419,62 @@ pub fn cmd_eval(a: EvalArgs) -> Result<()> {
             "samples_per_pixel": e.samples_per_pixel,
         })
     );
+    Ok(())
+}
+
+/// Runs repeated over seeds: mean, min and max of the final held-out PSNR per run, in manifest
+/// order, drawn as `<scene>/ablation.{png,svg}` and written to `<scene>/ablation.json`. A run
+/// whose mean is more than 3 dB below the best run's is marked as failing.
+fn seeded_summary(scene: &str, dir: &Path, runs: &[&(String, PathBuf, FitReport)]) -> Result<()> {
+    use mesh2nerf::eval::chart::{draw, Chart, Figure, Series};
+    let mut groups: Vec<(String, Vec<&FitReport>)> = Vec::new();
+    for (label, _, r) in runs {
+        let parts: Vec<&str> = label.split('/').collect();
+        let name = parts[parts.len().saturating_sub(2)].to_string();
+        match groups.iter_mut().find(|g| g.0 == name) {
+            Some(g) => g.1.push(r),
+            None => groups.push((name, vec![r])),
+        }
+    }
+    let stats: Vec<(String, f64, f64, f64, usize, bool)> = groups
+        .iter()
+        .map(|(n, rs)| {
+            let p: Vec<f64> = rs.iter().map(|r| r.eval.psnr).collect();
+            let mean = p.iter().sum::<f64>() / p.len() as f64;
+            let finite = rs.iter().all(|r| r.final_loss.total.is_finite());
+            (n.clone(), mean, p.iter().copied().fold(f64::INFINITY, f64::min), p.iter().copied().fold(f64::NEG_INFINITY, f64::max), p.len(), finite)
+        })
+        .collect();
+    let best = stats.iter().map(|s| s.1).fold(f64::NEG_INFINITY, f64::max);
+    let rows: Vec<serde_json::Value> = stats
+        .iter()
+        .map(|(n, mean, lo, hi, k, finite)| {
+            serde_json::json!({"run": n, "psnr_mean": mean, "psnr_min": lo, "psnr_max": hi, "seeds": k,
+                "finished_without_nan": finite, "failing": *mean < best - 3.0})
+        })
+        .collect();
+    let x = |i: usize| (i + 1) as f64;
+    let labels: Vec<String> = stats.iter().map(|s| s.0.clone()).collect();
+    let fig = Figure {
+        title: format!("{scene}: final held-out PSNR per configuration, mean and range over seeds"),
+        caption: Some("mesh2nerf train-scene --manifest (make ablation); a run more than 3 dB below the best is marked failing in ablation.json".into()),
+        panels: vec![Chart {
+            title: "PSNR (dB) per configuration".into(),
+            x_label: "configuration".into(),
+            y_label: "PSNR (dB)".into(),
+            log_x: false,
+            log_y: false,
+            series: vec![
+                Series { name: "mean".into(), points: stats.iter().enumerate().map(|(i, s)| [x(i), s.1]).collect(), labels, points_only: true },
+                Series { name: "min over seeds".into(), points: stats.iter().enumerate().map(|(i, s)| [x(i), s.2]).collect(), labels: Vec::new(), points_only: true },
+                Series { name: "max over seeds".into(), points: stats.iter().enumerate().map(|(i, s)| [x(i), s.3]).collect(), labels: Vec::new(), points_only: true },
+            ],
+        }],
+    };
+    draw(&fig, &dir.join("ablation")).map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
+    let p = dir.join("ablation.json");
+    let json = serde_json::json!({"scene": scene, "runs": rows});
+    std::fs::write(&p, serde_json::to_string_pretty(&json)?).with_context(|| format!("{}: cannot write", p.display()))?;
+    eprintln!("{scene}: {}", serde_json::to_string(&json["runs"])?);
     Ok(())
 }

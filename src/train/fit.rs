@@ -31,6 +31,7 @@ use crate::render::{render_rays, BatchField, OccupancyGrid, UniformSampling};
 use crate::rng::{mix64, name_hash, Stream};
 use crate::supervision::{alpha, draw_samples, Schedule};
 use crate::train::config::{AlphaInterval, ModelSize, Supervision, TrainConfig};
+use crate::train::losses::LossWeights;
 use crate::train::schedule::OneCycle;
 use crate::train::stream::{RayBatch, RayStream};
 
@@ -464,6 +465,28 @@ fn weights(sigma: Tensor<2>, delta: Tensor<2>) -> (Tensor<2>, Tensor<2>, Tensor<
     (alpha.clone(), t_before * alpha, t_after)
 }
 
+/// Mesh2NeRF's loss (REFERENCE §2) on [B, S] predicted alphas and [B, S, 3] colours, with their
+/// composited [B, 3] ray colours, against the ground truth; the per-ray sums are averaged over
+/// the batch as `losses::batch_mean` does. Returns (total, [total, L_alpha, L_color, L_integral]).
+pub fn mesh_loss(
+    alpha: Tensor<2>,
+    rgb: Tensor<3>,
+    ray_rgb: Tensor<2>,
+    gt_alpha: Tensor<2>,
+    gt_rgb: Tensor<2>,
+    gt_ray: Tensor<2>,
+    w: LossWeights,
+) -> (Tensor<1>, Tensor<1>) {
+    let inv_b = 1.0 / alpha.dims()[0] as f32;
+    let l_alpha = (alpha - gt_alpha.clone()).powi_scalar(2).sum() * inv_b;
+    let diff: Tensor<3> = rgb - gt_rgb.unsqueeze_dim::<3>(1);
+    let l_color = (diff.powi_scalar(2) * gt_alpha.unsqueeze_dim::<3>(2)).sum() * inv_b;
+    let l_int = (ray_rgb - gt_ray).powi_scalar(2).sum() * inv_b;
+    let total = l_alpha.clone() * w.w_alpha + l_color.clone() * w.w_color + l_int.clone() * w.w_integral;
+    let terms = Tensor::cat(vec![total.clone(), l_alpha, l_color, l_int], 0);
+    (total, terms)
+}
+
 /// The loss of one step and its terms (a [4] tensor of the scalars, read once).
 fn step_loss(model: &Ngp, inp: StepInputs, config: &TrainConfig, background: [f32; 3], device: &Device) -> (Tensor<1>, Tensor<1>) {
     let (b, s) = (inp.b, inp.s);
@@ -481,15 +504,7 @@ fn step_loss(model: &Ngp, inp: StepInputs, config: &TrainConfig, background: [f3
         Supervision::Mesh => {
             let gt_alpha = tensor2(inp.gt_alpha, [b, s], device);
             let gt_ray = tensor2(inp.gt_ray, [b, 3], device);
-            let l_alpha = (alpha - gt_alpha.clone()).powi_scalar(2).sum() * inv_b;
-            let diff: Tensor<3> = rgb - gt_rgb.unsqueeze_dim::<3>(1);
-            let l_color = (diff.powi_scalar(2) * gt_alpha.unsqueeze_dim::<3>(2)).sum() * inv_b;
-            let l_int = (ray_rgb - gt_ray).powi_scalar(2).sum() * inv_b;
-            let total = l_alpha.clone()
-                + l_color.clone() * config.weights.w_color
-                + l_int.clone() * config.weights.w_integral;
-            let terms = Tensor::cat(vec![total.clone(), l_alpha, l_color, l_int], 0);
-            (total, terms)
+            mesh_loss(alpha, rgb, ray_rgb, gt_alpha, gt_rgb, gt_ray, config.weights)
         }
         Supervision::Image => {
             let bg = Tensor::<2>::from_data(TensorData::new(background.to_vec(), [1, 3]), device);
@@ -1025,4 +1040,47 @@ fn adam(config: &TrainConfig) -> ModuleOptimizer {
         .with_beta_2(config.adam_beta2)
         .with_epsilon(config.adam_epsilon)
         .init()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::losses::{batch_mean, ray_loss};
+
+    #[test]
+    fn the_tensor_losses_equal_the_per_ray_reference() {
+        // Random densities, intervals and colours on 7 rays × 9 samples; binary ground truth with
+        // an opaque run on some rays. The tensor path (compositing weights from cumsum, batch
+        // mean) must equal losses::ray_loss, which is checked by hand on its own.
+        let (b, s) = (7, 9);
+        let r = Stream::new(3, 1, 4, 1);
+        let u = |i: u64| r.uniform(i);
+        let sigma: Vec<f32> = (0..b * s).map(|i| 30.0 * u(i as u64)).collect();
+        let delta: Vec<f32> = (0..b * s).map(|i| 0.05 * u(1000 + i as u64)).collect();
+        let rgb: Vec<f32> = (0..b * s * 3).map(|i| u(2000 + i as u64)).collect();
+        let gt_alpha: Vec<f32> = (0..b * s).map(|i| ((i % s) >= 3 && (i % s) < 3 + (i / s) % 3) as u8 as f32).collect();
+        let gt_c: Vec<f32> = (0..b * 3).map(|i| u(3000 + i as u64)).collect();
+        let gt_ray: Vec<f32> = (0..b * 3).map(|i| if gt_alpha[(i / 3) * s..(i / 3 + 1) * s].iter().any(|a| *a > 0.0) { gt_c[i] } else { 0.0 }).collect();
+        let w = LossWeights { w_alpha: 0.7, w_color: 1.3, w_integral: 10.0 };
+        let device = Device::flex();
+        let (alpha, wt, _) = weights(tensor2(sigma.clone(), [b, s], &device), tensor2(delta.clone(), [b, s], &device));
+        let rgb_t: Tensor<3> = Tensor::from_data(TensorData::new(rgb.clone(), [b, s, 3]), &device);
+        let ray_rgb: Tensor<2> = (wt.unsqueeze_dim::<3>(2) * rgb_t.clone()).sum_dim(1).reshape([b, 3]);
+        let (_, terms) = mesh_loss(alpha, rgb_t, ray_rgb, tensor2(gt_alpha.clone(), [b, s], &device), tensor2(gt_c.clone(), [b, 3], &device), tensor2(gt_ray, [b, 3], &device), w);
+        let got = terms.into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
+        let per_ray: Vec<_> = (0..b)
+            .map(|i| {
+                let a: Vec<f32> = (0..s).map(|j| 1.0 - (-sigma[i * s + j] * delta[i * s + j]).exp()).collect();
+                let c: Vec<[f32; 3]> = (0..s).map(|j| [0, 1, 2].map(|k| rgb[(i * s + j) * 3 + k])).collect();
+                let t: Vec<f32> = (0..s).map(|j| j as f32).collect();
+                let g = [gt_c[3 * i], gt_c[3 * i + 1], gt_c[3 * i + 2]];
+                ray_loss(&t, &a, &c, &gt_alpha[i * s..(i + 1) * s], &vec![g; s], w)
+            })
+            .collect();
+        let want = batch_mean(&per_ray);
+        for (g, w) in got.iter().zip([want.total, want.alpha, want.color, want.integral]) {
+            assert!((g - w).abs() <= 1e-5 * (1.0 + w.abs()), "tensor {got:?} vs reference {want:?}");
+        }
+        assert!(want.alpha > 0.1 && want.color > 0.1 && want.integral > 0.01, "every term is exercised: {want:?}");
+    }
 }

@@ -1,21 +1,30 @@
 //! The Mesh2NeRF losses on one ray (REFERENCE §2), all squared L2:
 //! L_alpha = Σ_i (α̂_i − α_i)², L_color = Σ_i w_i ‖ĉ_i − c_i‖² with w_i = 1 inside the shell,
 //! L_integral = ‖Σ_i T̂_i α̂_i ĉ_i − Σ_i T_i α_i c_i‖², combined as
-//! L = L_alpha + w_color · L_color + w_integral · L_integral (paper: w_integral 10 for single
+//! L = w_alpha · L_alpha + w_color · L_color + w_integral · L_integral (w_alpha = 1 in the paper: w_integral 10 for single
 //! scenes, w_color = w_integral = 1 for generation). The paper does not say how a batch is
 //! reduced; here the per-ray sums are averaged over the rays of the batch.
 
 use crate::render::composite;
 
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct LossWeights {
+    /// Weight of L_alpha (1 in the paper; 0 for the "integral loss only" ablation).
+    #[serde(default = "one")]
+    pub w_alpha: f32,
     pub w_color: f32,
     pub w_integral: f32,
+}
+
+fn one() -> f32 {
+    1.0
 }
 
 impl LossWeights {
     pub fn single_scene() -> LossWeights {
         LossWeights {
+            w_alpha: 1.0,
             w_color: 1.0,
             w_integral: 10.0,
         }
@@ -61,7 +70,7 @@ pub fn ray_loss(
         alpha,
         color,
         integral,
-        total: alpha + w.w_color * color + w.w_integral * integral,
+        total: w.w_alpha * alpha + w.w_color * color + w.w_integral * integral,
     }
 }
 
