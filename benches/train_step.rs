@@ -68,7 +68,19 @@ fn bandwidth() -> f64 {
     let mut best = f64::INFINITY;
     for _ in 0..5 {
         let t = Instant::now();
-        let s: f32 = v.par_chunks(1 << 16).map(|c| c.iter().sum::<f32>()).sum();
+        // Sixteen independent lanes per chunk, so the sum vectorises and memory is the limit.
+        let s: f32 = v
+            .par_chunks(1 << 16)
+            .map(|c| {
+                let mut acc = [0.0f32; 16];
+                for b in c.chunks_exact(16) {
+                    for k in 0..16 {
+                        acc[k] += b[k];
+                    }
+                }
+                acc.iter().sum::<f32>()
+            })
+            .sum();
         std::hint::black_box(s);
         best = best.min(t.elapsed().as_secs_f64());
     }

@@ -111,6 +111,21 @@ fn both_supervisions_train_and_eval_reproduces_the_runs_numbers() {
 }
 
 #[test]
+fn image_supervision_with_depth_trains_its_depth_term() {
+    // REFERENCE §7's depth-supervised baseline: the depth term is reported and falls.
+    let tmp = tempfile::tempdir().unwrap();
+    let scene = baked_scene(tmp.path());
+    let cfg = write_config(tmp.path(), "d", &format!("{{{SMALL}, \"steps\": 80, \"depth_weight\": 0.1}}"));
+    let out = tmp.path().join("run");
+    let o = train(&scene, &out, "image", &cfg, &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let r = report(&out);
+    let first = r["history"][0]["loss"]["integral"].as_f64().unwrap();
+    let last = r["final_loss"]["integral"].as_f64().unwrap();
+    assert!(first > 0.0 && last < first, "depth loss {first} -> {last}");
+}
+
+#[test]
 fn a_nan_stops_the_run_keeps_the_last_checkpoint_and_resume_matches_the_uninterrupted_run() {
     let tmp = tempfile::tempdir().unwrap();
     let scene = baked_scene(tmp.path());

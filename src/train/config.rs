@@ -52,6 +52,20 @@ pub enum AlphaInterval {
     Inference,
 }
 
+/// Where a mesh-supervised miss ray's second group of samples goes (REFERENCE §3: "uniform
+/// along the ray"). Along the whole ray they land ~0.02 apart and almost never in the thin band
+/// beside the surface that a grazing ray crosses, while the neighbouring hit rays' shell samples
+/// pack α = 1 into it: the learned silhouette comes out about a pixel too wide (measured: that
+/// one-pixel ring held 2/3 of the mesh model's error on car_000). `NearSurface` draws them
+/// stratified over the part of the ray inside the mesh's occupancy grid (the cells around the
+/// training views' hits), where α = 0 has to be learned sharply.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MissSamples {
+    AlongRay,
+    NearSurface,
+}
+
 /// The occupancy grid the image-supervised model learns from its density (Instant-NGP's).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -94,6 +108,8 @@ pub struct TrainConfig {
     pub thickness: Option<f32>,
     /// Mesh supervision: which δ turns density into a sample's alpha.
     pub alpha_interval: AlphaInterval,
+    /// Mesh supervision: where a miss ray's second sample group goes.
+    pub miss_samples: MissSamples,
     /// Image supervision: samples per ray, placed in occupied space.
     pub image_samples: usize,
     /// Image supervision: weight of the depth loss (0 = colour only; REFERENCE §7, Table 5).
@@ -135,6 +151,7 @@ impl Default for TrainConfig {
             n_shell: 64,
             thickness: None,
             alpha_interval: AlphaInterval::Inference,
+            miss_samples: MissSamples::NearSurface,
             image_samples: 128,
             depth_weight: 0.0,
             weights: LossWeights::single_scene(),

@@ -30,7 +30,7 @@ use crate::geom::{Aabb, Ray, Vec3};
 use crate::render::{render_rays, BatchField, OccupancyGrid, UniformSampling};
 use crate::rng::{mix64, name_hash, Stream};
 use crate::supervision::{alpha, draw_samples, Schedule};
-use crate::train::config::{AlphaInterval, ModelSize, Supervision, TrainConfig};
+use crate::train::config::{AlphaInterval, MissSamples, ModelSize, Supervision, TrainConfig};
 use crate::train::losses::LossWeights;
 use crate::train::schedule::OneCycle;
 use crate::train::stream::{RayBatch, RayStream};
@@ -367,6 +367,7 @@ fn mesh_inputs(
     k: usize,
     sched: &Schedule,
     interval: Option<usize>,
+    near_surface: Option<&OccupancyGrid>,
     seed: u64,
     scene_key: u64,
     cube: &Aabb,
@@ -381,7 +382,19 @@ fn mesh_inputs(
         let (t_near, t_far) = cube.intersect(&ray).unwrap_or((0.0, 0.0));
         let [view, x, y] = batch.pixel[i];
         let stream = Stream::new(seed, scene_key, view as u64, ((y as u64) << 32) | x as u64);
-        draw_samples(sched, &stream, t_near, t_far, hits.first().copied(), &mut t);
+        match (hits.first(), near_surface) {
+            (None, Some(grid)) => {
+                // A miss: the stratified samples, and the other group where the ray passes near
+                // the surface (the mesh's occupancy grid) instead of along the whole ray.
+                let strat = Schedule { n_shell: 0, ..*sched };
+                draw_samples(&strat, &stream, t_near, t_far, None, &mut t);
+                let mut near = Vec::with_capacity(sched.n_shell as usize);
+                occupied_stratified(&ray, t_near, t_far, sched.n_shell as usize, grid, &stream, sched.n_strat as u64, &mut near);
+                t.extend_from_slice(&near);
+                t.sort_by(f32::total_cmp);
+            }
+            _ => draw_samples(sched, &stream, t_near, t_far, hits.first().copied(), &mut t),
+        }
         inp.push_ray_samples(&ray, &t, t_far, &sh4(batch.dirs[i]));
         if let Some(n) = interval {
             let d = (t_far - t_near).max(0.0) / n as f32;
@@ -403,37 +416,53 @@ fn mesh_inputs(
     inp
 }
 
+/// `n` stratified samples over the part of [t_near, t_far] that `grid` marks occupied (looked up
+/// on a march of 4 bins per sample), drawn from `stream` at draws `first_draw..`; the whole
+/// interval when nothing along the ray is marked. Returns the occupied length.
+#[allow(clippy::too_many_arguments)]
+fn occupied_stratified(
+    ray: &Ray,
+    t_near: f32,
+    t_far: f32,
+    n: usize,
+    grid: &OccupancyGrid,
+    stream: &Stream,
+    first_draw: u64,
+    out: &mut Vec<f32>,
+) -> f32 {
+    out.clear();
+    if n == 0 {
+        return 0.0;
+    }
+    let bins = 4 * n;
+    let width = (t_far - t_near).max(0.0) / bins as f32;
+    let mut occupied: Vec<usize> = (0..bins)
+        .filter(|&j| grid.occupied(ray.at(t_near + (j as f32 + 0.5) * width)))
+        .collect();
+    if occupied.is_empty() {
+        occupied.extend(0..bins);
+    }
+    // Stratified over the concatenated occupied bins (ascending).
+    for j in 0..n {
+        let u = (j as f32 + stream.uniform(first_draw + j as u64)) / n as f32 * occupied.len() as f32;
+        let bin = (u as usize).min(occupied.len() - 1);
+        out.push(t_near + (occupied[bin] as f32 + (u - bin as f32)) * width);
+    }
+    occupied.len() as f32 * width
+}
+
 /// Image supervision: `n` stratified samples per ray over the part of [t_near, t_far] the
-/// learned grid marks occupied (the whole interval while nothing is marked).
+/// learned grid marks occupied (the whole interval while nothing is marked); δ is the occupied
+/// length per sample.
 fn image_inputs(batch: &RayBatch, k: usize, n: usize, grid: &OccupancyGrid, seed: u64, scene_key: u64, cube: &Aabb) -> StepInputs {
     let mut inp = StepInputs::with_capacity(batch.len(), n);
-    // Occupancy is looked up on a fine march of 4 bins per sample.
-    let bins = 4 * n;
-    let mut occupied = Vec::with_capacity(bins);
     let mut t = Vec::with_capacity(n);
     for i in 0..batch.len() {
         let ray = ray_of(batch, i);
         let (t_near, t_far) = cube.intersect(&ray).unwrap_or((0.0, 0.0));
         let [view, x, y] = batch.pixel[i];
         let stream = Stream::new(seed, scene_key, view as u64, ((y as u64) << 32) | x as u64);
-        let width = (t_far - t_near).max(0.0) / bins as f32;
-        occupied.clear();
-        for j in 0..bins {
-            if grid.occupied(ray.at(t_near + (j as f32 + 0.5) * width)) {
-                occupied.push(j);
-            }
-        }
-        if occupied.is_empty() {
-            occupied.extend(0..bins);
-        }
-        // Stratified over the concatenated occupied bins; δ is the occupied length per sample.
-        let length = occupied.len() as f32 * width;
-        t.clear();
-        for j in 0..n {
-            let u = (j as f32 + stream.uniform(j as u64)) / n as f32 * occupied.len() as f32;
-            let bin = (u as usize).min(occupied.len() - 1);
-            t.push(t_near + (occupied[bin] as f32 + (u - bin as f32)) * width);
-        }
+        let length = occupied_stratified(&ray, t_near, t_far, n, grid, &stream, 0, &mut t);
         let sh = sh4(batch.dirs[i]);
         for &ti in &t {
             inp.points.push(ray.at(ti).to_array());
@@ -915,7 +944,8 @@ pub fn fit(
         let inputs = match config.supervision {
             Supervision::Mesh => {
                 let interval = (config.alpha_interval == AlphaInterval::Inference).then_some(config.eval_samples);
-                mesh_inputs(&batch, k, &sched, interval, seed, scene_key, &cube)
+                let near = (config.miss_samples == MissSamples::NearSurface).then_some(&occupancy);
+                mesh_inputs(&batch, k, &sched, interval, near, seed, scene_key, &cube)
             }
             Supervision::Image => image_inputs(&batch, k, config.image_samples, &occupancy, seed, scene_key, &cube),
         };
