@@ -58,7 +58,10 @@ pub enum AlphaInterval {
 /// pack α = 1 into it: the learned silhouette comes out about a pixel too wide (measured: that
 /// one-pixel ring held 2/3 of the mesh model's error on car_000). `NearSurface` draws them
 /// stratified over the part of the ray inside the mesh's occupancy grid (the cells around the
-/// training views' hits), where α = 0 has to be learned sharply.
+/// training views' hits), where α = 0 has to be learned sharply. Measured on car_000 (1200
+/// steps, same model): it does not pay: the held-out PSNR fell from 23.5 to 20.5 dB (the α = 0
+/// samples beside the surface thin the hit rays' shell too), so the paper's `AlongRay` stays
+/// the default.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum MissSamples {
@@ -151,7 +154,7 @@ impl Default for TrainConfig {
             n_shell: 64,
             thickness: None,
             alpha_interval: AlphaInterval::Inference,
-            miss_samples: MissSamples::NearSurface,
+            miss_samples: MissSamples::AlongRay,
             image_samples: 128,
             depth_weight: 0.0,
             weights: LossWeights::single_scene(),
