@@ -20,21 +20,21 @@ bake: build
 ## mesh and from its images (about 12 minutes on 2 cores); prints each run's held-out PSNR and
 ## SSIM and draws runs/train-default/car_000/psnr_vs_time.{png,svg}.
 train-scene: bake
-	$(BIN) train-scene --manifest manifests/train-default.json
+	$(BIN) train-scene --manifest manifests/train/default.json
 
 ## Both supervisions on three shared real meshes (car, Poly Haven statue, table; ~25 minutes).
 train-shared: bake-shared
-	$(BIN) train-scene --manifest manifests/train-shared.json
+	$(BIN) train-scene --manifest manifests/train/shared.json
 
 ## PSNR against model bytes: the auto size, the default 2048 / 2^19 and two between (~15 minutes).
 train-sizes: bake
-	$(BIN) train-scene --manifest manifests/train-sizes.json
+	$(BIN) train-scene --manifest manifests/train/sizes.json
 
 ## The integral-loss ablation V1-V5 and the thickness sweep, three seeds each (~35 minutes);
 ## writes runs/ablation-*/car_000/ablation.{json,png,svg}.
 ablation: bake
-	$(BIN) train-scene --manifest manifests/train-ablation-integral.json
-	$(BIN) train-scene --manifest manifests/train-ablation-thickness.json
+	$(BIN) train-scene --manifest manifests/train/ablation-integral.json
+	$(BIN) train-scene --manifest manifests/train/ablation-thickness.json
 
 ## PSNR against samples per ray on the make train-scene checkpoints (docs/eval-samples.*).
 eval-samples: build

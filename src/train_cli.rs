@@ -21,7 +21,7 @@ pub enum SupervisionArg {
 
 #[derive(clap::Args)]
 pub struct TrainSceneArgs {
-    /// A training manifest: scenes × runs (see manifests/train-default.json).
+    /// A training manifest: scenes × runs (see manifests/train/default.json).
     #[arg(long, conflicts_with_all = ["scene", "supervision"])]
     pub manifest: Option<PathBuf>,
     /// One baked scene folder (with scene.json and cameras.json).
@@ -477,4 +477,36 @@ fn seeded_summary(scene: &str, dir: &Path, runs: &[&(String, PathBuf, FitReport)
     std::fs::write(&p, serde_json::to_string_pretty(&json)?).with_context(|| format!("{}: cannot write", p.display()))?;
     eprintln!("{scene}: {}", serde_json::to_string(&json["runs"])?);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every shipped training manifest parses, its configurations validate, and its paths climb
+    /// out of `manifests/train/` to the repository root (they are relative to the manifest).
+    #[test]
+    fn shipped_training_manifests_parse_and_validate() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("manifests/train");
+        let mut n = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_none_or(|e| e != "json") {
+                continue;
+            }
+            let text = std::fs::read_to_string(&path).unwrap();
+            let m: TrainManifest = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            assert!(!m.runs.is_empty(), "{}: no runs", path.display());
+            for r in &m.runs {
+                r.config.validate().unwrap_or_else(|e| panic!("{}: run {}: {e}", path.display(), r.name));
+            }
+            for p in m.scenes.iter().chain([&m.out]) {
+                let joined = dir.join(p);
+                let up = joined.components().filter(|c| matches!(c, std::path::Component::ParentDir)).count();
+                assert_eq!(up, 2, "{}: {} should climb to the repository root", path.display(), p.display());
+            }
+            n += 1;
+        }
+        assert!(n >= 5, "found {n} training manifests");
+    }
 }
