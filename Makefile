@@ -17,7 +17,7 @@ bake: build
 	$(BIN) bake --manifest manifests/default.json
 
 ## Stage two on the embedded default scene: bake, then fit the same NGP model to car_000 from the
-## mesh and from its images (about 12 minutes on 2 cores); prints each run's held-out PSNR and
+## mesh and from its images (14 minutes on 2 cores, measured 2026-12-12); prints each run's held-out PSNR and
 ## SSIM and draws runs/train-default/car_000/psnr_vs_time.{png,svg}.
 train-scene: bake
 	$(BIN) train-scene --manifest manifests/train/default.json
@@ -26,11 +26,13 @@ train-scene: bake
 train-shared: bake-shared
 	$(BIN) train-scene --manifest manifests/train/shared.json
 
-## PSNR against model bytes: the auto size, the default 2048 / 2^19 and two between (~15 minutes).
+## PSNR against model bytes: the auto size, the default 2048 / 2^19 and two between
+## (31 minutes on 2 cores, measured 2026-12-16 on a slow machine).
 train-sizes: bake
 	$(BIN) train-scene --manifest manifests/train/sizes.json
 
-## The integral-loss ablation V1-V5 and the thickness sweep, three seeds each (~35 minutes);
+## The integral-loss ablation V1-V5 and the thickness sweep, three seeds each, 200 steps
+## (the V1-V5 part took 35 minutes on 2 cores on 2026-12-16);
 ## writes runs/ablation-*/car_000/ablation.{json,png,svg}.
 ablation: bake
 	$(BIN) train-scene --manifest manifests/train/ablation-integral.json
