@@ -9,6 +9,9 @@ among their 4 neighbours) and the rest of the background. Writes a JSON summary.
 
 The mask is "the baked colour differs from the scene's background", which is exact for the
 baker's one-ray-per-pixel images unless a shaded pixel equals the background colour exactly.
+Pillow reads the 16-bit renders at 8 bits (it keeps the high byte), an error below 1/255 per
+channel: at most 1.5e-5 in a region's MSE, small next to the background MSEs this reports
+(4e-4 and up) and negligible next to the ring's.
 Needs numpy and Pillow (the test virtual environment has both).
 """
 import argparse
