@@ -32,7 +32,7 @@ train-sizes: bake
 	$(BIN) train-scene --manifest manifests/train/sizes.json
 
 ## The integral-loss ablation V1-V5 and the thickness sweep, three seeds each, 200 steps
-## (the V1-V5 part took 35 minutes on 2 cores on 2026-12-16);
+## (each part about 35 minutes on 2 cores, measured 2026-12-16);
 ## writes runs/ablation-*/car_000/ablation.{json,png,svg}.
 ablation: bake
 	$(BIN) train-scene --manifest manifests/train/ablation-integral.json
