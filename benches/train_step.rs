@@ -26,7 +26,10 @@ fn step_seconds(config: &NgpConfig, n: usize, reps: usize) -> f64 {
     let mut model = Ngp::new(config.clone(), 1, &device);
     let mut optim = AdamConfig::new().with_beta_2(0.99).with_epsilon(1e-15).init();
     let pts = Tensor::<2>::from_data(TensorData::new(random(3 * n, 1, -1.0, 1.0), [n, 3]), &device);
-    let sh = Tensor::<2>::from_data(TensorData::new(random(SH_COEFFS * n, 2, -0.5, 0.5), [n, SH_COEFFS]), &device);
+    let sh = Tensor::<2>::from_data(
+        TensorData::new(random(SH_COEFFS * n, 2, -0.5, 0.5), [n, SH_COEFFS]),
+        &device,
+    );
     let target = Tensor::<2>::from_data(TensorData::new(random(3 * n, 3, 0.0, 1.0), [n, 3]), &device);
     let mut times = Vec::new();
     for r in 0..=reps {
@@ -88,14 +91,24 @@ fn bandwidth() -> f64 {
 }
 
 fn main() {
-    let n: usize = std::env::var("BENCH_SAMPLES").ok().and_then(|v| v.parse().ok()).unwrap_or(65_536);
+    let n: usize = std::env::var("BENCH_SAMPLES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(65_536);
     let reps = 5;
     let flops_rate = matmul_rate(n);
     let bw = bandwidth();
-    println!("batch {n} samples; flex matmul [n,64]x[64,64]: {:.1} GFLOP/s; memory read bandwidth {:.1} GB/s", flops_rate / 1e9, bw / 1e9);
+    println!(
+        "batch {n} samples; flex matmul [n,64]x[64,64]: {:.1} GFLOP/s; memory read bandwidth {:.1} GB/s",
+        flops_rate / 1e9,
+        bw / 1e9
+    );
     println!("| model | table MB | plain ms/step | fused ms/step | plain samples/s | fused samples/s | fused / plain | MLP FLOP share of limit | grid bytes share of limit |");
     println!("|---|---|---|---|---|---|---|---|---|");
-    for (name, finest, log2) in [("auto-sized (finest 256, 2^17)", 256.0, 17), ("default (finest 2048, 2^19)", 2048.0, 19)] {
+    for (name, finest, log2) in [
+        ("auto-sized (finest 256, 2^17)", 256.0, 17),
+        ("default (finest 2048, 2^19)", 2048.0, 19),
+    ] {
         let mut c = NgpConfig::ngp(finest, log2, 1.0);
         let grid = HashGrid::new(c.grid);
         c.encoding = EncodingImpl::Plain;

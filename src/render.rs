@@ -310,7 +310,10 @@ pub fn render_rays(
             while k < owner.len() && owner[k] == r {
                 k += 1;
             }
-            let alpha: Vec<f32> = sigma[first..k].iter().map(|&sg| alpha_from_density(sg, steps[r])).collect();
+            let alpha: Vec<f32> = sigma[first..k]
+                .iter()
+                .map(|&sg| alpha_from_density(sg, steps[r]))
+                .collect();
             out.push(composite(&ts[first..k], &alpha, &color[first..k], s.background));
         }
         start = end;

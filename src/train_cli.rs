@@ -146,7 +146,10 @@ pub fn cmd_train_scene(a: TrainSceneArgs) -> Result<()> {
         let out = a.out.clone().unwrap_or_else(|| base.join(&man.out));
         for s in &man.scenes {
             let scene = base.join(s);
-            let name = s.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            let name = s
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
             for r in &man.runs {
                 let seeds: Vec<Option<u64>> = if r.seeds.is_empty() {
                     vec![None]
@@ -164,7 +167,10 @@ pub fn cmd_train_scene(a: TrainSceneArgs) -> Result<()> {
                     let (dir, label) = match seed {
                         Some(sd) => {
                             c.seed = sd;
-                            (out.join(&name).join(&r.name).join(format!("seed_{sd}")), format!("{name}/{}/seed_{sd}", r.name))
+                            (
+                                out.join(&name).join(&r.name).join(format!("seed_{sd}")),
+                                format!("{name}/{}/seed_{sd}", r.name),
+                            )
                         }
                         None => (out.join(&name).join(&r.name), format!("{name}/{}", r.name)),
                     };
@@ -173,10 +179,15 @@ pub fn cmd_train_scene(a: TrainSceneArgs) -> Result<()> {
             }
         }
     } else {
-        let scene = a.scene.clone().ok_or_else(|| anyhow::anyhow!("give --manifest, or --scene with --out"))?;
+        let scene = a
+            .scene
+            .clone()
+            .ok_or_else(|| anyhow::anyhow!("give --manifest, or --scene with --out"))?;
         let mut c: TrainConfig = match &a.config {
-            Some(p) => serde_json::from_str(&std::fs::read_to_string(p).with_context(|| format!("{}: cannot read", p.display()))?)
-                .with_context(|| format!("{}: not a training configuration", p.display()))?,
+            Some(p) => serde_json::from_str(
+                &std::fs::read_to_string(p).with_context(|| format!("{}: cannot read", p.display()))?,
+            )
+            .with_context(|| format!("{}: not a training configuration", p.display()))?,
             None => TrainConfig::default(),
         };
         if let Some(s) = a.supervision {
@@ -261,7 +272,12 @@ fn compare_runs(reports: &[(String, PathBuf, FitReport)]) -> Result<()> {
         let series: Vec<Series> = runs
             .iter()
             .map(|(name, _, r)| Series {
-                name: format!("{} ({} steps, {:.1} MB model)", name.rsplit('/').next().unwrap_or(name), r.steps, r.model_bytes as f64 / 1e6),
+                name: format!(
+                    "{} ({} steps, {:.1} MB model)",
+                    name.rsplit('/').next().unwrap_or(name),
+                    r.steps,
+                    r.model_bytes as f64 / 1e6
+                ),
                 points: curve(r),
                 labels: Vec::new(),
                 points_only: false,
@@ -287,8 +303,14 @@ fn compare_runs(reports: &[(String, PathBuf, FitReport)]) -> Result<()> {
                     log_y: false,
                     series: vec![Series {
                         name: "runs".into(),
-                        points: runs.iter().map(|(_, _, r)| [r.model_bytes as f64 / 1e6, r.eval.psnr]).collect(),
-                        labels: runs.iter().map(|(n, _, _)| n.rsplit('/').next().unwrap_or(n).to_string()).collect(),
+                        points: runs
+                            .iter()
+                            .map(|(_, _, r)| [r.model_bytes as f64 / 1e6, r.eval.psnr])
+                            .collect(),
+                        labels: runs
+                            .iter()
+                            .map(|(n, _, _)| n.rsplit('/').next().unwrap_or(n).to_string())
+                            .collect(),
                         points_only: true,
                     }],
                 },
@@ -312,7 +334,8 @@ fn compare_runs(reports: &[(String, PathBuf, FitReport)]) -> Result<()> {
         let finals: Vec<serde_json::Value> = runs.iter().map(|(_, _, r)| summary(r)).collect();
         let json = serde_json::json!({"scene": scene, "runs": finals, "time_to_reach": reach});
         let p = dir.join("comparison.json");
-        std::fs::write(&p, serde_json::to_string_pretty(&json)?).with_context(|| format!("{}: cannot write", p.display()))?;
+        std::fs::write(&p, serde_json::to_string_pretty(&json)?)
+            .with_context(|| format!("{}: cannot write", p.display()))?;
         eprintln!("{}: {}", scene, serde_json::to_string(&json["time_to_reach"])?);
     }
     Ok(())
@@ -341,7 +364,9 @@ pub fn cmd_render(a: RenderArgs) -> Result<()> {
     let text = std::fs::read_to_string(&a.cameras).with_context(|| format!("{}: cannot read", a.cameras.display()))?;
     let cams: CameraList =
         serde_json::from_str(&text).with_context(|| format!("{}: not a camera list", a.cameras.display()))?;
-    let poses = cams.poses().map_err(|e| anyhow::anyhow!("{}: {e}", a.cameras.display()))?;
+    let poses = cams
+        .poses()
+        .map_err(|e| anyhow::anyhow!("{}: {e}", a.cameras.display()))?;
     let mut k = cams.intrinsics();
     if let Some(w) = a.res {
         let s = w as f64 / k.width as f64;
@@ -371,7 +396,13 @@ pub fn cmd_render(a: RenderArgs) -> Result<()> {
         let p = a.out.join(format!("render_{i:03}.png"));
         mesh2nerf::shard::write_atomic(&p, &png).with_context(|| format!("{}: cannot write", p.display()))?;
     }
-    eprintln!("rendered {} views at {}x{} into {}", poses.len(), k.width, k.height, a.out.display());
+    eprintln!(
+        "rendered {} views at {}x{} into {}",
+        poses.len(),
+        k.width,
+        k.height,
+        a.out.display()
+    );
     Ok(())
 }
 
@@ -399,7 +430,11 @@ pub fn cmd_eval(a: EvalArgs) -> Result<()> {
         ck.state.test_views.clone()
     };
     if let Some(v) = views.iter().find(|v| **v >= scene.n_views()) {
-        bail!("{}: view {v} is not in this scene ({} views)", a.scene.display(), scene.n_views());
+        bail!(
+            "{}: view {v} is not in this scene ({} views)",
+            a.scene.display(),
+            scene.n_views()
+        );
     }
     let e = evaluate(
         &ck.model,
@@ -442,7 +477,14 @@ fn seeded_summary(scene: &str, dir: &Path, runs: &[&(String, PathBuf, FitReport)
             let p: Vec<f64> = rs.iter().map(|r| r.eval.psnr).collect();
             let mean = p.iter().sum::<f64>() / p.len() as f64;
             let finite = rs.iter().all(|r| r.final_loss.total.is_finite());
-            (n.clone(), mean, p.iter().copied().fold(f64::INFINITY, f64::min), p.iter().copied().fold(f64::NEG_INFINITY, f64::max), p.len(), finite)
+            (
+                n.clone(),
+                mean,
+                p.iter().copied().fold(f64::INFINITY, f64::min),
+                p.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+                p.len(),
+                finite,
+            )
         })
         .collect();
     let best = stats.iter().map(|s| s.1).fold(f64::NEG_INFINITY, f64::max);
@@ -474,7 +516,8 @@ fn seeded_summary(scene: &str, dir: &Path, runs: &[&(String, PathBuf, FitReport)
     draw(&fig, &dir.join("ablation")).map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
     let p = dir.join("ablation.json");
     let json = serde_json::json!({"scene": scene, "runs": rows});
-    std::fs::write(&p, serde_json::to_string_pretty(&json)?).with_context(|| format!("{}: cannot write", p.display()))?;
+    std::fs::write(&p, serde_json::to_string_pretty(&json)?)
+        .with_context(|| format!("{}: cannot write", p.display()))?;
     eprintln!("{scene}: {}", serde_json::to_string(&json["runs"])?);
     Ok(())
 }
@@ -498,12 +541,23 @@ mod tests {
             let m: TrainManifest = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
             assert!(!m.runs.is_empty(), "{}: no runs", path.display());
             for r in &m.runs {
-                r.config.validate().unwrap_or_else(|e| panic!("{}: run {}: {e}", path.display(), r.name));
+                r.config
+                    .validate()
+                    .unwrap_or_else(|e| panic!("{}: run {}: {e}", path.display(), r.name));
             }
             for p in m.scenes.iter().chain([&m.out]) {
                 let joined = dir.join(p);
-                let up = joined.components().filter(|c| matches!(c, std::path::Component::ParentDir)).count();
-                assert_eq!(up, 2, "{}: {} should climb to the repository root", path.display(), p.display());
+                let up = joined
+                    .components()
+                    .filter(|c| matches!(c, std::path::Component::ParentDir))
+                    .count();
+                assert_eq!(
+                    up,
+                    2,
+                    "{}: {} should climb to the repository root",
+                    path.display(),
+                    p.display()
+                );
             }
             n += 1;
         }

@@ -78,12 +78,21 @@ fn both_supervisions_train_and_eval_reproduces_the_runs_numbers() {
         // One step of training is the untrained model's score; 150 must beat it clearly.
         let out0 = tmp.path().join(format!("run_{sup}0"));
         assert!(train(&scene, &out0, sup, &untrained_cfg, &[]).status.success());
-        let (p, p0) = (r["eval"]["psnr"].as_f64().unwrap(), report(&out0)["eval"]["psnr"].as_f64().unwrap());
+        let (p, p0) = (
+            r["eval"]["psnr"].as_f64().unwrap(),
+            report(&out0)["eval"]["psnr"].as_f64().unwrap(),
+        );
         assert!(p > p0 + 2.0, "{sup}: held-out PSNR {p0} -> {p}");
         // The JSON line on stdout, and `eval` on the checkpoint gives the same numbers.
         let line: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
         assert_eq!(line["psnr"], r["eval"]["psnr"]);
-        let e = run(&["eval", "--checkpoint", out.to_str().unwrap(), "--scene", scene.to_str().unwrap()]);
+        let e = run(&[
+            "eval",
+            "--checkpoint",
+            out.to_str().unwrap(),
+            "--scene",
+            scene.to_str().unwrap(),
+        ]);
         assert!(e.status.success(), "{}", stderr(&e));
         let ej: serde_json::Value = serde_json::from_str(stdout(&e).trim()).unwrap();
         assert_eq!(ej["views"], 4);
@@ -115,7 +124,11 @@ fn image_supervision_with_depth_trains_its_depth_term() {
     // REFERENCE §7's depth-supervised baseline: the depth term is reported and falls.
     let tmp = tempfile::tempdir().unwrap();
     let scene = baked_scene(tmp.path());
-    let cfg = write_config(tmp.path(), "d", &format!("{{{SMALL}, \"steps\": 80, \"depth_weight\": 0.1}}"));
+    let cfg = write_config(
+        tmp.path(),
+        "d",
+        &format!("{{{SMALL}, \"steps\": 80, \"depth_weight\": 0.1}}"),
+    );
     let out = tmp.path().join("run");
     let o = train(&scene, &out, "image", &cfg, &[]);
     assert!(o.status.success(), "{}", stderr(&o));
@@ -129,14 +142,30 @@ fn image_supervision_with_depth_trains_its_depth_term() {
 fn a_nan_stops_the_run_keeps_the_last_checkpoint_and_resume_matches_the_uninterrupted_run() {
     let tmp = tempfile::tempdir().unwrap();
     let scene = baked_scene(tmp.path());
-    let cfg = write_config(tmp.path(), "c", &format!("{{{SMALL}, \"steps\": 40, \"checkpoint_every\": 20}}"));
+    let cfg = write_config(
+        tmp.path(),
+        "c",
+        &format!("{{{SMALL}, \"steps\": 40, \"checkpoint_every\": 20}}"),
+    );
     let straight = tmp.path().join("straight");
     assert!(train(&scene, &straight, "mesh", &cfg, &[]).status.success());
 
     // A NaN injected into step 25's loss: the run stops, says where, keeps step 20.
     let crashed = tmp.path().join("crashed");
-    let mut args = vec!["train-scene", "--scene", scene.to_str().unwrap(), "--supervision", "mesh"];
-    args.extend(["--config", cfg.to_str().unwrap(), "--out", crashed.to_str().unwrap(), "--quiet"]);
+    let mut args = vec![
+        "train-scene",
+        "--scene",
+        scene.to_str().unwrap(),
+        "--supervision",
+        "mesh",
+    ];
+    args.extend([
+        "--config",
+        cfg.to_str().unwrap(),
+        "--out",
+        crashed.to_str().unwrap(),
+        "--quiet",
+    ]);
     let o = std::process::Command::new(bin())
         .args(&args)
         .env("MESH2NERF_FAULT_NAN_AT_STEP", "25")
@@ -144,8 +173,14 @@ fn a_nan_stops_the_run_keeps_the_last_checkpoint_and_resume_matches_the_uninterr
         .unwrap();
     assert_eq!(o.status.code(), Some(1));
     let err = stderr(&o);
-    assert!(err.contains("diverged at step 25") && err.contains("not finite"), "{err}");
-    assert!(err.contains("step_00000020"), "the message names the last good checkpoint: {err}");
+    assert!(
+        err.contains("diverged at step 25") && err.contains("not finite"),
+        "{err}"
+    );
+    assert!(
+        err.contains("step_00000020"),
+        "the message names the last good checkpoint: {err}"
+    );
     assert!(!crashed.join("report.json").exists());
     let latest = std::fs::read_to_string(crashed.join("checkpoints/latest")).unwrap();
     assert_eq!(latest.trim(), "step_00000020");
@@ -178,7 +213,11 @@ fn bad_training_inputs_get_clear_errors() {
     let cfg = write_config(tmp.path(), "typo", r#"{"stepz": 10}"#);
     let o = train(&scene, &out, "mesh", &cfg, &[]);
     assert!(!o.status.success());
-    assert!(stderr(&o).contains("typo.json") && stderr(&o).contains("unknown field `stepz`"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("typo.json") && stderr(&o).contains("unknown field `stepz`"),
+        "{}",
+        stderr(&o)
+    );
     // An invalid value.
     let cfg = write_config(tmp.path(), "zero", r#"{"batch_rays": 0}"#);
     let o = train(&scene, &out, "mesh", &cfg, &[]);
@@ -197,7 +236,13 @@ fn bad_training_inputs_get_clear_errors() {
     assert!(!o.status.success());
     assert!(stderr(&o).contains("shard_0000.safetensors"), "{}", stderr(&o));
     // eval on a folder without a checkpoint.
-    let o = run(&["eval", "--checkpoint", tmp.path().to_str().unwrap(), "--scene", scene.to_str().unwrap()]);
+    let o = run(&[
+        "eval",
+        "--checkpoint",
+        tmp.path().to_str().unwrap(),
+        "--scene",
+        scene.to_str().unwrap(),
+    ]);
     assert!(!o.status.success());
     assert!(stderr(&o).contains("no checkpoint here"), "{}", stderr(&o));
 }

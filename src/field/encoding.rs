@@ -23,7 +23,11 @@ use super::hashgrid::{HashGrid, HashGridConfig};
 #[backend_extension(Flex, Autodiff)]
 pub trait HashGridBackend: Backend {
     /// Features of `points` [N, 3] (in [0, 1]) from `table` [n_entries, F]: [N, n_levels·F].
-    fn hashgrid_forward(points: FloatTensor<Self>, table: FloatTensor<Self>, config: HashGridConfig) -> FloatTensor<Self>;
+    fn hashgrid_forward(
+        points: FloatTensor<Self>,
+        table: FloatTensor<Self>,
+        config: HashGridConfig,
+    ) -> FloatTensor<Self>;
     /// ∂L/∂table [n_entries, F] from ∂L/∂features [N, n_levels·F].
     fn hashgrid_backward(
         points: FloatTensor<Self>,
@@ -46,7 +50,11 @@ fn as_points(flat: &[f32]) -> &[[f32; 3]] {
 }
 
 impl HashGridBackend for Flex {
-    fn hashgrid_forward(points: FloatTensor<Self>, table: FloatTensor<Self>, config: HashGridConfig) -> FloatTensor<Self> {
+    fn hashgrid_forward(
+        points: FloatTensor<Self>,
+        table: FloatTensor<Self>,
+        config: HashGridConfig,
+    ) -> FloatTensor<Self> {
         let grid = HashGrid::new(config);
         let p = flex_f32(&points);
         let t = flex_f32(&table);
@@ -74,7 +82,11 @@ impl HashGridBackend for Flex {
 }
 
 impl<B: Backend + HashGridBackend, C: CheckpointStrategy> HashGridBackend for Autodiff<B, C> {
-    fn hashgrid_forward(points: FloatTensor<Self>, table: FloatTensor<Self>, config: HashGridConfig) -> FloatTensor<Self> {
+    fn hashgrid_forward(
+        points: FloatTensor<Self>,
+        table: FloatTensor<Self>,
+        config: HashGridConfig,
+    ) -> FloatTensor<Self> {
         #[derive(Debug)]
         struct Encode;
 
@@ -233,8 +245,16 @@ mod tests {
             let g = random(n * grid.n_output_dims(), seed + 20, -1.0, 1.0);
             let (out_f, grad_f) = run(encode, config, &points, &table, &g);
             let (out_p, grad_p) = run(encode_plain, config, &points, &table, &g);
-            assert!(max_abs_diff(&out_f, &out_p) <= 1e-5, "outputs differ: {}", max_abs_diff(&out_f, &out_p));
-            assert!(max_abs_diff(&grad_f, &grad_p) <= 1e-5, "gradients differ: {}", max_abs_diff(&grad_f, &grad_p));
+            assert!(
+                max_abs_diff(&out_f, &out_p) <= 1e-5,
+                "outputs differ: {}",
+                max_abs_diff(&out_f, &out_p)
+            );
+            assert!(
+                max_abs_diff(&grad_f, &grad_p) <= 1e-5,
+                "gradients differ: {}",
+                max_abs_diff(&grad_f, &grad_p)
+            );
             // The gradient reaches many entries (the comparison is not over zeros).
             assert!(grad_f.iter().filter(|v| **v != 0.0).count() > 2 * n);
             // And the forward equals the kernel called directly on slices.

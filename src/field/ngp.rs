@@ -5,8 +5,8 @@
 //! the table starts uniform in ±1e-4 as tiny-cuda-nn initialises it.
 
 use burn::module::{Module, Param};
-use burn::nn::LinearConfig;
 use burn::nn::Linear;
+use burn::nn::LinearConfig;
 use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::rng::Stream;
@@ -121,7 +121,9 @@ pub struct Ngp {
 fn layer(d_in: usize, d_out: usize, stream: &Stream, device: &Device) -> Linear {
     let mut l = LinearConfig::new(d_in, d_out).with_bias(false).init(device);
     let bound = 1.0 / (d_in as f32).sqrt();
-    let w: Vec<f32> = (0..d_in * d_out).map(|i| (2.0 * stream.uniform(i as u64) - 1.0) * bound).collect();
+    let w: Vec<f32> = (0..d_in * d_out)
+        .map(|i| (2.0 * stream.uniform(i as u64) - 1.0) * bound)
+        .collect();
     l.weight = Param::from_tensor(Tensor::from_data(TensorData::new(w, [d_in, d_out]), device));
     l
 }
@@ -161,9 +163,14 @@ impl Ngp {
     pub fn new(config: NgpConfig, seed: u64, device: &Device) -> Ngp {
         let grid = HashGrid::new(config.grid);
         let s = Stream::new(seed, 0x7461_626c_65, 0, 0);
-        let values: Vec<f32> = (0..grid.n_params()).map(|i| (2.0 * s.uniform(i as u64) - 1.0) * 1e-4).collect();
+        let values: Vec<f32> = (0..grid.n_params())
+            .map(|i| (2.0 * s.uniform(i as u64) - 1.0) * 1e-4)
+            .collect();
         let table = Tensor::<2>::from_data(
-            TensorData::new(values, [grid.n_entries as usize, config.grid.n_features_per_level as usize]),
+            TensorData::new(
+                values,
+                [grid.n_entries as usize, config.grid.n_features_per_level as usize],
+            ),
             device,
         );
         Ngp {

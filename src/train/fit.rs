@@ -188,7 +188,9 @@ impl Scene {
     /// rest, `train_views` evenly spread ones (all when `None`).
     pub fn split(&self, test_every: usize, train_views: Option<usize>) -> (Vec<usize>, Vec<usize>) {
         let n = self.n_views();
-        let test: Vec<usize> = (0..n).filter(|v| v % test_every == test_every / 2 % test_every).collect();
+        let test: Vec<usize> = (0..n)
+            .filter(|v| v % test_every == test_every / 2 % test_every)
+            .collect();
         let rest: Vec<usize> = (0..n).filter(|v| !test.contains(v)).collect();
         let train = match train_views {
             Some(k) if k < rest.len() => (0..k).map(|i| rest[i * rest.len() / k.max(1)]).collect(),
@@ -239,7 +241,9 @@ pub fn auto_size(scene: &Scene, surface: &SurfaceCells) -> (f64, u32) {
         .map(|p| {
             let c = p.world_from_camera.w_axis.truncate();
             // Distance from the camera to the cube's surface (at least a tenth of the bound).
-            let d = (c.abs() - glam::DVec3::splat(scene.bound as f64)).max(glam::DVec3::ZERO).length();
+            let d = (c.abs() - glam::DVec3::splat(scene.bound as f64))
+                .max(glam::DVec3::ZERO)
+                .length();
             d.max(0.1 * scene.bound as f64)
         })
         .fold(f64::INFINITY, f64::min);
@@ -378,7 +382,11 @@ fn mesh_inputs(
     let mut t = Vec::with_capacity(s);
     for i in 0..batch.len() {
         let ray = ray_of(batch, i);
-        let hits: Vec<f32> = batch.hit_t[i * k..(i + 1) * k].iter().copied().filter(|t| t.is_finite()).collect();
+        let hits: Vec<f32> = batch.hit_t[i * k..(i + 1) * k]
+            .iter()
+            .copied()
+            .filter(|t| t.is_finite())
+            .collect();
         let (t_near, t_far) = cube.intersect(&ray).unwrap_or((0.0, 0.0));
         let [view, x, y] = batch.pixel[i];
         let stream = Stream::new(seed, scene_key, view as u64, ((y as u64) << 32) | x as u64);
@@ -389,7 +397,16 @@ fn mesh_inputs(
                 let strat = Schedule { n_shell: 0, ..*sched };
                 draw_samples(&strat, &stream, t_near, t_far, None, &mut t);
                 let mut near = Vec::with_capacity(sched.n_shell as usize);
-                occupied_stratified(&ray, t_near, t_far, sched.n_shell as usize, grid, &stream, sched.n_strat as u64, &mut near);
+                occupied_stratified(
+                    &ray,
+                    t_near,
+                    t_far,
+                    sched.n_shell as usize,
+                    grid,
+                    &stream,
+                    sched.n_strat as u64,
+                    &mut near,
+                );
                 t.extend_from_slice(&near);
                 t.sort_by(f32::total_cmp);
             }
@@ -454,7 +471,15 @@ fn occupied_stratified(
 /// Image supervision: `n` stratified samples per ray over the part of [t_near, t_far] the
 /// learned grid marks occupied (the whole interval while nothing is marked); δ is the occupied
 /// length per sample.
-fn image_inputs(batch: &RayBatch, k: usize, n: usize, grid: &OccupancyGrid, seed: u64, scene_key: u64, cube: &Aabb) -> StepInputs {
+fn image_inputs(
+    batch: &RayBatch,
+    k: usize,
+    n: usize,
+    grid: &OccupancyGrid,
+    seed: u64,
+    scene_key: u64,
+    cube: &Aabb,
+) -> StepInputs {
     let mut inp = StepInputs::with_capacity(batch.len(), n);
     let mut t = Vec::with_capacity(n);
     for i in 0..batch.len() {
@@ -517,7 +542,13 @@ pub fn mesh_loss(
 }
 
 /// The loss of one step and its terms (a [4] tensor of the scalars, read once).
-fn step_loss(model: &Ngp, inp: StepInputs, config: &TrainConfig, background: [f32; 3], device: &Device) -> (Tensor<1>, Tensor<1>) {
+fn step_loss(
+    model: &Ngp,
+    inp: StepInputs,
+    config: &TrainConfig,
+    background: [f32; 3],
+    device: &Device,
+) -> (Tensor<1>, Tensor<1>) {
     let (b, s) = (inp.b, inp.s);
     let points = points_tensor(&inp.points, device);
     let sh = tensor2(inp.sh, [b * s, SH_COEFFS], device);
@@ -526,7 +557,9 @@ fn step_loss(model: &Ngp, inp: StepInputs, config: &TrainConfig, background: [f3
     let rgb: Tensor<3> = out.rgb.reshape([b, s, 3]);
     let delta = tensor2(inp.delta, [b, s], device);
     let (alpha, w, t_after) = weights(sigma, delta);
-    let ray_rgb: Tensor<2> = (w.clone().unsqueeze_dim::<3>(2) * rgb.clone()).sum_dim(1).reshape([b, 3]);
+    let ray_rgb: Tensor<2> = (w.clone().unsqueeze_dim::<3>(2) * rgb.clone())
+        .sum_dim(1)
+        .reshape([b, 3]);
     let gt_rgb = tensor2(inp.gt_rgb, [b, 3], device);
     let inv_b = 1.0 / b as f32;
     match config.supervision {
@@ -570,7 +603,10 @@ impl BatchField for NgpField<'_> {
             tensor2(sh, [dirs.len(), SH_COEFFS], &self.device),
         );
         let rgb = to_vec(out.rgb);
-        (to_vec(out.sigma), rgb.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
+        (
+            to_vec(out.sigma),
+            rgb.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+        )
     }
 }
 
@@ -583,7 +619,10 @@ pub fn render_view(
     sampling: &UniformSampling,
 ) -> (Vec<f32>, usize) {
     let px = PixelRays::new(k, pose);
-    let rays: Vec<Ray> = (0..k.height).flat_map(|y| (0..k.width).map(move |x| (x, y))).map(|(x, y)| px.ray(x, y)).collect();
+    let rays: Vec<Ray> = (0..k.height)
+        .flat_map(|y| (0..k.width).map(move |x| (x, y)))
+        .map(|(x, y)| px.ray(x, y))
+        .collect();
     let (comps, n) = render_rays(field, grid, &rays, sampling);
     (comps.iter().flat_map(|c| c.color).collect(), n)
 }
@@ -619,7 +658,10 @@ pub fn evaluate(
             rgb.iter().map(|&c| c.clamp(0.0, 1.0) as f64).collect(),
         );
         if (gt.width, gt.height) != (pred.width, pred.height) {
-            return Err(input(&scene.dir, format!("view {v}: the image is not {}x{}", k.width, k.height)));
+            return Err(input(
+                &scene.dir,
+                format!("view {v}: the image is not {}x{}", k.width, k.height),
+            ));
         }
         p += psnr(&pred, &gt, 1.0);
         s1 += ssim(&pred, &gt, 1.0, SsimSettings::Uniform7);
@@ -660,12 +702,17 @@ pub struct Checkpoint {
 }
 
 pub fn load_checkpoint(path: &Path, device: &Device) -> Result<Checkpoint, TrainError> {
-    let dir = latest_checkpoint(path).ok_or_else(|| input(path, "no checkpoint here (no state.json, no checkpoints/latest)"))?;
+    let dir = latest_checkpoint(path)
+        .ok_or_else(|| input(path, "no checkpoint here (no state.json, no checkpoints/latest)"))?;
     let sp = dir.join("state.json");
     let text = std::fs::read_to_string(&sp).map_err(io(&sp))?;
-    let state: CheckpointState = serde_json::from_str(&text).map_err(|e| input(&sp, format!("not a checkpoint state: {e}")))?;
+    let state: CheckpointState =
+        serde_json::from_str(&text).map_err(|e| input(&sp, format!("not a checkpoint state: {e}")))?;
     if state.format != CHECKPOINT_FORMAT {
-        return Err(input(&sp, format!("format {} is not {CHECKPOINT_FORMAT}", state.format)));
+        return Err(input(
+            &sp,
+            format!("format {} is not {CHECKPOINT_FORMAT}", state.format),
+        ));
     }
     let mp = dir.join("model.bpk");
     let record = ModuleRecord::load(&mp).map_err(|e| input(&mp, format!("cannot read the model record: {e}")))?;
@@ -706,7 +753,9 @@ fn save_checkpoint(
         .save(&mp)
         .map_err(|e| input(&mp, format!("cannot write the model record: {e}")))?;
     let op = tmp.join("optim.bpk");
-    optim.save(&op).map_err(|e| input(&op, format!("cannot write the optimiser state: {e}")))?;
+    optim
+        .save(&op)
+        .map_err(|e| input(&op, format!("cannot write the optimiser state: {e}")))?;
     let gp = tmp.join("occupancy.bin");
     let cells: Vec<u8> = occupancy.cells().iter().map(|&c| c as u8).collect();
     crate::shard::write_atomic(&gp, &cells).map_err(io(&gp))?;
@@ -820,7 +869,10 @@ pub fn fit(
         Some(dir) => {
             let ck = load_checkpoint(&dir, &device)?;
             if ck.state.scene != scene.record.scene {
-                return Err(input(&dir, format!("checkpoint is of scene {}, not {}", ck.state.scene, scene.record.scene)));
+                return Err(input(
+                    &dir,
+                    format!("checkpoint is of scene {}, not {}", ck.state.scene, scene.record.scene),
+                ));
             }
             let op = ck.dir.join("optim.bpk");
             let optim = adam(&ck.state.config)
@@ -829,10 +881,15 @@ pub fn fit(
             (ck.state.config.clone(), ck.model, optim, ck.state, ck.occupancy)
         }
         None => {
-            config.validate().map_err(|e| input(out, format!("training configuration: {e}")))?;
+            config
+                .validate()
+                .map_err(|e| input(out, format!("training configuration: {e}")))?;
             let (train_views, test_views) = scene.split(config.test_every, config.train_views);
             if train_views.is_empty() || test_views.is_empty() {
-                return Err(input(scene_dir, "the view split leaves no training or no held-out views"));
+                return Err(input(
+                    scene_dir,
+                    "the view split leaves no training or no held-out views",
+                ));
             }
             let thickness = config.thickness.unwrap_or(scene.record.config.schedule.thickness);
             let (mesh_grid, surface) = mesh_occupancy(&scene, &train_views, 128, 0.5 * thickness)?;
@@ -923,7 +980,9 @@ pub fn fit(
         }
     });
 
-    let fault_step: Option<u64> = std::env::var("MESH2NERF_FAULT_NAN_AT_STEP").ok().and_then(|v| v.parse().ok());
+    let fault_step: Option<u64> = std::env::var("MESH2NERF_FAULT_NAN_AT_STEP")
+        .ok()
+        .and_then(|v| v.parse().ok());
     progress.start(state.step, config.steps);
     let mut last_ckpt = latest_checkpoint(out).filter(|_| state.step > 0);
     let mut first_losses: Vec<f32> = Vec::new();
@@ -993,7 +1052,15 @@ pub fn fit(
             && (step + 1) % config.occupancy.update_every == 0
         {
             let valid = model.valid();
-            update_learned_occupancy(&valid, &mut learned_density, &mut occupancy, &config, step, step_length, &infer);
+            update_learned_occupancy(
+                &valid,
+                &mut learned_density,
+                &mut occupancy,
+                &config,
+                step,
+                step_length,
+                &infer,
+            );
         }
         state.step += 1;
         state.train_seconds += t0.elapsed().as_secs_f64();
@@ -1088,19 +1155,46 @@ mod tests {
         let sigma: Vec<f32> = (0..b * s).map(|i| 30.0 * u(i as u64)).collect();
         let delta: Vec<f32> = (0..b * s).map(|i| 0.05 * u(1000 + i as u64)).collect();
         let rgb: Vec<f32> = (0..b * s * 3).map(|i| u(2000 + i as u64)).collect();
-        let gt_alpha: Vec<f32> = (0..b * s).map(|i| ((i % s) >= 3 && (i % s) < 3 + (i / s) % 3) as u8 as f32).collect();
+        let gt_alpha: Vec<f32> = (0..b * s)
+            .map(|i| ((i % s) >= 3 && (i % s) < 3 + (i / s) % 3) as u8 as f32)
+            .collect();
         let gt_c: Vec<f32> = (0..b * 3).map(|i| u(3000 + i as u64)).collect();
-        let gt_ray: Vec<f32> = (0..b * 3).map(|i| if gt_alpha[(i / 3) * s..(i / 3 + 1) * s].iter().any(|a| *a > 0.0) { gt_c[i] } else { 0.0 }).collect();
-        let w = LossWeights { w_alpha: 0.7, w_color: 1.3, w_integral: 10.0 };
+        let gt_ray: Vec<f32> = (0..b * 3)
+            .map(|i| {
+                if gt_alpha[(i / 3) * s..(i / 3 + 1) * s].iter().any(|a| *a > 0.0) {
+                    gt_c[i]
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        let w = LossWeights {
+            w_alpha: 0.7,
+            w_color: 1.3,
+            w_integral: 10.0,
+        };
         let device = Device::flex();
-        let (alpha, wt, _) = weights(tensor2(sigma.clone(), [b, s], &device), tensor2(delta.clone(), [b, s], &device));
+        let (alpha, wt, _) = weights(
+            tensor2(sigma.clone(), [b, s], &device),
+            tensor2(delta.clone(), [b, s], &device),
+        );
         let rgb_t: Tensor<3> = Tensor::from_data(TensorData::new(rgb.clone(), [b, s, 3]), &device);
         let ray_rgb: Tensor<2> = (wt.unsqueeze_dim::<3>(2) * rgb_t.clone()).sum_dim(1).reshape([b, 3]);
-        let (_, terms) = mesh_loss(alpha, rgb_t, ray_rgb, tensor2(gt_alpha.clone(), [b, s], &device), tensor2(gt_c.clone(), [b, 3], &device), tensor2(gt_ray, [b, 3], &device), w);
+        let (_, terms) = mesh_loss(
+            alpha,
+            rgb_t,
+            ray_rgb,
+            tensor2(gt_alpha.clone(), [b, s], &device),
+            tensor2(gt_c.clone(), [b, 3], &device),
+            tensor2(gt_ray, [b, 3], &device),
+            w,
+        );
         let got = terms.into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
         let per_ray: Vec<_> = (0..b)
             .map(|i| {
-                let a: Vec<f32> = (0..s).map(|j| 1.0 - (-sigma[i * s + j] * delta[i * s + j]).exp()).collect();
+                let a: Vec<f32> = (0..s)
+                    .map(|j| 1.0 - (-sigma[i * s + j] * delta[i * s + j]).exp())
+                    .collect();
                 let c: Vec<[f32; 3]> = (0..s).map(|j| [0, 1, 2].map(|k| rgb[(i * s + j) * 3 + k])).collect();
                 let t: Vec<f32> = (0..s).map(|j| j as f32).collect();
                 let g = [gt_c[3 * i], gt_c[3 * i + 1], gt_c[3 * i + 2]];
@@ -1109,8 +1203,14 @@ mod tests {
             .collect();
         let want = batch_mean(&per_ray);
         for (g, w) in got.iter().zip([want.total, want.alpha, want.color, want.integral]) {
-            assert!((g - w).abs() <= 1e-5 * (1.0 + w.abs()), "tensor {got:?} vs reference {want:?}");
+            assert!(
+                (g - w).abs() <= 1e-5 * (1.0 + w.abs()),
+                "tensor {got:?} vs reference {want:?}"
+            );
         }
-        assert!(want.alpha > 0.1 && want.color > 0.1 && want.integral > 0.01, "every term is exercised: {want:?}");
+        assert!(
+            want.alpha > 0.1 && want.color > 0.1 && want.integral > 0.01,
+            "every term is exercised: {want:?}"
+        );
     }
 }
