@@ -5,7 +5,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 BIN    := target/release/mesh2nerf
 
-.PHONY: train-shared train-sizes ablation eval-samples bench-train train-scene ssim-fixtures bench-hashgrid all build bake bake-shared test venv lock-check lock-update bench bench-bake bench-chart bench-blender clean fixtures bench-raycast
+.PHONY: ablation-halo train-shared train-sizes ablation eval-samples bench-train train-scene ssim-fixtures bench-hashgrid all build bake bake-shared test venv lock-check lock-update bench bench-bake bench-chart bench-blender clean fixtures bench-raycast
 
 all: build
 
@@ -17,7 +17,8 @@ bake: build
 	$(BIN) bake --manifest manifests/default.json
 
 ## Stage two on the embedded default scene: bake, then fit the same NGP model to car_000 from the
-## mesh and from its images (14 minutes on 2 cores, measured 2026-12-12); prints each run's held-out PSNR and
+## mesh and from its images, each run stopping at 1200 steps or 330 s of training (14 minutes on
+## 2 cores, measured 2026-12-12 when 1200 steps came first); prints each run's held-out PSNR and
 ## SSIM and draws runs/train-default/car_000/psnr_vs_time.{png,svg}.
 train-scene: bake
 	$(BIN) train-scene --manifest manifests/train/default.json
@@ -37,6 +38,12 @@ train-sizes: bake
 ablation: bake
 	$(BIN) train-scene --manifest manifests/train/ablation-integral.json
 	$(BIN) train-scene --manifest manifests/train/ablation-thickness.json
+
+## The density halo: the paper's form of the losses against the shipped default (L_integral with
+## the samples' spacing and the ray's opacity, 32 samples in front of the shell); three seeds,
+## 200 steps (about 20 minutes on 2 cores); writes runs/ablation-halo/car_000/ablation.{json,png,svg}.
+ablation-halo: bake
+	$(BIN) train-scene --manifest manifests/train/ablation-halo.json
 
 ## PSNR against samples per ray on the make train-scene checkpoints (docs/eval-samples.*).
 eval-samples: build

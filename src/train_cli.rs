@@ -132,6 +132,7 @@ fn summary(r: &FitReport) -> serde_json::Value {
         "ssim": r.eval.ssim,
         "ssim_gaussian": r.eval.ssim_gaussian,
         "views": r.eval.views,
+        "geometry": r.eval.geometry,
         "checkpoint": r.checkpoint,
     })
 }
@@ -452,6 +453,7 @@ pub fn cmd_eval(a: EvalArgs) -> Result<()> {
             "ssim_gaussian": e.ssim_gaussian,
             "views": e.views,
             "samples_per_pixel": e.samples_per_pixel,
+            "geometry": e.geometry,
         })
     );
     Ok(())

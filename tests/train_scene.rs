@@ -98,6 +98,16 @@ fn both_supervisions_train_and_eval_reproduces_the_runs_numbers() {
         assert_eq!(ej["views"], 4);
         assert!((ej["psnr"].as_f64().unwrap() - p).abs() < 1e-9, "{ej} vs {p}");
         assert!((ej["ssim"].as_f64().unwrap() - r["eval"]["ssim"].as_f64().unwrap()).abs() < 1e-9);
+        // The baked depth maps give the geometry metrics; training moves the silhouette onto
+        // the mesh's.
+        assert_eq!(ej["geometry"], r["eval"]["geometry"]);
+        let iou = |r: &serde_json::Value| r["eval"]["geometry"]["silhouette_iou"].as_f64().unwrap();
+        assert!(
+            iou(&r) > iou(&report(&out0)) && iou(&r) <= 1.0,
+            "{sup}: IoU {} -> {}",
+            iou(&report(&out0)),
+            iou(&r)
+        );
         // Rendering at another resolution writes one PNG per camera.
         let renders = tmp.path().join(format!("renders_{sup}"));
         let g = run(&[

@@ -40,6 +40,10 @@ pub struct NgpConfig {
     pub bound: f32,
     #[serde(default)]
     pub encoding: EncodingImpl,
+    /// Caps the density logit (σ ≤ e^cap, no gradient above it); `None`: only `trunc_exp`'s
+    /// bound at 15. See `TrainConfig::max_log_density`.
+    #[serde(default)]
+    pub max_log_density: Option<f32>,
 }
 
 impl NgpConfig {
@@ -53,6 +57,7 @@ impl NgpConfig {
             geo_features: 15,
             bound,
             encoding: EncodingImpl::Fused,
+            max_log_density: None,
         }
     }
 
@@ -211,7 +216,12 @@ impl Ngp {
     pub fn density(&self, points: Tensor<2>) -> (Tensor<2>, Tensor<2>) {
         let h = run_mlp(&self.density, self.encode(points));
         let geo = self.config.geo_features;
-        (trunc_exp(h.clone().narrow(1, 0, 1)), h.narrow(1, 1, geo))
+        let logit = h.clone().narrow(1, 0, 1);
+        let sigma = match self.config.max_log_density {
+            Some(cap) => logit.clamp_max(cap).exp(),
+            None => trunc_exp(logit),
+        };
+        (sigma, h.narrow(1, 1, geo))
     }
 
     /// Density and colour at `points` [N, 3] seen along directions encoded as `sh` [N, 16].

@@ -100,7 +100,8 @@ pub struct TrainConfig {
     pub supervision: Supervision,
     /// Optimiser steps (the schedule's length).
     pub steps: u64,
-    /// Stop early after this much training time (seconds, evaluation excluded).
+    /// Stop early after this much training time (seconds, evaluation excluded); the learning-rate
+    /// schedule then runs over whichever of `steps` and `max_seconds` ends first.
     pub max_seconds: Option<f64>,
     pub batch_rays: usize,
     /// Mesh supervision: fresh stratified samples per ray every step.
@@ -113,6 +114,27 @@ pub struct TrainConfig {
     pub alpha_interval: AlphaInterval,
     /// Mesh supervision: where a miss ray's second sample group goes.
     pub miss_samples: MissSamples,
+    /// Mesh supervision: extra α = 0 samples per ray in the band of `front_width` just in front
+    /// of a hit ray's shell ([t_hit − h − front_width, t_hit − h)); a miss draws them stratified
+    /// along the ray. The paper has none (its 512 stratified samples lie ~0.005 apart); with 64
+    /// stratified samples ~0.04 apart little tells the density in front of the shell to stay
+    /// empty, and it spreads into an opaque halo (BENCHMARKS.md, "The density halo").
+    /// This, `integral_quadrature` and `integral_opacity` are on by default (measured: +0.9 dB
+    /// over the paper's form on car_000, three seeds); 0 / false / false is the paper's form.
+    pub n_front: u32,
+    pub front_width: f32,
+    /// Caps the density logit at inference and in training (σ ≤ e^cap, no gradient above it).
+    /// `None`: only `trunc_exp`'s bound at 15.
+    pub max_log_density: Option<f32>,
+    /// Mesh supervision: composite L_integral's ray with the samples' spacing as intervals (the
+    /// quadrature of the continuous ray) instead of α's intervals. With `alpha_interval:
+    /// inference` every sample stands for one inference step, so a ray's few training samples
+    /// under-count the optical depth that inference's 800 accumulate in a diffuse halo.
+    pub integral_quadrature: bool,
+    /// Mesh supervision: add the ray's opacity (1 on a hit, 0 on a miss) as a fourth channel
+    /// of L_integral. The paper composites without background, so a miss ray's colour 0 is
+    /// also met by an opaque black ray.
+    pub integral_opacity: bool,
     /// Image supervision: samples per ray, placed in occupied space.
     pub image_samples: usize,
     /// Image supervision: weight of the depth loss (0 = colour only; REFERENCE §7, Table 5).
@@ -155,6 +177,11 @@ impl Default for TrainConfig {
             thickness: None,
             alpha_interval: AlphaInterval::Inference,
             miss_samples: MissSamples::AlongRay,
+            n_front: 32,
+            front_width: 0.05,
+            max_log_density: None,
+            integral_quadrature: true,
+            integral_opacity: true,
             image_samples: 128,
             depth_weight: 0.0,
             weights: LossWeights::single_scene(),
@@ -198,6 +225,14 @@ impl TrainConfig {
         }
         if self.supervision == Supervision::Mesh && self.n_strat + self.n_shell == 0 {
             return Err("n_strat + n_shell must be positive".into());
+        }
+        if !(self.front_width > 0.0 && self.front_width < 2.0) {
+            return Err(format!("front_width {} must lie in (0, 2)", self.front_width));
+        }
+        if let Some(c) = self.max_log_density {
+            if !(c.is_finite() && c > 0.0) {
+                return Err(format!("max_log_density {c} must be positive"));
+            }
         }
         if let Some(t) = self.thickness {
             if !(t > 0.0 && t < 1.0) {

@@ -22,12 +22,13 @@ use burn::store::ModuleRecord;
 use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
+use crate::bake::outputs::read_depth_exr;
 use crate::bake::SceneRecord;
 use crate::camera::{CameraList, Intrinsics, PixelRays};
 use crate::eval::metrics::{psnr, ssim, Image, SsimSettings};
 use crate::field::ngp::{points_tensor, sh4, to_vec, Ngp, NgpConfig, SH_COEFFS};
 use crate::geom::{Aabb, Ray, Vec3};
-use crate::render::{render_rays, BatchField, OccupancyGrid, UniformSampling};
+use crate::render::{render_rays, BatchField, Composite, OccupancyGrid, UniformSampling};
 use crate::rng::{mix64, name_hash, Stream};
 use crate::supervision::{alpha, draw_samples, Schedule};
 use crate::train::config::{AlphaInterval, MissSamples, ModelSize, Supervision, TrainConfig};
@@ -104,6 +105,83 @@ pub struct EvalResult {
     /// Field evaluations per pixel after empty-space skipping (of `eval_samples`).
     pub samples_per_pixel: f64,
     pub seconds: f64,
+    /// Against the baked depth maps, when the scene has them (`depth_###.exr`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub geometry: Option<GeometryMetrics>,
+}
+
+/// Where the rendered surface is, against the baked depth maps of the same views.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GeometryMetrics {
+    /// Intersection over union of the pixels whose rendered opacity exceeds 1/2 and the pixels
+    /// whose ray hits the mesh.
+    pub silhouette_iou: f64,
+    /// Of the background pixels beside the silhouette (a 4-neighbour hits), the fraction
+    /// rendered opaque: a density halo around the surface shows here first.
+    pub ring_opaque: f64,
+    /// Median of (expected termination distance − baked hit distance) over pixels that both
+    /// hit and render opaque: negative when the density sits in front of the surface.
+    pub depth_median: f64,
+    /// Median of its absolute value.
+    pub depth_median_abs: f64,
+}
+
+/// Accumulates [`GeometryMetrics`] over views.
+#[derive(Default)]
+struct GeometryTally {
+    inter: usize,
+    union: usize,
+    ring: [usize; 2],
+    depth: Vec<f32>,
+}
+
+impl GeometryTally {
+    fn add(&mut self, width: usize, height: usize, gt_depth: &[f32], comps: &[Composite]) {
+        let hit = |x: isize, y: isize| {
+            x >= 0
+                && y >= 0
+                && (x as usize) < width
+                && (y as usize) < height
+                && gt_depth[y as usize * width + x as usize].is_finite()
+        };
+        for y in 0..height as isize {
+            for x in 0..width as isize {
+                let i = y as usize * width + x as usize;
+                let (g, p) = (hit(x, y), comps[i].opacity > 0.5);
+                self.inter += (g && p) as usize;
+                self.union += (g || p) as usize;
+                if g && p && comps[i].depth.is_finite() {
+                    self.depth.push(comps[i].depth - gt_depth[i]);
+                }
+                if !g
+                    && [(1, 0), (-1, 0), (0, 1), (0, -1)]
+                        .iter()
+                        .any(|&(a, b)| hit(x + a, y + b))
+                {
+                    self.ring[0] += p as usize;
+                    self.ring[1] += 1;
+                }
+            }
+        }
+    }
+
+    fn finish(mut self) -> GeometryMetrics {
+        let median = |v: &mut Vec<f32>| {
+            if v.is_empty() {
+                return f64::NAN;
+            }
+            v.sort_by(f32::total_cmp);
+            v[v.len() / 2] as f64
+        };
+        let depth_median = median(&mut self.depth);
+        let mut abs: Vec<f32> = self.depth.iter().map(|d| d.abs()).collect();
+        GeometryMetrics {
+            silhouette_iou: self.inter as f64 / self.union.max(1) as f64,
+            ring_opaque: self.ring[0] as f64 / self.ring[1].max(1) as f64,
+            depth_median,
+            depth_median_abs: median(&mut abs),
+        }
+    }
 }
 
 /// One point of the training curve.
@@ -276,6 +354,7 @@ pub fn model_config(config: &TrainConfig, scene: &Scene, surface: &SurfaceCells)
     };
     let mut m = NgpConfig::ngp(finest, log2, scene.bound);
     m.encoding = config.encoding;
+    m.max_log_density = config.max_log_density;
     m
 }
 
@@ -316,7 +395,10 @@ struct StepInputs {
     s: usize,
     points: Vec<[f32; 3]>,
     sh: Vec<f32>,
+    /// The interval that turns a sample's density into its α (the spacing, or the inference step).
     delta: Vec<f32>,
+    /// The spacing to the next sample: the quadrature interval of the ray's composite.
+    delta_quad: Vec<f32>,
     /// Sample distances (image supervision's depth term).
     t: Vec<f32>,
     /// Mesh: ground-truth alpha per sample.
@@ -325,6 +407,8 @@ struct StepInputs {
     gt_rgb: Vec<f32>,
     /// [B, 3] mesh: the ground-truth ray colour Σ T α c (no background).
     gt_ray: Vec<f32>,
+    /// [B] mesh: the ground-truth ray's opacity (1 when it hits, else 0).
+    gt_opacity: Vec<f32>,
     /// [B] image: the depth target and whether the ray has one.
     depth: Vec<f32>,
     depth_mask: Vec<f32>,
@@ -338,10 +422,12 @@ impl StepInputs {
             points: Vec::with_capacity(b * s),
             sh: Vec::with_capacity(b * s * SH_COEFFS),
             delta: Vec::with_capacity(b * s),
+            delta_quad: Vec::with_capacity(b * s),
             t: Vec::with_capacity(b * s),
             gt_alpha: Vec::with_capacity(b * s),
             gt_rgb: Vec::with_capacity(b * 3),
             gt_ray: Vec::with_capacity(b * 3),
+            gt_opacity: Vec::with_capacity(b),
             depth: Vec::with_capacity(b),
             depth_mask: Vec::with_capacity(b),
         }
@@ -353,6 +439,7 @@ impl StepInputs {
             self.sh.extend_from_slice(sh);
             let next = t.get(i + 1).copied().unwrap_or(t_far.max(ti));
             self.delta.push((next - ti).max(0.0));
+            self.delta_quad.push((next - ti).max(0.0));
             self.t.push(ti);
         }
     }
@@ -365,18 +452,27 @@ fn ray_of(b: &RayBatch, i: usize) -> Ray {
     }
 }
 
+/// The α = 0 band in front of a hit ray's shell (`TrainConfig::n_front`).
+#[derive(Clone, Copy, Debug)]
+struct FrontBand {
+    n: u32,
+    width: f32,
+}
+
 /// Mesh supervision: the supervision schedule's fresh samples and their ground truth.
+#[allow(clippy::too_many_arguments)]
 fn mesh_inputs(
     batch: &RayBatch,
     k: usize,
     sched: &Schedule,
+    front: FrontBand,
     interval: Option<usize>,
     near_surface: Option<&OccupancyGrid>,
     seed: u64,
     scene_key: u64,
     cube: &Aabb,
 ) -> StepInputs {
-    let s = sched.n_samples();
+    let s = sched.n_samples() + front.n as usize;
     let mut inp = StepInputs::with_capacity(batch.len(), s);
     let h = sched.half_thickness();
     let mut t = Vec::with_capacity(s);
@@ -412,6 +508,18 @@ fn mesh_inputs(
             }
             _ => draw_samples(sched, &stream, t_near, t_far, hits.first().copied(), &mut t),
         }
+        if front.n > 0 {
+            // Stratified over the band in front of the shell (clipped at the cube's entry), or
+            // along the whole ray for a miss; draws after the schedule's own.
+            let (lo, hi) = match hits.first() {
+                Some(&th) => ((th - h - front.width).max(t_near), (th - h).max(t_near)),
+                None => (t_near, t_far.max(t_near)),
+            };
+            let step = (hi - lo) / front.n as f32;
+            let first = sched.n_samples() as u64;
+            t.extend((0..front.n).map(|j| lo + (j as f32 + stream.uniform(first + j as u64)) * step));
+            t.sort_by(f32::total_cmp);
+        }
         inp.push_ray_samples(&ray, &t, t_far, &sh4(batch.dirs[i]));
         if let Some(n) = interval {
             let d = (t_far - t_near).max(0.0) / n as f32;
@@ -429,6 +537,7 @@ fn mesh_inputs(
         let c = batch.hit_rgb[i];
         inp.gt_rgb.extend_from_slice(&c);
         inp.gt_ray.extend_from_slice(&if any { c } else { [0.0; 3] });
+        inp.gt_opacity.push(any as u8 as f32);
     }
     inp
 }
@@ -493,6 +602,7 @@ fn image_inputs(
             inp.points.push(ray.at(ti).to_array());
             inp.sh.extend_from_slice(&sh);
             inp.delta.push(length / n as f32);
+            inp.delta_quad.push(length / n as f32);
             inp.t.push(ti);
         }
         inp.gt_rgb.extend_from_slice(&batch.hit_rgb[i]);
@@ -556,7 +666,7 @@ fn step_loss(
     let sigma = out.sigma.reshape([b, s]);
     let rgb: Tensor<3> = out.rgb.reshape([b, s, 3]);
     let delta = tensor2(inp.delta, [b, s], device);
-    let (alpha, w, t_after) = weights(sigma, delta);
+    let (alpha, w, t_after) = weights(sigma.clone(), delta);
     let ray_rgb: Tensor<2> = (w.clone().unsqueeze_dim::<3>(2) * rgb.clone())
         .sum_dim(1)
         .reshape([b, 3]);
@@ -565,7 +675,22 @@ fn step_loss(
     match config.supervision {
         Supervision::Mesh => {
             let gt_alpha = tensor2(inp.gt_alpha, [b, s], device);
-            let gt_ray = tensor2(inp.gt_ray, [b, 3], device);
+            let mut gt_ray = tensor2(inp.gt_ray, [b, 3], device);
+            // The ray's composite for L_integral: with the samples' own spacing as quadrature
+            // intervals (what the continuous ray integral is), or with α's intervals.
+            let (mut ray_rgb, t_after) = if config.integral_quadrature {
+                let (_, wq, tq) = weights(sigma, tensor2(inp.delta_quad, [b, s], device));
+                let c = (wq.unsqueeze_dim::<3>(2) * rgb.clone()).sum_dim(1).reshape([b, 3]);
+                (c, tq)
+            } else {
+                (ray_rgb, t_after)
+            };
+            if config.integral_opacity {
+                // The ray's opacity as a fourth channel of L_integral: a miss that renders an
+                // opaque black halo costs as much as one that renders a wrong colour.
+                ray_rgb = Tensor::cat(vec![ray_rgb, -t_after + 1.0], 1);
+                gt_ray = Tensor::cat(vec![gt_ray, tensor2(inp.gt_opacity, [b, 1], device)], 1);
+            }
             mesh_loss(alpha, rgb, ray_rgb, gt_alpha, gt_rgb, gt_ray, config.weights)
         }
         Supervision::Image => {
@@ -618,13 +743,24 @@ pub fn render_view(
     pose: &crate::geom::Pose,
     sampling: &UniformSampling,
 ) -> (Vec<f32>, usize) {
+    let (comps, n) = render_view_composites(field, grid, k, pose, sampling);
+    (comps.iter().flat_map(|c| c.color).collect(), n)
+}
+
+/// [`render_view`]'s per-pixel composites (colour, opacity, depth), row-major.
+pub fn render_view_composites(
+    field: &dyn BatchField,
+    grid: Option<&OccupancyGrid>,
+    k: &Intrinsics,
+    pose: &crate::geom::Pose,
+    sampling: &UniformSampling,
+) -> (Vec<Composite>, usize) {
     let px = PixelRays::new(k, pose);
     let rays: Vec<Ray> = (0..k.height)
         .flat_map(|y| (0..k.width).map(move |x| (x, y)))
         .map(|(x, y)| px.ray(x, y))
         .collect();
-    let (comps, n) = render_rays(field, grid, &rays, sampling);
-    (comps.iter().flat_map(|c| c.color).collect(), n)
+    render_rays(field, grid, &rays, sampling)
 }
 
 /// PSNR and both SSIMs of the model's renders of `views` against the baked images.
@@ -647,10 +783,24 @@ pub fn evaluate(
         chunk_samples: 1 << 18,
     };
     let (mut p, mut s1, mut s2, mut evaluated) = (0.0, 0.0, 0.0, 0usize);
+    // Geometry against the baked depth maps, when every evaluated view has one.
+    let mut geometry = views
+        .iter()
+        .all(|v| scene.dir.join(format!("depth_{v:03}.exr")).is_file())
+        .then(GeometryTally::default);
     for &v in views {
         let gt = scene.image(v)?;
-        let (rgb, n) = render_view(&field, Some(grid), &k, &poses[v], &sampling);
+        let (comps, n) = render_view_composites(&field, Some(grid), &k, &poses[v], &sampling);
+        let rgb: Vec<f32> = comps.iter().flat_map(|c| c.color).collect();
         evaluated += n;
+        if let Some(tally) = geometry.as_mut() {
+            let path = scene.dir.join(format!("depth_{v:03}.exr"));
+            let (w, h, depth) = read_depth_exr(&path).map_err(|e| input(&path, e))?;
+            if (w, h) != (k.width, k.height) {
+                return Err(input(&path, format!("the depth map is not {}x{}", k.width, k.height)));
+            }
+            tally.add(w as usize, h as usize, &depth, &comps);
+        }
         let pred = Image::new(
             k.width as usize,
             k.height as usize,
@@ -675,6 +825,7 @@ pub fn evaluate(
         views: views.len(),
         samples_per_pixel: evaluated as f64 / (n * k.n_pixels() as f64),
         seconds: start.elapsed().as_secs_f64(),
+        geometry: geometry.map(GeometryTally::finish),
     })
 }
 
@@ -1004,7 +1155,11 @@ pub fn fit(
             Supervision::Mesh => {
                 let interval = (config.alpha_interval == AlphaInterval::Inference).then_some(config.eval_samples);
                 let near = (config.miss_samples == MissSamples::NearSurface).then_some(&occupancy);
-                mesh_inputs(&batch, k, &sched, interval, near, seed, scene_key, &cube)
+                let front = FrontBand {
+                    n: config.n_front,
+                    width: config.front_width,
+                };
+                mesh_inputs(&batch, k, &sched, front, interval, near, seed, scene_key, &cube)
             }
             Supervision::Image => image_inputs(&batch, k, config.image_samples, &occupancy, seed, scene_key, &cube),
         };
@@ -1013,7 +1168,13 @@ pub fn fit(
             total = total * f32::NAN;
         }
         let t: Vec<f32> = terms.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
-        let lr = one_cycle.lr(step);
+        // A time-budgeted run anneals over whichever of its steps or its seconds runs out first,
+        // so that it ends at the schedule's low rate either way.
+        let schedule_step = match config.max_seconds {
+            Some(m) => (step as f64).max(state.train_seconds / m * config.steps as f64),
+            None => step as f64,
+        };
+        let lr = one_cycle.lr_at(schedule_step);
         let loss = StepLoss {
             total: if fault_step == Some(step) { f32::NAN } else { t[0] },
             alpha: t[1],
@@ -1143,6 +1304,30 @@ fn adam(config: &TrainConfig) -> ModuleOptimizer {
 mod tests {
     use super::*;
     use crate::train::losses::{batch_mean, ray_loss};
+
+    #[test]
+    fn geometry_metrics_on_a_hand_made_view() {
+        // 4×1 pixels: the mesh is hit at pixels 1 and 2 (distances 2.0 and 3.0). The render is
+        // opaque at pixels 0, 1 and 2, with depths 1.0 (a halo), 1.9 and 3.05.
+        let inf = f32::INFINITY;
+        let gt = [inf, 2.0, 3.0, inf];
+        let comp = |opacity: f32, depth: f32| Composite {
+            color: [0.0; 3],
+            opacity,
+            depth,
+        };
+        let comps = [comp(0.9, 1.0), comp(1.0, 1.9), comp(0.6, 3.05), comp(0.1, inf)];
+        let mut t = GeometryTally::default();
+        t.add(4, 1, &gt, &comps);
+        let g = t.finish();
+        // Both opaque and hit: pixels 1, 2; either: 0, 1, 2.
+        assert!((g.silhouette_iou - 2.0 / 3.0).abs() < 1e-12);
+        // The ring is pixels 0 and 3; pixel 0 renders opaque.
+        assert_eq!(g.ring_opaque, 0.5);
+        // Depth errors −0.1 and +0.05: the upper median of two is +0.05, and of |·| 0.1.
+        assert!((g.depth_median - 0.05).abs() < 1e-6, "{}", g.depth_median);
+        assert!((g.depth_median_abs - 0.1).abs() < 1e-6);
+    }
 
     #[test]
     fn the_tensor_losses_equal_the_per_ray_reference() {

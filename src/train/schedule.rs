@@ -33,11 +33,17 @@ impl OneCycle {
 
     /// The rate at step `step` (0-based; PyTorch's value after `step` calls of `scheduler.step()`).
     pub fn lr(&self, step: u64) -> f64 {
+        self.lr_at(step as f64)
+    }
+
+    /// The rate at a fractional step (a time-budgeted run's progress, in steps); equal to
+    /// [`OneCycle::lr`] on whole steps.
+    pub fn lr_at(&self, step: f64) -> f64 {
         let initial = self.max_lr / self.div_factor;
         let min = initial / self.final_div_factor;
         let warm_end = self.pct_start * self.total_steps as f64 - 1.0;
         let last = self.total_steps as f64 - 1.0;
-        let s = step.min(self.total_steps.saturating_sub(1)) as f64;
+        let s = step.clamp(0.0, self.total_steps.saturating_sub(1) as f64);
         // PyTorch walks the phases in order and uses the first whose end_step >= step.
         if s <= warm_end {
             Self::cos_anneal(initial, self.max_lr, if warm_end > 0.0 { s / warm_end } else { 1.0 })
@@ -73,6 +79,9 @@ mod tests {
         assert!((0..299).all(|i| s.lr(i) < s.lr(i + 1)));
         assert!((299..999).all(|i| s.lr(i) > s.lr(i + 1)));
         // The paper's schedule: 50 warm-up steps of 50,000 (pct 0.001 → peak at step 49).
+        // Fractional steps lie between their neighbours; past the end the rate stays at its last.
+        assert!(s.lr_at(500.5) < s.lr(500) && s.lr_at(500.5) > s.lr(501));
+        assert_eq!(s.lr_at(5000.0), s.lr(999));
         let p = OneCycle::mesh2nerf(50_000);
         assert!((p.lr(49) - 1e-3).abs() < 1e-15 && p.lr(48) < 1e-3 && p.lr(50) < 1e-3);
     }
