@@ -96,6 +96,17 @@ fn range(values: impl Iterator<Item = f64>, log: bool) -> Option<(f64, f64)> {
 }
 
 /// Tick labels that stay readable from 1e-6 to 1e6.
+/// A log axis's label: only at 1, 2 and 5 times a power of ten (plotters puts a key point at
+/// every integer multiple, whose labels overlap within a decade).
+fn log_tick(v: f64) -> String {
+    let mantissa = v / 10f64.powf(v.abs().log10().floor());
+    if [1.0, 2.0, 5.0].iter().any(|m| (mantissa - m).abs() < 1e-6) {
+        tick(v)
+    } else {
+        String::new()
+    }
+}
+
 fn tick(v: f64) -> String {
     let a = v.abs();
     if a == 0.0 {
@@ -130,8 +141,8 @@ fn draw_panel<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, c: &Chart) -> R
                 .configure_mesh()
                 .x_desc(&c.x_label)
                 .y_desc(&c.y_label)
-                .x_label_formatter(&|v| tick(*v))
-                .y_label_formatter(&|v| tick(*v))
+                .x_label_formatter(&|v| if c.log_x { log_tick(*v) } else { tick(*v) })
+                .y_label_formatter(&|v| if c.log_y { log_tick(*v) } else { tick(*v) })
                 .label_style(("sans-serif", 12))
                 .draw()
                 .map_err(|e| e.to_string())?;
@@ -229,6 +240,15 @@ pub fn draw(figure: &Figure, stem: &Path) -> Result<(PathBuf, PathBuf), ChartErr
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn log_axes_label_only_1_2_5() {
+        let labels: Vec<String> = [100.0, 200.0, 300.0, 500.0, 600.0, 1000.0, 0.05, 0.07]
+            .iter()
+            .map(|&v| log_tick(v))
+            .collect();
+        assert_eq!(labels, ["100", "200", "", "500", "", "1000", "0.05", ""]);
+    }
 
     #[test]
     fn draws_png_and_svg_with_log_axes() {

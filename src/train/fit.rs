@@ -1306,6 +1306,46 @@ mod tests {
     use crate::train::losses::{batch_mean, ray_loss};
 
     #[test]
+    fn the_front_band_adds_transparent_samples_just_in_front_of_the_shell() {
+        use crate::supervision::AlphaMode;
+        // Two rays along +z from z = -3 into the cube [-1, 1]^3: one hits at t = 2.5, one misses.
+        let batch = RayBatch {
+            origins: vec![[0.0, 0.0, -3.0]; 2],
+            dirs: vec![[0.0, 0.0, 1.0]; 2],
+            hit_t: vec![2.5, f32::INFINITY],
+            hit_rgb: vec![[0.2, 0.4, 0.6], [0.0; 3]],
+            pixel: vec![[0, 0, 0], [0, 1, 0]],
+        };
+        let sched = Schedule {
+            n_strat: 16,
+            n_shell: 8,
+            thickness: 0.01,
+            alpha: AlphaMode::FirstHit,
+        };
+        let front = FrontBand { n: 10, width: 0.05 };
+        let cube = Aabb::cube(1.0);
+        let inp = mesh_inputs(&batch, 1, &sched, front, None, None, 7, 3, &cube);
+        assert_eq!((inp.b, inp.s), (2, 34));
+        assert_eq!(inp.t.len(), 68);
+        let hit = &inp.t[..34];
+        assert!(hit.windows(2).all(|w| w[0] <= w[1]));
+        // Ten strata of [2.5 − 0.005 − 0.05, 2.5 − 0.005): at least ten samples there (a
+        // stratified one may land there too), all transparent; the shell's eight are opaque.
+        let band: Vec<usize> = (0..34).filter(|&i| hit[i] >= 2.445 && hit[i] < 2.495).collect();
+        assert!((10..=11).contains(&band.len()), "{}", band.len());
+        assert!(band.iter().all(|&i| inp.gt_alpha[i] == 0.0));
+        assert!(inp.gt_alpha[..34].iter().filter(|&&a| a == 1.0).count() >= 8);
+        // The miss draws them along its chord of the cube (t in [2, 4]), all transparent.
+        let miss = &inp.t[34..];
+        assert!(miss.iter().all(|&t| (2.0..=4.0).contains(&t)));
+        assert!(inp.gt_alpha[34..].iter().all(|&a| a == 0.0));
+        assert_eq!(inp.gt_opacity, vec![1.0, 0.0]);
+        // The quadrature intervals are the spacings, summing to the chord's remainder.
+        let sum: f32 = inp.delta_quad[..34].iter().sum();
+        assert!((sum - (4.0 - hit[0])).abs() < 1e-5, "{sum}");
+    }
+
+    #[test]
     fn geometry_metrics_on_a_hand_made_view() {
         // 4×1 pixels: the mesh is hit at pixels 1 and 2 (distances 2.0 and 3.0). The render is
         // opaque at pixels 0, 1 and 2, with depths 1.0 (a halo), 1.9 and 3.05.
