@@ -667,9 +667,8 @@ fn step_loss(
     let rgb: Tensor<3> = out.rgb.reshape([b, s, 3]);
     let delta = tensor2(inp.delta, [b, s], device);
     let (alpha, w, t_after) = weights(sigma.clone(), delta);
-    let ray_rgb: Tensor<2> = (w.clone().unsqueeze_dim::<3>(2) * rgb.clone())
-        .sum_dim(1)
-        .reshape([b, 3]);
+    // A ray's colour from its compositing weights [B, S] (computed only where a loss uses it).
+    let composite = |w: Tensor<2>| -> Tensor<2> { (w.unsqueeze_dim::<3>(2) * rgb.clone()).sum_dim(1).reshape([b, 3]) };
     let gt_rgb = tensor2(inp.gt_rgb, [b, 3], device);
     let inv_b = 1.0 / b as f32;
     match config.supervision {
@@ -680,10 +679,9 @@ fn step_loss(
             // intervals (what the continuous ray integral is), or with α's intervals.
             let (mut ray_rgb, t_after) = if config.integral_quadrature {
                 let (_, wq, tq) = weights(sigma, tensor2(inp.delta_quad, [b, s], device));
-                let c = (wq.unsqueeze_dim::<3>(2) * rgb.clone()).sum_dim(1).reshape([b, 3]);
-                (c, tq)
+                (composite(wq), tq)
             } else {
-                (ray_rgb, t_after)
+                (composite(w), t_after)
             };
             if config.integral_opacity {
                 // The ray's opacity as a fourth channel of L_integral: a miss that renders an
@@ -695,7 +693,7 @@ fn step_loss(
         }
         Supervision::Image => {
             let bg = Tensor::<2>::from_data(TensorData::new(background.to_vec(), [1, 3]), device);
-            let pred = ray_rgb + t_after * bg;
+            let pred = composite(w.clone()) + t_after * bg;
             let l_color = (pred - gt_rgb).powi_scalar(2).sum() * (inv_b / 3.0);
             let mut total = l_color.clone();
             let mut l_depth = Tensor::<1>::zeros([1], device);
