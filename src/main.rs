@@ -471,13 +471,14 @@ fn cmd_raycast(a: RaycastArgs) -> Result<()> {
             t.par_chunks_mut(1024)
                 .zip(tri.par_chunks_mut(1024))
                 .zip(bary.par_chunks_mut(2048))
-                .enumerate()
-                .for_each(|(c, ((t, tri), bary))| {
-                    for i in 0..t.len() {
-                        let r = &rays[6 * (c * 1024 + i)..6 * (c * 1024 + i) + 6];
-                        let o = mesh2nerf::geom::Vec3::new(r[0], r[1], r[2]);
-                        let d = mesh2nerf::geom::Vec3::new(r[3], r[4], r[5]);
-                        if let Some(h) = caster.closest(o, d, f32::INFINITY) {
+                .zip(rays.par_chunks(6 * 1024))
+                .for_each_init(Vec::new, |hits, (((t, tri), bary), chunk)| {
+                    let (rays, _) = chunk.as_chunks::<6>();
+                    hits.clear();
+                    hits.resize(rays.len(), None);
+                    caster.closest_rays(rays, hits);
+                    for (i, h) in hits.iter().enumerate() {
+                        if let Some(h) = h {
                             t[i] = h.t;
                             tri[i] = h.tri as i64;
                             bary[2 * i] = h.u;

@@ -1,19 +1,20 @@
-//! Ray casting against a triangle mesh: an obvhs compressed wide BVH (CWBVH8) traversed with a
+//! Ray casting against a triangle mesh: an 8-wide BVH traversed with a
 //! watertight ray/triangle test (Woop, Benthin, Wald, "Watertight Ray/Triangle Intersection",
 //! JCGT 2013), closest hit with triangle id and barycentrics, and the first K hits along a ray.
 //!
-//! obvhs's own triangle test is not watertight and its `Triangle::compute_barycentric` is scaled
-//! wrongly in 0.4.0 (CRATES.md), so the BVH is only used for traversal: the triangles are stored
-//! here in BVH order and intersected by [`intersect_watertight`].
+//! obvhs builds the tree (PLOC, reinsertion, optional spatial splits); queries traverse our own
+//! 8-wide layout of it ([`wide`]), four triangles at a time. obvhs's own triangle test is not
+//! watertight and its `Triangle::compute_barycentric` is scaled wrongly in 0.4.0 (CRATES.md), so
+//! only [`intersect_watertight`] decides hits.
+
+mod wide;
 
 use std::time::Duration;
 
 use obvhs::aabb::Aabb as BvhAabb;
 use obvhs::bvh2::reinsertion::ReinsertionOptimizer;
-use obvhs::cwbvh::bvh2_to_cwbvh::bvh2_to_cwbvh;
-use obvhs::cwbvh::CwBvh;
+use obvhs::bvh2::Bvh2;
 use obvhs::ploc::PlocBuilder;
-use obvhs::ray::RayHit;
 use obvhs::splits::split_aabbs_preset;
 use obvhs::triangle::Triangle;
 use obvhs::BvhBuildParams;
@@ -79,18 +80,20 @@ impl BvhPreset {
 
 /// A BVH over a triangle soup, ready for queries from many threads.
 pub struct RayCaster {
-    bvh: CwBvh,
-    /// Triangle corners in BVH primitive order (a triangle appears more than once with splits).
-    corners: Vec<[Vec3A; 3]>,
+    bvh: wide::Wide,
+    /// Number of BVH primitives (a triangle appears more than once with spatial splits).
+    n_prims: usize,
     /// The mesh's triangle index of each BVH primitive.
     tri_ids: Vec<u32>,
+    /// Whether the traversal runs its AVX2 build (checked once, at build time).
+    avx2: bool,
     pub build_time: Duration,
 }
 
 /// Per-ray constants of the watertight test: the dominant axis and the shear that maps the ray
 /// onto +z (Woop et al., section 3).
 #[derive(Clone, Copy)]
-struct Shear {
+pub(crate) struct Shear {
     origin: Vec3A,
     kx: usize,
     ky: usize,
@@ -100,18 +103,20 @@ struct Shear {
     sz: f32,
 }
 
-/// obvhs picks a box's near and far planes by `direction < 0` but scales by `1/direction`'s
-/// sign, so a component of −0.0 (not < 0, yet with a negative inverse) makes every box look
-/// empty along that axis. Adding +0.0 turns −0.0 into +0.0 and changes nothing else.
+/// A component of −0.0 is not < 0 yet has a negative inverse, which can set a box test's near
+/// and far planes against each other (it did in obvhs's traversal). Adding +0.0 turns −0.0
+/// into +0.0 and changes nothing else.
 #[inline(always)]
 fn definite_direction(d: Vec3A) -> Vec3A {
     d + Vec3A::ZERO
 }
 
-/// obvhs's box test clamps a box's entry distance to at least 1e-4 (an absolute `EPSILON` in
-/// `cwbvh/node.rs`), so a surface closer than that to the origin is never reached. Tracing
-/// from a point [`LEAD`] (in units of t) behind the origin and subtracting it again moves every
-/// hit past that clamp; the shifted origin is the ray the watertight test then sees exactly.
+/// Rays are traced from a point [`LEAD`] (in units of t) behind their origin and the lead is
+/// subtracted from every hit again; the shifted origin is the ray the watertight test sees
+/// exactly. It was introduced because obvhs's CWBVH box test clamps a box's entry distance to at
+/// least 1e-4 (absolute), which missed surfaces next to the origin; our own traversal has no
+/// such clamp, but the lead stays so that every distance (and every committed fixture and
+/// brute-force reference) stays the same to the bit.
 const LEAD: f32 = 1e-3;
 
 /// The ray every query traverses and intersects: −0.0 made +0.0, the origin moved [`LEAD`]
@@ -126,28 +131,24 @@ fn traced_ray(origin: Vec3, dir: Vec3) -> (Vec3A, Vec3A, Shear) {
 impl Shear {
     #[inline(always)]
     fn new(origin: Vec3A, dir: Vec3A) -> Shear {
+        // Branch-free: rays of one batch rarely share their dominant axis in a way a branch
+        // predictor could learn, and this runs once per ray.
         let a = dir.abs();
-        let kz = if a.x >= a.y && a.x >= a.z {
-            0
-        } else if a.y >= a.z {
-            1
-        } else {
-            2
-        };
-        let mut kx = (kz + 1) % 3;
-        let mut ky = (kx + 1) % 3;
-        // Keep the triangle's winding after the axis permutation.
-        if dir[kz] < 0.0 {
-            std::mem::swap(&mut kx, &mut ky);
-        }
+        let not_x = (a.x < a.y) | (a.x < a.z);
+        let kz = not_x as usize * (1 + (a.y < a.z) as usize);
+        // The two other axes, swapped for a negative dominant component to keep the winding.
+        const PERM: [[(usize, usize); 2]; 3] = [[(1, 2), (2, 1)], [(2, 0), (0, 2)], [(0, 1), (1, 0)]];
+        let (kx, ky) = PERM[kz][(dir[kz] < 0.0) as usize];
+        // One vector division, lane for lane the same as the three scalar ones.
+        let s = Vec3A::new(dir[kx], dir[ky], 1.0) / Vec3A::splat(dir[kz]);
         Shear {
             origin,
             kx,
             ky,
             kz,
-            sx: dir[kx] / dir[kz],
-            sy: dir[ky] / dir[kz],
-            sz: 1.0 / dir[kz],
+            sx: s.x,
+            sy: s.y,
+            sz: s.z,
         }
     }
 }
@@ -156,7 +157,7 @@ impl Shear {
 /// Both faces count. Edge functions that come out exactly zero in f32 are recomputed in f64, so a
 /// ray through a shared edge or vertex hits at least one of the triangles that share it.
 #[inline(always)]
-fn intersect_watertight(s: &Shear, tri: &[Vec3A; 3], t_min: f32, t_max: f32) -> Option<(f32, f32, f32)> {
+pub(crate) fn intersect_watertight(s: &Shear, tri: &[Vec3A; 3], t_min: f32, t_max: f32) -> Option<(f32, f32, f32)> {
     let a = tri[0] - s.origin;
     let b = tri[1] - s.origin;
     let c = tri[2] - s.origin;
@@ -201,47 +202,92 @@ impl RayCaster {
             })
             .collect();
         let start = std::time::Instant::now();
-        let bvh = build_padded_cwbvh(&tris, preset.params());
-        let corners = bvh.primitive_indices.iter().map(|&i| {
-            let t = &tris[i as usize];
-            [t.v0, t.v1, t.v2]
-        });
-        let corners = corners.collect();
-        let tri_ids = bvh.primitive_indices.clone();
+        let bvh2 = build_padded_bvh2(&tris, preset.params());
+        let corners: Vec<[Vec3A; 3]> = bvh2
+            .primitive_indices
+            .iter()
+            .map(|&i| {
+                let t = &tris[i as usize];
+                [t.v0, t.v1, t.v2]
+            })
+            .collect();
+        let bvh = wide::Wide::collapse(&bvh2, &corners);
         RayCaster {
             bvh,
-            corners,
-            tri_ids,
+            n_prims: corners.len(),
+            tri_ids: bvh2.primitive_indices.clone(),
+            avx2: has_avx2(),
             build_time: start.elapsed(),
         }
     }
 
     pub fn n_primitives(&self) -> usize {
-        self.corners.len()
+        self.n_prims
+    }
+
+    /// Nodes of the 8-wide BVH.
+    pub fn n_nodes(&self) -> usize {
+        self.bvh.n_nodes()
     }
 
     /// The closest hit with t in (0, t_max), or `None`.
     #[inline]
     pub fn closest(&self, origin: Vec3, dir: Vec3, t_max: f32) -> Option<Hit> {
+        #[cfg(target_arch = "x86_64")]
+        if self.avx2 {
+            // SAFETY: `avx2` is set only where the CPU reports AVX2.
+            return unsafe { self.closest_avx2(origin, dir, t_max) };
+        }
+        self.closest_in(origin, dir, t_max)
+    }
+
+    /// The closest hit of each ray in `rays` (origin and direction, six floats per ray, t in
+    /// (0, ∞)) into `out`: the same answers as [`RayCaster::closest`], without a call per ray.
+    pub fn closest_rays(&self, rays: &[[f32; 6]], out: &mut [Option<Hit>]) {
+        assert_eq!(rays.len(), out.len(), "one output per ray");
+        #[cfg(target_arch = "x86_64")]
+        if self.avx2 {
+            // SAFETY: `avx2` is set only where the CPU reports AVX2.
+            return unsafe { self.closest_rays_avx2(rays, out) };
+        }
+        self.closest_rays_in(rays, out)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn closest_rays_avx2(&self, rays: &[[f32; 6]], out: &mut [Option<Hit>]) {
+        self.closest_rays_in(rays, out)
+    }
+
+    #[inline(always)]
+    fn closest_rays_in(&self, rays: &[[f32; 6]], out: &mut [Option<Hit>]) {
+        for (r, o) in rays.iter().zip(out) {
+            *o = self.closest_in(Vec3::new(r[0], r[1], r[2]), Vec3::new(r[3], r[4], r[5]), f32::INFINITY);
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn closest_avx2(&self, origin: Vec3, dir: Vec3, t_max: f32) -> Option<Hit> {
+        self.closest_in(origin, dir, t_max)
+    }
+
+    #[inline(always)]
+    fn closest_in(&self, origin: Vec3, dir: Vec3, t_max: f32) -> Option<Hit> {
         let (o, d, shear) = traced_ray(origin, dir);
+        let ray = wide::SlabRay::new(o, d);
         let lead = LEAD;
-        let ray = obvhs::ray::Ray::new(o, d, lead, t_max + lead);
-        let mut hit = RayHit::none();
-        let mut best = (0.0f32, 0.0f32);
-        self.bvh.ray_traverse(ray, &mut hit, |r, id| {
-            match intersect_watertight(&shear, &self.corners[id], r.tmin, r.tmax) {
-                Some((t, u, v)) => {
-                    best = (u, v);
-                    t
-                }
-                None => f32::INFINITY,
-            }
-        });
-        (hit.t < t_max + lead).then(|| Hit {
-            t: hit.t - lead,
-            tri: self.tri_ids[hit.primitive_id as usize],
-            u: best.0,
-            v: best.1,
+        let mut q = ClosestHit {
+            shear: &shear,
+            t_min: lead,
+            best: None,
+        };
+        self.bvh.traverse(&ray, lead, t_max + lead, &mut q);
+        q.best.map(|(t, prim, u, v)| Hit {
+            t: t - lead,
+            tri: self.tri_ids[prim as usize],
+            u,
+            v,
         })
     }
 
@@ -261,30 +307,105 @@ impl RayCaster {
             out.extend(self.closest(origin, dir, t_max));
             return;
         }
+        #[cfg(target_arch = "x86_64")]
+        if self.avx2 {
+            // SAFETY: `avx2` is set only where the CPU reports AVX2.
+            return unsafe { self.hits_avx2(origin, dir, t_max, k, out) };
+        }
+        self.hits_in(origin, dir, t_max, k, out)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn hits_avx2(&self, origin: Vec3, dir: Vec3, t_max: f32, k: usize, out: &mut Vec<Hit>) {
+        self.hits_in(origin, dir, t_max, k, out)
+    }
+
+    #[inline(always)]
+    fn hits_in(&self, origin: Vec3, dir: Vec3, t_max: f32, k: usize, out: &mut Vec<Hit>) {
         let (o, d, shear) = traced_ray(origin, dir);
+        let ray = wide::SlabRay::new(o, d);
         let lead = LEAD;
-        let ray = obvhs::ray::Ray::new(o, d, lead, t_max + lead);
-        let mut hit = RayHit::none();
-        self.bvh.ray_traverse(ray, &mut hit, |r, id| {
-            if let Some((t, u, v)) = intersect_watertight(&shear, &self.corners[id], r.tmin, r.tmax) {
-                insert_distinct(
-                    out,
-                    Hit {
-                        t: t - lead,
-                        tri: self.tri_ids[id],
-                        u,
-                        v,
-                    },
-                    k,
-                );
+        let mut q = KHits {
+            shear: &shear,
+            t_min: lead,
+            k,
+            tri_ids: &self.tri_ids,
+            out,
+        };
+        self.bvh.traverse(&ray, lead, t_max + lead, &mut q);
+    }
+}
+
+/// The closest-hit query's leaf handler: the nearest (t, primitive, u, v) so far.
+struct ClosestHit<'a> {
+    shear: &'a Shear,
+    t_min: f32,
+    best: Option<(f32, u32, f32, f32)>,
+}
+
+impl wide::Leaves for ClosestHit<'_> {
+    #[inline(always)]
+    fn visit(&mut self, pack: &wide::Pack, mut t_max: f32) -> f32 {
+        let h = pack.intersect(self.shear, self.t_min, t_max);
+        let mut m = h.mask;
+        while m != 0 {
+            let l = m.trailing_zeros() as usize;
+            m &= m - 1;
+            // Strictly nearer only: of two hits at the same distance the first found stays.
+            if h.t[l] < t_max {
+                t_max = h.t[l];
+                self.best = Some((h.t[l], pack.prim(l), h.u[l], h.v[l]));
             }
-            if out.len() == k {
-                // Slightly beyond the k-th distance, so exact ties still reach the closure.
-                (out[k - 1].t + lead) * (1.0 + 8.0 * f32::EPSILON)
-            } else {
-                f32::INFINITY
-            }
-        });
+        }
+        t_max
+    }
+}
+
+/// The k-hit query's leaf handler: the k nearest distinct hits so far, in `out`.
+struct KHits<'a> {
+    shear: &'a Shear,
+    t_min: f32,
+    k: usize,
+    tri_ids: &'a [u32],
+    out: &'a mut Vec<Hit>,
+}
+
+impl wide::Leaves for KHits<'_> {
+    #[inline(always)]
+    fn visit(&mut self, pack: &wide::Pack, t_max: f32) -> f32 {
+        let lead = self.t_min;
+        let h = pack.intersect(self.shear, lead, t_max);
+        let mut m = h.mask;
+        while m != 0 {
+            let l = m.trailing_zeros() as usize;
+            m &= m - 1;
+            let hit = Hit {
+                t: h.t[l] - lead,
+                tri: self.tri_ids[pack.prim(l) as usize],
+                u: h.u[l],
+                v: h.v[l],
+            };
+            insert_distinct(self.out, hit, self.k);
+        }
+        if self.out.len() == self.k {
+            // Slightly beyond the k-th distance, so exact ties still reach the test.
+            (self.out[self.k - 1].t + lead) * (1.0 + 8.0 * f32::EPSILON)
+        } else {
+            t_max
+        }
+    }
+}
+
+/// Whether this CPU runs the AVX2 build of the traversal.
+fn has_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::is_x86_feature_detected!("avx2")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
     }
 }
 
@@ -316,12 +437,12 @@ fn insert_distinct(out: &mut Vec<Hit>, h: Hit, k: usize) {
     out.truncate(k);
 }
 
-/// obvhs's `build_cwbvh_from_tris`, except that every primitive box is padded by a millionth of
+/// obvhs's BVH2 build of `build_cwbvh_from_tris`, except that every primitive box is padded by a millionth of
 /// the scene's extent before the build. The CWBVH slab test rounds like any float code, so a
 /// ray lying (to rounding) in the plane of a box face can be culled from a box that holds the
 /// triangle it hits on an edge; the padding makes the box test conservative, so only the
 /// watertight triangle test decides. It costs no measurable speed.
-fn build_padded_cwbvh(tris: &[Triangle], params: BvhBuildParams) -> CwBvh {
+fn build_padded_bvh2(tris: &[Triangle], params: BvhBuildParams) -> Bvh2 {
     let mut scene = BvhAabb::empty();
     for t in tris {
         scene = scene.union(&t.aabb());
@@ -349,7 +470,7 @@ fn build_padded_cwbvh(tris: &[Triangle], params: BvhBuildParams) -> CwBvh {
     );
     bvh2.uses_spatial_splits = params.pre_split;
     ReinsertionOptimizer::default().run(&mut bvh2, params.reinsertion_batch_ratio, None);
-    bvh2_to_cwbvh(&bvh2, params.max_prims_per_leaf.clamp(1, 3), true, false)
+    bvh2
 }
 
 /// Brute-force reference: every triangle tested with the same watertight test. For tests only.
@@ -455,19 +576,36 @@ mod tests {
             }
             tris.push([base, base + 1, base + 2]);
         }
-        for preset in BvhPreset::ALL {
-            let rc = RayCaster::build(&pos, &tris, preset);
+        // Every preset on this CPU's build of the traversal, and medium on the portable one.
+        let mut casters: Vec<(BvhPreset, RayCaster)> = BvhPreset::ALL
+            .map(|p| (p, RayCaster::build(&pos, &tris, p)))
+            .into_iter()
+            .collect();
+        let mut portable = RayCaster::build(&pos, &tris, BvhPreset::MediumBuild);
+        portable.avx2 = false;
+        casters.push((BvhPreset::MediumBuild, portable));
+        for (preset, rc) in casters {
             let mut hits = Vec::new();
+            let mut batch = Vec::new();
+            let mut want_batch = Vec::new();
             for _ in 0..2000 {
                 let o = Vec3::new(rng(&mut s), rng(&mut s), rng(&mut s)) * 6.0 - 3.0;
                 let d = (Vec3::new(rng(&mut s), rng(&mut s), rng(&mut s)) * 2.0 - 1.0).normalize();
                 let got = rc.closest(o, d, f32::INFINITY);
                 let want = brute_force_closest(&pos, &tris, o, d);
+                batch.push([o.x, o.y, o.z, d.x, d.y, d.z]);
+                want_batch.push(got);
                 assert_eq!(got.map(|h| h.t), want.map(|h| h.t), "{preset:?} o={o} d={d}");
                 rc.hits(o, d, f32::INFINITY, 4, &mut hits);
                 assert_eq!(hits, brute_force_hits(&pos, &tris, o, d, 4), "{preset:?} o={o} d={d}");
                 assert!(hits.windows(2).all(|w| w[0].t < w[1].t), "ascending, distinct");
             }
+            let mut got_batch = vec![None; batch.len()];
+            rc.closest_rays(&batch, &mut got_batch);
+            assert_eq!(
+                got_batch, want_batch,
+                "{preset:?}: the batch query answers as closest() does"
+            );
         }
     }
 

@@ -1,0 +1,530 @@
+//! The BVH that queries traverse: obvhs's binary BVH (PLOC build, reinsertion, optional spatial
+//! splits) collapsed into 8-wide nodes whose child boxes are stored plane by plane, so that one
+//! ray tests all eight boxes of a node in a handful of SIMD instructions, with leaves of up to
+//! four triangles stored corner by corner, so that one ray meets all four in one pass of the
+//! watertight test (Embree's BVH8 + Triangle4 layout).
+//!
+//! Why not obvhs's own CWBVH traversal: it decodes quantised 8-wide nodes (a GPU layout) with
+//! SSE one child at a time and calls the triangle closure once per primitive; this layout costs
+//! 2.7× the memory per node but nothing to decode (BENCHMARKS.md, "Ray casting").
+
+use std::mem::MaybeUninit;
+
+use obvhs::bvh2::Bvh2;
+
+use crate::geom::Vec3A;
+
+use super::{intersect_watertight, Shear};
+
+/// Children per node.
+pub const WIDTH: usize = 8;
+/// Triangles per leaf pack.
+pub const PACK: usize = 4;
+
+/// `child` of an unused lane.
+const EMPTY: u32 = u32::MAX;
+/// `child` of a leaf lane: `LEAF | (packs − 1) << PACKS_SHIFT | first pack`.
+const LEAF: u32 = 1 << 31;
+const PACKS_SHIFT: u32 = 28;
+const MAX_PACKS: usize = 8;
+const INDEX_MASK: u32 = (1 << PACKS_SHIFT) - 1;
+
+/// The far side of each box is stretched by this factor: the slab test then never culls a box
+/// that a correctly rounded test would enter (Ize, "Robust BVH Ray Traversal", JCGT 2013; the
+/// boxes are padded as well, see `build_padded_bvh2`).
+const ROBUST: f32 = 1.0 + 4.0 * f32::EPSILON;
+
+/// Eight child boxes, plane by plane: rows lo x, lo y, lo z, hi x, hi y, hi z, one lane per
+/// child. An unused lane has lo = +∞ and hi = −∞, which no ray enters.
+#[repr(C, align(64))]
+#[derive(Clone, Copy)]
+pub struct Node {
+    b: [[f32; WIDTH]; 6],
+    /// An inner child's node index, a leaf's code (see [`LEAF`]) or [`EMPTY`].
+    child: [u32; WIDTH],
+}
+
+/// Up to four triangles, corner by corner and axis by axis: `v[corner][axis][lane]`.
+#[repr(C, align(16))]
+#[derive(Clone, Copy)]
+pub struct Pack {
+    v: [[[f32; PACK]; 3]; 3],
+    /// Index of the lane's primitive in the BVH's primitive order, [`EMPTY`] for an unused lane.
+    prim: [u32; PACK],
+}
+
+/// The collapsed BVH.
+pub struct Wide {
+    nodes: Vec<Node>,
+    packs: Vec<Pack>,
+    /// Node levels below the root, for sizing the traversal stack.
+    depth: usize,
+}
+
+/// Per-ray constants of the slab test.
+#[derive(Clone, Copy)]
+pub struct SlabRay {
+    o: [f32; 3],
+    inv: [f32; 3],
+    /// Row of `Node::b` holding each axis's entry plane (lo for a positive direction).
+    near: [usize; 3],
+    far: [usize; 3],
+}
+
+impl SlabRay {
+    #[inline(always)]
+    pub fn new(o: Vec3A, d: Vec3A) -> SlabRay {
+        // A zero component (−0.0 was made +0.0 by the caller) gets a finite huge inverse, so a
+        // ray in a box's plane computes 0 · 1e30 = 0 and never 0 · ∞ = NaN.
+        let tiny = d.abs().cmplt(Vec3A::splat(1e-30));
+        let inv = Vec3A::select(tiny, Vec3A::splat(1e30).copysign(d), Vec3A::ONE / d);
+        let neg = inv.is_negative_bitmask() as usize;
+        let near = [0, 1, 2].map(|a| a + 3 * ((neg >> a) & 1));
+        let far = [0, 1, 2].map(|a| a + 3 - 3 * ((neg >> a) & 1));
+        SlabRay {
+            o: o.to_array(),
+            inv: inv.to_array(),
+            near,
+            far,
+        }
+    }
+}
+
+#[inline(always)]
+fn max(a: f32, b: f32) -> f32 {
+    if a > b {
+        a
+    } else {
+        b
+    }
+}
+
+#[inline(always)]
+fn min(a: f32, b: f32) -> f32 {
+    if a < b {
+        a
+    } else {
+        b
+    }
+}
+
+/// Which of the node's boxes the ray enters within (t_min, t_max), as a bit mask, with each
+/// box's entry distance in `dist`.
+#[inline(always)]
+fn enter(node: &Node, r: &SlabRay, t_min: f32, t_max: f32, dist: &mut [f32; WIDTH]) -> u32 {
+    let [nx, ny, nz] = r.near.map(|i| &node.b[i]);
+    let [fx, fy, fz] = r.far.map(|i| &node.b[i]);
+    let mut near = [0f32; WIDTH];
+    let mut far = [0f32; WIDTH];
+    for i in 0..WIDTH {
+        let t0 = max(
+            max((nx[i] - r.o[0]) * r.inv[0], (ny[i] - r.o[1]) * r.inv[1]),
+            max((nz[i] - r.o[2]) * r.inv[2], t_min),
+        );
+        let t1 = min(
+            min((fx[i] - r.o[0]) * r.inv[0], (fy[i] - r.o[1]) * r.inv[1]),
+            min((fz[i] - r.o[2]) * r.inv[2], t_max),
+        ) * ROBUST;
+        near[i] = t0;
+        far[i] = t1;
+    }
+    *dist = near;
+    le_mask(&near, &far)
+}
+
+/// Bit i set where `a[i] <= b[i]`.
+#[inline(always)]
+fn le_mask(a: &[f32; WIDTH], b: &[f32; WIDTH]) -> u32 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_cmple_ps, _mm_loadu_ps, _mm_movemask_ps};
+        // SAFETY: SSE is part of every x86_64 CPU; the loads read 4 of the 8 floats each.
+        unsafe {
+            let lo = _mm_movemask_ps(_mm_cmple_ps(_mm_loadu_ps(a.as_ptr()), _mm_loadu_ps(b.as_ptr())));
+            let hi = _mm_movemask_ps(_mm_cmple_ps(
+                _mm_loadu_ps(a.as_ptr().add(4)),
+                _mm_loadu_ps(b.as_ptr().add(4)),
+            ));
+            (lo | hi << 4) as u32
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let mut mask = 0u32;
+        for i in 0..WIDTH {
+            mask |= ((a[i] <= b[i]) as u32) << i;
+        }
+        mask
+    }
+}
+
+/// One pack's candidates: distance, barycentrics and the primitive of each lane the ray meets
+/// within (t_min, t_max); `mask` has a bit per such lane.
+pub struct PackHits {
+    pub mask: u32,
+    pub t: [f32; PACK],
+    pub u: [f32; PACK],
+    pub v: [f32; PACK],
+}
+
+/// The watertight test of `intersect_watertight`, lane by lane on a pack, with the same
+/// operations in the same order (so the same results to the bit). A lane whose edge function
+/// comes out exactly zero is redone by `intersect_watertight` itself, which refines it in f64.
+#[inline(always)]
+fn intersect_pack(s: &Shear, p: &Pack, t_min: f32, t_max: f32) -> PackHits {
+    let o = [s.origin.x, s.origin.y, s.origin.z];
+    let (kx, ky, kz) = (s.kx, s.ky, s.kz);
+    let mut t = [0f32; PACK];
+    let mut u = [0f32; PACK];
+    let mut v = [0f32; PACK];
+    let mut good = [false; PACK];
+    let mut zero = [false; PACK];
+    for l in 0..PACK {
+        let corner = |c: usize| {
+            let (x, y, z) = (p.v[c][kx][l] - o[kx], p.v[c][ky][l] - o[ky], p.v[c][kz][l] - o[kz]);
+            (x - s.sx * z, y - s.sy * z, s.sz * z)
+        };
+        let (ax, ay, az) = corner(0);
+        let (bx, by, bz) = corner(1);
+        let (cx, cy, cz) = corner(2);
+        let eu = cx * by - cy * bx;
+        let ev = ax * cy - ay * cx;
+        let ew = bx * ay - by * ax;
+        zero[l] = (eu == 0.0) | (ev == 0.0) | (ew == 0.0);
+        let outside = ((eu < 0.0) | (ev < 0.0) | (ew < 0.0)) & ((eu > 0.0) | (ev > 0.0) | (ew > 0.0));
+        let det = eu + ev + ew;
+        let t_scaled = eu * az + ev * bz + ew * cz;
+        let inv = 1.0 / det;
+        t[l] = t_scaled * inv;
+        u[l] = ev * inv;
+        v[l] = ew * inv;
+        good[l] = !outside & (det != 0.0) & (t[l] > t_min) & (t[l] < t_max);
+    }
+    let mut mask = 0u32;
+    for l in 0..PACK {
+        if p.prim[l] == EMPTY {
+            continue;
+        }
+        if zero[l] {
+            let tri = [0, 1, 2].map(|c| Vec3A::new(p.v[c][0][l], p.v[c][1][l], p.v[c][2][l]));
+            match intersect_watertight(s, &tri, t_min, t_max) {
+                Some((tt, uu, vv)) => {
+                    (t[l], u[l], v[l]) = (tt, uu, vv);
+                    mask |= 1 << l;
+                }
+                None => {}
+            }
+        } else if good[l] {
+            mask |= 1 << l;
+        }
+    }
+    PackHits { mask, t, u, v }
+}
+
+/// What a traversal does with the packs of the leaves it enters (a trait rather than a closure,
+/// so that the AVX2 build of a query inlines it).
+pub trait Leaves {
+    /// Meets one pack with the current far distance; returns the new far distance.
+    fn visit(&mut self, pack: &Pack, t_max: f32) -> f32;
+}
+
+/// Room for the traversal stack of a BVH this deep: each level leaves at most `WIDTH − 1`
+/// entries behind.
+fn stack_len(depth: usize) -> usize {
+    (WIDTH - 1) * (depth + 1) + 1
+}
+
+const INLINE_STACK: usize = 256;
+
+impl Wide {
+    pub fn n_nodes(&self) -> usize {
+        self.nodes.len()
+    }
+
+    #[inline(always)]
+    fn visit_leaf<V: Leaves>(&self, code: u32, t_max: f32, leaves: &mut V) -> f32 {
+        let first = (code & INDEX_MASK) as usize;
+        let n = ((code & !LEAF) >> PACKS_SHIFT) as usize + 1;
+        let mut t = t_max;
+        for p in &self.packs[first..first + n] {
+            t = leaves.visit(p, t);
+        }
+        t
+    }
+
+    /// Closest-hit style traversal: boxes nearest first, skipping every box that starts beyond
+    /// the current `t_max`; `leaves` meets the packs of every leaf entered.
+    #[inline(always)]
+    pub fn traverse<V: Leaves>(&self, r: &SlabRay, t_min: f32, t_max: f32, leaves: &mut V) {
+        if self.nodes.is_empty() {
+            return;
+        }
+        let need = stack_len(self.depth);
+        if need <= INLINE_STACK {
+            let mut stack = [MaybeUninit::<(u32, f32)>::uninit(); INLINE_STACK];
+            self.traverse_with(&mut stack, r, t_min, t_max, leaves);
+        } else {
+            let mut stack = vec![MaybeUninit::<(u32, f32)>::uninit(); need];
+            self.traverse_with(&mut stack, r, t_min, t_max, leaves);
+        }
+    }
+
+    #[inline(always)]
+    fn traverse_with<V: Leaves>(
+        &self,
+        stack: &mut [MaybeUninit<(u32, f32)>],
+        r: &SlabRay,
+        t_min: f32,
+        mut t_max: f32,
+        leaves: &mut V,
+    ) {
+        let mut sp = 0usize;
+        let mut cur = 0u32;
+        let mut dist = [0f32; WIDTH];
+        'outer: loop {
+            let node = &self.nodes[cur as usize];
+            let mut mask = enter(node, r, t_min, t_max, &mut dist);
+            if mask != 0 && mask & (mask - 1) == 0 {
+                let i = mask.trailing_zeros() as usize;
+                let c = node.child[i];
+                if c & LEAF == 0 {
+                    cur = c;
+                    continue;
+                }
+                t_max = self.visit_leaf(c, t_max, leaves);
+            } else if mask != 0 {
+                // Push the entered children farthest first, so the nearest is popped next.
+                let base = sp;
+                while mask != 0 {
+                    let i = mask.trailing_zeros() as usize;
+                    mask &= mask - 1;
+                    let e = (node.child[i], dist[i]);
+                    let mut j = sp;
+                    // Insertion by descending distance among this node's entries.
+                    while j > base {
+                        // SAFETY: every slot below `sp` was written.
+                        let prev = unsafe { stack[j - 1].assume_init() };
+                        if prev.1 >= e.1 {
+                            break;
+                        }
+                        stack[j] = MaybeUninit::new(prev);
+                        j -= 1;
+                    }
+                    stack[j] = MaybeUninit::new(e);
+                    sp += 1;
+                }
+            }
+            while sp > 0 {
+                sp -= 1;
+                // SAFETY: every slot below the old `sp` was written.
+                let (c, d) = unsafe { stack[sp].assume_init() };
+                if d > t_max * ROBUST {
+                    continue;
+                }
+                if c & LEAF == 0 {
+                    cur = c;
+                    continue 'outer;
+                }
+                t_max = self.visit_leaf(c, t_max, leaves);
+            }
+            return;
+        }
+    }
+
+    /// Collapses `bvh` (whose leaves hold the primitives `bvh.primitive_indices[first..]`, each
+    /// an index into `corners`) into 8-wide nodes. A subtree of at most [`PACK`] primitives
+    /// becomes one leaf; otherwise a node's children are opened largest surface first until it
+    /// has eight.
+    pub fn collapse(bvh: &Bvh2, corners: &[[Vec3A; 3]]) -> Wide {
+        let mut w = Wide {
+            nodes: Vec::new(),
+            packs: Vec::new(),
+            depth: 0,
+        };
+        if bvh.nodes.is_empty() || corners.is_empty() {
+            return w;
+        }
+        let counts = subtree_counts(bvh);
+        let mut b = Builder {
+            bvh,
+            corners,
+            counts: &counts,
+            w: &mut w,
+        };
+        // The root is always an inner node, even for a single leaf.
+        b.w.nodes.push(empty_node());
+        let depth = b.fill(0, &[0]);
+        b.w.depth = depth;
+        w
+    }
+}
+
+fn empty_node() -> Node {
+    let mut b = [[0f32; WIDTH]; 6];
+    for row in &mut b[..3] {
+        *row = [f32::INFINITY; WIDTH];
+    }
+    for row in &mut b[3..] {
+        *row = [f32::NEG_INFINITY; WIDTH];
+    }
+    Node {
+        b,
+        child: [EMPTY; WIDTH],
+    }
+}
+
+/// Primitives under each BVH2 node.
+fn subtree_counts(bvh: &Bvh2) -> Vec<u32> {
+    let mut order = Vec::with_capacity(bvh.nodes.len());
+    let mut stack = vec![0usize];
+    while let Some(n) = stack.pop() {
+        order.push(n);
+        let node = &bvh.nodes[n];
+        if !node.is_leaf() {
+            stack.push(node.first_index as usize);
+            stack.push(node.first_index as usize + 1);
+        }
+    }
+    let mut counts = vec![0u32; bvh.nodes.len()];
+    for &n in order.iter().rev() {
+        let node = &bvh.nodes[n];
+        counts[n] = if node.is_leaf() {
+            node.prim_count
+        } else {
+            counts[node.first_index as usize] + counts[node.first_index as usize + 1]
+        };
+    }
+    counts
+}
+
+struct Builder<'a> {
+    bvh: &'a Bvh2,
+    corners: &'a [[Vec3A; 3]],
+    counts: &'a [u32],
+    w: &'a mut Wide,
+}
+
+impl Builder<'_> {
+    fn is_small(&self, n: usize) -> bool {
+        self.counts[n] as usize <= PACK || self.bvh.nodes[n].is_leaf()
+    }
+
+    /// Fills the wide node `at` with the BVH2 subtrees `roots` (opened further while there is
+    /// room) and returns the depth of the wide subtree below it.
+    fn fill(&mut self, at: usize, roots: &[usize]) -> usize {
+        let mut kids: Vec<usize> = roots.to_vec();
+        if kids.len() == 1 && !self.is_small(kids[0]) {
+            let n = &self.bvh.nodes[kids[0]];
+            kids = vec![n.first_index as usize, n.first_index as usize + 1];
+        }
+        while kids.len() < WIDTH {
+            let open = kids
+                .iter()
+                .enumerate()
+                .filter(|(_, &k)| !self.is_small(k))
+                .max_by(|a, b| {
+                    let area = |k: usize| self.bvh.nodes[k].aabb().half_area();
+                    area(*a.1).total_cmp(&area(*b.1))
+                })
+                .map(|(i, _)| i);
+            let Some(i) = open else { break };
+            let n = &self.bvh.nodes[kids[i]];
+            kids[i] = n.first_index as usize;
+            kids.push(n.first_index as usize + 1);
+        }
+        let mut depth = 0;
+        for (lane, &k) in kids.iter().enumerate() {
+            let aabb = *self.bvh.nodes[k].aabb();
+            for a in 0..3 {
+                self.w.nodes[at].b[a][lane] = aabb.min[a];
+                self.w.nodes[at].b[a + 3][lane] = aabb.max[a];
+            }
+            let code = if self.is_small(k) {
+                let mut prims = Vec::new();
+                self.gather(k, &mut prims);
+                self.leaf(&prims, &mut depth)
+            } else {
+                let child = self.w.nodes.len();
+                self.w.nodes.push(empty_node());
+                depth = depth.max(1 + self.fill(child, &[k]));
+                child as u32
+            };
+            self.w.nodes[at].child[lane] = code;
+        }
+        depth
+    }
+
+    /// The primitives (BVH order) under BVH2 node `n`.
+    fn gather(&self, n: usize, out: &mut Vec<u32>) {
+        let node = &self.bvh.nodes[n];
+        if node.is_leaf() {
+            out.extend(node.first_index..node.first_index + node.prim_count);
+        } else {
+            self.gather(node.first_index as usize, out);
+            self.gather(node.first_index as usize + 1, out);
+        }
+    }
+
+    /// A leaf code for `prims`; a BVH2 leaf too big for one code (never made by obvhs's PLOC,
+    /// which puts one primitive in each leaf) gets a node of leaves under the same box.
+    fn leaf(&mut self, prims: &[u32], depth: &mut usize) -> u32 {
+        if prims.len() <= MAX_PACKS * PACK {
+            let first = self.w.packs.len();
+            for chunk in prims.chunks(PACK) {
+                let mut p = Pack {
+                    v: [[[0f32; PACK]; 3]; 3],
+                    prim: [EMPTY; PACK],
+                };
+                for (l, &prim) in chunk.iter().enumerate() {
+                    let c = &self.corners[prim as usize];
+                    for (k, corner) in c.iter().enumerate() {
+                        for a in 0..3 {
+                            p.v[k][a][l] = corner[a];
+                        }
+                    }
+                    p.prim[l] = prim;
+                }
+                self.w.packs.push(p);
+            }
+            let n = self.w.packs.len() - first;
+            assert!(first as u32 <= INDEX_MASK, "more than 2^28 leaf packs");
+            return LEAF | ((n as u32 - 1) << PACKS_SHIFT) | first as u32;
+        }
+        let node = self.w.nodes.len();
+        self.w.nodes.push(empty_node());
+        let chunk = prims.len().div_ceil(WIDTH);
+        let mut sub = 0;
+        for (lane, part) in prims.chunks(chunk).enumerate() {
+            let mut lo = [f32::INFINITY; 3];
+            let mut hi = [f32::NEG_INFINITY; 3];
+            for &prim in part {
+                for corner in &self.corners[prim as usize] {
+                    for a in 0..3 {
+                        lo[a] = lo[a].min(corner[a]);
+                        hi[a] = hi[a].max(corner[a]);
+                    }
+                }
+            }
+            for a in 0..3 {
+                self.w.nodes[node].b[a][lane] = lo[a];
+                self.w.nodes[node].b[a + 3][lane] = hi[a];
+            }
+            let code = self.leaf(part, &mut sub);
+            self.w.nodes[node].child[lane] = code;
+        }
+        *depth = (*depth).max(1 + sub);
+        node as u32
+    }
+}
+
+impl Pack {
+    #[inline(always)]
+    pub fn prim(&self, lane: usize) -> u32 {
+        self.prim[lane]
+    }
+
+    #[inline(always)]
+    pub fn intersect(&self, s: &Shear, t_min: f32, t_max: f32) -> PackHits {
+        intersect_pack(s, self, t_min, t_max)
+    }
+}
