@@ -4,6 +4,11 @@ PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 BIN    := target/release/mesh2nerf
+# Blender as a Python module, for the oracle fixtures and bench-blender only (defined up here:
+# make expands a rule's prerequisites where it reads the rule).
+BLENDER_PYTHON ?= python3.11
+BLENDER_VENV   := .venv-blender
+BPY            := $(BLENDER_VENV)/bin/python
 
 .PHONY: ablation-halo train-shared train-sizes ablation eval-samples bench-train train-scene ssim-fixtures bench-hashgrid all build bake bake-shared test venv lock-check lock-update bench bench-bake bench-chart bench-blender clean fixtures bench-raycast
 
@@ -105,9 +110,6 @@ clean:
 ## Blender oracle fixtures (tests/fixtures/blender/, committed): Blender 5.0.1 as a Python module
 ## renders planar depth + Diffuse Color of a few shared meshes from 8 seeded 96x96 cameras.
 ## Blender is only a test oracle; nothing else needs this venv (about 1 GB).
-BLENDER_PYTHON   ?= python3.11
-BLENDER_VENV     := .venv-blender
-BPY              := $(BLENDER_VENV)/bin/python
 BLENDER_FIXTURES := tests/fixtures/blender
 FIXTURE_MESH_DIR := ../shared/meshes
 # name:camera-seed:mesh (relative to FIXTURE_MESH_DIR)
