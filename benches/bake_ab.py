@@ -1,0 +1,54 @@
+"""Two mesh2nerf binaries baking the same views, alternating, 1 thread: the trace phase and the
+steady per-view time of each (best of --rounds), for a change that should make the bake faster.
+
+Usage: .venv/bin/python benches/bake_ab.py --old OLD_BIN --new NEW_BIN --out FILE.json
+(build the old binary from the commit before the change and copy it away first).
+"""
+import argparse
+import json
+import subprocess
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+MESHES = {
+    "kenney-sedan": "../shared/meshes/kenney-car-kit/obj/sedan.obj",
+    "sheen-chair": "../shared/meshes/khronos-SheenChair/glTF/SheenChair.gltf",
+    "stanford-bunny": "../shared/meshes/common-3d-test-models/stanford-bunny.obj",
+}
+VIEWS = 32
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--old", required=True)
+    ap.add_argument("--new", required=True)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--rounds", type=int, default=3)
+    args = ap.parse_args()
+    tmp = Path(tempfile.mkdtemp())
+    res = {}
+    for name, rel in MESHES.items():
+        mesh = (ROOT / rel).resolve()
+        cams = tmp / f"{name}.json"
+        subprocess.run([str(ROOT / ".venv/bin/python"), str(ROOT / "tests/crosscheck/make_cameras.py"), "--out", cams,
+                        "--n", str(VIEWS), "--radius", "2.7", "--size", "128", "--fov", "50", "--seed", "11"],
+                       check=True, capture_output=True)
+        best = {}
+        for rnd in range(args.rounds):
+            for label, binary in (("old", args.old), ("new", args.new)):
+                out = tmp / f"{name}-{label}-{rnd}"
+                subprocess.run([binary, "bake", "--mesh", mesh, "--cameras", cams, "--out", out, "--threads", "1",
+                                "--quiet"], check=True, capture_output=True)
+                scene = next(p for p in out.iterdir() if p.is_dir())
+                t = json.loads((scene / "scene.json").read_text())["timings"]
+                best[label] = min(best.get(label, (9e9, 9e9)), (t["trace_s"] / VIEWS, t["write_s"] / VIEWS))
+        res[name] = {k: {"trace_s_per_view": v[0], "write_s_per_view": v[1]} for k, v in best.items()}
+        o, n = best["old"], best["new"]
+        print(f"{name}: tracing ms/view old {1e3 * o[0]:.2f} new {1e3 * n[0]:.2f} ({o[0] / n[0]:.2f}x); steady old "
+              f"{1e3 * sum(o):.2f} new {1e3 * sum(n):.2f} ({sum(o) / sum(n):.2f}x)", flush=True)
+    Path(args.out).write_text(json.dumps(res, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
