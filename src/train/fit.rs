@@ -855,8 +855,7 @@ pub fn load_checkpoint(path: &Path, device: &Device) -> Result<Checkpoint, Train
         .ok_or_else(|| input(path, "no checkpoint here (no state.json, no checkpoints/latest)"))?;
     let sp = dir.join("state.json");
     let text = std::fs::read_to_string(&sp).map_err(io(&sp))?;
-    let state: CheckpointState =
-        serde_json::from_str(&text).map_err(|e| input(&sp, format!("not a checkpoint state: {e}")))?;
+    let state = parse_checkpoint_state(&text).map_err(|e| input(&sp, format!("not a checkpoint state: {e}")))?;
     if state.format != CHECKPOINT_FORMAT {
         return Err(input(
             &sp,
@@ -880,6 +879,29 @@ pub fn load_checkpoint(path: &Path, device: &Device) -> Result<Checkpoint, Train
         model,
         occupancy,
     })
+}
+
+/// The options a checkpoint's configuration may lack because it was written before they
+/// existed, with the value that such a run trained with (the paper's form of the losses). Missing
+/// fields otherwise take today's defaults, which would switch an old run's losses on resume.
+fn options_added_later() -> [(&'static str, serde_json::Value); 3] {
+    [
+        ("n_front", serde_json::json!(0)),
+        ("integral_quadrature", serde_json::json!(false)),
+        ("integral_opacity", serde_json::json!(false)),
+    ]
+}
+
+/// Reads a checkpoint's `state.json`, filling [`options_added_later`] where its configuration
+/// has no such field.
+fn parse_checkpoint_state(text: &str) -> Result<CheckpointState, serde_json::Error> {
+    let mut v: serde_json::Value = serde_json::from_str(text)?;
+    if let Some(config) = v.get_mut("config").and_then(|c| c.as_object_mut()) {
+        for (key, old) in options_added_later() {
+            config.entry(key).or_insert(old);
+        }
+    }
+    serde_json::from_value(v)
 }
 
 fn save_checkpoint(
@@ -1302,6 +1324,56 @@ fn adam(config: &TrainConfig) -> ModuleOptimizer {
 mod tests {
     use super::*;
     use crate::train::losses::{batch_mean, ray_loss};
+
+    #[test]
+    fn a_checkpoint_from_before_the_halo_options_resumes_in_the_paper_form() {
+        let state = CheckpointState {
+            format: CHECKPOINT_FORMAT.into(),
+            scene_dir: "out/default/car_000".into(),
+            scene: "car_000".into(),
+            config: TrainConfig::default(),
+            model: NgpConfig::ngp(512.0, 14, 1.0),
+            model_bytes: 0,
+            train_views: vec![0, 1],
+            test_views: vec![2],
+            background: [1.0; 3],
+            step: 10,
+            train_seconds: 1.0,
+            reference_loss: None,
+            history: Vec::new(),
+            occupancy_resolution: 8,
+            occupancy_bound: 1.0,
+        };
+        let mut v = serde_json::to_value(&state).unwrap();
+        // Today's checkpoints keep what they record.
+        let now = parse_checkpoint_state(&v.to_string()).unwrap();
+        assert_eq!(
+            (
+                now.config.n_front,
+                now.config.integral_quadrature,
+                now.config.integral_opacity
+            ),
+            (32, true, true)
+        );
+        // One written before the options existed trained without them, and resumes so.
+        let config = v["config"].as_object_mut().unwrap();
+        for key in ["n_front", "integral_quadrature", "integral_opacity"] {
+            config.remove(key);
+        }
+        let old = parse_checkpoint_state(&v.to_string()).unwrap();
+        assert_eq!(
+            (
+                old.config.n_front,
+                old.config.integral_quadrature,
+                old.config.integral_opacity
+            ),
+            (0, false, false)
+        );
+        assert_eq!(
+            old.config.n_strat, state.config.n_strat,
+            "every other field as recorded"
+        );
+    }
 
     #[test]
     fn the_front_band_adds_transparent_samples_just_in_front_of_the_shell() {
