@@ -225,11 +225,6 @@ impl RayCaster {
         self.n_prims
     }
 
-    /// Nodes of the 8-wide BVH.
-    pub fn n_nodes(&self) -> usize {
-        self.bvh.n_nodes()
-    }
-
     /// The closest hit with t in (0, t_max), or `None`.
     #[inline]
     pub fn closest(&self, origin: Vec3, dir: Vec3, t_max: f32) -> Option<Hit> {
@@ -347,7 +342,7 @@ struct ClosestHit<'a> {
 impl wide::Leaves for ClosestHit<'_> {
     #[inline(always)]
     fn visit(&mut self, pack: &wide::Pack, mut t_max: f32) -> f32 {
-        let h = pack.intersect(self.shear, self.t_min, t_max);
+        let h = wide::intersect_pack(self.shear, pack, self.t_min, t_max);
         let mut m = h.mask;
         while m != 0 {
             let l = m.trailing_zeros() as usize;
@@ -375,7 +370,7 @@ impl wide::Leaves for KHits<'_> {
     #[inline(always)]
     fn visit(&mut self, pack: &wide::Pack, t_max: f32) -> f32 {
         let lead = self.t_min;
-        let h = pack.intersect(self.shear, lead, t_max);
+        let h = wide::intersect_pack(self.shear, pack, lead, t_max);
         let mut m = h.mask;
         while m != 0 {
             let l = m.trailing_zeros() as usize;

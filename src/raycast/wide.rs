@@ -4,9 +4,10 @@
 //! four triangles stored corner by corner, so that one ray meets all four in one pass of the
 //! watertight test (Embree's BVH8 + Triangle4 layout).
 //!
-//! Why not obvhs's own CWBVH traversal: it decodes quantised 8-wide nodes (a GPU layout) with
-//! SSE one child at a time and calls the triangle closure once per primitive; this layout costs
-//! 2.7× the memory per node but nothing to decode (BENCHMARKS.md, "Ray casting").
+//! Why not obvhs's own CWBVH traversal: its nodes are quantised (a GPU layout of 80 bytes) and
+//! its SSE path rebuilds four children's planes at a time from u8s converted one by one, then
+//! calls the triangle closure once per primitive; these nodes take 256 bytes but nothing to
+//! decode (BENCHMARKS.md, "Ray casting").
 
 use std::mem::MaybeUninit;
 
@@ -171,7 +172,7 @@ pub struct PackHits {
 /// operations in the same order (so the same results to the bit). A lane whose edge function
 /// comes out exactly zero is redone by `intersect_watertight` itself, which refines it in f64.
 #[inline(always)]
-fn intersect_pack(s: &Shear, p: &Pack, t_min: f32, t_max: f32) -> PackHits {
+pub(crate) fn intersect_pack(s: &Shear, p: &Pack, t_min: f32, t_max: f32) -> PackHits {
     let o = [s.origin.x, s.origin.y, s.origin.z];
     let (kx, ky, kz) = (s.kx, s.ky, s.kz);
     let mut t = [0f32; PACK];
@@ -237,10 +238,6 @@ fn stack_len(depth: usize) -> usize {
 const INLINE_STACK: usize = 256;
 
 impl Wide {
-    pub fn n_nodes(&self) -> usize {
-        self.nodes.len()
-    }
-
     #[inline(always)]
     fn visit_leaf<V: Leaves>(&self, code: u32, t_max: f32, leaves: &mut V) -> f32 {
         let first = (code & INDEX_MASK) as usize;
@@ -521,10 +518,5 @@ impl Pack {
     #[inline(always)]
     pub fn prim(&self, lane: usize) -> u32 {
         self.prim[lane]
-    }
-
-    #[inline(always)]
-    pub fn intersect(&self, s: &Shear, t_min: f32, t_max: f32) -> PackHits {
-        intersect_pack(s, self, t_min, t_max)
     }
 }
