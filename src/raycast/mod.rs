@@ -432,8 +432,9 @@ fn insert_distinct(out: &mut Vec<Hit>, h: Hit, k: usize) {
     out.truncate(k);
 }
 
-/// obvhs's BVH2 build of `build_cwbvh_from_tris`, except that every primitive box is padded by a millionth of
-/// the scene's extent before the build. The CWBVH slab test rounds like any float code, so a
+/// obvhs's BVH2 build of `build_cwbvh_from_tris`, except that every primitive box is padded by a
+/// millionth of the scene's extent before the build. A slab test (ours, as obvhs's) rounds like
+/// any float code, so a
 /// ray lying (to rounding) in the plane of a box face can be culled from a box that holds the
 /// triangle it hits on an edge; the padding makes the box test conservative, so only the
 /// watertight triangle test decides. It costs no measurable speed.

@@ -520,3 +520,57 @@ impl Pack {
         self.prim[lane]
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use obvhs::aabb::Aabb;
+    use obvhs::bvh2::node::Bvh2Node;
+
+    use super::super::{traced_ray, ClosestHit, LEAD};
+    use super::*;
+    use crate::geom::Vec3;
+
+    #[test]
+    fn a_leaf_too_big_for_one_code_becomes_a_node_of_leaves() {
+        // obvhs's PLOC puts one primitive in each leaf, so `RayCaster::build` never reaches this
+        // path: a BVH2 whose root is a single leaf of 100 triangles, more than one leaf code
+        // holds (8 packs of 4). Every triangle must still be found, each by the ray aimed at it.
+        let n = 100u32;
+        let corners: Vec<[Vec3A; 3]> = (0..n)
+            .map(|i| {
+                let x = i as f32 * 0.1;
+                [
+                    Vec3A::new(x, 0.0, 0.0),
+                    Vec3A::new(x + 0.05, 0.0, 0.0),
+                    Vec3A::new(x, 0.05, 0.0),
+                ]
+            })
+            .collect();
+        let mut aabb = Aabb::empty();
+        for p in corners.iter().flatten() {
+            aabb.extend(*p);
+        }
+        let bvh = Bvh2 {
+            nodes: vec![Bvh2Node::new(aabb, n, 0)],
+            primitive_indices: (0..n).collect(),
+            ..Default::default()
+        };
+        let w = Wide::collapse(&bvh, &corners);
+        assert_eq!(w.nodes.len(), 2, "the root and one node of leaves");
+        // Seven lanes of 13 triangles (4 packs each) and one of 9 (3 packs).
+        assert_eq!(w.packs.len(), 7 * 4 + 3);
+        for i in 0..n {
+            let target = Vec3::new(i as f32 * 0.1 + 0.01, 0.01, 0.0);
+            let (o, d, shear) = traced_ray(target + Vec3::Z, -Vec3::Z);
+            let mut q = ClosestHit {
+                shear: &shear,
+                t_min: LEAD,
+                best: None,
+            };
+            w.traverse(&SlabRay::new(o, d), LEAD, f32::INFINITY, &mut q);
+            let (t, prim, _, _) = q.best.unwrap_or_else(|| panic!("triangle {i} missed"));
+            assert_eq!(prim, i);
+            assert!((t - LEAD - 1.0).abs() < 1e-6, "t {t}");
+        }
+    }
+}
