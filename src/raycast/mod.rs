@@ -290,8 +290,8 @@ impl RayCaster {
     /// first). Hits of the same triangle or at the same distance (a ray through a shared edge
     /// meets both triangles) are counted once, the one with the smaller triangle id kept.
     ///
-    /// A closest-hit traversal whose closure keeps the k best hits and reports the k-th distance
-    /// as "the hit", so the traversal prunes everything beyond it (instead of visiting every
+    /// A closest-hit traversal whose leaf handler ([`KHits`]) keeps the k best hits and reports
+    /// the k-th distance as the far bound, so the traversal prunes everything beyond it (instead of visiting every
     /// primitive along the ray and sorting).
     pub fn hits(&self, origin: Vec3, dir: Vec3, t_max: f32, k: usize, out: &mut Vec<Hit>) {
         out.clear();

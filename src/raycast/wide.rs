@@ -208,12 +208,9 @@ pub(crate) fn intersect_pack(s: &Shear, p: &Pack, t_min: f32, t_max: f32) -> Pac
         }
         if zero[l] {
             let tri = [0, 1, 2].map(|c| Vec3A::new(p.v[c][0][l], p.v[c][1][l], p.v[c][2][l]));
-            match intersect_watertight(s, &tri, t_min, t_max) {
-                Some((tt, uu, vv)) => {
-                    (t[l], u[l], v[l]) = (tt, uu, vv);
-                    mask |= 1 << l;
-                }
-                None => {}
+            if let Some((tt, uu, vv)) = intersect_watertight(s, &tri, t_min, t_max) {
+                (t[l], u[l], v[l]) = (tt, uu, vv);
+                mask |= 1 << l;
             }
         } else if good[l] {
             mask |= 1 << l;
