@@ -67,6 +67,7 @@ fn main() {
             &BakeOptions {
                 force: true,
                 lock: None,
+                hits: Default::default(),
             },
             &NoProgress,
         )

@@ -154,6 +154,7 @@ fn samples_run(repo: &Path, fixtures: &[Fixture], s: u32) -> (f64, f64, f64, f64
                 &BakeOptions {
                     force: true,
                     lock: None,
+                    hits: Default::default(),
                 },
                 &NoProgress,
             )

@@ -111,6 +111,17 @@ struct BakeArgs {
     /// The lock file to check inputs against (default: datasets.lock beside or above the manifest).
     #[arg(long)]
     lock: Option<PathBuf>,
+    /// How pixel rays find their first K hits: `camera` projects each triangle onto the views
+    /// (the default), `bvh` queries the BVH per ray. The shards are the same; this is for
+    /// benchmarks and cross-checks.
+    #[arg(long, value_enum, default_value = "camera")]
+    hits: HitsArg,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum HitsArg {
+    Camera,
+    Bvh,
 }
 
 #[derive(clap::Args)]
@@ -420,7 +431,14 @@ fn cmd_bake(a: BakeArgs) -> Result<ExitCode> {
     };
     let pool = thread_pool(a.threads)?;
     let progress = CliProgress::new(a.quiet);
-    let opts = BakeOptions { force: a.force, lock };
+    let opts = BakeOptions {
+        force: a.force,
+        lock,
+        hits: match a.hits {
+            HitsArg::Camera => bake::HitKernel::Camera,
+            HitsArg::Bvh => bake::HitKernel::Bvh,
+        },
+    };
     let report = pool.install(|| bake::bake_plan(&plan, &opts, &progress))?;
     let failed = report.n_failed();
     let up_to_date = report

@@ -1,7 +1,7 @@
 //! The real meshes of `../shared/meshes/`: every one loads with the triangle and texture counts
 //! its README table gives, `KHR_texture_transform` is applied as its specification says, the
-//! ray caster agrees with Embree on all of them, and the `srn_spiral` rig reproduces SSDNeRF's
-//! shipped spiral poses.
+//! ray caster agrees with Embree on all of them, the bake's camera kernel finds the ray caster's
+//! hits to the bit, and the `srn_spiral` rig reproduces SSDNeRF's shipped spiral poses.
 
 mod common;
 
@@ -232,6 +232,68 @@ fn ray_casting_agrees_with_embree_on_every_shared_mesh() {
         );
     }
     eprintln!("{}", report.join("\n"));
+}
+
+/// The bake's camera kernel (each triangle tests the pixels it projects onto) against the BVH's
+/// K-hit query, pixel by pixel and bit by bit, on every shared mesh in the bake's normalisation:
+/// views from outside at the bake's distance and field of view, a close one whose frustum cuts
+/// the mesh, and one inside the mesh's box, where triangles cross the camera plane.
+#[test]
+fn the_camera_kernel_finds_the_ray_casters_hits_on_every_shared_mesh() {
+    use mesh2nerf::geom::{DVec3, Pose};
+    use mesh2nerf::raycast::pinhole::{BandHits, Scene, View};
+    use mesh2nerf::raycast::{BvhPreset, RayCaster};
+    let root = shared_meshes();
+    let intr = Intrinsics::from_fov(48, 40, 50.0);
+    let mut poses = camera::random(4, 2.7, 5);
+    poses.push(Pose::look_at(
+        DVec3::new(0.4, 0.9, 1.1),
+        DVec3::new(0.0, -0.2, 0.0),
+        DVec3::Y,
+    ));
+    poses.push(Pose::look_at(
+        DVec3::new(0.05, 0.1, -0.15),
+        DVec3::new(1.0, 0.3, 0.2),
+        DVec3::Y,
+    ));
+    let (rows, k) = (8, 4);
+    let (mut n_rays, mut n_hits) = (0usize, 0usize);
+    let mut expected = Vec::new();
+    for &(rel, _, _) in MESHES {
+        let mut mesh = Mesh::load(&root.join(rel)).unwrap();
+        mesh.normalise(Default::default()).unwrap();
+        let caster = RayCaster::build(&mesh.positions, &mesh.triangles, BvhPreset::MediumBuild);
+        let scene = Scene::new(&mesh.positions, &mesh.triangles);
+        let mut view = View::new(&intr, rows);
+        let mut band = BandHits::default();
+        for (v, pose) in poses.iter().enumerate() {
+            view.bin(&scene, &intr, pose);
+            let rays = camera::PixelRays::new(&intr, pose);
+            for b in 0..view.n_bands() {
+                band.trace(&view, b, &scene, &rays, k);
+                for y in (b as u32 * rows)..((b as u32 + 1) * rows).min(intr.height) {
+                    for x in 0..intr.width {
+                        let r = rays.ray(x, y);
+                        caster.hits(r.origin, r.dir, f32::INFINITY, k, &mut expected);
+                        let got = band.pixel((y - b as u32 * rows) as usize, x as usize);
+                        let bits = |h: &[mesh2nerf::raycast::Hit]| {
+                            h.iter()
+                                .map(|h| (h.t.to_bits(), h.tri, h.u.to_bits(), h.v.to_bits()))
+                                .collect::<Vec<_>>()
+                        };
+                        assert_eq!(bits(got), bits(&expected), "{rel}, view {v}, pixel ({x}, {y})");
+                        n_rays += 1;
+                        n_hits += got.len();
+                    }
+                }
+            }
+        }
+    }
+    // About a third of the pixels see a mesh, most of them two surfaces or more.
+    assert!(
+        n_hits > n_rays / 3,
+        "{n_hits} hits on {n_rays} rays: the views must see the meshes"
+    );
 }
 
 fn read_pose(path: &Path) -> [[f64; 4]; 4] {

@@ -21,7 +21,7 @@ use crate::datagen;
 use crate::geom::{Aabb, Pose, Vec3};
 use crate::manifest::{lock_key, FloatDtype, GeneratorStamp, Layout, Lock, LockEntry, Plan, SceneConfig, ScenePlan};
 use crate::mesh::{Mesh, NormalisationTransform};
-use crate::raycast::{Hit, RayCaster};
+use crate::raycast::{pinhole, Hit, RayCaster};
 use crate::rng::{name_hash, Stream, RNG_NAME};
 use crate::shade::{shade, SurfaceShader};
 use crate::shard::{self, sha256_file};
@@ -71,6 +71,20 @@ pub struct BakeOptions {
     pub force: bool,
     /// The lock file and its contents, when the plan's inputs must match it.
     pub lock: Option<(PathBuf, Lock)>,
+    /// How the first K hits of the pixel rays are found. Both give the same shards, to the bit
+    /// (for K ≥ 2; a closest hit, K = 1, may name the other triangle of an exact tie), so the
+    /// choice is not part of a scene's configuration.
+    pub hits: HitKernel,
+}
+
+/// The two ways the bake finds each pixel's hits.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum HitKernel {
+    /// Object order: each triangle tests the pixels its projection covers ([`pinhole`]).
+    #[default]
+    Camera,
+    /// A K-hit BVH query per pixel ray ([`RayCaster::hits`]).
+    Bvh,
 }
 
 pub struct BakeReport {
@@ -285,6 +299,8 @@ struct SceneCtx<'a> {
     k: Intrinsics,
     poses: &'a [Pose],
     caster: &'a RayCaster,
+    hits: HitKernel,
+    scene: pinhole::Scene,
     shader: SurfaceShader<'a>,
     cube: Aabb,
     scene_key: u64,
@@ -302,6 +318,8 @@ struct TileOut {
     alpha: Vec<u8>,
     sample_t: Vec<f32>,
     n_hit: u64,
+    /// The camera kernel's hits of the tile's pixels.
+    band: pinhole::BandHits,
 }
 
 impl TileOut {
@@ -325,8 +343,9 @@ impl TileOut {
 impl SceneCtx<'_> {
     /// Traces rows [y0, y1) of `view`: hits, shading, samples and alphas of every pixel.
     /// `out` is cleared first and keeps its capacity, so buffers recycled from the previous shard
-    /// are filled without fresh page faults.
-    fn trace_tile(&self, view: usize, y0: u32, y1: u32, out: &mut TileOut) {
+    /// are filled without fresh page faults. `bins` is the view binned for the camera kernel
+    /// (`None` for the BVH kernel); the rows are one of its bands.
+    fn trace_tile(&self, view: usize, y0: u32, y1: u32, bins: Option<&pinhole::View>, out: &mut TileOut) {
         let c = self.config;
         let kmax = c.max_hits as usize;
         let n_samples = c.schedule.n_samples();
@@ -339,11 +358,26 @@ impl SceneCtx<'_> {
         let mut hits: Vec<Hit> = Vec::with_capacity(2 * kmax);
         let mut t_hits: Vec<f32> = Vec::with_capacity(kmax);
         let mut samples: Vec<f32> = Vec::with_capacity(n_samples);
+        if self.hits == HitKernel::Camera {
+            let bins = bins.expect("the camera kernel bins every view first");
+            let band = (y0 / TILE_ROWS) as usize;
+            debug_assert_eq!(y0 % TILE_ROWS, 0, "tiles are the binning's bands");
+            // K = 1 asks for the closest hit, which the camera kernel finds as a list of one.
+            let mut band_hits = std::mem::take(&mut out.band);
+            band_hits.trace(bins, band, &self.scene, &rays, kmax);
+            out.band = band_hits;
+        }
         for y in y0..y1 {
             for x in 0..self.k.width {
                 // 1. The pixel's ray and every hit along it, closest first.
                 let ray = rays.ray(x, y);
-                self.caster.hits(ray.origin, ray.dir, f32::INFINITY, kmax, &mut hits);
+                match self.hits {
+                    HitKernel::Camera => {
+                        hits.clear();
+                        hits.extend_from_slice(out.band.pixel((y - y0) as usize, x as usize));
+                    }
+                    HitKernel::Bvh => self.caster.hits(ray.origin, ray.dir, f32::INFINITY, kmax, &mut hits),
+                }
                 t_hits.clear();
                 t_hits.extend(hits.iter().map(|h| h.t));
                 t_hits.resize(kmax, f32::INFINITY);
@@ -471,6 +505,8 @@ fn bake_scene(
         k: config.intrinsics,
         poses: &scene.poses,
         caster: &caster,
+        hits: opts.hits,
+        scene: pinhole::Scene::new(&mesh.positions, &mesh.triangles),
         shader: SurfaceShader::new(&mesh, config.normals, config.texture_sampling),
         cube: Aabb::cube(config.bound),
         scene_key: name_hash(&scene.name),
@@ -638,10 +674,18 @@ fn write_scene(
     };
     // Tile buffers live across shards: refilled in place rather than reallocated.
     let mut outs: Vec<TileOut> = Vec::new();
+    let mut bins: Vec<pinhole::View> = Vec::new();
     for (shard_index, first_view) in (0..n_views).step_by(views_per_shard).enumerate() {
         let views = first_view..(first_view + views_per_shard).min(n_views);
-        // 1. Trace every tile of the shard's views in parallel; order is kept by collect.
         let t0 = Instant::now();
+        // 0. For the camera kernel, each view's triangles sorted into its tiles' bands.
+        if ctx.hits == HitKernel::Camera {
+            bins.resize_with(views.len(), || pinhole::View::new(&k, TILE_ROWS));
+            bins.par_iter_mut().zip(views.clone()).for_each(|(b, v)| {
+                b.bin(&ctx.scene, &k, &scene.poses[v]);
+            });
+        }
+        // 1. Trace every tile of the shard's views in parallel; order is kept by collect.
         let tiles: Vec<(usize, u32, u32)> = views
             .clone()
             .flat_map(|v| {
@@ -651,8 +695,9 @@ fn write_scene(
             })
             .collect();
         outs.resize_with(tiles.len(), TileOut::default);
+        let bins = &bins;
         outs.par_iter_mut().zip(tiles.par_iter()).for_each(|(o, &(v, y0, y1))| {
-            ctx.trace_tile(v, y0, y1, o);
+            ctx.trace_tile(v, y0, y1, bins.get(v - first_view), o);
             progress.rays_done(((y1 - y0) * k.width) as u64);
         });
         trace_s += t0.elapsed().as_secs_f64();

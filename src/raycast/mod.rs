@@ -7,6 +7,7 @@
 //! watertight and its `Triangle::compute_barycentric` is scaled wrongly in 0.4.0 (CRATES.md), so
 //! only [`intersect_watertight`] decides hits.
 
+pub mod pinhole;
 mod wide;
 
 use std::time::Duration;
@@ -430,6 +431,34 @@ fn insert_distinct(out: &mut Vec<Hit>, h: Hit, k: usize) {
     }
     out.splice(pos..end, std::iter::once(h));
     out.truncate(k);
+}
+
+/// [`insert_distinct`] on a fixed list of k slots, `len` of them used, for callers that never
+/// offer the same triangle twice (the camera kernel tests each triangle once per ray); the same
+/// order, the same merging of one surface seen twice, the same truncation to k.
+#[inline]
+fn insert_distinct_fixed(list: &mut [Hit], len: &mut u8, h: Hit) {
+    let (n, k) = (*len as usize, list.len());
+    let pos = list[..n].partition_point(|x| x.t < h.t || (x.t == h.t && x.tri < h.tri));
+    if pos == k || (pos > 0 && same_surface(&list[pos - 1], &h)) {
+        return;
+    }
+    let mut end = pos;
+    while end < n && same_surface(&h, &list[end]) {
+        end += 1;
+    }
+    if end == pos {
+        // Nothing merged: shift the tail right by one, the k-th falling off a full list.
+        let new_n = (n + 1).min(k);
+        list.copy_within(pos..new_n - 1, pos + 1);
+        list[pos] = h;
+        *len = new_n as u8;
+    } else {
+        // h stands for the entries [pos, end) it merges with.
+        list[pos] = h;
+        list.copy_within(end..n, pos + 1);
+        *len = (n - (end - pos) + 1) as u8;
+    }
 }
 
 /// obvhs's BVH2 build of `build_cwbvh_from_tris`, except that every primitive box is padded by a

@@ -1,0 +1,354 @@
+//! The first K hits of every pixel ray of a pinhole view, found object by object: each triangle
+//! is projected onto the image, and only the pixels whose centres its footprint covers test it,
+//! with the same watertight test and the same rays as [`RayCaster::hits`](super::RayCaster::hits).
+//!
+//! Why: K hits need the whole ray, not just the way to the first surface, so a BVH query for
+//! K = 4 cannot stop early and visits every node the ray pierces (3.4× a closest hit in the bake's
+//! profile). A camera's rays all pass through one point, so a triangle's pixels are known from
+//! its three projected corners: a bunny of 69k triangles seen at 128² costs a few tests per
+//! triangle instead of a full traversal per pixel.
+//!
+//! The footprint is conservative: its rectangle is widened by a margin that bounds the float
+//! error of the rays and of the test (see [`View::new`]), and a triangle that reaches the plane
+//! of the camera centre, where projection breaks down, is tested by every pixel. So the hits are
+//! those of the ray caster, to the bit (tested on the shared meshes against it).
+
+use crate::camera::{Intrinsics, PixelRays};
+use crate::geom::{DMat3, Pose, Vec3, Vec3A};
+
+use super::{insert_distinct_fixed, intersect_watertight, traced_ray, Hit, Shear, LEAD};
+
+/// A mesh as the camera kernel reads it: triangles sorted along a Morton curve of their
+/// centroids, vertices renumbered in the order the sorted triangles first use them, and each
+/// triangle's corners stored in that order. Neighbouring triangles then project, land in the same
+/// bands and are tested one after another, so the kernel streams through memory; in file order
+/// (the Stanford bunny's faces are shuffled) every triangle was a cache miss, and the kernel ran
+/// at half the speed.
+pub struct Scene {
+    positions: Vec<Vec3>,
+    triangles: Vec<[u32; 3]>,
+    corners: Vec<[Vec3A; 3]>,
+    /// The mesh's index of each sorted triangle.
+    tri_id: Vec<u32>,
+}
+
+impl Scene {
+    pub fn new(positions: &[Vec3], triangles: &[[u32; 3]]) -> Scene {
+        let (mut lo, mut hi) = (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY));
+        for p in positions {
+            lo = lo.min(*p);
+            hi = hi.max(*p);
+        }
+        let scale = 1023.0 / (hi - lo).max_element().max(f32::MIN_POSITIVE);
+        let mut order: Vec<(u32, u32)> = triangles
+            .iter()
+            .enumerate()
+            .map(|(i, t)| {
+                let c = t.iter().map(|&v| positions[v as usize]).sum::<Vec3>() / 3.0;
+                let q = ((c - lo) * scale).clamp(Vec3::ZERO, Vec3::splat(1023.0));
+                (morton3(q.x as u32, q.y as u32, q.z as u32), i as u32)
+            })
+            .collect();
+        order.sort_unstable();
+        let mut renumber = vec![u32::MAX; positions.len()];
+        let mut sorted_positions = Vec::with_capacity(positions.len());
+        let mut sorted_triangles = Vec::with_capacity(triangles.len());
+        for &(_, i) in &order {
+            sorted_triangles.push(triangles[i as usize].map(|v| {
+                let slot = &mut renumber[v as usize];
+                if *slot == u32::MAX {
+                    *slot = sorted_positions.len() as u32;
+                    sorted_positions.push(positions[v as usize]);
+                }
+                *slot
+            }));
+        }
+        Scene {
+            corners: order
+                .iter()
+                .map(|&(_, i)| triangles[i as usize].map(|v| Vec3A::from(positions[v as usize])))
+                .collect(),
+            tri_id: order.iter().map(|&(_, i)| i).collect(),
+            positions: sorted_positions,
+            triangles: sorted_triangles,
+        }
+    }
+}
+
+/// The Morton code of three 10-bit coordinates (their bits interleaved, x lowest).
+fn morton3(x: u32, y: u32, z: u32) -> u32 {
+    let spread = |mut v: u32| {
+        v &= 0x3ff;
+        v = (v | (v << 16)) & 0x0300_00ff;
+        v = (v | (v << 8)) & 0x0300_f00f;
+        v = (v | (v << 4)) & 0x030c_30c3;
+        (v | (v << 2)) & 0x0924_9249
+    };
+    spread(x) | (spread(y) << 1) | (spread(z) << 2)
+}
+
+/// A triangle's pixel rectangle, inclusive, clipped to the image.
+#[derive(Clone, Copy, Debug)]
+struct Footprint {
+    /// The triangle's index in the [`Scene`]'s order.
+    tri: u32,
+    x0: u16,
+    x1: u16,
+    y0: u16,
+    y1: u16,
+}
+
+/// One view's triangles sorted into bands of image rows: a triangle is listed in every band its
+/// footprint reaches. Built once per view ([`View::bin`]); each band is then traced on its own
+/// ([`BandHits::trace`]), on any thread.
+pub struct View {
+    width: u32,
+    height: u32,
+    band_rows: u32,
+    bands: Vec<Vec<Footprint>>,
+    /// Per-vertex projection scratch: pixel x, pixel y, depth along the camera axis, its inverse.
+    projected: Vec<[f64; 4]>,
+}
+
+impl View {
+    /// An empty binning for images of `k`'s size cut into bands of `band_rows` rows.
+    pub fn new(k: &Intrinsics, band_rows: u32) -> View {
+        assert!(band_rows > 0, "a band has at least one row");
+        assert!(
+            k.width <= u16::MAX as u32 && k.height <= u16::MAX as u32,
+            "images up to 65535 pixels a side"
+        );
+        View {
+            width: k.width,
+            height: k.height,
+            band_rows,
+            bands: (0..k.height.div_ceil(band_rows)).map(|_| Vec::new()).collect(),
+            projected: Vec::new(),
+        }
+    }
+
+    pub fn n_bands(&self) -> usize {
+        self.bands.len()
+    }
+
+    /// Sorts the triangles of the mesh into the bands of the view from `pose` (the buffers of the
+    /// previous view are reused).
+    ///
+    /// The margin: a hit point projects onto its pixel's centre up to the rounding of the pixel
+    /// ray (its f32 origin and direction, about 1e-7 relative) and of the watertight test (a few
+    /// ulps of the sheared coordinates, relative to the distance from the camera). In pixels,
+    /// that is at most a few 1e-7 · f · (1 + distance / depth) · (1 + tan² of the widest pixel
+    /// angle); the margin below takes 1e-5 for those few 1e-7 and adds 0.01 pixel, so a footprint
+    /// is wider than needed by about a hundredth of a pixel and never narrower. A triangle with a
+    /// corner closer to the camera plane than 1e-4 of the scene's distance (projection blows up
+    /// there) is tested by the whole image; one wholly behind the camera cannot be hit (every
+    /// pixel ray goes forward) and is skipped.
+    pub fn bin(&mut self, scene: &Scene, k: &Intrinsics, pose: &Pose) {
+        assert_eq!(
+            (k.width, k.height),
+            (self.width, self.height),
+            "binning sized for this image"
+        );
+        for b in &mut self.bands {
+            b.clear();
+        }
+        let eye = pose.eye();
+        let camera_from_world = DMat3::from_mat4(pose.world_from_camera).transpose();
+        let mut reach = 0.0f64;
+        self.projected.clear();
+        self.projected.extend(scene.positions.iter().map(|p| {
+            let p = p.as_dvec3();
+            reach = reach.max(p.length());
+            let q = camera_from_world * (p - eye);
+            let inv_z = 1.0 / q.z;
+            [k.fx * q.x * inv_z + k.cx, k.fy * q.y * inv_z + k.cy, q.z, inv_z]
+        }));
+        let scale = eye.length() + reach + 1.0;
+        let near = 1e-4 * scale;
+        let (w, h) = (self.width as f64, self.height as f64);
+        let tan2 =
+            ((k.cx.abs().max((w - k.cx).abs())) / k.fx).powi(2) + ((k.cy.abs().max((h - k.cy).abs())) / k.fy).powi(2);
+        let gain = 1e-5 * k.fx.max(k.fy) * (1.0 + tan2);
+        let (last_x, last_y) = (self.width as i32 - 1, self.height as i32 - 1);
+        let whole = (0, last_x, 0, last_y);
+        for (i, tri) in scene.triangles.iter().enumerate() {
+            let [a, b, c] = tri.map(|v| self.projected[v as usize]);
+            let z_min = a[2].min(b[2]).min(c[2]);
+            let z_max = a[2].max(b[2]).max(c[2]);
+            let (x0, x1, y0, y1) = if z_min > near {
+                let m = 0.01 + gain * (1.0 + scale * a[3].max(b[3]).max(c[3]));
+                // Pixel x's centre is x + 0.5: the pixels whose centres lie in [lo − m, hi + m].
+                let (x0, x1) = (a[0].min(b[0]).min(c[0]), a[0].max(b[0]).max(c[0]));
+                let (y0, y1) = (a[1].min(b[1]).min(c[1]), a[1].max(b[1]).max(c[1]));
+                if [x0, x1, y0, y1].iter().any(|u| u.is_nan()) {
+                    // A corner at infinity or NaN: nothing can be said about its pixels.
+                    whole
+                } else {
+                    let x0 = ceil_clamped(x0 - m - 0.5, last_x);
+                    let x1 = floor_clamped(x1 + m - 0.5, last_x);
+                    let y0 = ceil_clamped(y0 - m - 0.5, last_y);
+                    let y1 = floor_clamped(y1 + m - 0.5, last_y);
+                    if x0 > x1 || y0 > y1 {
+                        continue;
+                    }
+                    (x0, x1, y0, y1)
+                }
+            } else if z_max < -near {
+                continue;
+            } else {
+                whole
+            };
+            let f = Footprint {
+                tri: i as u32,
+                x0: x0 as u16,
+                x1: x1 as u16,
+                y0: y0 as u16,
+                y1: y1 as u16,
+            };
+            for band in (f.y0 as u32 / self.band_rows)..=(f.y1 as u32 / self.band_rows) {
+                self.bands[band as usize].push(f);
+            }
+        }
+    }
+}
+
+/// ⌈u⌉ clamped to [0, last + 1], the first pixel of a footprint (past the image when it lies
+/// right of it). NaN is ruled out by the caller. Written out because the portable build has no
+/// rounding instruction and libm's `ceil` was 2% of a bake.
+#[inline(always)]
+fn ceil_clamped(u: f64, last: i32) -> i32 {
+    let u = u.clamp(0.0, last as f64 + 1.0);
+    let i = u as i32;
+    i + ((i as f64) < u) as i32
+}
+
+/// ⌊u⌋ clamped to [−1, last], the last pixel of a footprint (before the image when it lies left
+/// of it), as [`ceil_clamped`].
+#[inline(always)]
+fn floor_clamped(u: f64, last: i32) -> i32 {
+    let u = u.clamp(-1.0, last as f64);
+    let i = u as i32;
+    i - ((i as f64) > u) as i32
+}
+
+/// The first `k` distinct hits of every pixel of one band: what [`RayCaster::hits`]
+/// (super::RayCaster::hits) returns for the pixel's ray with t in (0, ∞).
+#[derive(Default)]
+pub struct BandHits {
+    k: usize,
+    width: usize,
+    hits: Vec<Hit>,
+    count: Vec<u8>,
+    shears: Vec<Shear>,
+}
+
+impl BandHits {
+    /// Traces band `band` of `view` (binned for the same pose as `rays`).
+    pub fn trace(&mut self, view: &View, band: usize, scene: &Scene, rays: &PixelRays, k: usize) {
+        assert!((1..=u8::MAX as usize).contains(&k), "1 to 255 hits per ray");
+        let y0 = band as u32 * view.band_rows;
+        let y1 = (y0 + view.band_rows).min(view.height);
+        let width = view.width as usize;
+        let n = width * (y1 - y0) as usize;
+        self.k = k;
+        self.width = width;
+        self.shears.clear();
+        for y in y0..y1 {
+            for x in 0..view.width {
+                let r = rays.ray(x, y);
+                self.shears.push(traced_ray(r.origin, r.dir).2);
+            }
+        }
+        self.count.clear();
+        self.count.resize(n, 0);
+        let unset = Hit {
+            t: f32::INFINITY,
+            tri: u32::MAX,
+            u: 0.0,
+            v: 0.0,
+        };
+        self.hits.clear();
+        self.hits.resize(n * k, unset);
+        for f in &view.bands[band] {
+            let (fy0, fy1) = ((f.y0 as u32).max(y0), (f.y1 as u32).min(y1 - 1));
+            let corners = &scene.corners[f.tri as usize];
+            for y in fy0..=fy1 {
+                let row = (y - y0) as usize * width;
+                for x in f.x0 as usize..=f.x1 as usize {
+                    let p = row + x;
+                    if let Some((t, u, v)) = intersect_watertight(&self.shears[p], corners, LEAD, f32::INFINITY) {
+                        let hit = Hit {
+                            t: t - LEAD,
+                            tri: scene.tri_id[f.tri as usize],
+                            u,
+                            v,
+                        };
+                        let list = &mut self.hits[p * k..(p + 1) * k];
+                        insert_distinct_fixed(list, &mut self.count[p], hit);
+                    }
+                }
+            }
+        }
+    }
+
+    /// The hits of pixel x of the band's row `row` (0 for its first), closest first.
+    #[inline]
+    pub fn pixel(&self, row: usize, x: usize) -> &[Hit] {
+        let p = row * self.width + x;
+        &self.hits[p * self.k..p * self.k + self.count[p] as usize]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geom::DVec3;
+    use crate::raycast::{BvhPreset, RayCaster};
+
+    fn check(positions: &[Vec3], triangles: &[[u32; 3]], k_hits: usize, poses: &[Pose], intr: &Intrinsics) {
+        let caster = RayCaster::build(positions, triangles, BvhPreset::MediumBuild);
+        let mut view = View::new(intr, 5);
+        let mut band = BandHits::default();
+        let mut expected = Vec::new();
+        let mut n_hit = 0;
+        let scene = Scene::new(positions, triangles);
+        for pose in poses {
+            view.bin(&scene, intr, pose);
+            let rays = PixelRays::new(intr, pose);
+            for b in 0..view.n_bands() {
+                band.trace(&view, b, &scene, &rays, k_hits);
+                for row in 0..5usize {
+                    let y = b as u32 * 5 + row as u32;
+                    if y >= intr.height {
+                        break;
+                    }
+                    for x in 0..intr.width {
+                        let r = rays.ray(x, y);
+                        caster.hits(r.origin, r.dir, f32::INFINITY, k_hits.max(2), &mut expected);
+                        expected.truncate(k_hits);
+                        let got = band.pixel(row, x as usize);
+                        assert_eq!(got, &expected[..], "pixel ({x}, {y})");
+                        n_hit += !got.is_empty() as usize;
+                    }
+                }
+            }
+        }
+        assert!(n_hit > 0, "the views see the mesh");
+    }
+
+    #[test]
+    fn the_camera_kernel_finds_the_ray_casters_hits_from_outside_and_inside() {
+        let (p, t) = crate::raycast::tests::sphere(24, 48);
+        let intr = Intrinsics::from_fov(33, 21, 60.0);
+        let poses = [
+            Pose::look_at(DVec3::new(0.3, 0.4, 3.0), DVec3::ZERO, DVec3::Y),
+            Pose::look_at(DVec3::new(2.0, -1.0, 0.5), DVec3::new(0.1, 0.0, 0.0), DVec3::Y),
+            // Inside the sphere: every triangle straddles or faces the camera plane somewhere.
+            Pose::look_at(DVec3::new(0.1, 0.2, 0.0), DVec3::new(1.0, 0.0, 0.0), DVec3::Y),
+            // On the sphere's surface, so triangles pass through the camera plane.
+            Pose::look_at(DVec3::new(0.0, 0.0, 1.0), DVec3::new(0.0, 0.0, 0.0), DVec3::Y),
+        ];
+        check(&p, &t, 4, &poses, &intr);
+        check(&p, &t, 2, &poses, &intr);
+    }
+}
