@@ -586,12 +586,12 @@ fn cmd_inspect(path: &Path) -> Result<()> {
     for s in &rec.shards {
         let p = path.join(&s.file);
         let mut reader = shard::ShardReader::open(&p)?;
-        let recorded = reader.metadata.get("data_sha256").cloned().unwrap_or_default();
-        if recorded != s.data_sha256 {
+        let recorded = reader.recorded_checksum().to_string();
+        if recorded != s.data_blake3 {
             bail!(
                 "{}: data checksum {recorded} does not match scene.json's {}",
                 p.display(),
-                s.data_sha256
+                s.data_blake3
             );
         }
         reader.verify()?;

@@ -3,7 +3,10 @@
 //! documented in `docs/shard-format.md`; [`FORMAT_VERSION`] changes whenever they do.
 //!
 //! The writer lays tensors out contiguously in the order given, 8-byte aligned header, and records
-//! the sha256 of the data section in the metadata so a reader can detect corruption.
+//! the BLAKE3 hash of the data section in the metadata so a reader can detect corruption. Shards
+//! of format 1 recorded a sha256 instead; the reader still verifies those. (sha256 in software
+//! was a third of a bake's time on this project's machine, which has no SHA extensions; BLAKE3
+//! runs at several GB/s on one core.)
 
 use std::collections::BTreeMap;
 use std::io::{Read, Seek, SeekFrom, Write};
@@ -11,7 +14,11 @@ use std::path::{Path, PathBuf};
 
 use sha2::{Digest, Sha256};
 
-pub const FORMAT_VERSION: &str = "mesh2nerf-shard/1";
+pub const FORMAT_VERSION: &str = "mesh2nerf-shard/2";
+/// The metadata key of the data section's checksum in the current format.
+pub const CHECKSUM_KEY: &str = "data_blake3";
+/// Format 1: the same layout, with the data section's sha256 under `data_sha256`.
+const FORMAT_V1: &str = "mesh2nerf-shard/1";
 /// Largest header a reader accepts (safetensors' own limit is 100 MB).
 const MAX_HEADER: u64 = 100 << 20;
 
@@ -118,10 +125,10 @@ impl Tensor {
 }
 
 /// The safetensors header (length prefix included) for `tensors` and `metadata`, and the data
-/// section's sha256, which the header records. A pure function of the arguments (metadata is a
+/// section's BLAKE3 hash, which the header records. A pure function of the arguments (metadata is a
 /// sorted map; tensors keep the given order).
 pub fn encode_header(tensors: &[Tensor], metadata: BTreeMap<String, String>) -> (Vec<u8>, String) {
-    let mut hasher = Sha256::new();
+    let mut hasher = blake3::Hasher::new();
     for t in tensors {
         assert_eq!(
             t.data.len(),
@@ -131,9 +138,9 @@ pub fn encode_header(tensors: &[Tensor], metadata: BTreeMap<String, String>) -> 
         );
         hasher.update(&t.data);
     }
-    let data_sha256 = hex(&hasher.finalize());
+    let checksum = hasher.finalize().to_hex().to_string();
     let sizes: Vec<usize> = tensors.iter().map(|t| t.data.len()).collect();
-    (header_bytes(tensors, &sizes, metadata, &data_sha256), data_sha256)
+    (header_bytes(tensors, &sizes, metadata, &checksum), checksum)
 }
 
 /// The length-prefixed JSON header for tensors of the given byte sizes.
@@ -141,9 +148,9 @@ fn header_bytes(
     tensors: &[Tensor],
     sizes: &[usize],
     mut metadata: BTreeMap<String, String>,
-    data_sha256: &str,
+    checksum: &str,
 ) -> Vec<u8> {
-    metadata.insert("data_sha256".into(), data_sha256.to_string());
+    metadata.insert(CHECKSUM_KEY.into(), checksum.to_string());
     metadata.insert("format".into(), FORMAT_VERSION.into());
     let mut header = serde_json::Map::new();
     header.insert(
@@ -171,13 +178,11 @@ fn header_bytes(
 }
 
 /// A tensor whose bytes are produced on demand, chunk by chunk, so a shard can be written
-/// without ever holding its data in one buffer (the writer asks twice: once to hash, once to
-/// write, and the chunks must be the same both times).
+/// without ever holding its data in one buffer.
 pub struct TensorSource<'a> {
     pub name: String,
     pub dtype: Dtype,
     pub shape: Vec<usize>,
-    #[allow(clippy::type_complexity)]
     pub chunks: Box<dyn Fn(&mut dyn FnMut(&[u8])) + Sync + 'a>,
 }
 
@@ -187,21 +192,41 @@ impl TensorSource<'_> {
     }
 }
 
-/// Writes a shard from streamed tensors; returns its size and data sha256. The bytes are
+/// Writes a shard from streamed tensors; returns its size and data checksum. The bytes are
 /// identical to [`encode`] of the same tensors. Not synced: callers publish folders atomically.
+///
+/// One pass: the header goes first with a placeholder checksum of the right length, the data
+/// is hashed as it is written, and the header is rewritten in place at the end (the checksum
+/// is fixed-length hex, so the header's length cannot change).
 pub fn write_streamed(
     path: &Path,
     tensors: &[TensorSource],
     metadata: BTreeMap<String, String>,
 ) -> std::io::Result<(u64, String)> {
-    // Pass 1: hash and check sizes, to write the header (which records the hash) first.
-    let mut hasher = Sha256::new();
-    let mut layout = Vec::with_capacity(tensors.len());
+    let layout: Vec<Tensor> = tensors
+        .iter()
+        .map(|t| Tensor {
+            name: t.name.clone(),
+            dtype: t.dtype,
+            shape: t.shape.clone(),
+            data: Vec::new(),
+        })
+        .collect();
+    let sizes: Vec<usize> = tensors.iter().map(TensorSource::n_bytes).collect();
+    let placeholder = "0".repeat(2 * blake3::OUT_LEN);
+    let header = header_bytes(&layout, &sizes, metadata.clone(), &placeholder);
+    let mut f = std::io::BufWriter::with_capacity(1 << 20, std::fs::File::create(path)?);
+    f.write_all(&header)?;
+    let mut hasher = blake3::Hasher::new();
+    let mut result = Ok(());
     for t in tensors {
         let mut n = 0usize;
         (t.chunks)(&mut |b| {
             hasher.update(b);
             n += b.len();
+            if result.is_ok() {
+                result = f.write_all(b);
+            }
         });
         assert_eq!(
             n,
@@ -210,30 +235,15 @@ pub fn write_streamed(
             t.name,
             t.shape
         );
-        layout.push(Tensor {
-            name: t.name.clone(),
-            dtype: t.dtype,
-            shape: t.shape.clone(),
-            data: Vec::new(),
-        });
-    }
-    let data_sha256 = hex(&hasher.finalize());
-    let sizes: Vec<usize> = tensors.iter().map(TensorSource::n_bytes).collect();
-    let header = header_bytes(&layout, &sizes, metadata, &data_sha256);
-    // Pass 2: write.
-    let mut f = std::io::BufWriter::with_capacity(1 << 20, std::fs::File::create(path)?);
-    f.write_all(&header)?;
-    let mut result = Ok(());
-    for t in tensors {
-        (t.chunks)(&mut |b| {
-            if result.is_ok() {
-                result = f.write_all(b);
-            }
-        });
     }
     result?;
-    f.flush()?;
-    Ok((header.len() as u64 + sizes.iter().sum::<usize>() as u64, data_sha256))
+    let checksum = hasher.finalize().to_hex().to_string();
+    let final_header = header_bytes(&layout, &sizes, metadata, &checksum);
+    assert_eq!(final_header.len(), header.len(), "the checksum is fixed-length");
+    let mut file = f.into_inner().map_err(|e| e.into_error())?;
+    file.seek(SeekFrom::Start(0))?;
+    file.write_all(&final_header)?;
+    Ok((header.len() as u64 + sizes.iter().sum::<usize>() as u64, checksum))
 }
 
 /// The whole file in memory: the reference the streamed writer is tested against.
@@ -356,10 +366,10 @@ impl ShardReader {
             );
         }
         match metadata.get("format") {
-            Some(f) if f == FORMAT_VERSION => {}
+            Some(f) if f == FORMAT_VERSION || f == FORMAT_V1 => {}
             other => {
                 return Err(corrupt(format!(
-                    "format is {other:?}, this reader understands {FORMAT_VERSION}"
+                    "format is {other:?}, this reader understands {FORMAT_VERSION} and {FORMAT_V1}"
                 )))
             }
         }
@@ -436,24 +446,43 @@ impl ShardReader {
             .collect())
     }
 
-    /// Recomputes the data section's sha256 and compares it with the metadata's.
+    /// The data section's checksum as the metadata records it (BLAKE3; sha256 in format 1).
+    pub fn recorded_checksum(&self) -> &str {
+        let key = if self.is_v1() { "data_sha256" } else { CHECKSUM_KEY };
+        self.metadata.get(key).map_or("", String::as_str)
+    }
+
+    fn is_v1(&self) -> bool {
+        self.metadata.get("format").is_some_and(|f| f == FORMAT_V1)
+    }
+
+    /// Recomputes the data section's checksum and compares it with the metadata's.
     pub fn verify(&mut self) -> Result<(), ShardError> {
-        let expected = self.metadata.get("data_sha256").cloned().unwrap_or_default();
+        let expected = self.recorded_checksum().to_string();
         let io = |source| ShardError::Io {
             path: self.path.clone(),
             source,
         };
         self.file.seek(SeekFrom::Start(self.data_start)).map_err(io)?;
-        let mut h = Sha256::new();
+        let (mut sha, mut b3) = (Sha256::new(), blake3::Hasher::new());
+        let v1 = self.is_v1();
         let mut buf = vec![0u8; 1 << 20];
         loop {
             let n = self.file.read(&mut buf).map_err(io)?;
             if n == 0 {
                 break;
             }
-            h.update(&buf[..n]);
+            if v1 {
+                sha.update(&buf[..n]);
+            } else {
+                b3.update(&buf[..n]);
+            }
         }
-        let got = hex(&h.finalize());
+        let got = if v1 {
+            hex(&sha.finalize())
+        } else {
+            b3.finalize().to_hex().to_string()
+        };
         if got != expected {
             return Err(ShardError::Corrupt {
                 path: self.path.clone(),
@@ -509,7 +538,11 @@ mod tests {
         assert_eq!(r.read_u32("c").unwrap(), vec![7, 8, 9]);
         assert_eq!(r.read_rows_raw("a", 1, 1).unwrap().len(), 12);
         assert_eq!(r.metadata["k"], "v");
-        assert_eq!(r.metadata["data_sha256"], data_sha);
+        assert_eq!(r.metadata[CHECKSUM_KEY], data_sha);
+        assert_eq!(
+            data_sha,
+            blake3::hash(&bytes[r.data_start as usize..]).to_hex().as_str()
+        );
         assert!(matches!(r.info("zz"), Err(ShardError::Missing { .. })));
         // Flip one data byte: the checksum catches it.
         let mut bad = bytes.clone();
@@ -518,6 +551,33 @@ mod tests {
         std::fs::write(&p, &bad).unwrap();
         let e = ShardReader::open(&p).unwrap().verify().unwrap_err().to_string();
         assert!(e.contains("s.safetensors") && e.contains("checksum"), "{e}");
+        // A format-1 shard (sha256 under data_sha256) still opens and verifies, and its
+        // checksum still catches a flipped byte.
+        let data = &bytes[r.data_start as usize..];
+        let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+        let mut header: serde_json::Map<String, serde_json::Value> = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+        let meta = header["__metadata__"].as_object_mut().unwrap();
+        meta.remove(CHECKSUM_KEY);
+        meta.insert("format".into(), FORMAT_V1.into());
+        meta.insert("data_sha256".into(), hex(&Sha256::digest(data)).into());
+        let mut json = serde_json::to_vec(&header).unwrap();
+        while json.len() % 8 != 0 {
+            json.push(b' ');
+        }
+        let mut v1 = (json.len() as u64).to_le_bytes().to_vec();
+        v1.extend_from_slice(&json);
+        v1.extend_from_slice(data);
+        let p1 = dir.path().join("v1.safetensors");
+        std::fs::write(&p1, &v1).unwrap();
+        let mut r1 = ShardReader::open(&p1).unwrap();
+        r1.verify().unwrap();
+        assert_eq!(r1.recorded_checksum(), hex(&Sha256::digest(data)));
+        assert_eq!(r1.read_u32("c").unwrap(), vec![7, 8, 9]);
+        let last = v1.len() - 1;
+        v1[last] ^= 1;
+        std::fs::write(&p1, &v1).unwrap();
+        let e = ShardReader::open(&p1).unwrap().verify().unwrap_err().to_string();
+        assert!(e.contains("v1.safetensors") && e.contains("checksum"), "{e}");
         // Truncate: the header no longer fits.
         std::fs::write(&p, &bytes[..bytes.len() - 5]).unwrap();
         let e = ShardReader::open(&p).err().unwrap().to_string();

@@ -4,7 +4,7 @@
 
 mod common;
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use common::*;
@@ -272,7 +272,7 @@ fn killed_bakes_leave_no_partial_scene_and_a_rerun_completes_it_exactly() {
                 serde_json::from_slice(&std::fs::read(entry.path().join("scene.json")).unwrap()).unwrap();
             for s in &rec.shards {
                 let mut r = ShardReader::open(&entry.path().join(&s.file)).unwrap();
-                assert_eq!(r.metadata["data_sha256"], s.data_sha256);
+                assert_eq!(r.metadata["data_blake3"], s.data_blake3);
                 r.verify().unwrap();
             }
         }
@@ -572,4 +572,45 @@ fn inspect_reports_a_corrupt_shard() {
         "{}",
         stderr(&o)
     );
+}
+
+/// `--hits camera` (the default: each triangle tests the pixels it projects onto) and `--hits
+/// bvh` (a K-hit query per ray) bake the same files, byte for byte, on real textured meshes with
+/// the Blender fixtures' cameras (2 threads, so tiles of several views interleave).
+#[test]
+fn both_hit_kernels_bake_identical_files() {
+    let dir = tempfile::tempdir().unwrap();
+    for (name, rel) in [
+        (
+            "milk-truck-glb",
+            "khronos-CesiumMilkTruck/glTF-Binary/CesiumMilkTruck.glb",
+        ),
+        ("kenney-sedan", "kenney-car-kit/obj/sedan.obj"),
+    ] {
+        let mesh = shared_meshes().join(rel);
+        let cams = repo().join("tests/fixtures/blender").join(name).join("cameras.json");
+        let outs: Vec<PathBuf> = ["camera", "bvh"]
+            .iter()
+            .map(|kernel| {
+                let out = dir.path().join(format!("{name}-{kernel}"));
+                let o = run(&[
+                    "bake",
+                    "--mesh",
+                    mesh.to_str().unwrap(),
+                    "--cameras",
+                    cams.to_str().unwrap(),
+                    "--out",
+                    out.to_str().unwrap(),
+                    "--threads",
+                    "2",
+                    "--quiet",
+                    "--hits",
+                    kernel,
+                ]);
+                assert!(o.status.success(), "{name} --hits {kernel}: {}", stderr(&o));
+                out
+            })
+            .collect();
+        assert_same_output(&outs[0], &outs[1]);
+    }
 }

@@ -150,8 +150,8 @@ pub struct ShardRecord {
     pub n_views: usize,
     pub rays: u64,
     pub bytes: u64,
-    /// sha256 of the shard's data section, as its header records it (`ShardReader::verify`).
-    pub data_sha256: String,
+    /// BLAKE3 hash of the shard's data section, as its header records it (`ShardReader::verify`).
+    pub data_blake3: String,
 }
 
 #[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
@@ -789,7 +789,7 @@ fn write_scene(
         }
         let meta = shard_metadata(ctx, scene, mesh_sha, views.start, views.len());
         let file = format!("shards/shard_{shard_index:04}.safetensors");
-        let (bytes, data_sha256) = shard::write_streamed(&tmp.join(&file), &tensors, meta)
+        let (bytes, data_blake3) = shard::write_streamed(&tmp.join(&file), &tensors, meta)
             .map_err(|e| format!("{}: {e}", tmp.join(&file).display()))?;
         write_s += t1.elapsed().as_secs_f64();
         shards.push(ShardRecord {
@@ -798,7 +798,7 @@ fn write_scene(
             n_views: views.len(),
             rays: n_rays as u64,
             bytes,
-            data_sha256,
+            data_blake3,
         });
         counts.rays += n_rays as u64;
         counts.hit_rays += outs.iter().map(|t| t.n_hit).sum::<u64>();

@@ -1,13 +1,16 @@
 """Reads a mesh2nerf shard with `safetensors.numpy` alone (no project code) and checks it is
-self-consistent: shapes, dtypes, metadata, unit directions, and that the bit-packed
+self-consistent: shapes, dtypes, metadata, the data section's BLAKE3 checksum (the `blake3`
+package, independent of the Rust crate), unit directions, and that the bit-packed
 `sample_alpha` equals |sample_t - hit_t[:, 0]| < thickness / 2 recomputed here.
 Prints one JSON line with what it found; exits non-zero on any inconsistency.
 
 Usage: read_shard.py SHARD.safetensors
 """
 import json
+import struct
 import sys
 
+import blake3
 import numpy as np
 from safetensors import safe_open
 from safetensors.numpy import load_file
@@ -20,6 +23,14 @@ def ascending_then_inf(hit_t: np.ndarray) -> bool:
     d = np.diff(hit_t, axis=1)
     both = finite[:, :-1] & finite[:, 1:]
     return bool(padded_after and np.all(d[both] > 0) and np.all(np.isposinf(hit_t[~finite])))
+
+
+def data_blake3(path: str) -> str:
+    """BLAKE3 of everything after the safetensors header (the 8-byte length and the JSON)."""
+    with open(path, "rb") as f:
+        (n,) = struct.unpack("<Q", f.read(8))
+        f.seek(8 + n)
+        return blake3.blake3(f.read()).hexdigest()
 
 
 def main() -> None:
@@ -39,7 +50,8 @@ def main() -> None:
         "sample_alpha": (tensors["sample_alpha"].shape == (r, (s + 7) // 8), tensors["sample_alpha"].dtype == np.uint8),
         "unit_dirs": (bool(np.allclose(np.linalg.norm(tensors["dirs"], axis=1), 1.0, atol=1e-5)),),
         "ascending_hits": (ascending_then_inf(tensors["hit_t"]),),
-        "format": (meta["format"] == "mesh2nerf-shard/1",),
+        "format": (meta["format"] == "mesh2nerf-shard/2",),
+        "checksum": (data_blake3(path) == meta.get("data_blake3"),),
     }
     alpha = np.unpackbits(tensors["sample_alpha"], axis=1, bitorder="little")[:, :s].astype(bool)
     result = {"rays": int(r), "samples": int(s), "max_hits": int(k), "alpha_fraction": float(alpha.mean())}
