@@ -88,7 +88,7 @@ fn morton3(x: u32, y: u32, z: u32) -> u32 {
 }
 
 /// A triangle's pixel rectangle, inclusive, clipped to the image.
-#[derive(Clone, Copy, Debug)]
+#[derive(Clone, Copy, Debug, Default)]
 struct Footprint {
     /// The triangle's index in the [`Scene`]'s order.
     tri: u32,
@@ -108,6 +108,8 @@ pub struct View {
     bands: Vec<Vec<Footprint>>,
     /// Per-vertex projection scratch: pixel x, pixel y, depth along the camera axis, its inverse.
     projected: Vec<[f64; 4]>,
+    /// The footprints of the triangles that cover a pixel, before they go into bands.
+    scratch: Vec<Footprint>,
 }
 
 impl View {
@@ -124,6 +126,7 @@ impl View {
             band_rows,
             bands: (0..k.height.div_ceil(band_rows)).map(|_| Vec::new()).collect(),
             projected: Vec::new(),
+            scratch: Vec::new(),
         }
     }
 
@@ -170,54 +173,62 @@ impl View {
             ((k.cx.abs().max((w - k.cx).abs())) / k.fx).powi(2) + ((k.cy.abs().max((h - k.cy).abs())) / k.fy).powi(2);
         let gain = 1e-5 * k.fx.max(k.fy) * (1.0 + tan2);
         let (last_x, last_y) = (self.width as i32 - 1, self.height as i32 - 1);
-        let whole = (0, last_x, 0, last_y);
+        let (max_x, max_y) = (last_x as f64, last_y as f64);
+        // Pass 1, branch-light: most triangles of a dense mesh cover no pixel centre, and a
+        // branch on that is a coin flip the predictor loses; every triangle writes its
+        // footprint and the write position advances only for those that cover a pixel.
+        self.scratch.clear();
+        self.scratch.resize(scene.triangles.len(), Footprint::default());
+        let mut n = 0usize;
+        let lt = |a: f64, b: f64| if a < b { a } else { b };
+        let gt = |a: f64, b: f64| if a > b { a } else { b };
         for (i, tri) in scene.triangles.iter().enumerate() {
             let [a, b, c] = tri.map(|v| self.projected[v as usize]);
-            let z_min = a[2].min(b[2]).min(c[2]);
-            let z_max = a[2].max(b[2]).max(c[2]);
-            let (x0, x1, y0, y1) = if z_min > near {
-                let m = 0.01 + gain * (1.0 + scale * a[3].max(b[3]).max(c[3]));
-                // Pixel x's centre is x + 0.5: the pixels whose centres lie in [lo − m, hi + m].
-                let (x0, x1) = (a[0].min(b[0]).min(c[0]), a[0].max(b[0]).max(c[0]));
-                let (y0, y1) = (a[1].min(b[1]).min(c[1]), a[1].max(b[1]).max(c[1]));
-                if [x0, x1, y0, y1].iter().any(|u| u.is_nan()) {
-                    // A corner at infinity or NaN: nothing can be said about its pixels.
-                    whole
-                } else {
-                    let x0 = ceil_clamped(x0 - m - 0.5, last_x);
-                    let x1 = floor_clamped(x1 + m - 0.5, last_x);
-                    let y0 = ceil_clamped(y0 - m - 0.5, last_y);
-                    let y1 = floor_clamped(y1 + m - 0.5, last_y);
-                    if x0 > x1 || y0 > y1 {
-                        continue;
-                    }
-                    (x0, x1, y0, y1)
-                }
-            } else if z_max < -near {
-                continue;
-            } else {
-                whole
-            };
-            let f = Footprint {
+            let z_min = lt(lt(a[2], b[2]), c[2]);
+            let z_max = gt(gt(a[2], b[2]), c[2]);
+            let m = 0.01 + gain * (1.0 + scale * gt(gt(a[3], b[3]), c[3]));
+            // Pixel x's centre is x + 0.5: the pixels whose centres lie in [lo − m, hi + m].
+            let x_lo = lt(lt(a[0], b[0]), c[0]) - m - 0.5;
+            let x_hi = gt(gt(a[0], b[0]), c[0]) + m - 0.5;
+            let y_lo = lt(lt(a[1], b[1]), c[1]) - m - 0.5;
+            let y_hi = gt(gt(a[1], b[1]), c[1]) + m - 0.5;
+            let (mut x0, mut x1) = (ceil_clamped(x_lo, max_x), floor_clamped(x_hi, max_x));
+            let (mut y0, mut y1) = (ceil_clamped(y_lo, max_y), floor_clamped(y_hi, max_y));
+            // A corner at infinity or NaN says nothing about the triangle's pixels, and a
+            // triangle that reaches the camera plane has no bounded projection: both are tested
+            // by the whole image. One wholly behind the camera cannot be hit.
+            let unbounded = !(z_min > near) || !(x_lo - x_hi + y_lo - y_hi).is_finite();
+            if unbounded {
+                (x0, x1, y0, y1) = (0, last_x, 0, last_y);
+            }
+            let covers = (x0 <= x1) & (y0 <= y1) & !(z_max < -near);
+            self.scratch[n] = Footprint {
                 tri: i as u32,
                 x0: x0 as u16,
                 x1: x1 as u16,
                 y0: y0 as u16,
                 y1: y1 as u16,
             };
-            for band in (f.y0 as u32 / self.band_rows)..=(f.y1 as u32 / self.band_rows) {
-                self.bands[band as usize].push(f);
+            n += covers as usize;
+        }
+        // Pass 2: into the bands each footprint reaches.
+        for f in &self.scratch[..n] {
+            let (first, last) = (f.y0 as u32 / self.band_rows, f.y1 as u32 / self.band_rows);
+            self.bands[first as usize].push(*f);
+            for band in first + 1..=last {
+                self.bands[band as usize].push(*f);
             }
         }
     }
 }
 
 /// ⌈u⌉ clamped to [0, last + 1], the first pixel of a footprint (past the image when it lies
-/// right of it). NaN is ruled out by the caller. Written out because the portable build has no
-/// rounding instruction and libm's `ceil` was 2% of a bake.
+/// right of it; NaN gives 0, and the caller treats a NaN corner separately). Written out
+/// because the portable build has no rounding instruction and libm's `ceil` was 2% of a bake.
 #[inline(always)]
-fn ceil_clamped(u: f64, last: i32) -> i32 {
-    let u = u.clamp(0.0, last as f64 + 1.0);
+fn ceil_clamped(u: f64, last: f64) -> i32 {
+    let u = if u > 0.0 { u } else { 0.0 };
+    let u = if u < last + 1.0 { u } else { last + 1.0 };
     let i = u as i32;
     i + ((i as f64) < u) as i32
 }
@@ -225,8 +236,9 @@ fn ceil_clamped(u: f64, last: i32) -> i32 {
 /// ⌊u⌋ clamped to [−1, last], the last pixel of a footprint (before the image when it lies left
 /// of it), as [`ceil_clamped`].
 #[inline(always)]
-fn floor_clamped(u: f64, last: i32) -> i32 {
-    let u = u.clamp(-1.0, last as f64);
+fn floor_clamped(u: f64, last: f64) -> i32 {
+    let u = if u > -1.0 { u } else { -1.0 };
+    let u = if u < last { u } else { last };
     let i = u as i32;
     i - ((i as f64) > u) as i32
 }
