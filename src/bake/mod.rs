@@ -306,6 +306,12 @@ struct SceneCtx<'a> {
     scene_key: u64,
 }
 
+thread_local! {
+    /// Each worker's camera-kernel scratch (one tile's hits and ray shears), kept across tiles,
+    /// shards and scenes.
+    static BAND_SCRATCH: std::cell::RefCell<pinhole::BandHits> = Default::default();
+}
+
 /// What one tile of rows of one view produced, struct-of-arrays in ray order.
 #[derive(Default)]
 struct TileOut {
@@ -318,8 +324,6 @@ struct TileOut {
     alpha: Vec<u8>,
     sample_t: Vec<f32>,
     n_hit: u64,
-    /// The camera kernel's hits of the tile's pixels.
-    band: pinhole::BandHits,
 }
 
 impl TileOut {
@@ -344,8 +348,17 @@ impl SceneCtx<'_> {
     /// Traces rows [y0, y1) of `view`: hits, shading, samples and alphas of every pixel.
     /// `out` is cleared first and keeps its capacity, so buffers recycled from the previous shard
     /// are filled without fresh page faults. `bins` is the view binned for the camera kernel
-    /// (`None` for the BVH kernel); the rows are one of its bands.
-    fn trace_tile(&self, view: usize, y0: u32, y1: u32, bins: Option<&pinhole::View>, out: &mut TileOut) {
+    /// (`None` for the BVH kernel); the rows are one of its bands, traced into `band` (a
+    /// worker's scratch, reused from tile to tile: one per tile was 32 MB touched per shard).
+    fn trace_tile(
+        &self,
+        view: usize,
+        y0: u32,
+        y1: u32,
+        bins: Option<&pinhole::View>,
+        band: &mut pinhole::BandHits,
+        out: &mut TileOut,
+    ) {
         let c = self.config;
         let kmax = c.max_hits as usize;
         let n_samples = c.schedule.n_samples();
@@ -360,12 +373,9 @@ impl SceneCtx<'_> {
         let mut samples: Vec<f32> = Vec::with_capacity(n_samples);
         if self.hits == HitKernel::Camera {
             let bins = bins.expect("the camera kernel bins every view first");
-            let band = (y0 / TILE_ROWS) as usize;
             debug_assert_eq!(y0 % TILE_ROWS, 0, "tiles are the binning's bands");
             // K = 1 asks for the closest hit, which the camera kernel finds as a list of one.
-            let mut band_hits = std::mem::take(&mut out.band);
-            band_hits.trace(bins, band, &self.scene, &rays, kmax);
-            out.band = band_hits;
+            band.trace(bins, (y0 / TILE_ROWS) as usize, &self.scene, &rays, kmax);
         }
         for y in y0..y1 {
             for x in 0..self.k.width {
@@ -374,7 +384,7 @@ impl SceneCtx<'_> {
                 match self.hits {
                     HitKernel::Camera => {
                         hits.clear();
-                        hits.extend_from_slice(out.band.pixel((y - y0) as usize, x as usize));
+                        hits.extend_from_slice(band.pixel((y - y0) as usize, x as usize));
                     }
                     HitKernel::Bvh => self.caster.hits(ray.origin, ray.dir, f32::INFINITY, kmax, &mut hits),
                 }
@@ -697,7 +707,7 @@ fn write_scene(
         outs.resize_with(tiles.len(), TileOut::default);
         let bins = &bins;
         outs.par_iter_mut().zip(tiles.par_iter()).for_each(|(o, &(v, y0, y1))| {
-            ctx.trace_tile(v, y0, y1, bins.get(v - first_view), o);
+            BAND_SCRATCH.with_borrow_mut(|band| ctx.trace_tile(v, y0, y1, bins.get(v - first_view), band, o));
             progress.rays_done(((y1 - y0) * k.width) as u64);
         });
         trace_s += t0.elapsed().as_secs_f64();

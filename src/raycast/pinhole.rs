@@ -96,6 +96,8 @@ struct Footprint {
     x1: u16,
     y0: u16,
     y1: u16,
+    /// The margin in pixels, or −1 for a triangle tested by the whole image.
+    margin: f32,
 }
 
 /// One view's triangles sorted into bands of image rows: a triangle is listed in every band its
@@ -198,8 +200,10 @@ impl View {
             // triangle that reaches the camera plane has no bounded projection: both are tested
             // by the whole image. One wholly behind the camera cannot be hit.
             let unbounded = !(z_min > near) || !(x_lo - x_hi + y_lo - y_hi).is_finite();
+            let mut margin = m as f32;
             if unbounded {
                 (x0, x1, y0, y1) = (0, last_x, 0, last_y);
+                margin = -1.0;
             }
             let covers = (x0 <= x1) & (y0 <= y1) & !(z_max < -near);
             self.scratch[n] = Footprint {
@@ -208,6 +212,7 @@ impl View {
                 x1: x1 as u16,
                 y0: y0 as u16,
                 y1: y1 as u16,
+                margin,
             };
             n += covers as usize;
         }
@@ -241,6 +246,33 @@ fn floor_clamped(u: f64, last: f64) -> i32 {
     let u = if u < last { u } else { last };
     let i = u as i32;
     i - ((i as f64) > u) as i32
+}
+
+/// The x-range, widened by `m`, of the points of the projected triangle (corners' pixel x, y
+/// first) within `m` of the line at height `yc`: the triangle clipped to the strip
+/// [yc − m, yc + m], whose extreme x lie at corners inside the strip or where edges cross its
+/// borders. An empty strip gives (∞, −∞).
+#[inline]
+fn span(p: &[[f64; 4]; 3], yc: f64, m: f64) -> (f64, f64) {
+    let (ylo, yhi) = (yc - m, yc + m);
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    let mut take = |x: f64| {
+        lo = lo.min(x);
+        hi = hi.max(x);
+    };
+    for i in 0..3 {
+        let (a, b) = (p[i], p[(i + 1) % 3]);
+        if a[1] >= ylo && a[1] <= yhi {
+            take(a[0]);
+        }
+        // Where the edge crosses each border of the strip (strictly between its ends).
+        for yb in [ylo, yhi] {
+            if (a[1] < yb) != (b[1] < yb) {
+                take(a[0] + (yb - a[1]) * (b[0] - a[0]) / (b[1] - a[1]));
+            }
+        }
+    }
+    (lo - m, hi + m)
 }
 
 /// The first `k` distinct hits of every pixel of one band: what [`RayCaster::hits`]
@@ -284,9 +316,23 @@ impl BandHits {
         for f in &view.bands[band] {
             let (fy0, fy1) = ((f.y0 as u32).max(y0), (f.y1 as u32).min(y1 - 1));
             let corners = &scene.corners[f.tri as usize];
+            // A footprint three pixels wide or more is cut row by row to the triangle's span
+            // (a thin diagonal triangle covers a small part of its rectangle); smaller ones
+            // are cheaper to test whole.
+            let spans = f.margin >= 0.0 && f.x1 - f.x0 >= 2;
+            let projected = match spans {
+                true => scene.triangles[f.tri as usize].map(|v| view.projected[v as usize]),
+                false => [[0.0; 4]; 3],
+            };
             for y in fy0..=fy1 {
                 let row = (y - y0) as usize * width;
-                for x in f.x0 as usize..=f.x1 as usize {
+                let (mut sx0, mut sx1) = (f.x0 as i32, f.x1 as i32);
+                if spans {
+                    let (lo, hi) = span(&projected, y as f64 + 0.5, f.margin as f64);
+                    sx0 = sx0.max(ceil_clamped(lo - 0.5, f.x1 as f64));
+                    sx1 = sx1.min(floor_clamped(hi - 0.5, f.x1 as f64));
+                }
+                for x in sx0.max(0) as usize..(sx1 + 1).max(0) as usize {
                     let p = row + x;
                     if let Some((t, u, v)) = intersect_watertight(&self.shears[p], corners, LEAD, f32::INFINITY) {
                         let hit = Hit {
