@@ -298,9 +298,7 @@ struct SceneCtx<'a> {
     config: &'a SceneConfig,
     k: Intrinsics,
     poses: &'a [Pose],
-    caster: &'a RayCaster,
-    hits: HitKernel,
-    scene: pinhole::Scene,
+    hits: HitFinder,
     shader: SurfaceShader<'a>,
     cube: Aabb,
     scene_key: u64,
@@ -310,6 +308,12 @@ thread_local! {
     /// Each worker's camera-kernel scratch (one tile's hits and ray shears), kept across tiles,
     /// shards and scenes.
     static BAND_SCRATCH: std::cell::RefCell<pinhole::BandHits> = Default::default();
+}
+
+/// A scene's hit kernel with what it searches: the camera kernel's sorted triangles, or a BVH.
+enum HitFinder {
+    Camera(pinhole::Scene),
+    Bvh(RayCaster),
 }
 
 /// What one tile of rows of one view produced, struct-of-arrays in ray order.
@@ -371,22 +375,22 @@ impl SceneCtx<'_> {
         let mut hits: Vec<Hit> = Vec::with_capacity(2 * kmax);
         let mut t_hits: Vec<f32> = Vec::with_capacity(kmax);
         let mut samples: Vec<f32> = Vec::with_capacity(n_samples);
-        if self.hits == HitKernel::Camera {
+        if let HitFinder::Camera(scene) = &self.hits {
             let bins = bins.expect("the camera kernel bins every view first");
             debug_assert_eq!(y0 % TILE_ROWS, 0, "tiles are the binning's bands");
             // K = 1 asks for the closest hit, which the camera kernel finds as a list of one.
-            band.trace(bins, (y0 / TILE_ROWS) as usize, &self.scene, &rays, kmax);
+            band.trace(bins, (y0 / TILE_ROWS) as usize, scene, &rays, kmax);
         }
         for y in y0..y1 {
             for x in 0..self.k.width {
                 // 1. The pixel's ray and every hit along it, closest first.
                 let ray = rays.ray(x, y);
-                match self.hits {
-                    HitKernel::Camera => {
+                match &self.hits {
+                    HitFinder::Camera(_) => {
                         hits.clear();
                         hits.extend_from_slice(band.pixel((y - y0) as usize, x as usize));
                     }
-                    HitKernel::Bvh => self.caster.hits(ray.origin, ray.dir, f32::INFINITY, kmax, &mut hits),
+                    HitFinder::Bvh(caster) => caster.hits(ray.origin, ray.dir, f32::INFINITY, kmax, &mut hits),
                 }
                 t_hits.clear();
                 t_hits.extend(hits.iter().map(|h| h.t));
@@ -499,14 +503,20 @@ fn bake_scene(
     let normalisation = mesh.normalise(scene.config.normalisation).map_err(|e| e.to_string())?;
     let load_s = t_start.elapsed().as_secs_f64();
 
-    // BVH, built on one thread so its layout (and so tie-breaking between equal hits) never
-    // depends on the thread count.
+    // What the hit kernel searches (timed as `bvh_s`): the camera kernel's sorted triangles, or
+    // the BVH, built on one thread so its layout (and so tie-breaking between equal hits) never
+    // depends on the thread count. The camera kernel needs no BVH.
     let t_bvh = Instant::now();
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(1)
-        .build()
-        .map_err(|e| e.to_string())?;
-    let caster = pool.install(|| RayCaster::build(&mesh.positions, &mesh.triangles, scene.config.bvh));
+    let hits = match opts.hits {
+        HitKernel::Camera => HitFinder::Camera(pinhole::Scene::new(&mesh.positions, &mesh.triangles)),
+        HitKernel::Bvh => {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(1)
+                .build()
+                .map_err(|e| e.to_string())?;
+            HitFinder::Bvh(pool.install(|| RayCaster::build(&mesh.positions, &mesh.triangles, scene.config.bvh)))
+        }
+    };
     let bvh_s = t_bvh.elapsed().as_secs_f64();
 
     let config = &scene.config;
@@ -514,9 +524,7 @@ fn bake_scene(
         config,
         k: config.intrinsics,
         poses: &scene.poses,
-        caster: &caster,
-        hits: opts.hits,
-        scene: pinhole::Scene::new(&mesh.positions, &mesh.triangles),
+        hits,
         shader: SurfaceShader::new(&mesh, config.normals, config.texture_sampling),
         cube: Aabb::cube(config.bound),
         scene_key: name_hash(&scene.name),
@@ -689,10 +697,10 @@ fn write_scene(
         let views = first_view..(first_view + views_per_shard).min(n_views);
         let t0 = Instant::now();
         // 0. For the camera kernel, each view's triangles sorted into its tiles' bands.
-        if ctx.hits == HitKernel::Camera {
+        if let HitFinder::Camera(kernel_scene) = &ctx.hits {
             bins.resize_with(views.len(), || pinhole::View::new(&k, TILE_ROWS));
             bins.par_iter_mut().zip(views.clone()).for_each(|(b, v)| {
-                b.bin(&ctx.scene, &k, &scene.poses[v]);
+                b.bin(kernel_scene, &k, &scene.poses[v]);
             });
         }
         // 1. Trace every tile of the shard's views in parallel; order is kept by collect.
