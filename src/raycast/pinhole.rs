@@ -9,7 +9,7 @@
 //! triangle instead of a full traversal per pixel.
 //!
 //! The footprint is conservative: its rectangle is widened by a margin that bounds the float
-//! error of the rays and of the test (see [`View::new`]), and a triangle that reaches the plane
+//! error of the rays and of the test (see [`View::bin`]), and a triangle that reaches the plane
 //! of the camera centre, where projection breaks down, is tested by every pixel. So the hits are
 //! those of the ray caster, to the bit (tested on the shared meshes against it).
 
@@ -158,7 +158,10 @@ impl View {
             b.clear();
         }
         let eye = pose.eye();
-        let camera_from_world = DMat3::from_mat4(pose.world_from_camera).transpose();
+        // The inverse, not the transpose: a camera list's rotation is accepted with an
+        // orthonormality error up to 1e-4, and the transpose would move a projection by up to
+        // 1e-4 · f · tan, an error the margin below is not meant to absorb.
+        let camera_from_world = DMat3::from_mat4(pose.world_from_camera).inverse();
         let mut reach = 0.0f64;
         self.projected.clear();
         self.projected.extend(scene.positions.iter().map(|p| {
