@@ -45,6 +45,13 @@ impl Intrinsics {
         if self.width == 0 || self.height == 0 {
             return Err(format!("image size {}x{} is empty", self.width, self.height));
         }
+        // The bake's camera kernel stores pixel coordinates in 16 bits.
+        if self.width > u16::MAX as u32 || self.height > u16::MAX as u32 {
+            return Err(format!(
+                "image size {}x{} is larger than 65535 pixels a side",
+                self.width, self.height
+            ));
+        }
         if !(self.fx.is_finite() && self.fy.is_finite() && self.fx > 0.0 && self.fy > 0.0) {
             return Err(format!("focal lengths fx={} fy={} must be positive", self.fx, self.fy));
         }
@@ -242,6 +249,14 @@ impl CameraList {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_image_over_65535_pixels_a_side_is_refused_and_the_limit_itself_is_not() {
+        let e = Intrinsics::from_fov(65536, 4, 50.0).validate().unwrap_err();
+        assert!(e.contains("65536x4") && e.contains("65535"), "{e}");
+        assert!(Intrinsics::from_fov(4, 65536, 50.0).validate().is_err());
+        assert!(Intrinsics::from_fov(65535, 4, 50.0).validate().is_ok());
+    }
 
     #[test]
     fn centre_pixel_looks_forward_and_corners_match_k() {
