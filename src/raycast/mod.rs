@@ -413,29 +413,28 @@ fn same_surface(a: &Hit, b: &Hit) -> bool {
 
 /// Inserts `h` into the ascending list `out` of at most `k` distinct hits, ordered by
 /// (t, triangle id): a duplicate of an earlier entry is dropped, later duplicates of `h` go.
+/// The BVH may offer a triangle twice (split primitives); the rest is
+/// [`insert_distinct_fixed`].
 #[inline]
 fn insert_distinct(out: &mut Vec<Hit>, h: Hit, k: usize) {
-    let key = |x: &Hit| (x.t, x.tri);
-    let pos = out.partition_point(|x| key(x).0 < h.t || (key(x).0 == h.t && x.tri < h.tri));
-    if pos > 0 && same_surface(&out[pos - 1], &h) {
-        return;
-    }
-    if out.iter().any(|x| x.tri == h.tri) {
+    let pos = out.partition_point(|x| x.t < h.t || (x.t == h.t && x.tri < h.tri));
+    let duplicate = pos > 0 && same_surface(&out[pos - 1], &h);
+    if !duplicate && out.iter().any(|x| x.tri == h.tri) {
         // The same triangle further along (a split primitive): keep the nearer copy.
         out.retain(|x| x.tri != h.tri);
-        return insert_distinct(out, h, k);
     }
-    let mut end = pos;
-    while end < out.len() && same_surface(&h, &out[end]) {
-        end += 1;
-    }
-    out.splice(pos..end, std::iter::once(h));
-    out.truncate(k);
+    let mut len = out.len() as u8;
+    // Slots beyond `len` are never read.
+    out.resize(k, h);
+    insert_distinct_fixed(out, &mut len, h);
+    out.truncate(len as usize);
 }
 
-/// [`insert_distinct`] on a fixed list of k slots, `len` of them used, for callers that never
-/// offer the same triangle twice (the camera kernel tests each triangle once per ray); the same
-/// order, the same merging of one surface seen twice, the same truncation to k.
+/// Inserts `h` into the ascending list of distinct hits held in the first `len` of k slots,
+/// ordered by (t, triangle id): a duplicate of an earlier entry (one surface seen twice, at a
+/// shared edge) is dropped, later duplicates of `h` are replaced by it, and the k-th falls off a
+/// full list. For callers that never offer the same triangle twice (the camera kernel tests each
+/// triangle once per ray; [`insert_distinct`] handles the BVH's split primitives first).
 #[inline]
 fn insert_distinct_fixed(list: &mut [Hit], len: &mut u8, h: Hit) {
     let (n, k) = (*len as usize, list.len());
