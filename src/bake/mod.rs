@@ -372,7 +372,7 @@ impl SceneCtx<'_> {
         let rays = PixelRays::new(&self.k, pose);
         let h = c.schedule.half_thickness();
         let background = Vec3::from(c.background);
-        let mut hits: Vec<Hit> = Vec::with_capacity(2 * kmax);
+        let mut bvh_hits: Vec<Hit> = Vec::with_capacity(2 * kmax);
         let mut t_hits: Vec<f32> = Vec::with_capacity(kmax);
         let mut samples: Vec<f32> = Vec::with_capacity(n_samples);
         if let HitFinder::Camera(scene) = &self.hits {
@@ -385,13 +385,13 @@ impl SceneCtx<'_> {
             for x in 0..self.k.width {
                 // 1. The pixel's ray and every hit along it, closest first.
                 let ray = rays.ray(x, y);
-                match &self.hits {
-                    HitFinder::Camera(_) => {
-                        hits.clear();
-                        hits.extend_from_slice(band.pixel((y - y0) as usize, x as usize));
+                let hits: &[Hit] = match &self.hits {
+                    HitFinder::Camera(_) => band.pixel((y - y0) as usize, x as usize),
+                    HitFinder::Bvh(caster) => {
+                        caster.hits(ray.origin, ray.dir, f32::INFINITY, kmax, &mut bvh_hits);
+                        &bvh_hits
                     }
-                    HitFinder::Bvh(caster) => caster.hits(ray.origin, ray.dir, f32::INFINITY, kmax, &mut hits),
-                }
+                };
                 t_hits.clear();
                 t_hits.extend(hits.iter().map(|h| h.t));
                 t_hits.resize(kmax, f32::INFINITY);
