@@ -151,6 +151,9 @@ pub struct ShardRecord {
     pub rays: u64,
     pub bytes: u64,
     /// BLAKE3 hash of the shard's data section, as its header records it (`ShardReader::verify`).
+    /// A scene baked in shard format 1 records the sha256 under `data_sha256`; it is read into
+    /// this field, and compared with its shards' own format-1 headers.
+    #[serde(alias = "data_sha256")]
     pub data_blake3: String,
 }
 
@@ -937,6 +940,18 @@ pub fn plan_inputs(plan: &Plan, lock_dir: &Path) -> (BTreeMap<String, LockEntry>
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_scene_record_of_shard_format_1_still_reads() {
+        // Scenes baked before shard format 2 name the (sha256) checksum data_sha256: training
+        // and `inspect` must still open them rather than fail on a missing field.
+        let v1 = r#"{"file": "shard_0000.m2n", "first_view": 0, "n_views": 16, "rays": 262144,
+                     "bytes": 1000, "data_sha256": "ab12"}"#;
+        let r: ShardRecord = serde_json::from_str(v1).unwrap();
+        assert_eq!(r.data_blake3, "ab12");
+        let v2 = v1.replace("data_sha256", "data_blake3");
+        assert_eq!(serde_json::from_str::<ShardRecord>(&v2).unwrap(), r);
+    }
 
     #[test]
     fn stale_temporaries_go_but_a_live_bakes_stay() {
