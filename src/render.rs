@@ -162,6 +162,37 @@ impl OccupancyGrid {
         }
     }
 
+    /// The parts of [t_near, t_far] along `ray` that the grid marks occupied, as ascending,
+    /// disjoint runs [start, end) written to `out` (cleared first). The ray is looked up at the
+    /// centres of bins a quarter of a cell long (finer than the evaluation's 800 samples over
+    /// the cube's diagonal in a 128³ grid), and an occupied bin counts whole.
+    pub fn occupied_runs(&self, ray: &Ray, t_near: f32, t_far: f32, out: &mut Vec<(f32, f32)>) {
+        out.clear();
+        let span = t_far - t_near;
+        if !(span > 0.0) {
+            return;
+        }
+        let cell = 2.0 * self.bound / self.resolution as f32;
+        let bins = (span / (0.25 * cell)).ceil().max(1.0) as usize;
+        let width = span / bins as f32;
+        let mut open: Option<f32> = None;
+        for j in 0..bins {
+            let t0 = t_near + j as f32 * width;
+            let occupied = self.occupied(ray.at(t0 + 0.5 * width));
+            match (occupied, open) {
+                (true, None) => open = Some(t0),
+                (false, Some(start)) => {
+                    out.push((start, t0));
+                    open = None;
+                }
+                _ => {}
+            }
+        }
+        if let Some(start) = open {
+            out.push((start, t_far));
+        }
+    }
+
     pub fn fraction_occupied(&self) -> f64 {
         self.cells.iter().filter(|&&c| c).count() as f64 / self.cells.len() as f64
     }

@@ -58,10 +58,7 @@ pub fn draw_samples(s: &Schedule, stream: &Stream, t_near: f32, t_far: f32, t_hi
     out.clear();
     let span = (t_far - t_near).max(0.0);
     let step = span / s.n_strat.max(1) as f32;
-    let (start, shell_step) = match t_hit {
-        Some(t) => (t - s.half_thickness(), s.thickness / s.n_shell.max(1) as f32),
-        None => (t_near, span / s.n_shell.max(1) as f32),
-    };
+    let (start, shell_step) = shell_strata(s, t_near, t_far, t_hit);
     let strat = |i: u32| t_near + (i as f32 + stream.uniform(i as u64)) * step;
     let shell = |j: u32| start + (j as f32 + stream.uniform((s.n_strat + j) as u64)) * shell_step;
     // Merge the two ascending sequences as they are generated: no buffer, no sort.
@@ -88,6 +85,22 @@ pub fn draw_samples(s: &Schedule, stream: &Stream, t_near: f32, t_far: f32, t_hi
         j += 1;
         b = shell(j);
     }
+}
+
+/// Where the shell group's strata start and how long each is: the shell around the first hit,
+/// or the whole ray for a miss.
+fn shell_strata(s: &Schedule, t_near: f32, t_far: f32, t_hit: Option<f32>) -> (f32, f32) {
+    match t_hit {
+        Some(t) => (t - s.half_thickness(), s.thickness / s.n_shell.max(1) as f32),
+        None => (t_near, (t_far - t_near).max(0.0) / s.n_shell.max(1) as f32),
+    }
+}
+
+/// Appends the shell group of [`draw_samples`] alone (the same values, ascending) to `out`, for
+/// trainers that place the stratified group elsewhere.
+pub fn draw_shell(s: &Schedule, stream: &Stream, t_near: f32, t_far: f32, t_hit: Option<f32>, out: &mut Vec<f32>) {
+    let (start, step) = shell_strata(s, t_near, t_far, t_hit);
+    out.extend((0..s.n_shell).map(|j| start + (j as f32 + stream.uniform((s.n_strat + j) as u64)) * step));
 }
 
 /// The opaque samples of a ray whose only surface is its first hit form one contiguous run in
@@ -271,6 +284,25 @@ mod tests {
                 pack_run(first, count, &mut got, t.len());
                 assert_eq!(got, want, "schedule {s:?} pixel {pixel}");
             }
+        }
+    }
+
+    #[test]
+    fn the_shell_group_alone_is_the_schedules_own() {
+        // draw_samples = its stratified group merged with draw_shell's, for a hit and a miss.
+        let s = schedule();
+        let stream = Stream::new(5, 6, 7, 8);
+        for hit in [Some(2.3), None] {
+            let mut all = Vec::new();
+            draw_samples(&s, &stream, 1.0, 3.0, hit, &mut all);
+            let step = 2.0 / s.n_strat as f32;
+            let mut parts: Vec<f32> = (0..s.n_strat)
+                .map(|i| 1.0 + (i as f32 + stream.uniform(i as u64)) * step)
+                .collect();
+            draw_shell(&s, &stream, 1.0, 3.0, hit, &mut parts);
+            assert_eq!(parts.len(), all.len());
+            parts.sort_by(f32::total_cmp);
+            assert_eq!(parts, all, "{hit:?}");
         }
     }
 

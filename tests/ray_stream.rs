@@ -43,6 +43,32 @@ fn every_ray_once_per_epoch_shuffled_across_views_in_bounded_memory() {
     // Deterministic for (seed, epoch); a new epoch is a new order.
     assert_eq!(collect(0).0, a);
     assert_ne!(collect(1).0, a);
+    // A ray filter keeps exactly the rays it accepts (here: those pointing towards +x), in
+    // full batches, in the same order as the unfiltered epoch.
+    let mut hits = Vec::new();
+    stream
+        .for_each_batch(0, 256, |b| {
+            for i in 0..b.len() {
+                if b.dirs[i][0] > 0.0 {
+                    hits.push(b.pixel[i]);
+                }
+            }
+        })
+        .unwrap();
+    assert!(hits.len() > 256 && hits.len() < 2304, "{} kept", hits.len());
+    let filtered = RayStream::open(&dir.path().join("out/c"), 100, 3, 7)
+        .unwrap()
+        .with_ray_filter(Box::new(|_, d, _| d[0] > 0.0));
+    let mut kept = Vec::new();
+    let mut sizes = Vec::new();
+    filtered
+        .for_each_batch(0, 256, |b| {
+            sizes.push(b.len());
+            kept.extend(b.pixel.iter().copied());
+        })
+        .unwrap();
+    assert_eq!(kept, hits);
+    assert!(sizes[..sizes.len() - 1].iter().all(|&s| s == 256));
     // A missing scene says which file.
     let e = RayStream::open(&dir.path().join("nope"), 100, 3, 7)
         .err()

@@ -69,6 +69,24 @@ pub enum MissSamples {
     NearSurface,
 }
 
+/// Mesh supervision: where a ray's stratified samples (and a miss's second group, and the
+/// front band) are drawn.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SampleSpace {
+    /// Over the ray's chord of the bounding cube (the paper).
+    Cube,
+    /// Over the part of the chord that the mesh's occupancy grid marks occupied, the only part
+    /// that evaluation and `render` look at (they skip empty cells, so the field's value there
+    /// never shows). Rays that cross no occupied cell are left out of the batches for the same
+    /// reason. Over the whole chord, most of a ray's 64 stratified samples fell in cells that
+    /// are never rendered. The default since 2026-12-16 (measured on car_000 at an equal 330 s:
+    /// 26.4 dB against image supervision's 23.1, which it passes after a third of the time;
+    /// BENCHMARKS.md, "Samples where the render looks"). Under it a miss's second group lies
+    /// in the occupied space too, whatever `miss_samples` says.
+    Occupied,
+}
+
 /// The occupancy grid the image-supervised model learns from its density (Instant-NGP's).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -104,7 +122,11 @@ pub struct TrainConfig {
     /// schedule then runs over whichever of `steps` and `max_seconds` ends first.
     pub max_seconds: Option<f64>,
     pub batch_rays: usize,
-    /// Mesh supervision: fresh stratified samples per ray every step.
+    /// Mesh supervision: fresh stratified samples per ray every step. The default 32 with
+    /// `n_shell` 16 and `n_front` 16 (since 2026-12-16; was 64 / 64 / 32): in the occupied space
+    /// alone 32 samples still lie about 0.01 apart, and the cheaper step passed image
+    /// supervision's final PSNR in 32 s against 111 s (BENCHMARKS.md, "Samples where the
+    /// render looks").
     pub n_strat: u32,
     /// Mesh supervision: fresh samples in the shell (hit rays) or along the ray (misses).
     pub n_shell: u32,
@@ -114,6 +136,7 @@ pub struct TrainConfig {
     pub alpha_interval: AlphaInterval,
     /// Mesh supervision: where a miss ray's second sample group goes.
     pub miss_samples: MissSamples,
+    pub sample_space: SampleSpace,
     /// Mesh supervision: extra α = 0 samples per ray in the band of `front_width` just in front
     /// of a hit ray's shell ([t_hit − h − front_width, t_hit − h)); a miss draws them stratified
     /// along the ray. The paper has none (its 512 stratified samples lie ~0.005 apart); with 64
@@ -172,12 +195,13 @@ impl Default for TrainConfig {
             steps: 2000,
             max_seconds: None,
             batch_rays: 512,
-            n_strat: 64,
-            n_shell: 64,
+            n_strat: 32,
+            n_shell: 16,
             thickness: None,
             alpha_interval: AlphaInterval::Inference,
             miss_samples: MissSamples::AlongRay,
-            n_front: 32,
+            sample_space: SampleSpace::Occupied,
+            n_front: 16,
             front_width: 0.05,
             max_log_density: None,
             integral_quadrature: true,

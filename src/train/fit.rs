@@ -3,7 +3,8 @@
 //! - Rays stream out of the scene's shards (bounded memory, shuffled across views) on a reader
 //!   thread; held-out views never reach training.
 //! - Mesh supervision draws fresh samples every step with the same `supervision` code that
-//!   baked the shards (stratified + shell samples, ground-truth alpha from `hit_t`), and
+//!   baked the shards (stratified + shell samples, ground-truth alpha from `hit_t`), by default
+//!   only in the cells the mesh's occupancy grid marks (the only ones evaluation looks at), and
 //!   minimises L_alpha + w_color·L_color + w_integral·L_integral (REFERENCE §2).
 //! - Image supervision minimises the photometric error of each pixel's colour (optionally plus
 //!   a depth term), with samples placed in the space an occupancy grid learned from the
@@ -30,8 +31,8 @@ use crate::field::ngp::{points_tensor, sh4, to_vec, Ngp, NgpConfig, SH_COEFFS};
 use crate::geom::{Aabb, Ray, Vec3};
 use crate::render::{render_rays, BatchField, Composite, OccupancyGrid, UniformSampling};
 use crate::rng::{mix64, name_hash, Stream};
-use crate::supervision::{alpha, draw_samples, Schedule};
-use crate::train::config::{AlphaInterval, MissSamples, ModelSize, Supervision, TrainConfig};
+use crate::supervision::{alpha, draw_samples, draw_shell, Schedule};
+use crate::train::config::{AlphaInterval, MissSamples, ModelSize, SampleSpace, Supervision, TrainConfig};
 use crate::train::losses::LossWeights;
 use crate::train::schedule::OneCycle;
 use crate::train::stream::{RayBatch, RayStream};
@@ -459,23 +460,35 @@ struct FrontBand {
     width: f32,
 }
 
+/// How mesh supervision draws a step's samples.
+#[derive(Clone, Copy)]
+struct MeshSampling<'a> {
+    sched: Schedule,
+    front: FrontBand,
+    /// α's interval: the inference step over this many samples per chord (`None`: the spacing).
+    interval: Option<usize>,
+    /// `MissSamples::NearSurface`: a miss's second group goes where this grid marks occupied.
+    near_surface: Option<&'a OccupancyGrid>,
+    /// `SampleSpace::Occupied`: every group but a hit's shell goes where this grid marks
+    /// occupied, and the quadrature counts only occupied space.
+    occupied: Option<&'a OccupancyGrid>,
+}
+
 /// Mesh supervision: the supervision schedule's fresh samples and their ground truth.
-#[allow(clippy::too_many_arguments)]
 fn mesh_inputs(
     batch: &RayBatch,
     k: usize,
-    sched: &Schedule,
-    front: FrontBand,
-    interval: Option<usize>,
-    near_surface: Option<&OccupancyGrid>,
+    sampling: &MeshSampling,
     seed: u64,
     scene_key: u64,
     cube: &Aabb,
 ) -> StepInputs {
+    let (sched, front) = (&sampling.sched, sampling.front);
     let s = sched.n_samples() + front.n as usize;
     let mut inp = StepInputs::with_capacity(batch.len(), s);
     let h = sched.half_thickness();
     let mut t = Vec::with_capacity(s);
+    let mut runs = Vec::new();
     for i in 0..batch.len() {
         let ray = ray_of(batch, i);
         let hits: Vec<f32> = batch.hit_t[i * k..(i + 1) * k]
@@ -486,42 +499,65 @@ fn mesh_inputs(
         let (t_near, t_far) = cube.intersect(&ray).unwrap_or((0.0, 0.0));
         let [view, x, y] = batch.pixel[i];
         let stream = Stream::new(seed, scene_key, view as u64, ((y as u64) << 32) | x as u64);
-        match (hits.first(), near_surface) {
-            (None, Some(grid)) => {
-                // A miss: the stratified samples, and the other group where the ray passes near
-                // the surface (the mesh's occupancy grid) instead of along the whole ray.
-                let strat = Schedule { n_shell: 0, ..*sched };
-                draw_samples(&strat, &stream, t_near, t_far, None, &mut t);
-                let mut near = Vec::with_capacity(sched.n_shell as usize);
-                occupied_stratified(
-                    &ray,
-                    t_near,
-                    t_far,
-                    sched.n_shell as usize,
-                    grid,
-                    &stream,
-                    sched.n_strat as u64,
-                    &mut near,
-                );
-                t.extend_from_slice(&near);
+        if let Some(grid) = sampling.occupied {
+            occupied_space_samples(
+                &ray,
+                t_near,
+                t_far,
+                hits.first().copied(),
+                sampling,
+                grid,
+                &stream,
+                &mut runs,
+                &mut t,
+            );
+            inp.push_ray_samples(&ray, &t, t_far, &sh4(batch.dirs[i]));
+            // The composite's intervals: the spacing, cut at the end of the occupied run
+            // (evaluation never samples the empty space between runs); none outside a run.
+            let m = inp.delta_quad.len() - t.len();
+            for (j, &tj) in t.iter().enumerate() {
+                let end = runs.iter().find(|r| r.0 <= tj && tj < r.1).map(|r| r.1);
+                let next = t.get(j + 1).copied().unwrap_or(t_far);
+                inp.delta_quad[m + j] = end.map_or(0.0, |e| (next.min(e) - tj).max(0.0));
+            }
+        } else {
+            match (hits.first(), sampling.near_surface) {
+                (None, Some(grid)) => {
+                    // A miss: the stratified samples, and the other group where the ray passes
+                    // near the surface (the mesh's occupancy grid) instead of along the whole ray.
+                    let strat = Schedule { n_shell: 0, ..*sched };
+                    draw_samples(&strat, &stream, t_near, t_far, None, &mut t);
+                    let mut near = Vec::with_capacity(sched.n_shell as usize);
+                    occupied_stratified(
+                        &ray,
+                        t_near,
+                        t_far,
+                        sched.n_shell as usize,
+                        grid,
+                        &stream,
+                        sched.n_strat as u64,
+                        &mut near,
+                    );
+                    t.extend_from_slice(&near);
+                    t.sort_by(f32::total_cmp);
+                }
+                _ => draw_samples(sched, &stream, t_near, t_far, hits.first().copied(), &mut t),
+            }
+            if front.n > 0 {
+                // Stratified over the band in front of the shell (clipped at the cube's entry),
+                // or along the whole ray for a miss; draws after the schedule's own.
+                let (lo, hi) = match hits.first() {
+                    Some(&th) => ((th - h - front.width).max(t_near), (th - h).max(t_near)),
+                    None => (t_near, t_far.max(t_near)),
+                };
+                let step = (hi - lo) / front.n as f32;
+                let first = sched.n_samples() as u64;
+                t.extend((0..front.n).map(|j| lo + (j as f32 + stream.uniform(first + j as u64)) * step));
                 t.sort_by(f32::total_cmp);
             }
-            _ => draw_samples(sched, &stream, t_near, t_far, hits.first().copied(), &mut t),
+            inp.push_ray_samples(&ray, &t, t_far, &sh4(batch.dirs[i]));
         }
-        if front.n > 0 {
-            // Stratified over the band in front of the shell (clipped at the cube's entry), or
-            // along the whole ray for a miss; draws after the schedule's own.
-            let (lo, hi) = match hits.first() {
-                Some(&th) => ((th - h - front.width).max(t_near), (th - h).max(t_near)),
-                None => (t_near, t_far.max(t_near)),
-            };
-            let step = (hi - lo) / front.n as f32;
-            let first = sched.n_samples() as u64;
-            t.extend((0..front.n).map(|j| lo + (j as f32 + stream.uniform(first + j as u64)) * step));
-            t.sort_by(f32::total_cmp);
-        }
-        inp.push_ray_samples(&ray, &t, t_far, &sh4(batch.dirs[i]));
-        if let Some(n) = interval {
+        if let Some(n) = sampling.interval {
             let d = (t_far - t_near).max(0.0) / n as f32;
             let m = inp.delta.len();
             inp.delta[m - t.len()..].iter_mut().for_each(|x| *x = d);
@@ -540,6 +576,78 @@ fn mesh_inputs(
         inp.gt_opacity.push(any as u8 as f32);
     }
     inp
+}
+
+/// `SampleSpace::Occupied`: one ray's samples, ascending, in `t`, and its occupied runs in
+/// `runs`. The stratified group (draws 0..n_strat) is stratified over the occupied runs laid
+/// end to end; a hit's shell is the schedule's own (`draw_shell`), a miss's second group is
+/// stratified over the runs too (draws n_strat..); the front band (draws n_strat + n_shell..)
+/// is stratified over its part inside the runs, or over the whole band when none of it is.
+/// A ray whose runs are empty (only a hit ray can reach here: the stream drops misses that
+/// cross no occupied cell) uses its whole chord as one run.
+#[allow(clippy::too_many_arguments)]
+fn occupied_space_samples(
+    ray: &Ray,
+    t_near: f32,
+    t_far: f32,
+    hit: Option<f32>,
+    sampling: &MeshSampling,
+    grid: &OccupancyGrid,
+    stream: &Stream,
+    runs: &mut Vec<(f32, f32)>,
+    t: &mut Vec<f32>,
+) {
+    let (sched, front) = (&sampling.sched, sampling.front);
+    grid.occupied_runs(ray, t_near, t_far, runs);
+    if runs.is_empty() {
+        runs.push((t_near, t_far.max(t_near)));
+    }
+    t.clear();
+    stratified_over_runs(runs, sched.n_strat, stream, 0, t);
+    match hit {
+        Some(_) => draw_shell(sched, stream, t_near, t_far, hit, t),
+        None => stratified_over_runs(runs, sched.n_shell, stream, sched.n_strat as u64, t),
+    }
+    if front.n > 0 {
+        let first = sched.n_samples() as u64;
+        let band: Vec<(f32, f32)> = match hit {
+            Some(th) => {
+                let (lo, hi) = (
+                    (th - sched.half_thickness() - front.width).max(t_near),
+                    (th - sched.half_thickness()).max(t_near),
+                );
+                let inside: Vec<(f32, f32)> = runs
+                    .iter()
+                    .map(|r| (r.0.max(lo), r.1.min(hi)))
+                    .filter(|r| r.1 > r.0)
+                    .collect();
+                if inside.is_empty() {
+                    vec![(lo, hi)]
+                } else {
+                    inside
+                }
+            }
+            None => runs.clone(),
+        };
+        stratified_over_runs(&band, front.n, stream, first, t);
+    }
+    t.sort_by(f32::total_cmp);
+}
+
+/// Appends `n` samples stratified over `runs` (ascending, disjoint) laid end to end: sample j
+/// at (j + u) / n of their total length, u draw `first_draw + j` of `stream`.
+fn stratified_over_runs(runs: &[(f32, f32)], n: u32, stream: &Stream, first_draw: u64, out: &mut Vec<f32>) {
+    let total: f32 = runs.iter().map(|r| r.1 - r.0).sum();
+    let mut r = 0;
+    let mut before = 0.0f32;
+    for j in 0..n {
+        let s = (j as f32 + stream.uniform(first_draw + j as u64)) / n as f32 * total;
+        while r + 1 < runs.len() && s >= before + (runs[r].1 - runs[r].0) {
+            before += runs[r].1 - runs[r].0;
+            r += 1;
+        }
+        out.push((runs[r].0 + (s - before)).min(runs[r].1));
+    }
 }
 
 /// `n` stratified samples over the part of [t_near, t_far] that `grid` marks occupied (looked up
@@ -575,6 +683,19 @@ fn occupied_stratified(
         out.push(t_near + (occupied[bin] as f32 + (u - bin as f32)) * width);
     }
     occupied.len() as f32 * width
+}
+
+/// Whether the ray (o, d) crosses a cell of `grid` inside `cube`.
+fn crosses_occupied(grid: &OccupancyGrid, o: &[f32; 3], d: &[f32; 3], cube: &Aabb) -> bool {
+    let ray = Ray {
+        origin: Vec3::from_array(*o),
+        dir: Vec3::from_array(*d),
+    };
+    let mut runs = Vec::new();
+    if let Some((t_near, t_far)) = cube.intersect(&ray) {
+        grid.occupied_runs(&ray, t_near, t_far, &mut runs);
+    }
+    !runs.is_empty()
 }
 
 /// Image supervision: `n` stratified samples per ray over the part of [t_near, t_far] the
@@ -884,11 +1005,12 @@ pub fn load_checkpoint(path: &Path, device: &Device) -> Result<Checkpoint, Train
 /// The options a checkpoint's configuration may lack because it was written before they
 /// existed, with the value that such a run trained with (the paper's form of the losses). Missing
 /// fields otherwise take today's defaults, which would switch an old run's losses on resume.
-fn options_added_later() -> [(&'static str, serde_json::Value); 3] {
+fn options_added_later() -> [(&'static str, serde_json::Value); 4] {
     [
         ("n_front", serde_json::json!(0)),
         ("integral_quadrature", serde_json::json!(false)),
         ("integral_opacity", serde_json::json!(false)),
+        ("sample_space", serde_json::json!("cube")),
     ]
 }
 
@@ -1120,9 +1242,16 @@ pub fn fit(
 
     // The reader thread: batches in the order of (epoch, position), the first `state.step`
     // skipped, so a resumed run sees what the uninterrupted one would have.
-    let stream = RayStream::open(&scene.dir, 4096, 64, config.seed)
+    let mut stream = RayStream::open(&scene.dir, 4096, 64, config.seed)
         .map_err(|e| input(&scene.dir, e.to_string()))?
         .with_views(scene.view_mask(&state.train_views));
+    if config.supervision == Supervision::Mesh && config.sample_space == SampleSpace::Occupied {
+        // A miss that crosses no occupied cell renders as background whatever the field does.
+        let grid = occupancy.clone();
+        stream = stream.with_ray_filter(Box::new(move |o, d, hits| {
+            hits.first().is_some_and(|t| t.is_finite()) || crosses_occupied(&grid, o, d, &cube)
+        }));
+    }
     let k = stream.max_hits;
     let (tx, rx) = mpsc::sync_channel::<Result<RayBatch, String>>(4);
     let skip = state.step;
@@ -1173,13 +1302,17 @@ pub fn fit(
         let seed = mix64(config.seed ^ mix64(step + 1));
         let inputs = match config.supervision {
             Supervision::Mesh => {
-                let interval = (config.alpha_interval == AlphaInterval::Inference).then_some(config.eval_samples);
-                let near = (config.miss_samples == MissSamples::NearSurface).then_some(&occupancy);
-                let front = FrontBand {
-                    n: config.n_front,
-                    width: config.front_width,
+                let sampling = MeshSampling {
+                    sched,
+                    front: FrontBand {
+                        n: config.n_front,
+                        width: config.front_width,
+                    },
+                    interval: (config.alpha_interval == AlphaInterval::Inference).then_some(config.eval_samples),
+                    near_surface: (config.miss_samples == MissSamples::NearSurface).then_some(&occupancy),
+                    occupied: (config.sample_space == SampleSpace::Occupied).then_some(&occupancy),
                 };
-                mesh_inputs(&batch, k, &sched, front, interval, near, seed, scene_key, &cube)
+                mesh_inputs(&batch, k, &sampling, seed, scene_key, &cube)
             }
             Supervision::Image => image_inputs(&batch, k, config.image_samples, &occupancy, seed, scene_key, &cube),
         };
@@ -1353,8 +1486,16 @@ mod tests {
                 now.config.integral_quadrature,
                 now.config.integral_opacity
             ),
-            (32, true, true)
+            (16, true, true)
         );
+        assert_eq!(now.config.sample_space, SampleSpace::Occupied);
+        // One written after the halo options but before `sample_space` drew its samples over
+        // the cube, and keeps the rest.
+        let config = v["config"].as_object_mut().unwrap();
+        config.remove("sample_space");
+        let mid = parse_checkpoint_state(&v.to_string()).unwrap();
+        assert_eq!(mid.config.sample_space, SampleSpace::Cube);
+        assert_eq!((mid.config.n_front, mid.config.integral_opacity), (16, true));
         // One written before the options existed trained without them, and resumes so.
         let config = v["config"].as_object_mut().unwrap();
         for key in ["n_front", "integral_quadrature", "integral_opacity"] {
@@ -1394,7 +1535,14 @@ mod tests {
         };
         let front = FrontBand { n: 10, width: 0.05 };
         let cube = Aabb::cube(1.0);
-        let inp = mesh_inputs(&batch, 1, &sched, front, None, None, 7, 3, &cube);
+        let sampling = MeshSampling {
+            sched,
+            front,
+            interval: None,
+            near_surface: None,
+            occupied: None,
+        };
+        let inp = mesh_inputs(&batch, 1, &sampling, 7, 3, &cube);
         assert_eq!((inp.b, inp.s), (2, 34));
         assert_eq!(inp.t.len(), 68);
         let hit = &inp.t[..34];
@@ -1413,6 +1561,80 @@ mod tests {
         // The quadrature intervals are the spacings, summing to the chord's remainder.
         let sum: f32 = inp.delta_quad[..34].iter().sum();
         assert!((sum - (4.0 - hit[0])).abs() < 1e-5, "{sum}");
+    }
+
+    #[test]
+    fn occupied_space_samples_lie_where_evaluation_looks() {
+        use crate::supervision::AlphaMode;
+        // A 32³ grid over [-1, 1]³ with two occupied blobs on the z axis: around the surface at
+        // z = 0.5 and around z = -0.4. Rays along +z from z = -3 (chord t in [2, 4]).
+        let mut grid = OccupancyGrid::empty(32, 1.0);
+        grid.mark(Vec3::new(0.0, 0.0, 0.5), 0.1);
+        grid.mark(Vec3::new(0.0, 0.0, -0.4), 0.05);
+        let batch = RayBatch {
+            origins: vec![[0.0, 0.0, -3.0]; 2],
+            dirs: vec![[0.0, 0.0, 1.0]; 2],
+            hit_t: vec![3.5, f32::INFINITY],
+            hit_rgb: vec![[0.2, 0.4, 0.6], [0.0; 3]],
+            pixel: vec![[0, 0, 0], [0, 1, 0]],
+        };
+        let sampling = MeshSampling {
+            sched: Schedule {
+                n_strat: 16,
+                n_shell: 8,
+                thickness: 0.01,
+                alpha: AlphaMode::FirstHit,
+            },
+            front: FrontBand { n: 10, width: 0.05 },
+            interval: None,
+            near_surface: None,
+            occupied: Some(&grid),
+        };
+        let cube = Aabb::cube(1.0);
+        let inp = mesh_inputs(&batch, 1, &sampling, 7, 3, &cube);
+        assert_eq!((inp.b, inp.s), (2, 34));
+        let ray = ray_of(&batch, 0);
+        let mut runs = Vec::new();
+        grid.occupied_runs(&ray, 2.0, 4.0, &mut runs);
+        assert_eq!(runs.len(), 2, "{runs:?}");
+        for r in 0..2 {
+            let t = &inp.t[34 * r..34 * (r + 1)];
+            assert!(t.windows(2).all(|w| w[0] <= w[1]));
+            // Every sample where evaluation samples: in an occupied cell.
+            assert!(t.iter().all(|&x| grid.occupied(ray.at(x))), "ray {r}: {t:?}");
+            // The composite's intervals run from each run's first sample to the run's end,
+            // and never across the empty gap between the runs.
+            let dq = &inp.delta_quad[34 * r..34 * (r + 1)];
+            for &(a, b) in &runs {
+                let inside: Vec<usize> = (0..34).filter(|&j| t[j] >= a && t[j] < b).collect();
+                assert!(!inside.is_empty(), "ray {r}: no sample in run {a}..{b}");
+                let sum: f32 = inside.iter().map(|&j| dq[j]).sum();
+                assert!((sum - (b - t[inside[0]])).abs() < 1e-5, "ray {r}: {sum} in {a}..{b}");
+            }
+        }
+        // The hit: its shell's eight samples are opaque and the front band's ten transparent.
+        assert!(inp.gt_alpha[..34].iter().filter(|&&a| a == 1.0).count() >= 8);
+        let band = (0..34).filter(|&j| inp.t[j] >= 3.445 && inp.t[j] < 3.495).count();
+        assert!((10..=12).contains(&band), "{band}");
+        // The miss is transparent throughout.
+        assert!(inp.gt_alpha[34..].iter().all(|&a| a == 0.0));
+        assert_eq!(inp.gt_opacity, vec![1.0, 0.0]);
+        // The stream keeps a miss only when it crosses an occupied cell.
+        let cube = Aabb::cube(1.0);
+        assert!(crosses_occupied(&grid, &[0.0, 0.0, -3.0], &[0.0, 0.0, 1.0], &cube));
+        assert!(!crosses_occupied(&grid, &[0.9, 0.0, -3.0], &[0.0, 0.0, 1.0], &cube));
+    }
+
+    #[test]
+    fn samples_stratified_over_runs_end_to_end() {
+        // Two runs of length 1: four strata of half a unit, two in each run, in order.
+        let runs = [(0.0, 1.0), (3.0, 4.0)];
+        let mut t = Vec::new();
+        stratified_over_runs(&runs, 4, &Stream::new(1, 2, 3, 4), 0, &mut t);
+        let strata = [(0.0, 0.5), (0.5, 1.0), (3.0, 3.5), (3.5, 4.0)];
+        for (x, (a, b)) in t.iter().zip(strata) {
+            assert!(*x >= a && *x < b, "{t:?}");
+        }
     }
 
     #[test]

@@ -48,7 +48,12 @@ pub struct RayStream {
     seed: u64,
     /// Views whose rays are kept (`None`: all); indexed by view.
     views: Option<Vec<bool>>,
+    /// Rays kept (`None`: all), from (origin, direction, hit distances).
+    rays: Option<RayFilter>,
 }
+
+/// Which rays a stream keeps: called with a ray's origin, direction and its K hit distances.
+pub type RayFilter = Box<dyn Fn(&[f32; 3], &[f32; 3], &[f32]) -> bool + Send + Sync>;
 
 /// Seeded Fisher–Yates.
 fn permute<T>(v: &mut [T], s: &Stream) {
@@ -87,12 +92,20 @@ impl RayStream {
             buffer_chunks,
             seed,
             views: None,
+            rays: None,
         })
     }
 
     /// Keeps only the rays of the views marked true (held-out views are left out of training).
     pub fn with_views(mut self, keep: Vec<bool>) -> RayStream {
         self.views = Some(keep);
+        self
+    }
+
+    /// Keeps only the rays `keep` accepts; batches are still full (`batch_rays` kept rays) and
+    /// the order is still a pure function of (seed, epoch).
+    pub fn with_ray_filter(mut self, keep: RayFilter) -> RayStream {
+        self.rays = Some(keep);
         self
     }
 
@@ -142,11 +155,15 @@ impl RayStream {
                         continue;
                     }
                 }
+                let hits = &buf.hit_t[i * self.max_hits..(i + 1) * self.max_hits];
+                if let Some(keep) = &self.rays {
+                    if !keep(&buf.origins[i], &buf.dirs[i], hits) {
+                        continue;
+                    }
+                }
                 pending.origins.push(buf.origins[i]);
                 pending.dirs.push(buf.dirs[i]);
-                pending
-                    .hit_t
-                    .extend_from_slice(&buf.hit_t[i * self.max_hits..(i + 1) * self.max_hits]);
+                pending.hit_t.extend_from_slice(hits);
                 pending.hit_rgb.push(buf.hit_rgb[i]);
                 pending.pixel.push(buf.pixel[i]);
                 if pending.len() == batch_rays {
