@@ -10,7 +10,7 @@ BLENDER_PYTHON ?= python3.11
 BLENDER_VENV   := .venv-blender
 BPY            := $(BLENDER_VENV)/bin/python
 
-.PHONY: ablation-halo train-shared train-sizes ablation eval-samples bench-train train-scene ssim-fixtures bench-hashgrid all build bake bake-shared test venv lock-check lock-update bench bench-bake bench-chart bench-blender clean fixtures bench-raycast
+.PHONY: ablation-halo train-shared train-sizes train-sizes-defaults ablation eval-samples bench-train train-scene ssim-fixtures bench-hashgrid all build bake bake-shared test venv lock-check lock-update bench bench-bake bench-chart bench-blender clean fixtures bench-raycast
 
 all: build
 
@@ -36,6 +36,10 @@ train-shared: bake-shared
 ## (31 minutes on 2 cores, measured 2026-12-16 on a slow machine).
 train-sizes: bake
 	$(BIN) train-scene --manifest manifests/train/sizes.json
+
+## The auto size against the default 2048 / 2^19 with today's default mesh supervision.
+train-sizes-defaults: bake
+	$(BIN) train-scene --manifest manifests/train/sizes-defaults.json
 
 ## The integral-loss ablation V1-V5 and the thickness sweep, three seeds each, 200 steps
 ## (each part about 35 minutes on 2 cores, measured 2026-12-16);

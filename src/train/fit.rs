@@ -499,19 +499,15 @@ fn mesh_inputs(
         let (t_near, t_far) = cube.intersect(&ray).unwrap_or((0.0, 0.0));
         let [view, x, y] = batch.pixel[i];
         let stream = Stream::new(seed, scene_key, view as u64, ((y as u64) << 32) | x as u64);
-        if let Some(grid) = sampling.occupied {
-            occupied_space_samples(
-                &ray,
-                t_near,
-                t_far,
-                hits.first().copied(),
-                sampling,
-                grid,
-                &stream,
-                &mut runs,
-                &mut t,
-            );
-            inp.push_ray_samples(&ray, &t, t_far, &sh4(batch.dirs[i]));
+        match sampling.occupied {
+            Some(grid) => {
+                let hit = hits.first().copied();
+                occupied_space_samples(&ray, t_near, t_far, hit, sampling, grid, &stream, &mut runs, &mut t)
+            }
+            None => cube_samples(&ray, t_near, t_far, hits.first().copied(), sampling, &stream, &mut t),
+        }
+        inp.push_ray_samples(&ray, &t, t_far, &sh4(batch.dirs[i]));
+        if sampling.occupied.is_some() {
             // The composite's intervals: the spacing, cut at the end of the occupied run
             // (evaluation never samples the empty space between runs); none outside a run.
             let m = inp.delta_quad.len() - t.len();
@@ -520,42 +516,6 @@ fn mesh_inputs(
                 let next = t.get(j + 1).copied().unwrap_or(t_far);
                 inp.delta_quad[m + j] = end.map_or(0.0, |e| (next.min(e) - tj).max(0.0));
             }
-        } else {
-            match (hits.first(), sampling.near_surface) {
-                (None, Some(grid)) => {
-                    // A miss: the stratified samples, and the other group where the ray passes
-                    // near the surface (the mesh's occupancy grid) instead of along the whole ray.
-                    let strat = Schedule { n_shell: 0, ..*sched };
-                    draw_samples(&strat, &stream, t_near, t_far, None, &mut t);
-                    let mut near = Vec::with_capacity(sched.n_shell as usize);
-                    occupied_stratified(
-                        &ray,
-                        t_near,
-                        t_far,
-                        sched.n_shell as usize,
-                        grid,
-                        &stream,
-                        sched.n_strat as u64,
-                        &mut near,
-                    );
-                    t.extend_from_slice(&near);
-                    t.sort_by(f32::total_cmp);
-                }
-                _ => draw_samples(sched, &stream, t_near, t_far, hits.first().copied(), &mut t),
-            }
-            if front.n > 0 {
-                // Stratified over the band in front of the shell (clipped at the cube's entry),
-                // or along the whole ray for a miss; draws after the schedule's own.
-                let (lo, hi) = match hits.first() {
-                    Some(&th) => ((th - h - front.width).max(t_near), (th - h).max(t_near)),
-                    None => (t_near, t_far.max(t_near)),
-                };
-                let step = (hi - lo) / front.n as f32;
-                let first = sched.n_samples() as u64;
-                t.extend((0..front.n).map(|j| lo + (j as f32 + stream.uniform(first + j as u64)) * step));
-                t.sort_by(f32::total_cmp);
-            }
-            inp.push_ray_samples(&ray, &t, t_far, &sh4(batch.dirs[i]));
         }
         if let Some(n) = sampling.interval {
             let d = (t_far - t_near).max(0.0) / n as f32;
@@ -576,6 +536,48 @@ fn mesh_inputs(
         inp.gt_opacity.push(any as u8 as f32);
     }
     inp
+}
+
+/// `SampleSpace::Cube`: one ray's samples, ascending, in `t`: the schedule's own
+/// (`draw_samples`; a miss's second group near the surface under `MissSamples::NearSurface`),
+/// and the front band (draws n_strat + n_shell..) in front of a hit's shell or along a miss.
+fn cube_samples(
+    ray: &Ray,
+    t_near: f32,
+    t_far: f32,
+    hit: Option<f32>,
+    sampling: &MeshSampling,
+    stream: &Stream,
+    t: &mut Vec<f32>,
+) {
+    let (sched, front) = (&sampling.sched, sampling.front);
+    match (hit, sampling.near_surface) {
+        (None, Some(grid)) => {
+            // A miss: the stratified samples, and the other group where the ray passes near
+            // the surface (the mesh's occupancy grid) instead of along the whole ray.
+            let strat = Schedule { n_shell: 0, ..*sched };
+            draw_samples(&strat, stream, t_near, t_far, None, t);
+            let mut near = Vec::with_capacity(sched.n_shell as usize);
+            let n = sched.n_shell as usize;
+            occupied_stratified(ray, t_near, t_far, n, grid, stream, sched.n_strat as u64, &mut near);
+            t.extend_from_slice(&near);
+            t.sort_by(f32::total_cmp);
+        }
+        _ => draw_samples(sched, stream, t_near, t_far, hit, t),
+    }
+    if front.n > 0 {
+        // Stratified over the band in front of the shell (clipped at the cube's entry), or
+        // along the whole ray for a miss; draws after the schedule's own.
+        let h = sched.half_thickness();
+        let (lo, hi) = match hit {
+            Some(th) => ((th - h - front.width).max(t_near), (th - h).max(t_near)),
+            None => (t_near, t_far.max(t_near)),
+        };
+        let step = (hi - lo) / front.n as f32;
+        let first = sched.n_samples() as u64;
+        t.extend((0..front.n).map(|j| lo + (j as f32 + stream.uniform(first + j as u64)) * step));
+        t.sort_by(f32::total_cmp);
+    }
 }
 
 /// `SampleSpace::Occupied`: one ray's samples, ascending, in `t`, and its occupied runs in
