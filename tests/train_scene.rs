@@ -258,32 +258,25 @@ fn bad_training_inputs_get_clear_errors() {
 }
 
 #[test]
-fn the_auto_model_is_as_fine_as_the_pixels_or_the_shell_whichever_is_finer() {
+fn the_auto_model_is_as_fine_as_the_pixels() {
     // The checker cube's 32×32 views (fx 34.3) on a sphere of radius 2.7: the nearest camera
     // is about 0.97 from the cube, so a pixel covers 0.97 / 34.3 of the 2-wide cube and the
-    // pixel scale rounds up from about 70 to 128; the baked shell (0.005 thick) asks for
-    // 2 / 0.005 = 400, rounded up to 512. With a 0.05 shell (40 → 64) the pixels decide.
+    // finest level rounds up from about 70 to 128, whatever the shell's thickness (a finer
+    // level was tried and lost 0.9 dB at a 330 s budget on car_000; BENCHMARKS.md).
     let tmp = tempfile::tempdir().unwrap();
     let scene = baked_scene(tmp.path());
-    for (thickness, finest) in [(None, 512.0), (Some(0.05), 128.0)] {
+    for thickness in [None, Some(0.05)] {
         let extra = thickness.map(|t| format!(", \"thickness\": {t}")).unwrap_or_default();
         let cfg = write_config(
             tmp.path(),
             "auto",
-            &format!(
-                r#"{{"model": "auto", "steps": 1, "eval_samples": 16, "batch_rays": 64, "test_every": 5{extra}}}"#
-            ),
+            &format!(r#"{{"model": "auto", "steps": 1, "eval_samples": 16, "batch_rays": 64, "test_every": 5{extra}}}"#),
         );
-        let out = tmp.path().join(format!("auto_{finest}"));
+        let out = tmp.path().join(format!("auto_{thickness:?}"));
         let o = train(&scene, &out, "mesh", &cfg, &[]);
         assert!(o.status.success(), "{}", stderr(&o));
         let line: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
-        assert_eq!(
-            line["finest_resolution"].as_f64().unwrap().round(),
-            finest,
-            "{thickness:?}: {line}"
-        );
-        // The table follows the pixel scale's surface, not the shell's.
+        assert_eq!(line["finest_resolution"].as_f64().unwrap().round(), 128.0, "{thickness:?}: {line}");
         assert_eq!(line["log2_table"].as_u64().unwrap(), 14, "{line}");
     }
 }

@@ -31,9 +31,8 @@ impl Supervision {
 pub enum ModelSize {
     /// REFERENCE §6: finest level 2048, 2^19 entries per level.
     Default,
-    /// Sized to the scene: finest resolution from the views' pixel footprint or the shell
-    /// thickness, whichever is finer, table from the surface area the occupancy grid measures
-    /// (see `train::fit::auto_size`).
+    /// Sized to the scene: finest resolution from the views' pixel footprint, table from the
+    /// surface area the occupancy grid measures (see `train::fit::auto_size`).
     Auto,
     /// Given explicitly.
     Explicit { finest_resolution: f64, log2_table: u32 },

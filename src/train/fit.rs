@@ -303,18 +303,14 @@ impl Scene {
 }
 
 /// The model size `auto` picks (REFERENCE §6 keeps 16 levels × 2 features and base 16):
-/// - finest resolution: the finer of two scales, rounded up to a power of two:
-///   - the pixel's: the cube's side over the smallest pixel footprint on the object (the
-///     nearest camera's distance to the cube, over fx);
-///   - the shell's: the cube's side over the shell `thickness` 2h, so that the finest cell is no
-///     wider than the band over which the supervised α goes from 0 to 1. Measured on car_000
-///     with the occupied-space samples (600 steps): finest 256 (the pixel's scale) 26.9 dB,
-///     512 (the shell's) 28.4, 2048 (REFERENCE §6) 28.6–28.9 (BENCHMARKS.md);
-/// - table: the number of pixel-scale vertices near the surface, estimated from the occupied
+/// - finest resolution: the cube's side over the smallest pixel footprint on the object (the
+///   nearest camera's distance to the cube, over fx), rounded up to a power of two, so the finest
+///   level is as fine as one pixel and no finer;
+/// - table: the number of finest-level vertices near the surface, estimated from the occupied
 ///   cells that hold a hit at a coarse resolution (surface area scales with the square of the
-///   resolution), rounded up to a power of two in [2^14, 2^19]. The finer shell scale does not
-///   grow the table: on car_000 a 4× larger table gained only 0.2 dB at both 256 and 2048.
-pub fn auto_size(scene: &Scene, surface: &SurfaceCells, thickness: f32) -> (f64, u32) {
+///   resolution),
+///   rounded up to a power of two in [2^14, 2^19].
+pub fn auto_size(scene: &Scene, surface: &SurfaceCells) -> (f64, u32) {
     let k = scene.cameras.intrinsics();
     let nearest = scene
         .cameras
@@ -330,13 +326,11 @@ pub fn auto_size(scene: &Scene, surface: &SurfaceCells, thickness: f32) -> (f64,
             d.max(0.1 * scene.bound as f64)
         })
         .fold(f64::INFINITY, f64::min);
-    let side = 2.0 * scene.bound as f64;
     let footprint = nearest / k.fx.max(k.fy);
-    let pixel_scale = (side / footprint).clamp(32.0, 4096.0).log2().ceil().exp2();
-    let shell_scale = (side / thickness as f64).clamp(32.0, 4096.0).log2().ceil().exp2();
-    let finest = pixel_scale.max(shell_scale);
+    let finest = (2.0 * scene.bound as f64 / footprint).clamp(32.0, 4096.0);
+    let finest = finest.log2().ceil().exp2();
     let occupied = surface.cells as f64;
-    let ratio = pixel_scale / surface.resolution as f64;
+    let ratio = finest / surface.resolution as f64;
     let surface_vertices = occupied * ratio * ratio;
     let log2 = surface_vertices.max(1.0).log2().ceil().clamp(14.0, 19.0) as u32;
     (finest, log2)
@@ -353,11 +347,7 @@ pub struct SurfaceCells {
 pub fn model_config(config: &TrainConfig, scene: &Scene, surface: &SurfaceCells) -> NgpConfig {
     let (finest, log2) = match config.model {
         ModelSize::Default => (2048.0, 19),
-        ModelSize::Auto => auto_size(
-            scene,
-            surface,
-            config.thickness.unwrap_or(scene.record.config.schedule.thickness),
-        ),
+        ModelSize::Auto => auto_size(scene, surface),
         ModelSize::Explicit {
             finest_resolution,
             log2_table,
