@@ -270,13 +270,19 @@ fn the_auto_model_is_as_fine_as_the_pixels() {
         let cfg = write_config(
             tmp.path(),
             "auto",
-            &format!(r#"{{"model": "auto", "steps": 1, "eval_samples": 16, "batch_rays": 64, "test_every": 5{extra}}}"#),
+            &format!(
+                r#"{{"model": "auto", "steps": 1, "eval_samples": 16, "batch_rays": 64, "test_every": 5{extra}}}"#
+            ),
         );
         let out = tmp.path().join(format!("auto_{thickness:?}"));
         let o = train(&scene, &out, "mesh", &cfg, &[]);
         assert!(o.status.success(), "{}", stderr(&o));
         let line: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
-        assert_eq!(line["finest_resolution"].as_f64().unwrap().round(), 128.0, "{thickness:?}: {line}");
+        assert_eq!(
+            line["finest_resolution"].as_f64().unwrap().round(),
+            128.0,
+            "{thickness:?}: {line}"
+        );
         assert_eq!(line["log2_table"].as_u64().unwrap(), 14, "{line}");
     }
 }
