@@ -60,7 +60,7 @@ pub fn draw_samples(s: &Schedule, stream: &Stream, t_near: f32, t_far: f32, t_hi
     let step = span / s.n_strat.max(1) as f32;
     let (start, shell_step) = shell_strata(s, t_near, t_far, t_hit);
     let strat = |i: u32| t_near + (i as f32 + stream.uniform(i as u64)) * step;
-    let shell = |j: u32| start + (j as f32 + stream.uniform((s.n_strat + j) as u64)) * shell_step;
+    let shell = |j: u32| shell_sample(s, stream, start, shell_step, j);
     // Merge the two ascending sequences as they are generated: no buffer, no sort.
     let (mut i, mut j) = (0, 0);
     let (mut a, mut b) = (strat(0), shell(0));
@@ -100,7 +100,13 @@ fn shell_strata(s: &Schedule, t_near: f32, t_far: f32, t_hit: Option<f32>) -> (f
 /// trainers that place the stratified group elsewhere.
 pub fn draw_shell(s: &Schedule, stream: &Stream, t_near: f32, t_far: f32, t_hit: Option<f32>, out: &mut Vec<f32>) {
     let (start, step) = shell_strata(s, t_near, t_far, t_hit);
-    out.extend((0..s.n_shell).map(|j| start + (j as f32 + stream.uniform((s.n_strat + j) as u64)) * step));
+    out.extend((0..s.n_shell).map(|j| shell_sample(s, stream, start, step, j)));
+}
+
+/// Shell sample j (draw n_strat + j) of strata starting at `start`, `step` long each.
+#[inline(always)]
+fn shell_sample(s: &Schedule, stream: &Stream, start: f32, step: f32, j: u32) -> f32 {
+    start + (j as f32 + stream.uniform((s.n_strat + j) as u64)) * step
 }
 
 /// The opaque samples of a ray whose only surface is its first hit form one contiguous run in

@@ -80,10 +80,11 @@ pub enum SampleSpace {
     /// that evaluation and `render` look at (they skip empty cells, so the field's value there
     /// never shows). Rays that cross no occupied cell are left out of the batches for the same
     /// reason. Over the whole chord, most of a ray's 64 stratified samples fell in cells that
-    /// are never rendered. The default since 2026-12-16 (measured on car_000 at an equal 330 s:
-    /// 26.4 dB against image supervision's 23.1, which it passes after a third of the time;
-    /// BENCHMARKS.md, "Samples where the render looks"). Under it a miss's second group lies
-    /// in the occupied space too, whatever `miss_samples` says.
+    /// are never rendered. The default since 2026-12-16 (measured on car_000 at an equal 330 s,
+    /// with the default 32 + 16 + 16 samples: 29.7 dB against image supervision's 23.1, which
+    /// it passes after a tenth of the time; BENCHMARKS.md, "Samples where the render looks").
+    /// Under it a miss's second group lies in the occupied space too, whatever `miss_samples`
+    /// says.
     Occupied,
 }
 
