@@ -84,8 +84,6 @@ pub struct RayCaster {
     bvh: wide::Wide,
     /// Number of BVH primitives (a triangle appears more than once with spatial splits).
     n_prims: usize,
-    /// The mesh's triangle index of each BVH primitive.
-    tri_ids: Vec<u32>,
     /// Whether the traversal runs its AVX2 build (checked once, at build time).
     avx2: bool,
     pub build_time: Duration,
@@ -212,11 +210,10 @@ impl RayCaster {
                 [t.v0, t.v1, t.v2]
             })
             .collect();
-        let bvh = wide::Wide::collapse(&bvh2, &corners);
+        let bvh = wide::Wide::collapse(&bvh2, &corners, &bvh2.primitive_indices);
         RayCaster {
             bvh,
             n_prims: corners.len(),
-            tri_ids: bvh2.primitive_indices.clone(),
             avx2: has_avx2(),
             build_time: start.elapsed(),
         }
@@ -281,7 +278,7 @@ impl RayCaster {
         self.bvh.traverse(&ray, lead, t_max + lead, &mut q);
         q.best.map(|(t, prim, u, v)| Hit {
             t: t - lead,
-            tri: self.tri_ids[prim as usize],
+            tri: prim,
             u,
             v,
         })
@@ -326,7 +323,6 @@ impl RayCaster {
             shear: &shear,
             t_min: lead,
             k,
-            tri_ids: &self.tri_ids,
             out,
         };
         self.bvh.traverse(&ray, lead, t_max + lead, &mut q);
@@ -363,7 +359,6 @@ struct KHits<'a> {
     shear: &'a Shear,
     t_min: f32,
     k: usize,
-    tri_ids: &'a [u32],
     out: &'a mut Vec<Hit>,
 }
 
@@ -378,7 +373,7 @@ impl wide::Leaves for KHits<'_> {
             m &= m - 1;
             let hit = Hit {
                 t: h.t[l] - lead,
-                tri: self.tri_ids[pack.prim(l) as usize],
+                tri: pack.prim(l),
                 u: h.u[l],
                 v: h.v[l],
             };

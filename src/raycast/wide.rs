@@ -50,7 +50,9 @@ pub struct Node {
 #[derive(Clone, Copy)]
 pub struct Pack {
     v: [[[f32; PACK]; 3]; 3],
-    /// Index of the lane's primitive in the BVH's primitive order, [`EMPTY`] for an unused lane.
+    /// The caller's id of the lane's triangle (see [`Wide::collapse`]), [`EMPTY`] for an unused
+    /// lane. Stored here rather than looked up through the BVH's primitive order, which cost a
+    /// cache miss per hit on large meshes (7.6% of the bunny's hit rays in a profile).
     prim: [u32; PACK],
 }
 
@@ -60,7 +62,14 @@ pub struct Wide {
     packs: Vec<Pack>,
     /// Node levels below the root, for sizing the traversal stack.
     depth: usize,
+    /// Whether the traversal prefetches the children it pushes: only for a BVH larger than a
+    /// core's L2 cache, where it waits on memory (the bunny's hit rays); on a BVH that stays in
+    /// cache the prefetches are instructions spent for nothing.
+    prefetch: bool,
 }
+
+/// Node and pack bytes above which [`Wide::prefetch`] is on (this machine's L2 is 1 MiB).
+const PREFETCH_ABOVE: usize = 1 << 20;
 
 /// Per-ray constants of the slab test.
 #[derive(Clone, Copy)]
@@ -246,6 +255,28 @@ impl Wide {
         t
     }
 
+    /// Asks for the memory of child `code` (a node or a leaf's first pack) ahead of its visit:
+    /// on meshes larger than the cache the traversal waits on these loads most of its time.
+    #[inline(always)]
+    fn prefetch_child(&self, code: u32) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+            let (ptr, lines) = if code & LEAF == 0 {
+                (self.nodes.as_ptr().wrapping_add(code as usize) as *const i8, 4)
+            } else {
+                (
+                    self.packs.as_ptr().wrapping_add((code & INDEX_MASK) as usize) as *const i8,
+                    3,
+                )
+            };
+            for l in 0..lines {
+                // SAFETY: a prefetch never faults, whatever the address.
+                unsafe { _mm_prefetch::<_MM_HINT_T0>(ptr.wrapping_add(64 * l)) };
+            }
+        }
+    }
+
     /// Closest-hit style traversal: boxes nearest first, skipping every box that starts beyond
     /// the current `t_max`; `leaves` meets the packs of every leaf entered.
     #[inline(always)]
@@ -293,6 +324,9 @@ impl Wide {
                     let i = mask.trailing_zeros() as usize;
                     mask &= mask - 1;
                     let e = (node.child[i], dist[i]);
+                    if self.prefetch {
+                        self.prefetch_child(e.0);
+                    }
                     let mut j = sp;
                     // Insertion by descending distance among this node's entries.
                     while j > base {
@@ -325,15 +359,17 @@ impl Wide {
         }
     }
 
-    /// Collapses `bvh` (whose leaves hold the primitives `bvh.primitive_indices[first..]`, each
-    /// an index into `corners`) into 8-wide nodes. A subtree of at most [`PACK`] primitives
-    /// becomes one leaf; otherwise a node's children are opened largest surface first until it
-    /// has eight.
-    pub fn collapse(bvh: &Bvh2, corners: &[[Vec3A; 3]]) -> Wide {
+    /// Collapses `bvh` (whose leaves hold the primitives `first..first + count` of its order,
+    /// primitive i having the corners `corners[i]` and the caller's id `ids[i]`) into 8-wide
+    /// nodes. A subtree of at most [`PACK`] primitives becomes one leaf; otherwise a node's
+    /// children are opened largest surface first until it has eight.
+    pub fn collapse(bvh: &Bvh2, corners: &[[Vec3A; 3]], ids: &[u32]) -> Wide {
+        assert_eq!(corners.len(), ids.len(), "one id per primitive");
         let mut w = Wide {
             nodes: Vec::new(),
             packs: Vec::new(),
             depth: 0,
+            prefetch: false,
         };
         if bvh.nodes.is_empty() || corners.is_empty() {
             return w;
@@ -342,6 +378,7 @@ impl Wide {
         let mut b = Builder {
             bvh,
             corners,
+            ids,
             counts: &counts,
             w: &mut w,
         };
@@ -349,6 +386,8 @@ impl Wide {
         b.w.nodes.push(empty_node());
         let depth = b.fill(0, &[0]);
         b.w.depth = depth;
+        let bytes = w.nodes.len() * std::mem::size_of::<Node>() + w.packs.len() * std::mem::size_of::<Pack>();
+        w.prefetch = bytes > PREFETCH_ABOVE;
         w
     }
 }
@@ -394,6 +433,7 @@ fn subtree_counts(bvh: &Bvh2) -> Vec<u32> {
 struct Builder<'a> {
     bvh: &'a Bvh2,
     corners: &'a [[Vec3A; 3]],
+    ids: &'a [u32],
     counts: &'a [u32],
     w: &'a mut Wide,
 }
@@ -476,7 +516,7 @@ impl Builder<'_> {
                             p.v[k][a][l] = corner[a];
                         }
                     }
-                    p.prim[l] = prim;
+                    p.prim[l] = self.ids[prim as usize];
                 }
                 self.w.packs.push(p);
             }
@@ -552,7 +592,7 @@ mod tests {
             primitive_indices: (0..n).collect(),
             ..Default::default()
         };
-        let w = Wide::collapse(&bvh, &corners);
+        let w = Wide::collapse(&bvh, &corners, &(0..n).collect::<Vec<_>>());
         assert_eq!(w.nodes.len(), 2, "the root and one node of leaves");
         // Seven lanes of 13 triangles (4 packs each) and one of 9 (3 packs).
         assert_eq!(w.packs.len(), 7 * 4 + 3);
