@@ -329,7 +329,7 @@ impl RayCaster {
     }
 }
 
-/// The closest-hit query's leaf handler: the nearest (t, primitive, u, v) so far.
+/// The closest-hit query's leaf handler: the nearest (t, triangle id, u, v) so far.
 struct ClosestHit<'a> {
     shear: &'a Shear,
     t_min: f32,
