@@ -1,7 +1,8 @@
-"""Two mesh2nerf binaries baking the same views, alternating, 1 thread: the trace phase and the
-steady per-view time of each (best of --rounds), for a change that should make the bake faster.
+"""Two mesh2nerf binaries baking the same views, alternating, --threads threads (1 unless given):
+the trace phase and the steady per-view time of each (best of --rounds), for a change that
+should make the bake faster.
 
-Usage: .venv/bin/python benches/bake_ab.py --old OLD_BIN --new NEW_BIN --out FILE.json
+Usage: .venv/bin/python benches/bake_ab.py --old OLD_BIN --new NEW_BIN --out FILE.json [--threads N]
 (build the old binary from the commit before the change and copy it away first).
 """
 import argparse
@@ -25,6 +26,7 @@ def main() -> None:
     ap.add_argument("--new", required=True)
     ap.add_argument("--out", required=True)
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
     tmp = Path(tempfile.mkdtemp())
     res = {}
@@ -38,7 +40,7 @@ def main() -> None:
         for rnd in range(args.rounds):
             for label, binary in (("old", args.old), ("new", args.new)):
                 out = tmp / f"{name}-{label}-{rnd}"
-                subprocess.run([binary, "bake", "--mesh", mesh, "--cameras", cams, "--out", out, "--threads", "1",
+                subprocess.run([binary, "bake", "--mesh", mesh, "--cameras", cams, "--out", out, "--threads", str(args.threads),
                                 "--quiet"], check=True, capture_output=True)
                 scene = next(p for p in out.iterdir() if p.is_dir())
                 t = json.loads((scene / "scene.json").read_text())["timings"]
