@@ -275,6 +275,9 @@ impl Wide {
                 unsafe { _mm_prefetch::<_MM_HINT_T0>(ptr.wrapping_add(64 * l)) };
             }
         }
+        // Elsewhere a hint only: nothing to ask for.
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = code;
     }
 
     /// Closest-hit style traversal: boxes nearest first, skipping every box that starts beyond

@@ -557,8 +557,8 @@ fn cube_samples(
             // the surface (the mesh's occupancy grid) instead of along the whole ray.
             let strat = Schedule { n_shell: 0, ..*sched };
             draw_samples(&strat, stream, t_near, t_far, None, t);
-            let mut near = Vec::with_capacity(sched.n_shell as usize);
             let n = sched.n_shell as usize;
+            let mut near = Vec::with_capacity(n);
             occupied_stratified(ray, t_near, t_far, n, grid, stream, sched.n_strat as u64, &mut near);
             t.extend_from_slice(&near);
             t.sort_by(f32::total_cmp);
