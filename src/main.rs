@@ -479,6 +479,7 @@ fn cmd_raycast(a: RaycastArgs) -> Result<()> {
     let t0 = Instant::now();
     let caster = pool.install(|| RayCaster::build(&mesh.positions, &mesh.triangles, a.bvh.preset()));
     let build_s = t0.elapsed().as_secs_f64();
+    let stats = caster.stats();
     let mut t = vec![f32::INFINITY; n];
     let mut tri = vec![-1i64; n];
     let mut bary = vec![0f32; 2 * n];
@@ -521,6 +522,9 @@ fn cmd_raycast(a: RaycastArgs) -> Result<()> {
         "rays": n, "hits": t.iter().filter(|x| x.is_finite()).count(), "triangles": mesh.triangles.len(),
         "threads": pool.current_num_threads(), "bvh": a.bvh.preset().name(), "build_s": build_s,
         "trace_s": best, "rays_per_s": n as f64 / best.max(1e-12),
+        "bvh_nodes": stats.nodes, "bvh_leaves": stats.leaves, "bvh_packs": stats.packs,
+        "bvh_node_fill": stats.node_fill, "bvh_pack_fill": stats.pack_fill,
+        "bvh_node_sah": stats.node_sah, "bvh_pack_sah": stats.pack_sah,
     });
     println!("{summary}");
     eprintln!(

@@ -94,6 +94,8 @@ pub struct RayCaster {
 #[derive(Clone, Copy)]
 pub(crate) struct Shear {
     origin: Vec3A,
+    /// The origin's coordinates along kx, ky, kz.
+    o_k: [f32; 3],
     kx: usize,
     ky: usize,
     kz: usize,
@@ -122,9 +124,15 @@ const LEAD: f32 = 1e-3;
 /// behind, and the watertight test's per-ray shear. Hits come back at t + LEAD.
 #[inline(always)]
 fn traced_ray(origin: Vec3, dir: Vec3) -> (Vec3A, Vec3A, Shear) {
-    let d = definite_direction(Vec3A::from(dir));
-    let o = Vec3A::from(origin) - d * LEAD;
+    let (o, d) = traced_origin_dir(origin, dir);
     (o, d, Shear::new(o, d))
+}
+
+/// [`traced_ray`] without the shear, for queries that make it lazily ([`LazyShear`]).
+#[inline(always)]
+fn traced_origin_dir(origin: Vec3, dir: Vec3) -> (Vec3A, Vec3A) {
+    let d = definite_direction(Vec3A::from(dir));
+    (Vec3A::from(origin) - d * LEAD, d)
 }
 
 impl Shear {
@@ -132,16 +140,20 @@ impl Shear {
     fn new(origin: Vec3A, dir: Vec3A) -> Shear {
         // Branch-free: rays of one batch rarely share their dominant axis in a way a branch
         // predictor could learn, and this runs once per ray.
-        let a = dir.abs();
-        let not_x = (a.x < a.y) | (a.x < a.z);
-        let kz = not_x as usize * (1 + (a.y < a.z) as usize);
+        // Arrays, not glam's `Vec3A` indexing, which matches on the index (branches per ray).
+        let d = dir.to_array();
+        let a = dir.abs().to_array();
+        let not_x = (a[0] < a[1]) | (a[0] < a[2]);
+        let kz = not_x as usize * (1 + (a[1] < a[2]) as usize);
         // The two other axes, swapped for a negative dominant component to keep the winding.
         const PERM: [[(usize, usize); 2]; 3] = [[(1, 2), (2, 1)], [(2, 0), (0, 2)], [(0, 1), (1, 0)]];
-        let (kx, ky) = PERM[kz][(dir[kz] < 0.0) as usize];
+        let (kx, ky) = PERM[kz][(d[kz] < 0.0) as usize];
         // One vector division, lane for lane the same as the three scalar ones.
-        let s = Vec3A::new(dir[kx], dir[ky], 1.0) / Vec3A::splat(dir[kz]);
+        let s = Vec3A::new(d[kx], d[ky], 1.0) / Vec3A::splat(d[kz]);
+        let o = origin.to_array();
         Shear {
             origin,
+            o_k: [o[kx], o[ky], o[kz]],
             kx,
             ky,
             kz,
@@ -219,6 +231,11 @@ impl RayCaster {
         }
     }
 
+    /// The BVH's size and expected cost (see [`wide::Stats`]).
+    pub fn stats(&self) -> wide::Stats {
+        self.bvh.stats()
+    }
+
     pub fn n_primitives(&self) -> usize {
         self.n_prims
     }
@@ -267,11 +284,11 @@ impl RayCaster {
 
     #[inline(always)]
     fn closest_in(&self, origin: Vec3, dir: Vec3, t_max: f32) -> Option<Hit> {
-        let (o, d, shear) = traced_ray(origin, dir);
+        let (o, d) = traced_origin_dir(origin, dir);
         let ray = wide::SlabRay::new(o, d);
         let lead = LEAD;
         let mut q = ClosestHit {
-            shear: &shear,
+            shear: LazyShear::new(o, d),
             t_min: lead,
             best: None,
         };
@@ -316,11 +333,11 @@ impl RayCaster {
 
     #[inline(always)]
     fn hits_in(&self, origin: Vec3, dir: Vec3, t_max: f32, k: usize, out: &mut Vec<Hit>) {
-        let (o, d, shear) = traced_ray(origin, dir);
+        let (o, d) = traced_origin_dir(origin, dir);
         let ray = wide::SlabRay::new(o, d);
         let lead = LEAD;
         let mut q = KHits {
-            shear: &shear,
+            shear: LazyShear::new(o, d),
             t_min: lead,
             k,
             out,
@@ -329,17 +346,43 @@ impl RayCaster {
     }
 }
 
+/// A ray's [`Shear`], made when its first leaf is reached: most camera rays that miss never reach
+/// one (0.06 packs per miss ray on the sedan), and for them the setup was a fifth of their
+/// instructions.
+struct LazyShear {
+    origin: Vec3A,
+    dir: Vec3A,
+    shear: Option<Shear>,
+}
+
+impl LazyShear {
+    #[inline(always)]
+    fn new(origin: Vec3A, dir: Vec3A) -> LazyShear {
+        LazyShear {
+            origin,
+            dir,
+            shear: None,
+        }
+    }
+
+    #[inline(always)]
+    fn get(&mut self) -> &Shear {
+        let (o, d) = (self.origin, self.dir);
+        self.shear.get_or_insert_with(|| Shear::new(o, d))
+    }
+}
+
 /// The closest-hit query's leaf handler: the nearest (t, triangle id, u, v) so far.
-struct ClosestHit<'a> {
-    shear: &'a Shear,
+struct ClosestHit {
+    shear: LazyShear,
     t_min: f32,
     best: Option<(f32, u32, f32, f32)>,
 }
 
-impl wide::Leaves for ClosestHit<'_> {
+impl wide::Leaves for ClosestHit {
     #[inline(always)]
     fn visit(&mut self, pack: &wide::Pack, mut t_max: f32) -> f32 {
-        let h = wide::intersect_pack(self.shear, pack, self.t_min, t_max);
+        let h = wide::intersect_pack(self.shear.get(), pack, self.t_min, t_max);
         let mut m = h.mask;
         while m != 0 {
             let l = m.trailing_zeros() as usize;
@@ -356,7 +399,7 @@ impl wide::Leaves for ClosestHit<'_> {
 
 /// The k-hit query's leaf handler: the k nearest distinct hits so far, in `out`.
 struct KHits<'a> {
-    shear: &'a Shear,
+    shear: LazyShear,
     t_min: f32,
     k: usize,
     out: &'a mut Vec<Hit>,
@@ -366,7 +409,7 @@ impl wide::Leaves for KHits<'_> {
     #[inline(always)]
     fn visit(&mut self, pack: &wide::Pack, t_max: f32) -> f32 {
         let lead = self.t_min;
-        let h = wide::intersect_pack(self.shear, pack, lead, t_max);
+        let h = wide::intersect_pack(self.shear.get(), pack, lead, t_max);
         let mut m = h.mask;
         while m != 0 {
             let l = m.trailing_zeros() as usize;
@@ -626,6 +669,22 @@ mod tests {
                 "{preset:?}: the batch query answers as closest() does"
             );
         }
+    }
+
+    #[test]
+    fn stats_count_every_triangle_once_and_the_root_box_as_one() {
+        let (p, t) = sphere(16, 32);
+        let rc = RayCaster::build(&p, &t, BvhPreset::MediumBuild);
+        let s = rc.stats();
+        // Lanes used in all packs: every triangle once (no spatial splits in this preset).
+        let used = (s.pack_fill * (wide::PACK * s.packs) as f64).round() as usize;
+        assert_eq!(used, t.len());
+        assert!(s.leaves <= s.packs && s.packs <= 8 * s.leaves, "{s:?}");
+        // The root's box is the scene's: it contributes exactly 1, every other node less.
+        assert!(s.node_sah >= 1.0 && s.node_sah < s.nodes as f64, "{s:?}");
+        // A line through a sphere's box meets at least the packs of the surface it crosses.
+        assert!(s.pack_sah > 1.0, "{s:?}");
+        assert!(s.node_fill > 0.0 && s.node_fill <= 1.0, "{s:?}");
     }
 
     #[test]

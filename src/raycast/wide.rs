@@ -182,16 +182,18 @@ pub struct PackHits {
 /// comes out exactly zero is redone by `intersect_watertight` itself, which refines it in f64.
 #[inline(always)]
 pub(crate) fn intersect_pack(s: &Shear, p: &Pack, t_min: f32, t_max: f32) -> PackHits {
-    let o = [s.origin.x, s.origin.y, s.origin.z];
+    let [ox, oy, oz] = s.o_k;
     let (kx, ky, kz) = (s.kx, s.ky, s.kz);
     let mut t = [0f32; PACK];
     let mut u = [0f32; PACK];
     let mut v = [0f32; PACK];
-    let mut good = [false; PACK];
-    let mut zero = [false; PACK];
+    // Lane masks rather than a branch per lane: whether a lane is hit is data, not a pattern a
+    // branch predictor learns.
+    let mut good = 0u32;
+    let mut zero = 0u32;
     for l in 0..PACK {
         let corner = |c: usize| {
-            let (x, y, z) = (p.v[c][kx][l] - o[kx], p.v[c][ky][l] - o[ky], p.v[c][kz][l] - o[kz]);
+            let (x, y, z) = (p.v[c][kx][l] - ox, p.v[c][ky][l] - oy, p.v[c][kz][l] - oz);
             (x - s.sx * z, y - s.sy * z, s.sz * z)
         };
         let (ax, ay, az) = corner(0);
@@ -200,7 +202,7 @@ pub(crate) fn intersect_pack(s: &Shear, p: &Pack, t_min: f32, t_max: f32) -> Pac
         let eu = cx * by - cy * bx;
         let ev = ax * cy - ay * cx;
         let ew = bx * ay - by * ax;
-        zero[l] = (eu == 0.0) | (ev == 0.0) | (ew == 0.0);
+        let is_zero = (eu == 0.0) | (ev == 0.0) | (ew == 0.0);
         let outside = ((eu < 0.0) | (ev < 0.0) | (ew < 0.0)) & ((eu > 0.0) | (ev > 0.0) | (ew > 0.0));
         let det = eu + ev + ew;
         let t_scaled = eu * az + ev * bz + ew * cz;
@@ -208,20 +210,22 @@ pub(crate) fn intersect_pack(s: &Shear, p: &Pack, t_min: f32, t_max: f32) -> Pac
         t[l] = t_scaled * inv;
         u[l] = ev * inv;
         v[l] = ew * inv;
-        good[l] = !outside & (det != 0.0) & (t[l] > t_min) & (t[l] < t_max);
+        let hit = !outside & (det != 0.0) & (t[l] > t_min) & (t[l] < t_max);
+        good |= (hit as u32) << l;
+        zero |= (is_zero as u32) << l;
     }
-    let mut mask = 0u32;
+    let mut used = 0u32;
     for l in 0..PACK {
-        if p.prim[l] == EMPTY {
-            continue;
-        }
-        if zero[l] {
-            let tri = [0, 1, 2].map(|c| Vec3A::new(p.v[c][0][l], p.v[c][1][l], p.v[c][2][l]));
-            if let Some((tt, uu, vv)) = intersect_watertight(s, &tri, t_min, t_max) {
-                (t[l], u[l], v[l]) = (tt, uu, vv);
-                mask |= 1 << l;
-            }
-        } else if good[l] {
+        used |= ((p.prim[l] != EMPTY) as u32) << l;
+    }
+    let mut mask = good & !zero & used;
+    let mut redo = zero & used;
+    while redo != 0 {
+        let l = redo.trailing_zeros() as usize;
+        redo &= redo - 1;
+        let tri = [0, 1, 2].map(|c| Vec3A::new(p.v[c][0][l], p.v[c][1][l], p.v[c][2][l]));
+        if let Some((tt, uu, vv)) = intersect_watertight(s, &tri, t_min, t_max) {
+            (t[l], u[l], v[l]) = (tt, uu, vv);
             mask |= 1 << l;
         }
     }
@@ -554,6 +558,86 @@ impl Builder<'_> {
     }
 }
 
+/// Size and expected cost of a [`Wide`] BVH, in the units of Embree's build statistics (its
+/// `verbose=2` output), so that the two trees can be compared: each node's and leaf's box area
+/// over the root box's. By Crofton's formula that ratio is the chance that a random line through
+/// the root box meets the box, so `node_sah` is the number of nodes a ray visits and `pack_sah`
+/// the number of packs it tests, if it never stopped at a hit.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Stats {
+    pub nodes: usize,
+    pub packs: usize,
+    /// Leaves (lanes that hold packs).
+    pub leaves: usize,
+    /// Used lanes of all packs over `PACK` × `packs`.
+    pub pack_fill: f64,
+    /// Used lanes of all nodes over `WIDTH` × `nodes`.
+    pub node_fill: f64,
+    pub node_sah: f64,
+    pub pack_sah: f64,
+}
+
+fn half_area(lo: [f32; 3], hi: [f32; 3]) -> f64 {
+    let d = [0, 1, 2].map(|a| (hi[a] - lo[a]).max(0.0) as f64);
+    d[0] * d[1] + d[1] * d[2] + d[2] * d[0]
+}
+
+impl Wide {
+    /// See [`Stats`].
+    pub fn stats(&self) -> Stats {
+        let mut s = Stats {
+            nodes: self.nodes.len(),
+            packs: self.packs.len(),
+            ..Stats::default()
+        };
+        if self.nodes.is_empty() {
+            return s;
+        }
+        let lane_box = |n: &Node, l: usize| ([0, 1, 2].map(|a| n.b[a][l]), [0, 1, 2].map(|a| n.b[a + 3][l]));
+        let node_box = |n: &Node| {
+            let mut lo = [f32::INFINITY; 3];
+            let mut hi = [f32::NEG_INFINITY; 3];
+            for l in (0..WIDTH).filter(|&l| n.child[l] != EMPTY) {
+                let (a, b) = lane_box(n, l);
+                for k in 0..3 {
+                    lo[k] = lo[k].min(a[k]);
+                    hi[k] = hi[k].max(b[k]);
+                }
+            }
+            (lo, hi)
+        };
+        let (lo, hi) = node_box(&self.nodes[0]);
+        let root = half_area(lo, hi).max(f64::MIN_POSITIVE);
+        let mut used_lanes = 0usize;
+        let mut used_prims = 0usize;
+        for n in &self.nodes {
+            let (lo, hi) = node_box(n);
+            s.node_sah += half_area(lo, hi) / root;
+            for l in 0..WIDTH {
+                let c = n.child[l];
+                if c == EMPTY {
+                    continue;
+                }
+                used_lanes += 1;
+                if c & LEAF != 0 {
+                    let packs = ((c & !LEAF) >> PACKS_SHIFT) as usize + 1;
+                    let (a, b) = lane_box(n, l);
+                    s.leaves += 1;
+                    s.pack_sah += half_area(a, b) / root * packs as f64;
+                    let first = (c & INDEX_MASK) as usize;
+                    used_prims += self.packs[first..first + packs]
+                        .iter()
+                        .map(|p| p.prim.iter().filter(|&&id| id != EMPTY).count())
+                        .sum::<usize>();
+                }
+            }
+        }
+        s.node_fill = used_lanes as f64 / (WIDTH * s.nodes) as f64;
+        s.pack_fill = used_prims as f64 / (PACK * s.packs.max(1)) as f64;
+        s
+    }
+}
+
 impl Pack {
     #[inline(always)]
     pub fn prim(&self, lane: usize) -> u32 {
@@ -566,7 +650,7 @@ mod tests {
     use obvhs::aabb::Aabb;
     use obvhs::bvh2::node::Bvh2Node;
 
-    use super::super::{traced_ray, ClosestHit, LEAD};
+    use super::super::{traced_origin_dir, ClosestHit, LazyShear, LEAD};
     use super::*;
     use crate::geom::Vec3;
 
@@ -601,9 +685,9 @@ mod tests {
         assert_eq!(w.packs.len(), 7 * 4 + 3);
         for i in 0..n {
             let target = Vec3::new(i as f32 * 0.1 + 0.01, 0.01, 0.0);
-            let (o, d, shear) = traced_ray(target + Vec3::Z, -Vec3::Z);
+            let (o, d) = traced_origin_dir(target + Vec3::Z, -Vec3::Z);
             let mut q = ClosestHit {
-                shear: &shear,
+                shear: LazyShear::new(o, d),
                 t_min: LEAD,
                 best: None,
             };
