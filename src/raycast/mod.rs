@@ -240,7 +240,8 @@ impl RayCaster {
         self.n_prims
     }
 
-    /// The closest hit with t in (0, t_max), or `None`.
+    /// The closest hit with t in (0, t_max), or `None`; of hits at the same distance, the one
+    /// with the smallest triangle id.
     #[inline]
     pub fn closest(&self, origin: Vec3, dir: Vec3, t_max: f32) -> Option<Hit> {
         #[cfg(target_arch = "x86_64")]
@@ -382,15 +383,25 @@ struct ClosestHit {
 impl wide::Leaves for ClosestHit {
     #[inline(always)]
     fn visit(&mut self, pack: &wide::Pack, mut t_max: f32) -> f32 {
-        let h = wide::intersect_pack(self.shear.get(), pack, self.t_min, t_max);
+        // Once there is a hit, `t_max` is its distance, and a hit at the same distance must
+        // still reach the comparison below.
+        let limit = if self.best.is_some() { t_max.next_up() } else { t_max };
+        let h = wide::intersect_pack(self.shear.get(), pack, self.t_min, limit);
         let mut m = h.mask;
         while m != 0 {
             let l = m.trailing_zeros() as usize;
             m &= m - 1;
-            // Strictly nearer only: of two hits at the same distance the first found stays.
-            if h.t[l] < t_max {
+            // Of two hits at the same distance the smaller triangle id wins (as in the k-hit
+            // queries and the brute-force reference), so that the answer does not depend on the
+            // BVH's shape or the order it is traversed in.
+            let prim = pack.prim(l);
+            let nearer = match self.best {
+                None => true,
+                Some((bt, bp, _, _)) => h.t[l] < bt || (h.t[l] == bt && prim < bp),
+            };
+            if nearer {
                 t_max = h.t[l];
-                self.best = Some((h.t[l], pack.prim(l), h.u[l], h.v[l]));
+                self.best = Some((h.t[l], prim, h.u[l], h.v[l]));
             }
         }
         t_max
@@ -668,6 +679,55 @@ mod tests {
                 got_batch, want_batch,
                 "{preset:?}: the batch query answers as closest() does"
             );
+        }
+    }
+
+    #[test]
+    fn of_coincident_triangles_the_smallest_id_is_the_hit() {
+        // A grid of triangles, then the same triangles again (ids n..2n) and a third time
+        // (2n..3n): every hit is a three-way tie at one distance, and which copy a traversal
+        // meets first depends on the BVH. The answer must not: the smallest id, as brute force.
+        let n_side = 24u32;
+        let mut pos = Vec::new();
+        for y in 0..=n_side {
+            for x in 0..=n_side {
+                pos.push(Vec3::new(x as f32 / n_side as f32, y as f32 / n_side as f32, 0.0));
+            }
+        }
+        let at = |x: u32, y: u32| y * (n_side + 1) + x;
+        let mut tris = Vec::new();
+        for y in 0..n_side {
+            for x in 0..n_side {
+                tris.push([at(x, y), at(x + 1, y), at(x, y + 1)]);
+                tris.push([at(x + 1, y), at(x + 1, y + 1), at(x, y + 1)]);
+            }
+        }
+        let n = tris.len();
+        for copy in 1..3 {
+            for i in 0..n {
+                let t = tris[i];
+                // The third copy starts at another corner: the same triangle, other bits.
+                tris.push(if copy == 1 { t } else { [t[1], t[2], t[0]] });
+            }
+        }
+        let mut s = 11u64;
+        for preset in BvhPreset::ALL {
+            let rc = RayCaster::build(&pos, &tris, preset);
+            for _ in 0..400 {
+                let o = Vec3::new(rng(&mut s), rng(&mut s), 2.0);
+                let target = Vec3::new(rng(&mut s), rng(&mut s), 0.0);
+                let d = (target - o).normalize();
+                let got = rc.closest(o, d, f32::INFINITY).expect("aimed at the grid");
+                let want = brute_force_closest(&pos, &tris, o, d).expect("aimed at the grid");
+                // The exact copy ties with the original to the bit, so it can never win; the
+                // rotated one may round nearer.
+                assert!(
+                    !(n..2 * n).contains(&(got.tri as usize)),
+                    "{preset:?}: copy {} won",
+                    got.tri
+                );
+                assert_eq!(got, want, "{preset:?} o={o} d={d}");
+            }
         }
     }
 

@@ -368,8 +368,9 @@ impl Wide {
 
     /// Collapses `bvh` (whose leaves hold the primitives `first..first + count` of its order,
     /// primitive i having the corners `corners[i]` and the caller's id `ids[i]`) into 8-wide
-    /// nodes. A subtree of at most [`PACK`] primitives becomes one leaf; otherwise a node's
-    /// children are opened largest surface first until it has eight.
+    /// nodes, each subtree a leaf or a node and each node's lanes chosen to minimise the SAH
+    /// cost ([`Plan`]). That fills 87% of the lanes where opening the largest child first, the
+    /// collapse before it, filled 50%, and traces hit rays 8–16% faster (BENCHMARKS.md).
     pub fn collapse(bvh: &Bvh2, corners: &[[Vec3A; 3]], ids: &[u32]) -> Wide {
         assert_eq!(corners.len(), ids.len(), "one id per primitive");
         let mut w = Wide {
@@ -382,16 +383,17 @@ impl Wide {
             return w;
         }
         let counts = subtree_counts(bvh);
+        let plan = Plan::new(bvh, &counts);
         let mut b = Builder {
             bvh,
             corners,
             ids,
-            counts: &counts,
+            plan: &plan,
             w: &mut w,
         };
         // The root is always an inner node, even for a single leaf.
         b.w.nodes.push(empty_node());
-        let depth = b.fill(0, &[0]);
+        let depth = b.fill(0, 0);
         b.w.depth = depth;
         let bytes = w.nodes.len() * std::mem::size_of::<Node>() + w.packs.len() * std::mem::size_of::<Pack>();
         w.prefetch = bytes > PREFETCH_ABOVE;
@@ -441,38 +443,126 @@ struct Builder<'a> {
     bvh: &'a Bvh2,
     corners: &'a [[Vec3A; 3]],
     ids: &'a [u32],
-    counts: &'a [u32],
+    plan: &'a Plan,
     w: &'a mut Wide,
 }
 
-impl Builder<'_> {
-    fn is_small(&self, n: usize) -> bool {
-        self.counts[n] as usize <= PACK || self.bvh.nodes[n].is_leaf()
+/// Relative costs of the collapse's SAH: testing one 8-wide node, and one pack of 4 triangles.
+const NODE_COST: f32 = 1.0;
+const PACK_COST: f32 = 1.0;
+
+/// The SAH-optimal collapse of a BVH2 into 8-wide nodes (Ylitie, Karras and Laine, "Efficient
+/// incoherent ray traversal on GPUs through compressed wide BVHs", HPG 2017, section 4.1):
+/// `cost[n][j − 1]` is the least SAH cost of BVH2 subtree n spread over at most j lanes of a
+/// wide node, each lane a leaf (up to [`MAX_PACKS`] packs) or a node of its own.
+struct Plan {
+    cost: Vec<[f32; WIDTH]>,
+    /// Whether subtree n in one lane is a leaf (rather than a node).
+    leaf: Vec<bool>,
+    /// For j lanes: 0 if j − 1 lanes do as well, else the lanes k given to the first child
+    /// (the second gets j − k).
+    split: Vec<[u8; WIDTH]>,
+}
+
+impl Plan {
+    fn new(bvh: &Bvh2, counts: &[u32]) -> Plan {
+        let n_nodes = bvh.nodes.len();
+        let mut plan = Plan {
+            cost: vec![[f32::INFINITY; WIDTH]; n_nodes],
+            leaf: vec![false; n_nodes],
+            split: vec![[0; WIDTH]; n_nodes],
+        };
+        let mut order = Vec::with_capacity(n_nodes);
+        let mut stack = vec![0usize];
+        while let Some(n) = stack.pop() {
+            order.push(n);
+            let node = &bvh.nodes[n];
+            if !node.is_leaf() {
+                stack.push(node.first_index as usize);
+                stack.push(node.first_index as usize + 1);
+            }
+        }
+        for &n in order.iter().rev() {
+            let node = &bvh.nodes[n];
+            let area = node.aabb().half_area();
+            let packs = counts[n].div_ceil(PACK as u32);
+            let leaf_cost = if node.is_leaf() || packs as usize <= MAX_PACKS {
+                area * PACK_COST * packs as f32
+            } else {
+                f32::INFINITY
+            };
+            let mut dist = [f32::INFINITY; WIDTH];
+            let mut dist_k = [0u8; WIDTH];
+            if !node.is_leaf() {
+                let (a, b) = (node.first_index as usize, node.first_index as usize + 1);
+                for j in 2..=WIDTH {
+                    for k in 1..j {
+                        let c = plan.cost[a][k - 1] + plan.cost[b][j - k - 1];
+                        if c < dist[j - 1] {
+                            dist[j - 1] = c;
+                            dist_k[j - 1] = k as u8;
+                        }
+                    }
+                }
+            }
+            let node_cost = area * NODE_COST + dist[WIDTH - 1];
+            plan.leaf[n] = leaf_cost <= node_cost;
+            plan.cost[n][0] = leaf_cost.min(node_cost);
+            for j in 2..=WIDTH {
+                if dist[j - 1] < plan.cost[n][j - 2] {
+                    plan.cost[n][j - 1] = dist[j - 1];
+                    plan.split[n][j - 1] = dist_k[j - 1];
+                } else {
+                    plan.cost[n][j - 1] = plan.cost[n][j - 2];
+                }
+            }
+        }
+        plan
     }
 
-    /// Fills the wide node `at` with the BVH2 subtrees `roots` (opened further while there is
-    /// room) and returns the depth of the wide subtree below it.
-    fn fill(&mut self, at: usize, roots: &[usize]) -> usize {
-        let mut kids: Vec<usize> = roots.to_vec();
-        if kids.len() == 1 && !self.is_small(kids[0]) {
-            let n = &self.bvh.nodes[kids[0]];
-            kids = vec![n.first_index as usize, n.first_index as usize + 1];
+    /// The BVH2 subtrees that fill the lanes of subtree n spread over at most j lanes.
+    fn lanes(&self, bvh: &Bvh2, n: usize, mut j: usize, out: &mut Vec<usize>) {
+        while j > 1 && self.split[n][j - 1] == 0 {
+            j -= 1;
         }
-        while kids.len() < WIDTH {
-            let open = kids
-                .iter()
-                .enumerate()
-                .filter(|(_, &k)| !self.is_small(k))
-                .max_by(|a, b| {
-                    let area = |k: usize| self.bvh.nodes[k].aabb().half_area();
-                    area(*a.1).total_cmp(&area(*b.1))
-                })
-                .map(|(i, _)| i);
-            let Some(i) = open else { break };
-            let n = &self.bvh.nodes[kids[i]];
-            kids[i] = n.first_index as usize;
-            kids.push(n.first_index as usize + 1);
+        if j == 1 {
+            out.push(n);
+            return;
         }
+        let k = self.split[n][j - 1] as usize;
+        let a = bvh.nodes[n].first_index as usize;
+        self.lanes(bvh, a, k, out);
+        self.lanes(bvh, a + 1, j - k, out);
+    }
+}
+
+impl Builder<'_> {
+    /// Whether BVH2 subtree n, as one lane, is a leaf.
+    fn is_small(&self, n: usize) -> bool {
+        self.plan.leaf[n]
+    }
+
+    /// Fills the wide node `at` with BVH2 subtree `root`'s children, spread over its lanes as
+    /// the [`Plan`] says, and returns the depth of the wide subtree below it.
+    fn fill(&mut self, at: usize, root: usize) -> usize {
+        let node = &self.bvh.nodes[root];
+        let mut kids = Vec::with_capacity(WIDTH);
+        if node.is_leaf() {
+            kids.push(root);
+        } else {
+            let plan = self.plan;
+            let a = node.first_index as usize;
+            let cost = |k: usize| plan.cost[a][k - 1] + plan.cost[a + 1][WIDTH - k - 1];
+            let k = (1..WIDTH)
+                .min_by(|&x, &y| cost(x).total_cmp(&cost(y)))
+                .expect("WIDTH > 1");
+            plan.lanes(self.bvh, a, k, &mut kids);
+            plan.lanes(self.bvh, a + 1, WIDTH - k, &mut kids);
+        }
+        self.fill_lanes(at, &kids)
+    }
+
+    fn fill_lanes(&mut self, at: usize, kids: &[usize]) -> usize {
         let mut depth = 0;
         for (lane, &k) in kids.iter().enumerate() {
             let aabb = *self.bvh.nodes[k].aabb();
@@ -487,7 +577,7 @@ impl Builder<'_> {
             } else {
                 let child = self.w.nodes.len();
                 self.w.nodes.push(empty_node());
-                depth = depth.max(1 + self.fill(child, &[k]));
+                depth = depth.max(1 + self.fill(child, k));
                 child as u32
             };
             self.w.nodes[at].child[lane] = code;
