@@ -45,7 +45,8 @@ pub struct Node {
     child: [u32; WIDTH],
 }
 
-/// Up to four triangles, corner by corner and axis by axis: `v[corner][axis][lane]`.
+/// Up to four triangles, corner by corner and axis by axis: `v[corner][axis][lane]`. An unused
+/// lane's corners are NaN, which no ray hits.
 #[repr(C, align(16))]
 #[derive(Clone, Copy)]
 pub struct Pack {
@@ -214,12 +215,10 @@ pub(crate) fn intersect_pack(s: &Shear, p: &Pack, t_min: f32, t_max: f32) -> Pac
         good |= (hit as u32) << l;
         zero |= (is_zero as u32) << l;
     }
-    let mut used = 0u32;
-    for l in 0..PACK {
-        used |= ((p.prim[l] != EMPTY) as u32) << l;
-    }
-    let mut mask = good & !zero & used;
-    let mut redo = zero & used;
+    // An unused lane's corners are NaN: every comparison above is false for it, so it is
+    // neither hit nor redone.
+    let mut mask = good & !zero;
+    let mut redo = zero;
     while redo != 0 {
         let l = redo.trailing_zeros() as usize;
         redo &= redo - 1;
@@ -603,7 +602,7 @@ impl Builder<'_> {
             let first = self.w.packs.len();
             for chunk in prims.chunks(PACK) {
                 let mut p = Pack {
-                    v: [[[0f32; PACK]; 3]; 3],
+                    v: [[[f32::NAN; PACK]; 3]; 3],
                     prim: [EMPTY; PACK],
                 };
                 for (l, &prim) in chunk.iter().enumerate() {
