@@ -1,13 +1,16 @@
 /* Native Embree ray-casting harness for benches/raycast_compare.py.
  *
- * Usage: embree_native VERTICES.npy FACES.npy RAYS.npy THREADS REPEAT OUT_T.npy [MODE]
+ * Usage: embree_native VERTICES.npy FACES.npy RAYS.npy THREADS REPEAT OUT_T.npy [MODE [FLAGS]]
  *   VERTICES.npy  <f4 [V,3]   FACES.npy <i4 [F,3]   RAYS.npy <f4 [N,6] (origin, direction)
  *   MODE          single (rtcIntersect1 per ray, the default), packet4 / packet8 / packet16
  *                 (rtcIntersect4/8/16 on packets of consecutive rays), packet (the widest packet
  *                 the device reports as native), stream (rtcIntersect1M on 256 consecutive rays,
  *                 coherent context flag).
- * Builds one static triangle scene (RTC_BUILD_QUALITY_MEDIUM, default scene flags, i.e. not
- * RTC_SCENE_FLAG_ROBUST) on a device made with "threads=THREADS", traces every ray closest-hit
+ *   FLAGS         none (the default) or robust (RTC_SCENE_FLAG_ROBUST: Embree's watertight
+ *                 Pluecker triangle test and conservative box test, the guarantees ours gives; on
+ *                 this Skylake Xeon, Embree 3.13.5 then traces with BVH4Triangle4vIntersector1Pluecker
+ *                 instead of BVH4Triangle4Intersector1Moeller, as its verbose=2 output shows).
+ * Builds one static triangle scene (RTC_BUILD_QUALITY_MEDIUM, scene flags as FLAGS) on a device made with "threads=THREADS", traces every ray closest-hit
  * with tnear = 0, tfar = inf over THREADS pthreads (chunks of 1024 consecutive rays taken from an
  * atomic counter), keeps the fastest of REPEAT passes, writes t (f32 [N], inf on a miss) to
  * OUT_T.npy and prints one JSON line.
@@ -206,17 +209,21 @@ static void on_error(void *user, enum RTCError code, const char *msg) {
 }
 
 int main(int argc, char **argv) {
-    if (argc != 7 && argc != 8) {
+    if (argc < 7 || argc > 9) {
         fprintf(stderr,
                 "usage: %s VERTICES.npy FACES.npy RAYS.npy THREADS REPEAT OUT_T.npy "
-                "[single|packet|packet4|packet8|packet16|stream]\n",
+                "[single|packet|packet4|packet8|packet16|stream [none|robust]]\n",
                 argv[0]);
         return 2;
     }
     int threads = atoi(argv[4]), repeat = atoi(argv[5]);
     if (threads < 1) threads = 1;
     if (repeat < 1) repeat = 1;
-    const char *mode_arg = argc == 8 ? argv[7] : "single";
+    const char *mode_arg = argc >= 8 ? argv[7] : "single";
+    const char *flags_arg = argc >= 9 ? argv[8] : "none";
+    int robust = 0;
+    if (!strcmp(flags_arg, "robust")) robust = 1;
+    else if (strcmp(flags_arg, "none")) die("unknown scene flags %s (none or robust)", flags_arg);
 
     size_t nv, cv, nf, cf, nr, cr;
     float *verts = read_npy(argv[1], "<f4", &nv, &cv);
@@ -246,6 +253,7 @@ int main(int argc, char **argv) {
 
     RTCScene scene = rtcNewScene(device);
     rtcSetSceneBuildQuality(scene, RTC_BUILD_QUALITY_MEDIUM);
+    if (robust) rtcSetSceneFlags(scene, RTC_SCENE_FLAG_ROBUST);
     RTCGeometry geom = rtcNewGeometry(device, RTC_GEOMETRY_TYPE_TRIANGLE);
     rtcSetGeometryBuildQuality(geom, RTC_BUILD_QUALITY_MEDIUM);
     /* Copies into Embree-owned buffers (Embree pads them as its SIMD loads need). */
@@ -279,11 +287,11 @@ int main(int argc, char **argv) {
 
     printf("{\"rays\": %zu, \"hits\": %zu, \"triangles\": %zu, \"build_s\": %.6f, \"trace_s\": %.6f, "
            "\"rays_per_s\": %.1f, \"threads\": %d, \"mode\": \"%s\", \"build_quality\": \"medium\", "
-           "\"scene_flags\": \"none\", \"native_ray4\": %d, \"native_ray8\": %d, \"native_ray16\": %d, "
+           "\"scene_flags\": \"%s\", \"native_ray4\": %d, \"native_ray8\": %d, \"native_ray16\": %d, "
            "\"native_stream\": %d, \"embree_version\": \"%d.%d.%d\", \"embree_header\": \"%s\", "
            "\"repeat\": %d}\n",
            nr, hits, nf, build_s, best, nr / (best > 1e-12 ? best : 1e-12), threads, mode_names[mode],
-           (int)rtcGetDeviceProperty(device, RTC_DEVICE_PROPERTY_NATIVE_RAY4_SUPPORTED),
+           robust ? "robust" : "none", (int)rtcGetDeviceProperty(device, RTC_DEVICE_PROPERTY_NATIVE_RAY4_SUPPORTED),
            (int)rtcGetDeviceProperty(device, RTC_DEVICE_PROPERTY_NATIVE_RAY8_SUPPORTED),
            (int)rtcGetDeviceProperty(device, RTC_DEVICE_PROPERTY_NATIVE_RAY16_SUPPORTED),
            (int)rtcGetDeviceProperty(device, RTC_DEVICE_PROPERTY_RAY_STREAM_SUPPORTED),

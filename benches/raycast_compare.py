@@ -11,7 +11,8 @@ Meshes: the shared Kenney sedan and the Stanford bunny after one midpoint subdiv
   incoherent  1,048,576 rays, origins uniform in the box of half-size 1.5 x the half-diagonal
               around the centre, directions uniform on the sphere (seeded numpy RNG).
 For each mesh x ray set x threads in {1, 2}: ours (--repeat 3), native Embree (rtcIntersect1,
-rtcIntersect4/8/16 on packets of consecutive rays, rtcIntersect1M on streams of 256; repeat 3) and
+rtcIntersect4/8/16 on packets of consecutive rays, rtcIntersect1M on streams of 256, and rtcIntersect1
+on a RTC_SCENE_FLAG_ROBUST scene, whose watertight test is the one ours makes; repeat 3) and
 embreex (one scene.run, best of 3; its thread count cannot be set, so its CPU time over wall time
 is reported), then hit agreement between all of them.
 Ours is also run once per BVH preset, 1 thread, on the camera rays.
@@ -37,8 +38,9 @@ SEDAN = ROOT / "../shared/meshes/kenney-car-kit/obj/sedan.obj"
 BUNNY = ROOT / "../shared/meshes/common-3d-test-models/stanford-bunny.obj"
 PRESETS = ["fastest-build", "very-fast-build", "fast-build", "medium-build", "slow-build", "very-slow-build"]
 AGREEMENT_MIN = 0.9999
-# rtcIntersect1 per ray; rtcIntersect4/8/16 on packets of consecutive rays; rtcIntersect1M streams.
-NATIVE_MODES = ["single", "packet4", "packet8", "packet16", "stream"]
+# rtcIntersect1 per ray; rtcIntersect4/8/16 on packets of consecutive rays; rtcIntersect1M streams;
+# rtcIntersect1 on a robust scene (watertight triangle test, conservative box test: ours's guarantees).
+NATIVE_MODES = ["single", "packet4", "packet8", "packet16", "stream", "single-robust"]
 
 
 def log(msg: str) -> None:
@@ -197,7 +199,12 @@ def run_ours(mesh: Path, rays: Path, out: Path, threads: int, repeat: int, bvh="
 
 
 def run_native(mesh_dir: Path, rays: Path, out_t: Path, threads: int, repeat: int, mode: str):
-    r = run_json([HARNESS, mesh_dir / "vertices.npy", mesh_dir / "faces.npy", rays, threads, repeat, out_t, mode])
+    """`mode` is a harness mode, or one with "-robust" appended (RTC_SCENE_FLAG_ROBUST)."""
+    base, robust = (mode[: -len("-robust")], True) if mode.endswith("-robust") else (mode, False)
+    r = run_json([HARNESS, mesh_dir / "vertices.npy", mesh_dir / "faces.npy", rays, threads, repeat, out_t, base,
+                  "robust" if robust else "none"])
+    if robust:
+        r["mode"] += "-robust"
     r["t"] = np.load(out_t)
     return r
 
@@ -434,6 +441,7 @@ def main() -> None:
                     measurements.append({**base, "system": "embree-native", **r})
                     log(f"  {set_name:10} native    t={n}  {fmt_rate(r['rays_per_s'])} Mrays/s ({r['mode']})")
                 pairs = [("ours", t_ours, "embreex", t_ex), ("ours", t_ours, "native-single", natives["single"]),
+                         ("ours", t_ours, "native-single-robust", natives["single-robust"]),
                          ("native-single", natives["single"], "embreex", t_ex)]
                 pairs += [(f"native-{m}", t, "native-single", natives["single"]) for m, t in natives.items()
                           if m != "single"]
@@ -474,28 +482,32 @@ def main() -> None:
 
     def best_packet(mesh, rs, n):
         cands = [m for m in measurements if (m["mesh"], m["ray_set"], m["system"]) == (mesh, rs, "embree-native")
-                 and m["threads"] == n and m["mode"] != "single"]
+                 and m["threads"] == n and not m["mode"].startswith("single")]
         return max(cands, key=lambda m: m["rays_per_s"])
 
     lines = [
         f"Ray casting, Mrays/s (best of {args.repeat}); {system['cpu']}, {system['cores']} cores; "
         f"native Embree {embree_version}, embreex {system['embreex']} (Embree 4, serial scene.run)",
         "",
-        "| mesh | triangles | rays | threads | ours | native single | native best packet/stream | embreex | "
-        "ours/native single | ours/native best packet | ours/embreex | build s: ours / native / embreex |",
-        "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+        "| mesh | triangles | rays | threads | ours | native single | native single robust | "
+        "native best packet/stream | embreex | ours/native single | ours/native single robust | "
+        "ours/native best packet | ours/embreex | build s: ours / native / embreex |",
+        "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     for mi in mesh_info:
         for rs in ["camera", "incoherent"]:
             for n in threads_list:
                 o = find(mi["mesh"], rs, "ours", n)
                 s = find(mi["mesh"], rs, "embree-native", n, "single")
+                sr = find(mi["mesh"], rs, "embree-native", n, "single-robust")
                 p = best_packet(mi["mesh"], rs, n)
                 e = find(mi["mesh"], rs, "embreex")
                 lines.append(
                     f"| {mi['mesh']} | {mi['triangles']:,} | {rs} | {n} | {fmt_rate(o['rays_per_s'])} | "
-                    f"{fmt_rate(s['rays_per_s'])} | {fmt_rate(p['rays_per_s'])} ({p['mode']}) | "
+                    f"{fmt_rate(s['rays_per_s'])} | {fmt_rate(sr['rays_per_s'])} | "
+                    f"{fmt_rate(p['rays_per_s'])} ({p['mode']}) | "
                     f"{fmt_rate(e['rays_per_s'])} | {o['rays_per_s'] / s['rays_per_s']:.2f} | "
+                    f"{o['rays_per_s'] / sr['rays_per_s']:.2f} | "
                     f"{o['rays_per_s'] / p['rays_per_s']:.2f} | {o['rays_per_s'] / e['rays_per_s']:.2f} | "
                     f"{o['build_s']:.3f} / {s['build_s']:.3f} / {e['build_s']:.3f} |"
                 )
