@@ -10,7 +10,8 @@ Meshes: the shared Kenney sedan and the Stanford bunny after one midpoint subdiv
               unit directions, in view order then row-major (1,048,576 rays);
   incoherent  1,048,576 rays, origins uniform in the box of half-size 1.5 x the half-diagonal
               around the centre, directions uniform on the sphere (seeded numpy RNG).
-For each mesh x ray set x threads in {1, 2}: ours (--repeat 3), native Embree (rtcIntersect1,
+For each mesh x ray set x threads in {1, 2}, in 3 interleaved rounds (--rounds; each system's
+fastest round kept): ours (--repeat 3), native Embree (rtcIntersect1,
 rtcIntersect4/8/16 on packets of consecutive rays, rtcIntersect1M on streams of 256, and rtcIntersect1
 on a RTC_SCENE_FLAG_ROBUST scene, whose watertight test is the one ours makes; repeat 3) and
 embreex (one scene.run, best of 3; its thread count cannot be set, so its CPU time over wall time
@@ -358,6 +359,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=ROOT / "docs/bench-data/raycast.json")
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--rounds", type=int, default=3,
+                    help="interleaved rounds of ours and native Embree per row; each keeps its fastest")
     ap.add_argument("--views", type=int, default=64)
     ap.add_argument("--size", type=int, default=128)
     ap.add_argument("--incoherent", type=int, default=64 * 128 * 128)
@@ -422,24 +425,33 @@ def main() -> None:
             log(f"  {set_name:10} embreex        {fmt_rate(e['rays_per_s'])} Mrays/s "
                 f"(cpu/wall {e['cpu_over_wall']:.2f})")
             for n in threads_list:
-                o = quiet.run(run_ours, mesh_path, rays_path, d / f"ours-t{n}", n, args.repeat, write_mesh=first)
-                if first:
-                    same = (np.array_equal(np.load(d / f"ours-t{n}/vertices.npy"), vertices)
-                            and np.array_equal(np.load(d / f"ours-t{n}/faces.npy"), faces))
-                    if not same:
-                        sys.exit("the mesh written by --write-mesh changed between runs")
-                    first = False
-                t_ours = o.pop("t")
-                measurements.append({**base, "system": "ours", "mode": o["bvh"], **o})
-                log(f"  {set_name:10} ours      t={n}  {fmt_rate(o['rays_per_s'])} Mrays/s")
-                natives = {}
-                for mode in NATIVE_MODES:
-                    r = quiet.run(run_native, work / "mesh", rays_path, d / f"native-{mode}-t{n}.npy", n,
-                                  args.repeat, mode)
-                    embree_version = r["embree_version"]
-                    natives[r["mode"]] = r.pop("t")
-                    measurements.append({**base, "system": "embree-native", **r})
-                    log(f"  {set_name:10} native    t={n}  {fmt_rate(r['rays_per_s'])} Mrays/s ({r['mode']})")
+                # Rounds of ours and every native mode, interleaved, each system's fastest round
+                # kept: this VM's speed drifts by 20% and more between minutes, and a slow spell
+                # then slows every system alike instead of one.
+                best_o, best_nat, natives = None, {}, {}
+                for rnd in range(args.rounds):
+                    o = quiet.run(run_ours, mesh_path, rays_path, d / f"ours-t{n}", n, args.repeat,
+                                  write_mesh=first)
+                    if first:
+                        same = (np.array_equal(np.load(d / f"ours-t{n}/vertices.npy"), vertices)
+                                and np.array_equal(np.load(d / f"ours-t{n}/faces.npy"), faces))
+                        if not same:
+                            sys.exit("the mesh written by --write-mesh changed between runs")
+                        first = False
+                    t_ours = o.pop("t")
+                    if best_o is None or o["rays_per_s"] > best_o["rays_per_s"]:
+                        best_o = {**o, "rounds": args.rounds}
+                    log(f"  {set_name:10} ours      t={n}  {fmt_rate(o['rays_per_s'])} Mrays/s (round {rnd + 1})")
+                    for mode in NATIVE_MODES:
+                        r = quiet.run(run_native, work / "mesh", rays_path, d / f"native-{mode}-t{n}.npy", n,
+                                      args.repeat, mode)
+                        embree_version = r["embree_version"]
+                        natives[r["mode"]] = r.pop("t")
+                        if r["mode"] not in best_nat or r["rays_per_s"] > best_nat[r["mode"]]["rays_per_s"]:
+                            best_nat[r["mode"]] = {**r, "rounds": args.rounds}
+                        log(f"  {set_name:10} native    t={n}  {fmt_rate(r['rays_per_s'])} Mrays/s ({r['mode']})")
+                measurements.append({**base, "system": "ours", "mode": best_o["bvh"], **best_o})
+                measurements += [{**base, "system": "embree-native", **r} for r in best_nat.values()]
                 pairs = [("ours", t_ours, "embreex", t_ex), ("ours", t_ours, "native-single", natives["single"]),
                          ("ours", t_ours, "native-single-robust", natives["single-robust"]),
                          ("native-single", natives["single"], "embreex", t_ex)]
@@ -452,13 +464,19 @@ def main() -> None:
                                        "ok": ag["hit_agreement"] >= AGREEMENT_MIN})
         if not args.no_presets:
             rays_path = work / "camera/rays.npy"
+            best = {}
+            for _ in range(args.rounds):  # interleaved, as above
+                for preset in PRESETS:
+                    o = quiet.run(run_ours, mesh_path, rays_path, work / f"camera/preset-{preset}", 1, args.repeat,
+                                  bvh=preset)
+                    o.pop("t")
+                    if preset not in best or o["rays_per_s"] > best[preset]["rays_per_s"]:
+                        best[preset] = o
+                    log(f"  preset {preset:16} t=1  {fmt_rate(o['rays_per_s'])} Mrays/s, build {o['build_s']:.3f} s")
             for preset in PRESETS:
-                o = quiet.run(run_ours, mesh_path, rays_path, work / f"camera/preset-{preset}", 1, args.repeat,
-                              bvh=preset)
-                o.pop("t")
+                o = best[preset]
                 measurements.append({"mesh": mesh_name, "triangles": int(len(faces)), "ray_set": "camera",
                                      "rays": o["rays"], "system": "ours-preset", "mode": o["bvh"], **o})
-                log(f"  preset {preset:16} t=1  {fmt_rate(o['rays_per_s'])} Mrays/s, build {o['build_s']:.3f} s")
         del ex
 
     system["loadavg_end"] = os.getloadavg()
@@ -486,7 +504,7 @@ def main() -> None:
         return max(cands, key=lambda m: m["rays_per_s"])
 
     lines = [
-        f"Ray casting, Mrays/s (best of {args.repeat}); {system['cpu']}, {system['cores']} cores; "
+        f"Ray casting, Mrays/s (best of {args.rounds} interleaved rounds of {args.repeat} passes); {system['cpu']}, {system['cores']} cores; "
         f"native Embree {embree_version}, embreex {system['embreex']} (Embree 4, serial scene.run)",
         "",
         "| mesh | triangles | rays | threads | ours | native single | native single robust | "
@@ -566,7 +584,7 @@ def main() -> None:
     result = {
         "command": "make bench-raycast  (.venv/bin/python benches/raycast_compare.py --out "
                    f"{os.path.relpath(args.out, ROOT) if args.out.is_absolute() else args.out})",
-        "settings": {"repeat": args.repeat, "views": args.views, "size": args.size, "fov_deg": 50.0,
+        "settings": {"repeat": args.repeat, "rounds": args.rounds, "views": args.views, "size": args.size, "fov_deg": 50.0,
                      "camera_distance": "2.5 x half-diagonal", "incoherent": args.incoherent,
                      "incoherent_box": "1.5 x half-diagonal around the centre", "seed": args.seed,
                      "threads": threads_list, "agreement_min": AGREEMENT_MIN},
