@@ -3,7 +3,9 @@
 //! JCGT 2013), closest hit with triangle id and barycentrics, and the first K hits along a ray.
 //!
 //! obvhs builds the tree (PLOC, reinsertion, optional spatial splits); queries traverse our own
-//! 8-wide layout of it ([`wide`]), four triangles at a time. obvhs's own triangle test is not
+//! 8-wide layout of it ([`wide`], collapsed for the least SAH cost), four triangles at a time.
+//! Exact ties in the closest hit go to the smallest triangle id, so answers do not depend on the
+//! tree. obvhs's own triangle test is not
 //! watertight and its `Triangle::compute_barycentric` is scaled wrongly in 0.4.0 (CRATES.md), so
 //! only [`intersect_watertight`] decides hits.
 
