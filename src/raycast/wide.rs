@@ -453,7 +453,8 @@ const PACK_COST: f32 = 1.0;
 /// The SAH-optimal collapse of a BVH2 into 8-wide nodes (Ylitie, Karras and Laine, "Efficient
 /// incoherent ray traversal on GPUs through compressed wide BVHs", HPG 2017, section 4.1):
 /// `cost[n][j − 1]` is the least SAH cost of BVH2 subtree n spread over at most j lanes of a
-/// wide node, each lane a leaf (up to [`MAX_PACKS`] packs) or a node of its own.
+/// wide node, each lane a leaf (up to [`MAX_PACKS`] packs) or a node of its own. It holds 41
+/// bytes per BVH2 node while the collapse runs (about 80 MB for a million triangles).
 struct Plan {
     cost: Vec<[f32; WIDTH]>,
     /// Whether subtree n in one lane is a leaf (rather than a node).
