@@ -538,7 +538,7 @@ impl Plan {
 
 impl Builder<'_> {
     /// Whether BVH2 subtree n, as one lane, is a leaf.
-    fn is_small(&self, n: usize) -> bool {
+    fn is_leaf_lane(&self, n: usize) -> bool {
         self.plan.leaf[n]
     }
 
@@ -570,7 +570,7 @@ impl Builder<'_> {
                 self.w.nodes[at].b[a][lane] = aabb.min[a];
                 self.w.nodes[at].b[a + 3][lane] = aabb.max[a];
             }
-            let code = if self.is_small(k) {
+            let code = if self.is_leaf_lane(k) {
                 let mut prims = Vec::new();
                 self.gather(k, &mut prims);
                 self.leaf(&prims, &mut depth)
