@@ -610,6 +610,33 @@ mod tests {
     }
 
     /// A closed UV sphere: every edge shared by exactly two triangles.
+    /// An n × n grid of squares, two triangles each, of side `size` in all, centred on the
+    /// origin in the plane z = 0.
+    fn square_grid(n: u32, size: f32) -> (Vec<Vec3>, Vec<[u32; 3]>) {
+        let mut p = Vec::new();
+        for i in 0..=n {
+            for j in 0..=n {
+                p.push(Vec3::new(
+                    (i as f32 / n as f32 - 0.5) * size,
+                    (j as f32 / n as f32 - 0.5) * size,
+                    0.0,
+                ));
+            }
+        }
+        let id = |i: u32, j: u32| i * (n + 1) + j;
+        let t = (0..n)
+            .flat_map(|i| {
+                (0..n).flat_map(move |j| {
+                    [
+                        [id(i, j), id(i + 1, j), id(i + 1, j + 1)],
+                        [id(i, j), id(i + 1, j + 1), id(i, j + 1)],
+                    ]
+                })
+            })
+            .collect();
+        (p, t)
+    }
+
     pub(crate) fn sphere(n_lat: u32, n_lon: u32) -> (Vec<Vec3>, Vec<[u32; 3]>) {
         let mut p = vec![Vec3::Y];
         for i in 1..n_lat {
@@ -689,21 +716,7 @@ mod tests {
         // A grid of triangles, then the same triangles again (ids n..2n) and a third time
         // (2n..3n): every hit is a three-way tie at one distance, and which copy a traversal
         // meets first depends on the BVH. The answer must not: the smallest id, as brute force.
-        let n_side = 24u32;
-        let mut pos = Vec::new();
-        for y in 0..=n_side {
-            for x in 0..=n_side {
-                pos.push(Vec3::new(x as f32 / n_side as f32, y as f32 / n_side as f32, 0.0));
-            }
-        }
-        let at = |x: u32, y: u32| y * (n_side + 1) + x;
-        let mut tris = Vec::new();
-        for y in 0..n_side {
-            for x in 0..n_side {
-                tris.push([at(x, y), at(x + 1, y), at(x, y + 1)]);
-                tris.push([at(x + 1, y), at(x + 1, y + 1), at(x, y + 1)]);
-            }
-        }
+        let (pos, mut tris) = square_grid(24, 1.0);
         let n = tris.len();
         for copy in 1..3 {
             for i in 0..n {
@@ -716,8 +729,8 @@ mod tests {
         for preset in BvhPreset::ALL {
             let rc = RayCaster::build(&pos, &tris, preset);
             for _ in 0..400 {
-                let o = Vec3::new(rng(&mut s), rng(&mut s), 2.0);
-                let target = Vec3::new(rng(&mut s), rng(&mut s), 0.0);
+                let o = Vec3::new(rng(&mut s) - 0.5, rng(&mut s) - 0.5, 2.0);
+                let target = Vec3::new(rng(&mut s) - 0.5, rng(&mut s) - 0.5, 0.0);
                 let d = (target - o).normalize();
                 let got = rc.closest(o, d, f32::INFINITY).expect("aimed at the grid");
                 let want = brute_force_closest(&pos, &tris, o, d).expect("aimed at the grid");
@@ -809,28 +822,7 @@ mod tests {
     fn surfaces_next_to_the_origin_are_found() {
         // obvhs skips boxes that end within 1e-4 (absolute) of the origin: a flat patch of tiny
         // triangles closer than that must still be hit, by closest and k-hit queries alike.
-        let n = 20u32;
-        let mut p = Vec::new();
-        for i in 0..=n {
-            for j in 0..=n {
-                p.push(Vec3::new(
-                    (i as f32 / n as f32 - 0.5) * 2e-4,
-                    (j as f32 / n as f32 - 0.5) * 2e-4,
-                    0.0,
-                ));
-            }
-        }
-        let id = |i: u32, j: u32| i * (n + 1) + j;
-        let t: Vec<[u32; 3]> = (0..n)
-            .flat_map(|i| {
-                (0..n).flat_map(move |j| {
-                    [
-                        [id(i, j), id(i + 1, j), id(i + 1, j + 1)],
-                        [id(i, j), id(i + 1, j + 1), id(i, j + 1)],
-                    ]
-                })
-            })
-            .collect();
+        let (p, t) = square_grid(20, 2e-4);
         let rc = RayCaster::build(&p, &t, BvhPreset::MediumBuild);
         let mut hits = Vec::new();
         for gap in [1e-6f32, 1e-5, 5e-5, 2e-4] {

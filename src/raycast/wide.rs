@@ -381,8 +381,7 @@ impl Wide {
         if bvh.nodes.is_empty() || corners.is_empty() {
             return w;
         }
-        let counts = subtree_counts(bvh);
-        let plan = Plan::new(bvh, &counts);
+        let plan = Plan::new(bvh);
         let mut b = Builder {
             bvh,
             corners,
@@ -414,30 +413,6 @@ fn empty_node() -> Node {
     }
 }
 
-/// Primitives under each BVH2 node.
-fn subtree_counts(bvh: &Bvh2) -> Vec<u32> {
-    let mut order = Vec::with_capacity(bvh.nodes.len());
-    let mut stack = vec![0usize];
-    while let Some(n) = stack.pop() {
-        order.push(n);
-        let node = &bvh.nodes[n];
-        if !node.is_leaf() {
-            stack.push(node.first_index as usize);
-            stack.push(node.first_index as usize + 1);
-        }
-    }
-    let mut counts = vec![0u32; bvh.nodes.len()];
-    for &n in order.iter().rev() {
-        let node = &bvh.nodes[n];
-        counts[n] = if node.is_leaf() {
-            node.prim_count
-        } else {
-            counts[node.first_index as usize] + counts[node.first_index as usize + 1]
-        };
-    }
-    counts
-}
-
 struct Builder<'a> {
     bvh: &'a Bvh2,
     corners: &'a [[Vec3A; 3]],
@@ -465,7 +440,7 @@ struct Plan {
 }
 
 impl Plan {
-    fn new(bvh: &Bvh2, counts: &[u32]) -> Plan {
+    fn new(bvh: &Bvh2) -> Plan {
         let n_nodes = bvh.nodes.len();
         let mut plan = Plan {
             cost: vec![[f32::INFINITY; WIDTH]; n_nodes],
@@ -482,8 +457,15 @@ impl Plan {
                 stack.push(node.first_index as usize + 1);
             }
         }
+        // Children before parents: each node's primitive count and costs from its children's.
+        let mut counts = vec![0u32; n_nodes];
         for &n in order.iter().rev() {
             let node = &bvh.nodes[n];
+            counts[n] = if node.is_leaf() {
+                node.prim_count
+            } else {
+                counts[node.first_index as usize] + counts[node.first_index as usize + 1]
+            };
             let area = node.aabb().half_area();
             let packs = counts[n].div_ceil(PACK as u32);
             let leaf_cost = if node.is_leaf() || packs as usize <= MAX_PACKS {
