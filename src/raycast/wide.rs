@@ -428,7 +428,7 @@ const PACK_COST: f32 = 1.0;
 /// The SAH-optimal collapse of a BVH2 into 8-wide nodes (Ylitie, Karras and Laine, "Efficient
 /// incoherent ray traversal on GPUs through compressed wide BVHs", HPG 2017, section 4.1):
 /// `cost[n][j − 1]` is the least SAH cost of BVH2 subtree n spread over at most j lanes of a
-/// wide node, each lane a leaf (up to [`MAX_PACKS`] packs) or a node of its own. It holds 41
+/// wide node, each lane a leaf (up to [`MAX_PACKS`] packs) or a node of its own. It holds 42
 /// bytes per BVH2 node while the collapse runs (about 80 MB for a million triangles).
 struct Plan {
     cost: Vec<[f32; WIDTH]>,
@@ -437,6 +437,9 @@ struct Plan {
     /// For j lanes: 0 if j − 1 lanes do as well, else the lanes k given to the first child
     /// (the second gets j − k).
     split: Vec<[u8; WIDTH]>,
+    /// For subtree n as a wide node of its own: the lanes its first child gets (the second gets
+    /// the rest of the eight).
+    node_split: Vec<u8>,
 }
 
 impl Plan {
@@ -446,6 +449,7 @@ impl Plan {
             cost: vec![[f32::INFINITY; WIDTH]; n_nodes],
             leaf: vec![false; n_nodes],
             split: vec![[0; WIDTH]; n_nodes],
+            node_split: vec![0; n_nodes],
         };
         let mut order = Vec::with_capacity(n_nodes);
         let mut stack = vec![0usize];
@@ -488,6 +492,7 @@ impl Plan {
                 }
             }
             let node_cost = area * NODE_COST + dist[WIDTH - 1];
+            plan.node_split[n] = dist_k[WIDTH - 1];
             plan.leaf[n] = leaf_cost <= node_cost;
             plan.cost[n][0] = leaf_cost.min(node_cost);
             for j in 2..=WIDTH {
@@ -534,10 +539,7 @@ impl Builder<'_> {
         } else {
             let plan = self.plan;
             let a = node.first_index as usize;
-            let cost = |k: usize| plan.cost[a][k - 1] + plan.cost[a + 1][WIDTH - k - 1];
-            let k = (1..WIDTH)
-                .min_by(|&x, &y| cost(x).total_cmp(&cost(y)))
-                .expect("WIDTH > 1");
+            let k = plan.node_split[root] as usize;
             plan.lanes(self.bvh, a, k, &mut kids);
             plan.lanes(self.bvh, a + 1, WIDTH - k, &mut kids);
         }
