@@ -9,8 +9,11 @@ BIN    := target/release/mesh2nerf
 BLENDER_PYTHON ?= python3.11
 BLENDER_VENV   := .venv-blender
 BPY            := $(BLENDER_VENV)/bin/python
+# Installs Debian package $(2) where file $(1), which it provides, is missing (benchmarks only).
+apt_need = if [ ! -e $(1) ]; then echo "installing $(2)"; \
+  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(2); fi
 
-.PHONY: ablation-halo train-shared train-sizes train-sizes-defaults ablation eval-samples bench-train train-scene ssim-fixtures bench-hashgrid all build bake bake-shared test venv lock-check lock-update bench bench-bake bench-chart bench-blender clean fixtures bench-raycast
+.PHONY: ablation-halo train-shared train-sizes train-sizes-defaults ablation eval-samples bench-train train-scene ssim-fixtures bench-hashgrid all build bake bake-shared test venv lock-check lock-update bench bench-instructions bench-bake bench-chart bench-blender clean fixtures bench-raycast
 
 all: build
 
@@ -76,7 +79,7 @@ test: venv
 	$(BIN) lock --check
 
 ## Benchmarks (numbers go to BENCHMARKS.md with the command that produced them).
-bench: bench-bake bench-chart bench-blender bench-raycast bench-hashgrid bench-train
+bench: bench-bake bench-chart bench-blender bench-raycast bench-instructions bench-hashgrid bench-train
 
 bench-bake:
 	$(CARGO) bench --locked --bench bake
@@ -157,8 +160,13 @@ fixtures-compare: build $(BLENDER_VENV)/.stamp
 ## (1-4 minutes on 2 cores: it waits for other processes to go idle; JSON to
 ## docs/bench-data/raycast.json, Markdown table on stdout).
 bench-raycast: build venv
-	@if [ ! -d /usr/include/embree3 ] && [ ! -d /usr/include/embree4 ]; then \
-	  echo "installing libembree-dev"; \
-	  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libembree-dev; \
-	fi
+	@$(call apt_need,/usr/include/embree3/rtcore.h,libembree-dev)
 	$(PY) benches/raycast_compare.py --out docs/bench-data/raycast.json
+
+## Instructions and simulated branch mispredictions per ray, ours against native Embree's single
+## rays (default and robust scenes), under valgrind's cachegrind: counts that the machine's load
+## does not change (about 3 minutes; JSON to docs/bench-data/raycast_instructions.json).
+bench-instructions: build venv
+	@$(call apt_need,/usr/include/embree3/rtcore.h,libembree-dev)
+	@$(call apt_need,/usr/bin/valgrind,valgrind)
+	$(PY) benches/raycast_instructions.py --out docs/bench-data/raycast_instructions.json

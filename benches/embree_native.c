@@ -233,8 +233,11 @@ int main(int argc, char **argv) {
     for (size_t i = 0; i < 3 * nf; i++)
         if (faces[i] < 0 || (size_t)faces[i] >= nv) die("%s", "face index out of range");
 
-    char config[64];
-    snprintf(config, sizeof config, "threads=%d", threads);
+    /* EMBREE_NATIVE_CONFIG adds to the device configuration, e.g. "isa=avx2" for a run under
+       valgrind, which has no AVX-512 (benches/raycast_instructions.py). */
+    const char *extra = getenv("EMBREE_NATIVE_CONFIG");
+    char config[256];
+    snprintf(config, sizeof config, "threads=%d%s%s", threads, extra && *extra ? "," : "", extra ? extra : "");
     RTCDevice device = rtcNewDevice(config);
     if (!device) die("rtcNewDevice(%s) failed", config);
     rtcSetDeviceErrorFunction(device, on_error, NULL);
