@@ -52,13 +52,14 @@ def log(msg: str) -> None:
 # Setup
 
 
-def build_harness() -> None:
-    if HARNESS.exists() and HARNESS.stat().st_mtime >= HARNESS_SRC.stat().st_mtime:
+def build_harness(out: Path = HARNESS, march: str = "native") -> None:
+    """Compiles benches/embree_native.c into `out` for `march` (unless `out` is newer)."""
+    if out.exists() and out.stat().st_mtime >= HARNESS_SRC.stat().st_mtime:
         return
     BENCH.mkdir(parents=True, exist_ok=True)
     if Path("/usr/include/embree4/rtcore.h").exists() and not Path("/usr/include/embree3/rtcore.h").exists():
         sys.exit("only Embree 4 headers found; embree_native.c is written for Embree 3 (Debian bookworm)")
-    cmd = ["cc", "-O3", "-march=native", "-o", str(HARNESS), str(HARNESS_SRC), "-lembree3", "-lpthread", "-lm"]
+    cmd = ["cc", "-O3", f"-march={march}", "-o", str(out), str(HARNESS_SRC), "-lembree3", "-lpthread", "-lm"]
     log("building " + " ".join(cmd))
     subprocess.run(cmd, check=True)
 
@@ -197,6 +198,18 @@ def run_ours(mesh: Path, rays: Path, out: Path, threads: int, repeat: int, bvh="
     r = run_json(cmd)
     r["t"] = np.load(out / "t.npy")
     return r
+
+
+def traced_mesh(mesh: Path, work: Path):
+    """The exact triangle soup ours traces (after its loader), written to work/mesh for the
+    harness: its vertices, faces and bounding box (lo, hi; float64)."""
+    work.mkdir(parents=True, exist_ok=True)
+    probe_rays = work / "probe_rays.npy"
+    np.save(probe_rays, np.zeros((1, 6), np.float32))
+    run_ours(mesh, probe_rays, work / "mesh", 1, 1, write_mesh=True)
+    vertices = np.load(work / "mesh/vertices.npy").astype(np.float32)
+    faces = np.load(work / "mesh/faces.npy").astype(np.int32)
+    return vertices, faces, vertices.min(0).astype(np.float64), vertices.max(0).astype(np.float64)
 
 
 def run_native(mesh_dir: Path, rays: Path, out_t: Path, threads: int, repeat: int, mode: str):
@@ -391,14 +404,7 @@ def main() -> None:
     embree_version = None
     for mesh_name, mesh_path in meshes:
         work = BENCH / "raycast" / mesh_name
-        work.mkdir(parents=True, exist_ok=True)
-        # The exact triangle soup ours traces (after its loader), for the harness and embreex.
-        probe_rays = work / "probe_rays.npy"
-        np.save(probe_rays, np.zeros((1, 6), np.float32))
-        run_ours(mesh_path, probe_rays, work / "mesh", 1, 1, write_mesh=True)
-        vertices = np.load(work / "mesh/vertices.npy").astype(np.float32)
-        faces = np.load(work / "mesh/faces.npy").astype(np.int32)
-        lo, hi = vertices.min(0).astype(np.float64), vertices.max(0).astype(np.float64)
+        vertices, faces, lo, hi = traced_mesh(mesh_path, work)
         centre, half_diag = (lo + hi) / 2, float(np.linalg.norm(hi - lo) / 2)
         mesh_info.append({"mesh": mesh_name, "path": str(mesh_path), "triangles": int(len(faces)),
                           "vertices": int(len(vertices)), "bbox_min": lo.tolist(), "bbox_max": hi.tolist()})

@@ -27,7 +27,6 @@ import re
 import shutil
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -39,28 +38,10 @@ HARNESS_V3 = rc.BENCH / "embree_native_v3"
 WORK = rc.BENCH / "instructions"
 
 
-def log(msg: str) -> None:
-    print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
-
-
-def build_harness_v3() -> None:
-    if HARNESS_V3.exists() and HARNESS_V3.stat().st_mtime >= rc.HARNESS_SRC.stat().st_mtime:
-        return
-    rc.BENCH.mkdir(parents=True, exist_ok=True)
-    cmd = ["cc", "-O3", "-march=x86-64-v3", "-o", str(HARNESS_V3), str(rc.HARNESS_SRC), "-lembree3", "-lpthread", "-lm"]
-    log("building " + " ".join(cmd))
-    subprocess.run(cmd, check=True)
-
-
 def ray_sets(name: str, mesh: Path, n_hit: int, n_miss: int) -> tuple[Path, dict[str, Path]]:
     """The mesh as the harness reads it, and the hit and miss subsets of its camera rays."""
     work = WORK / name
-    work.mkdir(parents=True, exist_ok=True)
-    probe = work / "probe.npy"
-    np.save(probe, np.zeros((1, 6), np.float32))
-    rc.run_ours(mesh, probe, work / "mesh", 1, 1, write_mesh=True)
-    v = np.load(work / "mesh/vertices.npy").astype(np.float64)
-    lo, hi = v.min(0), v.max(0)
+    _, _, lo, hi = rc.traced_mesh(mesh, work)
     camera = rc.camera_rays((lo + hi) / 2, float(np.linalg.norm(hi - lo) / 2))
     np.save(work / "camera.npy", camera)
     t = rc.run_ours(mesh, work / "camera.npy", work / "camera_out", 1, 1)["t"]
@@ -107,19 +88,19 @@ def main() -> None:
     if not shutil.which("valgrind"):
         sys.exit("valgrind not found (Debian: apt-get install valgrind)")
     rc.build_harness()
-    build_harness_v3()
+    rc.build_harness(HARNESS_V3, "x86-64-v3")
     rows, isa_rows = [], []
     for name, mesh in [("kenney-sedan", rc.SEDAN.resolve()), ("bunny-sub1", rc.make_bunny_sub1())]:
         mesh_dir, sets = ray_sets(name, mesh, args.hit, args.miss)
         for label, rays in sets.items():
             n = len(np.load(rays, mmap_mode="r"))
             row = {"mesh": name, "rays": f"camera, {label}", "n": n}
-            log(f"{name} {label}: ours")
+            rc.log(f"{name} {label}: ours")
             row["ours"] = per_ray(lambda r: cachegrind(
                 [rc.BIN, "raycast", "--mesh", mesh, "--rays", rays, "--out", WORK / name / "cg_out",
                  "--threads", 1, "--repeat", r]), n)
             for flags in ["none", "robust"]:
-                log(f"{name} {label}: native Embree, scene flags {flags}")
+                rc.log(f"{name} {label}: native Embree, scene flags {flags}")
                 row[f"native_{flags}"] = per_ray(lambda r: cachegrind(
                     [HARNESS_V3, mesh_dir / "vertices.npy", mesh_dir / "faces.npy", rays, 1, r,
                      WORK / name / "cg_t.npy", "single", flags], {"EMBREE_NATIVE_CONFIG": "isa=avx2"}), n)
