@@ -609,7 +609,6 @@ mod tests {
         ((z ^ (z >> 31)) >> 40) as f32 / (1u64 << 24) as f32
     }
 
-    /// A closed UV sphere: every edge shared by exactly two triangles.
     /// An n × n grid of squares, two triangles each, of side `size` in all, centred on the
     /// origin in the plane z = 0.
     fn square_grid(n: u32, size: f32) -> (Vec<Vec3>, Vec<[u32; 3]>) {
@@ -637,6 +636,7 @@ mod tests {
         (p, t)
     }
 
+    /// A closed UV sphere: every edge shared by exactly two triangles.
     pub(crate) fn sphere(n_lat: u32, n_lon: u32) -> (Vec<Vec3>, Vec<[u32; 3]>) {
         let mut p = vec![Vec3::Y];
         for i in 1..n_lat {
