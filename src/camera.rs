@@ -88,12 +88,36 @@ impl PixelRays {
 
     #[inline]
     pub fn ray(&self, x: u32, y: u32) -> Ray {
-        let k = &self.k;
-        let d_cam = DVec3::new((x as f64 + 0.5 - k.cx) / k.fx, (y as f64 + 0.5 - k.cy) / k.fy, 1.0);
         Ray {
             origin: self.origin,
-            dir: (self.world_from_camera * d_cam).normalize().as_vec3(),
+            dir: self.dir_through(self.column(x), self.row(y)),
         }
+    }
+
+    /// The camera-space x of pixel column x's centre on the plane z = 1, (x + 0.5 − cx) / fx.
+    /// With [`row`](Self::row) and [`dir_through`](Self::dir_through) it gives [`ray`](Self::ray)'s
+    /// direction to the bit, for callers that make a row's rays without a division per pixel.
+    #[inline]
+    pub fn column(&self, x: u32) -> f64 {
+        (x as f64 + 0.5 - self.k.cx) / self.k.fx
+    }
+
+    /// The camera-space y of pixel row y's centre on the plane z = 1, (y + 0.5 − cy) / fy.
+    #[inline]
+    pub fn row(&self, y: u32) -> f64 {
+        (y as f64 + 0.5 - self.k.cy) / self.k.fy
+    }
+
+    /// The world-space unit direction through the camera-space point (u, v, 1).
+    #[inline]
+    pub fn dir_through(&self, u: f64, v: f64) -> Vec3 {
+        (self.world_from_camera * DVec3::new(u, v, 1.0)).normalize().as_vec3()
+    }
+
+    /// The rays' common origin, the camera centre.
+    #[inline]
+    pub fn origin(&self) -> Vec3 {
+        self.origin
     }
 }
 

@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::camera::{CameraList, Intrinsics, PixelRays};
 use crate::datagen;
-use crate::geom::{Aabb, Pose, Vec3};
+use crate::geom::{Aabb, Pose, Ray, Vec3};
 use crate::manifest::{lock_key, FloatDtype, GeneratorStamp, Layout, Lock, LockEntry, Plan, SceneConfig, ScenePlan};
 use crate::mesh::{Mesh, NormalisationTransform};
 use crate::raycast::{pinhole, Hit, RayCaster};
@@ -386,13 +386,23 @@ impl SceneCtx<'_> {
         }
         for y in y0..y1 {
             for x in 0..self.k.width {
-                // 1. The pixel's ray and every hit along it, closest first.
-                let ray = rays.ray(x, y);
-                let hits: &[Hit] = match &self.hits {
-                    HitFinder::Camera(_) => band.pixel((y - y0) as usize, x as usize),
+                // 1. The pixel's ray and every hit along it, closest first (the camera kernel
+                // made the band's rays already).
+                let (ray, hits): (Ray, &[Hit]) = match &self.hits {
+                    HitFinder::Camera(_) => {
+                        let (row, x) = ((y - y0) as usize, x as usize);
+                        (
+                            Ray {
+                                origin: eye,
+                                dir: band.dir(row, x),
+                            },
+                            band.pixel(row, x),
+                        )
+                    }
                     HitFinder::Bvh(caster) => {
+                        let ray = rays.ray(x, y);
                         caster.hits(ray.origin, ray.dir, f32::INFINITY, kmax, &mut bvh_hits);
-                        &bvh_hits
+                        (ray, &bvh_hits)
                     }
                 };
                 t_hits.clear();
