@@ -1,7 +1,8 @@
 //! The per-view files the Blender depth renderer writes (`color_###.png`, `depth_###.exr`,
 //! `cam_RT_###.txt`, `cam_K.txt`) and the SRN layout (`rgb/`, `pose/`, `intrinsics.txt`).
 //! PNGs are 16-bit RGB, linear values clamped to [0, 1] (no gamma); depth is ray distance
-//! with +inf for background, one f32 channel `Y`, ZIP compressed.
+//! with +inf for background, one f32 channel `Y`, RLE compressed (ZIP16 took 13% of a bunny
+//! bake's instructions for files 2.2× smaller, 20 KB against 45 KB beside a 1.2 MB shard per view).
 
 use std::io::Cursor;
 use std::path::Path;
@@ -34,7 +35,7 @@ pub fn write_depth_exr(path: &Path, width: u32, height: u32, depth: &[f32]) -> R
         (width as usize, height as usize),
         LayerAttributes::default(),
         Encoding {
-            compression: Compression::ZIP16,
+            compression: Compression::RLE,
             ..Encoding::FAST_LOSSLESS
         },
         AnyChannels::sort(SmallVec::from_vec(vec![channel])),
