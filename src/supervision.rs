@@ -128,23 +128,15 @@ pub fn first_hit_alpha_run(s: &Schedule, stream: &Stream, t_near: f32, t_far: f3
         let wholly_below = |i: u32| hi(i) < t_hit && !inside(hi(i));
         let wholly_above = |i: u32| lo(i) > t_hit && !inside(lo(i));
         let wholly_inside = |i: u32| inside(lo(i)) && inside(hi(i));
-        let first_false = |mut a: u32, mut b: u32, pred: &dyn Fn(u32) -> bool| {
-            // pred is true on a prefix of [a, b): the first index where it fails.
-            while a < b {
-                let m = a + (b - a) / 2;
-                if pred(m) {
-                    a = m + 1;
-                } else {
-                    b = m;
-                }
-            }
-            a
-        };
-        let i0 = first_false(0, n, &wholly_below);
-        let i1 = first_false(i0, n, &|i| !wholly_above(i));
+        // Where the shell's ends fall among the strata, as a first guess for each search (the
+        // searches check it, so a guess off by rounding, or NaN for empty strata, costs only time).
+        let guess = |t: f32| ((t - origin) / step).max(0.0) as u32;
+        let (g_lo, g_hi) = (guess(t_hit - h), guess(t_hit + h));
+        let i0 = first_false_near(0, n, g_lo, wholly_below);
+        let i1 = first_false_near(i0, n, g_hi + 1, |i| !wholly_above(i));
         // Within [i0, i1): leading straddlers, a wholly-inside run, trailing straddlers.
-        let j0 = first_false(i0, i1, &|i| !wholly_inside(i));
-        let j1 = first_false(j0, i1, &wholly_inside);
+        let j0 = first_false_near(i0, i1, g_lo + 1, |i| !wholly_inside(i));
+        let j1 = first_false_near(j0, i1, g_hi, wholly_inside);
         let (mut below, mut opaque) = (i0 as usize, (j1 - j0) as usize);
         for i in (i0..j0).chain(j1..i1) {
             let t = origin + (i as f32 + stream.uniform((first_draw + i) as u64)) * step;
@@ -162,12 +154,58 @@ pub fn first_hit_alpha_run(s: &Schedule, stream: &Stream, t_near: f32, t_far: f3
     (b1 + b2, o1 + o2)
 }
 
+/// [`first_false`], starting from a guess: the answer is found with two tests of `pred` when the
+/// guess is right, three when it is one off, and by binary search otherwise.
+#[inline(always)]
+fn first_false_near(a: u32, b: u32, guess: u32, pred: impl Fn(u32) -> bool) -> u32 {
+    let mut g = guess.clamp(a, b);
+    if g > a && !pred(g - 1) {
+        // The answer is below the guess.
+        g -= 1;
+        if g > a && !pred(g - 1) {
+            return first_false(a, g - 1, pred);
+        }
+        return g;
+    }
+    if g < b && pred(g) {
+        // The answer is above the guess.
+        g += 1;
+        if g < b && pred(g) {
+            return first_false(g + 1, b, pred);
+        }
+        return g;
+    }
+    g
+}
+
+/// The first index of [a, b) where `pred` fails, for a `pred` that holds on a prefix of it
+/// (binary search).
+#[inline(always)]
+fn first_false(mut a: u32, mut b: u32, pred: impl Fn(u32) -> bool) -> u32 {
+    while a < b {
+        let m = a + (b - a) / 2;
+        if pred(m) {
+            a = m + 1;
+        } else {
+            b = m;
+        }
+    }
+    a
+}
+
 /// Packs a run of ones `[first, first + count)` among `n` bits, as [`pack_bits`] would.
 pub fn pack_run(first: usize, count: usize, out: &mut Vec<u8>, n: usize) {
     let start = out.len();
     out.resize(start + n.div_ceil(8), 0);
-    for i in first..(first + count).min(n) {
-        out[start + i / 8] |= 1 << (i % 8);
+    // A byte at a time: bits [lo, hi) of byte b are the run's part of it.
+    let end = (first + count).min(n);
+    if end <= first {
+        return;
+    }
+    for b in first / 8..end.div_ceil(8) {
+        let lo = first.max(8 * b) - 8 * b;
+        let hi = end.min(8 * b + 8) - 8 * b;
+        out[start + b] |= ((1u16 << hi) - (1u16 << lo)) as u8;
     }
 }
 
@@ -331,6 +369,34 @@ mod tests {
         assert!(!alpha(1.0026, &[1.0], h, AlphaMode::FirstHit));
         assert!(!alpha(2.0, &[1.0, 2.0], h, AlphaMode::FirstHit));
         assert!(alpha(2.0, &[1.0, 2.0], h, AlphaMode::AllHits));
+    }
+
+    #[test]
+    fn the_search_from_a_guess_finds_the_boundary_from_any_guess() {
+        for a in 0..4u32 {
+            for b in a..12 {
+                for answer in a..=b {
+                    for guess in 0..b + 4 {
+                        let got = first_false_near(a, b, guess, |i| i < answer);
+                        assert_eq!(got, answer, "[{a}, {b}), guess {guess}");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_packed_run_is_its_bits_packed() {
+        for n in [0, 1, 7, 8, 9, 17, 64] {
+            for first in 0..n + 3 {
+                for count in 0..n + 3 {
+                    let (mut run, mut bits) = (vec![0xAA], vec![0xAA]);
+                    pack_run(first, count, &mut run, n);
+                    pack_bits((0..n).map(|i| i >= first && i < first + count), &mut bits, n);
+                    assert_eq!(run, bits, "n {n}, first {first}, count {count}");
+                }
+            }
+        }
     }
 
     #[test]
