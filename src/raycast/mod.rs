@@ -171,9 +171,11 @@ impl Shear {
 /// ray through a shared edge or vertex hits at least one of the triangles that share it.
 #[inline(always)]
 pub(crate) fn intersect_watertight(s: &Shear, tri: &[Vec3A; 3], t_min: f32, t_max: f32) -> Option<(f32, f32, f32)> {
-    let a = tri[0] - s.origin;
-    let b = tri[1] - s.origin;
-    let c = tri[2] - s.origin;
+    // Arrays, not `Vec3A`s: glam indexes a `Vec3A` through a `match` on the index, three
+    // branches per access and 22% of the camera kernel's instructions.
+    let a = (tri[0] - s.origin).to_array();
+    let b = (tri[1] - s.origin).to_array();
+    let c = (tri[2] - s.origin).to_array();
     let (ax, ay) = (a[s.kx] - s.sx * a[s.kz], a[s.ky] - s.sy * a[s.kz]);
     let (bx, by) = (b[s.kx] - s.sx * b[s.kz], b[s.ky] - s.sy * b[s.kz]);
     let (cx, cy) = (c[s.kx] - s.sx * c[s.kz], c[s.ky] - s.sy * c[s.kz]);
