@@ -334,19 +334,26 @@ struct TileOut {
 }
 
 impl TileOut {
-    fn clear(&mut self) {
-        for v in [
-            &mut self.origins,
-            &mut self.dirs,
-            &mut self.hit_t,
-            &mut self.rgb,
-            &mut self.normal,
-            &mut self.sample_t,
+    /// Empties the tile and makes room for `n` rays of `k` hits and `samples` samples (stored
+    /// sample distances only when `sample_t`), so that filling it never reallocates: growing
+    /// from empty copied every buffer several times over (3.4M of a bunny view's 43M instructions
+    /// in the first shard, whose buffers are fresh) and touched twice the memory.
+    fn clear_for(&mut self, n: usize, k: usize, samples: usize, sample_t: bool) {
+        for (v, per_ray) in [
+            (&mut self.origins, 3),
+            (&mut self.dirs, 3),
+            (&mut self.hit_t, k),
+            (&mut self.rgb, 3),
+            (&mut self.normal, 3),
+            (&mut self.sample_t, if sample_t { samples } else { 0 }),
         ] {
             v.clear();
+            v.reserve_exact(n * per_ray);
         }
         self.pixel.clear();
+        self.pixel.reserve_exact(3 * n);
         self.alpha.clear();
+        self.alpha.reserve_exact(n * samples.div_ceil(8));
         self.n_hit = 0;
     }
 }
@@ -369,7 +376,7 @@ impl SceneCtx<'_> {
         let c = self.config;
         let kmax = c.max_hits as usize;
         let n_samples = c.schedule.n_samples();
-        out.clear();
+        out.clear_for(((y1 - y0) * self.k.width) as usize, kmax, n_samples, c.store_sample_t);
         let pose = &self.poses[view];
         let eye = pose.eye().as_vec3();
         let rays = PixelRays::new(&self.k, pose);
