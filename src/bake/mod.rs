@@ -851,8 +851,13 @@ fn tile_bytes(values: &[f32], dtype: shard::Dtype, emit: &mut dyn FnMut(&[u8])) 
     match dtype {
         shard::Dtype::F32 => emit(bytemuck::cast_slice(values)),
         shard::Dtype::F16 => {
-            let halves: Vec<u16> = values.iter().map(|&v| half::f16::from_f32(v).to_bits()).collect();
-            emit(bytemuck::cast_slice(&halves));
+            // The slice conversion checks for F16C once, not once per value (`f16::from_f32`
+            // did); both round to nearest even.
+            use half::slice::HalfFloatSliceExt;
+            let mut halves = vec![half::f16::ZERO; values.len()];
+            halves.convert_from_f32_slice(values);
+            let bits: &[u16] = halves.reinterpret_cast();
+            emit(bytemuck::cast_slice(bits));
         }
         other => unreachable!("float tensors only, got {other:?}"),
     }

@@ -12,12 +12,17 @@ use image::codecs::png::{CompressionType, FilterType, PngEncoder};
 use crate::camera::Intrinsics;
 use crate::geom::Pose;
 
+/// A linear colour in [0, 1] as a 16-bit PNG value: `(c · 65535).round()`, clamped. Rounded
+/// half away from zero as `f32::round` would, without libm's `roundf` (2.6% of a bake): x + 0.5
+/// is exact in f64 for an f32 x in [0, 65535], so truncating it is that rounding; NaN gives 0.
+#[inline]
+fn unorm16(c: f32) -> u16 {
+    ((c.clamp(0.0, 1.0) * 65535.0) as f64 + 0.5) as u16
+}
+
 /// 16-bit RGB PNG bytes of linear colours in [0, 1] (row-major, RGB interleaved).
 pub fn png16(width: u32, height: u32, rgb: &[f32]) -> Result<Vec<u8>, String> {
-    let px: Vec<u16> = rgb
-        .iter()
-        .map(|&c| (c.clamp(0.0, 1.0) * 65535.0).round() as u16)
-        .collect();
+    let px: Vec<u16> = rgb.iter().map(|&c| unorm16(c)).collect();
     let img = image::ImageBuffer::<image::Rgb<u16>, Vec<u16>>::from_raw(width, height, px)
         .ok_or("pixel buffer has the wrong size")?;
     // Fast deflate: a third of the default level's encode time for about 10% more bytes.
@@ -122,4 +127,29 @@ pub fn srn_intrinsics_text(k: &Intrinsics) -> String {
         "{:.6} {:.6} {:.6} 0.\n0. 0. 0.\n1.\n{} {}\n",
         k.fx, k.cx, k.cy, k.height, k.width
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn unorm16_rounds_as_f32_round_does() {
+        // Every 61st f32 from −0.5 to 1.5 (ties at k + 0.5 included: 0.5 / 65535 steps are
+        // f32s), and the values just around each tie.
+        let draws = (0..=1.5f32.to_bits()).step_by(61).map(f32::from_bits);
+        let below_zero = (0..=0.5f32.to_bits()).step_by(61).map(|b| -f32::from_bits(b));
+        let ties = (0..65535).flat_map(|k| {
+            let t = (k as f32 + 0.5) / 65535.0;
+            [t, f32::from_bits(t.to_bits() - 1), f32::from_bits(t.to_bits() + 1)]
+        });
+        let special = [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 0.0, -0.0, 1.0];
+        let mut n = 0;
+        for c in draws.chain(below_zero).chain(ties).chain(special) {
+            let want = (c.clamp(0.0, 1.0) * 65535.0).round() as u16;
+            assert_eq!(unorm16(c), want, "{c:e} ({:#x})", c.to_bits());
+            n += 1;
+        }
+        assert!(n > 1_000_000, "{n} values");
+    }
 }
