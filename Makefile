@@ -170,3 +170,4 @@ bench-instructions: build venv
 	@$(call apt_need,/usr/include/embree3/rtcore.h,libembree-dev)
 	@$(call apt_need,/usr/bin/valgrind,valgrind)
 	$(PY) benches/raycast_instructions.py --out docs/bench-data/raycast_instructions.json
+	$(PY) benches/bake_instructions.py --bin $(BIN) --out docs/bench-data/bake_instructions.json
