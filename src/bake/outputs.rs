@@ -135,8 +135,8 @@ mod tests {
 
     #[test]
     fn unorm16_rounds_as_f32_round_does() {
-        // Every 61st f32 from −0.5 to 1.5 (ties at k + 0.5 included: 0.5 / 65535 steps are
-        // f32s), and the values just around each tie.
+        // Every 61st f32 in [−0.5, 1.5], every tie (k + 0.5) / 65535 with the f32s on either
+        // side of it, and the special values.
         let draws = (0..=1.5f32.to_bits()).step_by(61).map(f32::from_bits);
         let below_zero = (0..=0.5f32.to_bits()).step_by(61).map(|b| -f32::from_bits(b));
         let ties = (0..65535).flat_map(|k| {

@@ -201,7 +201,7 @@ impl View {
 fn project(positions: &[Vec3], camera_from_world: &DMat3, eye: DVec3, k: &Intrinsics, out: &mut [[f64; 4]]) -> f64 {
     assert_eq!(positions.len(), out.len(), "a slot per vertex");
     #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") {
+    if super::has_avx2() {
         // SAFETY: the CPU reports AVX2.
         return unsafe { project_avx2(positions, camera_from_world, eye, k, out) };
     }
@@ -303,7 +303,7 @@ struct Limits {
 fn footprints(projected: &[[f64; 4]], triangles: &[[u32; 3]], l: &Limits, out: &mut [Footprint]) -> usize {
     assert!(out.len() >= triangles.len(), "a slot per triangle");
     #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") {
+    if super::has_avx2() {
         // SAFETY: the CPU reports AVX2.
         return unsafe { footprints_avx2(projected, triangles, l, out) };
     }
@@ -668,7 +668,7 @@ mod tests {
 
     #[test]
     fn the_avx2_footprints_and_projections_are_the_portable_ones_to_the_bit() {
-        if !std::is_x86_feature_detected!("avx2") {
+        if !crate::raycast::has_avx2() {
             return;
         }
         let mut state = 7u64;
