@@ -258,14 +258,20 @@ pub fn config_hash(scene: &ScenePlan) -> String {
     shard::hex(&sha2::Sha256::digest(key.to_string().as_bytes()))
 }
 
+/// The sha256 of every file, by lock key; `known` is a file already hashed, with its result.
 fn hash_inputs(
     files: &[PathBuf],
     lock_dir: &Path,
     data_root: Option<&Path>,
+    known: Option<(&Path, &std::io::Result<String>)>,
 ) -> Result<BTreeMap<String, String>, String> {
     let mut out = BTreeMap::new();
     for f in files {
-        let h = sha256_file(f).map_err(|e| format!("{}: cannot hash input: {e}", f.display()))?;
+        let h = match known {
+            Some((path, hash)) if path == f.as_path() => hash.as_ref().cloned().map_err(|e| e.to_string()),
+            _ => sha256_file(f).map_err(|e| e.to_string()),
+        };
+        let h = h.map_err(|e| format!("{}: cannot hash input: {e}", f.display()))?;
         out.insert(lock_key(f, lock_dir, data_root), h);
     }
     Ok(out)
@@ -283,7 +289,7 @@ fn is_up_to_date(final_dir: &Path, scene: &ScenePlan, lock_dir: &Path, data_root
     }
     // Every recorded input must still hash the same (keys are lock keys, files re-found by them).
     let files: Vec<PathBuf> = rec.inputs.keys().map(|k| key_to_path(k, lock_dir, data_root)).collect();
-    match hash_inputs(&files, lock_dir, data_root) {
+    match hash_inputs(&files, lock_dir, data_root, None) {
         Ok(now) => now == rec.inputs,
         Err(_) => false,
     }
@@ -476,6 +482,19 @@ fn sync_file_system(dir: &Path) -> std::io::Result<()> {
     f.sync_all()
 }
 
+/// Asks the kernel to start writing `path`'s dirty pages to disk now, without waiting for them
+/// (Linux `sync_file_range` with `SYNC_FILE_RANGE_WRITE`). A shard written while the next one is
+/// traced is then mostly on disk when [`publish`]'s flush comes, which waited about 200 ms for a
+/// 32-view bunny bake's 40 MB without it. Only a hint: the flush before the rename still
+/// guarantees durability and reports any error, so a failure here is ignored.
+fn start_writeback(path: &Path) {
+    use std::os::fd::AsRawFd;
+    if let Ok(f) = std::fs::File::open(path) {
+        // SAFETY: a valid, open file descriptor for the duration of the call.
+        unsafe { libc::sync_file_range(f.as_raw_fd(), 0, 0, libc::SYNC_FILE_RANGE_WRITE) };
+    }
+}
+
 fn mkdir(path: &Path) -> Result<(), String> {
     std::fs::create_dir_all(path).map_err(|e| format!("{}: {e}", path.display()))
 }
@@ -503,8 +522,14 @@ fn bake_scene(
         return Ok(SceneOutcome::UpToDate);
     }
 
-    // Load (a loader panic on a hostile file must not take the other scenes down).
-    let mut mesh = match std::panic::catch_unwind(AssertUnwindSafe(|| Mesh::load(&scene.mesh))) {
+    // Load (a loader panic on a hostile file must not take the other scenes down), and hash the
+    // mesh file beside it: on the bunny the hash is a third of the parse's time, and with two
+    // threads it overlaps it.
+    let (loaded, mesh_hash) = rayon::join(
+        || std::panic::catch_unwind(AssertUnwindSafe(|| Mesh::load(&scene.mesh))),
+        || sha256_file(&scene.mesh),
+    );
+    let mut mesh = match loaded {
         Ok(Ok(m)) => m,
         Ok(Err(e)) => return Err(e.to_string()),
         Err(_) => {
@@ -516,7 +541,7 @@ fn bake_scene(
     };
     let mut input_files = mesh.inputs.clone();
     input_files.extend(scene.extra_inputs.iter().cloned());
-    let inputs = hash_inputs(&input_files, &lock_dir, data_root)?;
+    let inputs = hash_inputs(&input_files, &lock_dir, data_root, Some((&scene.mesh, &mesh_hash)))?;
     if let Some((lock_path, lock)) = &opts.lock {
         check_against_lock(&inputs, lock, lock_path, &plan.manifest, &lock_dir)?;
     }
@@ -829,6 +854,7 @@ fn write_scene(
         let file = format!("shards/shard_{shard_index:04}.safetensors");
         let (bytes, data_blake3) = shard::write_streamed(&tmp.join(&file), &tensors, meta)
             .map_err(|e| format!("{}: {e}", tmp.join(&file).display()))?;
+        start_writeback(&tmp.join(&file));
         write_s += t1.elapsed().as_secs_f64();
         shards.push(ShardRecord {
             file,
