@@ -16,8 +16,12 @@ import json
 import re
 import shutil
 import subprocess
+import sys
 import tempfile
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from raycast_instructions import cachegrind  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 MESHES = {
@@ -26,13 +30,6 @@ MESHES = {
     "stanford-bunny": "../shared/meshes/common-3d-test-models/stanford-bunny.obj",
 }
 VIEWS = (8, 16)
-
-
-def total(cg_out: Path) -> int:
-    m = re.search(r"^summary:\s+(\d+)", cg_out.read_text(), re.M)
-    if not m:
-        raise SystemExit(f"{cg_out}: no summary line (did valgrind fail?)")
-    return int(m.group(1))
 
 
 def top_functions(a: Path, b: Path, work: Path, n: int = 12) -> list[tuple[str, float]]:
@@ -65,7 +62,7 @@ def main() -> None:
         mesh = (ROOT / rel).resolve()
         res["meshes"][name] = {}
         for binary in args.bin:
-            runs = []
+            runs, counts = [], []
             for n in VIEWS:
                 cams = work / f"cams{n}.json"
                 if not cams.exists():
@@ -74,11 +71,10 @@ def main() -> None:
                                    check=True, capture_output=True)
                 out, cg = work / f"o{n}", work / f"cg{n}.out"
                 shutil.rmtree(out, ignore_errors=True)
-                subprocess.run(["valgrind", "--tool=cachegrind", "--cache-sim=no", f"--cachegrind-out-file={cg}", binary,
-                                "bake", "--mesh", mesh, "--cameras", cams, "--out", out, "--threads", "1", "--quiet"],
-                               check=True, capture_output=True)
+                counts.append(cachegrind([binary, "bake", "--mesh", mesh, "--cameras", cams, "--out", out, "--threads", "1",
+                                          "--quiet"], out=cg, branches=False)["instructions"])
                 runs.append(cg)
-            per_view = (total(runs[1]) - total(runs[0])) / (VIEWS[1] - VIEWS[0])
+            per_view = (counts[1] - counts[0]) / (VIEWS[1] - VIEWS[0])
             top = top_functions(runs[0], runs[1], work)
             res["meshes"][name][binary] = {"instructions_per_view": per_view, "top": top}
             print(f"{name} {binary}: {per_view / 1e6:.2f}M instructions per view; "

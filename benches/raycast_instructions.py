@@ -56,10 +56,11 @@ def ray_sets(name: str, mesh: Path, n_hit: int, n_miss: int) -> tuple[Path, dict
     return work / "mesh", sets
 
 
-def cachegrind(cmd: list, env: dict | None = None) -> dict:
-    """Instructions and conditional/indirect branch mispredictions of one run."""
-    out = Path(os.devnull)
-    p = subprocess.run(["valgrind", "--tool=cachegrind", "--cache-sim=no", "--branch-sim=yes",
+def cachegrind(cmd: list, env: dict | None = None, out: Path | None = None, branches: bool = True) -> dict:
+    """Instructions and (with `branches`) conditional/indirect branch mispredictions of one run;
+    the per-line counts go to `out` when given (for cg_diff / cg_annotate), else nowhere."""
+    out = out or Path(os.devnull)
+    p = subprocess.run(["valgrind", "--tool=cachegrind", "--cache-sim=no", f"--branch-sim={'yes' if branches else 'no'}",
                         f"--cachegrind-out-file={out}"] + [str(c) for c in cmd],
                        capture_output=True, text=True, env={**os.environ, **(env or {})})
     if p.returncode != 0:
@@ -67,9 +68,12 @@ def cachegrind(cmd: list, env: dict | None = None) -> dict:
     num = lambda s: int(s.replace(",", ""))
     ir = re.search(r"I\s+refs:\s+([\d,]+)", p.stderr)
     mis = re.search(r"Mispredicts:\s+([\d,]+)\s+\(\s*([\d,]+) cond \+\s*([\d,]+) ind", p.stderr)
-    if not ir or not mis:
+    if not ir or (branches and not mis):
         sys.exit(f"no cachegrind summary from {' '.join(map(str, cmd))}:\n{p.stderr[-3000:]}")
-    return {"instructions": num(ir.group(1)), "mispredicts": num(mis.group(1))}
+    res = {"instructions": num(ir.group(1))}
+    if branches:
+        res["mispredicts"] = num(mis.group(1))
+    return res
 
 
 def per_ray(run, n: int) -> dict:
