@@ -17,9 +17,10 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 
 use mesh2nerf::bake::{self, BakeOptions, Progress, SceneOutcome};
+use mesh2nerf::camera::PixelRays;
 use mesh2nerf::manifest::{self, CliOverrides, Lock, Plan, SceneOverrides, ScenePlan, ShadingModel, ShadingSpec};
 use mesh2nerf::mesh::Mesh;
-use mesh2nerf::raycast::{BvhPreset, RayCaster};
+use mesh2nerf::raycast::{pinhole, BvhPreset, RayCaster};
 use mesh2nerf::{datagen, npy, shard};
 
 mod train_cli;
@@ -129,8 +130,18 @@ struct RaycastArgs {
     #[arg(long)]
     mesh: PathBuf,
     /// float32 [N, 6]: origin, direction (in the mesh's own coordinates).
+    #[arg(long, required_unless_present = "cameras", conflicts_with = "cameras")]
+    rays: Option<PathBuf>,
+    /// A camera list (the baker's `--cameras` JSON): trace the pixel rays of every view, row by
+    /// row, view after view, and write them to OUT/rays.npy so that other systems can trace the
+    /// same rays.
     #[arg(long)]
-    rays: PathBuf,
+    cameras: Option<PathBuf>,
+    /// How the closest hits are found: a BVH traversal per ray, or (with --cameras only) the
+    /// camera kernel, which projects each triangle and tests the pixels its footprint covers.
+    /// Both return the same hits, to the bit.
+    #[arg(long, value_enum, default_value = "bvh")]
+    kernel: KernelArg,
     #[arg(long)]
     out: PathBuf,
     #[arg(long)]
@@ -143,6 +154,12 @@ struct RaycastArgs {
     /// Trace the rays this many times and report the fastest pass.
     #[arg(long, default_value_t = 1)]
     repeat: usize,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum KernelArg {
+    Bvh,
+    Camera,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -467,51 +484,91 @@ fn cmd_bake(a: BakeArgs) -> Result<ExitCode> {
 
 fn cmd_raycast(a: RaycastArgs) -> Result<()> {
     let mesh = Mesh::load(&a.mesh)?;
-    let (shape, rays) = npy::read_f32(&a.rays)?;
-    if shape.len() != 2 || shape[1] != 6 {
-        bail!(
-            "{}: expected float32 [N, 6] rays (origin, direction), got shape {shape:?}",
-            a.rays.display()
-        );
+    // The rays: a file of them, or the pixel rays of a camera list.
+    let (rays, cameras) = match (&a.rays, &a.cameras) {
+        (Some(path), _) => {
+            let (shape, rays) = npy::read_f32(path)?;
+            if shape.len() != 2 || shape[1] != 6 {
+                bail!(
+                    "{}: expected float32 [N, 6] rays (origin, direction), got shape {shape:?}",
+                    path.display()
+                );
+            }
+            (rays, None)
+        }
+        (None, Some(path)) => {
+            let list = manifest::load_camera_list(path).map_err(anyhow::Error::msg)?;
+            let poses = list
+                .poses()
+                .map_err(|e| anyhow::anyhow!("camera list {}: {e}", path.display()))?;
+            let k = list.intrinsics();
+            let mut rays = Vec::with_capacity(6 * k.n_pixels() * poses.len());
+            for pose in &poses {
+                let pixel = PixelRays::new(&k, pose);
+                for y in 0..k.height {
+                    for x in 0..k.width {
+                        let r = pixel.ray(x, y);
+                        rays.extend(r.origin.to_array().into_iter().chain(r.dir.to_array()));
+                    }
+                }
+            }
+            (rays, Some((k, poses)))
+        }
+        (None, None) => bail!("raycast needs --rays or --cameras"),
+    };
+    if a.kernel == KernelArg::Camera && cameras.is_none() {
+        bail!("--kernel camera traces the pixel rays of a camera list: pass --cameras");
     }
-    let n = shape[0];
+    let n = rays.len() / 6;
     let pool = thread_pool(a.threads)?;
     let t0 = Instant::now();
+    // The camera kernel's "build" is its Morton sort of the triangles; the BVH is built anyway,
+    // for its statistics, but not timed then.
+    let scene = (a.kernel == KernelArg::Camera).then(|| pinhole::Scene::new(&mesh.positions, &mesh.triangles));
+    let caster_t0 = Instant::now();
     let caster = pool.install(|| RayCaster::build(&mesh.positions, &mesh.triangles, a.bvh.preset()));
-    let build_s = t0.elapsed().as_secs_f64();
+    let build_s = match &scene {
+        Some(_) => caster_t0.duration_since(t0).as_secs_f64(),
+        None => t0.elapsed().as_secs_f64(),
+    };
     let stats = caster.stats();
-    let mut t = vec![f32::INFINITY; n];
-    let mut tri = vec![-1i64; n];
-    let mut bary = vec![0f32; 2 * n];
+    let mut hits = vec![None; n];
     let mut best = f64::INFINITY;
     for _ in 0..a.repeat.max(1) {
         let start = Instant::now();
-        pool.install(|| {
-            t.par_chunks_mut(1024)
-                .zip(tri.par_chunks_mut(1024))
-                .zip(bary.par_chunks_mut(2048))
+        pool.install(|| match (&scene, &cameras) {
+            (Some(scene), Some((k, poses))) => hits.par_chunks_mut(k.n_pixels()).zip(poses.par_iter()).for_each_init(
+                || (pinhole::View::new(k, 16), pinhole::BandHits::default()),
+                |(view, band), (out, pose)| {
+                    view.bin(scene, k, pose);
+                    band.closest_view(view, scene, &PixelRays::new(k, pose), out);
+                },
+            ),
+            _ => hits
+                .par_chunks_mut(1024)
                 .zip(rays.par_chunks(6 * 1024))
-                .for_each_init(Vec::new, |hits, (((t, tri), bary), chunk)| {
-                    let (rays, _) = chunk.as_chunks::<6>();
-                    hits.clear();
-                    hits.resize(rays.len(), None);
-                    caster.closest_rays(rays, hits);
-                    for (i, h) in hits.iter().enumerate() {
-                        if let Some(h) = h {
-                            t[i] = h.t;
-                            tri[i] = h.tri as i64;
-                            bary[2 * i] = h.u;
-                            bary[2 * i + 1] = h.v;
-                        }
-                    }
-                })
+                .for_each(|(out, chunk)| caster.closest_rays(chunk.as_chunks::<6>().0, out)),
         });
         best = best.min(start.elapsed().as_secs_f64());
+    }
+    let mut t = vec![f32::INFINITY; n];
+    let mut tri = vec![-1i64; n];
+    let mut bary = vec![0f32; 2 * n];
+    for (i, h) in hits.iter().enumerate() {
+        if let Some(h) = h {
+            t[i] = h.t;
+            tri[i] = h.tri as i64;
+            bary[2 * i] = h.u;
+            bary[2 * i + 1] = h.v;
+        }
     }
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
     npy::write_f32(&a.out.join("t.npy"), &[n], &t)?;
     npy::write_i64(&a.out.join("tri.npy"), &[n], &tri)?;
     npy::write_f32(&a.out.join("bary.npy"), &[n, 2], &bary)?;
+    if cameras.is_some() {
+        npy::write_f32(&a.out.join("rays.npy"), &[n, 6], &rays)?;
+    }
     if a.write_mesh {
         let v: Vec<f32> = mesh.positions.iter().flat_map(|p| p.to_array()).collect();
         let f: Vec<i32> = mesh.triangles.iter().flat_map(|t| t.map(|i| i as i32)).collect();
@@ -521,6 +578,7 @@ fn cmd_raycast(a: RaycastArgs) -> Result<()> {
     let summary = serde_json::json!({
         "rays": n, "hits": t.iter().filter(|x| x.is_finite()).count(), "triangles": mesh.triangles.len(),
         "threads": pool.current_num_threads(), "bvh": a.bvh.preset().name(), "build_s": build_s,
+        "kernel": match a.kernel { KernelArg::Bvh => "bvh", KernelArg::Camera => "camera" },
         "trace_s": best, "rays_per_s": n as f64 / best.max(1e-12),
         "bvh_nodes": stats.nodes, "bvh_leaves": stats.leaves, "bvh_packs": stats.packs,
         "bvh_node_fill": stats.node_fill, "bvh_pack_fill": stats.pack_fill,

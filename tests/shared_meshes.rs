@@ -237,7 +237,8 @@ fn ray_casting_agrees_with_embree_on_every_shared_mesh() {
 /// The bake's camera kernel (each triangle tests the pixels it projects onto) against the BVH's
 /// K-hit query, pixel by pixel and bit by bit, on every shared mesh in the bake's normalisation:
 /// views from outside at the bake's distance and field of view, a close one whose frustum cuts
-/// the mesh, and one inside the mesh's box, where triangles cross the camera plane.
+/// the mesh, and one inside the mesh's box, where triangles cross the camera plane. Its
+/// closest-hit entry point is checked the same way against the BVH's closest hit.
 #[test]
 fn the_camera_kernel_finds_the_ray_casters_hits_on_every_shared_mesh() {
     use mesh2nerf::geom::{DVec3, Pose};
@@ -259,6 +260,8 @@ fn the_camera_kernel_finds_the_ray_casters_hits_on_every_shared_mesh() {
     let (rows, k) = (8, 4);
     let (mut n_rays, mut n_hits) = (0usize, 0usize);
     let mut expected = Vec::new();
+    let mut closest = vec![None; intr.n_pixels()];
+    let mut n_closest = 0usize;
     for &(rel, _, _) in MESHES {
         let mut mesh = Mesh::load(&root.join(rel)).unwrap();
         mesh.normalise(Default::default()).unwrap();
@@ -287,8 +290,26 @@ fn the_camera_kernel_finds_the_ray_casters_hits_on_every_shared_mesh() {
                     }
                 }
             }
+            // The closest-hit entry point (`mesh2nerf raycast --kernel camera`) against the
+            // BVH's closest hit, which breaks exact ties by the smallest triangle id.
+            band.closest_view(&view, &scene, &rays, &mut closest);
+            for y in 0..intr.height {
+                for x in 0..intr.width {
+                    let r = rays.ray(x, y);
+                    let bits = |h: Option<mesh2nerf::raycast::Hit>| {
+                        h.map(|h| (h.t.to_bits(), h.tri, h.u.to_bits(), h.v.to_bits()))
+                    };
+                    assert_eq!(
+                        bits(closest[(y * intr.width + x) as usize]),
+                        bits(caster.closest(r.origin, r.dir, f32::INFINITY)),
+                        "{rel}, view {v}, pixel ({x}, {y}): closest hit"
+                    );
+                    n_closest += closest[(y * intr.width + x) as usize].is_some() as usize;
+                }
+            }
         }
     }
+    assert!(n_closest > n_rays / 4, "{n_closest} closest hits on {n_rays} rays");
     // About a third of the pixels see a mesh, most of them two surfaces or more.
     assert!(
         n_hits > n_rays / 3,

@@ -253,7 +253,7 @@ impl RayCaster {
             // SAFETY: `avx2` is set only where the CPU reports AVX2.
             return unsafe { self.closest_avx2(origin, dir, t_max) };
         }
-        self.closest_in(origin, dir, t_max)
+        self.closest_in::<false>(origin, dir, t_max)
     }
 
     /// The closest hit of each ray in `rays` (origin and direction, six floats per ray, t in
@@ -265,30 +265,31 @@ impl RayCaster {
             // SAFETY: `avx2` is set only where the CPU reports AVX2.
             return unsafe { self.closest_rays_avx2(rays, out) };
         }
-        self.closest_rays_in(rays, out)
+        self.closest_rays_in::<false>(rays, out)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     fn closest_rays_avx2(&self, rays: &[[f32; 6]], out: &mut [Option<Hit>]) {
-        self.closest_rays_in(rays, out)
+        self.closest_rays_in::<true>(rays, out)
     }
 
     #[inline(always)]
-    fn closest_rays_in(&self, rays: &[[f32; 6]], out: &mut [Option<Hit>]) {
+    fn closest_rays_in<const AVX2: bool>(&self, rays: &[[f32; 6]], out: &mut [Option<Hit>]) {
         for (r, o) in rays.iter().zip(out) {
-            *o = self.closest_in(Vec3::new(r[0], r[1], r[2]), Vec3::new(r[3], r[4], r[5]), f32::INFINITY);
+            *o = self.closest_in::<AVX2>(Vec3::new(r[0], r[1], r[2]), Vec3::new(r[3], r[4], r[5]), f32::INFINITY);
         }
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     fn closest_avx2(&self, origin: Vec3, dir: Vec3, t_max: f32) -> Option<Hit> {
-        self.closest_in(origin, dir, t_max)
+        self.closest_in::<true>(origin, dir, t_max)
     }
 
     #[inline(always)]
-    fn closest_in(&self, origin: Vec3, dir: Vec3, t_max: f32) -> Option<Hit> {
+    /// `AVX2`: whether the caller runs with AVX2 enabled (the traversal then uses it).
+    fn closest_in<const AVX2: bool>(&self, origin: Vec3, dir: Vec3, t_max: f32) -> Option<Hit> {
         let (o, d) = traced_origin_dir(origin, dir);
         let ray = wide::SlabRay::new(o, d);
         let lead = LEAD;
@@ -297,7 +298,7 @@ impl RayCaster {
             t_min: lead,
             best: None,
         };
-        self.bvh.traverse(&ray, lead, t_max + lead, &mut q);
+        self.bvh.traverse::<_, AVX2>(&ray, lead, t_max + lead, &mut q);
         q.best.map(|(t, prim, u, v)| Hit {
             t: t - lead,
             tri: prim,
@@ -327,17 +328,17 @@ impl RayCaster {
             // SAFETY: `avx2` is set only where the CPU reports AVX2.
             return unsafe { self.hits_avx2(origin, dir, t_max, k, out) };
         }
-        self.hits_in(origin, dir, t_max, k, out)
+        self.hits_in::<false>(origin, dir, t_max, k, out)
     }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
     fn hits_avx2(&self, origin: Vec3, dir: Vec3, t_max: f32, k: usize, out: &mut Vec<Hit>) {
-        self.hits_in(origin, dir, t_max, k, out)
+        self.hits_in::<true>(origin, dir, t_max, k, out)
     }
 
     #[inline(always)]
-    fn hits_in(&self, origin: Vec3, dir: Vec3, t_max: f32, k: usize, out: &mut Vec<Hit>) {
+    fn hits_in<const AVX2: bool>(&self, origin: Vec3, dir: Vec3, t_max: f32, k: usize, out: &mut Vec<Hit>) {
         let (o, d) = traced_origin_dir(origin, dir);
         let ray = wide::SlabRay::new(o, d);
         let lead = LEAD;
@@ -347,7 +348,7 @@ impl RayCaster {
             k,
             out,
         };
-        self.bvh.traverse(&ray, lead, t_max + lead, &mut q);
+        self.bvh.traverse::<_, AVX2>(&ray, lead, t_max + lead, &mut q);
     }
 }
 

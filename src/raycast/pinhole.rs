@@ -597,6 +597,23 @@ impl BandHits {
         }
     }
 
+    /// The closest hit of every pixel of the view that `view` was binned for (the pose of
+    /// `rays`), row by row into `out` (one slot per pixel): what
+    /// [`RayCaster::closest`](super::RayCaster::closest) returns for the pixel's ray
+    /// ([`PixelRays::ray`]) with t in (0, ∞), to the bit, ties included (the smallest triangle
+    /// id).
+    pub fn closest_view(&mut self, view: &View, scene: &Scene, rays: &PixelRays, out: &mut [Option<Hit>]) {
+        let width = view.width as usize;
+        assert_eq!(out.len(), width * view.height as usize, "one slot per pixel");
+        for band in 0..view.n_bands() {
+            self.trace(view, band, scene, rays, 1);
+            let first = band * view.band_rows as usize * width;
+            for (p, o) in out[first..first + self.count.len()].iter_mut().enumerate() {
+                *o = (self.count[p] > 0).then(|| self.hits[p]);
+            }
+        }
+    }
+
     /// The ray direction of pixel x of the band's row `row`: `PixelRays::ray(x, y).dir`.
     #[inline]
     pub fn dir(&self, row: usize, x: usize) -> Vec3 {

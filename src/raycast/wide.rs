@@ -143,6 +143,39 @@ fn enter(node: &Node, r: &SlabRay, t_min: f32, t_max: f32, dist: &mut [f32; WIDT
     le_mask(&near, &far)
 }
 
+/// [`enter`] in AVX2, all eight boxes in one pass: `_mm256_max_ps(a, b)` is `a > b ? a : b` and
+/// `_mm256_min_ps(a, b)` is `a < b ? a : b`, lane by lane, so with the same subtractions and
+/// products in the same order the entry distances and the mask are [`enter`]'s to the bit. The
+/// portable loop compiles to two SSE passes with the node's row addresses spilled to the stack.
+///
+/// Not a `#[target_feature]` function, which LLVM would not inline into the traversal loop
+/// (the call cost more than the pass saved): inlined into the AVX2 build of a query, its
+/// intrinsics are inlined there too.
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn enter_avx2(node: &Node, r: &SlabRay, t_min: f32, t_max: f32, dist: &mut [f32; WIDTH]) -> u32 {
+    use std::arch::x86_64::*;
+    let row = |i: usize| _mm256_load_ps(node.b[i].as_ptr());
+    let axis =
+        |a: usize, plane: __m256| _mm256_mul_ps(_mm256_sub_ps(plane, _mm256_set1_ps(r.o[a])), _mm256_set1_ps(r.inv[a]));
+    let t0 = _mm256_max_ps(
+        _mm256_max_ps(axis(0, row(r.near[0])), axis(1, row(r.near[1]))),
+        _mm256_max_ps(axis(2, row(r.near[2])), _mm256_set1_ps(t_min)),
+    );
+    let t1 = _mm256_mul_ps(
+        _mm256_min_ps(
+            _mm256_min_ps(axis(0, row(r.far[0])), axis(1, row(r.far[1]))),
+            _mm256_min_ps(axis(2, row(r.far[2])), _mm256_set1_ps(t_max)),
+        ),
+        _mm256_set1_ps(ROBUST),
+    );
+    _mm256_storeu_ps(dist.as_mut_ptr(), t0);
+    _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LE_OQ>(t0, t1)) as u32
+}
+
 /// Bit i set where `a[i] <= b[i]`.
 #[inline(always)]
 fn le_mask(a: &[f32; WIDTH], b: &[f32; WIDTH]) -> u32 {
@@ -265,17 +298,20 @@ impl Wide {
         #[cfg(target_arch = "x86_64")]
         {
             use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-            let (ptr, lines) = if code & LEAF == 0 {
-                (self.nodes.as_ptr().wrapping_add(code as usize) as *const i8, 4)
+            // Four lines either way, unrolled: a node is four lines, and a pack (160 bytes,
+            // 16-aligned) spans three or four. A loop over three or four lines cost about 240
+            // instructions per bunny hit ray (cachegrind), with a branch per line.
+            let ptr = if code & LEAF == 0 {
+                self.nodes.as_ptr().wrapping_add(code as usize) as *const i8
             } else {
-                (
-                    self.packs.as_ptr().wrapping_add((code & INDEX_MASK) as usize) as *const i8,
-                    3,
-                )
+                self.packs.as_ptr().wrapping_add((code & INDEX_MASK) as usize) as *const i8
             };
-            for l in 0..lines {
-                // SAFETY: a prefetch never faults, whatever the address.
-                unsafe { _mm_prefetch::<_MM_HINT_T0>(ptr.wrapping_add(64 * l)) };
+            // SAFETY: a prefetch never faults, whatever the address.
+            unsafe {
+                _mm_prefetch::<_MM_HINT_T0>(ptr);
+                _mm_prefetch::<_MM_HINT_T0>(ptr.wrapping_add(64));
+                _mm_prefetch::<_MM_HINT_T0>(ptr.wrapping_add(128));
+                _mm_prefetch::<_MM_HINT_T0>(ptr.wrapping_add(192));
             }
         }
         // Elsewhere a hint only: nothing to ask for.
@@ -286,22 +322,24 @@ impl Wide {
     /// Closest-hit style traversal: boxes nearest first, skipping every box that starts beyond
     /// the current `t_max`; `leaves` meets the packs of every leaf entered.
     #[inline(always)]
-    pub fn traverse<V: Leaves>(&self, r: &SlabRay, t_min: f32, t_max: f32, leaves: &mut V) {
+    ///
+    /// `AVX2` must be true only where the CPU supports AVX2 (the node test then uses it).
+    pub fn traverse<V: Leaves, const AVX2: bool>(&self, r: &SlabRay, t_min: f32, t_max: f32, leaves: &mut V) {
         if self.nodes.is_empty() {
             return;
         }
         let need = stack_len(self.depth);
         if need <= INLINE_STACK {
             let mut stack = [MaybeUninit::<(u32, f32)>::uninit(); INLINE_STACK];
-            self.traverse_with(&mut stack, r, t_min, t_max, leaves);
+            self.traverse_with::<V, AVX2>(&mut stack, r, t_min, t_max, leaves);
         } else {
             let mut stack = vec![MaybeUninit::<(u32, f32)>::uninit(); need];
-            self.traverse_with(&mut stack, r, t_min, t_max, leaves);
+            self.traverse_with::<V, AVX2>(&mut stack, r, t_min, t_max, leaves);
         }
     }
 
     #[inline(always)]
-    fn traverse_with<V: Leaves>(
+    fn traverse_with<V: Leaves, const AVX2: bool>(
         &self,
         stack: &mut [MaybeUninit<(u32, f32)>],
         r: &SlabRay,
@@ -314,7 +352,12 @@ impl Wide {
         let mut dist = [0f32; WIDTH];
         'outer: loop {
             let node = &self.nodes[cur as usize];
-            let mut mask = enter(node, r, t_min, t_max, &mut dist);
+            let mut mask = match AVX2 {
+                #[cfg(target_arch = "x86_64")]
+                // SAFETY: `AVX2` is set only where the CPU supports it (see `traverse`).
+                true => unsafe { enter_avx2(node, r, t_min, t_max, &mut dist) },
+                _ => enter(node, r, t_min, t_max, &mut dist),
+            };
             if mask != 0 && mask & (mask - 1) == 0 {
                 let i = mask.trailing_zeros() as usize;
                 let c = node.child[i];
@@ -729,6 +772,71 @@ mod tests {
     use crate::geom::Vec3;
 
     #[test]
+    fn the_avx2_node_test_is_the_portable_one_to_the_bit() {
+        if !super::super::has_avx2() {
+            return;
+        }
+        let mut state = 11u64;
+        let mut next = || {
+            state = crate::rng::mix64(state);
+            state
+        };
+        // Mostly ordinary values, often the ones SIMD and scalar code can part ways on.
+        let mut value = |scale: f32| {
+            let r = next();
+            if scale == 0.0 {
+                return (r % 8) as f32; // the lane draw
+            }
+            let u = (r >> 40) as f32 / (1u64 << 24) as f32;
+            match r % 12 {
+                0 => f32::INFINITY,
+                1 => f32::NEG_INFINITY,
+                2 => 0.0,
+                3 => -0.0,
+                4 => f32::NAN,
+                5 => 1e-31 * (u - 0.5),
+                _ => scale * (u - 0.5),
+            }
+        };
+        let (mut n_entered, mut n_missed) = (0, 0);
+        for _ in 0..20_000 {
+            let mut node = empty_node();
+            for lane in 0..WIDTH {
+                if value(0.0) == 0.0 {
+                    continue; // an unused lane: lo = +∞, hi = −∞
+                }
+                for a in 0..3 {
+                    let (lo, hi) = (value(4.0), value(4.0));
+                    (node.b[a][lane], node.b[a + 3][lane]) = (lo.min(hi), lo.max(hi));
+                }
+            }
+            let o = Vec3A::new(value(6.0), value(6.0), value(6.0));
+            let d = Vec3A::new(value(2.0), value(2.0), value(2.0)) + Vec3A::ZERO;
+            let r = SlabRay::new(o, d);
+            let (t_min, t_max) = (value(1.0).abs(), value(20.0).abs());
+            let (mut da, mut db) = ([0f32; WIDTH], [0f32; WIDTH]);
+            let ma = enter(&node, &r, t_min, t_max, &mut da);
+            // SAFETY: checked above that the CPU has AVX2.
+            let mb = unsafe { enter_avx2(&node, &r, t_min, t_max, &mut db) };
+            // Bits, except that any NaN equals any other (Rust leaves a NaN's bits unspecified).
+            let bits = |v: &[f32; WIDTH]| v.map(|x| if x.is_nan() { u32::MAX } else { x.to_bits() });
+            assert_eq!(
+                (ma, bits(&da)),
+                (mb, bits(&db)),
+                "node {:?}, ray {o} {d}, t in ({t_min}, {t_max})",
+                node.b
+            );
+            n_entered += ma.count_ones();
+            n_missed += WIDTH as u32 - ma.count_ones();
+        }
+        // The draw reaches both outcomes often.
+        assert!(
+            n_entered > 10_000 && n_missed > 10_000,
+            "{n_entered} entered, {n_missed} missed"
+        );
+    }
+
+    #[test]
     fn a_leaf_too_big_for_one_code_becomes_a_node_of_leaves() {
         // obvhs's PLOC puts one primitive in each leaf, so `RayCaster::build` never reaches this
         // path: a BVH2 whose root is a single leaf of 100 triangles, more than one leaf code
@@ -765,7 +873,7 @@ mod tests {
                 t_min: LEAD,
                 best: None,
             };
-            w.traverse(&SlabRay::new(o, d), LEAD, f32::INFINITY, &mut q);
+            w.traverse::<_, false>(&SlabRay::new(o, d), LEAD, f32::INFINITY, &mut q);
             let (t, prim, _, _) = q.best.unwrap_or_else(|| panic!("triangle {i} missed"));
             assert_eq!(prim, i);
             assert!((t - LEAD - 1.0).abs() < 1e-6, "t {t}");
