@@ -16,7 +16,9 @@ rtcIntersect4/8/16 on packets of consecutive rays, rtcIntersect1M on streams of 
 on a RTC_SCENE_FLAG_ROBUST scene, whose watertight test is the one ours makes; repeat 3) and
 embreex (one scene.run, best of 3; its thread count cannot be set, so its CPU time over wall time
 is reported), then hit agreement between all of them.
-Ours is also run once per BVH preset, 1 thread, on the camera rays.
+Ours is also run once per BVH preset, 1 thread, on the camera rays, and, in the same rounds, its
+camera kernel (the bake's hit finder: `--cameras` with the same cameras as a camera list,
+`--kernel camera`), whose rays and closest hits are checked to be the same to the bit.
 Writes every measurement to --out as JSON and prints Markdown tables with the ratios.
 """
 import argparse
@@ -172,6 +174,28 @@ def camera_rays(centre, half_diag, views=64, size=128, fov_deg=50.0) -> np.ndarr
     return out.reshape(-1, 6).astype(np.float32)
 
 
+def camera_list(centre, half_diag, views=64, size=128, fov_deg=50.0) -> dict:
+    """The cameras of `camera_rays` as a camera list (the baker's `--cameras` JSON, OpenCV axes:
+    x right, y down, z forward), for `mesh2nerf raycast --cameras`."""
+    i = np.arange(views) + 0.5
+    z = 1.0 - 2.0 * i / views
+    r = np.sqrt(1.0 - z * z)
+    phi = np.pi * (3.0 - np.sqrt(5.0)) * np.arange(views)
+    eyes = centre + 2.5 * half_diag * np.stack([r * np.cos(phi), r * np.sin(phi), z], 1)
+    f = size / 2 / np.tan(np.radians(fov_deg) / 2)
+    mats = []
+    for eye in eyes:
+        fwd = normalize(centre - eye)
+        up = np.array([0.0, 1.0, 0.0]) if abs(fwd[1]) < 0.99 else np.array([0.0, 0.0, 1.0])
+        right = normalize(np.cross(fwd, up))
+        up = np.cross(right, fwd)
+        m = np.eye(4)
+        m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = right, -up, fwd, eye
+        mats.append(m.tolist())
+    return {"width": size, "height": size, "fx": f, "fy": f, "cx": size / 2, "cy": size / 2,
+            "cam2world_opencv": mats}
+
+
 def incoherent_rays(centre, half_diag, n, seed) -> np.ndarray:
     rng = np.random.default_rng(seed)
     o = centre + rng.uniform(-1.5 * half_diag, 1.5 * half_diag, size=(n, 3))
@@ -197,6 +221,15 @@ def run_ours(mesh: Path, rays: Path, out: Path, threads: int, repeat: int, bvh="
         cmd.append("--write-mesh")
     r = run_json(cmd)
     r["t"] = np.load(out / "t.npy")
+    return r
+
+
+def run_ours_cameras(mesh: Path, cameras: Path, out: Path, threads: int, repeat: int):
+    """Ours's camera kernel on the pixel rays of a camera list (`--kernel camera`): each view's
+    triangles projected, each tested by the pixels its footprint covers."""
+    r = run_json([BIN, "raycast", "--mesh", mesh, "--cameras", cameras, "--kernel", "camera", "--out", out,
+                  "--threads", threads, "--repeat", repeat])
+    r["t"], r["tri"], r["rays_array"] = np.load(out / "t.npy"), np.load(out / "tri.npy"), np.load(out / "rays.npy")
     return r
 
 
@@ -416,6 +449,8 @@ def main() -> None:
             "camera": camera_rays(centre, half_diag, args.views, args.size),
             "incoherent": incoherent_rays(centre, half_diag, args.incoherent, args.seed),
         }
+        cameras_path = work / "cameras.json"
+        cameras_path.write_text(json.dumps(camera_list(centre, half_diag, args.views, args.size)))
         first = True
         for set_name, rays in ray_sets.items():
             d = work / set_name
@@ -434,7 +469,7 @@ def main() -> None:
                 # Rounds of ours and every native mode, interleaved, each system's fastest round
                 # kept: this VM's speed drifts by 20% and more between minutes, and a slow spell
                 # then slows every system alike instead of one.
-                best_o, best_nat, natives = None, {}, {}
+                best_o, best_cam, best_nat, natives = None, None, {}, {}
                 for rnd in range(args.rounds):
                     o = quiet.run(run_ours, mesh_path, rays_path, d / f"ours-t{n}", n, args.repeat,
                                   write_mesh=first)
@@ -448,6 +483,21 @@ def main() -> None:
                     if best_o is None or o["rays_per_s"] > best_o["rays_per_s"]:
                         best_o = {**o, "rounds": args.rounds}
                     log(f"  {set_name:10} ours      t={n}  {fmt_rate(o['rays_per_s'])} Mrays/s (round {rnd + 1})")
+                    if set_name == "camera":
+                        c = quiet.run(run_ours_cameras, mesh_path, cameras_path, d / f"ours-camera-kernel-t{n}", n,
+                                      args.repeat)
+                        # The camera list's pixel rays must be these rays, and the kernel's hits
+                        # the BVH's, to the bit.
+                        if not np.array_equal(c.pop("rays_array").view(np.uint32), rays.view(np.uint32)):
+                            sys.exit(f"{mesh_name}: the camera list's pixel rays differ from camera_rays()")
+                        t_cam, tri_cam = c.pop("t"), c.pop("tri")
+                        tri_bvh = np.load(d / f"ours-t{n}/tri.npy")
+                        if not (np.array_equal(t_cam.view(np.uint32), t_ours.view(np.uint32))
+                                and np.array_equal(tri_cam, tri_bvh)):
+                            sys.exit(f"{mesh_name}: the camera kernel's closest hits differ from the BVH's")
+                        if best_cam is None or c["rays_per_s"] > best_cam["rays_per_s"]:
+                            best_cam = {**c, "rounds": args.rounds}
+                        log(f"  {set_name:10} ours cam  t={n}  {fmt_rate(c['rays_per_s'])} Mrays/s (round {rnd + 1})")
                     for mode in NATIVE_MODES:
                         r = quiet.run(run_native, work / "mesh", rays_path, d / f"native-{mode}-t{n}.npy", n,
                                       args.repeat, mode)
@@ -457,6 +507,8 @@ def main() -> None:
                             best_nat[r["mode"]] = {**r, "rounds": args.rounds}
                         log(f"  {set_name:10} native    t={n}  {fmt_rate(r['rays_per_s'])} Mrays/s ({r['mode']})")
                 measurements.append({**base, "system": "ours", "mode": best_o["bvh"], **best_o})
+                if best_cam is not None:
+                    measurements.append({**base, "system": "ours-camera-kernel", "mode": "camera", **best_cam})
                 measurements += [{**base, "system": "embree-native", **r} for r in best_nat.values()]
                 pairs = [("ours", t_ours, "embreex", t_ex), ("ours", t_ours, "native-single", natives["single"]),
                          ("ours", t_ours, "native-single-robust", natives["single-robust"]),
@@ -535,6 +587,17 @@ def main() -> None:
                     f"{o['rays_per_s'] / p['rays_per_s']:.2f} | {o['rays_per_s'] / e['rays_per_s']:.2f} | "
                     f"{o['build_s']:.3f} / {s['build_s']:.3f} / {e['build_s']:.3f} |"
                 )
+    lines += ["", "Camera rays, ours's BVH against ours's camera kernel (`--kernel camera`, the bake's hit "
+              "finder; the same closest hits to the bit, checked), Mrays/s:", "",
+              "| mesh | threads | ours BVH | ours camera kernel | camera kernel / BVH | camera kernel / native single |",
+              "|---|---:|---:|---:|---:|---:|"]
+    for mi in mesh_info:
+        for n in threads_list:
+            o = find(mi["mesh"], "camera", "ours", n)
+            c = find(mi["mesh"], "camera", "ours-camera-kernel", n)
+            s = find(mi["mesh"], "camera", "embree-native", n, "single")
+            lines.append(f"| {mi['mesh']} | {n} | {fmt_rate(o['rays_per_s'])} | {fmt_rate(c['rays_per_s'])} | "
+                         f"{c['rays_per_s'] / o['rays_per_s']:.2f} | {c['rays_per_s'] / s['rays_per_s']:.2f} |")
     lines += ["", "Native Embree by mode, Mrays/s:", "",
               "| mesh | rays | threads | " + " | ".join(NATIVE_MODES) + " |",
               "|---|---|---:|" + "---:|" * len(NATIVE_MODES)]

@@ -532,35 +532,54 @@ fn cmd_raycast(a: RaycastArgs) -> Result<()> {
         None => t0.elapsed().as_secs_f64(),
     };
     let stats = caster.stats();
-    let mut hits = vec![None; n];
-    let mut best = f64::INFINITY;
-    for _ in 0..a.repeat.max(1) {
-        let start = Instant::now();
-        pool.install(|| match (&scene, &cameras) {
-            (Some(scene), Some((k, poses))) => hits.par_chunks_mut(k.n_pixels()).zip(poses.par_iter()).for_each_init(
-                || (pinhole::View::new(k, 16), pinhole::BandHits::default()),
-                |(view, band), (out, pose)| {
-                    view.bin(scene, k, pose);
-                    band.closest_view(view, scene, &PixelRays::new(k, pose), out);
-                },
-            ),
-            _ => hits
-                .par_chunks_mut(1024)
-                .zip(rays.par_chunks(6 * 1024))
-                .for_each(|(out, chunk)| caster.closest_rays(chunk.as_chunks::<6>().0, out)),
-        });
-        best = best.min(start.elapsed().as_secs_f64());
-    }
     let mut t = vec![f32::INFINITY; n];
     let mut tri = vec![-1i64; n];
     let mut bary = vec![0f32; 2 * n];
-    for (i, h) in hits.iter().enumerate() {
-        if let Some(h) = h {
-            t[i] = h.t;
-            tri[i] = h.tri as i64;
-            bary[2 * i] = h.u;
-            bary[2 * i + 1] = h.v;
+    // The timed passes write the outputs too, as the native Embree harness writes its distances.
+    let write = |hits: &[Option<mesh2nerf::raycast::Hit>], t: &mut [f32], tri: &mut [i64], bary: &mut [f32]| {
+        for (i, h) in hits.iter().enumerate() {
+            if let Some(h) = h {
+                t[i] = h.t;
+                tri[i] = h.tri as i64;
+                bary[2 * i] = h.u;
+                bary[2 * i + 1] = h.v;
+            }
         }
+    };
+    // Rays per parallel job: a view for the camera kernel, 1,024 rays for the BVH.
+    let chunk = match &cameras {
+        Some((k, _)) if scene.is_some() => k.n_pixels(),
+        _ => 1024,
+    };
+    let mut best = f64::INFINITY;
+    for _ in 0..a.repeat.max(1) {
+        let start = Instant::now();
+        pool.install(|| {
+            t.par_chunks_mut(chunk)
+                .zip(tri.par_chunks_mut(chunk))
+                .zip(bary.par_chunks_mut(2 * chunk))
+                .zip(rays.par_chunks(6 * chunk))
+                .enumerate()
+                .for_each_init(
+                    || (Vec::new(), None),
+                    |(hits, bins), (job, (((t, tri), bary), chunk))| {
+                        let rays = chunk.as_chunks::<6>().0;
+                        hits.clear();
+                        hits.resize(rays.len(), None);
+                        match (&scene, &cameras) {
+                            (Some(scene), Some((k, poses))) => {
+                                let (view, band) = bins
+                                    .get_or_insert_with(|| (pinhole::View::new(k, 16), pinhole::BandHits::default()));
+                                view.bin(scene, k, &poses[job]);
+                                band.closest_view(view, scene, &PixelRays::new(k, &poses[job]), hits);
+                            }
+                            _ => caster.closest_rays(rays, hits),
+                        }
+                        write(hits, t, tri, bary);
+                    },
+                )
+        });
+        best = best.min(start.elapsed().as_secs_f64());
     }
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
     npy::write_f32(&a.out.join("t.npy"), &[n], &t)?;

@@ -317,6 +317,99 @@ fn the_camera_kernel_finds_the_ray_casters_hits_on_every_shared_mesh() {
     );
 }
 
+/// `raycast --cameras`: the rays it writes are the camera list's pixel rays, view after view and
+/// row by row; the camera kernel finds the BVH's closest hits for them to the bit; and a wrong
+/// camera list or a camera kernel without one is refused with a message that says why.
+#[test]
+fn raycast_traces_a_camera_lists_pixel_rays_with_either_kernel() {
+    use mesh2nerf::camera::{CameraList, PixelRays};
+    let mesh = shared_meshes().join("kenney-car-kit/obj/sedan.obj");
+    let dir = tempfile::tempdir().unwrap();
+    let k = Intrinsics::from_fov(40, 24, 55.0);
+    let poses = camera::random(3, 2.5, 9);
+    let cams = dir.path().join("cams.json");
+    std::fs::write(
+        &cams,
+        serde_json::to_string(&CameraList::from_poses(&k, &poses)).unwrap(),
+    )
+    .unwrap();
+    let mut outputs = Vec::new();
+    for kernel in ["bvh", "camera"] {
+        let out = dir.path().join(kernel);
+        let o = run(&[
+            "raycast",
+            "--mesh",
+            mesh.to_str().unwrap(),
+            "--cameras",
+            cams.to_str().unwrap(),
+            "--kernel",
+            kernel,
+            "--out",
+            out.to_str().unwrap(),
+            "--threads",
+            "2",
+        ]);
+        assert!(o.status.success(), "{kernel}: {}", stderr(&o));
+        let read = |name: &str| std::fs::read(out.join(name)).unwrap();
+        outputs.push([read("t.npy"), read("tri.npy"), read("bary.npy"), read("rays.npy")]);
+        let (shape, rays) = mesh2nerf::npy::read_f32(&out.join("rays.npy")).unwrap();
+        assert_eq!(shape, [3 * k.n_pixels(), 6]);
+        for (v, pose) in poses.iter().enumerate() {
+            let pixel = PixelRays::new(&k, pose);
+            for (y, x) in [(0, 0), (5, 17), (23, 39)] {
+                let r = pixel.ray(x, y);
+                let i = 6 * (v * k.n_pixels() + (y * k.width + x) as usize);
+                assert_eq!(rays[i..i + 3], r.origin.to_array(), "view {v}, pixel ({x}, {y})");
+                assert_eq!(rays[i + 3..i + 6], r.dir.to_array(), "view {v}, pixel ({x}, {y})");
+            }
+        }
+        let summary: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
+        assert!(summary["hits"].as_u64().unwrap() > 300, "{kernel}: {summary}");
+        assert_eq!(summary["kernel"], kernel);
+    }
+    assert!(
+        outputs[0] == outputs[1],
+        "the camera kernel's closest hits are the BVH's, byte for byte"
+    );
+
+    let refused = |args: &[&str], why: &str| {
+        let o = run(args);
+        assert!(!o.status.success(), "{args:?} must fail");
+        assert!(stderr(&o).contains(why), "{args:?}: {}", stderr(&o));
+    };
+    let out = dir.path().join("refused");
+    let (m, o) = (mesh.to_str().unwrap(), out.to_str().unwrap());
+    let rays = dir.path().join("bvh/rays.npy");
+    refused(
+        &[
+            "raycast",
+            "--mesh",
+            m,
+            "--rays",
+            rays.to_str().unwrap(),
+            "--kernel",
+            "camera",
+            "--out",
+            o,
+        ],
+        "--kernel camera traces the pixel rays of a camera list",
+    );
+    let bad = dir.path().join("bad.json");
+    let mut list = CameraList::from_poses(&k, &poses);
+    list.cam2world_opencv[1][0][0] = 3.0;
+    std::fs::write(&bad, serde_json::to_string(&list).unwrap()).unwrap();
+    refused(
+        &["raycast", "--mesh", m, "--cameras", bad.to_str().unwrap(), "--out", o],
+        &format!("camera list {}: cam2world_opencv[1]", bad.display()),
+    );
+    std::fs::write(&bad, "{\"width\": 4}").unwrap();
+    refused(
+        &["raycast", "--mesh", m, "--cameras", bad.to_str().unwrap(), "--out", o],
+        &format!("camera list {}", bad.display()),
+    );
+    assert!(!out.exists(), "a refused run writes nothing");
+}
+
 fn read_pose(path: &Path) -> [[f64; 4]; 4] {
     let v: Vec<f64> = std::fs::read_to_string(path)
         .unwrap()
