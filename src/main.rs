@@ -7,14 +7,13 @@
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::Mutex;
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
-use rayon::prelude::*;
 
 use mesh2nerf::bake::{self, BakeOptions, Progress, SceneOutcome};
 use mesh2nerf::camera::PixelRays;
@@ -537,12 +536,10 @@ fn cmd_raycast(a: RaycastArgs) -> Result<()> {
     let mut bary = vec![0f32; 2 * n];
     // The timed passes write the outputs too, as the native Embree harness writes its distances.
     let write = |hits: &[Option<mesh2nerf::raycast::Hit>], t: &mut [f32], tri: &mut [i64], bary: &mut [f32]| {
-        for (i, h) in hits.iter().enumerate() {
+        let outs = t.iter_mut().zip(tri.iter_mut()).zip(bary.as_chunks_mut::<2>().0);
+        for (h, ((t, tri), bary)) in hits.iter().zip(outs) {
             if let Some(h) = h {
-                t[i] = h.t;
-                tri[i] = h.tri as i64;
-                bary[2 * i] = h.u;
-                bary[2 * i + 1] = h.v;
+                (*t, *tri, *bary) = (h.t, h.tri as i64, [h.u, h.v]);
             }
         }
     };
@@ -551,36 +548,47 @@ fn cmd_raycast(a: RaycastArgs) -> Result<()> {
         Some((k, _)) if scene.is_some() => k.n_pixels(),
         _ => 1024,
     };
+    // Each thread takes the next job from a shared counter, as the native Embree harness does:
+    // the threads then trace neighbouring rays, which meet the same part of the BVH in the
+    // shared cache. (rayon's halving split gave each thread its own half of the views, with
+    // its own working set: 0.84-0.97 of native Embree at 2 threads on bunny-sub1's camera rays
+    // where one thread was at 1.01.)
+    let jobs: Vec<Mutex<(&mut [f32], &mut [i64], &mut [f32], &[f32])>> = t
+        .chunks_mut(chunk)
+        .zip(tri.chunks_mut(chunk))
+        .zip(bary.chunks_mut(2 * chunk))
+        .zip(rays.chunks(6 * chunk))
+        .map(|(((t, tri), bary), rays)| Mutex::new((t, tri, bary, rays)))
+        .collect();
     let mut best = f64::INFINITY;
     for _ in 0..a.repeat.max(1) {
+        let next = AtomicUsize::new(0);
         let start = Instant::now();
-        pool.install(|| {
-            t.par_chunks_mut(chunk)
-                .zip(tri.par_chunks_mut(chunk))
-                .zip(bary.par_chunks_mut(2 * chunk))
-                .zip(rays.par_chunks(6 * chunk))
-                .enumerate()
-                .for_each_init(
-                    || (Vec::new(), None),
-                    |(hits, bins), (job, (((t, tri), bary), chunk))| {
-                        let rays = chunk.as_chunks::<6>().0;
-                        hits.clear();
-                        hits.resize(rays.len(), None);
-                        match (&scene, &cameras) {
-                            (Some(scene), Some((k, poses))) => {
-                                let (view, band) = bins
-                                    .get_or_insert_with(|| (pinhole::View::new(k, 16), pinhole::BandHits::default()));
-                                view.bin(scene, k, &poses[job]);
-                                band.closest_view(view, scene, &PixelRays::new(k, &poses[job]), hits);
-                            }
-                            _ => caster.closest_rays(rays, hits),
-                        }
-                        write(hits, t, tri, bary);
-                    },
-                )
+        pool.broadcast(|_| {
+            let (mut hits, mut bins) = (Vec::new(), None);
+            loop {
+                let job = next.fetch_add(1, Ordering::Relaxed);
+                let Some(slot) = jobs.get(job) else { break };
+                let mut slot = slot.lock().unwrap_or_else(|e| e.into_inner());
+                let (t, tri, bary, chunk) = &mut *slot;
+                let rays = chunk.as_chunks::<6>().0;
+                hits.clear();
+                hits.resize(rays.len(), None);
+                match (&scene, &cameras) {
+                    (Some(scene), Some((k, poses))) => {
+                        let (view, band) =
+                            bins.get_or_insert_with(|| (pinhole::View::new(k, 16), pinhole::BandHits::default()));
+                        view.bin(scene, k, &poses[job]);
+                        band.closest_view(view, scene, &PixelRays::new(k, &poses[job]), &mut hits);
+                    }
+                    _ => caster.closest_rays(rays, &mut hits),
+                }
+                write(&hits, t, tri, bary);
+            }
         });
         best = best.min(start.elapsed().as_secs_f64());
     }
+    drop(jobs);
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
     npy::write_f32(&a.out.join("t.npy"), &[n], &t)?;
     npy::write_i64(&a.out.join("tri.npy"), &[n], &tri)?;
