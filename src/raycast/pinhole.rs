@@ -264,14 +264,8 @@ fn project_avx2(positions: &[Vec3], m: &DMat3, eye: DVec3, k: &Intrinsics, out: 
         let px = _mm256_add_pd(_mm256_mul_pd(_mm256_mul_pd(fx, qx), inv_z), cx);
         let py = _mm256_add_pd(_mm256_mul_pd(_mm256_mul_pd(fy, qy), inv_z), cy);
         // Transposed back to one [x, y, z, 1/z] per vertex.
-        let (t0, t1) = (_mm256_unpacklo_pd(px, py), _mm256_unpackhi_pd(px, py));
-        let (t2, t3) = (_mm256_unpacklo_pd(qz, inv_z), _mm256_unpackhi_pd(qz, inv_z));
-        let rows = [
-            _mm256_permute2f128_pd(t0, t2, 0x20),
-            _mm256_permute2f128_pd(t1, t3, 0x20),
-            _mm256_permute2f128_pd(t0, t2, 0x31),
-            _mm256_permute2f128_pd(t1, t3, 0x31),
-        ];
+        // SAFETY: this function runs with AVX2.
+        let rows = unsafe { transpose4([px, py, qz, inv_z]) };
         for (o, r) in out[4 * q..4 * q + 4].iter_mut().zip(rows) {
             // SAFETY: writes the four f64 of one output slot.
             unsafe { _mm256_storeu_pd(o.as_mut_ptr(), r) };
@@ -282,6 +276,30 @@ fn project_avx2(positions: &[Vec3], m: &DMat3, eye: DVec3, k: &Intrinsics, out: 
     unsafe { _mm256_storeu_pd(lanes.as_mut_ptr(), reach) };
     let reach = lanes.iter().fold(0.0f64, |a, &b| a.max(b));
     project_portable(positions, 4 * quads, m, eye, k, out, reach)
+}
+
+/// The transpose of four rows of four f64: element j of row i becomes element i of row j (two
+/// unpacks, then two 128-bit permutes per pair of rows). Shared by [`project_avx2`] (lanes of
+/// vertices back to one slot per vertex) and [`footprints_avx2`] (slots of corners to lanes).
+///
+/// `#[inline(always)]` and no `#[target_feature]`: LLVM does not inline a `#[target_feature]`
+/// function into the loops of its callers, and a closure doing this transpose was not inlined
+/// (3M instructions a bunny view); inlined into the AVX2 callers, the intrinsics are too.
+///
+/// # Safety
+/// The CPU must support AVX.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn transpose4(r: [std::arch::x86_64::__m256d; 4]) -> [std::arch::x86_64::__m256d; 4] {
+    use std::arch::x86_64::*;
+    let (t0, t1) = (_mm256_unpacklo_pd(r[0], r[1]), _mm256_unpackhi_pd(r[0], r[1]));
+    let (t2, t3) = (_mm256_unpacklo_pd(r[2], r[3]), _mm256_unpackhi_pd(r[2], r[3]));
+    [
+        _mm256_permute2f128_pd(t0, t2, 0x20),
+        _mm256_permute2f128_pd(t1, t3, 0x20),
+        _mm256_permute2f128_pd(t0, t2, 0x31),
+        _mm256_permute2f128_pd(t1, t3, 0x31),
+    ]
 }
 
 /// What a view's footprints are clipped and widened by ([`View::bin`]).
@@ -383,15 +401,8 @@ fn footprints_avx2(projected: &[[f64; 4]], triangles: &[[u32; 3]], l: &Limits, o
         ($i:expr, $c:expr) => {{
             // SAFETY: reads the four f64 of one (bounds-checked) projected vertex.
             let row = |t: usize| unsafe { _mm256_loadu_pd(projected[triangles[$i + t][$c] as usize].as_ptr()) };
-            let (r0, r1, r2, r3) = (row(0), row(1), row(2), row(3));
-            let (t0, t1) = (_mm256_unpacklo_pd(r0, r1), _mm256_unpackhi_pd(r0, r1));
-            let (t2, t3) = (_mm256_unpacklo_pd(r2, r3), _mm256_unpackhi_pd(r2, r3));
-            [
-                _mm256_permute2f128_pd(t0, t2, 0x20),
-                _mm256_permute2f128_pd(t1, t3, 0x20),
-                _mm256_permute2f128_pd(t0, t2, 0x31),
-                _mm256_permute2f128_pd(t1, t3, 0x31),
-            ]
+            // SAFETY: this function runs with AVX2.
+            unsafe { transpose4([row(0), row(1), row(2), row(3)]) }
         }};
     }
     let mut n = 0usize;
