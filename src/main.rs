@@ -550,9 +550,9 @@ fn cmd_raycast(a: RaycastArgs) -> Result<()> {
     };
     // Each thread takes the next job from a shared counter, as the native Embree harness does:
     // the threads then trace neighbouring rays, which meet the same part of the BVH in the
-    // shared cache. (rayon's halving split gave each thread its own half of the views, with
-    // its own working set: 0.84-0.97 of native Embree at 2 threads on bunny-sub1's camera rays
-    // where one thread was at 1.01.)
+    // shared cache. rayon's halving split gave each thread its own half of the views, each with
+    // its own part of the BVH: bunny-sub1's camera rays at 2 threads were 4-6% slower with it
+    // (interleaved A/B, BENCHMARKS.md).
     let jobs: Vec<Mutex<(&mut [f32], &mut [i64], &mut [f32], &[f32])>> = t
         .chunks_mut(chunk)
         .zip(tri.chunks_mut(chunk))
