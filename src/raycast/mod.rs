@@ -639,6 +639,16 @@ mod tests {
         (p, t)
     }
 
+    /// A seeded stream of draws, each the mix64 of the one before (the tests of SIMD builds
+    /// against portable ones).
+    pub(crate) fn draws(seed: u64) -> impl FnMut() -> u64 {
+        let mut state = seed;
+        move || {
+            state = crate::rng::mix64(state);
+            state
+        }
+    }
+
     /// A closed UV sphere: every edge shared by exactly two triangles.
     pub(crate) fn sphere(n_lat: u32, n_lon: u32) -> (Vec<Vec3>, Vec<[u32; 3]>) {
         let mut p = vec![Vec3::Y];

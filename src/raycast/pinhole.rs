@@ -699,11 +699,7 @@ mod tests {
         if !crate::raycast::has_avx2() {
             return;
         }
-        let mut state = 7u64;
-        let mut next = || {
-            state = crate::rng::mix64(state);
-            state
-        };
+        let mut next = crate::raycast::tests::draws(7);
         let limits = Limits {
             near: 1e-3,
             scale: 4.0,

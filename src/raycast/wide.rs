@@ -776,17 +776,9 @@ mod tests {
         if !super::super::has_avx2() {
             return;
         }
-        let mut state = 11u64;
-        let mut next = || {
-            state = crate::rng::mix64(state);
-            state
-        };
+        let mut next = super::super::tests::draws(11);
         // Mostly ordinary values, often the ones SIMD and scalar code can part ways on.
-        let mut value = |scale: f32| {
-            let r = next();
-            if scale == 0.0 {
-                return (r % 8) as f32; // the lane draw
-            }
+        let value = |r: u64, scale: f32| {
             let u = (r >> 40) as f32 / (1u64 << 24) as f32;
             match r % 12 {
                 0 => f32::INFINITY,
@@ -802,18 +794,18 @@ mod tests {
         for _ in 0..20_000 {
             let mut node = empty_node();
             for lane in 0..WIDTH {
-                if value(0.0) == 0.0 {
+                if next() % 8 == 0 {
                     continue; // an unused lane: lo = +∞, hi = −∞
                 }
                 for a in 0..3 {
-                    let (lo, hi) = (value(4.0), value(4.0));
+                    let (lo, hi) = (value(next(), 4.0), value(next(), 4.0));
                     (node.b[a][lane], node.b[a + 3][lane]) = (lo.min(hi), lo.max(hi));
                 }
             }
-            let o = Vec3A::new(value(6.0), value(6.0), value(6.0));
-            let d = Vec3A::new(value(2.0), value(2.0), value(2.0)) + Vec3A::ZERO;
+            let o = Vec3A::new(value(next(), 6.0), value(next(), 6.0), value(next(), 6.0));
+            let d = Vec3A::new(value(next(), 2.0), value(next(), 2.0), value(next(), 2.0)) + Vec3A::ZERO;
             let r = SlabRay::new(o, d);
-            let (t_min, t_max) = (value(1.0).abs(), value(20.0).abs());
+            let (t_min, t_max) = (value(next(), 1.0).abs(), value(next(), 20.0).abs());
             let (mut da, mut db) = ([0f32; WIDTH], [0f32; WIDTH]);
             let ma = enter(&node, &r, t_min, t_max, &mut da);
             // SAFETY: checked above that the CPU has AVX2.
