@@ -521,16 +521,15 @@ fn cmd_raycast(a: RaycastArgs) -> Result<()> {
     let n = rays.len() / 6;
     let pool = thread_pool(a.threads)?;
     let t0 = Instant::now();
-    // The camera kernel's "build" is its Morton sort of the triangles; the BVH is built anyway,
-    // for its statistics, but not timed then.
-    let scene = (a.kernel == KernelArg::Camera).then(|| pinhole::Scene::new(&mesh.positions, &mesh.triangles));
-    let caster_t0 = Instant::now();
-    let caster = pool.install(|| RayCaster::build(&mesh.positions, &mesh.triangles, a.bvh.preset()));
-    let build_s = match &scene {
-        Some(_) => caster_t0.duration_since(t0).as_secs_f64(),
-        None => t0.elapsed().as_secs_f64(),
+    // What each kernel builds: the BVH, or the camera kernel's Morton sort of the triangles.
+    let (caster, scene) = match a.kernel {
+        KernelArg::Bvh => (
+            Some(pool.install(|| RayCaster::build(&mesh.positions, &mesh.triangles, a.bvh.preset()))),
+            None,
+        ),
+        KernelArg::Camera => (None, Some(pinhole::Scene::new(&mesh.positions, &mesh.triangles))),
     };
-    let stats = caster.stats();
+    let build_s = t0.elapsed().as_secs_f64();
     let mut t = vec![f32::INFINITY; n];
     let mut tri = vec![-1i64; n];
     let mut bary = vec![0f32; 2 * n];
@@ -574,14 +573,15 @@ fn cmd_raycast(a: RaycastArgs) -> Result<()> {
                 let rays = chunk.as_chunks::<6>().0;
                 hits.clear();
                 hits.resize(rays.len(), None);
-                match (&scene, &cameras) {
-                    (Some(scene), Some((k, poses))) => {
+                match (&caster, &scene, &cameras) {
+                    (_, Some(scene), Some((k, poses))) => {
                         let (view, band) =
                             bins.get_or_insert_with(|| (pinhole::View::new(k, 16), pinhole::BandHits::default()));
                         view.bin(scene, k, &poses[job]);
                         band.closest_view(view, scene, &PixelRays::new(k, &poses[job]), &mut hits);
                     }
-                    _ => caster.closest_rays(rays, &mut hits),
+                    (Some(caster), _, _) => caster.closest_rays(rays, &mut hits),
+                    _ => unreachable!("the camera kernel is refused without a camera list"),
                 }
                 write(&hits, t, tri, bary);
             }
@@ -602,15 +602,25 @@ fn cmd_raycast(a: RaycastArgs) -> Result<()> {
         npy::write_f32(&a.out.join("vertices.npy"), &[mesh.positions.len(), 3], &v)?;
         npy::write_i32(&a.out.join("faces.npy"), &[mesh.triangles.len(), 3], &f)?;
     }
-    let summary = serde_json::json!({
+    let mut summary = serde_json::json!({
         "rays": n, "hits": t.iter().filter(|x| x.is_finite()).count(), "triangles": mesh.triangles.len(),
-        "threads": pool.current_num_threads(), "bvh": a.bvh.preset().name(), "build_s": build_s,
+        "threads": pool.current_num_threads(), "build_s": build_s,
         "kernel": match a.kernel { KernelArg::Bvh => "bvh", KernelArg::Camera => "camera" },
         "trace_s": best, "rays_per_s": n as f64 / best.max(1e-12),
-        "bvh_nodes": stats.nodes, "bvh_leaves": stats.leaves, "bvh_packs": stats.packs,
-        "bvh_node_fill": stats.node_fill, "bvh_pack_fill": stats.pack_fill,
-        "bvh_node_sah": stats.node_sah, "bvh_pack_sah": stats.pack_sah,
     });
+    // The BVH's preset and statistics, where one was built.
+    if let Some(c) = &caster {
+        let st = c.stats();
+        let fields = serde_json::json!({
+            "bvh": a.bvh.preset().name(),
+            "bvh_nodes": st.nodes, "bvh_leaves": st.leaves, "bvh_packs": st.packs,
+            "bvh_node_fill": st.node_fill, "bvh_pack_fill": st.pack_fill,
+            "bvh_node_sah": st.node_sah, "bvh_pack_sah": st.pack_sah,
+        });
+        for (key, value) in fields.as_object().expect("an object") {
+            summary[key] = value.clone();
+        }
+    }
     println!("{summary}");
     eprintln!(
         "{:.3} Mrays/s ({n} rays, {} threads, best of {})",
