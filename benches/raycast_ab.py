@@ -18,9 +18,7 @@ on a quiet machine, since a build in the background moves every number.
 """
 import argparse
 import json
-import os
 import statistics
-import subprocess
 import sys
 from pathlib import Path
 
@@ -38,11 +36,7 @@ def parse_variant(text: str) -> tuple[str, str, dict]:
 
 
 def run(binary: str, env: dict, mesh: Path, rays: Path, out: Path, threads: int) -> float:
-    p = subprocess.run([binary, "raycast", "--mesh", mesh, "--rays", rays, "--out", out, "--threads", str(threads),
-                        "--repeat", "3"], capture_output=True, text=True, env={**os.environ, **env})
-    if p.returncode != 0:
-        sys.exit(f"{binary} failed on {rays}:\n{p.stderr}")
-    return json.loads(p.stdout.strip().splitlines()[-1])["rays_per_s"] / 1e6
+    return rc.run_ours(mesh, rays, out, threads, 3, binary=binary, env=env)["rays_per_s"] / 1e6
 
 
 def main() -> None:

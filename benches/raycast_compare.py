@@ -207,19 +207,20 @@ def incoherent_rays(centre, half_diag, n, seed) -> np.ndarray:
 # Runners
 
 
-def run_json(cmd: list[str]) -> dict:
-    p = subprocess.run([str(c) for c in cmd], capture_output=True, text=True)
+def run_json(cmd: list[str], env: dict | None = None) -> dict:
+    p = subprocess.run([str(c) for c in cmd], capture_output=True, text=True, env={**os.environ, **(env or {})})
     if p.returncode != 0:
         sys.exit(f"failed ({p.returncode}): {' '.join(map(str, cmd))}\n{p.stderr}")
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
-def run_ours(mesh: Path, rays: Path, out: Path, threads: int, repeat: int, bvh="medium-build", write_mesh=False):
-    cmd = [BIN, "raycast", "--mesh", mesh, "--rays", rays, "--out", out, "--threads", threads,
+def run_ours(mesh: Path, rays: Path, out: Path, threads: int, repeat: int, bvh="medium-build", write_mesh=False,
+             binary: Path = BIN, env: dict | None = None):
+    cmd = [binary, "raycast", "--mesh", mesh, "--rays", rays, "--out", out, "--threads", threads,
            "--repeat", repeat, "--bvh", bvh]
     if write_mesh:
         cmd.append("--write-mesh")
-    r = run_json(cmd)
+    r = run_json(cmd, env)
     r["t"] = np.load(out / "t.npy")
     return r
 
