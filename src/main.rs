@@ -18,7 +18,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use mesh2nerf::bake::{self, BakeOptions, Progress, SceneOutcome};
 use mesh2nerf::camera::PixelRays;
 use mesh2nerf::manifest::{self, CliOverrides, Lock, Plan, SceneOverrides, ScenePlan, ShadingModel, ShadingSpec};
-use mesh2nerf::mesh::Mesh;
+use mesh2nerf::mesh::{Mesh, Normalisation};
 use mesh2nerf::raycast::{pinhole, BvhPreset, RayCaster};
 use mesh2nerf::{datagen, npy, shard};
 
@@ -147,6 +147,11 @@ struct RaycastArgs {
     threads: Option<usize>,
     #[arg(long, value_enum, default_value = "medium-build")]
     bvh: BvhArg,
+    /// Normalise the mesh as `bake` does before tracing (`unit-cube` is its default), so that
+    /// the rays of a camera list made for a bake meet the mesh where the bake's rays do. Rays,
+    /// hits and the mesh that --write-mesh writes are then in the normalised frame.
+    #[arg(long, value_enum, default_value = "none")]
+    normalise: NormaliseArg,
     /// Also write the triangle soup that was traced (vertices.npy, faces.npy).
     #[arg(long)]
     write_mesh: bool,
@@ -159,6 +164,26 @@ struct RaycastArgs {
 enum KernelArg {
     Bvh,
     Camera,
+}
+
+/// The manifest's `normalisation` modes, for `raycast --normalise`.
+#[derive(Clone, Copy, ValueEnum)]
+enum NormaliseArg {
+    None,
+    UnitCube,
+    Srn,
+    UnitLongestSide,
+}
+
+impl From<NormaliseArg> for Normalisation {
+    fn from(a: NormaliseArg) -> Normalisation {
+        match a {
+            NormaliseArg::None => Normalisation::None,
+            NormaliseArg::UnitCube => Normalisation::UnitCube,
+            NormaliseArg::Srn => Normalisation::Srn,
+            NormaliseArg::UnitLongestSide => Normalisation::UnitLongestSide,
+        }
+    }
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -482,7 +507,8 @@ fn cmd_bake(a: BakeArgs) -> Result<ExitCode> {
 }
 
 fn cmd_raycast(a: RaycastArgs) -> Result<()> {
-    let mesh = Mesh::load(&a.mesh)?;
+    let mut mesh = Mesh::load(&a.mesh)?;
+    mesh.normalise(a.normalise.into())?;
     // The rays: a file of them, or the pixel rays of a camera list.
     let (rays, cameras) = match (&a.rays, &a.cameras) {
         (Some(path), _) => {

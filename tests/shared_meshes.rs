@@ -527,3 +527,96 @@ fn the_shipped_manifests_resolve_and_every_shared_scene_bakes() {
         );
     }
 }
+
+/// `raycast --normalise`: the mesh is normalised as `bake` does before it is traced, so that a
+/// bake's camera list meets the mesh where the bake's rays do; `--write-mesh` then writes the
+/// normalised triangles, and the hits are those of the library's caster on that mesh.
+#[test]
+fn raycast_normalises_the_mesh_as_the_bake_does_when_asked() {
+    use mesh2nerf::camera::{CameraList, PixelRays};
+    use mesh2nerf::mesh::Normalisation;
+    use mesh2nerf::raycast::{BvhPreset, RayCaster};
+    let path = shared_meshes().join("kenney-car-kit/obj/sedan.obj");
+    let dir = tempfile::tempdir().unwrap();
+    let k = Intrinsics::from_fov(32, 24, 50.0);
+    let poses = camera::random(2, 2.7, 3);
+    let cams = dir.path().join("cams.json");
+    let list = CameraList::from_poses(&k, &poses);
+    std::fs::write(&cams, serde_json::to_string(&list).unwrap()).unwrap();
+    let mut hits = Vec::new();
+    for (flag, mode) in [("none", Normalisation::None), ("unit-cube", Normalisation::UnitCube)] {
+        let out = dir.path().join(flag);
+        let o = run(&[
+            "raycast",
+            "--mesh",
+            path.to_str().unwrap(),
+            "--cameras",
+            cams.to_str().unwrap(),
+            "--normalise",
+            flag,
+            "--write-mesh",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{flag}: {}", stderr(&o));
+        let mut mesh = Mesh::load(&path).unwrap();
+        mesh.normalise(mode).unwrap();
+        let (shape, v) = mesh2nerf::npy::read_f32(&out.join("vertices.npy")).unwrap();
+        assert_eq!(shape, [mesh.positions.len(), 3]);
+        let want: Vec<f32> = mesh.positions.iter().flat_map(|p| p.to_array()).collect();
+        assert!(
+            v == want,
+            "{flag}: the written vertices are the library's normalised ones"
+        );
+        let extent = v.iter().fold(0f32, |m, x| m.max(x.abs()));
+        if flag == "unit-cube" {
+            assert!(
+                (extent - 1.0).abs() < 1e-6,
+                "unit-cube fills [-1,1]: max |v| = {extent}"
+            );
+        } else {
+            assert!(
+                (extent - 1.0).abs() > 1e-2,
+                "the sedan's own frame is not the unit cube: {extent}"
+            );
+        }
+        let caster = RayCaster::build(&mesh.positions, &mesh.triangles, BvhPreset::MediumBuild);
+        let (_, t) = mesh2nerf::npy::read_f32(&out.join("t.npy")).unwrap();
+        for (vi, pose) in poses.iter().enumerate() {
+            let rays = PixelRays::new(&k, pose);
+            for y in 0..k.height {
+                for x in 0..k.width {
+                    let r = rays.ray(x, y);
+                    let want = caster
+                        .closest(r.origin, r.dir, f32::INFINITY)
+                        .map_or(f32::INFINITY, |h| h.t);
+                    let got = t[vi * k.n_pixels() + (y * k.width + x) as usize];
+                    assert_eq!(got.to_bits(), want.to_bits(), "{flag}, view {vi}, pixel ({x}, {y})");
+                }
+            }
+        }
+        hits.push(t);
+    }
+    let n_hits = |t: &[f32]| t.iter().filter(|x| x.is_finite()).count();
+    assert!(
+        n_hits(&hits[1]) > k.n_pixels() / 5,
+        "the normalised sedan fills the views"
+    );
+    assert!(hits[0] != hits[1], "normalising moves the mesh under the same rays");
+    let refused = run(&[
+        "raycast",
+        "--mesh",
+        path.to_str().unwrap(),
+        "--cameras",
+        cams.to_str().unwrap(),
+        "--normalise",
+        "sideways",
+        "--out",
+        dir.path().join("x").to_str().unwrap(),
+    ]);
+    assert!(
+        !refused.status.success() && stderr(&refused).contains("sideways"),
+        "{}",
+        stderr(&refused)
+    );
+}
