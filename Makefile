@@ -98,6 +98,7 @@ bench-chart:
 
 ## Whole bake per view against Blender's render of the same views (installs bpy: ~1 GB).
 bench-blender: build $(BLENDER_VENV)/.stamp
+	@$(call apt_need,/usr/include/embree3/rtcore.h,libembree-dev)
 	$(BPY) benches/bake_vs_blender.py --bin $(BIN) --out docs/bench-data/bake_vs_blender.json
 
 lock-check: build
@@ -164,8 +165,9 @@ bench-raycast: build venv
 	$(PY) benches/raycast_compare.py --out docs/bench-data/raycast.json
 
 ## Instructions and simulated branch mispredictions per ray, ours against native Embree's single
-## rays (default and robust scenes), under valgrind's cachegrind: counts that the machine's load
-## does not change (about 3 minutes; JSON to docs/bench-data/raycast_instructions.json).
+## rays (default and robust scenes), under valgrind's cachegrind, on the benchmark's camera rays
+## and on the bake's views of bench-blender's meshes: counts that the machine's load does not
+## change (about 6 minutes; JSON to docs/bench-data/raycast_instructions.json); then per baked view.
 bench-instructions: build venv
 	@$(call apt_need,/usr/include/embree3/rtcore.h,libembree-dev)
 	@$(call apt_need,/usr/bin/valgrind,valgrind)

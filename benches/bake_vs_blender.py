@@ -6,6 +6,14 @@ with tests/crosscheck/blender_render.py; the baker bakes them with `mesh2nerf ba
 --cameras` (all hits, Phong shading, 64 samples with alphas, shard, colour PNG, depth EXR and
 camera files per view). Both on 1 and 2 threads. Prints a Markdown table and writes JSON.
 
+With them, on the same views' pixel rays (`mesh2nerf raycast --cameras`), what the closest hit
+alone costs per view: native Embree's rtcIntersect1 (benches/embree_native.c, the default,
+fastest single-ray mode) and our BVH. A bake at 20x Blender has Blender's time / 20 for all of
+its work, and the closest hit is only the first part of that work (the bake finds up to four
+hits, shades, decides 64 samples and writes a shard and three files per view), so where
+Embree's closest hits alone take longer than Blender / 20, the goal is out of reach for any bake
+that casts rays as fast as Embree.
+
 Usage: .venv-blender/bin/python benches/bake_vs_blender.py --bin target/release/mesh2nerf \
            --out docs/bench-data/bake_vs_blender.json
 """
@@ -18,7 +26,11 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO / "benches"))
+import raycast_compare as rc  # noqa: E402
 MESHES = {
     "kenney-sedan": "../shared/meshes/kenney-car-kit/obj/sedan.obj",
     "milk-truck-glb": "../shared/meshes/khronos-CesiumMilkTruck/glTF-Binary/CesiumMilkTruck.glb",
@@ -28,6 +40,9 @@ MESHES = {
 }
 N_VIEWS = 32
 SIZE = 128
+# tests/crosscheck/make_cameras.py's arguments for the views (benches/raycast_ab.py's "bake" set
+# traces the same views' pixel rays).
+CAMERA_ARGS = ["--n", str(N_VIEWS), "--radius", "2.7", "--size", str(SIZE), "--fov", "50", "--seed", "11"]
 
 
 def run(cmd, **kw):
@@ -43,15 +58,24 @@ def main() -> None:
     ap.add_argument("--out", default=str(REPO / "docs/bench-data/bake_vs_blender.json"))
     args = ap.parse_args()
     py = sys.executable
+    rc.build_harness()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         for name, rel in MESHES.items():
             mesh = (REPO / rel).resolve()
             cams = tmp / f"{name}.json"
-            run([py, REPO / "tests/crosscheck/make_cameras.py", "--out", cams, "--n", str(N_VIEWS),
-                 "--radius", "2.7", "--size", str(SIZE), "--fov", "50", "--seed", "11"])
+            run([py, REPO / "tests/crosscheck/make_cameras.py", "--out", cams, *CAMERA_ARGS])
+            work = tmp / f"closest-{name}"
             for threads in (1, 2):
+                # The bake's rays on the bake's triangles (normalised as `bake` does), written out
+                # with the triangles for the native harness.
+                closest = rc.run_json([args.bin, "raycast", "--mesh", mesh, "--cameras", cams, "--normalise",
+                                       "unit-cube", "--write-mesh", "--out", work, "--threads", threads, "--repeat", 5])
+                native = rc.run_native(work, work / "rays.npy", work / "native.npy", threads, 5, "single")
+                agree = rc.agreement(np.load(work / "t.npy"), native["t"])["hit_agreement"]
+                if agree < 0.999:
+                    sys.exit(f"{name}: ours and native Embree agree on only {agree:.4%} of the hits")
                 bdir = tmp / f"blender-{name}-{threads}"
                 run([py, REPO / "tests/crosscheck/blender_render.py", "--mesh", mesh, "--cameras", cams,
                      "--out", bdir, "--threads", str(threads)])
@@ -74,11 +98,18 @@ def main() -> None:
                     "ours_trace_s_per_view": rec["timings"]["trace_s"] / N_VIEWS,
                     "speedup_wall": blender_view / (wall / N_VIEWS),
                     "speedup_steady": blender_view / steady,
+                    "budget_20x_s_per_view": blender_view / 20,
+                    "native_closest_s_per_view": native["trace_s"] / N_VIEWS,
+                    "ours_closest_s_per_view": closest["trace_s"] / N_VIEWS,
+                    "closest_hit_agreement": agree,
                 })
                 r = rows[-1]
                 print(f"{name} x{threads}: blender {1e3 * blender_view:.1f} ms/view, ours {1e3 * r['ours_wall_s_per_view']:.2f} "
                       f"(steady {1e3 * steady:.2f}, tracing {1e3 * r['ours_trace_s_per_view']:.2f}) -> "
-                      f"{r['speedup_wall']:.1f}x ({r['speedup_steady']:.1f}x steady)", file=sys.stderr)
+                      f"{r['speedup_wall']:.1f}x ({r['speedup_steady']:.1f}x steady); 20x budget "
+                      f"{1e3 * r['budget_20x_s_per_view']:.2f} ms, closest hits alone: native Embree "
+                      f"{1e3 * r['native_closest_s_per_view']:.2f}, ours {1e3 * r['ours_closest_s_per_view']:.2f}",
+                      file=sys.stderr)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"machine": platform.processor() or platform.machine(), "rows": rows}, indent=1) + "\n")
@@ -88,6 +119,14 @@ def main() -> None:
         print(f"| {r['mesh']} | {r['triangles']} | {r['threads']} | {1e3 * r['blender_s_per_view']:.1f} | "
               f"{1e3 * r['ours_wall_s_per_view']:.2f} | {1e3 * r['ours_steady_s_per_view']:.2f} | "
               f"{1e3 * r['ours_trace_s_per_view']:.2f} | {r['speedup_wall']:.1f}x | {r['speedup_steady']:.1f}x |")
+    print()
+    print("| mesh | threads | 20x budget: Blender / 20, ms | closest hits alone, native Embree ms/view | ours (BVH) ms/view | ours / Embree, speed | Embree / budget |")
+    print("|---|---|---:|---:|---:|---:|---:|")
+    for r in rows:
+        print(f"| {r['mesh']} | {r['threads']} | {1e3 * r['budget_20x_s_per_view']:.2f} | "
+              f"{1e3 * r['native_closest_s_per_view']:.2f} | {1e3 * r['ours_closest_s_per_view']:.2f} | "
+              f"{r['native_closest_s_per_view'] / r['ours_closest_s_per_view']:.2f} | "
+              f"{r['native_closest_s_per_view'] / r['budget_20x_s_per_view']:.2f} |")
 
 
 if __name__ == "__main__":

@@ -1,10 +1,13 @@
 """Interleaved A/B of `mesh2nerf raycast` builds or settings, with native Embree's single rays in
-the same rounds, on the ray sets of benches/raycast_compare.py.
+the same rounds, on the ray sets of benches/raycast_compare.py ("camera", "incoherent": the
+sedan and the subdivided bunny) and on "bake": the pixel rays of bench-blender's 32 views at 128²
+(benches/bake_vs_blender.py's cameras and meshes, normalised to the unit cube as the bake does),
+where 30-39% of the rays hit against 17-22% in "camera".
 
 Usage:
   .venv/bin/python benches/raycast_ab.py --variant old=OLD_BIN --variant new=target/release/mesh2nerf \\
       [--variant nothp=target/release/mesh2nerf:MIMALLOC_ALLOW_THP=0] [--rounds 8] [--threads 1,2] \\
-      [--sets camera,incoherent] --out docs/bench-data/SOMETHING.json
+      [--sets camera,incoherent,bake] --out docs/bench-data/SOMETHING.json
 
 A variant is NAME=BINARY, optionally followed by :VAR=VALUE,... for its environment. Every round
 runs each variant once (3 passes, the fastest kept), in an order that alternates between rounds,
@@ -26,6 +29,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import raycast_compare as rc  # noqa: E402
+
+SETS = ("camera", "incoherent", "bake")
 
 
 def parse_variant(text: str) -> tuple[str, str, dict]:
@@ -50,40 +55,50 @@ def main() -> None:
     variants = [parse_variant(v) for v in args.variant]
     rc.build_harness()
     results = []
+    sets = args.sets.split(",")
+    if unknown := [s for s in sets if s not in SETS]:
+        sys.exit(f"--sets: unknown ray sets {unknown}; the sets are {', '.join(SETS)}")
+    cases = []  # (mesh name, mesh file, work folder, ray set, rays file)
     for mesh_name, mesh in [("kenney-sedan", rc.SEDAN.resolve()), ("bunny-sub1", rc.make_bunny_sub1())]:
         work = rc.BENCH / "raycast_ab" / mesh_name
         _, _, lo, hi = rc.traced_mesh(mesh, work)
         centre, half_diag = (lo + hi) / 2, float(np.linalg.norm(hi - lo) / 2)
-        for set_name in args.sets.split(","):
+        for set_name in [s for s in sets if s in ("camera", "incoherent")]:
             rays = work / f"{set_name}.npy"
             np.save(rays, rc.camera_rays(centre, half_diag) if set_name == "camera"
                     else rc.incoherent_rays(centre, half_diag, 64 * 128 * 128, 20240611))
-            outs = []
-            for name, binary, env in variants:
-                run(binary, env, mesh, rays, work / f"out-{name}", 2)
-                outs.append([np.load(work / f"out-{name}/{f}").view(np.uint8) for f in ["t.npy", "tri.npy"]])
-            if any(not all(np.array_equal(a, b) for a, b in zip(outs[0], o)) for o in outs[1:]):
-                sys.exit(f"{mesh_name} {set_name}: the variants' hits differ")
-            for threads in [int(t) for t in args.threads.split(",")]:
-                rates = {name: [] for name, _, _ in variants} | {"native-single": []}
-                for rnd in range(args.rounds):
-                    for name, binary, env in (variants if rnd % 2 == 0 else variants[::-1]):
-                        rates[name].append(run(binary, env, mesh, rays, work / f"out-{name}", threads))
-                    native = rc.run_native(work / "mesh", rays, work / "native.npy", threads, 3, "single")
-                    rates["native-single"].append(native["rays_per_s"] / 1e6)
-                best = {k: max(v) for k, v in rates.items()}
-                median = {k: statistics.median(v) for k, v in rates.items()}
-                first = variants[0][0]
-                line = [f"{mesh_name} {set_name} t={threads}:"]
-                for k in rates:
-                    line.append(f"{k} {best[k]:.2f} / {median[k]:.2f}")
-                for name, _, _ in variants[1:]:
-                    line.append(f"{name}/{first} {best[name] / best[first]:.3f} / {median[name] / median[first]:.3f}")
-                for name, _, _ in variants:
-                    line.append(f"{name}/native {best[name] / best['native-single']:.2f}")
-                print("  ".join(line), flush=True)
-                results.append({"mesh": mesh_name, "ray_set": set_name, "threads": threads,
-                                "mrays_per_s": rates, "best": best, "median": median})
+            cases.append((mesh_name, mesh, work, set_name, rays))
+    if "bake" in sets:
+        for mesh_name, mesh, work, rays in rc.bake_view_sets(rc.BENCH / "raycast_ab"):
+            cases.append((mesh_name, mesh, work, "bake", rays))
+    for mesh_name, mesh, work, set_name, rays in cases:
+        outs = []
+        for name, binary, env in variants:
+            run(binary, env, mesh, rays, work / f"out-{name}", 2)
+            outs.append([np.load(work / f"out-{name}/{f}").view(np.uint8) for f in ["t.npy", "tri.npy"]])
+        if any(not all(np.array_equal(a, b) for a, b in zip(outs[0], o)) for o in outs[1:]):
+            sys.exit(f"{mesh_name} {set_name}: the variants' hits differ")
+        hit_fraction = float(np.isfinite(np.load(work / f"out-{variants[0][0]}/t.npy")).mean())
+        for threads in [int(t) for t in args.threads.split(",")]:
+            rates = {name: [] for name, _, _ in variants} | {"native-single": []}
+            for rnd in range(args.rounds):
+                for name, binary, env in (variants if rnd % 2 == 0 else variants[::-1]):
+                    rates[name].append(run(binary, env, mesh, rays, work / f"out-{name}", threads))
+                native = rc.run_native(work / "mesh", rays, work / "native.npy", threads, 3, "single")
+                rates["native-single"].append(native["rays_per_s"] / 1e6)
+            best = {k: max(v) for k, v in rates.items()}
+            median = {k: statistics.median(v) for k, v in rates.items()}
+            first = variants[0][0]
+            line = [f"{mesh_name} {set_name} ({hit_fraction:.0%} hit) t={threads}:"]
+            for k in rates:
+                line.append(f"{k} {best[k]:.2f} / {median[k]:.2f}")
+            for name, _, _ in variants[1:]:
+                line.append(f"{name}/{first} {best[name] / best[first]:.3f} / {median[name] / median[first]:.3f}")
+            for name, _, _ in variants:
+                line.append(f"{name}/native {best[name] / best['native-single']:.2f}")
+            print("  ".join(line), flush=True)
+            results.append({"mesh": mesh_name, "ray_set": set_name, "threads": threads, "hit_fraction": hit_fraction,
+                            "mrays_per_s": rates, "best": best, "median": median})
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({
         "command": "benches/raycast_ab.py " + " ".join(f"--variant {v}" for v in args.variant)

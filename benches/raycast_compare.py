@@ -246,6 +246,44 @@ def traced_mesh(mesh: Path, work: Path):
     return vertices, faces, vertices.min(0).astype(np.float64), vertices.max(0).astype(np.float64)
 
 
+def bake_view_rays(mesh: Path, cameras: Path, work: Path) -> tuple[Path, Path]:
+    """The "bake" set: `mesh` normalised as `bake` does (unit cube), written as a plain OBJ that
+    any build of `raycast` traces as it is (older ones have no --normalise), and the pixel rays
+    of `cameras` in that frame. Returns the OBJ and the rays file."""
+    norm = work / "normalised"
+    run_json([BIN, "raycast", "--mesh", mesh, "--cameras", cameras, "--normalise", "unit-cube", "--write-mesh",
+              "--out", norm, "--threads", 2])
+    v, f = np.load(norm / "vertices.npy"), np.load(norm / "faces.npy")
+    obj = work / "normalised.obj"
+    lines = [f"# {mesh.name}, normalised to the unit cube by mesh2nerf raycast (benches/raycast_compare.py)"]
+    lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in v]
+    lines += [f"f {i + 1} {j + 1} {k + 1}" for i, j, k in f]
+    obj.write_text("\n".join(lines) + "\n")
+    # %.9g gives every float32 back exactly: the OBJ is the normalised triangles to the bit.
+    back, _, _, _ = traced_mesh(obj, work)
+    if not np.array_equal(back.view(np.uint32), v.astype(np.float32).view(np.uint32)):
+        sys.exit(f"{obj}: the OBJ does not give back the normalised vertices")
+    return obj, norm / "rays.npy"
+
+
+def bake_view_sets(root: Path) -> list[tuple[str, Path, Path, Path]]:
+    """The "bake" ray sets: for each mesh of benches/bake_vs_blender.py, the pixel rays of its
+    32 views at 128² (its cameras), on the mesh normalised as the bake does. Returns (name, OBJ
+    of the normalised triangles, work folder with mesh/ for the harness, rays file) per mesh."""
+    import bake_vs_blender as bvb  # it imports this module: here, not at the top
+
+    cams = root / "bake-cameras.json"
+    cams.parent.mkdir(parents=True, exist_ok=True)
+    subprocess.run([sys.executable, str(ROOT / "tests/crosscheck/make_cameras.py"), "--out", str(cams),
+                    *bvb.CAMERA_ARGS], check=True)
+    out = []
+    for name, rel in bvb.MESHES.items():
+        work = root / f"bake-{name}"
+        mesh, rays = bake_view_rays((ROOT / rel).resolve(), cams, work)
+        out.append((name, mesh, work, rays))
+    return out
+
+
 def run_native(mesh_dir: Path, rays: Path, out_t: Path, threads: int, repeat: int, mode: str):
     """`mode` is a harness mode, or one with "-robust" appended (RTC_SCENE_FLAG_ROBUST)."""
     base, robust = (mode[: -len("-robust")], True) if mode.endswith("-robust") else (mode, False)

@@ -7,7 +7,9 @@ Usage: .venv/bin/python benches/raycast_instructions.py --out docs/bench-data/ra
 
 Ray sets, from the camera rays of benches/raycast_compare.py (64 views x 128^2 around the mesh),
 split by whether the ray hits (by our raycast): the first --hit rays that hit and the first
---miss rays that miss, in their original order. Meshes: the Kenney sedan and bunny-sub1.
+--miss rays that miss, in their original order. Meshes: the Kenney sedan and bunny-sub1. And
+("bake", --bake-hit and --bake-miss rays) the same split of the pixel rays of bench-blender's
+32 views of its five meshes, normalised as the bake does, where 30-39% of the rays hit.
 
 Each system runs under `valgrind --tool=cachegrind --cache-sim=no --branch-sim=yes` twice, with
 --repeat 1 and --repeat 2 (ours) or REPEAT 1 and 2 (the harness), one thread; the difference of
@@ -38,21 +40,24 @@ HARNESS_V3 = rc.BENCH / "embree_native_v3"
 WORK = rc.BENCH / "instructions"
 
 
-def ray_sets(name: str, mesh: Path, n_hit: int, n_miss: int) -> tuple[Path, dict[str, Path]]:
-    """The mesh as the harness reads it, and the hit and miss subsets of its camera rays."""
-    work = WORK / name
+def ray_sets(name: str, mesh: Path, work: Path, n_hit: int, n_miss: int, rays: Path | None = None,
+             kind: str = "camera") -> tuple[Path, dict[str, Path]]:
+    """The mesh as the harness reads it, and the hit and miss subsets of `rays` (by default
+    raycast_compare's camera rays around the mesh, written to work/camera.npy)."""
     _, _, lo, hi = rc.traced_mesh(mesh, work)
-    camera = rc.camera_rays((lo + hi) / 2, float(np.linalg.norm(hi - lo) / 2))
-    np.save(work / "camera.npy", camera)
-    t = rc.run_ours(mesh, work / "camera.npy", work / "camera_out", 1, 1)["t"]
+    if rays is None:
+        rays = work / "camera.npy"
+        np.save(rays, rc.camera_rays((lo + hi) / 2, float(np.linalg.norm(hi - lo) / 2)))
+    all_rays = np.load(rays)
+    t = rc.run_ours(mesh, rays, work / f"{kind}_out", 1, 1)["t"]
     hit = np.isfinite(t)
     sets = {}
     for label, mask, n in [("hit", hit, n_hit), ("miss", ~hit, n_miss)]:
-        rays = camera[mask][:n]
-        if len(rays) < n:
-            sys.exit(f"{name}: only {len(rays)} camera rays {label}, asked for {n}")
-        sets[label] = work / f"camera_{label}.npy"
-        np.save(sets[label], np.ascontiguousarray(rays))
+        subset = all_rays[mask][:n]
+        if len(subset) < n:
+            sys.exit(f"{name}: only {len(subset)} {kind} rays {label}, asked for {n}")
+        sets[f"{kind}, {label}"] = work / f"{kind}_{label}.npy"
+        np.save(sets[f"{kind}, {label}"], np.ascontiguousarray(subset))
     return work / "mesh", sets
 
 
@@ -88,34 +93,52 @@ def main() -> None:
     ap.add_argument("--hit", type=int, default=32768, help="camera rays that hit, per mesh")
     ap.add_argument("--miss", type=int, default=100000, help="camera rays that miss, per mesh")
     ap.add_argument("--rounds", type=int, default=5, help="rounds of the timed ISA check")
+    ap.add_argument("--bake-hit", type=int, default=16384, help="bake-view rays that hit, per mesh")
+    ap.add_argument("--bake-miss", type=int, default=16384, help="bake-view rays that miss, per mesh")
+    ap.add_argument("--sets", default="camera,bake",
+                    help="camera: the sedan's and bunny-sub1's camera rays; bake: the pixel rays of "
+                         "bench-blender's views of its five meshes (raycast_compare.bake_view_sets)")
     args = ap.parse_args()
+    sets_asked = args.sets.split(",")
+    if unknown := [x for x in sets_asked if x not in ("camera", "bake")]:
+        sys.exit(f"--sets: unknown ray sets {unknown}; the sets are camera, bake")
     if not shutil.which("valgrind"):
         sys.exit("valgrind not found (Debian: apt-get install valgrind)")
     rc.build_harness()
     rc.build_harness(HARNESS_V3, "x86-64-v3")
     rows, isa_rows = [], []
-    for name, mesh in [("kenney-sedan", rc.SEDAN.resolve()), ("bunny-sub1", rc.make_bunny_sub1())]:
-        mesh_dir, sets = ray_sets(name, mesh, args.hit, args.miss)
+    cases = []  # (name, mesh, work, {label: rays}, harness mesh folder, whether to run the ISA check)
+    if "camera" in sets_asked:
+        for name, mesh in [("kenney-sedan", rc.SEDAN.resolve()), ("bunny-sub1", rc.make_bunny_sub1())]:
+            mesh_dir, sets = ray_sets(name, mesh, WORK / name, args.hit, args.miss)
+            cases.append((name, mesh, WORK / name, sets, mesh_dir, True))
+    if "bake" in sets_asked:
+        for name, mesh, work, rays in rc.bake_view_sets(WORK / "bake"):
+            mesh_dir, sets = ray_sets(name, mesh, work, args.bake_hit, args.bake_miss, rays, "bake")
+            cases.append((name, mesh, work, sets, mesh_dir, False))
+    for name, mesh, work, sets, mesh_dir, isa_check in cases:
         for label, rays in sets.items():
             n = len(np.load(rays, mmap_mode="r"))
-            row = {"mesh": name, "rays": f"camera, {label}", "n": n}
+            row = {"mesh": name, "rays": label, "n": n}
             rc.log(f"{name} {label}: ours")
             row["ours"] = per_ray(lambda r: cachegrind(
-                [rc.BIN, "raycast", "--mesh", mesh, "--rays", rays, "--out", WORK / name / "cg_out",
+                [rc.BIN, "raycast", "--mesh", mesh, "--rays", rays, "--out", work / "cg_out",
                  "--threads", 1, "--repeat", r]), n)
             for flags in ["none", "robust"]:
                 rc.log(f"{name} {label}: native Embree, scene flags {flags}")
                 row[f"native_{flags}"] = per_ray(lambda r: cachegrind(
                     [HARNESS_V3, mesh_dir / "vertices.npy", mesh_dir / "faces.npy", rays, 1, r,
-                     WORK / name / "cg_t.npy", "single", flags], {"EMBREE_NATIVE_CONFIG": "isa=avx2"}), n)
+                     work / "cg_t.npy", "single", flags], {"EMBREE_NATIVE_CONFIG": "isa=avx2"}), n)
             rows.append(row)
+        if not isa_check:
+            continue
         # Is Embree's AVX2 kernel, which valgrind can run, as fast as the AVX-512 one it picks?
         best = {"default": 0.0, "isa=avx2": 0.0}
         for _ in range(args.rounds):
             for isa in best:
                 env = {**os.environ, "EMBREE_NATIVE_CONFIG": "" if isa == "default" else isa}
                 p = subprocess.run([str(c) for c in [rc.HARNESS, mesh_dir / "vertices.npy", mesh_dir / "faces.npy",
-                                                     sets["hit"], 1, 20, WORK / name / "t.npy", "single"]],
+                                                     sets["camera, hit"], 1, 20, work / "t.npy", "single"]],
                                    capture_output=True, text=True, env=env, check=True)
                 best[isa] = max(best[isa], json.loads(p.stdout.strip().splitlines()[-1])["rays_per_s"])
         isa_rows.append({"mesh": name, "rays": "camera, hit", "mrays_per_s": {k: v / 1e6 for k, v in best.items()}})
