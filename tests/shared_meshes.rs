@@ -317,6 +317,15 @@ fn the_camera_kernel_finds_the_ray_casters_hits_on_every_shared_mesh() {
     );
 }
 
+/// Writes the camera list of `poses` to `dir/cams.json` (the `--cameras` format) and returns
+/// its path.
+fn write_camera_list(dir: &Path, k: &Intrinsics, poses: &[mesh2nerf::geom::Pose]) -> std::path::PathBuf {
+    let cams = dir.join("cams.json");
+    let list = mesh2nerf::camera::CameraList::from_poses(k, poses);
+    std::fs::write(&cams, serde_json::to_string(&list).unwrap()).unwrap();
+    cams
+}
+
 /// `raycast --cameras`: the rays it writes are the camera list's pixel rays, view after view and
 /// row by row; the camera kernel finds the BVH's closest hits for them to the bit; and a wrong
 /// camera list or a camera kernel without one is refused with a message that says why.
@@ -327,12 +336,7 @@ fn raycast_traces_a_camera_lists_pixel_rays_with_either_kernel() {
     let dir = tempfile::tempdir().unwrap();
     let k = Intrinsics::from_fov(40, 24, 55.0);
     let poses = camera::random(3, 2.5, 9);
-    let cams = dir.path().join("cams.json");
-    std::fs::write(
-        &cams,
-        serde_json::to_string(&CameraList::from_poses(&k, &poses)).unwrap(),
-    )
-    .unwrap();
+    let cams = write_camera_list(dir.path(), &k, &poses);
     let mut outputs = Vec::new();
     for kernel in ["bvh", "camera"] {
         let out = dir.path().join(kernel);
@@ -533,16 +537,14 @@ fn the_shipped_manifests_resolve_and_every_shared_scene_bakes() {
 /// normalised triangles, and the hits are those of the library's caster on that mesh.
 #[test]
 fn raycast_normalises_the_mesh_as_the_bake_does_when_asked() {
-    use mesh2nerf::camera::{CameraList, PixelRays};
+    use mesh2nerf::camera::PixelRays;
     use mesh2nerf::mesh::Normalisation;
     use mesh2nerf::raycast::{BvhPreset, RayCaster};
     let path = shared_meshes().join("kenney-car-kit/obj/sedan.obj");
     let dir = tempfile::tempdir().unwrap();
     let k = Intrinsics::from_fov(32, 24, 50.0);
     let poses = camera::random(2, 2.7, 3);
-    let cams = dir.path().join("cams.json");
-    let list = CameraList::from_poses(&k, &poses);
-    std::fs::write(&cams, serde_json::to_string(&list).unwrap()).unwrap();
+    let cams = write_camera_list(dir.path(), &k, &poses);
     let mut hits = Vec::new();
     for (flag, mode) in [("none", Normalisation::None), ("unit-cube", Normalisation::UnitCube)] {
         let out = dir.path().join(flag);
