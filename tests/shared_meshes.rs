@@ -326,6 +326,13 @@ fn write_camera_list(dir: &Path, k: &Intrinsics, poses: &[mesh2nerf::geom::Pose]
     cams
 }
 
+/// Runs the CLI with `args` and checks that it fails with `why` in its message.
+fn assert_refused(args: &[&str], why: &str) {
+    let o = run(args);
+    assert!(!o.status.success(), "{args:?} must fail");
+    assert!(stderr(&o).contains(why), "{args:?}: {}", stderr(&o));
+}
+
 /// `raycast --cameras`: the rays it writes are the camera list's pixel rays, view after view and
 /// row by row; the camera kernel finds the BVH's closest hits for them to the bit; and a wrong
 /// camera list or a camera kernel without one is refused with a message that says why.
@@ -376,15 +383,10 @@ fn raycast_traces_a_camera_lists_pixel_rays_with_either_kernel() {
         "the camera kernel's closest hits are the BVH's, byte for byte"
     );
 
-    let refused = |args: &[&str], why: &str| {
-        let o = run(args);
-        assert!(!o.status.success(), "{args:?} must fail");
-        assert!(stderr(&o).contains(why), "{args:?}: {}", stderr(&o));
-    };
     let out = dir.path().join("refused");
     let (m, o) = (mesh.to_str().unwrap(), out.to_str().unwrap());
     let rays = dir.path().join("bvh/rays.npy");
-    refused(
+    assert_refused(
         &[
             "raycast",
             "--mesh",
@@ -402,12 +404,12 @@ fn raycast_traces_a_camera_lists_pixel_rays_with_either_kernel() {
     let mut list = CameraList::from_poses(&k, &poses);
     list.cam2world_opencv[1][0][0] = 3.0;
     std::fs::write(&bad, serde_json::to_string(&list).unwrap()).unwrap();
-    refused(
+    assert_refused(
         &["raycast", "--mesh", m, "--cameras", bad.to_str().unwrap(), "--out", o],
         &format!("camera list {}: cam2world_opencv[1]", bad.display()),
     );
     std::fs::write(&bad, "{\"width\": 4}").unwrap();
-    refused(
+    assert_refused(
         &["raycast", "--mesh", m, "--cameras", bad.to_str().unwrap(), "--out", o],
         &format!("camera list {}", bad.display()),
     );
@@ -605,20 +607,19 @@ fn raycast_normalises_the_mesh_as_the_bake_does_when_asked() {
         "the normalised sedan fills the views"
     );
     assert!(hits[0] != hits[1], "normalising moves the mesh under the same rays");
-    let refused = run(&[
-        "raycast",
-        "--mesh",
-        path.to_str().unwrap(),
-        "--cameras",
-        cams.to_str().unwrap(),
-        "--normalise",
+    let x = dir.path().join("x");
+    assert_refused(
+        &[
+            "raycast",
+            "--mesh",
+            path.to_str().unwrap(),
+            "--cameras",
+            cams.to_str().unwrap(),
+            "--normalise",
+            "sideways",
+            "--out",
+            x.to_str().unwrap(),
+        ],
         "sideways",
-        "--out",
-        dir.path().join("x").to_str().unwrap(),
-    ]);
-    assert!(
-        !refused.status.success() && stderr(&refused).contains("sideways"),
-        "{}",
-        stderr(&refused)
     );
 }
