@@ -4,7 +4,7 @@
 //! z forward). Transforms are named by their spaces, `world_from_camera` maps camera coordinates
 //! to world coordinates.
 
-pub use glam::{DMat3, DMat4, DVec3, Mat3, Mat4, Vec2, Vec3, Vec3A};
+pub use glam::{DMat3, DMat4, DVec3, Mat3, Mat4, Vec2, Vec3, Vec3A, Vec4};
 
 /// A ray with a unit direction; distances `t` are measured along `dir`.
 #[derive(Clone, Copy, Debug, PartialEq)]

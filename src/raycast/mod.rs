@@ -23,7 +23,9 @@ use obvhs::triangle::Triangle;
 use obvhs::BvhBuildParams;
 use serde::{Deserialize, Serialize};
 
-use crate::geom::{Vec3, Vec3A};
+use glam::Vec4Swizzles;
+
+use crate::geom::{Vec3, Vec3A, Vec4};
 
 /// One intersection: distance along the ray's direction (in units of `|dir|`), the triangle's
 /// index in the mesh, and Embree's barycentrics: hit = (1 − u − v)·v0 + u·v1 + v·v2.
@@ -204,6 +206,56 @@ pub(crate) fn intersect_watertight(s: &Shear, tri: &[Vec3A; 3], t_min: f32, t_ma
         return None;
     }
     Some((t, ev * inv, ew * inv))
+}
+
+/// A triangle's corners axis by axis, `[xs, ys, zs]`, one corner per lane (the fourth lane
+/// zero): the layout [`intersect_columns`] reads.
+pub(crate) type Columns = [Vec4; 3];
+
+pub(crate) fn columns(tri: &[Vec3A; 3]) -> Columns {
+    [0, 1, 2].map(|axis| Vec4::new(tri[0][axis], tri[1][axis], tri[2][axis], 0.0))
+}
+
+/// [`intersect_watertight`] on a triangle stored by axis, the three corners in the lanes of one
+/// SSE vector: the same operations in the same order lane by lane, so the same results to the
+/// bit, in about a third of the scalar test's instructions (no per-corner indexing by the ray's
+/// axes, one branch on the edge signs instead of a chain). For the camera kernel, which tests
+/// one triangle against one pixel at a time.
+#[inline(always)]
+pub(crate) fn intersect_columns(s: &Shear, tri: &Columns, t_min: f32, t_max: f32) -> Option<(f32, f32, f32)> {
+    let [ox, oy, oz] = s.o_k;
+    let z = tri[s.kz] - Vec4::splat(oz);
+    let x = (tri[s.kx] - Vec4::splat(ox)) - Vec4::splat(s.sx) * z;
+    let y = (tri[s.ky] - Vec4::splat(oy)) - Vec4::splat(s.sy) * z;
+    // Lanes (eu, ev, ew, 0): cx·by − cy·bx, ax·cy − ay·cx, bx·ay − by·ax.
+    let mut e = x.zxyw() * y.yzxw() - y.zxyw() * x.yzxw();
+    if e.cmpeq(Vec4::ZERO).bitmask() & 7 != 0 {
+        let (ax, bx, cx) = (x.x as f64, x.y as f64, x.z as f64);
+        let (ay, by, cy) = (y.x as f64, y.y as f64, y.z as f64);
+        e = Vec4::new(
+            (cx * by - cy * bx) as f32,
+            (ax * cy - ay * cx) as f32,
+            (bx * ay - by * ax) as f32,
+            0.0,
+        );
+    }
+    let negative = e.cmplt(Vec4::ZERO).bitmask() & 7;
+    let positive = e.cmpgt(Vec4::ZERO).bitmask() & 7;
+    if negative != 0 && positive != 0 {
+        return None;
+    }
+    let det = e.x + e.y + e.z;
+    if det == 0.0 {
+        return None;
+    }
+    let scaled = e * (Vec4::splat(s.sz) * z);
+    let t_scaled = scaled.x + scaled.y + scaled.z;
+    let inv = 1.0 / det;
+    let t = t_scaled * inv;
+    if !(t > t_min && t < t_max) {
+        return None;
+    }
+    Some((t, e.y * inv, e.z * inv))
 }
 
 impl RayCaster {
@@ -829,6 +881,70 @@ mod tests {
             }
         }
         assert_eq!(misses, 0);
+    }
+
+    #[test]
+    fn the_column_test_is_the_scalar_test_to_the_bit() {
+        // Rays at the corners, edge midpoints and random points of a closed sphere's triangles,
+        // of thin and degenerate ones, from axis-aligned and oblique directions of both signs:
+        // hits, misses, exact-zero edge functions (the f64 path) and t limits on both sides.
+        let (p, t) = sphere(6, 9);
+        let mut tris: Vec<[Vec3A; 3]> = t.iter().map(|f| f.map(|v| Vec3A::from(p[v as usize]))).collect();
+        tris.push([Vec3A::ZERO, Vec3A::X, Vec3A::X * 2.0]);
+        tris.push([Vec3A::ZERO, Vec3A::ZERO, Vec3A::Y]);
+        tris.push([Vec3A::ZERO, Vec3A::new(1.0, 1e-7, 0.0), Vec3A::new(2.0, 0.0, 1e-7)]);
+        tris.push([Vec3A::splat(f32::NAN), Vec3A::X, Vec3A::Y]);
+        let mut state = 7u64;
+        let dirs = [
+            Vec3A::X,
+            -Vec3A::Y,
+            Vec3A::Z,
+            -Vec3A::Z,
+            Vec3A::new(1.0, -1.0, 0.0),
+            Vec3A::new(0.3, -0.5, 0.8),
+        ];
+        let (mut n, mut hits, mut zeros) = (0, 0, 0);
+        for tri in &tris {
+            let cols = columns(tri);
+            let mut targets = vec![tri[0], tri[1], tri[2]];
+            targets.extend((0..3).map(|k| (tri[k] + tri[(k + 1) % 3]) * 0.5));
+            for _ in 0..4 {
+                let (a, b) = (rng(&mut state), rng(&mut state));
+                targets.push(tri[0] + (tri[1] - tri[0]) * a + (tri[2] - tri[0]) * (b * (1.0 - a)));
+                targets.push(Vec3A::new(rng(&mut state), rng(&mut state), rng(&mut state)) * 2.0 - 1.0);
+            }
+            for &target in &targets {
+                for d in dirs {
+                    let d = d.normalize();
+                    for back in [3.0, 0.5] {
+                        let origin = target - d * back;
+                        let s = Shear::new(origin, d);
+                        zeros += {
+                            let a = (tri[0] - origin).to_array();
+                            let (b, c) = ((tri[1] - origin).to_array(), (tri[2] - origin).to_array());
+                            let sh = |v: [f32; 3]| (v[s.kx] - s.sx * v[s.kz], v[s.ky] - s.sy * v[s.kz]);
+                            let ((ax, ay), (bx, by), (cx, cy)) = (sh(a), sh(b), sh(c));
+                            (cx * by - cy * bx == 0.0 || ax * cy - ay * cx == 0.0 || bx * ay - by * ax == 0.0) as usize
+                        };
+                        for (t_min, t_max) in [(0.0, f32::INFINITY), (LEAD, f32::INFINITY), (0.0, back), (back, 10.0)] {
+                            let want = intersect_watertight(&s, tri, t_min, t_max);
+                            let got = intersect_columns(&s, &cols, t_min, t_max);
+                            let bits =
+                                |h: Option<(f32, f32, f32)>| h.map(|(t, u, v)| [t.to_bits(), u.to_bits(), v.to_bits()]);
+                            assert_eq!(
+                                bits(got),
+                                bits(want),
+                                "{tri:?} from {origin} along {d}, t in ({t_min}, {t_max})"
+                            );
+                            n += 1;
+                            hits += want.is_some() as usize;
+                        }
+                    }
+                }
+            }
+        }
+        assert!(hits > n / 10 && hits < n * 9 / 10, "{hits} hits of {n} tests");
+        assert!(zeros > 100, "only {zeros} rays met an exact-zero edge function");
     }
 
     #[test]

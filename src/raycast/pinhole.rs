@@ -16,7 +16,7 @@
 use crate::camera::{Intrinsics, PixelRays};
 use crate::geom::{DMat3, DVec3, Pose, Vec3, Vec3A};
 
-use super::{insert_distinct_fixed, intersect_watertight, traced_ray, Hit, Shear, LEAD};
+use super::{columns, insert_distinct_fixed, intersect_columns, traced_ray, Columns, Hit, Shear, LEAD};
 
 /// A mesh as the camera kernel reads it: triangles sorted along a Morton curve of their
 /// centroids, vertices renumbered in the order the sorted triangles first use them, and each
@@ -27,7 +27,8 @@ use super::{insert_distinct_fixed, intersect_watertight, traced_ray, Hit, Shear,
 pub struct Scene {
     positions: Vec<Vec3>,
     triangles: Vec<[u32; 3]>,
-    corners: Vec<[Vec3A; 3]>,
+    /// Each triangle's corners axis by axis ([`intersect_columns`]' layout).
+    corners: Vec<Columns>,
     /// The mesh's index of each sorted triangle.
     tri_id: Vec<u32>,
 }
@@ -66,7 +67,7 @@ impl Scene {
         Scene {
             corners: order
                 .iter()
-                .map(|&(_, i)| triangles[i as usize].map(|v| Vec3A::from(positions[v as usize])))
+                .map(|&(_, i)| columns(&triangles[i as usize].map(|v| Vec3A::from(positions[v as usize]))))
                 .collect(),
             tri_id: order.iter().map(|&(_, i)| i).collect(),
             positions: sorted_positions,
@@ -551,15 +552,19 @@ impl BandHits {
         // directions as `rays.ray(x, y)`, to the bit).
         self.columns.clear();
         self.columns.extend((0..view.width).map(|x| rays.column(x)));
-        self.dirs.clear();
-        self.shears.clear();
         let origin = rays.origin();
-        for y in y0..y1 {
+        let shear0 = traced_ray(origin, Vec3::Z).2;
+        self.dirs.resize(n, Vec3::ZERO);
+        self.shears.resize(n, shear0);
+        let rows = self
+            .dirs
+            .chunks_exact_mut(width)
+            .zip(self.shears.chunks_exact_mut(width));
+        for (y, (dirs, shears)) in (y0..y1).zip(rows) {
             let v = rays.row(y);
-            for &u in &self.columns {
-                let dir = rays.dir_through(u, v);
-                self.dirs.push(dir);
-                self.shears.push(traced_ray(origin, dir).2);
+            for ((&u, d), s) in self.columns.iter().zip(dirs).zip(shears) {
+                *d = rays.dir_through(u, v);
+                *s = traced_ray(origin, *d).2;
             }
         }
         self.count.clear();
@@ -583,7 +588,7 @@ impl BandHits {
                 true => scene.triangles[f.tri as usize].map(|v| view.projected[v as usize]),
                 false => [[0.0; 4]; 3],
             };
-            for y in fy0..=fy1 {
+            for y in fy0..fy1 + 1 {
                 let row = (y - y0) as usize * width;
                 let (mut sx0, mut sx1) = (f.x0 as i32, f.x1 as i32);
                 if spans {
@@ -593,7 +598,7 @@ impl BandHits {
                 }
                 for x in sx0.max(0) as usize..(sx1 + 1).max(0) as usize {
                     let p = row + x;
-                    if let Some((t, u, v)) = intersect_watertight(&self.shears[p], corners, LEAD, f32::INFINITY) {
+                    if let Some((t, u, v)) = intersect_columns(&self.shears[p], corners, LEAD, f32::INFINITY) {
                         let hit = Hit {
                             t: t - LEAD,
                             tri: scene.tri_id[f.tri as usize],
