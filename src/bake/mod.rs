@@ -11,6 +11,7 @@ pub mod outputs;
 use std::collections::BTreeMap;
 use std::panic::AssertUnwindSafe;
 use std::path::{Path, PathBuf};
+use std::sync::Mutex;
 use std::time::Instant;
 
 use rayon::prelude::*;
@@ -737,37 +738,44 @@ fn write_scene(
     };
     // Tile buffers live across shards: refilled in place rather than reallocated.
     let mut outs: Vec<TileOut> = Vec::new();
-    let mut bins: Vec<pinhole::View> = Vec::new();
+    // The camera kernel's binnings, one per view being traced (about one per thread), kept
+    // across views and shards: a binning of every view of a shard at once was 45 MB of fresh
+    // memory per shard on the bunny, and fresh pages are slow to fault in (the kernel zeroes
+    // them; on this VM that was a quarter of a bake's time).
+    let spare_bins: Mutex<Vec<pinhole::View>> = Mutex::new(Vec::new());
+    let tiles_per_view = k.height.div_ceil(TILE_ROWS) as usize;
     for (shard_index, first_view) in (0..n_views).step_by(views_per_shard).enumerate() {
         let views = first_view..(first_view + views_per_shard).min(n_views);
         let t0 = Instant::now();
-        // 0. For the camera kernel, each view's triangles sorted into its tiles' bands.
-        if let HitFinder::Camera(kernel_scene) = &ctx.hits {
-            bins.resize_with(views.len(), || pinhole::View::new(&k, TILE_ROWS));
-            bins.par_iter_mut().zip(views.clone()).for_each(|(b, v)| {
-                b.bin(kernel_scene, &k, &scene.poses[v]);
+        // 1. Each view of the shard in parallel: for the camera kernel, its triangles sorted
+        // into its tiles' bands; then its tiles, also in parallel, in row order.
+        outs.resize_with(views.len() * tiles_per_view, TileOut::default);
+        outs.par_chunks_mut(tiles_per_view)
+            .zip(views.clone().into_par_iter())
+            .for_each(|(view_outs, v)| {
+                let bins = match &ctx.hits {
+                    HitFinder::Camera(kernel_scene) => {
+                        let spare = spare_bins.lock().unwrap_or_else(|e| e.into_inner()).pop();
+                        let mut b = spare.unwrap_or_else(|| pinhole::View::new(&k, TILE_ROWS));
+                        b.bin(kernel_scene, &k, &scene.poses[v]);
+                        Some(b)
+                    }
+                    HitFinder::Bvh(_) => None,
+                };
+                view_outs.par_iter_mut().enumerate().for_each(|(tile, o)| {
+                    let y0 = tile as u32 * TILE_ROWS;
+                    let y1 = (y0 + TILE_ROWS).min(k.height);
+                    BAND_SCRATCH.with_borrow_mut(|band| ctx.trace_tile(v, y0, y1, bins.as_ref(), band, o));
+                    progress.rays_done(((y1 - y0) * k.width) as u64);
+                });
+                if let Some(b) = bins {
+                    spare_bins.lock().unwrap_or_else(|e| e.into_inner()).push(b);
+                }
             });
-        }
-        // 1. Trace every tile of the shard's views in parallel; order is kept by collect.
-        let tiles: Vec<(usize, u32, u32)> = views
-            .clone()
-            .flat_map(|v| {
-                (0..k.height)
-                    .step_by(TILE_ROWS as usize)
-                    .map(move |y| (v, y, (y + TILE_ROWS).min(k.height)))
-            })
-            .collect();
-        outs.resize_with(tiles.len(), TileOut::default);
-        let bins = &bins;
-        outs.par_iter_mut().zip(tiles.par_iter()).for_each(|(o, &(v, y0, y1))| {
-            BAND_SCRATCH.with_borrow_mut(|band| ctx.trace_tile(v, y0, y1, bins.get(v - first_view), band, o));
-            progress.rays_done(((y1 - y0) * k.width) as u64);
-        });
         trace_s += t0.elapsed().as_secs_f64();
 
         // 2. Per-view files, in parallel over views.
         let t1 = Instant::now();
-        let tiles_per_view = k.height.div_ceil(TILE_ROWS) as usize;
         views
             .clone()
             .into_par_iter()
