@@ -8,7 +8,9 @@ camera files per view). Both on 1 and 2 threads. Prints a Markdown table and wri
 
 With them, on the same views' pixel rays (`mesh2nerf raycast --cameras`), what the closest hit
 alone costs per view: native Embree's rtcIntersect1 (benches/embree_native.c, the default,
-fastest single-ray mode) and our BVH. A bake at 20x Blender has Blender's time / 20 for all of
+fastest single-ray mode), our BVH, and our camera kernel (`--kernel camera`, the bake's own way
+of finding a view's hits: each triangle projected and tested against the pixels it covers; its
+closest hits are checked to be the BVH's to the bit). A bake at 20x Blender has Blender's time / 20 for all of
 its work, and the closest hit is only the first part of that work (the bake finds up to four
 hits, shades, decides 64 samples and writes a shard and three files per view), so where
 Embree's closest hits alone take longer than Blender / 20, the goal is out of reach for any bake
@@ -72,8 +74,14 @@ def main() -> None:
                 # with the triangles for the native harness.
                 closest = rc.run_json([args.bin, "raycast", "--mesh", mesh, "--cameras", cams, "--normalise",
                                        "unit-cube", "--write-mesh", "--out", work, "--threads", threads, "--repeat", 5])
+                t_bvh = np.load(work / "t.npy")
+                camera = rc.run_json([args.bin, "raycast", "--mesh", mesh, "--cameras", cams, "--normalise",
+                                      "unit-cube", "--kernel", "camera", "--out", work / "camera", "--threads",
+                                      threads, "--repeat", 5])
+                if np.load(work / "camera" / "t.npy").tobytes() != t_bvh.tobytes():
+                    sys.exit(f"{name}: the camera kernel's closest hits are not the BVH's")
                 native = rc.run_native(work, work / "rays.npy", work / "native.npy", threads, 5, "single")
-                agree = rc.agreement(np.load(work / "t.npy"), native["t"])["hit_agreement"]
+                agree = rc.agreement(t_bvh, native["t"])["hit_agreement"]
                 if agree < 0.999:
                     sys.exit(f"{name}: ours and native Embree agree on only {agree:.4%} of the hits")
                 bdir = tmp / f"blender-{name}-{threads}"
@@ -101,6 +109,7 @@ def main() -> None:
                     "budget_20x_s_per_view": blender_view / 20,
                     "native_closest_s_per_view": native["trace_s"] / N_VIEWS,
                     "ours_closest_s_per_view": closest["trace_s"] / N_VIEWS,
+                    "ours_camera_closest_s_per_view": camera["trace_s"] / N_VIEWS,
                     "closest_hit_agreement": agree,
                 })
                 r = rows[-1]
@@ -108,7 +117,8 @@ def main() -> None:
                       f"(steady {1e3 * steady:.2f}, tracing {1e3 * r['ours_trace_s_per_view']:.2f}) -> "
                       f"{r['speedup_wall']:.1f}x ({r['speedup_steady']:.1f}x steady); 20x budget "
                       f"{1e3 * r['budget_20x_s_per_view']:.2f} ms, closest hits alone: native Embree "
-                      f"{1e3 * r['native_closest_s_per_view']:.2f}, ours {1e3 * r['ours_closest_s_per_view']:.2f}",
+                      f"{1e3 * r['native_closest_s_per_view']:.2f}, ours {1e3 * r['ours_closest_s_per_view']:.2f} "
+                      f"(camera kernel {1e3 * r['ours_camera_closest_s_per_view']:.2f})",
                       file=sys.stderr)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -120,13 +130,15 @@ def main() -> None:
               f"{1e3 * r['ours_wall_s_per_view']:.2f} | {1e3 * r['ours_steady_s_per_view']:.2f} | "
               f"{1e3 * r['ours_trace_s_per_view']:.2f} | {r['speedup_wall']:.1f}x | {r['speedup_steady']:.1f}x |")
     print()
-    print("| mesh | threads | 20x budget: Blender / 20, ms | closest hits alone, native Embree ms/view | ours (BVH) ms/view | ours / Embree, speed | Embree / budget |")
-    print("|---|---|---:|---:|---:|---:|---:|")
+    print("| mesh | threads | 20x budget: Blender / 20, ms | closest hits alone, native Embree ms/view | ours (BVH) ms/view "
+          "| ours camera kernel ms/view | BVH / Embree, speed | camera kernel / Embree, speed | Embree / budget |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
+        native = r["native_closest_s_per_view"]
         print(f"| {r['mesh']} | {r['threads']} | {1e3 * r['budget_20x_s_per_view']:.2f} | "
-              f"{1e3 * r['native_closest_s_per_view']:.2f} | {1e3 * r['ours_closest_s_per_view']:.2f} | "
-              f"{r['native_closest_s_per_view'] / r['ours_closest_s_per_view']:.2f} | "
-              f"{r['native_closest_s_per_view'] / r['budget_20x_s_per_view']:.2f} |")
+              f"{1e3 * native:.2f} | {1e3 * r['ours_closest_s_per_view']:.2f} | "
+              f"{1e3 * r['ours_camera_closest_s_per_view']:.2f} | {native / r['ours_closest_s_per_view']:.2f} | "
+              f"{native / r['ours_camera_closest_s_per_view']:.2f} | {native / r['budget_20x_s_per_view']:.2f} |")
 
 
 if __name__ == "__main__":
