@@ -739,9 +739,9 @@ fn write_scene(
     // Tile buffers live across shards: refilled in place rather than reallocated.
     let mut outs: Vec<TileOut> = Vec::new();
     // The camera kernel's binnings, one per view being traced (about one per thread), kept
-    // across views and shards: a binning of every view of a shard at once was 45 MB of fresh
-    // memory per shard on the bunny, and fresh pages are slow to fault in (the kernel zeroes
-    // them; on this VM that was a quarter of a bake's time).
+    // across views and shards. Binning every view of a shard at once held 16 binnings, about
+    // 40 MB on the Stanford bunny (peak RSS 150 -> 106 MB at one thread without them) and
+    // hundreds of MB on a mesh of millions of triangles.
     let spare_bins: Mutex<Vec<pinhole::View>> = Mutex::new(Vec::new());
     let tiles_per_view = k.height.div_ceil(TILE_ROWS) as usize;
     for (shard_index, first_view) in (0..n_views).step_by(views_per_shard).enumerate() {

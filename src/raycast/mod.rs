@@ -14,6 +14,7 @@ mod wide;
 
 use std::time::Duration;
 
+use glam::Vec4Swizzles;
 use obvhs::aabb::Aabb as BvhAabb;
 use obvhs::bvh2::reinsertion::ReinsertionOptimizer;
 use obvhs::bvh2::Bvh2;
@@ -22,8 +23,6 @@ use obvhs::splits::split_aabbs_preset;
 use obvhs::triangle::Triangle;
 use obvhs::BvhBuildParams;
 use serde::{Deserialize, Serialize};
-
-use glam::Vec4Swizzles;
 
 use crate::geom::{Vec3, Vec3A, Vec4};
 
@@ -218,7 +217,7 @@ pub(crate) fn columns(tri: &[Vec3A; 3]) -> Columns {
 
 /// [`intersect_watertight`] on a triangle stored by axis, the three corners in the lanes of one
 /// SSE vector: the same operations in the same order lane by lane, so the same results to the
-/// bit, in about a third of the scalar test's instructions (no per-corner indexing by the ray's
+/// bit, in less than half of the scalar test's instructions (no per-corner indexing by the ray's
 /// axes, one branch on the edge signs instead of a chain). For the camera kernel, which tests
 /// one triangle against one pixel at a time.
 #[inline(always)]
