@@ -195,9 +195,12 @@ impl TensorSource<'_> {
 /// Writes a shard from streamed tensors; returns its size and data checksum. The bytes are
 /// identical to [`encode`] of the same tensors. Not synced: callers publish folders atomically.
 ///
-/// One pass: the header goes first with a placeholder checksum of the right length, the data
-/// is hashed as it is written, and the header is rewritten in place at the end (the checksum
-/// is fixed-length hex, so the header's length cannot change).
+/// The header goes first with a placeholder checksum of the right length, then the data, and the
+/// header is rewritten in place at the end (the checksum is fixed-length hex, so the header's
+/// length cannot change). On one thread the data is hashed as it is written, in one pass; with
+/// more threads in the pool, one thread hashes while another writes, each producing the chunks
+/// itself, since the hash and the copy into the page cache take about as long each (0.53 and
+/// 0.47 ms for one 128² view's 1.18 MB on the 2-core development machine).
 pub fn write_streamed(
     path: &Path,
     tensors: &[TensorSource],
@@ -215,32 +218,52 @@ pub fn write_streamed(
     let sizes: Vec<usize> = tensors.iter().map(TensorSource::n_bytes).collect();
     let placeholder = "0".repeat(2 * blake3::OUT_LEN);
     let header = header_bytes(&layout, &sizes, metadata.clone(), &placeholder);
-    let mut f = std::io::BufWriter::with_capacity(1 << 20, std::fs::File::create(path)?);
-    f.write_all(&header)?;
+    let write = |hasher: Option<&mut blake3::Hasher>| -> std::io::Result<std::fs::File> {
+        let mut f = std::io::BufWriter::with_capacity(1 << 20, std::fs::File::create(path)?);
+        f.write_all(&header)?;
+        let mut hasher = hasher;
+        let mut result = Ok(());
+        for t in tensors {
+            let mut n = 0usize;
+            (t.chunks)(&mut |b| {
+                if let Some(h) = hasher.as_mut() {
+                    h.update(b);
+                }
+                n += b.len();
+                if result.is_ok() {
+                    result = f.write_all(b);
+                }
+            });
+            assert_eq!(
+                n,
+                t.n_bytes(),
+                "tensor {} produced {n} bytes for shape {:?}",
+                t.name,
+                t.shape
+            );
+        }
+        result?;
+        f.into_inner().map_err(|e| e.into_error())
+    };
     let mut hasher = blake3::Hasher::new();
-    let mut result = Ok(());
-    for t in tensors {
-        let mut n = 0usize;
-        (t.chunks)(&mut |b| {
-            hasher.update(b);
-            n += b.len();
-            if result.is_ok() {
-                result = f.write_all(b);
-            }
-        });
-        assert_eq!(
-            n,
-            t.n_bytes(),
-            "tensor {} produced {n} bytes for shape {:?}",
-            t.name,
-            t.shape
+    let mut file = if rayon::current_num_threads() > 1 {
+        let (file, ()) = rayon::join(
+            || write(None),
+            || {
+                for t in tensors {
+                    (t.chunks)(&mut |b| {
+                        hasher.update(b);
+                    });
+                }
+            },
         );
-    }
-    result?;
+        file?
+    } else {
+        write(Some(&mut hasher))?
+    };
     let checksum = hasher.finalize().to_hex().to_string();
     let final_header = header_bytes(&layout, &sizes, metadata, &checksum);
     assert_eq!(final_header.len(), header.len(), "the checksum is fixed-length");
-    let mut file = f.into_inner().map_err(|e| e.into_error())?;
     file.seek(SeekFrom::Start(0))?;
     file.write_all(&final_header)?;
     Ok((header.len() as u64 + sizes.iter().sum::<usize>() as u64, checksum))
@@ -524,13 +547,20 @@ mod tests {
                 chunks: Box::new(move |f: &mut dyn FnMut(&[u8])| x.data.chunks(5).for_each(&mut *f)),
             })
             .collect();
-        let (len, sha2) = write_streamed(&streamed, &sources, meta2).unwrap();
-        assert_eq!(
-            std::fs::read(&streamed).unwrap(),
-            bytes,
-            "streamed and in-memory shards are identical"
-        );
-        assert_eq!((len, sha2), (bytes.len() as u64, data_sha.clone()));
+        // In one pass on one thread, and hashed beside the write with two.
+        for threads in [1, 2] {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            let _ = std::fs::remove_file(&streamed);
+            let (len, sha2) = pool
+                .install(|| write_streamed(&streamed, &sources, meta2.clone()))
+                .unwrap();
+            assert_eq!(
+                std::fs::read(&streamed).unwrap(),
+                bytes,
+                "streamed ({threads} threads) and in-memory shards are identical"
+            );
+            assert_eq!((len, sha2), (bytes.len() as u64, data_sha.clone()), "{threads} threads");
+        }
         let mut r = ShardReader::open(&p).unwrap();
         r.verify().unwrap();
         assert_eq!(r.read_f32("a").unwrap()[5], f32::INFINITY);
