@@ -68,6 +68,10 @@ pub struct SurfaceShader<'a> {
     mesh: &'a Mesh,
     normals: Vec<[Vec3; 3]>,
     sampling: TextureSampling,
+    /// Whether callers should prefetch ([`prefetch_triangle`](Self::prefetch_triangle)): only
+    /// when the per-triangle data is larger than a core's L2 (1 MiB on the development machine),
+    /// since below that the hints are instructions spent for nothing.
+    prefetch: bool,
 }
 
 /// What the shader found at a hit.
@@ -80,10 +84,47 @@ pub struct Surface {
 
 impl<'a> SurfaceShader<'a> {
     pub fn new(mesh: &'a Mesh, normals: NormalSource, sampling: TextureSampling) -> SurfaceShader<'a> {
+        let per_triangle = std::mem::size_of::<[u32; 3]>()
+            + std::mem::size_of::<[Vec3; 3]>()
+            + std::mem::size_of::<u32>()
+            + std::mem::size_of::<Option<[Vec2; 3]>>();
+        let bytes = mesh.triangles.len() * per_triangle + mesh.positions.len() * std::mem::size_of::<Vec3>();
         SurfaceShader {
             mesh,
             normals: mesh.shading_normals(normals),
             sampling,
+            prefetch: bytes > 1 << 20,
+        }
+    }
+
+    /// Whether the mesh is large enough for [`prefetch_triangle`](Self::prefetch_triangle) to pay.
+    #[inline]
+    pub fn prefetches(&self) -> bool {
+        self.prefetch
+    }
+
+    /// Asks for the per-triangle data that [`surface`](Self::surface) reads for triangle
+    /// `tri`, ahead of the call: hits land on triangles all over the mesh's arrays (the Stanford
+    /// bunny's faces are shuffled in its file), and each of those reads was a wait on L3.
+    /// [`prefetch_corners`](Self::prefetch_corners) then asks for the corners' positions, once
+    /// the triangle's indices have arrived.
+    #[inline(always)]
+    pub fn prefetch_triangle(&self, tri: u32) {
+        let tri = tri as usize;
+        prefetch(self.mesh.triangles.get(tri));
+        prefetch(self.normals.get(tri));
+        prefetch(self.mesh.tri_material.get(tri));
+        prefetch(self.mesh.corner_uvs.get(tri));
+    }
+
+    /// The second stage of [`prefetch_triangle`](Self::prefetch_triangle): the positions of
+    /// triangle `tri`'s corners.
+    #[inline(always)]
+    pub fn prefetch_corners(&self, tri: u32) {
+        if let Some(idx) = self.mesh.triangles.get(tri as usize) {
+            for &i in idx {
+                prefetch(self.mesh.positions.get(i as usize));
+            }
         }
     }
 
@@ -120,6 +161,23 @@ impl<'a> SurfaceShader<'a> {
         };
         Surface { point, normal, albedo }
     }
+}
+
+/// Asks for the cache lines of `value`, if any (a hint: it never faults and changes nothing).
+#[inline(always)]
+fn prefetch<T>(value: Option<&T>) {
+    #[cfg(target_arch = "x86_64")]
+    if let Some(v) = value {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        let ptr = v as *const T as *const i8;
+        // SAFETY: a prefetch never faults, whatever the address.
+        unsafe {
+            _mm_prefetch::<_MM_HINT_T0>(ptr);
+            _mm_prefetch::<_MM_HINT_T0>(ptr.wrapping_add(std::mem::size_of::<T>().max(1) - 1));
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = value;
 }
 
 /// PyTorch3D's Phong: `(ambient + diffuse·max(0, n·L))·texel + specular·(max(0, V·R)·[n·L > 0])^shininess`,

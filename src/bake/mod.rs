@@ -405,6 +405,18 @@ impl SceneCtx<'_> {
                 let (ray, hits): (Ray, &[Hit]) = match &self.hits {
                     HitFinder::Camera(_) => {
                         let (row, x) = ((y - y0) as usize, x as usize);
+                        // The shader's reads for the pixels ahead, in two stages (a triangle's
+                        // indices, then its corners): one pixel's work is too long for the
+                        // processor to reach the next pixel's loads by itself.
+                        let width = self.k.width as usize;
+                        if self.shader.prefetches() {
+                            if let Some(h) = (x + 8 < width).then(|| band.pixel(row, x + 8).first()).flatten() {
+                                self.shader.prefetch_triangle(h.tri);
+                            }
+                            if let Some(h) = (x + 4 < width).then(|| band.pixel(row, x + 4).first()).flatten() {
+                                self.shader.prefetch_corners(h.tri);
+                            }
+                        }
                         (
                             Ray {
                                 origin: eye,
