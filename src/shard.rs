@@ -218,10 +218,9 @@ pub fn write_streamed(
     let sizes: Vec<usize> = tensors.iter().map(TensorSource::n_bytes).collect();
     let placeholder = "0".repeat(2 * blake3::OUT_LEN);
     let header = header_bytes(&layout, &sizes, metadata.clone(), &placeholder);
-    let write = |hasher: Option<&mut blake3::Hasher>| -> std::io::Result<std::fs::File> {
+    let write = |mut hasher: Option<&mut blake3::Hasher>| -> std::io::Result<std::fs::File> {
         let mut f = std::io::BufWriter::with_capacity(1 << 20, std::fs::File::create(path)?);
         f.write_all(&header)?;
-        let mut hasher = hasher;
         let mut result = Ok(());
         for t in tensors {
             let mut n = 0usize;
