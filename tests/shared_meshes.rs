@@ -326,6 +326,14 @@ fn write_camera_list(dir: &Path, k: &Intrinsics, poses: &[mesh2nerf::geom::Pose]
     cams
 }
 
+/// `mesh2nerf raycast --mesh MESH --cameras CAMS --out OUT`, followed by `extra`.
+fn raycast_cameras(mesh: &Path, cams: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
+    let (mesh, cams, out) = (mesh.to_str().unwrap(), cams.to_str().unwrap(), out.to_str().unwrap());
+    let mut args = vec!["raycast", "--mesh", mesh, "--cameras", cams, "--out", out];
+    args.extend_from_slice(extra);
+    run(&args)
+}
+
 /// Runs the CLI with `args` and checks that it fails with `why` in its message.
 fn assert_refused(args: &[&str], why: &str) {
     let o = run(args);
@@ -347,19 +355,7 @@ fn raycast_traces_a_camera_lists_pixel_rays_with_either_kernel() {
     let mut outputs = Vec::new();
     for kernel in ["bvh", "camera"] {
         let out = dir.path().join(kernel);
-        let o = run(&[
-            "raycast",
-            "--mesh",
-            mesh.to_str().unwrap(),
-            "--cameras",
-            cams.to_str().unwrap(),
-            "--kernel",
-            kernel,
-            "--out",
-            out.to_str().unwrap(),
-            "--threads",
-            "2",
-        ]);
+        let o = raycast_cameras(&mesh, &cams, &out, &["--kernel", kernel, "--threads", "2"]);
         assert!(o.status.success(), "{kernel}: {}", stderr(&o));
         let read = |name: &str| std::fs::read(out.join(name)).unwrap();
         outputs.push([read("t.npy"), read("tri.npy"), read("bary.npy"), read("rays.npy")]);
@@ -550,18 +546,7 @@ fn raycast_normalises_the_mesh_as_the_bake_does_when_asked() {
     let mut hits = Vec::new();
     for (flag, mode) in [("none", Normalisation::None), ("unit-cube", Normalisation::UnitCube)] {
         let out = dir.path().join(flag);
-        let o = run(&[
-            "raycast",
-            "--mesh",
-            path.to_str().unwrap(),
-            "--cameras",
-            cams.to_str().unwrap(),
-            "--normalise",
-            flag,
-            "--write-mesh",
-            "--out",
-            out.to_str().unwrap(),
-        ]);
+        let o = raycast_cameras(&path, &cams, &out, &["--normalise", flag, "--write-mesh"]);
         assert!(o.status.success(), "{flag}: {}", stderr(&o));
         let mut mesh = Mesh::load(&path).unwrap();
         mesh.normalise(mode).unwrap();
