@@ -69,7 +69,8 @@ pub struct Wide {
     prefetch: bool,
 }
 
-/// Node and pack bytes above which [`Wide::prefetch`] is on (this machine's L2 is 1 MiB).
+/// Node and pack bytes above which [`Wide::prefetch`] is on: the L2 of one core of the AMD EPYC
+/// this was tuned on (1 MiB; the AVX-512 Xeon of BENCHMARKS.md's 2026-12-17 evening runs has 2 MiB).
 const PREFETCH_ABOVE: usize = 1 << 20;
 
 /// Per-ray constants of the slab test.
