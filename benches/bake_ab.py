@@ -5,7 +5,9 @@ order within a round alternates (old first, then new first), so a slow spell of 
 falls on both.
 
 Usage: .venv/bin/python benches/bake_ab.py --old OLD_BIN --new NEW_BIN --out FILE.json [--threads N]
-(build the old binary from the commit before the change and copy it away first).
+           [--mesh NAME=PATH ...]
+(build the old binary from the commit before the change and copy it away first). --mesh, repeated,
+replaces the default meshes (paths relative to the repository, like the defaults).
 """
 import argparse
 import json
@@ -32,10 +34,12 @@ def main() -> None:
     ap.add_argument("--out", required=True)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--mesh", action="append", default=[], help="NAME=PATH (repeatable; default: the three below)")
     args = ap.parse_args()
+    meshes = dict(m.split("=", 1) for m in args.mesh) if args.mesh else MESHES
     tmp = Path(tempfile.mkdtemp())
     res = {}
-    for name, rel in MESHES.items():
+    for name, rel in meshes.items():
         mesh = (ROOT / rel).resolve()
         cams = tmp / f"{name}.json"
         subprocess.run([str(ROOT / ".venv/bin/python"), str(ROOT / "tests/crosscheck/make_cameras.py"), "--out", cams,

@@ -5,7 +5,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::geom::{Vec2, Vec3};
-use crate::mesh::{Mesh, NormalSource, Texture, Wrap};
+use crate::mesh::{Mesh, NormalSource, Texels, Texture, Wrap, UNIT_U8};
 use crate::raycast::Hit;
 
 /// Where texel centres sit in UV space.
@@ -257,15 +257,22 @@ pub fn sample_bilinear(tex: &Texture, uv: Vec2, wrap_s: Wrap, wrap_t: Wrap, samp
     let (x0, y0) = (x0 as i64, y0 as i64);
     let xs = [wrap_index(x0, w, xw), wrap_index(x0 + 1, w, xw)];
     let ys = [wrap_index(y0, h, yw), wrap_index(y0 + 1, h, yw)];
-    let mut out = [0.0f32; 3];
     let weights = [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy];
-    for (k, (xi, yi)) in [(xs[0], ys[0]), (xs[1], ys[0]), (xs[0], ys[1]), (xs[1], ys[1])]
-        .into_iter()
-        .enumerate()
-    {
-        let t = tex.texel(xi, yi);
+    let at = [(xs[0], ys[0]), (xs[1], ys[0]), (xs[0], ys[1]), (xs[1], ys[1])].map(|(x, y)| (y * w + x) as usize);
+    // One storage per texture: the match is outside the four reads.
+    match &tex.texels {
+        Texels::U8(v) => blend(weights, at.map(|i| v[i].map(|c| UNIT_U8[c as usize]))),
+        Texels::F32(v) => blend(weights, at.map(|i| v[i])),
+    }
+}
+
+/// The four texels weighted, in the order the lookup has always summed them.
+#[inline(always)]
+fn blend(weights: [f32; 4], texels: [[f32; 3]; 4]) -> [f32; 3] {
+    let mut out = [0.0f32; 3];
+    for (w, t) in weights.into_iter().zip(texels) {
         for c in 0..3 {
-            out[c] += weights[k] * t[c];
+            out[c] += w * t[c];
         }
     }
     out
@@ -277,9 +284,11 @@ mod tests {
 
     fn ramp(w: u32, h: u32) -> Texture {
         // Texel (x, y) = (x, y, 0) so bilinear lookups return fractional pixel coordinates.
-        let texels = (0..h)
-            .flat_map(|y| (0..w).map(move |x| [x as f32, y as f32, 0.0]))
-            .collect();
+        let texels = Texels::F32(
+            (0..h)
+                .flat_map(|y| (0..w).map(move |x| [x as f32, y as f32, 0.0]))
+                .collect(),
+        );
         Texture {
             name: "ramp".into(),
             width: w,

@@ -54,7 +54,12 @@ fn every_shared_mesh_loads_with_its_published_counts() {
         assert_eq!(m.n_triangles(), tris, "{rel}");
         assert_eq!(m.textures.len(), textures, "{rel}");
         for t in &m.textures {
-            assert!(t.width > 0 && t.texels.iter().all(|c| c.iter().all(|v| (0.0..=1.0).contains(v))));
+            assert!(
+                t.width > 0 && t.texels.len() == (t.width * t.height) as usize,
+                "{rel}: {}",
+                t.name
+            );
+            assert!((0..t.texels.len()).all(|i| t.texels.get(i).iter().all(|v| (0.0..=1.0).contains(v))));
         }
         // Textured meshes have UVs where their materials have textures.
         for (i, &mat) in m.tri_material.iter().enumerate() {

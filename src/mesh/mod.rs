@@ -57,12 +57,64 @@ pub struct Texture {
     pub name: String,
     pub width: u32,
     pub height: u32,
-    pub texels: Vec<[f32; 3]>,
+    pub texels: Texels,
+}
+
+/// A texture's texels, row by row. JPEGs and 8-bit RGB(A) PNGs keep their bytes, a quarter of
+/// the memory of floats (a 4096² texture is 50 MB rather than 201 MB), which also spares the
+/// load the kernel's zeroing of the floats' fresh pages (BENCHMARKS.md, "Textures as bytes"). A
+/// byte reads as `c / 255` through [`UNIT_U8`], the value the float storage held, so every
+/// sampled colour is the same to the bit.
+#[derive(Clone, Debug)]
+pub enum Texels {
+    U8(Vec<[u8; 3]>),
+    F32(Vec<[f32; 3]>),
+}
+
+/// `c as f32 / 255.0` for every byte c.
+pub static UNIT_U8: [f32; 256] = {
+    let mut t = [0f32; 256];
+    let mut c = 0;
+    while c < 256 {
+        t[c] = c as f32 / 255.0;
+        c += 1;
+    }
+    t
+};
+
+impl Texels {
+    pub fn len(&self) -> usize {
+        match self {
+            Texels::U8(v) => v.len(),
+            Texels::F32(v) => v.len(),
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Texel `i` (row-major), scaled to [0, 1] for bytes.
+    #[inline]
+    pub fn get(&self, i: usize) -> [f32; 3] {
+        match self {
+            Texels::U8(v) => v[i].map(|c| UNIT_U8[c as usize]),
+            Texels::F32(v) => v[i],
+        }
+    }
+
+    /// The bytes the texels take.
+    pub fn bytes(&self) -> usize {
+        match self {
+            Texels::U8(v) => std::mem::size_of_val(v.as_slice()),
+            Texels::F32(v) => std::mem::size_of_val(v.as_slice()),
+        }
+    }
 }
 
 impl Texture {
     pub fn texel(&self, x: u32, y: u32) -> [f32; 3] {
-        self.texels[(y * self.width + x) as usize]
+        self.texels.get((y * self.width + x) as usize)
     }
 }
 
@@ -329,9 +381,16 @@ pub(crate) fn decode_texture(bytes: &[u8], name: &str) -> Result<Texture, String
         decode_jpeg(bytes)?
     } else {
         let img = image::load_from_memory(bytes).map_err(|e| format!("cannot decode image: {e}"))?;
-        let rgb = img.to_rgb32f();
-        let (w, h) = rgb.dimensions();
-        (w, h, rgb.pixels().map(|p| p.0).collect())
+        let (w, h) = (img.width(), img.height());
+        // `image` scales an 8-bit RGB or RGBA channel to f32 as c / 255 (a test checks it against
+        // `UNIT_U8`), so those bytes are kept. Grey PNGs keep their floats: `image` turns grey
+        // into RGB floats 1 ulp away from c / 255 for some values. 16-bit PNGs keep theirs too.
+        let texels = if matches!(img.color(), image::ColorType::Rgb8 | image::ColorType::Rgba8) {
+            Texels::U8(img.to_rgb8().pixels().map(|p| p.0).collect())
+        } else {
+            Texels::F32(img.to_rgb32f().pixels().map(|p| p.0).collect())
+        };
+        (w, h, texels)
     };
     if width == 0 || height == 0 {
         return Err("image is empty".into());
@@ -345,7 +404,7 @@ pub(crate) fn decode_texture(bytes: &[u8], name: &str) -> Result<Texture, String
 }
 
 /// libjpeg reports errors by unwinding out of its callback; catch that and return the message.
-fn decode_jpeg(bytes: &[u8]) -> Result<(u32, u32, Vec<[f32; 3]>), String> {
+fn decode_jpeg(bytes: &[u8]) -> Result<(u32, u32, Texels), String> {
     let result = std::panic::catch_unwind(|| -> std::io::Result<(usize, usize, Vec<[u8; 3]>)> {
         let mut started = mozjpeg::Decompress::new_mem(bytes)?.rgb()?;
         let (w, h) = (started.width(), started.height());
@@ -370,8 +429,7 @@ fn decode_jpeg(bytes: &[u8]) -> Result<(u32, u32, Vec<[f32; 3]>), String> {
     if px.len() != w * h {
         return Err(format!("cannot decode JPEG: {} pixels for {w}x{h}", px.len()));
     }
-    let texels = px.iter().map(|p| p.map(|c| c as f32 / 255.0)).collect();
-    Ok((w as u32, h as u32, texels))
+    Ok((w as u32, h as u32, Texels::U8(px)))
 }
 
 #[cfg(test)]
@@ -395,6 +453,81 @@ mod tests {
         // libjpeg may accept garbled scans with warnings; it must not crash either way.
         let _ = decode_texture(&garbled, "garbled");
         assert!(decode_texture(&[0xFF, 0xD8, 0xFF, 0xE0, 0, 0], "tiny").is_err());
+    }
+
+    /// `img` encoded as a PNG.
+    fn png(img: image::DynamicImage) -> Vec<u8> {
+        let mut out = std::io::Cursor::new(Vec::new());
+        img.write_to(&mut out, image::ImageFormat::Png).unwrap();
+        out.into_inner()
+    }
+
+    #[test]
+    fn textures_read_as_the_floats_image_gives() {
+        // Every byte value in the 8-bit layouts PNGs have, and a 16-bit one: the texels must be
+        // those of `image`'s own f32 conversion, to the bit, whatever the storage (bytes for RGB
+        // and RGBA, floats for grey, which `image` does not scale as c / 255, and 16 bits).
+        let (w, h) = (16u32, 16u32);
+        let v = |x: u32, y: u32, c: u32| ((y * w + x) * 7 + c * 85) as u8;
+        let imgs: Vec<(&str, image::DynamicImage, bool)> = vec![
+            (
+                "rgb8",
+                image::RgbImage::from_fn(w, h, |x, y| image::Rgb([v(x, y, 0), v(x, y, 1), v(x, y, 2)])).into(),
+                true,
+            ),
+            (
+                "rgba8",
+                image::RgbaImage::from_fn(w, h, |x, y| {
+                    image::Rgba([v(x, y, 0), v(x, y, 1), v(x, y, 2), v(x, y, 3)])
+                })
+                .into(),
+                true,
+            ),
+            (
+                "l8",
+                image::GrayImage::from_fn(w, h, |x, y| image::Luma([v(x, y, 0)])).into(),
+                false,
+            ),
+            (
+                "la8",
+                image::GrayAlphaImage::from_fn(w, h, |x, y| image::LumaA([v(x, y, 0), v(x, y, 3)])).into(),
+                false,
+            ),
+            (
+                "rgb16",
+                image::ImageBuffer::<image::Rgb<u16>, _>::from_fn(w, h, |x, y| {
+                    image::Rgb([v(x, y, 0) as u16 * 257 + 3, v(x, y, 1) as u16 * 255, v(x, y, 2) as u16])
+                })
+                .into(),
+                false,
+            ),
+        ];
+        let mut bytes_seen = [false; 256];
+        for (name, img, eight_bit) in imgs {
+            let encoded = png(img);
+            let want = image::load_from_memory(&encoded).unwrap().to_rgb32f();
+            let tex = decode_texture(&encoded, name).unwrap();
+            assert_eq!(matches!(tex.texels, Texels::U8(_)), eight_bit, "{name}");
+            assert_eq!(
+                tex.texels.bytes(),
+                (w * h) as usize * if eight_bit { 3 } else { 12 },
+                "{name}"
+            );
+            for (x, y, p) in want.enumerate_pixels() {
+                let got = tex.texel(x, y);
+                assert_eq!(got.map(f32::to_bits), p.0.map(f32::to_bits), "{name} ({x}, {y})");
+                if let Texels::U8(b) = &tex.texels {
+                    for c in b[(y * w + x) as usize] {
+                        bytes_seen[c as usize] = true;
+                    }
+                }
+            }
+        }
+        assert!(bytes_seen.iter().all(|&b| b), "the images cover every byte value");
+        // The JPEG path scales by the same table: what the float storage held before.
+        for c in 0..=255u8 {
+            assert_eq!(UNIT_U8[c as usize].to_bits(), (c as f32 / 255.0).to_bits());
+        }
     }
 
     fn tetra() -> Mesh {
