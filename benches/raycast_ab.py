@@ -7,11 +7,12 @@ where 30-39% of the rays hit against 17-22% in "camera".
 Usage:
   .venv/bin/python benches/raycast_ab.py --variant old=OLD_BIN --variant new=target/release/mesh2nerf \\
       [--variant nothp=target/release/mesh2nerf:MIMALLOC_ALLOW_THP=0] [--rounds 8] [--threads 1,2] \\
-      [--sets camera,incoherent,bake] --out docs/bench-data/SOMETHING.json
+      [--sets camera,incoherent,bake] [--native single,single-robust] --out docs/bench-data/SOMETHING.json
 
 A variant is NAME=BINARY, optionally followed by :VAR=VALUE,... for its environment. Every round
 runs each variant once (3 passes, the fastest kept), in an order that alternates between rounds,
-then native Embree's rtcIntersect1. The machine's speed drifts between minutes, so a slow spell
+then native Embree's rtcIntersect1 (and any other --native modes: single-robust is its watertight
+mode, the guarantee ours gives). The machine's speed drifts between minutes, so a slow spell
 then slows every variant alike. Prints the best and the median of each variant and their ratios
 to the first variant and to native Embree. Before timing, it checks that every variant writes the
 same t and triangle bits on each ray set.
@@ -50,12 +51,20 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=8)
     ap.add_argument("--threads", default="1,2")
     ap.add_argument("--sets", default="camera")
+    ap.add_argument("--native", default="single",
+                    help="native Embree modes timed in each round, comma-separated: single, single-robust "
+                         "(RTC_SCENE_FLAG_ROBUST, the watertight guarantee ours gives), packet8, ...")
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
     variants = [parse_variant(v) for v in args.variant]
     rc.build_harness()
     results = []
     sets = args.sets.split(",")
+    native_modes = args.native.split(",")
+    modes = [m.removesuffix("-robust") for m in native_modes]
+    if unknown := [m for m in modes if m not in ("single", "packet4", "packet8", "packet16", "stream")]:
+        sys.exit(f"--native: unknown modes {unknown}; the harness's modes are single, packet4, packet8, "
+                 "packet16 and stream, each optionally with -robust")
     if unknown := [s for s in sets if s not in SETS]:
         sys.exit(f"--sets: unknown ray sets {unknown}; the sets are {', '.join(SETS)}")
     cases = []  # (mesh name, mesh file, work folder, ray set, rays file)
@@ -80,12 +89,13 @@ def main() -> None:
             sys.exit(f"{mesh_name} {set_name}: the variants' hits differ")
         hit_fraction = float(np.isfinite(np.load(work / f"out-{variants[0][0]}/t.npy")).mean())
         for threads in [int(t) for t in args.threads.split(",")]:
-            rates = {name: [] for name, _, _ in variants} | {"native-single": []}
+            rates = {name: [] for name, _, _ in variants} | {f"native-{m}": [] for m in native_modes}
             for rnd in range(args.rounds):
                 for name, binary, env in (variants if rnd % 2 == 0 else variants[::-1]):
                     rates[name].append(run(binary, env, mesh, rays, work / f"out-{name}", threads))
-                native = rc.run_native(work / "mesh", rays, work / "native.npy", threads, 3, "single")
-                rates["native-single"].append(native["rays_per_s"] / 1e6)
+                for m in native_modes:
+                    native = rc.run_native(work / "mesh", rays, work / "native.npy", threads, 3, m)
+                    rates[f"native-{m}"].append(native["rays_per_s"] / 1e6)
             best = {k: max(v) for k, v in rates.items()}
             median = {k: statistics.median(v) for k, v in rates.items()}
             first = variants[0][0]
@@ -95,14 +105,16 @@ def main() -> None:
             for name, _, _ in variants[1:]:
                 line.append(f"{name}/{first} {best[name] / best[first]:.3f} / {median[name] / median[first]:.3f}")
             for name, _, _ in variants:
-                line.append(f"{name}/native {best[name] / best['native-single']:.2f}")
+                for m in native_modes:
+                    label = "native" if m == "single" else f"native-{m}"
+                    line.append(f"{name}/{label} {best[name] / best[f'native-{m}']:.2f}")
             print("  ".join(line), flush=True)
             results.append({"mesh": mesh_name, "ray_set": set_name, "threads": threads, "hit_fraction": hit_fraction,
                             "mrays_per_s": rates, "best": best, "median": median})
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({
         "command": "benches/raycast_ab.py " + " ".join(f"--variant {v}" for v in args.variant)
-                   + f" --rounds {args.rounds} --threads {args.threads} --sets {args.sets}",
+                   + f" --rounds {args.rounds} --threads {args.threads} --sets {args.sets} --native {args.native}",
         "variants": [{"name": n, "binary": b, "env": e} for n, b, e in variants],
         "system": rc.system_info(), "results": results}, indent=1))
     print(f"wrote {args.out}")
