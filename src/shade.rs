@@ -258,21 +258,31 @@ pub fn sample_bilinear(tex: &Texture, uv: Vec2, wrap_s: Wrap, wrap_t: Wrap, samp
     let xs = [wrap_index(x0, w, xw), wrap_index(x0 + 1, w, xw)];
     let ys = [wrap_index(y0, h, yw), wrap_index(y0 + 1, h, yw)];
     let weights = [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy];
-    let at = [(xs[0], ys[0]), (xs[1], ys[0]), (xs[0], ys[1]), (xs[1], ys[1])].map(|(x, y)| (y * w + x) as usize);
-    // One storage per texture: the match is outside the four reads.
-    match &tex.texels {
-        Texels::U8(v) => blend(weights, at.map(|i| v[i].map(|c| UNIT_U8[c as usize]))),
-        Texels::F32(v) => blend(weights, at.map(|i| v[i])),
-    }
-}
-
-/// The four texels weighted, in the order the lookup has always summed them.
-#[inline(always)]
-fn blend(weights: [f32; 4], texels: [[f32; 3]; 4]) -> [f32; 3] {
+    let at = [
+        (ys[0] * w + xs[0]) as usize,
+        (ys[0] * w + xs[1]) as usize,
+        (ys[1] * w + xs[0]) as usize,
+        (ys[1] * w + xs[1]) as usize,
+    ];
+    // One storage per texture: the match is outside the four reads, and the reads are plain
+    // loops (array `map`s here were left as calls to `try_map`, 4.5% of a chair bake's samples).
     let mut out = [0.0f32; 3];
-    for (w, t) in weights.into_iter().zip(texels) {
-        for c in 0..3 {
-            out[c] += w * t[c];
+    match &tex.texels {
+        Texels::U8(v) => {
+            for k in 0..4 {
+                let t = v[at[k]];
+                for c in 0..3 {
+                    out[c] += weights[k] * UNIT_U8[t[c] as usize];
+                }
+            }
+        }
+        Texels::F32(v) => {
+            for k in 0..4 {
+                let t = v[at[k]];
+                for c in 0..3 {
+                    out[c] += weights[k] * t[c];
+                }
+            }
         }
     }
     out
