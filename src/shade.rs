@@ -5,7 +5,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::geom::{Vec2, Vec3};
-use crate::mesh::{Mesh, NormalSource, Texels, Texture, Wrap, UNIT_U8};
+use crate::mesh::{Mesh, NormalSource, Texture, Wrap};
 use crate::raycast::Hit;
 
 /// Where texel centres sit in UV space.
@@ -264,25 +264,11 @@ pub fn sample_bilinear(tex: &Texture, uv: Vec2, wrap_s: Wrap, wrap_t: Wrap, samp
         (ys[1] * w + xs[0]) as usize,
         (ys[1] * w + xs[1]) as usize,
     ];
-    // One storage per texture: the match is outside the four reads, and the reads are plain
-    // loops (array `map`s here were left as calls to `try_map`, 4.5% of a chair bake's samples).
     let mut out = [0.0f32; 3];
-    match &tex.texels {
-        Texels::U8(v) => {
-            for k in 0..4 {
-                let t = v[at[k]];
-                for c in 0..3 {
-                    out[c] += weights[k] * UNIT_U8[t[c] as usize];
-                }
-            }
-        }
-        Texels::F32(v) => {
-            for k in 0..4 {
-                let t = v[at[k]];
-                for c in 0..3 {
-                    out[c] += weights[k] * t[c];
-                }
-            }
+    for k in 0..4 {
+        let t = tex.texels.get(at[k]);
+        for c in 0..3 {
+            out[c] += weights[k] * t[c];
         }
     }
     out
@@ -291,6 +277,7 @@ pub fn sample_bilinear(tex: &Texture, uv: Vec2, wrap_s: Wrap, wrap_t: Wrap, samp
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::mesh::Texels;
 
     fn ramp(w: u32, h: u32) -> Texture {
         // Texel (x, y) = (x, y, 0) so bilinear lookups return fractional pixel coordinates.

@@ -98,7 +98,12 @@ impl Texels {
     #[inline]
     pub fn get(&self, i: usize) -> [f32; 3] {
         match self {
-            Texels::U8(v) => v[i].map(|c| UNIT_U8[c as usize]),
+            // Spelled out: an array `map` here can be left as a call to `try_map` in the texture
+            // lookup's loop (4.5% of a chair bake's samples, when the lookup mapped arrays).
+            Texels::U8(v) => {
+                let [r, g, b] = v[i];
+                [UNIT_U8[r as usize], UNIT_U8[g as usize], UNIT_U8[b as usize]]
+            }
             Texels::F32(v) => v[i],
         }
     }
