@@ -257,16 +257,13 @@ pub fn sample_bilinear(tex: &Texture, uv: Vec2, wrap_s: Wrap, wrap_t: Wrap, samp
     let (x0, y0) = (x0 as i64, y0 as i64);
     let xs = [wrap_index(x0, w, xw), wrap_index(x0 + 1, w, xw)];
     let ys = [wrap_index(y0, h, yw), wrap_index(y0 + 1, h, yw)];
-    let weights = [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy];
-    let at = [
-        (ys[0] * w + xs[0]) as usize,
-        (ys[0] * w + xs[1]) as usize,
-        (ys[1] * w + xs[0]) as usize,
-        (ys[1] * w + xs[1]) as usize,
-    ];
     let mut out = [0.0f32; 3];
-    for k in 0..4 {
-        let t = tex.texels.get(at[k]);
+    let weights = [(1.0 - fx) * (1.0 - fy), fx * (1.0 - fy), (1.0 - fx) * fy, fx * fy];
+    for (k, (xi, yi)) in [(xs[0], ys[0]), (xs[1], ys[0]), (xs[0], ys[1]), (xs[1], ys[1])]
+        .into_iter()
+        .enumerate()
+    {
+        let t = tex.texel(xi, yi);
         for c in 0..3 {
             out[c] += weights[k] * t[c];
         }
