@@ -2,14 +2,17 @@
 //! watertight ray/triangle test (Woop, Benthin, Wald, "Watertight Ray/Triangle Intersection",
 //! JCGT 2013), closest hit with triangle id and barycentrics, and the first K hits along a ray.
 //!
-//! obvhs builds the tree (PLOC, reinsertion, optional spatial splits); queries traverse our own
-//! 8-wide layout of it ([`wide`], collapsed for the least SAH cost), four triangles at a time.
+//! A binary tree is built first (by default our own SAH build that counts leaf packs, [`sah`];
+//! the fast presets run obvhs's PLOC and reinsertion; spatial pre-splits by obvhs); queries
+//! traverse our own 8-wide layout of it ([`wide`], collapsed for the least SAH cost), four
+//! triangles at a time.
 //! Exact ties in the closest hit go to the smallest triangle id, so answers do not depend on the
 //! tree. obvhs's own triangle test is not
 //! watertight and its `Triangle::compute_barycentric` is scaled wrongly in 0.4.0 (CRATES.md), so
 //! only [`intersect_watertight`] decides hits.
 
 pub mod pinhole;
+mod sah;
 mod wide;
 
 use std::time::Duration;
@@ -37,15 +40,30 @@ pub struct Hit {
 }
 
 /// BVH build presets, obvhs's names (build time against traversal speed).
+/// How the binary BVH is built before the collapse into 8-wide nodes, from the quickest build
+/// to the slowest. The three fast presets run obvhs's PLOC with its presets' parameters; the
+/// default and the slower ones run [`sah`]'s top-down build, whose splits count leaf packs
+/// (fuller packs: 97% of the lanes on the subdivided bunny against PLOC's 69%, a smaller tree;
+/// 1.06–1.17× the rays per second on meshes of 12k–278k triangles, 1.01–1.03× on the 2k–4k of
+/// the cars, BENCHMARKS.md).
+/// Every preset gives the same hits; only speed differs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum BvhPreset {
+    /// PLOC, smallest search distance, no reinsertion.
     FastestBuild,
+    /// PLOC, smallest search distance, reinsertion of 1% of the nodes.
     VeryFastBuild,
+    /// PLOC, low search distance, reinsertion of 2%.
     FastBuild,
+    /// The pack-counting SAH build, binned (a full sweep on nodes of at most 64 primitives).
     #[default]
     MediumBuild,
+    /// The same over spatial pre-splits of the largest triangles' boxes (obvhs's
+    /// `split_aabbs_preset`).
     SlowBuild,
+    /// The same as `SlowBuild` with a full sweep at every node (exact SAH, about 3× the build
+    /// time of `MediumBuild`).
     VerySlowBuild,
 }
 
@@ -67,6 +85,15 @@ impl BvhPreset {
             BvhPreset::MediumBuild => BvhBuildParams::medium_build(),
             BvhPreset::SlowBuild => BvhBuildParams::slow_build(),
             BvhPreset::VerySlowBuild => BvhBuildParams::very_slow_build(),
+        }
+    }
+
+    /// For the presets built by [`sah`]: the largest node it splits by a full sweep.
+    fn sah_sweep_max(self) -> Option<usize> {
+        match self {
+            BvhPreset::FastestBuild | BvhPreset::VeryFastBuild | BvhPreset::FastBuild => None,
+            BvhPreset::MediumBuild | BvhPreset::SlowBuild => Some(sah::SWEEP_MAX),
+            BvhPreset::VerySlowBuild => Some(usize::MAX),
         }
     }
 
@@ -268,7 +295,7 @@ impl RayCaster {
             })
             .collect();
         let start = std::time::Instant::now();
-        let bvh2 = build_padded_bvh2(&tris, preset.params());
+        let bvh2 = build_padded_bvh2(&tris, preset);
         let corners: Vec<[Vec3A; 3]> = bvh2
             .primitive_indices
             .iter()
@@ -565,13 +592,14 @@ fn insert_distinct_fixed(list: &mut [Hit], len: &mut u8, h: Hit) {
     }
 }
 
-/// obvhs's BVH2 build of `build_cwbvh_from_tris`, except that every primitive box is padded by a
-/// millionth of the scene's extent before the build. A slab test (ours, as obvhs's) rounds like
+/// The preset's BVH2 build (obvhs's PLOC as in its `build_cwbvh_from_tris`, or [`sah`]), every
+/// primitive box padded by a millionth of the scene's extent before the build. A slab test (ours, as obvhs's) rounds like
 /// any float code, so a
 /// ray lying (to rounding) in the plane of a box face can be culled from a box that holds the
 /// triangle it hits on an edge; the padding makes the box test conservative, so only the
 /// watertight triangle test decides. It costs no measurable speed.
-fn build_padded_bvh2(tris: &[Triangle], params: BvhBuildParams) -> Bvh2 {
+fn build_padded_bvh2(tris: &[Triangle], preset: BvhPreset) -> Bvh2 {
+    let params = preset.params();
     let mut scene = BvhAabb::empty();
     for t in tris {
         scene = scene.union(&t.aabb());
@@ -589,6 +617,11 @@ fn build_padded_bvh2(tris: &[Triangle], params: BvhBuildParams) -> Bvh2 {
     for a in &mut aabbs {
         a.min -= pad;
         a.max += pad;
+    }
+    if let Some(sweep_max) = preset.sah_sweep_max() {
+        let mut bvh2 = sah::build(&aabbs, indices, sweep_max);
+        bvh2.uses_spatial_splits = params.pre_split;
+        return bvh2;
     }
     let mut bvh2 = PlocBuilder::with_capacity(aabbs.len()).build(
         params.ploc_search_distance,

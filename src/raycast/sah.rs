@@ -1,0 +1,355 @@
+//! A top-down SAH build of a binary BVH whose split costs count leaf packs rather than
+//! triangles: a side of n triangles costs its box's area times ⌈n / 4⌉, as Embree's builders
+//! count Triangle4 blocks. PLOC (obvhs) merges clusters bottom-up with no notion of the packs
+//! the collapse will cut its subtrees into, and [`super::wide`] filled 69% of the pack lanes
+//! from it on the subdivided bunny; splits that favour multiples of four fill more.
+//!
+//! Large nodes are split by binning their centroids (32 bins an axis, Wald, "On fast
+//! Construction of SAH-based Bounding Volume Hierarchies", 2007); nodes of at most
+//! [`SWEEP_MAX`] primitives by a sweep over the sorted centroids, which tries every split.
+
+use obvhs::aabb::Aabb;
+use obvhs::bvh2::node::Bvh2Node;
+use obvhs::bvh2::Bvh2;
+
+use crate::geom::Vec3A;
+
+/// Triangles a leaf pack holds (the cost's block).
+const BLOCK: usize = super::wide::PACK;
+const BINS: usize = 32;
+/// Nodes of at most this many primitives are split by a full sweep (see [`build`]).
+pub const SWEEP_MAX: usize = 64;
+
+/// Packs a side of `n` primitives fills.
+fn blocks(n: usize) -> f32 {
+    n.div_ceil(BLOCK) as f32
+}
+
+/// Nodes of at least this many primitives split their two subtrees between threads.
+const PARALLEL_MIN: usize = 1 << 14;
+
+/// Builds a BVH2 over `aabbs`, primitive i standing for the caller's `indices[i]` (as
+/// `PlocBuilder::build` takes them). Leaves hold at most four primitives. `sweep_max` is the
+/// largest node split by a full sweep rather than by bins. The tree is the same for any number
+/// of threads.
+pub fn build(aabbs: &[Aabb], indices: Vec<u32>, sweep_max: usize) -> Bvh2 {
+    assert_eq!(aabbs.len(), indices.len(), "one index per box");
+    let n = aabbs.len();
+    if n == 0 {
+        return Bvh2::default();
+    }
+    // Twice the centroids: the sum of the corners, halved nowhere, orders the same.
+    let cent: Vec<Vec3A> = aabbs.iter().map(|a| a.min + a.max).collect();
+    let mut perm: Vec<u32> = (0..n as u32).collect();
+    let b = Build {
+        aabbs,
+        cent: &cent,
+        sweep_max,
+    };
+    let nodes = b.subtree(&mut perm, 0);
+    Bvh2 {
+        nodes,
+        primitive_indices: perm.iter().map(|&p| indices[p as usize]).collect(),
+        ..Default::default()
+    }
+}
+
+struct Build<'a> {
+    aabbs: &'a [Aabb],
+    /// Each primitive's box centre, doubled.
+    cent: &'a [Vec3A],
+    sweep_max: usize,
+}
+
+impl Build<'_> {
+    /// The box of the primitives `range` and the box of their centroids.
+    fn bounds(&self, range: &[u32]) -> (Aabb, Aabb) {
+        let mut bounds = Aabb::empty();
+        let mut cbounds = Aabb::empty();
+        for &p in range {
+            bounds = bounds.union(&self.aabbs[p as usize]);
+            cbounds.extend(self.cent[p as usize]);
+        }
+        (bounds, cbounds)
+    }
+
+    /// Where to split `range` (more than [`BLOCK`] primitives), reordering it so that the
+    /// first side comes first: the first side's length.
+    fn split(&self, range: &mut [u32], cbounds: &Aabb, scratch: &mut Vec<f32>) -> usize {
+        let count = range.len();
+        let k = if count <= self.sweep_max {
+            sweep(self.aabbs, self.cent, range, scratch)
+        } else {
+            binned(self.aabbs, self.cent, range, cbounds)
+        };
+        // No split found (every centroid in one place): halve by count, the first half a
+        // multiple of the pack.
+        k.unwrap_or_else(|| (count / 2).next_multiple_of(BLOCK).min(count - 1))
+    }
+
+    /// The subtree over `perm`, which holds the primitives at `offset..` of the final order:
+    /// its root first, child indices relative to the returned list. A large node builds its
+    /// two subtrees in parallel and places them after it, each subtree's root first.
+    fn subtree(&self, perm: &mut [u32], offset: usize) -> Vec<Bvh2Node> {
+        if perm.len() < PARALLEL_MIN {
+            return self.serial(perm, offset);
+        }
+        let (bounds, cbounds) = self.bounds(perm);
+        let k = self.split(perm, &cbounds, &mut Vec::new());
+        let (l, r) = perm.split_at_mut(k);
+        let (a, b) = rayon::join(|| self.subtree(l, offset), || self.subtree(r, offset + k));
+        // Root, the two subtree roots, then the rest of each subtree in its own order.
+        let mut nodes = Vec::with_capacity(1 + a.len() + b.len());
+        nodes.push(Bvh2Node::new(bounds, 0, 1));
+        let (na, nb) = (a.len() as u32, b.len() as u32);
+        let place_a = |i: u32| if i == 0 { 1 } else { i + 2 };
+        let place_b = |i: u32| if i == 0 { 2 } else { i + na + 1 };
+        nodes.push(relocated(a[0], place_a));
+        nodes.push(relocated(b[0], place_b));
+        nodes.extend(a[1..].iter().map(|&n| relocated(n, place_a)));
+        nodes.extend(b[1..].iter().map(|&n| relocated(n, place_b)));
+        debug_assert_eq!(nodes.len() as u32, 1 + na + nb);
+        nodes
+    }
+
+    /// [`Self::subtree`] on one thread: children allocated in pairs, depth first.
+    fn serial(&self, perm: &mut [u32], offset: usize) -> Vec<Bvh2Node> {
+        let mut nodes = vec![Bvh2Node::default()];
+        let mut stack = vec![(0usize, 0usize, perm.len())];
+        let mut scratch = Vec::new();
+        while let Some((at, start, end)) = stack.pop() {
+            let range = &mut perm[start..end];
+            let (bounds, cbounds) = self.bounds(range);
+            let count = end - start;
+            if count <= BLOCK {
+                nodes[at] = Bvh2Node::new(bounds, count as u32, (offset + start) as u32);
+                continue;
+            }
+            let k = self.split(range, &cbounds, &mut scratch);
+            let left = nodes.len();
+            nodes.push(Bvh2Node::default());
+            nodes.push(Bvh2Node::default());
+            nodes[at] = Bvh2Node::new(bounds, 0, left as u32);
+            // The right child is popped after the left's subtree, so the left's nodes come
+            // first.
+            stack.push((left + 1, start + k, end));
+            stack.push((left, start, start + k));
+        }
+        nodes
+    }
+}
+
+/// `node` with its children's index moved by `place` (a leaf's primitive index stays).
+fn relocated(mut node: Bvh2Node, place: impl Fn(u32) -> u32) -> Bvh2Node {
+    if !node.is_leaf() {
+        node.first_index = place(node.first_index);
+    }
+    node
+}
+
+/// The SAH-best split of `range` over every position along every axis: sorts `range` by the
+/// winning axis and returns the left side's length, or `None` if no split beats none.
+fn sweep(aabbs: &[Aabb], cent: &[Vec3A], range: &mut [u32], scratch: &mut Vec<f32>) -> Option<usize> {
+    let n = range.len();
+    let mut best: Option<(f32, usize, usize)> = None;
+    for axis in 0..3 {
+        range.sort_unstable_by(|&a, &b| {
+            cent[a as usize][axis]
+                .total_cmp(&cent[b as usize][axis])
+                .then(a.cmp(&b))
+        });
+        // scratch[i]: the half area of primitives i.. (the right side starting at i).
+        scratch.clear();
+        scratch.resize(n, 0.0);
+        let mut right = Aabb::empty();
+        for i in (1..n).rev() {
+            right = right.union(&aabbs[range[i] as usize]);
+            scratch[i] = right.half_area();
+        }
+        let mut left = Aabb::empty();
+        for i in 1..n {
+            left = left.union(&aabbs[range[i - 1] as usize]);
+            let cost = left.half_area() * blocks(i) + scratch[i] * blocks(n - i);
+            if best.is_none_or(|(c, _, _)| cost < c) {
+                best = Some((cost, axis, i));
+            }
+        }
+    }
+    let (_, axis, k) = best?;
+    if axis != 2 {
+        range.sort_unstable_by(|&a, &b| {
+            cent[a as usize][axis]
+                .total_cmp(&cent[b as usize][axis])
+                .then(a.cmp(&b))
+        });
+    }
+    Some(k)
+}
+
+/// The SAH-best split of `range` between [`BINS`] bins of its centroids along each axis:
+/// partitions `range` and returns the left side's length, or `None` if every centroid falls in
+/// one bin.
+fn binned(aabbs: &[Aabb], cent: &[Vec3A], range: &mut [u32], cbounds: &Aabb) -> Option<usize> {
+    let extent = cbounds.max - cbounds.min;
+    let mut best: Option<(f32, usize, usize)> = None;
+    let bin_of = |p: u32, axis: usize| -> usize {
+        let scale = BINS as f32 / extent[axis];
+        (((cent[p as usize][axis] - cbounds.min[axis]) * scale) as usize).min(BINS - 1)
+    };
+    for axis in 0..3 {
+        if !(extent[axis] > 0.0) {
+            continue;
+        }
+        let mut count = [0usize; BINS];
+        let mut boxes = [Aabb::empty(); BINS];
+        for &p in range.iter() {
+            let b = bin_of(p, axis);
+            count[b] += 1;
+            boxes[b] = boxes[b].union(&aabbs[p as usize]);
+        }
+        let mut right_area = [0f32; BINS];
+        let mut right_count = [0usize; BINS];
+        let (mut rb, mut rc) = (Aabb::empty(), 0);
+        for b in (1..BINS).rev() {
+            rb = rb.union(&boxes[b]);
+            rc += count[b];
+            right_area[b] = rb.half_area();
+            right_count[b] = rc;
+        }
+        let (mut lb, mut lc) = (Aabb::empty(), 0);
+        for b in 1..BINS {
+            lb = lb.union(&boxes[b - 1]);
+            lc += count[b - 1];
+            if lc == 0 || right_count[b] == 0 {
+                continue;
+            }
+            let cost = lb.half_area() * blocks(lc) + right_area[b] * blocks(right_count[b]);
+            if best.is_none_or(|(c, _, _)| cost < c) {
+                best = Some((cost, axis, b));
+            }
+        }
+    }
+    let (_, axis, split) = best?;
+    // Partition: bins below `split` to the front.
+    let mut i = 0;
+    let mut j = range.len();
+    while i < j {
+        if bin_of(range[i], axis) < split {
+            i += 1;
+        } else {
+            j -= 1;
+            range.swap(i, j);
+        }
+    }
+    Some(i)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every primitive in exactly one leaf, leaves of at most four, every box holding its
+    /// children's, and children stored in pairs after their parent.
+    fn check(bvh: &Bvh2, aabbs: &[Aabb], indices: &[u32]) {
+        let position: std::collections::HashMap<u32, usize> =
+            indices.iter().enumerate().map(|(p, &id)| (id, p)).collect();
+        let mut seen = vec![0u32; aabbs.len()];
+        let mut stack = vec![0usize];
+        while let Some(n) = stack.pop() {
+            let node = &bvh.nodes[n];
+            if node.is_leaf() {
+                assert!(node.prim_count as usize <= BLOCK);
+                for i in node.first_index..node.first_index + node.prim_count {
+                    let id = bvh.primitive_indices[i as usize];
+                    let p = position[&id];
+                    seen[p] += 1;
+                    let a = &aabbs[p];
+                    assert!(node.aabb().min.cmple(a.min).all() && node.aabb().max.cmpge(a.max).all());
+                }
+            } else {
+                let c = node.first_index as usize;
+                assert!(c > n);
+                for k in [c, c + 1] {
+                    let b = bvh.nodes[k].aabb();
+                    assert!(node.aabb().min.cmple(b.min).all() && node.aabb().max.cmpge(b.max).all());
+                    stack.push(k);
+                }
+            }
+        }
+        assert!(seen.iter().all(|&s| s == 1), "each primitive once");
+    }
+
+    #[test]
+    fn every_primitive_lands_in_one_small_leaf() {
+        let mut next = super::super::tests::draws(5);
+        let mut unit = || (next() >> 40) as f32 / (1u64 << 24) as f32;
+        for n in [1usize, 2, 4, 5, 9, 63, 64, 65, 1000, 5000] {
+            let aabbs: Vec<Aabb> = (0..n)
+                .map(|_| {
+                    let c = Vec3A::new(unit(), unit(), unit()) * 10.0;
+                    let h = Vec3A::new(unit(), unit(), unit()) * 0.3;
+                    Aabb::new(c - h, c + h)
+                })
+                .collect();
+            let indices: Vec<u32> = (0..n as u32).map(|i| i * 3 + 7).collect();
+            let bvh = build(&aabbs, indices.clone(), SWEEP_MAX);
+            check(&bvh, &aabbs, &indices);
+        }
+    }
+
+    #[test]
+    fn a_large_build_is_the_same_on_one_thread_and_on_two() {
+        // Large enough for two levels of parallel subtrees, which are placed after their root.
+        let mut next = super::super::tests::draws(9);
+        let mut unit = || (next() >> 40) as f32 / (1u64 << 24) as f32;
+        let n = 5 * PARALLEL_MIN;
+        let aabbs: Vec<Aabb> = (0..n)
+            .map(|_| {
+                let c = Vec3A::new(unit(), unit(), unit()) * 10.0;
+                let h = Vec3A::new(unit(), unit(), unit()) * 0.05;
+                Aabb::new(c - h, c + h)
+            })
+            .collect();
+        let indices: Vec<u32> = (0..n as u32).rev().collect();
+        let on = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| build(&aabbs, indices.clone(), SWEEP_MAX))
+        };
+        let (one, two) = (on(1), on(2));
+        check(&two, &aabbs, &indices);
+        let key = |b: &Bvh2| -> Vec<_> {
+            b.nodes
+                .iter()
+                .map(|n| {
+                    (
+                        n.aabb().min.to_array(),
+                        n.aabb().max.to_array(),
+                        n.prim_count,
+                        n.first_index,
+                    )
+                })
+                .collect()
+        };
+        assert_eq!(key(&one), key(&two));
+        assert_eq!(one.primitive_indices, two.primitive_indices);
+        // Splits that count packs fill them: nearly every leaf holds four.
+        let leaves: Vec<u32> = two.nodes.iter().filter(|n| n.is_leaf()).map(|n| n.prim_count).collect();
+        let full = leaves.iter().filter(|&&c| c == 4).count();
+        assert!(
+            full as f64 > 0.8 * leaves.len() as f64,
+            "{full} of {} leaves full",
+            leaves.len()
+        );
+    }
+
+    #[test]
+    fn coincident_centroids_still_split() {
+        // Boxes around one point: no axis separates their centroids.
+        let aabbs: Vec<Aabb> = (0..200)
+            .map(|i| Aabb::new(Vec3A::splat(-1.0 - i as f32), Vec3A::splat(1.0 + i as f32)))
+            .collect();
+        let indices: Vec<u32> = (0..200).collect();
+        let bvh = build(&aabbs, indices.clone(), SWEEP_MAX);
+        check(&bvh, &aabbs, &indices);
+    }
+}
