@@ -1,5 +1,5 @@
-//! The BVH that queries traverse: obvhs's binary BVH (PLOC build, reinsertion, optional spatial
-//! splits) collapsed into 8-wide nodes whose child boxes are stored plane by plane, so that one
+//! The BVH that queries traverse: a binary BVH (by default [`super::sah`]'s build, obvhs's PLOC
+//! for the fast presets) collapsed into 8-wide nodes whose child boxes are stored plane by plane, so that one
 //! ray tests all eight boxes of a node in a handful of SIMD instructions, with leaves of up to
 //! four triangles stored corner by corner, so that one ray meets all four in one pass of the
 //! watertight test (Embree's BVH8 + Triangle4 layout).
@@ -624,8 +624,9 @@ impl Builder<'_> {
         }
     }
 
-    /// A leaf code for `prims`; a BVH2 leaf too big for one code (never made by obvhs's PLOC,
-    /// which puts one primitive in each leaf) gets a node of leaves under the same box.
+    /// A leaf code for `prims`; a BVH2 leaf too big for one code (never made by either build:
+    /// PLOC puts one primitive in each leaf, [`super::sah`] at most four) gets a node of leaves
+    /// under the same box.
     fn leaf(&mut self, prims: &[u32], depth: &mut usize) -> u32 {
         if prims.len() <= MAX_PACKS * PACK {
             let first = self.w.packs.len();
@@ -831,7 +832,7 @@ mod tests {
 
     #[test]
     fn a_leaf_too_big_for_one_code_becomes_a_node_of_leaves() {
-        // obvhs's PLOC puts one primitive in each leaf, so `RayCaster::build` never reaches this
+        // Neither BVH2 build makes leaves this big, so `RayCaster::build` never reaches this
         // path: a BVH2 whose root is a single leaf of 100 triangles, more than one leaf code
         // holds (8 packs of 4). Every triangle must still be found, each by the ray aimed at it.
         let n = 100u32;
