@@ -62,7 +62,7 @@ pub enum BvhPreset {
     /// The same over spatial pre-splits of the largest triangles' boxes (obvhs's
     /// `split_aabbs_preset`).
     SlowBuild,
-    /// The same as `SlowBuild` with a full sweep at every node (exact SAH, about 3× the build
+    /// The same as `SlowBuild` with a full sweep at every node (exact SAH, 2.4–3.5× the build
     /// time of `MediumBuild`).
     VerySlowBuild,
 }

@@ -27,12 +27,21 @@ fn blocks(n: usize) -> f32 {
 
 /// Nodes of at least this many primitives split their two subtrees between threads.
 const PARALLEL_MIN: usize = 1 << 14;
+/// Levels of parallel subtrees at most: below, [`Build::serial`] (no recursion) takes over, so
+/// that a chain of lopsided splits (a few huge triangles split off one by one) cannot overflow
+/// a thread's stack. A balanced tree needs about log2(n / `PARALLEL_MIN`) levels.
+const PARALLEL_DEPTH: u32 = 32;
 
 /// Builds a BVH2 over `aabbs`, primitive i standing for the caller's `indices[i]` (as
 /// `PlocBuilder::build` takes them). Leaves hold at most four primitives. `sweep_max` is the
 /// largest node split by a full sweep rather than by bins. The tree is the same for any number
 /// of threads.
 pub fn build(aabbs: &[Aabb], indices: Vec<u32>, sweep_max: usize) -> Bvh2 {
+    build_with(aabbs, indices, sweep_max, PARALLEL_DEPTH)
+}
+
+/// [`build`] with parallel subtrees down to `parallel_depth` levels at most.
+fn build_with(aabbs: &[Aabb], indices: Vec<u32>, sweep_max: usize, parallel_depth: u32) -> Bvh2 {
     assert_eq!(aabbs.len(), indices.len(), "one index per box");
     let n = aabbs.len();
     if n == 0 {
@@ -45,8 +54,9 @@ pub fn build(aabbs: &[Aabb], indices: Vec<u32>, sweep_max: usize) -> Bvh2 {
         aabbs,
         cent: &cent,
         sweep_max,
+        parallel_depth,
     };
-    let nodes = b.subtree(&mut perm, 0);
+    let nodes = b.subtree(&mut perm, 0, 0);
     Bvh2 {
         nodes,
         primitive_indices: perm.iter().map(|&p| indices[p as usize]).collect(),
@@ -59,6 +69,8 @@ struct Build<'a> {
     /// Each primitive's box centre, doubled.
     cent: &'a [Vec3A],
     sweep_max: usize,
+    /// See [`PARALLEL_DEPTH`].
+    parallel_depth: u32,
 }
 
 impl Build<'_> {
@@ -87,17 +99,21 @@ impl Build<'_> {
         k.unwrap_or_else(|| (count / 2).next_multiple_of(BLOCK).min(count - 1))
     }
 
-    /// The subtree over `perm`, which holds the primitives at `offset..` of the final order:
-    /// its root first, child indices relative to the returned list. A large node builds its
-    /// two subtrees in parallel and places them after it, each subtree's root first.
-    fn subtree(&self, perm: &mut [u32], offset: usize) -> Vec<Bvh2Node> {
-        if perm.len() < PARALLEL_MIN {
+    /// The subtree over `perm`, which holds the primitives at `offset..` of the final order,
+    /// `depth` levels below the root: its root first, child indices relative to the returned
+    /// list. A large node builds its two subtrees in parallel and places them after it, each
+    /// subtree's root first.
+    fn subtree(&self, perm: &mut [u32], offset: usize, depth: u32) -> Vec<Bvh2Node> {
+        if perm.len() < PARALLEL_MIN || depth >= self.parallel_depth {
             return self.serial(perm, offset);
         }
         let (bounds, cbounds) = self.bounds(perm);
         let k = self.split(perm, &cbounds, &mut Vec::new());
         let (l, r) = perm.split_at_mut(k);
-        let (a, b) = rayon::join(|| self.subtree(l, offset), || self.subtree(r, offset + k));
+        let (a, b) = rayon::join(
+            || self.subtree(l, offset, depth + 1),
+            || self.subtree(r, offset + k, depth + 1),
+        );
         // Root, the two subtree roots, then the rest of each subtree in its own order.
         let mut nodes = Vec::with_capacity(1 + a.len() + b.len());
         nodes.push(Bvh2Node::new(bounds, 0, 1));
@@ -340,6 +356,52 @@ mod tests {
             "{full} of {} leaves full",
             leaves.len()
         );
+    }
+
+    /// The tree node by node, depth first, without the node indices (which depend on where the
+    /// parallel build placed each subtree).
+    fn canonical(bvh: &Bvh2) -> Vec<([f32; 3], [f32; 3], Vec<u32>)> {
+        let mut out = Vec::new();
+        let mut stack = vec![0usize];
+        while let Some(n) = stack.pop() {
+            let node = &bvh.nodes[n];
+            let prims = if node.is_leaf() {
+                bvh.primitive_indices[node.first_index as usize..(node.first_index + node.prim_count) as usize].to_vec()
+            } else {
+                stack.extend([node.first_index as usize + 1, node.first_index as usize]);
+                Vec::new()
+            };
+            out.push((node.aabb().min.to_array(), node.aabb().max.to_array(), prims));
+        }
+        out
+    }
+
+    #[test]
+    fn the_tree_is_the_same_however_deep_the_parallel_levels_go() {
+        // Below `PARALLEL_DEPTH` levels the build goes on serially (a guard against a chain of
+        // lopsided splits); the tree must not change with where that happens. Outliers ever
+        // farther along x make the top splits lopsided: each peels a few off.
+        let mut next = super::super::tests::draws(3);
+        let mut unit = || (next() >> 40) as f32 / (1u64 << 24) as f32;
+        let mut aabbs: Vec<Aabb> = (0..3 * PARALLEL_MIN)
+            .map(|_| {
+                let c = Vec3A::new(unit(), unit(), unit());
+                Aabb::new(c - 0.001, c + 0.001)
+            })
+            .collect();
+        for i in 0..48 {
+            let c = Vec3A::new(4f32.powi(i + 1), 0.5, 0.5);
+            aabbs.push(Aabb::new(c - 0.001, c + 0.001));
+        }
+        let indices: Vec<u32> = (0..aabbs.len() as u32).collect();
+        let full = build(&aabbs, indices.clone(), SWEEP_MAX);
+        check(&full, &aabbs, &indices);
+        let want = canonical(&full);
+        for depth in [0, 1, 3] {
+            let capped = build_with(&aabbs, indices.clone(), SWEEP_MAX, depth);
+            check(&capped, &aabbs, &indices);
+            assert!(canonical(&capped) == want, "parallel depth {depth}");
+        }
     }
 
     #[test]
