@@ -39,9 +39,8 @@ pub struct Hit {
     pub v: f32,
 }
 
-/// BVH build presets, obvhs's names (build time against traversal speed).
-/// How the binary BVH is built before the collapse into 8-wide nodes, from the quickest build
-/// to the slowest. The three fast presets run obvhs's PLOC with its presets' parameters; the
+/// BVH build presets, with obvhs's names: how the binary BVH is built before the collapse into
+/// 8-wide nodes, from the quickest build to the slowest (build time against traversal speed). The three fast presets run obvhs's PLOC with its presets' parameters; the
 /// default and the slower ones run [`sah`]'s top-down build, whose splits count leaf packs
 /// (fuller packs: 97% of the lanes on the subdivided bunny against PLOC's 69%, a smaller tree;
 /// 1.06–1.17× the rays per second on meshes of 12k–278k triangles, 1.01–1.03× on the 2k–4k of
@@ -62,8 +61,8 @@ pub enum BvhPreset {
     /// The same over spatial pre-splits of the largest triangles' boxes (obvhs's
     /// `split_aabbs_preset`).
     SlowBuild,
-    /// The same as `SlowBuild` with a full sweep at every node (exact SAH, 2.4–3.5× the build
-    /// time of `MediumBuild`).
+    /// The same as `SlowBuild` with a full sweep at every node rather than bins (2.4–3.5× the
+    /// build time of `MediumBuild` at 2 threads, and no faster to trace in BENCHMARKS.md).
     VerySlowBuild,
 }
 
@@ -593,11 +592,11 @@ fn insert_distinct_fixed(list: &mut [Hit], len: &mut u8, h: Hit) {
 }
 
 /// The preset's BVH2 build (obvhs's PLOC as in its `build_cwbvh_from_tris`, or [`sah`]), every
-/// primitive box padded by a millionth of the scene's extent before the build. A slab test (ours, as obvhs's) rounds like
-/// any float code, so a
-/// ray lying (to rounding) in the plane of a box face can be culled from a box that holds the
-/// triangle it hits on an edge; the padding makes the box test conservative, so only the
-/// watertight triangle test decides. It costs no measurable speed.
+/// primitive box padded by a millionth of the scene's extent before the build. A slab test
+/// (ours, as obvhs's) rounds like any float code, so a ray lying (to rounding) in the plane of a
+/// box face can be culled from a box that holds the triangle it hits on an edge; the padding
+/// makes the box test conservative, so only the watertight triangle test decides. It costs no
+/// measurable speed.
 fn build_padded_bvh2(tris: &[Triangle], preset: BvhPreset) -> Bvh2 {
     let params = preset.params();
     let mut scene = BvhAabb::empty();

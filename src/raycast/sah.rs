@@ -1,16 +1,18 @@
 //! A top-down SAH build of a binary BVH whose split costs count leaf packs rather than
 //! triangles: a side of n triangles costs its box's area times ⌈n / 4⌉, as Embree's builders
-//! count Triangle4 blocks. PLOC (obvhs) merges clusters bottom-up with no notion of the packs
-//! the collapse will cut its subtrees into, and [`super::wide`] filled 69% of the pack lanes
-//! from it on the subdivided bunny; splits that favour multiples of four fill more.
+//! count Triangle4 blocks (`BinInfoT::best` in Embree's `kernels/builders/heuristic_binning.h`
+//! rounds each side's count up by its `blocks_shift`). PLOC (obvhs) merges clusters bottom-up
+//! with no notion of the packs the collapse will cut its subtrees into, and [`super::wide`]
+//! filled 69% of the pack lanes from it on the subdivided bunny; splits that favour multiples
+//! of four fill 97%.
 //!
-//! Large nodes are split by binning their centroids (32 bins an axis, Wald, "On fast
+//! Large nodes are split by binning their centroids (32 bins per axis, Wald, "On fast
 //! Construction of SAH-based Bounding Volume Hierarchies", 2007); nodes of at most
 //! [`SWEEP_MAX`] primitives by a sweep over the sorted centroids, which tries every split.
 
 use obvhs::aabb::Aabb;
 use obvhs::bvh2::node::Bvh2Node;
-use obvhs::bvh2::Bvh2;
+use obvhs::bvh2::{Bvh2, DEFAULT_MAX_STACK_DEPTH};
 
 use crate::geom::Vec3A;
 
@@ -56,10 +58,12 @@ fn build_with(aabbs: &[Aabb], indices: Vec<u32>, sweep_max: usize, parallel_dept
         sweep_max,
         parallel_depth,
     };
-    let nodes = b.subtree(&mut perm, 0, 0);
+    let (nodes, levels) = b.subtree(&mut perm, 0, 0);
     Bvh2 {
         nodes,
         primitive_indices: perm.iter().map(|&p| indices[p as usize]).collect(),
+        // As obvhs's PLOC sets it, for its own traversals' stacks.
+        max_depth: DEFAULT_MAX_STACK_DEPTH.max(levels + 1),
         ..Default::default()
     }
 }
@@ -87,30 +91,30 @@ impl Build<'_> {
 
     /// Where to split `range` (more than [`BLOCK`] primitives), reordering it so that the
     /// first side comes first: the first side's length.
-    fn split(&self, range: &mut [u32], cbounds: &Aabb, scratch: &mut Vec<f32>) -> usize {
+    fn split(&self, range: &mut [u32], cbounds: &Aabb, scratch: &mut Scratch) -> usize {
         let count = range.len();
         let k = if count <= self.sweep_max {
-            sweep(self.aabbs, self.cent, range, scratch)
+            sweep(self.aabbs, self.cent, range, cbounds, scratch)
         } else {
             binned(self.aabbs, self.cent, range, cbounds)
         };
-        // No split found (every centroid in one place): halve by count, the first half a
-        // multiple of the pack.
+        // No split to be had by position (every centroid in one place, or no cost finite):
+        // halve by count, the first half a multiple of the pack.
         k.unwrap_or_else(|| (count / 2).next_multiple_of(BLOCK).min(count - 1))
     }
 
     /// The subtree over `perm`, which holds the primitives at `offset..` of the final order,
     /// `depth` levels below the root: its root first, child indices relative to the returned
-    /// list. A large node builds its two subtrees in parallel and places them after it, each
-    /// subtree's root first.
-    fn subtree(&self, perm: &mut [u32], offset: usize, depth: u32) -> Vec<Bvh2Node> {
+    /// list, and its levels below the root. A large node builds its two subtrees in parallel and
+    /// places them after it, each subtree's root first.
+    fn subtree(&self, perm: &mut [u32], offset: usize, depth: u32) -> (Vec<Bvh2Node>, usize) {
         if perm.len() < PARALLEL_MIN || depth >= self.parallel_depth {
             return self.serial(perm, offset);
         }
         let (bounds, cbounds) = self.bounds(perm);
-        let k = self.split(perm, &cbounds, &mut Vec::new());
+        let k = self.split(perm, &cbounds, &mut Scratch::default());
         let (l, r) = perm.split_at_mut(k);
-        let (a, b) = rayon::join(
+        let ((a, levels_a), (b, levels_b)) = rayon::join(
             || self.subtree(l, offset, depth + 1),
             || self.subtree(r, offset + k, depth + 1),
         );
@@ -118,22 +122,31 @@ impl Build<'_> {
         let mut nodes = Vec::with_capacity(1 + a.len() + b.len());
         nodes.push(Bvh2Node::new(bounds, 0, 1));
         let (na, nb) = (a.len() as u32, b.len() as u32);
-        let place_a = |i: u32| if i == 0 { 1 } else { i + 2 };
-        let place_b = |i: u32| if i == 0 { 2 } else { i + na + 1 };
+        // Where node i ≥ 1 of each subtree lands (no inner node points at a subtree's root).
+        let place_a = |i: u32| {
+            debug_assert!(i > 0);
+            i + 2
+        };
+        let place_b = |i: u32| {
+            debug_assert!(i > 0);
+            i + na + 1
+        };
         nodes.push(relocated(a[0], place_a));
         nodes.push(relocated(b[0], place_b));
         nodes.extend(a[1..].iter().map(|&n| relocated(n, place_a)));
         nodes.extend(b[1..].iter().map(|&n| relocated(n, place_b)));
         debug_assert_eq!(nodes.len() as u32, 1 + na + nb);
-        nodes
+        (nodes, 1 + levels_a.max(levels_b))
     }
 
     /// [`Self::subtree`] on one thread: children allocated in pairs, depth first.
-    fn serial(&self, perm: &mut [u32], offset: usize) -> Vec<Bvh2Node> {
+    fn serial(&self, perm: &mut [u32], offset: usize) -> (Vec<Bvh2Node>, usize) {
         let mut nodes = vec![Bvh2Node::default()];
-        let mut stack = vec![(0usize, 0usize, perm.len())];
-        let mut scratch = Vec::new();
-        while let Some((at, start, end)) = stack.pop() {
+        let mut stack = vec![(0usize, 0usize, perm.len(), 0usize)];
+        let mut scratch = Scratch::default();
+        let mut levels = 0;
+        while let Some((at, start, end, level)) = stack.pop() {
+            levels = levels.max(level);
             let range = &mut perm[start..end];
             let (bounds, cbounds) = self.bounds(range);
             let count = end - start;
@@ -148,10 +161,10 @@ impl Build<'_> {
             nodes[at] = Bvh2Node::new(bounds, 0, left as u32);
             // The right child is popped after the left's subtree, so the left's nodes come
             // first.
-            stack.push((left + 1, start + k, end));
-            stack.push((left, start, start + k));
+            stack.push((left + 1, start + k, end, level + 1));
+            stack.push((left, start, start + k, level + 1));
         }
-        nodes
+        (nodes, levels)
     }
 }
 
@@ -163,66 +176,116 @@ fn relocated(mut node: Bvh2Node, place: impl Fn(u32) -> u32) -> Bvh2Node {
     node
 }
 
-/// The SAH-best split of `range` over every position along every axis: sorts `range` by the
-/// winning axis and returns the left side's length, or `None` if no split beats none.
-fn sweep(aabbs: &[Aabb], cent: &[Vec3A], range: &mut [u32], scratch: &mut Vec<f32>) -> Option<usize> {
+/// Whether split `a` (cost, then how far its first side is from half) beats `b`: on equal
+/// costs the more even split wins, so that boxes alike (a fan of large triangles, say) are
+/// halved rather than peeled off a few at a time into a deep chain.
+fn better(a: (f32, usize), b: Option<(f32, usize)>) -> bool {
+    b.is_none_or(|b| a.0 < b.0 || (a.0 == b.0 && a.1 < b.1))
+}
+
+/// How far a first side of `k` of `n` is from half (in doubled units).
+fn imbalance(k: usize, n: usize) -> usize {
+    (2 * k).abs_diff(n)
+}
+
+/// A centroid coordinate as a key whose unsigned order is `f32::total_cmp`'s.
+fn ordered(x: f32) -> u32 {
+    let b = x.to_bits();
+    if b >> 31 == 1 {
+        !b
+    } else {
+        b | 1 << 31
+    }
+}
+
+/// Reused buffers of [`sweep`].
+#[derive(Default)]
+struct Scratch {
+    keys: Vec<u64>,
+    /// The range sorted along each axis.
+    order: [Vec<u32>; 3],
+    /// Half area of the right side starting at each position.
+    right: Vec<f32>,
+}
+
+/// The SAH-best split of `range` over every position along every axis on which the centroids
+/// differ: sorts `range` along the winning axis (by centroid, then index) and returns the
+/// left side's length, or `None` if the centroids are all in one place or no split has a finite
+/// cost.
+fn sweep(aabbs: &[Aabb], cent: &[Vec3A], range: &mut [u32], cbounds: &Aabb, s: &mut Scratch) -> Option<usize> {
     let n = range.len();
-    let mut best: Option<(f32, usize, usize)> = None;
+    let extent = cbounds.max - cbounds.min;
+    let mut best: Option<(f32, usize)> = None;
+    let mut best_at = (0, 0);
     for axis in 0..3 {
-        range.sort_unstable_by(|&a, &b| {
-            cent[a as usize][axis]
-                .total_cmp(&cent[b as usize][axis])
-                .then(a.cmp(&b))
-        });
-        // scratch[i]: the half area of primitives i.. (the right side starting at i).
-        scratch.clear();
-        scratch.resize(n, 0.0);
+        if !(extent[axis] > 0.0) {
+            continue;
+        }
+        // One sort of packed keys rather than of indices compared through the centroids.
+        s.keys.clear();
+        s.keys.extend(
+            range
+                .iter()
+                .map(|&p| (ordered(cent[p as usize][axis]) as u64) << 32 | p as u64),
+        );
+        s.keys.sort_unstable();
+        let order = &mut s.order[axis];
+        order.clear();
+        order.extend(s.keys.iter().map(|&k| k as u32));
+        s.right.clear();
+        s.right.resize(n, 0.0);
         let mut right = Aabb::empty();
         for i in (1..n).rev() {
-            right = right.union(&aabbs[range[i] as usize]);
-            scratch[i] = right.half_area();
+            right = right.union(&aabbs[order[i] as usize]);
+            s.right[i] = right.half_area();
         }
         let mut left = Aabb::empty();
         for i in 1..n {
-            left = left.union(&aabbs[range[i - 1] as usize]);
-            let cost = left.half_area() * blocks(i) + scratch[i] * blocks(n - i);
-            if best.is_none_or(|(c, _, _)| cost < c) {
-                best = Some((cost, axis, i));
+            left = left.union(&aabbs[order[i - 1] as usize]);
+            let cost = (
+                left.half_area() * blocks(i) + s.right[i] * blocks(n - i),
+                imbalance(i, n),
+            );
+            if better(cost, best) {
+                best = Some(cost);
+                best_at = (axis, i);
             }
         }
     }
-    let (_, axis, k) = best?;
-    if axis != 2 {
-        range.sort_unstable_by(|&a, &b| {
-            cent[a as usize][axis]
-                .total_cmp(&cent[b as usize][axis])
-                .then(a.cmp(&b))
-        });
+    if !best?.0.is_finite() {
+        return None;
     }
+    let (axis, k) = best_at;
+    range.copy_from_slice(&s.order[axis]);
     Some(k)
 }
 
 /// The SAH-best split of `range` between [`BINS`] bins of its centroids along each axis:
 /// partitions `range` and returns the left side's length, or `None` if every centroid falls in
-/// one bin.
+/// one bin or no split has a finite cost.
 fn binned(aabbs: &[Aabb], cent: &[Vec3A], range: &mut [u32], cbounds: &Aabb) -> Option<usize> {
     let extent = cbounds.max - cbounds.min;
-    let mut best: Option<(f32, usize, usize)> = None;
+    let scale: [f32; 3] = std::array::from_fn(|a| BINS as f32 / extent[a]);
+    let live: [bool; 3] = std::array::from_fn(|a| extent[a] > 0.0);
     let bin_of = |p: u32, axis: usize| -> usize {
-        let scale = BINS as f32 / extent[axis];
-        (((cent[p as usize][axis] - cbounds.min[axis]) * scale) as usize).min(BINS - 1)
+        (((cent[p as usize][axis] - cbounds.min[axis]) * scale[axis]) as usize).min(BINS - 1)
     };
-    for axis in 0..3 {
-        if !(extent[axis] > 0.0) {
-            continue;
-        }
-        let mut count = [0usize; BINS];
-        let mut boxes = [Aabb::empty(); BINS];
-        for &p in range.iter() {
+    // All three axes in one pass over the boxes.
+    let mut count = [[0usize; BINS]; 3];
+    let mut boxes = [[Aabb::empty(); BINS]; 3];
+    for &p in range.iter() {
+        let a = &aabbs[p as usize];
+        for axis in (0..3).filter(|&axis| live[axis]) {
             let b = bin_of(p, axis);
-            count[b] += 1;
-            boxes[b] = boxes[b].union(&aabbs[p as usize]);
+            count[axis][b] += 1;
+            boxes[axis][b] = boxes[axis][b].union(a);
         }
+    }
+    let n = range.len();
+    let mut best: Option<(f32, usize)> = None;
+    let mut best_at = (0, 0);
+    for axis in (0..3).filter(|&axis| live[axis]) {
+        let (count, boxes) = (&count[axis], &boxes[axis]);
         let mut right_area = [0f32; BINS];
         let mut right_count = [0usize; BINS];
         let (mut rb, mut rc) = (Aabb::empty(), 0);
@@ -239,13 +302,20 @@ fn binned(aabbs: &[Aabb], cent: &[Vec3A], range: &mut [u32], cbounds: &Aabb) -> 
             if lc == 0 || right_count[b] == 0 {
                 continue;
             }
-            let cost = lb.half_area() * blocks(lc) + right_area[b] * blocks(right_count[b]);
-            if best.is_none_or(|(c, _, _)| cost < c) {
-                best = Some((cost, axis, b));
+            let cost = (
+                lb.half_area() * blocks(lc) + right_area[b] * blocks(right_count[b]),
+                imbalance(lc, n),
+            );
+            if better(cost, best) {
+                best = Some(cost);
+                best_at = (axis, b);
             }
         }
     }
-    let (_, axis, split) = best?;
+    if !best?.0.is_finite() {
+        return None;
+    }
+    let (axis, split) = best_at;
     // Partition: bins below `split` to the front.
     let mut i = 0;
     let mut j = range.len();
@@ -264,36 +334,47 @@ fn binned(aabbs: &[Aabb], cent: &[Vec3A], range: &mut [u32], cbounds: &Aabb) -> 
 mod tests {
     use super::*;
 
-    /// Every primitive in exactly one leaf, leaves of at most four, every box holding its
-    /// children's, and children stored in pairs after their parent.
-    fn check(bvh: &Bvh2, aabbs: &[Aabb], indices: &[u32]) {
+    /// Every primitive in exactly one leaf, leaves of at most four, every box exactly the union
+    /// of its children's (or its primitives'), children stored in pairs after their parent,
+    /// and every node reached. Returns the tree's depth.
+    fn check(bvh: &Bvh2, aabbs: &[Aabb], indices: &[u32]) -> u32 {
         let position: std::collections::HashMap<u32, usize> =
             indices.iter().enumerate().map(|(p, &id)| (id, p)).collect();
         let mut seen = vec![0u32; aabbs.len()];
-        let mut stack = vec![0usize];
-        while let Some(n) = stack.pop() {
+        let mut reached = 0;
+        let mut deepest = 0;
+        let mut stack = vec![(0usize, 0u32)];
+        let same = |a: &Aabb, b: &Aabb| a.min == b.min && a.max == b.max;
+        while let Some((n, depth)) = stack.pop() {
+            reached += 1;
+            deepest = deepest.max(depth);
             let node = &bvh.nodes[n];
+            let mut union = Aabb::empty();
             if node.is_leaf() {
                 assert!(node.prim_count as usize <= BLOCK);
                 for i in node.first_index..node.first_index + node.prim_count {
-                    let id = bvh.primitive_indices[i as usize];
-                    let p = position[&id];
+                    let p = position[&bvh.primitive_indices[i as usize]];
                     seen[p] += 1;
-                    let a = &aabbs[p];
-                    assert!(node.aabb().min.cmple(a.min).all() && node.aabb().max.cmpge(a.max).all());
+                    union = union.union(&aabbs[p]);
                 }
             } else {
                 let c = node.first_index as usize;
                 assert!(c > n);
                 for k in [c, c + 1] {
-                    let b = bvh.nodes[k].aabb();
-                    assert!(node.aabb().min.cmple(b.min).all() && node.aabb().max.cmpge(b.max).all());
-                    stack.push(k);
+                    union = union.union(bvh.nodes[k].aabb());
+                    stack.push((k, depth + 1));
                 }
             }
+            assert!(same(node.aabb(), &union), "node {n}: its box is not its contents'");
         }
         assert!(seen.iter().all(|&s| s == 1), "each primitive once");
+        assert_eq!(reached, bvh.nodes.len(), "every node reached");
+        assert_eq!(bvh.max_depth, DEFAULT_MAX_STACK_DEPTH.max(deepest as usize + 1));
+        deepest
     }
+
+    /// The sweep thresholds the presets use, and none (bins only).
+    const SWEEPS: [usize; 3] = [0, SWEEP_MAX, usize::MAX];
 
     #[test]
     fn every_primitive_lands_in_one_small_leaf() {
@@ -308,14 +389,15 @@ mod tests {
                 })
                 .collect();
             let indices: Vec<u32> = (0..n as u32).map(|i| i * 3 + 7).collect();
-            let bvh = build(&aabbs, indices.clone(), SWEEP_MAX);
-            check(&bvh, &aabbs, &indices);
+            for sweep_max in SWEEPS {
+                check(&build(&aabbs, indices.clone(), sweep_max), &aabbs, &indices);
+            }
         }
     }
 
     #[test]
     fn a_large_build_is_the_same_on_one_thread_and_on_two() {
-        // Large enough for two levels of parallel subtrees, which are placed after their root.
+        // Large enough for parallel subtrees three levels deep, each placed after its root.
         let mut next = super::super::tests::draws(9);
         let mut unit = || (next() >> 40) as f32 / (1u64 << 24) as f32;
         let n = 5 * PARALLEL_MIN;
@@ -395,7 +477,11 @@ mod tests {
         }
         let indices: Vec<u32> = (0..aabbs.len() as u32).collect();
         let full = build(&aabbs, indices.clone(), SWEEP_MAX);
-        check(&full, &aabbs, &indices);
+        // The chain formed: a balanced tree over these boxes would be about 14 levels deep.
+        // (It stays short of `PARALLEL_DEPTH` itself, whose value f32's range keeps such a chain
+        // from reaching; the caps below take the same path.)
+        let depth = check(&full, &aabbs, &indices);
+        assert!(depth >= 24, "depth {depth}: the chain did not form");
         let want = canonical(&full);
         for depth in [0, 1, 3] {
             let capped = build_with(&aabbs, indices.clone(), SWEEP_MAX, depth);
@@ -405,13 +491,19 @@ mod tests {
     }
 
     #[test]
-    fn coincident_centroids_still_split() {
-        // Boxes around one point: no axis separates their centroids.
-        let aabbs: Vec<Aabb> = (0..200)
+    fn coincident_centroids_still_split_evenly() {
+        // Boxes around one point (no axis separates their centroids), and one box many times
+        // over: either way the splits halve, and the tree stays shallow.
+        let nested: Vec<Aabb> = (0..2000)
             .map(|i| Aabb::new(Vec3A::splat(-1.0 - i as f32), Vec3A::splat(1.0 + i as f32)))
             .collect();
-        let indices: Vec<u32> = (0..200).collect();
-        let bvh = build(&aabbs, indices.clone(), SWEEP_MAX);
-        check(&bvh, &aabbs, &indices);
+        let same = vec![Aabb::new(Vec3A::ZERO, Vec3A::ONE); 2000];
+        let indices: Vec<u32> = (0..2000).collect();
+        for aabbs in [nested, same] {
+            for sweep_max in SWEEPS {
+                let depth = check(&build(&aabbs, indices.clone(), sweep_max), &aabbs, &indices);
+                assert!(depth <= 10, "depth {depth} with sweeps up to {sweep_max}");
+            }
+        }
     }
 }
