@@ -61,8 +61,8 @@ pub enum BvhPreset {
     /// The same over spatial pre-splits of the largest triangles' boxes (obvhs's
     /// `split_aabbs_preset`).
     SlowBuild,
-    /// The same as `SlowBuild` with a full sweep at every node rather than bins (2.4–3.5× the
-    /// build time of `MediumBuild` at 2 threads, and no faster to trace in BENCHMARKS.md).
+    /// The same as `SlowBuild` with a full sweep at every node rather than bins (1.3–1.9× the
+    /// build time of `MediumBuild` on 278k triangles, and no faster to trace in BENCHMARKS.md).
     VerySlowBuild,
 }
 
