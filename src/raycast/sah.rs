@@ -176,16 +176,34 @@ fn relocated(mut node: Bvh2Node, place: impl Fn(u32) -> u32) -> Bvh2Node {
     node
 }
 
-/// Whether split `a` (cost, then how far its first side is from half) beats `b`: on equal
-/// costs the more even split wins, so that boxes alike (a fan of large triangles, say) are
-/// halved rather than peeled off a few at a time into a deep chain.
-fn better(a: (f32, usize), b: Option<(f32, usize)>) -> bool {
-    b.is_none_or(|b| a.0 < b.0 || (a.0 == b.0 && a.1 < b.1))
+/// The best split offered so far: its cost, then how far its first side is from half (on
+/// equal costs the more even split wins, so that boxes alike, a fan of large triangles say, are
+/// halved rather than peeled off a few at a time into a deep chain), and where it is.
+#[derive(Default)]
+struct Best {
+    cost: Option<(f32, usize)>,
+    /// The axis and the split position along it.
+    at: (usize, usize),
 }
 
-/// How far a first side of `k` of `n` is from half (in doubled units).
-fn imbalance(k: usize, n: usize) -> usize {
-    (2 * k).abs_diff(n)
+impl Best {
+    /// Offers a split at `at` of `nl` primitives under a box of half area `al` from `nr` under
+    /// `ar`.
+    fn offer(&mut self, al: f32, nl: usize, ar: f32, nr: usize, at: (usize, usize)) {
+        let cost = (al * blocks(nl) + ar * blocks(nr), (2 * nl).abs_diff(nl + nr));
+        if self
+            .cost
+            .is_none_or(|b| cost.0 < b.0 || (cost.0 == b.0 && cost.1 < b.1))
+        {
+            self.cost = Some(cost);
+            self.at = at;
+        }
+    }
+
+    /// Where the best split is, if one was offered at a finite cost.
+    fn found(&self) -> Option<(usize, usize)> {
+        self.cost.filter(|c| c.0.is_finite()).map(|_| self.at)
+    }
 }
 
 /// A centroid coordinate as a key whose unsigned order is `f32::total_cmp`'s.
@@ -215,8 +233,7 @@ struct Scratch {
 fn sweep(aabbs: &[Aabb], cent: &[Vec3A], range: &mut [u32], cbounds: &Aabb, s: &mut Scratch) -> Option<usize> {
     let n = range.len();
     let extent = cbounds.max - cbounds.min;
-    let mut best: Option<(f32, usize)> = None;
-    let mut best_at = (0, 0);
+    let mut best = Best::default();
     for axis in 0..3 {
         if !(extent[axis] > 0.0) {
             continue;
@@ -242,20 +259,10 @@ fn sweep(aabbs: &[Aabb], cent: &[Vec3A], range: &mut [u32], cbounds: &Aabb, s: &
         let mut left = Aabb::empty();
         for i in 1..n {
             left = left.union(&aabbs[order[i - 1] as usize]);
-            let cost = (
-                left.half_area() * blocks(i) + s.right[i] * blocks(n - i),
-                imbalance(i, n),
-            );
-            if better(cost, best) {
-                best = Some(cost);
-                best_at = (axis, i);
-            }
+            best.offer(left.half_area(), i, s.right[i], n - i, (axis, i));
         }
     }
-    if !best?.0.is_finite() {
-        return None;
-    }
-    let (axis, k) = best_at;
+    let (axis, k) = best.found()?;
     range.copy_from_slice(&s.order[axis]);
     Some(k)
 }
@@ -281,9 +288,7 @@ fn binned(aabbs: &[Aabb], cent: &[Vec3A], range: &mut [u32], cbounds: &Aabb) -> 
             boxes[axis][b] = boxes[axis][b].union(a);
         }
     }
-    let n = range.len();
-    let mut best: Option<(f32, usize)> = None;
-    let mut best_at = (0, 0);
+    let mut best = Best::default();
     for axis in (0..3).filter(|&axis| live[axis]) {
         let (count, boxes) = (&count[axis], &boxes[axis]);
         let mut right_area = [0f32; BINS];
@@ -302,20 +307,10 @@ fn binned(aabbs: &[Aabb], cent: &[Vec3A], range: &mut [u32], cbounds: &Aabb) -> 
             if lc == 0 || right_count[b] == 0 {
                 continue;
             }
-            let cost = (
-                lb.half_area() * blocks(lc) + right_area[b] * blocks(right_count[b]),
-                imbalance(lc, n),
-            );
-            if better(cost, best) {
-                best = Some(cost);
-                best_at = (axis, b);
-            }
+            best.offer(lb.half_area(), lc, right_area[b], right_count[b], (axis, b));
         }
     }
-    if !best?.0.is_finite() {
-        return None;
-    }
-    let (axis, split) = best_at;
+    let (axis, split) = best.found()?;
     // Partition: bins below `split` to the front.
     let mut i = 0;
     let mut j = range.len();
