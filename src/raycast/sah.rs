@@ -371,18 +371,23 @@ mod tests {
     /// The sweep thresholds the presets use, and none (bins only).
     const SWEEPS: [usize; 3] = [0, SWEEP_MAX, usize::MAX];
 
+    /// `n` boxes of seed `seed`: centres uniform in [0, 10)³, half-sizes uniform in [0, half)³.
+    fn random_boxes(seed: u64, n: usize, half: f32) -> Vec<Aabb> {
+        let mut next = super::super::tests::draws(seed);
+        let mut unit = || (next() >> 40) as f32 / (1u64 << 24) as f32;
+        (0..n)
+            .map(|_| {
+                let c = Vec3A::new(unit(), unit(), unit()) * 10.0;
+                let h = Vec3A::new(unit(), unit(), unit()) * half;
+                Aabb::new(c - h, c + h)
+            })
+            .collect()
+    }
+
     #[test]
     fn every_primitive_lands_in_one_small_leaf() {
-        let mut next = super::super::tests::draws(5);
-        let mut unit = || (next() >> 40) as f32 / (1u64 << 24) as f32;
         for n in [1usize, 2, 4, 5, 9, 63, 64, 65, 1000, 5000] {
-            let aabbs: Vec<Aabb> = (0..n)
-                .map(|_| {
-                    let c = Vec3A::new(unit(), unit(), unit()) * 10.0;
-                    let h = Vec3A::new(unit(), unit(), unit()) * 0.3;
-                    Aabb::new(c - h, c + h)
-                })
-                .collect();
+            let aabbs = random_boxes(5 + n as u64, n, 0.3);
             let indices: Vec<u32> = (0..n as u32).map(|i| i * 3 + 7).collect();
             for sweep_max in SWEEPS {
                 check(&build(&aabbs, indices.clone(), sweep_max), &aabbs, &indices);
@@ -393,16 +398,8 @@ mod tests {
     #[test]
     fn a_large_build_is_the_same_on_one_thread_and_on_two() {
         // Large enough for parallel subtrees three levels deep, each placed after its root.
-        let mut next = super::super::tests::draws(9);
-        let mut unit = || (next() >> 40) as f32 / (1u64 << 24) as f32;
         let n = 5 * PARALLEL_MIN;
-        let aabbs: Vec<Aabb> = (0..n)
-            .map(|_| {
-                let c = Vec3A::new(unit(), unit(), unit()) * 10.0;
-                let h = Vec3A::new(unit(), unit(), unit()) * 0.05;
-                Aabb::new(c - h, c + h)
-            })
-            .collect();
+        let aabbs = random_boxes(9, n, 0.05);
         let indices: Vec<u32> = (0..n as u32).rev().collect();
         let on = |threads: usize| {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
