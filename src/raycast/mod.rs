@@ -40,12 +40,12 @@ pub struct Hit {
 }
 
 /// BVH build presets, with obvhs's names: how the binary BVH is built before the collapse into
-/// 8-wide nodes, from the quickest build to the slowest (build time against traversal speed). The three fast presets run obvhs's PLOC with its presets' parameters; the
-/// default and the slower ones run [`sah`]'s top-down build, whose splits count leaf packs
-/// (fuller packs: 97% of the lanes on the subdivided bunny against PLOC's 69%, a smaller tree;
-/// 1.06–1.17× the rays per second on meshes of 12k–278k triangles, 1.01–1.03× on the 2k–4k of
-/// the cars, BENCHMARKS.md).
-/// Every preset gives the same hits; only speed differs.
+/// 8-wide nodes, from the quickest build to the slowest (build time against traversal speed).
+/// The three fast presets run obvhs's PLOC with its presets' parameters; the default and the
+/// slower ones run [`sah`]'s top-down build, whose splits count leaf packs (fuller packs: 97% of
+/// the lanes on the subdivided bunny against PLOC's 69%, a smaller tree; 1.05–1.21× the rays per
+/// second on meshes of 12k–278k triangles and 1.00–1.07× on the 2k–4k of the cars in two
+/// interleaved A/Bs, BENCHMARKS.md). Every preset gives the same hits; only speed differs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum BvhPreset {
