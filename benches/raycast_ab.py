@@ -61,10 +61,10 @@ def main() -> None:
     results = []
     sets = args.sets.split(",")
     native_modes = args.native.split(",")
-    modes = [m.removesuffix("-robust") for m in native_modes]
-    if unknown := [m for m in modes if m not in ("single", "packet4", "packet8", "packet16", "stream")]:
-        sys.exit(f"--native: unknown modes {unknown}; the harness's modes are single, packet4, packet8, "
-                 "packet16 and stream, each optionally with -robust")
+    harness_modes = sorted({m.removesuffix("-robust") for m in rc.NATIVE_MODES})
+    if unknown := [m for m in native_modes if m.removesuffix("-robust") not in harness_modes]:
+        sys.exit(f"--native: unknown modes {unknown}; the harness's modes are {', '.join(harness_modes)}, "
+                 "each optionally with -robust")
     if unknown := [s for s in sets if s not in SETS]:
         sys.exit(f"--sets: unknown ray sets {unknown}; the sets are {', '.join(SETS)}")
     cases = []  # (mesh name, mesh file, work folder, ray set, rays file)

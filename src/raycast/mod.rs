@@ -617,20 +617,23 @@ fn build_padded_bvh2(tris: &[Triangle], preset: BvhPreset) -> Bvh2 {
         a.min -= pad;
         a.max += pad;
     }
-    if let Some(sweep_max) = preset.sah_sweep_max() {
-        let mut bvh2 = sah::build(&aabbs, indices, sweep_max);
-        bvh2.uses_spatial_splits = params.pre_split;
-        return bvh2;
-    }
-    let mut bvh2 = PlocBuilder::with_capacity(aabbs.len()).build(
-        params.ploc_search_distance,
-        &aabbs,
-        indices,
-        params.sort_precision,
-        params.search_depth_threshold,
-    );
+    let sah_sweep_max = preset.sah_sweep_max();
+    let mut bvh2 = match sah_sweep_max {
+        Some(sweep_max) => sah::build(&aabbs, indices, sweep_max),
+        None => PlocBuilder::with_capacity(aabbs.len()).build(
+            params.ploc_search_distance,
+            &aabbs,
+            indices,
+            params.sort_precision,
+            params.search_depth_threshold,
+        ),
+    };
     bvh2.uses_spatial_splits = params.pre_split;
-    ReinsertionOptimizer::default().run(&mut bvh2, params.reinsertion_batch_ratio, None);
+    if sah_sweep_max.is_none() {
+        // obvhs's presets follow PLOC with reinsertion; after the SAH build it moves almost
+        // nothing and gains no speed (BENCHMARKS.md), so it runs for PLOC only.
+        ReinsertionOptimizer::default().run(&mut bvh2, params.reinsertion_batch_ratio, None);
+    }
     bvh2
 }
 

@@ -1,8 +1,8 @@
 //! The BVH that queries traverse: a binary BVH (by default [`super::sah`]'s build, obvhs's PLOC
-//! for the fast presets) collapsed into 8-wide nodes whose child boxes are stored plane by plane, so that one
-//! ray tests all eight boxes of a node in a handful of SIMD instructions, with leaves of up to
-//! four triangles stored corner by corner, so that one ray meets all four in one pass of the
-//! watertight test (Embree's BVH8 + Triangle4 layout).
+//! for the fast presets) collapsed into 8-wide nodes whose child boxes are stored plane by
+//! plane, so that one ray tests all eight boxes of a node in a handful of SIMD instructions,
+//! with leaves of up to four triangles stored corner by corner, so that one ray meets all four
+//! in one pass of the watertight test (Embree's BVH8 + Triangle4 layout).
 //!
 //! Why not obvhs's own CWBVH traversal: its nodes are quantised (a GPU layout of 80 bytes) and
 //! its SSE path rebuilds four children's planes at a time from u8s converted one by one, then
