@@ -1,7 +1,8 @@
 //! The real meshes of `../shared/meshes/`: every one loads with the triangle and texture counts
 //! its README table gives, `KHR_texture_transform` is applied as its specification says, the
-//! ray caster agrees with Embree on all of them, the bake's camera kernel finds the ray caster's
-//! hits to the bit, and the `srn_spiral` rig reproduces SSDNeRF's shipped spiral poses.
+//! ray caster agrees with Embree on all of them, the bake's camera kernel and the packets of
+//! the batch query find the ray caster's hits to the bit, and the `srn_spiral` rig reproduces
+//! SSDNeRF's shipped spiral poses.
 
 mod common;
 
@@ -298,16 +299,32 @@ fn the_camera_kernel_finds_the_ray_casters_hits_on_every_shared_mesh() {
             // The closest-hit entry point (`mesh2nerf raycast --kernel camera`) against the
             // BVH's closest hit, which breaks exact ties by the smallest triangle id.
             band.closest_view(&view, &scene, &rays, &mut closest);
+            // And the batch entry point (`mesh2nerf raycast --kernel bvh`), which traces runs
+            // of eight neighbouring pixels as one packet where it can.
+            let batch: Vec<[f32; 6]> = (0..intr.n_pixels() as u32)
+                .map(|i| {
+                    let r = rays.ray(i % intr.width, i / intr.width);
+                    [r.origin.x, r.origin.y, r.origin.z, r.dir.x, r.dir.y, r.dir.z]
+                })
+                .collect();
+            let mut batch_hits = vec![None; batch.len()];
+            caster.closest_rays(&batch, &mut batch_hits);
             for y in 0..intr.height {
                 for x in 0..intr.width {
                     let r = rays.ray(x, y);
                     let bits = |h: Option<mesh2nerf::raycast::Hit>| {
                         h.map(|h| (h.t.to_bits(), h.tri, h.u.to_bits(), h.v.to_bits()))
                     };
+                    let single = bits(caster.closest(r.origin, r.dir, f32::INFINITY));
                     assert_eq!(
                         bits(closest[(y * intr.width + x) as usize]),
-                        bits(caster.closest(r.origin, r.dir, f32::INFINITY)),
+                        single,
                         "{rel}, view {v}, pixel ({x}, {y}): closest hit"
+                    );
+                    assert_eq!(
+                        bits(batch_hits[(y * intr.width + x) as usize]),
+                        single,
+                        "{rel}, view {v}, pixel ({x}, {y}): the batch's closest hit"
                     );
                     n_closest += closest[(y * intr.width + x) as usize].is_some() as usize;
                 }

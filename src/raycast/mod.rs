@@ -11,6 +11,8 @@
 //! watertight and its `Triangle::compute_barycentric` is scaled wrongly in 0.4.0 (CRATES.md), so
 //! only [`intersect_watertight`] decides hits.
 
+#[cfg(target_arch = "x86_64")]
+mod packet;
 pub mod pinhole;
 mod sah;
 mod wide;
@@ -164,6 +166,10 @@ fn traced_origin_dir(origin: Vec3, dir: Vec3) -> (Vec3A, Vec3A) {
     (Vec3A::from(origin) - d * LEAD, d)
 }
 
+/// The watertight test's kx and ky for each dominant axis kz, swapped for a negative dominant
+/// component to keep the winding: `SHEAR_AXES[kz][negative]`.
+const SHEAR_AXES: [[(usize, usize); 2]; 3] = [[(1, 2), (2, 1)], [(2, 0), (0, 2)], [(0, 1), (1, 0)]];
+
 impl Shear {
     #[inline(always)]
     fn new(origin: Vec3A, dir: Vec3A) -> Shear {
@@ -174,9 +180,7 @@ impl Shear {
         let a = dir.abs().to_array();
         let not_x = (a[0] < a[1]) | (a[0] < a[2]);
         let kz = not_x as usize * (1 + (a[1] < a[2]) as usize);
-        // The two other axes, swapped for a negative dominant component to keep the winding.
-        const PERM: [[(usize, usize); 2]; 3] = [[(1, 2), (2, 1)], [(2, 0), (0, 2)], [(0, 1), (1, 0)]];
-        let (kx, ky) = PERM[kz][(d[kz] < 0.0) as usize];
+        let (kx, ky) = SHEAR_AXES[kz][(d[kz] < 0.0) as usize];
         // One vector division, lane for lane the same as the three scalar ones.
         let s = Vec3A::new(d[kx], d[ky], 1.0) / Vec3A::splat(d[kz]);
         let o = origin.to_array();
@@ -351,10 +355,40 @@ impl RayCaster {
         self.closest_rays_in::<true>(rays, out)
     }
 
+    /// With AVX2, runs of eight rays that share an octant and a dominant axis (a camera's
+    /// neighbouring pixels, mostly) are traced as one packet ([`packet`]), the others one by one.
     #[inline(always)]
     fn closest_rays_in<const AVX2: bool>(&self, rays: &[[f32; 6]], out: &mut [Option<Hit>]) {
+        let one = |r: &[f32; 6]| Vec3::new(r[0], r[1], r[2]);
+        let single = |r: &[f32; 6]| self.closest_in::<AVX2>(one(r), Vec3::new(r[3], r[4], r[5]), f32::INFINITY);
+        #[cfg(target_arch = "x86_64")]
+        if AVX2 {
+            let mut stack = packet::stack(&self.bvh);
+            let mut p = packet::Packet::new(LEAD);
+            let (runs, rest) = rays.as_chunks::<{ packet::LANES }>();
+            let (outs, rest_out) = out.split_at_mut(runs.len() * packet::LANES);
+            for (run, outs) in runs.iter().zip(outs.as_chunks_mut::<{ packet::LANES }>().0) {
+                // SAFETY: `AVX2` is set only in the AVX2 build of this function.
+                if !unsafe { p.fill(run) } {
+                    for (r, o) in run.iter().zip(outs) {
+                        *o = single(r);
+                    }
+                    continue;
+                }
+                let mut best = packet::Best::new(f32::INFINITY);
+                // SAFETY: as above.
+                unsafe { packet::closest(&self.bvh, &p, &mut best, &mut stack) };
+                for (lane, o) in outs.iter_mut().enumerate() {
+                    *o = best.hit(lane).map(|h| Hit { t: h.t - LEAD, ..h });
+                }
+            }
+            for (r, o) in rest.iter().zip(rest_out) {
+                *o = single(r);
+            }
+            return;
+        }
         for (r, o) in rays.iter().zip(out) {
-            *o = self.closest_in::<AVX2>(Vec3::new(r[0], r[1], r[2]), Vec3::new(r[3], r[4], r[5]), f32::INFINITY);
+            *o = single(r);
         }
     }
 
@@ -445,6 +479,16 @@ impl LazyShear {
             origin,
             dir,
             shear: None,
+        }
+    }
+
+    /// One whose shear is made already.
+    #[inline(always)]
+    fn made(shear: Shear) -> LazyShear {
+        LazyShear {
+            origin: shear.origin,
+            dir: Vec3A::ZERO,
+            shear: Some(shear),
         }
     }
 
@@ -806,6 +850,177 @@ mod tests {
             assert_eq!(
                 got_batch, want_batch,
                 "{preset:?}: the batch query answers as closest() does"
+            );
+        }
+    }
+
+    /// The pixel rays of a pinhole camera at `eye` looking at the origin, `w` × `h`, row by
+    /// row (as `raycast --cameras` orders them), over a field of view of `fov` radians.
+    fn pinhole_rays(eye: Vec3, w: u32, h: u32, fov: f32) -> Vec<[f32; 6]> {
+        let fwd = (-eye).normalize();
+        let right = fwd.cross(Vec3::Z).try_normalize().unwrap_or(Vec3::X);
+        let up = right.cross(fwd);
+        let half = (fov * 0.5).tan();
+        let mut rays = Vec::new();
+        for y in 0..h {
+            for x in 0..w {
+                let px = ((x as f32 + 0.5) / w as f32 * 2.0 - 1.0) * half;
+                let py = (1.0 - (y as f32 + 0.5) / h as f32 * 2.0) * half;
+                let d = (fwd + right * px + up * py).normalize();
+                rays.push([eye.x, eye.y, eye.z, d.x, d.y, d.z]);
+            }
+        }
+        rays
+    }
+
+    /// How many runs of eight rays the packet traversal takes (the others go one by one).
+    #[cfg(target_arch = "x86_64")]
+    fn packets_taken(rays: &[[f32; 6]]) -> usize {
+        if !has_avx2() {
+            return 0;
+        }
+        let mut p = packet::Packet::new(LEAD);
+        let runs = rays.as_chunks::<{ packet::LANES }>().0;
+        // SAFETY: the CPU reports AVX2.
+        runs.iter().filter(|run| unsafe { p.fill(run) }).count()
+    }
+
+    /// `closest_rays` against `closest` ray by ray, every field to the bit.
+    fn assert_batch_is_single(rc: &RayCaster, rays: &[[f32; 6]], what: &str) {
+        let mut got = vec![None; rays.len()];
+        rc.closest_rays(rays, &mut got);
+        let bits = |h: Option<Hit>| h.map(|h| (h.t.to_bits(), h.tri, h.u.to_bits(), h.v.to_bits()));
+        for (i, (r, g)) in rays.iter().zip(&got).enumerate() {
+            let want = rc.closest(Vec3::new(r[0], r[1], r[2]), Vec3::new(r[3], r[4], r[5]), f32::INFINITY);
+            assert_eq!(bits(*g), bits(want), "{what}: ray {i} {r:?}");
+        }
+    }
+
+    #[test]
+    fn packets_of_camera_rays_answer_as_single_rays_do() {
+        // A sphere with triangles inside it (several surfaces per ray), and a grid three times
+        // over (every hit a three-way tie, which the smallest id must win), seen by cameras from
+        // eight directions, one in each octant of view directions, and along the axes (rays in
+        // the axis planes, zero direction components).
+        let (p, t) = sphere(16, 32);
+        let (mut pos, mut tris) = (p.clone(), t.clone());
+        let mut s = 5u64;
+        for _ in 0..300 {
+            let base = pos.len() as u32;
+            let c = Vec3::new(rng(&mut s), rng(&mut s), rng(&mut s)) * 1.2 - 0.6;
+            for _ in 0..3 {
+                pos.push(c + Vec3::new(rng(&mut s), rng(&mut s), rng(&mut s)) * 0.3 - 0.15);
+            }
+            tris.push([base, base + 1, base + 2]);
+        }
+        let (grid, mut cells) = square_grid(16, 1.6);
+        let n = cells.len();
+        for copy in 1..3 {
+            for i in 0..n {
+                let c = cells[i];
+                cells.push(if copy == 1 { c } else { [c[1], c[2], c[0]] });
+            }
+        }
+        let mut eyes: Vec<Vec3> = Vec::new();
+        for sx in [-1.0, 1.0] {
+            for sy in [-1.0, 1.0] {
+                for sz in [-1.0, 1.0] {
+                    eyes.push(Vec3::new(sx * 2.1, sy * 2.7, sz * 3.3));
+                }
+            }
+        }
+        eyes.extend([
+            Vec3::X * 3.0,
+            -Vec3::Y * 3.0,
+            Vec3::new(0.0, 0.001, 3.0),
+            -Vec3::Z * 3.0,
+        ]);
+        for (mesh, (pos, tris)) in [("sphere", (&pos, &tris)), ("grid x3", (&grid, &cells))] {
+            for preset in [BvhPreset::FastBuild, BvhPreset::MediumBuild] {
+                let rc = RayCaster::build(pos, tris, preset);
+                let mut packets = 0;
+                let mut runs = 0;
+                for (e, &eye) in eyes.iter().enumerate() {
+                    let rays = pinhole_rays(eye, 48, 40, 0.9);
+                    assert_batch_is_single(&rc, &rays, &format!("{mesh} {preset:?} eye {e}"));
+                    #[cfg(target_arch = "x86_64")]
+                    {
+                        packets += packets_taken(&rays);
+                    }
+                    runs += rays.len() / 8;
+                    // Hits where brute force has them, on a sample.
+                    for r in rays.iter().step_by(37) {
+                        let (o, d) = (Vec3::new(r[0], r[1], r[2]), Vec3::new(r[3], r[4], r[5]));
+                        let want = brute_force_closest(pos, tris, o, d).map(|h| (h.t.to_bits(), h.tri));
+                        let got = rc.closest(o, d, f32::INFINITY).map(|h| (h.t.to_bits(), h.tri));
+                        assert_eq!(got, want, "{mesh} {preset:?} eye {e}");
+                    }
+                }
+                // The packets were really taken: most runs of a camera's rays share an octant and
+                // a dominant axis.
+                if cfg!(target_arch = "x86_64") && has_avx2() {
+                    assert!(packets * 10 > runs * 8, "{mesh}: {packets} of {runs} runs as packets");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn packets_of_odd_rays_answer_as_single_rays_do() {
+        // Runs of eight that the packet turns away (mixed octants, mixed dominant axes, a NaN or
+        // infinite origin, an infinite or zero direction) or takes with edge cases (rays through
+        // vertices and edges, exactly along the axes, identical rays), and a tail of fewer
+        // than eight.
+        let (p, t) = sphere(10, 20);
+        let rc = RayCaster::build(&p, &t, BvhPreset::MediumBuild);
+        let mut rays: Vec<[f32; 6]> = Vec::new();
+        let ray = |o: Vec3, d: Vec3| [o.x, o.y, o.z, d.x, d.y, d.z];
+        // Through every vertex and edge midpoint, eight rays per target from one origin.
+        for (i, tri) in t.iter().enumerate().step_by(3) {
+            let target = (p[tri[0] as usize] + p[tri[1] as usize]) * 0.5;
+            let o = target * 3.0 + Vec3::new(0.01, 0.02, 0.03) * (i % 5) as f32;
+            for k in 0..8 {
+                let aim = if k % 2 == 0 { target } else { p[tri[k % 3] as usize] };
+                rays.push(ray(o, (aim - o).normalize()));
+            }
+        }
+        // Exactly along each axis, eight parallel rays in a row, both ways.
+        for axis in [Vec3::X, Vec3::Y, Vec3::Z] {
+            for sign in [1.0, -1.0] {
+                let d = axis * sign;
+                let side = if axis == Vec3::X { Vec3::Y } else { Vec3::X };
+                for k in 0..8 {
+                    rays.push(ray(-d * 3.0 + side * (k as f32 * 0.1 - 0.35), d));
+                }
+            }
+        }
+        // Eight identical rays; then one odd lane in otherwise coherent runs.
+        rays.extend(std::iter::repeat_n(ray(Vec3::new(0.2, -3.0, 0.1), Vec3::Y), 8));
+        let odd = [
+            ray(Vec3::new(0.0, 3.0, 0.0), -Vec3::Y), // another octant
+            ray(Vec3::new(-3.0, 0.0, 0.0), Vec3::new(1.0, 0.0, 0.9).normalize()), // another axis
+            ray(Vec3::new(f32::NAN, 0.0, -3.0), Vec3::Z),
+            ray(Vec3::new(f32::INFINITY, 0.0, -3.0), Vec3::Z),
+            ray(Vec3::new(0.0, 0.0, -3.0), Vec3::new(0.0, 0.0, f32::INFINITY)),
+            ray(Vec3::new(0.0, 0.0, -3.0), Vec3::ZERO),
+            ray(Vec3::new(0.0, 0.0, -3.0), Vec3::new(-0.0, -0.0, 1.0)),
+        ];
+        for o in odd {
+            for k in 0..8 {
+                if k == 5 {
+                    rays.push(o);
+                } else {
+                    rays.push(ray(Vec3::new(k as f32 * 0.05, 0.01, -3.0), Vec3::Z));
+                }
+            }
+        }
+        rays.extend_from_within(..5);
+        assert_batch_is_single(&rc, &rays, "odd rays");
+        #[cfg(target_arch = "x86_64")]
+        if has_avx2() {
+            assert!(
+                packets_taken(&rays) > rays.len() / 8 / 2,
+                "most of these runs are packets"
             );
         }
     }

@@ -23,26 +23,26 @@ pub const WIDTH: usize = 8;
 pub const PACK: usize = 4;
 
 /// `child` of an unused lane.
-const EMPTY: u32 = u32::MAX;
+pub(super) const EMPTY: u32 = u32::MAX;
 /// `child` of a leaf lane: `LEAF | (packs − 1) << PACKS_SHIFT | first pack`.
-const LEAF: u32 = 1 << 31;
-const PACKS_SHIFT: u32 = 28;
+pub(super) const LEAF: u32 = 1 << 31;
+pub(super) const PACKS_SHIFT: u32 = 28;
 const MAX_PACKS: usize = 8;
-const INDEX_MASK: u32 = (1 << PACKS_SHIFT) - 1;
+pub(super) const INDEX_MASK: u32 = (1 << PACKS_SHIFT) - 1;
 
 /// The far side of each box is stretched by this factor: the slab test then never culls a box
 /// that a correctly rounded test would enter (Ize, "Robust BVH Ray Traversal", JCGT 2013; the
 /// boxes are padded as well, see `build_padded_bvh2`).
-const ROBUST: f32 = 1.0 + 4.0 * f32::EPSILON;
+pub(super) const ROBUST: f32 = 1.0 + 4.0 * f32::EPSILON;
 
 /// Eight child boxes, plane by plane: rows lo x, lo y, lo z, hi x, hi y, hi z, one lane per
 /// child. An unused lane has lo = +∞ and hi = −∞, which no ray enters.
 #[repr(C, align(64))]
 #[derive(Clone, Copy)]
 pub struct Node {
-    b: [[f32; WIDTH]; 6],
+    pub(super) b: [[f32; WIDTH]; 6],
     /// An inner child's node index, a leaf's code (see [`LEAF`]) or [`EMPTY`].
-    child: [u32; WIDTH],
+    pub(super) child: [u32; WIDTH],
 }
 
 /// Up to four triangles, corner by corner and axis by axis: `v[corner][axis][lane]`. An unused
@@ -50,7 +50,7 @@ pub struct Node {
 #[repr(C, align(16))]
 #[derive(Clone, Copy)]
 pub struct Pack {
-    v: [[[f32; PACK]; 3]; 3],
+    pub(super) v: [[[f32; PACK]; 3]; 3],
     /// The caller's id of the lane's triangle (see [`Wide::collapse`]), [`EMPTY`] for an unused
     /// lane. Stored here rather than looked up through the BVH's primitive order, which cost a
     /// cache miss per hit on large meshes (7.6% of the bunny's hit rays in a profile).
@@ -59,14 +59,14 @@ pub struct Pack {
 
 /// The collapsed BVH.
 pub struct Wide {
-    nodes: Vec<Node>,
-    packs: Vec<Pack>,
+    pub(super) nodes: Vec<Node>,
+    pub(super) packs: Vec<Pack>,
     /// Node levels below the root, for sizing the traversal stack.
-    depth: usize,
+    pub(super) depth: usize,
     /// Whether the traversal prefetches the children it pushes: only for a BVH larger than a
     /// core's L2 cache, where it waits on memory (the bunny's hit rays); on a BVH that stays in
     /// cache the prefetches are instructions spent for nothing.
-    prefetch: bool,
+    pub(super) prefetch: bool,
 }
 
 /// Node and pack bytes above which [`Wide::prefetch`] is on: the L2 of one core of the AMD EPYC
@@ -76,11 +76,11 @@ const PREFETCH_ABOVE: usize = 1 << 20;
 /// Per-ray constants of the slab test.
 #[derive(Clone, Copy)]
 pub struct SlabRay {
-    o: [f32; 3],
-    inv: [f32; 3],
+    pub(super) o: [f32; 3],
+    pub(super) inv: [f32; 3],
     /// Row of `Node::b` holding each axis's entry plane (lo for a positive direction).
-    near: [usize; 3],
-    far: [usize; 3],
+    pub(super) near: [usize; 3],
+    pub(super) far: [usize; 3],
 }
 
 impl SlabRay {
@@ -274,7 +274,7 @@ pub trait Leaves {
 
 /// Room for the traversal stack of a BVH this deep: each level leaves at most `WIDTH − 1`
 /// entries behind.
-fn stack_len(depth: usize) -> usize {
+pub(super) fn stack_len(depth: usize) -> usize {
     (WIDTH - 1) * (depth + 1) + 1
 }
 
@@ -282,7 +282,7 @@ const INLINE_STACK: usize = 256;
 
 impl Wide {
     #[inline(always)]
-    fn visit_leaf<V: Leaves>(&self, code: u32, t_max: f32, leaves: &mut V) -> f32 {
+    pub(super) fn visit_leaf<V: Leaves>(&self, code: u32, t_max: f32, leaves: &mut V) -> f32 {
         let first = (code & INDEX_MASK) as usize;
         let n = ((code & !LEAF) >> PACKS_SHIFT) as usize + 1;
         let mut t = t_max;
@@ -295,7 +295,7 @@ impl Wide {
     /// Asks for the memory of child `code` (a node or a leaf's first pack) ahead of its visit:
     /// on meshes larger than the cache the traversal waits on these loads most of its time.
     #[inline(always)]
-    fn prefetch_child(&self, code: u32) {
+    pub(super) fn prefetch_child(&self, code: u32) {
         #[cfg(target_arch = "x86_64")]
         {
             use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
@@ -322,20 +322,34 @@ impl Wide {
 
     /// Closest-hit style traversal: boxes nearest first, skipping every box that starts beyond
     /// the current `t_max`; `leaves` meets the packs of every leaf entered.
-    #[inline(always)]
     ///
     /// `AVX2` must be true only where the CPU supports AVX2 (the node test then uses it).
+    #[inline(always)]
     pub fn traverse<V: Leaves, const AVX2: bool>(&self, r: &SlabRay, t_min: f32, t_max: f32, leaves: &mut V) {
         if self.nodes.is_empty() {
             return;
         }
+        self.traverse_from::<V, AVX2>(0, r, t_min, t_max, leaves);
+    }
+
+    /// [`Wide::traverse`] of the subtree under inner node `start` only (the packet traversal
+    /// hands its last few rays over to this, [`super::packet`]).
+    #[inline(always)]
+    pub(super) fn traverse_from<V: Leaves, const AVX2: bool>(
+        &self,
+        start: u32,
+        r: &SlabRay,
+        t_min: f32,
+        t_max: f32,
+        leaves: &mut V,
+    ) {
         let need = stack_len(self.depth);
         if need <= INLINE_STACK {
             let mut stack = [MaybeUninit::<(u32, f32)>::uninit(); INLINE_STACK];
-            self.traverse_with::<V, AVX2>(&mut stack, r, t_min, t_max, leaves);
+            self.traverse_with::<V, AVX2>(&mut stack, start, r, t_min, t_max, leaves);
         } else {
             let mut stack = vec![MaybeUninit::<(u32, f32)>::uninit(); need];
-            self.traverse_with::<V, AVX2>(&mut stack, r, t_min, t_max, leaves);
+            self.traverse_with::<V, AVX2>(&mut stack, start, r, t_min, t_max, leaves);
         }
     }
 
@@ -343,13 +357,14 @@ impl Wide {
     fn traverse_with<V: Leaves, const AVX2: bool>(
         &self,
         stack: &mut [MaybeUninit<(u32, f32)>],
+        start: u32,
         r: &SlabRay,
         t_min: f32,
         mut t_max: f32,
         leaves: &mut V,
     ) {
         let mut sp = 0usize;
-        let mut cur = 0u32;
+        let mut cur = start;
         let mut dist = [0f32; WIDTH];
         'outer: loop {
             let node = &self.nodes[cur as usize];
