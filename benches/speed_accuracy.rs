@@ -95,16 +95,20 @@ fn preset_run(fixtures: &[Fixture], preset: BvhPreset) -> (f64, f64, f64) {
                     .map(move |(x, y)| (x, y, pixel_ray(&k, p, x, y)))
             })
             .collect();
+        // The batch query, as `mesh2nerf raycast` calls it: runs of eight neighbouring pixels go
+        // as packets.
+        let batch: Vec<[f32; 6]> = all
+            .iter()
+            .map(|(_, _, r)| [r.origin.x, r.origin.y, r.origin.z, r.dir.x, r.dir.y, r.dir.z])
+            .collect();
         let mut best = f64::INFINITY;
-        let mut hits = Vec::new();
+        let mut out = vec![None; batch.len()];
         for _ in 0..5 {
             let t = Instant::now();
-            hits = all
-                .iter()
-                .map(|(_, _, r)| caster.closest(r.origin, r.dir, f32::INFINITY).map(|h| h.t))
-                .collect();
+            caster.closest_rays(&batch, &mut out);
             best = best.min(t.elapsed().as_secs_f64());
         }
+        let hits: Vec<Option<f32>> = out.iter().map(|h| h.map(|h| h.t)).collect();
         rays += all.len();
         secs += best;
         let per_view = (k.width * k.height) as usize;

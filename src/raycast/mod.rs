@@ -5,7 +5,9 @@
 //! A binary tree is built first (by default our own SAH build that counts leaf packs, [`sah`];
 //! the fast presets run obvhs's PLOC and reinsertion; spatial pre-splits by obvhs); queries
 //! traverse our own 8-wide layout of it ([`wide`], collapsed for the least SAH cost), four
-//! triangles at a time.
+//! triangles at a time. With AVX2 the batch query [`RayCaster::closest_rays`] traces runs of
+//! eight coherent rays (a camera's neighbouring pixels) as one packet (`packet`), with the
+//! same hits to the bit.
 //! Exact ties in the closest hit go to the smallest triangle id, so answers do not depend on the
 //! tree. obvhs's own triangle test is not
 //! watertight and its `Triangle::compute_barycentric` is scaled wrongly in 0.4.0 (CRATES.md), so
