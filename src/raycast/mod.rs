@@ -810,19 +810,8 @@ mod tests {
 
     #[test]
     fn bvh_matches_brute_force_on_random_rays() {
-        let (p, t) = sphere(12, 24);
         let mut s = 7u64;
-        // Add random triangles inside the sphere so rays see several surfaces.
-        let mut pos = p.clone();
-        let mut tris = t.clone();
-        for _ in 0..200 {
-            let base = pos.len() as u32;
-            let c = Vec3::new(rng(&mut s), rng(&mut s), rng(&mut s)) * 1.2 - 0.6;
-            for _ in 0..3 {
-                pos.push(c + Vec3::new(rng(&mut s), rng(&mut s), rng(&mut s)) * 0.3 - 0.15);
-            }
-            tris.push([base, base + 1, base + 2]);
-        }
+        let (pos, tris) = sphere_with_inner_triangles(12, 24, 200, &mut s);
         // Every preset on this CPU's build of the traversal, and medium on the portable one.
         let mut casters: Vec<(BvhPreset, RayCaster)> = BvhPreset::ALL
             .map(|p| (p, RayCaster::build(&pos, &tris, p)))
@@ -854,6 +843,35 @@ mod tests {
                 "{preset:?}: the batch query answers as closest() does"
             );
         }
+    }
+
+    /// A sphere with `inner` random triangles inside it, so that rays meet several surfaces.
+    fn sphere_with_inner_triangles(n_lat: u32, n_lon: u32, inner: usize, s: &mut u64) -> (Vec<Vec3>, Vec<[u32; 3]>) {
+        let (mut pos, mut tris) = sphere(n_lat, n_lon);
+        for _ in 0..inner {
+            let base = pos.len() as u32;
+            let c = Vec3::new(rng(s), rng(s), rng(s)) * 1.2 - 0.6;
+            for _ in 0..3 {
+                pos.push(c + Vec3::new(rng(s), rng(s), rng(s)) * 0.3 - 0.15);
+            }
+            tris.push([base, base + 1, base + 2]);
+        }
+        (pos, tris)
+    }
+
+    /// [`square_grid`] three times over: triangles n..2n are triangles 0..n again, and 2n..3n
+    /// the same triangles once more, each starting at another corner (the same triangle, other
+    /// bits). Every hit is a three-way tie at one distance.
+    fn tripled_grid(n: u32, size: f32) -> (Vec<Vec3>, Vec<[u32; 3]>) {
+        let (pos, mut tris) = square_grid(n, size);
+        let m = tris.len();
+        for copy in 1..3 {
+            for i in 0..m {
+                let t = tris[i];
+                tris.push(if copy == 1 { t } else { [t[1], t[2], t[0]] });
+            }
+        }
+        (pos, tris)
     }
 
     /// The pixel rays of a pinhole camera at `eye` looking at the origin, `w` × `h`, row by
@@ -904,25 +922,8 @@ mod tests {
         // over (every hit a three-way tie, which the smallest id must win), seen by cameras from
         // eight directions, one in each octant of view directions, and along the axes (rays in
         // the axis planes, zero direction components).
-        let (p, t) = sphere(16, 32);
-        let (mut pos, mut tris) = (p.clone(), t.clone());
-        let mut s = 5u64;
-        for _ in 0..300 {
-            let base = pos.len() as u32;
-            let c = Vec3::new(rng(&mut s), rng(&mut s), rng(&mut s)) * 1.2 - 0.6;
-            for _ in 0..3 {
-                pos.push(c + Vec3::new(rng(&mut s), rng(&mut s), rng(&mut s)) * 0.3 - 0.15);
-            }
-            tris.push([base, base + 1, base + 2]);
-        }
-        let (grid, mut cells) = square_grid(16, 1.6);
-        let n = cells.len();
-        for copy in 1..3 {
-            for i in 0..n {
-                let c = cells[i];
-                cells.push(if copy == 1 { c } else { [c[1], c[2], c[0]] });
-            }
-        }
+        let (pos, tris) = sphere_with_inner_triangles(16, 32, 300, &mut 5u64);
+        let (grid, cells) = tripled_grid(16, 1.6);
         let mut eyes: Vec<Vec3> = Vec::new();
         for sx in [-1.0, 1.0] {
             for sy in [-1.0, 1.0] {
@@ -1032,15 +1033,8 @@ mod tests {
         // A grid of triangles, then the same triangles again (ids n..2n) and a third time
         // (2n..3n): every hit is a three-way tie at one distance, and which copy a traversal
         // meets first depends on the BVH. The answer must not: the smallest id, as brute force.
-        let (pos, mut tris) = square_grid(24, 1.0);
-        let n = tris.len();
-        for copy in 1..3 {
-            for i in 0..n {
-                let t = tris[i];
-                // The third copy starts at another corner: the same triangle, other bits.
-                tris.push(if copy == 1 { t } else { [t[1], t[2], t[0]] });
-            }
-        }
+        let (pos, tris) = tripled_grid(24, 1.0);
+        let n = tris.len() / 3;
         let mut s = 11u64;
         for preset in BvhPreset::ALL {
             let rc = RayCaster::build(&pos, &tris, preset);
