@@ -523,16 +523,23 @@ impl wide::Leaves for ClosestHit {
             // queries and the brute-force reference), so that the answer does not depend on the
             // BVH's shape or the order it is traversed in.
             let prim = pack.prim(l);
-            let nearer = match self.best {
-                None => true,
-                Some((bt, bp, _, _)) => h.t[l] < bt || (h.t[l] == bt && prim < bp),
-            };
-            if nearer {
+            if nearer(h.t[l], prim, self.best.map(|(bt, bp, _, _)| (bt, bp))) {
                 t_max = h.t[l];
                 self.best = Some((h.t[l], prim, h.u[l], h.v[l]));
             }
         }
         t_max
+    }
+}
+
+/// Whether a hit at `t` on triangle `prim` beats the closest so far (`best`: its distance and
+/// triangle): nearer, or as near with a smaller triangle id. The closest-hit queries' one
+/// tie-break, for single rays ([`ClosestHit`]) and packets alike.
+#[inline(always)]
+fn nearer(t: f32, prim: u32, best: Option<(f32, u32)>) -> bool {
+    match best {
+        None => true,
+        Some((bt, bp)) => t < bt || (t == bt && prim < bp),
     }
 }
 

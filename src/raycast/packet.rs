@@ -19,14 +19,14 @@ use std::arch::x86_64::*;
 use crate::geom::Vec3A;
 
 use super::wide::{self, SlabRay, Wide, EMPTY, INDEX_MASK, LEAF, PACKS_SHIFT, ROBUST};
-use super::{intersect_watertight, ClosestHit, Hit, LazyShear, Shear};
+use super::{intersect_watertight, nearer, ClosestHit, Hit, LazyShear, Shear};
 
 /// Rays per packet: one per AVX2 lane.
 pub(super) const LANES: usize = 8;
 
 /// At this many active rays or fewer, a packet hands a subtree to the single-ray traversal, ray
 /// by ray: with most lanes idle, a pass over eight lanes costs more than the rays' own passes.
-pub(super) const SWITCH: u32 = 2;
+const SWITCH: u32 = 2;
 
 /// Eight rays that share the near and far planes of every box (their directions lie in one
 /// octant) and the watertight test's axes (the same dominant axis), axis by axis and lane by
@@ -212,12 +212,11 @@ impl Best {
         })
     }
 
-    /// Offers lane `r` a hit: kept if nearer, or as near with a smaller triangle id (as
-    /// [`ClosestHit`] decides).
+    /// Offers lane `r` a hit: kept if [`nearer`] than its closest so far.
     #[inline(always)]
     fn offer(&mut self, r: usize, t: f32, prim: u32, u: f32, v: f32) {
-        let nearer = self.prim[r] == EMPTY || t < self.t[r] || (t == self.t[r] && prim < self.prim[r]);
-        if nearer {
+        let so_far = (self.prim[r] != EMPTY).then(|| (self.t[r], self.prim[r]));
+        if nearer(t, prim, so_far) {
             (self.t[r], self.prim[r], self.u[r], self.v[r]) = (t, prim, u, v);
             self.limit[r] = t.next_up();
         }
