@@ -97,6 +97,7 @@ struct BakeArgs {
     /// Rebake scenes that are up to date.
     #[arg(long)]
     force: bool,
+    /// No progress and no per-scene lines; the scenes that failed, and why, are still printed.
     #[arg(long)]
     quiet: bool,
     /// Root of external datasets (`$DATA_ROOT` in manifests).
@@ -273,7 +274,8 @@ fn thread_pool(threads: Option<usize>) -> Result<rayon::ThreadPool> {
     b.build().context("cannot start the thread pool")
 }
 
-/// indicatif bars on a terminal, one plain line per scene otherwise, nothing with --quiet.
+/// indicatif bars on a terminal, one plain line per scene otherwise, nothing with --quiet (the
+/// failures are then listed at the end, by `cmd_bake`).
 struct CliProgress {
     quiet: bool,
     tty: bool,
@@ -493,10 +495,13 @@ fn cmd_bake(a: BakeArgs) -> Result<ExitCode> {
             "{baked} baked, {up_to_date} up to date, {failed} failed; output in {}",
             plan.out.display()
         );
-        for (name, o) in &report.scenes {
-            if let SceneOutcome::Failed(m) = o {
-                eprintln!("  failed {name}: {m}");
-            }
+    }
+    // A failure is an error, not progress: a quiet nightly job still says which scene failed
+    // and why.
+    let indent = if a.quiet { "" } else { "  " };
+    for (name, o) in &report.scenes {
+        if let SceneOutcome::Failed(m) = o {
+            eprintln!("{indent}failed {name}: {m}");
         }
     }
     Ok(if failed > 0 {

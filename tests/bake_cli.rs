@@ -472,6 +472,21 @@ fn every_kind_of_bad_input_gets_a_clear_error_and_the_rest_bakes() {
         .map(|e| e.file_name())
         .collect();
     assert_eq!(leftovers.len(), 1, "only the good scene's folder: {leftovers:?}");
+
+    // --quiet drops the progress and per-scene lines, not the failures: each still gets its line.
+    let o = run(&["bake", "--manifest", m.to_str().unwrap(), "--quiet"]);
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert_eq!(err.lines().count(), cases.len(), "one line per failed scene:\n{err}");
+    for (name, _, needles) in &cases {
+        let line = err
+            .lines()
+            .find(|l| l.starts_with(&format!("failed {name}:")))
+            .unwrap_or_else(|| panic!("--quiet: no failure line for {name}:\n{err}"));
+        for n in needles {
+            assert!(line.contains(n), "--quiet, {name}: {line:?} should mention {n:?}");
+        }
+    }
 }
 
 #[test]
