@@ -714,17 +714,7 @@ fn cmd_inspect(path: &Path) -> Result<()> {
         rec.timings.rays_per_s, rec.timings.total_s
     );
     for s in &rec.shards {
-        let p = path.join(&s.file);
-        let mut reader = shard::ShardReader::open(&p)?;
-        let recorded = reader.recorded_checksum().to_string();
-        if recorded != s.data_blake3 {
-            bail!(
-                "{}: data checksum {recorded} does not match scene.json's {}",
-                p.display(),
-                s.data_blake3
-            );
-        }
-        reader.verify()?;
+        shard::verify_file(&path.join(&s.file), &s.data_blake3)?;
     }
     println!("  all shard checksums ok");
     Ok(())

@@ -515,6 +515,22 @@ impl ShardReader {
     }
 }
 
+/// Checks the shard at `path` against `expected`, the data checksum its scene record holds:
+/// its header must record the same checksum, and its data must hash to it. What `inspect` and
+/// training do before they trust a shard's rows (rows are read in chunks, which no checksum
+/// covers on its own).
+pub fn verify_file(path: &Path, expected: &str) -> Result<(), ShardError> {
+    let mut reader = ShardReader::open(path)?;
+    let recorded = reader.recorded_checksum();
+    if recorded != expected {
+        return Err(ShardError::Corrupt {
+            path: path.to_path_buf(),
+            message: format!("its header records data checksum {recorded}, its scene record {expected}"),
+        });
+    }
+    reader.verify()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -237,9 +237,31 @@ fn bad_training_inputs_get_clear_errors() {
     let o = train(tmp.path(), &out, "mesh", &cfg, &[]);
     assert!(!o.status.success());
     assert!(stderr(&o).contains("scene.json"), "{}", stderr(&o));
-    // A corrupt shard is named.
+    // A shard with one flipped bit in its data (the same length, so every offset still fits)
+    // is caught by its checksum before any step, for either supervision.
     let shard = scene.join("shards/shard_0000.safetensors");
-    let mut bytes = std::fs::read(&shard).unwrap();
+    let good = std::fs::read(&shard).unwrap();
+    let mut flipped = good.clone();
+    let mid = flipped.len() / 2;
+    flipped[mid] ^= 0x10;
+    std::fs::write(&shard, &flipped).unwrap();
+    for supervision in ["mesh", "image"] {
+        let run_dir = tmp.path().join(format!("flipped_{supervision}"));
+        let o = train(&scene, &run_dir, supervision, &cfg, &[]);
+        assert!(!o.status.success(), "{supervision}: trained on a corrupt shard");
+        let err = stderr(&o);
+        assert!(
+            err.contains("shard_0000.safetensors") && err.contains("checksum"),
+            "{supervision}: {err}"
+        );
+        assert!(
+            !run_dir.join("checkpoints").exists(),
+            "{supervision}: wrote a checkpoint"
+        );
+    }
+    std::fs::write(&shard, &good).unwrap();
+    // A truncated shard is named.
+    let mut bytes = good;
     bytes.truncate(bytes.len() / 2);
     std::fs::write(&shard, bytes).unwrap();
     let o = train(&scene, &out, "mesh", &cfg, &[]);

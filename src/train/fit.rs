@@ -263,6 +263,17 @@ impl Scene {
         self.record.counts.views
     }
 
+    /// Checks every shard against the checksum its record holds, once before training: the
+    /// stream reads rows chunk by chunk, and a flipped bit inside a chunk would otherwise train
+    /// the model on wrong hits.
+    pub fn verify_shards(&self) -> Result<(), TrainError> {
+        for s in &self.record.shards {
+            crate::shard::verify_file(&self.dir.join(&s.file), &s.data_blake3)
+                .map_err(|e| input(&self.dir, e.to_string()))?;
+        }
+        Ok(())
+    }
+
     /// (train, test) views: every `test_every`-th view from `test_every / 2` is held out; of the
     /// rest, `train_views` evenly spread ones (all when `None`).
     pub fn split(&self, test_every: usize, train_views: Option<usize>) -> (Vec<usize>, Vec<usize>) {
@@ -1158,6 +1169,7 @@ pub fn fit(
 ) -> Result<FitReport, TrainError> {
     let device = Device::flex().autodiff();
     let scene = Scene::open(scene_dir)?;
+    scene.verify_shards()?;
     std::fs::create_dir_all(out).map_err(io(out))?;
     let resumed = if resume { latest_checkpoint(out) } else { None };
     let (config, mut model, mut optim, mut state, mut occupancy) = match resumed {
