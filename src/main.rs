@@ -246,7 +246,7 @@ fn main() -> ExitCode {
     match result {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", error_line(&e));
             if e.downcast_ref::<UsageErrorMarker>().is_some()
                 || e.chain().any(|c| c.downcast_ref::<manifest::ManifestError>().is_some())
             {
@@ -256,6 +256,25 @@ fn main() -> ExitCode {
             }
         }
     }
+}
+
+/// The error and its causes on one line, each said once. The library's errors name their cause
+/// in their own message (so that `to_string()` is complete where a scene's failure is recorded),
+/// and anyhow's `{:#}` would then print the cause twice ("cannot read: No such file or
+/// directory (os error 2): No such file or directory (os error 2)").
+fn error_line(e: &anyhow::Error) -> String {
+    let mut line = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if line.contains(&text) {
+            continue;
+        }
+        if !line.is_empty() {
+            line.push_str(": ");
+        }
+        line.push_str(&text);
+    }
+    line
 }
 
 /// Marks an error as a usage error (exit code 2).

@@ -490,6 +490,45 @@ fn every_kind_of_bad_input_gets_a_clear_error_and_the_rest_bakes() {
 }
 
 #[test]
+fn a_top_level_error_names_its_cause_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("does_not_exist.obj");
+    let rays = dir.path().join("rays.npy");
+    std::fs::write(&rays, b"").unwrap();
+    let out = dir.path().join("out");
+    let o = run(&[
+        "raycast",
+        "--mesh",
+        missing.to_str().unwrap(),
+        "--rays",
+        rays.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("does_not_exist.obj"), "{err}");
+    assert_eq!(err.matches("No such file").count(), 1, "{err}");
+    // A file where the output folder should be: the folder's name, and the cause once.
+    let blocker = dir.path().join("blocker");
+    std::fs::write(&blocker, b"x").unwrap();
+    let cube = dir.path().join("cube.obj");
+    std::fs::write(&cube, CUBE_OBJ).unwrap();
+    let m = write_manifest(dir.path(), "m", &[("c", &cube)], "");
+    let o = run(&[
+        "bake",
+        "--manifest",
+        m.to_str().unwrap(),
+        "--out",
+        blocker.to_str().unwrap(),
+    ]);
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("blocker"), "{err}");
+    assert_eq!(err.matches("File exists").count(), 1, "{err}");
+}
+
+#[test]
 fn manifest_errors_exit_2_and_name_the_field() {
     let dir = tempfile::tempdir().unwrap();
     let obj = dir.path().join("c.obj");
