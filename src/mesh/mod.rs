@@ -385,7 +385,12 @@ pub(crate) fn decode_texture(bytes: &[u8], name: &str) -> Result<Texture, String
     let (width, height, texels) = if bytes.starts_with(&[0xFF, 0xD8, 0xFF]) {
         decode_jpeg(bytes)?
     } else {
-        let img = image::load_from_memory(bytes).map_err(|e| format!("cannot decode image: {e}"))?;
+        // TGA has no signature: a format the bytes do not reveal is taken from the file's name.
+        let format = image::guess_format(bytes)
+            .or_else(|_| image::ImageFormat::from_path(name))
+            .map_err(|e| format!("cannot decode image: {e}"))?;
+        let img =
+            image::load_from_memory_with_format(bytes, format).map_err(|e| format!("cannot decode image: {e}"))?;
         let (w, h) = (img.width(), img.height());
         // `image` scales an 8-bit RGB or RGBA channel to f32 as c / 255 (a test checks it against
         // `UNIT_U8`), so those bytes are kept. Grey PNGs keep their floats: `image` turns grey
@@ -533,6 +538,32 @@ mod tests {
         for c in 0..=255u8 {
             assert_eq!(UNIT_U8[c as usize].to_bits(), (c as f32 / 255.0).to_bits());
         }
+    }
+
+    #[test]
+    fn bmp_and_tga_textures_read_as_the_png_of_the_same_pixels() {
+        // Older OBJ assets name BMP and TGA maps; TGA has no signature and is known by its name.
+        let (w, h) = (5u32, 3u32);
+        let img: image::DynamicImage = image::RgbImage::from_fn(w, h, |x, y| {
+            image::Rgb([(x * 50) as u8, (y * 80) as u8, (x * y * 13) as u8])
+        })
+        .into();
+        let want = decode_texture(&png(img.clone()), "t.png").unwrap();
+        for (format, name) in [
+            (image::ImageFormat::Bmp, "t.bmp"),
+            (image::ImageFormat::Tga, "maps/T.TGA"),
+        ] {
+            let mut encoded = std::io::Cursor::new(Vec::new());
+            img.write_to(&mut encoded, format).unwrap();
+            let tex = decode_texture(encoded.get_ref(), name).unwrap();
+            assert_eq!((tex.width, tex.height), (w, h), "{name}");
+            for (x, y) in (0..h).flat_map(|y| (0..w).map(move |x| (x, y))) {
+                assert_eq!(tex.texel(x, y), want.texel(x, y), "{name} ({x}, {y})");
+            }
+        }
+        // Bytes that are no image, under a name that says nothing: a clear error.
+        let e = decode_texture(b"not an image", "texture 3").unwrap_err();
+        assert!(e.contains("cannot decode image"), "{e}");
     }
 
     fn tetra() -> Mesh {
