@@ -232,6 +232,22 @@ fn bad_training_inputs_get_clear_errors() {
     let cfg = write_config(tmp.path(), "zero", r#"{"batch_rays": 0}"#);
     let o = train(&scene, &out, "mesh", &cfg, &[]);
     assert!(stderr(&o).contains("batch_rays must be positive"), "{}", stderr(&o));
+    // A time limit that would never end the run, or end it before its first step.
+    let cfg = write_config(tmp.path(), "no_time", r#"{"max_seconds": 0}"#);
+    let o = train(&scene, &out, "mesh", &cfg, &[]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("max_seconds 0 must be a positive"),
+        "{}",
+        stderr(&o)
+    );
+    let o = train(&scene, &out, "mesh", &cfg, &["--seconds", "nan"]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("max_seconds NaN must be a positive"),
+        "{}",
+        stderr(&o)
+    );
     // A folder that is not a baked scene.
     let cfg = write_config(tmp.path(), "ok", &format!("{{{SMALL}, \"steps\": 2}}"));
     let o = train(tmp.path(), &out, "mesh", &cfg, &[]);

@@ -248,6 +248,16 @@ impl TrainConfig {
                 return Err(format!("{name} must be positive"));
             }
         }
+        // A NaN limit never ends a run and an infinite rate is no rate: both are refused, as is
+        // a time limit of zero (no step at all), which `steps` cannot be either.
+        if let Some(t) = self.max_seconds {
+            if !(t.is_finite() && t > 0.0) {
+                return Err(format!("max_seconds {t} must be a positive number of seconds"));
+            }
+        }
+        if !self.max_lr.is_finite() {
+            return Err(format!("max_lr {} must be finite", self.max_lr));
+        }
         if self.supervision == Supervision::Mesh && self.n_strat + self.n_shell == 0 {
             return Err("n_strat + n_shell must be positive".into());
         }
