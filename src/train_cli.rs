@@ -360,6 +360,9 @@ pub struct RenderArgs {
 }
 
 pub fn cmd_render(a: RenderArgs) -> Result<()> {
+    if a.samples == 0 {
+        bail!("--samples must be at least 1");
+    }
     let device = Device::flex();
     let ck = load_checkpoint(&a.checkpoint, &device)?;
     let text = std::fs::read_to_string(&a.cameras).with_context(|| format!("{}: cannot read", a.cameras.display()))?;
@@ -379,6 +382,7 @@ pub fn cmd_render(a: RenderArgs) -> Result<()> {
             cx: k.cx * s,
             cy: k.cy * s,
         };
+        k.validate().map_err(|e| anyhow::anyhow!("--res {w}: {e}"))?;
     }
     std::fs::create_dir_all(&a.out).with_context(|| format!("{}: cannot create", a.out.display()))?;
     let field = NgpField {
@@ -422,6 +426,9 @@ pub struct EvalArgs {
 }
 
 pub fn cmd_eval(a: EvalArgs) -> Result<()> {
+    if a.samples == Some(0) {
+        bail!("--samples must be at least 1");
+    }
     let device = Device::flex();
     let ck = load_checkpoint(&a.checkpoint, &device)?;
     let scene = Scene::open(&a.scene)?;

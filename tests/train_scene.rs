@@ -126,6 +126,29 @@ fn both_supervisions_train_and_eval_reproduces_the_runs_numbers() {
         assert!(g.status.success(), "{}", stderr(&g));
         let img = image::open(renders.join("render_019.png")).unwrap();
         assert_eq!((img.width(), img.height()), (48, 48));
+        // No samples, or an image no camera list may have, is refused with the argument named.
+        let cameras = scene.join("cameras.json");
+        for (args, needle) in [
+            (vec!["render", "--res", "0"], "--res 0: image size 0x"),
+            (vec!["render", "--res", "70000"], "larger than 65535 pixels"),
+            (vec!["render", "--samples", "0"], "--samples must be at least 1"),
+            (vec!["eval", "--samples", "0"], "--samples must be at least 1"),
+        ] {
+            let mut cmd = args.clone();
+            cmd.extend(["--checkpoint", out.to_str().unwrap()]);
+            match args[0] {
+                "render" => cmd.extend([
+                    "--cameras",
+                    cameras.to_str().unwrap(),
+                    "--out",
+                    renders.to_str().unwrap(),
+                ]),
+                _ => cmd.extend(["--scene", scene.to_str().unwrap()]),
+            }
+            let g = run(&cmd);
+            assert!(!g.status.success(), "{args:?} succeeded");
+            assert!(stderr(&g).contains(needle), "{args:?}: {}", stderr(&g));
+        }
     }
 }
 
