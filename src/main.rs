@@ -531,6 +531,9 @@ fn cmd_bake(a: BakeArgs) -> Result<ExitCode> {
 }
 
 fn cmd_raycast(a: RaycastArgs) -> Result<()> {
+    if a.repeat == 0 {
+        bail!("--repeat must be at least 1");
+    }
     let mut mesh = Mesh::load(&a.mesh)?;
     mesh.normalise(a.normalise.into())?;
     // The rays: a file of them, or the pixel rays of a camera list.
@@ -610,7 +613,7 @@ fn cmd_raycast(a: RaycastArgs) -> Result<()> {
         .map(|(((t, tri), bary), rays)| Mutex::new((t, tri, bary, rays)))
         .collect();
     let mut best = f64::INFINITY;
-    for _ in 0..a.repeat.max(1) {
+    for _ in 0..a.repeat {
         let next = AtomicUsize::new(0);
         let start = Instant::now();
         pool.broadcast(|_| {
@@ -676,7 +679,7 @@ fn cmd_raycast(a: RaycastArgs) -> Result<()> {
         "{:.3} Mrays/s ({n} rays, {} threads, best of {})",
         n as f64 / best.max(1e-12) / 1e6,
         pool.current_num_threads(),
-        a.repeat.max(1)
+        a.repeat
     );
     Ok(())
 }

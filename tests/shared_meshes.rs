@@ -431,6 +431,20 @@ fn raycast_traces_a_camera_lists_pixel_rays_with_either_kernel() {
         &["raycast", "--mesh", m, "--cameras", bad.to_str().unwrap(), "--out", o],
         &format!("camera list {}", bad.display()),
     );
+    assert_refused(
+        &[
+            "raycast",
+            "--mesh",
+            m,
+            "--rays",
+            rays.to_str().unwrap(),
+            "--out",
+            o,
+            "--repeat",
+            "0",
+        ],
+        "--repeat must be at least 1",
+    );
     assert!(!out.exists(), "a refused run writes nothing");
 }
 
