@@ -256,6 +256,12 @@ fn add_primitive(
             .transform_point3(DVec3::from(p.map(f64::from)))
             .as_vec3()
     }));
+    // Reserved per primitive, as the OBJ loader does for the whole file (growth by doubling
+    // faults in pages it never fills).
+    mesh.triangles.reserve(tris.len());
+    mesh.tri_material.reserve(tris.len());
+    mesh.corner_uvs.reserve(tris.len());
+    mesh.corner_normals.reserve(tris.len());
     for tri in tris {
         let tri = if mirrored { [tri[0], tri[2], tri[1]] } else { tri };
         mesh.triangles.push(tri.map(|i| i + base));
