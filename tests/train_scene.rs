@@ -218,6 +218,16 @@ fn a_nan_stops_the_run_keeps_the_last_checkpoint_and_resume_matches_the_uninterr
     let latest = std::fs::read_to_string(crashed.join("checkpoints/latest")).unwrap();
     assert_eq!(latest.trim(), "step_00000020");
 
+    // Resuming with other options is refused, each named, and leaves the run as it was.
+    let o = train(&scene, &crashed, "image", &cfg, &["--resume", "--steps", "50"]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    let err = stderr(&o);
+    assert!(
+        err.contains(r#"supervision: "mesh", asked "image""#) && err.contains("steps: 40, asked 50"),
+        "{err}"
+    );
+    let latest = std::fs::read_to_string(crashed.join("checkpoints/latest")).unwrap();
+    assert_eq!(latest.trim(), "step_00000020");
     // Resuming continues the same run: the final model is bit-identical to the straight run's.
     let o = train(&scene, &crashed, "mesh", &cfg, &["--resume"]);
     assert!(o.status.success(), "{}", stderr(&o));

@@ -1159,7 +1159,8 @@ pub struct FitReport {
 }
 
 /// Fits a model to the baked scene in `scene_dir`, writing checkpoints under `out`. With
-/// `resume`, continues from the latest checkpoint in `out` (its recorded configuration wins).
+/// `resume`, continues from the latest checkpoint in `out`; `config` must then be the one the run
+/// was started with (other options are refused, named).
 pub fn fit(
     scene_dir: &Path,
     out: &Path,
@@ -1179,6 +1180,19 @@ pub fn fit(
                 return Err(input(
                     &dir,
                     format!("checkpoint is of scene {}, not {}", ck.state.scene, scene.record.scene),
+                ));
+            }
+            // Resuming continues the same run; other options would silently be ignored (the
+            // run's recorded ones are what its schedule and checkpoints were made with).
+            let differences = ck.state.config.differences(config);
+            if !differences.is_empty() {
+                return Err(input(
+                    &dir,
+                    format!(
+                        "this run was trained with other options ({}); resume it with the options it \
+                         was started with, or train into a new --out",
+                        differences.join("; ")
+                    ),
                 ));
             }
             let op = ck.dir.join("optim.bpk");
