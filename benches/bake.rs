@@ -1,6 +1,7 @@
 //! Whole-bake throughput on the shared Kenney cars: 12 cars × 50 SRN-style views at 128²
 //! (rays, all hits, Phong shading, 64 samples with alphas, shards and per-view files), on 1 and
-//! 2 threads. Prints a Markdown table for BENCHMARKS.md. Run with `make bench-bake`.
+//! 2 threads in three alternating rounds, the best of each reported. Prints a Markdown table for
+//! BENCHMARKS.md. Run with `make bench-bake`.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -51,45 +52,82 @@ fn main() {
             .collect(),
         ..Default::default()
     };
-    println!("| threads | views | rays | wall s | views/s | Mrays/s (whole bake) | Mrays/s (tracing+shading+samples) | bytes/ray |");
-    println!("|---|---|---|---|---|---|---|---|");
-    for threads in [1, 2] {
-        let out = tempfile::tempdir().expect("temp dir");
-        let cli = CliOverrides {
-            out: Some(out.path().to_path_buf()),
-            data_root: None,
-        };
-        let plan = resolve(&manifest, &repo.join("manifests/bench.json"), &cli).expect("plan resolves");
-        let start = Instant::now();
-        let report = bake_plan_on(
-            &plan,
-            threads,
-            &BakeOptions {
-                force: true,
-                lock: None,
-                hits: Default::default(),
-            },
-            &NoProgress,
-        )
-        .expect("bake");
-        let wall = start.elapsed().as_secs_f64();
-        assert_eq!(report.n_failed(), 0);
-        let (mut rays, mut views, mut trace, mut bytes) = (0u64, 0usize, 0.0, 0u64);
-        for c in CARS {
-            let rec: SceneRecord =
-                serde_json::from_slice(&std::fs::read(out.path().join(c).join("scene.json")).expect("scene.json"))
-                    .expect("record");
-            rays += rec.counts.rays;
-            views += rec.counts.views;
-            trace += rec.timings.trace_s;
-            bytes += rec.bytes.shards;
+    // Rounds alternate the thread counts and each row reports its best round: this VM's first
+    // bake after a pause runs slowly (fresh pages, cold file cache), whatever the thread count.
+    const ROUNDS: usize = 3;
+    let mut runs: Vec<Vec<Run>> = vec![Vec::new(), Vec::new()];
+    for _ in 0..ROUNDS {
+        for (slot, threads) in [1, 2].into_iter().enumerate() {
+            runs[slot].push(bake_once(&manifest, &repo, threads));
         }
+    }
+    println!("| threads | views | rays | wall s (best; all {ROUNDS} rounds) | views/s | Mrays/s (whole bake) | Mrays/s (tracing+shading+samples) | bytes/ray |");
+    println!("|---|---|---|---|---|---|---|---|");
+    for (slot, threads) in [1, 2].into_iter().enumerate() {
+        let best = runs[slot]
+            .iter()
+            .min_by(|a, b| a.wall.total_cmp(&b.wall))
+            .expect("at least one round");
+        let all: Vec<String> = runs[slot].iter().map(|r| format!("{:.2}", r.wall)).collect();
         println!(
-            "| {threads} | {views} | {rays} | {wall:.2} | {:.1} | {:.2} | {:.2} | {:.1} |",
-            views as f64 / wall,
-            rays as f64 / wall / 1e6,
-            rays as f64 / trace / 1e6,
-            bytes as f64 / rays as f64
+            "| {threads} | {} | {} | {:.2}; {} | {:.1} | {:.2} | {:.2} | {:.1} |",
+            best.views,
+            best.rays,
+            best.wall,
+            all.join(", "),
+            best.views as f64 / best.wall,
+            best.rays as f64 / best.wall / 1e6,
+            best.rays as f64 / best.trace / 1e6,
+            best.bytes as f64 / best.rays as f64
         );
     }
+}
+
+/// One whole bake of the cars and what its scene records sum to.
+struct Run {
+    wall: f64,
+    rays: u64,
+    views: usize,
+    trace: f64,
+    bytes: u64,
+}
+
+fn bake_once(manifest: &Manifest, repo: &std::path::Path, threads: usize) -> Run {
+    let out = tempfile::tempdir().expect("temp dir");
+    let cli = CliOverrides {
+        out: Some(out.path().to_path_buf()),
+        data_root: None,
+    };
+    let plan = resolve(manifest, &repo.join("manifests/bench.json"), &cli).expect("plan resolves");
+    let start = Instant::now();
+    let report = bake_plan_on(
+        &plan,
+        threads,
+        &BakeOptions {
+            force: true,
+            lock: None,
+            hits: Default::default(),
+        },
+        &NoProgress,
+    )
+    .expect("bake");
+    let wall = start.elapsed().as_secs_f64();
+    assert_eq!(report.n_failed(), 0);
+    let mut run = Run {
+        wall,
+        rays: 0,
+        views: 0,
+        trace: 0.0,
+        bytes: 0,
+    };
+    for c in CARS {
+        let rec: SceneRecord =
+            serde_json::from_slice(&std::fs::read(out.path().join(c).join("scene.json")).expect("scene.json"))
+                .expect("record");
+        run.rays += rec.counts.rays;
+        run.views += rec.counts.views;
+        run.trace += rec.timings.trace_s;
+        run.bytes += rec.bytes.shards;
+    }
+    run
 }
