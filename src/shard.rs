@@ -596,6 +596,20 @@ mod tests {
         std::fs::write(&p, &bad).unwrap();
         let e = ShardReader::open(&p).unwrap().verify().unwrap_err().to_string();
         assert!(e.contains("s.safetensors") && e.contains("checksum"), "{e}");
+        // verify_file checks the header against the scene record's checksum, then the data.
+        assert!(verify_file(&p, &data_sha)
+            .unwrap_err()
+            .to_string()
+            .contains("does not match"));
+        std::fs::write(&p, &bytes).unwrap();
+        verify_file(&p, &data_sha).unwrap();
+        let other = blake3::hash(b"another shard").to_hex().to_string();
+        let e = verify_file(&p, &other).unwrap_err().to_string();
+        assert!(
+            e.contains("s.safetensors") && e.contains(&format!("its scene record {other}")),
+            "{e}"
+        );
+        std::fs::write(&p, &bad).unwrap();
         // A format-1 shard (sha256 under data_sha256) still opens and verifies, and its
         // checksum still catches a flipped byte.
         let data = &bytes[r.data_start as usize..];
