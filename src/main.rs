@@ -211,9 +211,12 @@ impl BvhArg {
 }
 
 #[derive(clap::Args)]
+#[command(group(clap::ArgGroup::new("mode").required(true).args(["check", "update"])))]
 struct LockArgs {
-    #[arg(long, conflicts_with = "update", required_unless_present = "update")]
+    /// Compare every manifest's inputs with the lock (exit 1 on a difference).
+    #[arg(long)]
     check: bool,
+    /// Rewrite the lock from the inputs as they are now.
     #[arg(long)]
     update: bool,
     #[arg(long, default_value = "datasets.lock")]
@@ -766,7 +769,13 @@ fn cmd_lock(a: LockArgs) -> Result<ExitCode> {
         .collect();
     files.sort();
     let old = if a.lock.exists() {
-        Lock::load(&a.lock)?
+        // --update needs the old lock too: it keeps the pins of manifests it cannot resolve here.
+        Lock::load(&a.lock).with_context(|| {
+            format!(
+                "the lock {} cannot be read; restore it, or delete it and run `mesh2nerf lock --update`",
+                a.lock.display()
+            )
+        })?
     } else {
         Lock {
             version: 1,

@@ -599,6 +599,26 @@ fn the_lock_pins_inputs_and_bake_refuses_a_changed_one() {
         "{}",
         stderr(&o)
     );
+    // `lock` needs one of its two modes, and says so.
+    let o = run_in(d, &["lock"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("<--check|--update>"), "{}", stderr(&o));
+    // A lock that is no longer JSON: both modes stop, name it and say how to start anew.
+    std::fs::write(&lock, "{").unwrap();
+    for mode in ["--check", "--update"] {
+        let o = run_in(d, &["lock", mode]);
+        assert_eq!(o.status.code(), Some(2), "{mode}: {}", stderr(&o));
+        assert!(
+            stderr(&o).contains("datasets.lock cannot be read") && stderr(&o).contains("delete it"),
+            "{mode}: {}",
+            stderr(&o)
+        );
+        assert_eq!(
+            std::fs::read_to_string(&lock).unwrap(),
+            "{",
+            "{mode} left the lock as it was"
+        );
+    }
 }
 
 #[test]
