@@ -46,8 +46,10 @@ enum Command {
     Lock(LockArgs),
     /// Draw a figure (a JSON `Figure` of measured series) as STEM.png and STEM.svg.
     Chart {
+        /// The figure's JSON (`eval::chart::Figure`: a title, panels of measured series, a caption).
         #[arg(long)]
         figure: PathBuf,
+        /// Output path without extension: STEM.png and STEM.svg are written.
         #[arg(long)]
         out: PathBuf,
     },
@@ -59,10 +61,13 @@ enum Command {
     Eval(train_cli::EvalArgs),
     /// Write the embedded procedural dataset.
     Generate {
+        /// The dataset's folder (cars/ and primitives/ are written under it).
         #[arg(long)]
         out: PathBuf,
+        /// The seed the cars are drawn from (the same seed writes the same files).
         #[arg(long, default_value_t = 2024)]
         seed: u64,
+        /// How many cars.
         #[arg(long, default_value_t = 4)]
         n_cars: usize,
     },
@@ -82,6 +87,7 @@ enum SamplingArg {
 
 #[derive(clap::Args)]
 struct BakeArgs {
+    /// A bake manifest (see manifests/default.json): its scenes and their settings.
     #[arg(long, conflicts_with_all = ["mesh", "cameras"])]
     manifest: Option<PathBuf>,
     /// One mesh to bake with `--cameras`.
@@ -90,8 +96,10 @@ struct BakeArgs {
     /// A camera-list JSON: {"width", "height", "fx", "fy", "cx", "cy", "cam2world_opencv": [...]}.
     #[arg(long, requires = "mesh")]
     cameras: Option<PathBuf>,
+    /// Output folder: each scene goes to OUT/<scene>/ (a manifest's own `out` otherwise).
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Worker threads (default: every core).
     #[arg(long)]
     threads: Option<usize>,
     /// Rebake scenes that are up to date.
@@ -127,6 +135,7 @@ enum HitsArg {
 
 #[derive(clap::Args)]
 struct RaycastArgs {
+    /// The mesh (OBJ or glTF / GLB), traced as loaded unless --normalise says otherwise.
     #[arg(long)]
     mesh: PathBuf,
     /// float32 [N, 6]: origin, direction (in the mesh's own coordinates).
@@ -142,10 +151,13 @@ struct RaycastArgs {
     /// Both return the same hits, to the bit.
     #[arg(long, value_enum, default_value = "bvh")]
     kernel: KernelArg,
+    /// Output folder for t.npy, tri.npy and bary.npy (and rays.npy with --cameras).
     #[arg(long)]
     out: PathBuf,
+    /// Worker threads (default: every core).
     #[arg(long)]
     threads: Option<usize>,
+    /// The BVH build preset.
     #[arg(long, value_enum, default_value = "medium-build")]
     bvh: BvhArg,
     /// Normalise the mesh as `bake` does before tracing (`unit-cube` is its default), so that

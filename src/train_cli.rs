@@ -29,19 +29,22 @@ pub struct TrainSceneArgs {
     pub scene: Option<PathBuf>,
     #[arg(long, value_enum, requires = "scene")]
     pub supervision: Option<SupervisionArg>,
+    /// Training steps (overrides the configuration's `steps`).
     #[arg(long)]
     pub steps: Option<u64>,
-    /// Stop after this much training time.
+    /// Stop after this much training time, in seconds (evaluation excluded).
     #[arg(long)]
     pub seconds: Option<f64>,
     /// A JSON file of training options (TrainConfig fields) for `--scene`.
     #[arg(long, requires = "scene")]
     pub config: Option<PathBuf>,
+    /// The run's folder for `--scene` (checkpoints/, report.json).
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Continue from the latest checkpoint in the output folder.
+    /// Continue from the latest checkpoint in the output folder, with the run's own options.
     #[arg(long)]
     pub resume: bool,
+    /// No progress lines; errors are still printed.
     #[arg(long)]
     pub quiet: bool,
 }
@@ -347,8 +350,10 @@ pub struct RenderArgs {
     /// A run folder (its latest checkpoint) or one checkpoint folder.
     #[arg(long)]
     pub checkpoint: PathBuf,
+    /// A camera list (the baker's `--cameras` JSON) whose views are rendered.
     #[arg(long)]
     pub cameras: PathBuf,
+    /// Output folder for render_###.png (16-bit, linear).
     #[arg(long)]
     pub out: PathBuf,
     /// Render at this width (height keeps the cameras' aspect; intrinsics scale with it).
@@ -413,6 +418,7 @@ pub fn cmd_render(a: RenderArgs) -> Result<()> {
 
 #[derive(clap::Args)]
 pub struct EvalArgs {
+    /// A run folder (its latest checkpoint) or one checkpoint folder.
     #[arg(long)]
     pub checkpoint: PathBuf,
     /// The baked scene folder whose held-out views are rendered and compared.
@@ -421,6 +427,7 @@ pub struct EvalArgs {
     /// Evaluate every view of the folder instead of the run's held-out views.
     #[arg(long)]
     pub all_views: bool,
+    /// Samples per ray inside the cube (default: the run's `eval_samples`).
     #[arg(long)]
     pub samples: Option<usize>,
 }
