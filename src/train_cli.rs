@@ -148,6 +148,47 @@ pub fn cmd_train_scene(a: TrainSceneArgs) -> Result<()> {
             serde_json::from_str(&text).with_context(|| format!("{}: not a training manifest", m.display()))?;
         let base = m.parent().unwrap_or(Path::new("."));
         let out = a.out.clone().unwrap_or_else(|| base.join(&man.out));
+        // Each (scene, run) gets OUT/<scene folder name>/<run name>: two that share a folder would
+        // write their checkpoints over each other's.
+        let mut seen: Vec<(String, usize)> = Vec::new();
+        for (i, r) in man.runs.iter().enumerate() {
+            // Any folder name that stays in its parent (the shipped names use '+' and '^').
+            if r.name.is_empty()
+                || r.name.starts_with('.')
+                || r.name.contains(['/', '\\'])
+                || r.name.chars().any(char::is_control)
+            {
+                bail!(
+                    "{}: runs[{i}].name: run name {:?} must be a folder name: not empty, no '/' or '\\', not starting with '.'",
+                    m.display(),
+                    r.name
+                );
+            }
+            if let Some((_, j)) = seen.iter().find(|(n, _)| *n == r.name) {
+                bail!(
+                    "{}: runs[{i}].name: run name {} is also used by runs[{j}]",
+                    m.display(),
+                    r.name
+                );
+            }
+            seen.push((r.name.clone(), i));
+        }
+        let mut names: Vec<(String, usize)> = Vec::new();
+        for (i, s) in man.scenes.iter().enumerate() {
+            let name = s
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            if let Some((_, j)) = names.iter().find(|(n, _)| *n == name) {
+                bail!(
+                    "{}: scenes[{i}]: {} has the folder name {name:?} of scenes[{j}], and both would train into {}",
+                    m.display(),
+                    s.display(),
+                    out.join(&name).display()
+                );
+            }
+            names.push((name, i));
+        }
         for s in &man.scenes {
             let scene = base.join(s);
             let name = s

@@ -316,6 +316,61 @@ fn bad_training_inputs_get_clear_errors() {
     let o = train(&scene, &out, "mesh", &cfg, &[]);
     assert!(!o.status.success());
     assert!(stderr(&o).contains("shard_0000.safetensors"), "{}", stderr(&o));
+    // Training manifests whose runs would share a folder, or leave theirs, are refused whole.
+    let scene_rel = scene.strip_prefix(tmp.path()).unwrap().to_str().unwrap();
+    for (name, body, needle) in [
+        (
+            "twice",
+            format!(
+                r#""scenes": ["{scene_rel}"], "runs": [{{"name": "a", "config": {{}}}}, {{"name": "a", "config": {{}}}}]"#
+            ),
+            "runs[1].name: run name a is also used by runs[0]",
+        ),
+        (
+            "escape",
+            format!(r#""scenes": ["{scene_rel}"], "runs": [{{"name": "../a", "config": {{}}}}]"#),
+            "runs[0].name: run name \"../a\" must be a folder name",
+        ),
+        (
+            "same_folder",
+            format!(
+                r#""scenes": ["{scene_rel}", "elsewhere/{}"], "runs": [{{"name": "a", "config": {{}}}}]"#,
+                scene.file_name().unwrap().to_str().unwrap()
+            ),
+            "scenes[1]",
+        ),
+    ] {
+        let m = tmp.path().join(format!("{name}.json"));
+        std::fs::write(&m, format!(r#"{{"name": "{name}", "out": "runs_{name}", {body}}}"#)).unwrap();
+        let o = run(&["train-scene", "--manifest", m.to_str().unwrap(), "--quiet"]);
+        assert!(!o.status.success(), "{name}");
+        assert!(stderr(&o).contains(needle), "{name}: {}", stderr(&o));
+        assert!(
+            !tmp.path().join(format!("runs_{name}")).exists(),
+            "{name} trained something"
+        );
+    }
+    // The shipped training manifests pass those checks ('+' and '^' are fine in a run name):
+    // with --steps 0 each run stops at the configuration check, not at the manifest's.
+    for entry in std::fs::read_dir(repo().join("manifests/train")).unwrap() {
+        let m = entry.unwrap().path();
+        let o = run(&[
+            "train-scene",
+            "--manifest",
+            m.to_str().unwrap(),
+            "--steps",
+            "0",
+            "--out",
+            tmp.path().join("shipped").to_str().unwrap(),
+            "--quiet",
+        ]);
+        assert!(
+            !stderr(&o).contains(".name:") && !stderr(&o).contains("scenes["),
+            "{}: {}",
+            m.display(),
+            stderr(&o)
+        );
+    }
     // eval on a folder without a checkpoint.
     let o = run(&[
         "eval",
