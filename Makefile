@@ -29,33 +29,33 @@ bake: build
 ## 2 cores, measured 2026-12-12 when 1200 steps came first); prints each run's held-out PSNR and
 ## SSIM and draws runs/train-default/car_000/psnr_vs_time.{png,svg}.
 train-scene: bake
-	$(BIN) train-scene --manifest manifests/train/default.json
+	$(BIN) train-scene --manifest manifests/train/default.json --force
 
 ## Both supervisions on three shared real meshes (car, Poly Haven statue, table; ~25 minutes).
 train-shared: bake-shared
-	$(BIN) train-scene --manifest manifests/train/shared.json
+	$(BIN) train-scene --manifest manifests/train/shared.json --force
 
 ## PSNR against model bytes: the auto size, the default 2048 / 2^19 and two between
 ## (31 minutes on 2 cores, measured 2026-12-16 on a slow machine).
 train-sizes: bake
-	$(BIN) train-scene --manifest manifests/train/sizes.json
+	$(BIN) train-scene --manifest manifests/train/sizes.json --force
 
 ## The auto size against the default 2048 / 2^19 with today's default mesh supervision.
 train-sizes-defaults: bake
-	$(BIN) train-scene --manifest manifests/train/sizes-defaults.json
+	$(BIN) train-scene --manifest manifests/train/sizes-defaults.json --force
 
 ## The integral-loss ablation V1-V5 and the thickness sweep, three seeds each, 200 steps
 ## (each part about 35 minutes on 2 cores, measured 2026-12-16);
 ## writes runs/ablation-*/car_000/ablation.{json,png,svg}.
 ablation: bake
-	$(BIN) train-scene --manifest manifests/train/ablation-integral.json
-	$(BIN) train-scene --manifest manifests/train/ablation-thickness.json
+	$(BIN) train-scene --manifest manifests/train/ablation-integral.json --force
+	$(BIN) train-scene --manifest manifests/train/ablation-thickness.json --force
 
 ## The density halo: the paper's form of the losses against the shipped default (L_integral with
 ## the samples' spacing and the ray's opacity, 32 samples in front of the shell); three seeds,
 ## 200 steps (about 20 minutes on 2 cores); writes runs/ablation-halo/car_000/ablation.{json,png,svg}.
 ablation-halo: bake
-	$(BIN) train-scene --manifest manifests/train/ablation-halo.json
+	$(BIN) train-scene --manifest manifests/train/ablation-halo.json --force
 
 ## PSNR against samples per ray on the make train-scene checkpoints (docs/eval-samples.*).
 eval-samples: build

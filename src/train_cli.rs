@@ -10,7 +10,8 @@ use serde::{Deserialize, Serialize};
 use mesh2nerf::camera::{CameraList, Intrinsics};
 use mesh2nerf::train::config::{Supervision, TrainConfig};
 use mesh2nerf::train::fit::{
-    evaluate, fit, load_checkpoint, render_view, EvalResult, FitReport, NgpField, Scene, StepLoss, TrainProgress,
+    evaluate, fit, load_checkpoint, render_view, EvalResult, ExistingRun, FitReport, NgpField, Scene, StepLoss,
+    TrainProgress,
 };
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -44,6 +45,10 @@ pub struct TrainSceneArgs {
     /// Continue from the latest checkpoint in the output folder, with the run's own options.
     #[arg(long)]
     pub resume: bool,
+    /// Replace a run already in the output folder (without --resume or --force, a folder that
+    /// holds a checkpoint is refused).
+    #[arg(long, conflicts_with = "resume")]
+    pub force: bool,
     /// No progress lines; errors are still printed.
     #[arg(long)]
     pub quiet: bool,
@@ -262,7 +267,12 @@ pub fn cmd_train_scene(a: TrainSceneArgs) -> Result<()> {
             name.clone()
         };
         let progress = bar(a.quiet, &label);
-        let r = fit(&scene, &out, &config, a.resume, &progress);
+        let existing = match (a.resume, a.force) {
+            (true, _) => ExistingRun::Resume,
+            (false, true) => ExistingRun::Replace,
+            (false, false) => ExistingRun::Refuse,
+        };
+        let r = fit(&scene, &out, &config, existing, &progress);
         if let Some(b) = &progress.bar {
             b.finish_and_clear();
         }

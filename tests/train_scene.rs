@@ -218,6 +218,17 @@ fn a_nan_stops_the_run_keeps_the_last_checkpoint_and_resume_matches_the_uninterr
     let latest = std::fs::read_to_string(crashed.join("checkpoints/latest")).unwrap();
     assert_eq!(latest.trim(), "step_00000020");
 
+    // A fresh run into the folder is refused (it would mix its checkpoints with these, or start
+    // over where --resume was meant), and the run is left as it was.
+    let o = train(&scene, &crashed, "mesh", &cfg, &[]);
+    assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("already holds a run") && stderr(&o).contains("step_00000020"),
+        "{}",
+        stderr(&o)
+    );
+    let latest = std::fs::read_to_string(crashed.join("checkpoints/latest")).unwrap();
+    assert_eq!(latest.trim(), "step_00000020");
     // Resuming with other options is refused, each named, and leaves the run as it was.
     let o = train(&scene, &crashed, "image", &cfg, &["--resume", "--steps", "50"]);
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
@@ -245,6 +256,22 @@ fn a_nan_stops_the_run_keeps_the_last_checkpoint_and_resume_matches_the_uninterr
     assert_eq!(a.len(), b.len());
     assert!(a == b, "resumed model differs from the uninterrupted one");
     assert_eq!(report(&straight)["eval"]["psnr"], report(&crashed)["eval"]["psnr"]);
+
+    // --force replaces a run: a shorter one leaves none of the old run's checkpoints behind.
+    let short = write_config(
+        tmp.path(),
+        "short",
+        &format!("{{{SMALL}, \"steps\": 10, \"checkpoint_every\": 5}}"),
+    );
+    let o = train(&scene, &straight, "mesh", &short, &["--force"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let mut left: Vec<String> = std::fs::read_dir(straight.join("checkpoints"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    left.sort();
+    assert_eq!(left, ["latest", "step_00000005", "step_00000010"]);
+    assert_eq!(report(&straight)["steps"], 10);
 }
 
 #[test]

@@ -1158,21 +1158,56 @@ pub struct FitReport {
     pub history: Vec<HistoryPoint>,
 }
 
-/// Fits a model to the baked scene in `scene_dir`, writing checkpoints under `out`. With
-/// `resume`, continues from the latest checkpoint in `out`; `config` must then be the one the run
-/// was started with (other options are refused, named).
+/// What [`fit`] does with a run already in its output folder (one with a checkpoint).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ExistingRun {
+    /// Stop with an error that names it: a fresh run would mix its checkpoints with the old
+    /// run's, and a forgotten `--resume` would start over.
+    Refuse,
+    /// Continue it from its latest checkpoint, with its own options (others are refused).
+    Resume,
+    /// Delete its checkpoints and report, then start afresh.
+    Replace,
+}
+
+/// Fits a model to the baked scene in `scene_dir`, writing checkpoints under `out`; `existing`
+/// says what happens to a run already there.
 pub fn fit(
     scene_dir: &Path,
     out: &Path,
     config: &TrainConfig,
-    resume: bool,
+    existing: ExistingRun,
     progress: &dyn TrainProgress,
 ) -> Result<FitReport, TrainError> {
     let device = Device::flex().autodiff();
     let scene = Scene::open(scene_dir)?;
     scene.verify_shards()?;
+    let previous = latest_checkpoint(out);
+    let resumed = match (existing, previous) {
+        (ExistingRun::Resume, p) => p,
+        (ExistingRun::Refuse, Some(p)) => {
+            return Err(input(
+                out,
+                format!(
+                    "already holds a run (latest checkpoint {}); --resume continues it, --force replaces it",
+                    p.display()
+                ),
+            ))
+        }
+        (ExistingRun::Replace, Some(_)) => {
+            let ck = checkpoint_dir(out);
+            if ck.exists() {
+                std::fs::remove_dir_all(&ck).map_err(io(&ck))?;
+            }
+            let report = out.join("report.json");
+            if report.exists() {
+                std::fs::remove_file(&report).map_err(io(&report))?;
+            }
+            None
+        }
+        (_, None) => None,
+    };
     std::fs::create_dir_all(out).map_err(io(out))?;
-    let resumed = if resume { latest_checkpoint(out) } else { None };
     let (config, mut model, mut optim, mut state, mut occupancy) = match resumed {
         Some(dir) => {
             let ck = load_checkpoint(&dir, &device)?;
