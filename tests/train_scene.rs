@@ -272,6 +272,12 @@ fn a_nan_stops_the_run_keeps_the_last_checkpoint_and_resume_matches_the_uninterr
     left.sort();
     assert_eq!(left, ["latest", "step_00000005", "step_00000010"]);
     assert_eq!(report(&straight)["steps"], 10);
+    // ... but only once the new run's options hold: a typo costs nothing.
+    let bad = write_config(tmp.path(), "bad", r#"{"batch_rays": 0}"#);
+    let o = train(&scene, &straight, "mesh", &bad, &["--force"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("batch_rays must be positive"), "{}", stderr(&o));
+    assert_eq!(report(&straight)["steps"], 10, "the replaced run is still there");
 }
 
 #[test]

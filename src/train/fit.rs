@@ -1181,19 +1181,26 @@ pub fn fit(
 ) -> Result<FitReport, TrainError> {
     let device = Device::flex().autodiff();
     let scene = Scene::open(scene_dir)?;
-    scene.verify_shards()?;
     let previous = latest_checkpoint(out);
+    if let (ExistingRun::Refuse, Some(p)) = (existing, &previous) {
+        return Err(input(
+            out,
+            format!(
+                "already holds a run (latest checkpoint {}); --resume continues it, --force replaces it",
+                p.display()
+            ),
+        ));
+    }
+    // Before anything is replaced, the scene and the options of a fresh start are checked: a
+    // corrupt shard or a typo must not cost the run that is there.
+    scene.verify_shards()?;
+    if existing != ExistingRun::Resume || previous.is_none() {
+        config
+            .validate()
+            .map_err(|e| input(out, format!("training configuration: {e}")))?;
+    }
     let resumed = match (existing, previous) {
         (ExistingRun::Resume, p) => p,
-        (ExistingRun::Refuse, Some(p)) => {
-            return Err(input(
-                out,
-                format!(
-                    "already holds a run (latest checkpoint {}); --resume continues it, --force replaces it",
-                    p.display()
-                ),
-            ))
-        }
         (ExistingRun::Replace, Some(_)) => {
             let ck = checkpoint_dir(out);
             if ck.exists() {
@@ -1205,7 +1212,7 @@ pub fn fit(
             }
             None
         }
-        (_, None) => None,
+        (ExistingRun::Refuse, _) | (_, None) => None,
     };
     std::fs::create_dir_all(out).map_err(io(out))?;
     let (config, mut model, mut optim, mut state, mut occupancy) = match resumed {
@@ -1237,9 +1244,6 @@ pub fn fit(
             (ck.state.config.clone(), ck.model, optim, ck.state, ck.occupancy)
         }
         None => {
-            config
-                .validate()
-                .map_err(|e| input(out, format!("training configuration: {e}")))?;
             let (train_views, test_views) = scene.split(config.test_every, config.train_views);
             if train_views.is_empty() || test_views.is_empty() {
                 return Err(input(
