@@ -98,6 +98,28 @@ fn both_supervisions_train_and_eval_reproduces_the_runs_numbers() {
         assert_eq!(ej["views"], 4);
         assert!((ej["psnr"].as_f64().unwrap() - p).abs() < 1e-9, "{ej} vs {p}");
         assert!((ej["ssim"].as_f64().unwrap() - r["eval"]["ssim"].as_f64().unwrap()).abs() < 1e-9);
+        // The same folder under another scene's name: eval refuses to compare the two.
+        let record = scene.join("scene.json");
+        let text = std::fs::read_to_string(&record).unwrap();
+        let mut other: serde_json::Value = serde_json::from_str(&text).unwrap();
+        let name = other["scene"].as_str().unwrap().to_string();
+        other["scene"] = format!("not_{name}").into();
+        std::fs::write(&record, other.to_string()).unwrap();
+        let e = run(&[
+            "eval",
+            "--checkpoint",
+            out.to_str().unwrap(),
+            "--scene",
+            scene.to_str().unwrap(),
+        ]);
+        std::fs::write(&record, text).unwrap();
+        assert!(!e.status.success());
+        assert!(
+            stderr(&e).contains(&format!("the checkpoint is of scene {name}"))
+                && stderr(&e).contains(&format!("not_{name}")),
+            "{}",
+            stderr(&e)
+        );
         // The baked depth maps give the geometry metrics; training moves the silhouette onto
         // the mesh's.
         assert_eq!(ej["geometry"], r["eval"]["geometry"]);
