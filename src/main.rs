@@ -297,11 +297,17 @@ fn error_line(e: &anyhow::Error) -> String {
 #[error("usage error")]
 struct UsageErrorMarker;
 
+/// More threads than any machine has cores: `--threads 100000000` spent minutes starting them.
+const MAX_THREADS: usize = 4096;
+
 fn thread_pool(threads: Option<usize>) -> Result<rayon::ThreadPool> {
     let mut b = rayon::ThreadPoolBuilder::new();
     if let Some(n) = threads {
         if n == 0 {
             bail!("--threads must be at least 1");
+        }
+        if n > MAX_THREADS {
+            bail!("--threads {n} is more than {MAX_THREADS}");
         }
         b = b.num_threads(n);
     }

@@ -529,6 +529,23 @@ fn a_top_level_error_names_its_cause_once() {
 }
 
 #[test]
+fn thread_counts_outside_1_to_4096_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let cube = dir.path().join("cube.obj");
+    std::fs::write(&cube, CUBE_OBJ).unwrap();
+    let m = write_manifest(dir.path(), "m", &[("c", &cube)], "");
+    for (n, needle) in [
+        ("0", "--threads must be at least 1"),
+        ("100000000", "--threads 100000000 is more than 4096"),
+    ] {
+        let o = run(&["bake", "--manifest", m.to_str().unwrap(), "--threads", n]);
+        assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));
+        assert!(stderr(&o).contains(needle), "{}", stderr(&o));
+        assert!(!dir.path().join("out").exists(), "--threads {n} baked something");
+    }
+}
+
+#[test]
 fn manifest_errors_exit_2_and_name_the_field() {
     let dir = tempfile::tempdir().unwrap();
     let obj = dir.path().join("c.obj");
