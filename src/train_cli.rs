@@ -490,16 +490,7 @@ pub fn cmd_eval(a: EvalArgs) -> Result<()> {
     let device = Device::flex();
     let ck = load_checkpoint(&a.checkpoint, &device)?;
     let scene = Scene::open(&a.scene)?;
-    // Another scene's images would give a PSNR that means nothing, as on resume.
-    if ck.state.scene != scene.record.scene {
-        bail!(
-            "{}: the checkpoint is of scene {}, and {} holds scene {}",
-            ck.dir.display(),
-            ck.state.scene,
-            a.scene.display(),
-            scene.record.scene
-        );
-    }
+    ck.check_scene(&scene)?;
     let views: Vec<usize> = if a.all_views {
         (0..scene.n_views()).collect()
     } else {

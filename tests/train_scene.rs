@@ -86,13 +86,16 @@ fn both_supervisions_train_and_eval_reproduces_the_runs_numbers() {
         // The JSON line on stdout, and `eval` on the checkpoint gives the same numbers.
         let line: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
         assert_eq!(line["psnr"], r["eval"]["psnr"]);
-        let e = run(&[
-            "eval",
-            "--checkpoint",
-            out.to_str().unwrap(),
-            "--scene",
-            scene.to_str().unwrap(),
-        ]);
+        let eval = || {
+            run(&[
+                "eval",
+                "--checkpoint",
+                out.to_str().unwrap(),
+                "--scene",
+                scene.to_str().unwrap(),
+            ])
+        };
+        let e = eval();
         assert!(e.status.success(), "{}", stderr(&e));
         let ej: serde_json::Value = serde_json::from_str(stdout(&e).trim()).unwrap();
         assert_eq!(ej["views"], 4);
@@ -105,13 +108,7 @@ fn both_supervisions_train_and_eval_reproduces_the_runs_numbers() {
         let name = other["scene"].as_str().unwrap().to_string();
         other["scene"] = format!("not_{name}").into();
         std::fs::write(&record, other.to_string()).unwrap();
-        let e = run(&[
-            "eval",
-            "--checkpoint",
-            out.to_str().unwrap(),
-            "--scene",
-            scene.to_str().unwrap(),
-        ]);
+        let e = eval();
         std::fs::write(&record, text).unwrap();
         assert!(!e.status.success());
         assert!(

@@ -984,6 +984,25 @@ pub struct Checkpoint {
     pub occupancy: OccupancyGrid,
 }
 
+impl Checkpoint {
+    /// Refuses a scene other than the one this checkpoint was trained on: resuming on it, or
+    /// evaluating against its images, would mean nothing.
+    pub fn check_scene(&self, scene: &Scene) -> Result<(), TrainError> {
+        if self.state.scene == scene.record.scene {
+            return Ok(());
+        }
+        Err(input(
+            &self.dir,
+            format!(
+                "the checkpoint is of scene {}, and {} holds scene {}",
+                self.state.scene,
+                scene.dir.display(),
+                scene.record.scene
+            ),
+        ))
+    }
+}
+
 pub fn load_checkpoint(path: &Path, device: &Device) -> Result<Checkpoint, TrainError> {
     let dir = latest_checkpoint(path)
         .ok_or_else(|| input(path, "no checkpoint here (no state.json, no checkpoints/latest)"))?;
@@ -1218,12 +1237,7 @@ pub fn fit(
     let (config, mut model, mut optim, mut state, mut occupancy) = match resumed {
         Some(dir) => {
             let ck = load_checkpoint(&dir, &device)?;
-            if ck.state.scene != scene.record.scene {
-                return Err(input(
-                    &dir,
-                    format!("checkpoint is of scene {}, not {}", ck.state.scene, scene.record.scene),
-                ));
-            }
+            ck.check_scene(&scene)?;
             // Resuming continues the same run; other options would silently be ignored (the
             // run's recorded ones are what its schedule and checkpoints were made with).
             let differences = ck.state.config.differences(config);
