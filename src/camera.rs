@@ -52,6 +52,14 @@ impl Intrinsics {
                 self.width, self.height
             ));
         }
+        // A view is traced and written whole: its rays' buffers (about 100 bytes a ray) and its
+        // images are held at once, so its pixel count bounds a bake's memory.
+        if self.width as u64 * self.height as u64 > MAX_VIEW_PIXELS {
+            return Err(format!(
+                "image size {}x{} has more than the {MAX_VIEW_PIXELS} pixels (8192 x 8192) a view may have",
+                self.width, self.height
+            ));
+        }
         if !(self.fx.is_finite() && self.fy.is_finite() && self.fx > 0.0 && self.fy > 0.0) {
             return Err(format!("focal lengths fx={} fy={} must be positive", self.fx, self.fy));
         }
@@ -60,6 +68,41 @@ impl Intrinsics {
         }
         Ok(())
     }
+}
+
+/// The most pixels one view may have (8192²).
+pub const MAX_VIEW_PIXELS: u64 = 1 << 26;
+/// The most views a rig or a camera list may have.
+pub const MAX_VIEWS: usize = 100_000;
+
+/// Checks that every view's rays are finite in the f32 they are stored in: the camera centre, and
+/// the directions through the four corner pixels (a direction is linear in the pixel before it is
+/// normalised, so the corners bound every pixel's). A rig radius of 1e300 or 1e-300, or an fx of
+/// 1e-308, wrote infinite origins or NaN directions.
+pub fn check_views(k: &Intrinsics, poses: &[Pose]) -> Result<(), String> {
+    for (i, pose) in poses.iter().enumerate() {
+        let rays = PixelRays::new(k, pose);
+        let o = rays.origin();
+        if !o.is_finite() {
+            return Err(format!(
+                "view {i}: the camera centre {:?} is not finite as a 32-bit float",
+                pose.eye().to_array()
+            ));
+        }
+        for (x, y) in [(0, 0), (k.width - 1, 0), (0, k.height - 1), (k.width - 1, k.height - 1)] {
+            let d = rays.ray(x, y).dir;
+            if !(d.is_finite() && d.length() > 0.5) {
+                return Err(format!(
+                    "view {i}: the ray through pixel ({x}, {y}) has direction {:?}; check fx, fy \
+                     ({}, {}) and the camera matrix",
+                    d.to_array(),
+                    k.fx,
+                    k.fy
+                ));
+            }
+        }
+    }
+    Ok(())
 }
 
 /// The world-space ray through the centre of pixel (x, y):
@@ -250,11 +293,20 @@ impl CameraList {
         if self.cam2world_opencv.is_empty() {
             return Err("cam2world_opencv is empty".into());
         }
-        self.cam2world_opencv
+        if self.cam2world_opencv.len() > MAX_VIEWS {
+            return Err(format!(
+                "{} cameras, more than the {MAX_VIEWS} a list may have",
+                self.cam2world_opencv.len()
+            ));
+        }
+        let poses: Vec<Pose> = self
+            .cam2world_opencv
             .iter()
             .enumerate()
             .map(|(i, m)| Pose::from_rows(*m).map_err(|e| format!("cam2world_opencv[{i}]: {e}")))
-            .collect()
+            .collect::<Result<_, _>>()?;
+        check_views(&self.intrinsics(), &poses)?;
+        Ok(poses)
     }
 
     pub fn from_poses(k: &Intrinsics, poses: &[Pose]) -> CameraList {

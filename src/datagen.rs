@@ -46,6 +46,23 @@ pub struct DatasetSpec {
     pub n_cars: usize,
 }
 
+impl DatasetSpec {
+    /// The most cars one dataset holds (the embedded dataset has four; 10^8 aborted on allocation).
+    pub const MAX_CARS: usize = 10_000;
+
+    /// The spec, if its sizes are ones [`generate`] can write.
+    pub fn check(self) -> Result<DatasetSpec, String> {
+        if self.n_cars > Self::MAX_CARS {
+            return Err(format!(
+                "--n-cars {} is more than the {} cars a dataset may have",
+                self.n_cars,
+                Self::MAX_CARS
+            ));
+        }
+        Ok(self)
+    }
+}
+
 impl Default for DatasetSpec {
     fn default() -> Self {
         Self { seed: 2024, n_cars: 4 }
@@ -66,8 +83,47 @@ pub fn generate(out_dir: &Path, spec: &DatasetSpec) -> Result<Vec<GeneratedFile>
     Ok(written)
 }
 
-/// Every output file as (rel_path, bytes), built in memory before anything touches the disk.
-fn dataset_files(out_dir: &Path, spec: &DatasetSpec) -> Result<Vec<(String, Vec<u8>)>, DatagenError> {
+/// The generated files under `dir` that differ from what [`generate`] writes there (read only,
+/// nothing written). A missing file is no difference: the next bake writes it.
+pub fn modified_files(dir: &Path, spec: &DatasetSpec) -> Result<Vec<PathBuf>, DatagenError> {
+    let mut modified = Vec::new();
+    for (rel, bytes) in dataset_files(dir, spec)? {
+        let mut path = dir.to_path_buf();
+        path.extend(rel.split('/'));
+        match crate::fsio::read_regular(&path, crate::fsio::MAX_MESH_BYTES) {
+            Ok(on_disk) if on_disk == bytes => {}
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            _ => modified.push(path),
+        }
+    }
+    Ok(modified)
+}
+
+/// A scratch copy of the dataset in the system's temporary folder, removed when dropped: for a
+/// check that must read the generated files without writing into the dataset's own folder.
+pub struct Scratch {
+    pub dir: PathBuf,
+}
+
+impl Scratch {
+    pub fn generate(spec: &DatasetSpec) -> Result<Scratch, DatagenError> {
+        let dir = std::env::temp_dir().join(format!("mesh2nerf-datagen-{}-{}", std::process::id(), spec.seed));
+        let scratch = Scratch { dir };
+        generate(&scratch.dir, spec)?;
+        Ok(scratch)
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+/// Every output file as (rel_path, bytes), built in memory before anything touches the disk
+/// (`out_dir` only names files in messages): what [`generate`] writes, for a check that must
+/// not write.
+pub fn dataset_files(out_dir: &Path, spec: &DatasetSpec) -> Result<Vec<(String, Vec<u8>)>, DatagenError> {
     let encode_err = |rel: &str, message: String| DatagenError::Encode {
         path: out_dir.join(rel),
         message,

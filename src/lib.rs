@@ -8,6 +8,7 @@ pub mod camera;
 pub mod datagen;
 pub mod eval;
 pub mod field;
+pub mod fsio;
 pub mod geom;
 pub mod manifest;
 pub mod mesh;

@@ -17,6 +17,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use mesh2nerf::bake::{self, BakeOptions, Progress, SceneOutcome};
 use mesh2nerf::camera::PixelRays;
+use mesh2nerf::fsio::References;
 use mesh2nerf::manifest::{self, CliOverrides, Lock, Plan, SceneOverrides, ScenePlan, ShadingModel, ShadingSpec};
 use mesh2nerf::mesh::{Mesh, Normalisation};
 use mesh2nerf::raycast::{pinhole, BvhPreset, RayCaster};
@@ -125,6 +126,11 @@ struct BakeArgs {
     /// benchmarks and cross-checks.
     #[arg(long, value_enum, default_value = "camera")]
     hits: HitsArg,
+    /// Read the files a mesh names (MTL libraries, textures, glTF buffers) wherever they are,
+    /// symbolic links and `../` included: for trusted data only. By default they must lie inside
+    /// the mesh's folder (or the data root, where a manifest says `"references": "data_root"`).
+    #[arg(long)]
+    trust_references: bool,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -171,6 +177,9 @@ struct RaycastArgs {
     /// Trace the rays this many times and report the fastest pass.
     #[arg(long, default_value_t = 1)]
     repeat: usize,
+    /// Read the files the mesh names wherever they are (trusted data only; see `bake`).
+    #[arg(long)]
+    trust_references: bool,
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -251,12 +260,14 @@ fn main() -> ExitCode {
         Command::Render(a) => train_cli::cmd_render(a).map(|_| ExitCode::SUCCESS),
         Command::Eval(a) => train_cli::cmd_eval(a).map(|_| ExitCode::SUCCESS),
         Command::Chart { figure, out } => cmd_chart(&figure, &out).map(|_| ExitCode::SUCCESS),
-        Command::Generate { out, seed, n_cars } => datagen::generate(&out, &datagen::DatasetSpec { seed, n_cars })
+        Command::Generate { out, seed, n_cars } => datagen::DatasetSpec { seed, n_cars }
+            .check()
+            .map_err(anyhow::Error::msg)
+            .and_then(|spec| datagen::generate(&out, &spec).map_err(anyhow::Error::from))
             .map(|files| {
                 eprintln!("wrote {} files under {}", files.len(), out.display());
                 ExitCode::SUCCESS
-            })
-            .map_err(anyhow::Error::from),
+            }),
     };
     match result {
         Ok(code) => code,
@@ -296,6 +307,10 @@ fn error_line(e: &anyhow::Error) -> String {
 #[derive(Debug, thiserror::Error)]
 #[error("usage error")]
 struct UsageErrorMarker;
+
+/// Rays one `raycast` traces: their origins, directions and hits take about 44 bytes each
+/// (2^27 rays: 5.9 GB).
+const MAX_RAYCAST_RAYS: usize = 1 << 27;
 
 /// More threads than any machine has cores: `--threads 100000000` spent minutes starting them.
 const MAX_THREADS: usize = 4096;
@@ -384,6 +399,13 @@ impl Progress for CliProgress {
         self.views.fetch_add(n as u64, Ordering::Relaxed);
     }
 
+    fn waiting(&self, name: &str, holder: Option<u32>) {
+        if !self.quiet {
+            let who = holder.map(|pid| format!(" (pid {pid})")).unwrap_or_default();
+            eprintln!("waiting for {name}: another bake{who} is baking it into the same folder");
+        }
+    }
+
     fn scene_end(&self, name: &str, outcome: &SceneOutcome) {
         if let Some(bar) = self.bar.lock().expect("progress lock").take() {
             bar.finish_and_clear();
@@ -435,6 +457,7 @@ fn single_mesh_plan(
     out: &Path,
     shading: Option<ShadingArg>,
     sampling: Option<SamplingArg>,
+    trust_references: bool,
 ) -> Result<Plan> {
     let mut o = SceneOverrides {
         cameras: Some(manifest::CameraSpec::List {
@@ -473,6 +496,11 @@ fn single_mesh_plan(
             config,
             poses,
             extra_inputs,
+            references: if trust_references {
+                References::Trusted
+            } else {
+                References::MeshFolder
+            },
         }],
     })
 }
@@ -483,6 +511,7 @@ fn cmd_bake(a: BakeArgs) -> Result<ExitCode> {
             let cli = CliOverrides {
                 out: a.out.clone(),
                 data_root: a.data_root.clone(),
+                trust_references: a.trust_references,
             };
             let plan = manifest::resolve_file(m, &cli)?;
             let lock_path = a.lock.clone().or_else(|| manifest::find_lock(m));
@@ -505,7 +534,10 @@ fn cmd_bake(a: BakeArgs) -> Result<ExitCode> {
                 .out
                 .clone()
                 .ok_or_else(|| anyhow::Error::new(UsageErrorMarker).context("bake --mesh needs --out DIR"))?;
-            (single_mesh_plan(mesh, cams, &out, a.shading, a.texture_sampling)?, None)
+            (
+                single_mesh_plan(mesh, cams, &out, a.shading, a.texture_sampling, a.trust_references)?,
+                None,
+            )
         }
         _ => {
             return Err(anyhow::Error::new(UsageErrorMarker)
@@ -555,12 +587,24 @@ fn cmd_raycast(a: RaycastArgs) -> Result<()> {
     if a.repeat == 0 {
         bail!("--repeat must be at least 1");
     }
-    let mut mesh = Mesh::load(&a.mesh)?;
+    let refs = if a.trust_references {
+        References::Trusted
+    } else {
+        References::MeshFolder
+    };
+    let mut mesh = Mesh::load_with(&a.mesh, &refs)?;
     mesh.normalise(a.normalise.into())?;
     // The rays: a file of them, or the pixel rays of a camera list.
     let (rays, cameras) = match (&a.rays, &a.cameras) {
         (Some(path), _) => {
             let (shape, rays) = npy::read_f32(path)?;
+            if shape.len() == 2 && shape[0] > MAX_RAYCAST_RAYS {
+                bail!(
+                    "{}: {} rays, more than the {MAX_RAYCAST_RAYS} one run traces",
+                    path.display(),
+                    shape[0]
+                );
+            }
             if shape.len() != 2 || shape[1] != 6 {
                 bail!(
                     "{}: expected float32 [N, 6] rays (origin, direction), got shape {shape:?}",
@@ -575,6 +619,16 @@ fn cmd_raycast(a: RaycastArgs) -> Result<()> {
                 .poses()
                 .map_err(|e| anyhow::anyhow!("camera list {}: {e}", path.display()))?;
             let k = list.intrinsics();
+            let n = k.n_pixels() as u64 * poses.len() as u64;
+            if n > MAX_RAYCAST_RAYS as u64 {
+                bail!(
+                    "camera list {}: {} views of {}x{} are {n} rays, more than the {MAX_RAYCAST_RAYS} one run traces",
+                    path.display(),
+                    poses.len(),
+                    k.width,
+                    k.height
+                );
+            }
             let mut rays = Vec::with_capacity(6 * k.n_pixels() * poses.len());
             for pose in &poses {
                 let pixel = PixelRays::new(&k, pose);
@@ -726,7 +780,7 @@ fn cmd_inspect(path: &Path) -> Result<()> {
         return inspect_shard(path);
     }
     let scene_json = path.join("scene.json");
-    let text = std::fs::read_to_string(&scene_json)
+    let text = mesh2nerf::fsio::read_text(&scene_json, mesh2nerf::fsio::MAX_JSON_BYTES)
         .with_context(|| format!("{} is neither a shard nor a baked scene folder", path.display()))?;
     let rec: bake::SceneRecord =
         serde_json::from_str(&text).with_context(|| format!("{}: not a scene record", scene_json.display()))?;
@@ -757,14 +811,16 @@ fn cmd_inspect(path: &Path) -> Result<()> {
         rec.timings.rays_per_s, rec.timings.total_s
     );
     for s in &rec.shards {
-        shard::verify_file(&path.join(&s.file), &s.data_blake3)?;
+        let file = bake::SceneRecord::file_in(path, &s.file).map_err(anyhow::Error::msg)?;
+        shard::verify_file(&file, &s.expected(rec.counts.max_hits))?;
     }
     println!("  all shard checksums ok");
     Ok(())
 }
 
 fn cmd_chart(figure: &Path, out: &Path) -> Result<()> {
-    let text = std::fs::read_to_string(figure).with_context(|| format!("cannot read {}", figure.display()))?;
+    let text = mesh2nerf::fsio::read_text(figure, mesh2nerf::fsio::MAX_JSON_BYTES)
+        .with_context(|| format!("cannot read {}", figure.display()))?;
     let f: mesh2nerf::eval::chart::Figure =
         serde_json::from_str(&text).with_context(|| format!("{}: not a figure", figure.display()))?;
     let (svg, png) = mesh2nerf::eval::chart::draw(&f, out)?;
@@ -810,6 +866,7 @@ fn cmd_lock(a: LockArgs) -> Result<ExitCode> {
         let cli = CliOverrides {
             out: None,
             data_root: a.data_root.clone(),
+            trust_references: false,
         };
         let plan = match manifest::resolve_file(m, &cli) {
             Ok(p) => p,
@@ -822,16 +879,40 @@ fn cmd_lock(a: LockArgs) -> Result<ExitCode> {
             }
             Err(e) => return Err(e.into()),
         };
-        if let Some((gdir, spec)) = &plan.generate {
-            datagen::generate(
-                gdir,
-                &datagen::DatasetSpec {
-                    seed: spec.seed,
-                    n_cars: spec.n_cars,
-                },
-            )?;
+        // The procedural dataset: --update writes it where the manifest says; --check must not
+        // write, so it compares the files there with the generator's (a modified file is a
+        // difference) and reads the pins from a scratch copy in the system's temporary folder.
+        let mut plan = plan;
+        let mut scratch = None;
+        if let Some((gdir, spec)) = plan.generate.clone() {
+            let spec = datagen::DatasetSpec {
+                seed: spec.seed,
+                n_cars: spec.n_cars,
+            };
+            if a.update {
+                datagen::generate(&gdir, &spec)?;
+            } else {
+                for f in datagen::modified_files(&gdir, &spec)? {
+                    problems.push(format!(
+                        "{key}: {} differs from what the generator writes (seed {}, version {}): it was modified; \
+                         `mesh2nerf generate` or `make bake` restores it",
+                        f.display(),
+                        spec.seed,
+                        datagen::GENERATOR_VERSION
+                    ));
+                }
+                let s = datagen::Scratch::generate(&spec)?;
+                let gdir = manifest::normalize_lexically(&gdir);
+                for scene in &mut plan.scenes {
+                    if let Ok(rest) = manifest::normalize_lexically(&scene.mesh).strip_prefix(&gdir) {
+                        scene.mesh = s.dir.join(rest);
+                    }
+                }
+                scratch = Some((s, gdir));
+            }
         }
-        let (entries, errors) = bake::plan_inputs(&plan, &lock_dir);
+        let relocate = scratch.as_ref().map(|(s, gdir)| (s.dir.as_path(), gdir.as_path()));
+        let (entries, errors) = bake::plan_inputs(&plan, &lock_dir, relocate);
         for e in errors {
             problems.push(format!("{key}: {e}"));
         }

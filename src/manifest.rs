@@ -9,6 +9,7 @@ use std::path::{Component, Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::camera::{self, CameraList, Intrinsics};
+use crate::fsio::References;
 use crate::geom::Pose;
 use crate::mesh::{NormalSource, Normalisation};
 use crate::raycast::BvhPreset;
@@ -62,6 +63,22 @@ pub struct Manifest {
     /// Scenes found by a pattern with `*` path segments, e.g. a ShapeNet category.
     #[serde(default)]
     pub scene_globs: Vec<SceneGlob>,
+    /// Where the files a mesh names (MTL libraries, textures, glTF buffers) may lie.
+    #[serde(default)]
+    pub references: ReferencesSpec,
+}
+
+/// Where a mesh's references may reach, symbolic links resolved.
+#[derive(Clone, Copy, Debug, Default, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "snake_case")]
+pub enum ReferencesSpec {
+    /// Inside the mesh file's folder.
+    #[default]
+    MeshFolder,
+    /// Inside the data root (ShapeNet's models name `../images/...`).
+    DataRoot,
+    /// Anywhere (trusted data only).
+    Trusted,
 }
 
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
@@ -275,6 +292,9 @@ pub struct ScenePlan {
     pub poses: Vec<Pose>,
     /// Files beyond the mesh's own that the configuration reads (a camera list).
     pub extra_inputs: Vec<PathBuf>,
+    /// Where the files the mesh names may lie (not part of the configuration: it changes what
+    /// is refused, never what is baked).
+    pub references: References,
 }
 
 #[derive(Clone, Debug)]
@@ -292,11 +312,13 @@ pub struct Plan {
 pub struct CliOverrides {
     pub out: Option<PathBuf>,
     pub data_root: Option<PathBuf>,
+    /// `--trust-references`: the mesh's references may lie anywhere.
+    pub trust_references: bool,
 }
 
 impl Manifest {
     pub fn load(path: &Path) -> Result<Manifest, ManifestError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ManifestError::Io {
+        let text = crate::fsio::read_text(path, crate::fsio::MAX_JSON_BYTES).map_err(|source| ManifestError::Io {
             path: path.into(),
             source,
         })?;
@@ -414,6 +436,7 @@ pub fn resolve_config(
                 }
                 CameraSpec::List { .. } => unreachable!("handled above"),
             };
+            camera::check_views(&k, &poses).map_err(|m| invalid(manifest, f("cameras"), m))?;
             (k, poses)
         }
     };
@@ -460,10 +483,32 @@ pub fn resolve_config(
         None if layouts == [Layout::Srn] => [1.0; 3],
         None => [0.0; 3],
     };
+    // The background is stored as the colour of a miss: it must be finite in the shard's dtype.
+    let color_dtype = full.color_dtype.expect("default");
+    let largest = match color_dtype {
+        FloatDtype::F16 => half::f16::MAX.to_f32(),
+        FloatDtype::F32 => f32::MAX,
+    };
+    if let Some(c) = background.iter().find(|c| !(c.abs() <= largest)) {
+        return Err(invalid(
+            manifest,
+            f("background"),
+            format!("{c} does not fit the shard's {color_dtype:?} colours (largest {largest})"),
+        ));
+    }
     let shard_max_rays = full.shard_max_rays.expect("default");
     if shard_max_rays == 0 {
         return Err(invalid(manifest, f("shard_max_rays"), "must be positive"));
     }
+    check_bake_memory(
+        &intrinsics,
+        poses.len(),
+        max_hits,
+        &schedule,
+        s.store_sample_t.expect("default"),
+        shard_max_rays,
+    )
+    .map_err(|m| invalid(manifest, f("shard_max_rays"), m))?;
     let config = SceneConfig {
         normalisation: full.normalisation.expect("default"),
         normals: full.normals.expect("default"),
@@ -479,15 +524,47 @@ pub fn resolve_config(
         bound,
         layouts,
         shard_max_rays,
-        color_dtype: full.color_dtype.expect("default"),
+        color_dtype,
         bvh: full.bvh.expect("default"),
     };
     Ok((config, poses, extra_inputs))
 }
 
+/// The most memory the bake's buffers for one shard of views may take.
+pub const MAX_BAKE_BUFFER_BYTES: u64 = 8 << 30;
+
+/// Refuses a configuration whose shard buffers would not fit [`MAX_BAKE_BUFFER_BYTES`]: a shard's
+/// views are traced into memory whole before they are written (origins, directions, pixel,
+/// K hits, colour and normal as f32, the alpha bits, and the sample distances when stored).
+fn check_bake_memory(
+    k: &Intrinsics,
+    n_views: usize,
+    max_hits: u32,
+    schedule: &Schedule,
+    store_sample_t: bool,
+    shard_max_rays: usize,
+) -> Result<(), String> {
+    let pixels = k.n_pixels() as u64;
+    let samples = schedule.n_samples() as u64;
+    let per_ray = 6 * 12 + 4 * max_hits as u64 + samples.div_ceil(8) + if store_sample_t { 4 * samples } else { 0 };
+    let views = (shard_max_rays as u64 / pixels.max(1)).clamp(1, n_views.max(1) as u64);
+    let bytes = per_ray.saturating_mul(pixels).saturating_mul(views);
+    if bytes > MAX_BAKE_BUFFER_BYTES {
+        return Err(format!(
+            "a shard of {views} views of {}x{} ({per_ray} bytes a ray while baked) takes {} of memory, \
+             more than the {} allowed; lower shard_max_rays, the image size, max_hits or the samples",
+            k.width,
+            k.height,
+            crate::fsio::human_bytes(bytes),
+            crate::fsio::human_bytes(MAX_BAKE_BUFFER_BYTES)
+        ));
+    }
+    Ok(())
+}
+
 fn check_rig(n_views: usize, radius: f64) -> Result<(), String> {
-    if n_views == 0 || n_views > 100_000 {
-        return Err(format!("n_views must be 1 to 100000, got {n_views}"));
+    if n_views == 0 || n_views > camera::MAX_VIEWS {
+        return Err(format!("n_views must be 1 to {}, got {n_views}", camera::MAX_VIEWS));
     }
     if !(radius.is_finite() && radius > 0.0) {
         return Err(format!("radius must be positive, got {radius}"));
@@ -562,13 +639,18 @@ fn resolve_shading(s: &ShadingSpec) -> Result<Shading, String> {
             if all.clone().any(|v| !v.is_finite()) {
                 return Err("light settings must be finite".into());
             }
+            // pow(0, −5) is infinite: a negative exponent lights a surface seen edge-on infinitely.
+            if !(l.shininess >= 0.0) {
+                return Err(format!("shininess {} must not be negative", l.shininess));
+            }
             Ok(Shading::Phong(l))
         }
     }
 }
 
 pub fn load_camera_list(path: &Path) -> Result<CameraList, String> {
-    let text = std::fs::read_to_string(path).map_err(|e| format!("cannot read camera list {}: {e}", path.display()))?;
+    let text = crate::fsio::read_text(path, crate::fsio::MAX_JSON_BYTES)
+        .map_err(|e| format!("cannot read camera list {}: {e}", path.display()))?;
     serde_json::from_str(&text).map_err(|e| format!("camera list {}: {e}", path.display()))
 }
 
@@ -625,16 +707,43 @@ pub fn resolve(m: &Manifest, path: &Path, cli: &CliOverrides) -> Result<Plan, Ma
         (None, None) => base_dir.join("..").join("out").join(&m.name),
     };
     let generate = m.generate.as_ref().map(|g| (base_dir.join(&g.dir), g.clone()));
+    if let Some(g) = &m.generate {
+        crate::datagen::DatasetSpec {
+            seed: g.seed,
+            n_cars: g.n_cars,
+        }
+        .check()
+        .map_err(|e| invalid(path, "generate.n_cars", e))?;
+    }
+    let references = match (cli.trust_references, m.references) {
+        (true, _) | (_, ReferencesSpec::Trusted) => References::Trusted,
+        (_, ReferencesSpec::MeshFolder) => References::MeshFolder,
+        (_, ReferencesSpec::DataRoot) => References::Within(data_root.clone().ok_or_else(|| {
+            invalid(
+                path,
+                "references",
+                format!("\"data_root\" keeps references inside $DATA_ROOT, but no data root is set: pass --data-root DIR or set {env}"),
+            )
+        })?),
+    };
 
-    let mut entries: Vec<(String, String, SceneOverrides, String)> = Vec::new();
+    let mut entries: Vec<(String, PathBuf, SceneOverrides, String)> = Vec::new();
     for (i, s) in m.scenes.iter().enumerate() {
-        entries.push((s.name.clone(), s.mesh.clone(), s.config.clone(), format!("scenes[{i}]")));
+        let field = format!("scenes[{i}]");
+        let mesh = if Path::new(&s.mesh).is_absolute() {
+            PathBuf::from(&s.mesh)
+        } else {
+            resolve_path(&s.mesh, &base_dir, data_root.as_deref(), &env)
+                .map_err(|e| invalid(path, format!("{field}.mesh"), e))?
+        };
+        entries.push((s.name.clone(), mesh, s.config.clone(), field));
     }
     for (i, g) in m.scene_globs.iter().enumerate() {
         let field = format!("scene_globs[{i}]");
         let pattern = resolve_path(&g.pattern, &base_dir, data_root.as_deref(), &env)
             .map_err(|e| invalid(path, format!("{field}.pattern"), e))?;
-        let mut matches = expand_glob(&pattern).map_err(|e| invalid(path, format!("{field}.pattern"), e))?;
+        let matches = expand_glob(&pattern, g.limit.unwrap_or(usize::MAX))
+            .map_err(|e| invalid(path, format!("{field}.pattern"), format!("{}: {e}", pattern.display())))?;
         if matches.is_empty() {
             return Err(invalid(
                 path,
@@ -642,15 +751,25 @@ pub fn resolve(m: &Manifest, path: &Path, cli: &CliOverrides) -> Result<Plan, Ma
                 format!("{} matches no file", pattern.display()),
             ));
         }
-        if let Some(limit) = g.limit {
-            matches.truncate(limit);
-        }
         for (file, captures) in matches {
             let mut name = g.name.clone();
             for (k, c) in captures.iter().enumerate() {
-                name = name.replace(&format!("{{{k}}}"), c);
+                let key = format!("{{{k}}}");
+                if name.contains(&key) {
+                    let text = c.to_str().ok_or_else(|| {
+                        invalid(
+                            path,
+                            format!("{field}.name"),
+                            format!(
+                                "{} matched {c:?}, which is not UTF-8 and cannot name a scene",
+                                file.display()
+                            ),
+                        )
+                    })?;
+                    name = name.replace(&key, text);
+                }
             }
-            entries.push((name, file.display().to_string(), g.config.clone(), field.clone()));
+            entries.push((name, file, g.config.clone(), field.clone()));
         }
     }
     if entries.is_empty() {
@@ -667,12 +786,6 @@ pub fn resolve(m: &Manifest, path: &Path, cli: &CliOverrides) -> Result<Plan, Ma
                 format!("scene name {name} is also used by {prev}"),
             ));
         }
-        let mesh = if Path::new(&mesh).is_absolute() {
-            PathBuf::from(mesh)
-        } else {
-            resolve_path(&mesh, &base_dir, data_root.as_deref(), &env)
-                .map_err(|e| invalid(path, format!("{field}.mesh"), e))?
-        };
         let layered = m.defaults.overlay(&overrides);
         let (config, poses, extra_inputs) = resolve_config(&layered, &base_dir, path, &format!("{field}.config"))?;
         scenes.push(ScenePlan {
@@ -681,6 +794,7 @@ pub fn resolve(m: &Manifest, path: &Path, cli: &CliOverrides) -> Result<Plan, Ma
             config,
             poses,
             extra_inputs,
+            references: references.clone(),
         });
     }
     Ok(Plan {
@@ -709,44 +823,97 @@ pub fn normalize_lexically(p: &Path) -> PathBuf {
             other => out.push(other),
         }
     }
+    // `.` and `a/..` name the current folder; an empty path names nothing (`read_dir("")` fails).
+    if out.as_os_str().is_empty() {
+        out.push(".");
+    }
     out
 }
 
-/// Expands `*` within path segments; returns matches sorted by path, with the star captures.
-fn expand_glob(pattern: &Path) -> Result<Vec<(PathBuf, Vec<String>)>, String> {
-    let mut current: Vec<(PathBuf, Vec<String>)> = vec![(PathBuf::new(), Vec::new())];
-    for comp in pattern.components() {
-        let seg = comp.as_os_str().to_string_lossy().into_owned();
-        let mut next = Vec::new();
-        for (base, caps) in current {
-            if let Some((pre, post)) = seg.split_once('*') {
-                let dir = if base.as_os_str().is_empty() {
-                    PathBuf::from(".")
-                } else {
-                    base.clone()
-                };
-                let Ok(rd) = std::fs::read_dir(&dir) else {
-                    continue;
-                };
-                let mut names: Vec<String> = rd
-                    .filter_map(|e| e.ok())
-                    .map(|e| e.file_name().to_string_lossy().into_owned())
-                    .collect();
-                names.sort();
-                for n in names {
-                    if n.len() >= pre.len() + post.len() && n.starts_with(pre) && n.ends_with(post) {
-                        let mut c = caps.clone();
-                        c.push(n[pre.len()..n.len() - post.len()].to_string());
-                        next.push((base.join(&n), c));
+/// The most files one `scene_globs` pattern may match.
+pub const MAX_GLOB_MATCHES: usize = 10_000_000;
+
+/// Expands `*` within path segments (one star a segment; bytes, so names that are not UTF-8
+/// match too): matches sorted by path, with the bytes each star matched. The walk is depth-first
+/// in sorted order, so it stops as soon as it has `limit` matches (a trial run over a huge
+/// category reads only what it needs), and a folder reached again through a link to itself or
+/// to a folder above it is not entered again (a folder of links `lNN -> .` expanded without end).
+fn expand_glob(pattern: &Path, limit: usize) -> Result<Vec<(PathBuf, Vec<std::ffi::OsString>)>, String> {
+    use std::os::unix::ffi::OsStrExt;
+    use std::os::unix::fs::MetadataExt;
+    struct Walk<'a> {
+        segments: Vec<&'a std::ffi::OsStr>,
+        limit: usize,
+        out: Vec<(PathBuf, Vec<std::ffi::OsString>)>,
+    }
+    impl Walk<'_> {
+        fn visit(
+            &mut self,
+            base: PathBuf,
+            i: usize,
+            caps: &mut Vec<std::ffi::OsString>,
+            ancestors: &mut Vec<(u64, u64)>,
+        ) -> Result<(), String> {
+            if self.out.len() >= self.limit {
+                return Ok(());
+            }
+            let Some(seg) = self.segments.get(i) else {
+                if base.is_file() {
+                    if self.out.len() >= MAX_GLOB_MATCHES {
+                        return Err(format!(
+                            "matches more than {MAX_GLOB_MATCHES} files; use `limit` or a narrower pattern"
+                        ));
+                    }
+                    self.out.push((base, caps.clone()));
+                }
+                return Ok(());
+            };
+            let bytes = seg.as_bytes();
+            let Some(star) = bytes.iter().position(|&b| b == b'*') else {
+                return self.visit(base.join(seg), i + 1, caps, ancestors);
+            };
+            let (pre, post) = (&bytes[..star], &bytes[star + 1..]);
+            let dir = if base.as_os_str().is_empty() {
+                PathBuf::from(".")
+            } else {
+                base.clone()
+            };
+            let Ok(meta) = std::fs::metadata(&dir) else {
+                return Ok(());
+            };
+            let id = (meta.dev(), meta.ino());
+            if ancestors.contains(&id) {
+                return Ok(()); // a link back to a folder this path already passed through
+            }
+            let Ok(rd) = std::fs::read_dir(&dir) else {
+                return Ok(());
+            };
+            let mut names: Vec<std::ffi::OsString> = rd.filter_map(|e| e.ok()).map(|e| e.file_name()).collect();
+            names.sort();
+            ancestors.push(id);
+            for n in names {
+                let nb = n.as_bytes();
+                if nb.len() >= pre.len() + post.len() && nb.starts_with(pre) && nb.ends_with(post) {
+                    caps.push(std::ffi::OsStr::from_bytes(&nb[pre.len()..nb.len() - post.len()]).to_os_string());
+                    let r = self.visit(base.join(&n), i + 1, caps, ancestors);
+                    caps.pop();
+                    r?;
+                    if self.out.len() >= self.limit {
+                        break;
                     }
                 }
-            } else {
-                next.push((base.join(&seg), caps));
             }
+            ancestors.pop();
+            Ok(())
         }
-        current = next;
     }
-    Ok(current.into_iter().filter(|(p, _)| p.is_file()).collect())
+    let mut walk = Walk {
+        segments: pattern.components().map(|c| c.as_os_str()).collect(),
+        limit,
+        out: Vec::new(),
+    };
+    walk.visit(PathBuf::new(), 0, &mut Vec::new(), &mut Vec::new())?;
+    Ok(walk.out)
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -780,7 +947,7 @@ pub struct GeneratorStamp {
 
 impl Lock {
     pub fn load(path: &Path) -> Result<Lock, ManifestError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ManifestError::Io {
+        let text = crate::fsio::read_text(path, crate::fsio::MAX_JSON_BYTES).map_err(|source| ManifestError::Io {
             path: path.into(),
             source,
         })?;
@@ -808,10 +975,47 @@ pub fn lock_key(file: &Path, lock_dir: &Path, data_root: Option<&Path>) -> Strin
     let file = abs(file);
     if let Some(root) = data_root {
         if let Ok(rest) = file.strip_prefix(abs(root)) {
-            return format!("$DATA_ROOT/{}", rest.display());
+            return format!("$DATA_ROOT/{}", path_text(rest));
         }
     }
-    relative_path(&file, &abs(lock_dir)).display().to_string()
+    path_text(&relative_path(&file, &abs(lock_dir)))
+}
+
+/// A path as key text that [`text_path`] turns back into the same path: UTF-8 as it is, and
+/// each byte that is not UTF-8 as NUL and two hex digits (no path holds a NUL). `display()`
+/// replaced such bytes, so a scene in a folder whose name is not UTF-8 re-found none of its
+/// inputs and was rebaked on every run.
+pub fn path_text(p: &Path) -> String {
+    use std::os::unix::ffi::OsStrExt;
+    let mut out = String::new();
+    for chunk in p.as_os_str().as_bytes().utf8_chunks() {
+        out.push_str(chunk.valid());
+        for b in chunk.invalid() {
+            out.push_str(&format!("\0{b:02x}"));
+        }
+    }
+    out
+}
+
+/// The path that [`path_text`] wrote as `text`.
+pub fn text_path(text: &str) -> PathBuf {
+    use std::os::unix::ffi::OsStringExt;
+    if !text.contains('\0') {
+        return PathBuf::from(text);
+    }
+    let mut bytes = Vec::with_capacity(text.len());
+    let mut parts = text.split('\0');
+    bytes.extend_from_slice(parts.next().unwrap_or_default().as_bytes());
+    for part in parts {
+        match part.get(..2).and_then(|h| u8::from_str_radix(h, 16).ok()) {
+            Some(b) => {
+                bytes.push(b);
+                bytes.extend_from_slice(part[2..].as_bytes());
+            }
+            None => bytes.extend_from_slice(part.as_bytes()),
+        }
+    }
+    PathBuf::from(std::ffi::OsString::from_vec(bytes))
 }
 
 fn relative_path(target: &Path, base: &Path) -> PathBuf {
@@ -915,5 +1119,17 @@ mod tests {
         assert_eq!(normalize_lexically(Path::new("m/../d/x")), PathBuf::from("d/x"));
         assert_eq!(normalize_lexically(Path::new("../../x")), PathBuf::from("../../x"));
         assert_eq!(normalize_lexically(Path::new("/../x")), PathBuf::from("/x"));
+        assert_eq!(normalize_lexically(Path::new(".")), PathBuf::from("."));
+        // Keys of paths that are not UTF-8 turn back into the same paths.
+        use std::os::unix::ffi::OsStrExt;
+        let odd = Path::new(std::ffi::OsStr::from_bytes(b"/d/caf\xe9/x\xff\xfe.obj"));
+        let key = lock_key(odd, Path::new("/d"), None);
+        assert_eq!(key, "caf\u{0}e9/x\u{0}ff\u{0}fe.obj");
+        assert_eq!(
+            text_path(&key),
+            Path::new(std::ffi::OsStr::from_bytes(b"caf\xe9/x\xff\xfe.obj"))
+        );
+        assert_eq!(text_path("plain/é.obj"), PathBuf::from("plain/é.obj"));
+        assert_eq!(normalize_lexically(Path::new("a/..")), PathBuf::from("."));
     }
 }

@@ -19,7 +19,7 @@ fn err(path: &Path, message: impl Into<String>) -> NpyError {
 
 /// Reads a float array (f32 or f64) as f32 values with its shape.
 pub fn read_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>), NpyError> {
-    let bytes = std::fs::read(path).map_err(|e| err(path, e.to_string()))?;
+    let bytes = crate::fsio::read_regular(path, crate::fsio::MAX_NPY_BYTES).map_err(|e| err(path, e.to_string()))?;
     if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
         return Err(err(path, "not a .npy file (bad magic)"));
     }
@@ -74,7 +74,12 @@ pub fn read_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>), NpyError> {
                 .map_err(|_| err(path, format!("malformed shape entry {s}")))
         })
         .collect::<Result<_, _>>()?;
-    let n: usize = shape.iter().product();
+    // Checked: a shape whose product wraps to 0 was read as no rays, with exit 0.
+    let n = shape
+        .iter()
+        .try_fold(1usize, |acc, &d| acc.checked_mul(d))
+        .filter(|n| n.checked_mul(elem).is_some())
+        .ok_or_else(|| err(path, format!("shape {shape:?} holds more elements than memory can")))?;
     let data = &bytes[start + header_len..];
     if data.len() < n * elem {
         return Err(err(
@@ -161,5 +166,21 @@ mod tests {
         assert_eq!((bytes.len() - 24) % 64, 0);
         std::fs::write(&p, b"nope").unwrap();
         assert!(read_f32(&p).unwrap_err().to_string().contains("magic"));
+        // A shape whose product overflows (2^32 · 2^32 · 6 wrapped to 0 elements) is refused.
+        let mut bad = bytes.clone();
+        let text = String::from_utf8_lossy(&bytes[10..]).into_owned();
+        let header = text.split('\n').next().unwrap();
+        let evil = header.replace("(2, 3)", "(4294967296, 4294967296, 6)");
+        let mut h = evil.trim_end().to_string();
+        while (10 + h.len() + 1) % 64 != 0 {
+            h.push(' ');
+        }
+        h.push('\n');
+        bad.truncate(8);
+        bad.extend_from_slice(&(h.len() as u16).to_le_bytes());
+        bad.extend_from_slice(h.as_bytes());
+        std::fs::write(&p, &bad).unwrap();
+        let e = read_f32(&p).unwrap_err().to_string();
+        assert!(e.contains("more elements"), "{e}");
     }
 }

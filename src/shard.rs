@@ -205,7 +205,7 @@ pub fn write_streamed(
     path: &Path,
     tensors: &[TensorSource],
     metadata: BTreeMap<String, String>,
-) -> std::io::Result<(u64, String)> {
+) -> std::io::Result<Written> {
     let layout: Vec<Tensor> = tensors
         .iter()
         .map(|t| Tensor {
@@ -265,7 +265,35 @@ pub fn write_streamed(
     assert_eq!(final_header.len(), header.len(), "the checksum is fixed-length");
     file.seek(SeekFrom::Start(0))?;
     file.write_all(&final_header)?;
-    Ok((header.len() as u64 + sizes.iter().sum::<usize>() as u64, checksum))
+    Ok(Written {
+        bytes: header.len() as u64 + sizes.iter().sum::<usize>() as u64,
+        data_blake3: checksum,
+        header_blake3: blake3::hash(&final_header).to_hex().to_string(),
+    })
+}
+
+/// What [`write_streamed`] wrote: the file's size and the checksums a scene record keeps.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Written {
+    pub bytes: u64,
+    /// BLAKE3 of the data section (also in the header's metadata).
+    pub data_blake3: String,
+    /// BLAKE3 of the header (its length prefix included), which the data checksum cannot cover:
+    /// a scene record keeps it, so an edited shape or offset is caught before it is read.
+    pub header_blake3: String,
+}
+
+/// The checks [`verify_file`] makes against what a scene record says of a shard.
+#[derive(Clone, Copy, Debug)]
+pub struct Expected<'a> {
+    pub data_blake3: &'a str,
+    /// Recorded since scene records had it; `None` for older ones (the header's structure is
+    /// still checked).
+    pub header_blake3: Option<&'a str>,
+    /// Rays (rows of every tensor).
+    pub rays: u64,
+    /// Hits kept per ray (columns of `hit_t`).
+    pub max_hits: usize,
 }
 
 /// The whole file in memory: the reference the streamed writer is tested against.
@@ -283,7 +311,7 @@ pub fn hex(bytes: &[u8]) -> String {
 
 /// sha256 of a file, streamed.
 pub fn sha256_file(path: &Path) -> std::io::Result<String> {
-    let mut f = std::fs::File::open(path)?;
+    let mut f = crate::fsio::open_regular(path)?;
     let mut h = Sha256::new();
     let mut buf = vec![0u8; 1 << 20];
     loop {
@@ -327,6 +355,8 @@ pub struct ShardReader {
     path: PathBuf,
     file: std::fs::File,
     data_start: u64,
+    /// BLAKE3 of the header as read (length prefix included).
+    pub header_blake3: String,
     pub metadata: BTreeMap<String, String>,
     pub tensors: BTreeMap<String, TensorInfo>,
 }
@@ -341,7 +371,7 @@ impl ShardReader {
             path: path.to_path_buf(),
             message,
         };
-        let mut file = std::fs::File::open(path).map_err(io)?;
+        let mut file = crate::fsio::open_regular(path).map_err(io)?;
         let file_len = file.metadata().map_err(io)?.len();
         let mut len = [0u8; 8];
         file.read_exact(&mut len)
@@ -352,10 +382,14 @@ impl ShardReader {
                 "header length {n} does not fit the file ({file_len} bytes)"
             )));
         }
-        let mut header = vec![0u8; n as usize];
-        file.read_exact(&mut header).map_err(io)?;
+        let mut header_bytes = vec![0u8; n as usize];
+        file.read_exact(&mut header_bytes).map_err(io)?;
+        let mut hasher = blake3::Hasher::new();
+        hasher.update(&len);
+        hasher.update(&header_bytes);
+        let header_blake3 = hasher.finalize().to_hex().to_string();
         let header: serde_json::Map<String, serde_json::Value> =
-            serde_json::from_slice(&header).map_err(|e| corrupt(format!("header is not JSON: {e}")))?;
+            serde_json::from_slice(&header_bytes).map_err(|e| corrupt(format!("header is not JSON: {e}")))?;
         let mut metadata = BTreeMap::new();
         let mut tensors = BTreeMap::new();
         for (name, v) in header {
@@ -371,8 +405,13 @@ impl ShardReader {
                 .map_err(|e| corrupt(format!("tensor {name}: shape: {e}")))?;
             let offs: [u64; 2] = serde_json::from_value(v["data_offsets"].clone())
                 .map_err(|e| corrupt(format!("tensor {name}: data_offsets: {e}")))?;
-            let expected = shape.iter().product::<usize>() as u64 * dtype.size() as u64;
-            if offs[1] < offs[0] || offs[1] - offs[0] != expected || 8 + n + offs[1] > file_len {
+            // Checked: a shape of [2^32, 2^32, 3] wrapped to 0 bytes and passed as empty.
+            let expected = shape
+                .iter()
+                .try_fold(dtype.size() as u64, |acc, &d| acc.checked_mul(d as u64))
+                .ok_or_else(|| corrupt(format!("tensor {name}: shape {shape:?} overflows")))?;
+            let fits = (8 + n).checked_add(offs[1]).is_some_and(|end| end <= file_len);
+            if offs[1] < offs[0] || offs[1] - offs[0] != expected || !fits {
                 return Err(corrupt(format!(
                     "tensor {name}: offsets {offs:?} disagree with its shape or the file size"
                 )));
@@ -387,6 +426,21 @@ impl ShardReader {
                 },
             );
         }
+        // Rows run along the first axis, and every tensor of a shard has one row per ray.
+        let mut rows: Option<(&str, usize)> = None;
+        for (name, t) in &tensors {
+            let Some(&r) = t.shape.first() else {
+                return Err(corrupt(format!("tensor {name} has no dimensions")));
+            };
+            match rows {
+                Some((first, n)) if n != r => {
+                    return Err(corrupt(format!(
+                        "tensor {name} has {r} rows but {first} has {n}: every tensor has one row per ray"
+                    )))
+                }
+                _ => rows = Some((name, r)),
+            }
+        }
         match metadata.get("format") {
             Some(f) if f == FORMAT_VERSION || f == FORMAT_V1 => {}
             other => {
@@ -399,6 +453,7 @@ impl ShardReader {
             path: path.to_path_buf(),
             file,
             data_start: 8 + n,
+            header_blake3,
             metadata,
             tensors,
         })
@@ -411,11 +466,44 @@ impl ShardReader {
         })
     }
 
+    /// The rays of the shard: the rows every tensor has (0 for a shard without tensors).
+    pub fn n_rows(&self) -> usize {
+        self.tensors.values().next().map_or(0, |t| t.shape[0])
+    }
+
+    /// Checks that the ray tensors a trainer reads are there with the dtypes and columns the
+    /// format gives them: `origins`, `dirs` F32 [R, 3], `pixel` U32 [R, 3], `hit_t` F32
+    /// [R, `max_hits`], `hit_rgb` F16 or F32 [R, 3].
+    pub fn check_ray_layout(&self, max_hits: usize) -> Result<(), ShardError> {
+        let want: [(&str, &[Dtype], usize); 5] = [
+            ("origins", &[Dtype::F32], 3),
+            ("dirs", &[Dtype::F32], 3),
+            ("pixel", &[Dtype::U32], 3),
+            ("hit_t", &[Dtype::F32], max_hits),
+            ("hit_rgb", &[Dtype::F16, Dtype::F32], 3),
+        ];
+        for (name, dtypes, cols) in want {
+            let info = self.info(name)?;
+            if !dtypes.contains(&info.dtype) || info.shape.len() != 2 || info.shape[1] != cols {
+                return Err(ShardError::Corrupt {
+                    path: self.path.clone(),
+                    message: format!(
+                        "tensor {name} is {} {:?}; the format has {} [rays, {cols}]",
+                        info.dtype.name(),
+                        info.shape,
+                        dtypes.iter().map(|d| d.name()).collect::<Vec<_>>().join(" or ")
+                    ),
+                });
+            }
+        }
+        Ok(())
+    }
+
     /// Raw bytes of rows `[row, row + n_rows)` of a tensor (rows along the first axis).
     pub fn read_rows_raw(&mut self, name: &str, row: usize, n_rows: usize) -> Result<Vec<u8>, ShardError> {
         let info = self.info(name)?.clone();
         let rows = info.shape.first().copied().unwrap_or(1);
-        if row + n_rows > rows {
+        if row.checked_add(n_rows).is_none_or(|end| end > rows) {
             return Err(ShardError::Corrupt {
                 path: self.path.clone(),
                 message: format!("{name}: rows {row}..{} of {rows}", row + n_rows),
@@ -519,21 +607,54 @@ impl ShardReader {
 /// its header must record the same checksum, and its data must hash to it. What `inspect` and
 /// training do before they trust a shard's rows (rows are read in chunks, which no checksum
 /// covers on its own).
-pub fn verify_file(path: &Path, expected: &str) -> Result<(), ShardError> {
+pub fn verify_file(path: &Path, expected: &Expected) -> Result<(), ShardError> {
     let mut reader = ShardReader::open(path)?;
-    let recorded = reader.recorded_checksum();
-    if recorded != expected {
-        return Err(ShardError::Corrupt {
-            path: path.to_path_buf(),
-            message: format!("its header records data checksum {recorded}, its scene record {expected}"),
-        });
+    let corrupt = |message: String| ShardError::Corrupt {
+        path: path.to_path_buf(),
+        message,
+    };
+    if let Some(h) = expected.header_blake3 {
+        if reader.header_blake3 != h {
+            return Err(corrupt(format!(
+                "its header hashes to {}, but its scene record has {h} (the header was changed)",
+                reader.header_blake3
+            )));
+        }
     }
+    let recorded = reader.recorded_checksum();
+    if recorded != expected.data_blake3 {
+        return Err(corrupt(format!(
+            "its header records data checksum {recorded}, its scene record {}",
+            expected.data_blake3
+        )));
+    }
+    if reader.n_rows() as u64 != expected.rays {
+        return Err(corrupt(format!(
+            "it holds {} rays, its scene record {}",
+            reader.n_rows(),
+            expected.rays
+        )));
+    }
+    reader.check_ray_layout(expected.max_hits)?;
     reader.verify()
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The ray tensors of a shard of `n` rays with K = 2, in the format's layout.
+    fn ray_tensors(n: usize) -> Vec<Tensor> {
+        let f = |k: usize| (0..n * k).map(|i| i as f32 * 0.5).collect::<Vec<f32>>();
+        vec![
+            Tensor::f32("origins", &[n, 3], &f(3)),
+            Tensor::f32("dirs", &[n, 3], &f(3)),
+            Tensor::u32("pixel", &[n, 3], &(0..3 * n as u32).collect::<Vec<_>>()),
+            Tensor::f32("hit_t", &[n, 2], &f(2)),
+            Tensor::f16("hit_rgb", &[n, 3], &f(3)),
+            Tensor::u8("sample_alpha", &[n, 1], vec![0b1010; n]),
+        ]
+    }
 
     #[test]
     fn round_trip_and_corruption_is_detected() {
@@ -542,8 +663,8 @@ mod tests {
         let t = vec![
             Tensor::f32("a", &[2, 3], &[1.0, 2.0, 3.0, 4.0, 5.0, f32::INFINITY]),
             Tensor::f16("b", &[2], &[0.5, -1.0]),
-            Tensor::u32("c", &[1, 3], &[7, 8, 9]),
-            Tensor::u8("d", &[3], vec![1, 2, 3]),
+            Tensor::u32("c", &[2, 3], &[7, 8, 9, 10, 11, 12]),
+            Tensor::u8("d", &[2, 1], vec![1, 2]),
         ];
         let mut meta = BTreeMap::new();
         meta.insert("k".into(), "v".into());
@@ -566,7 +687,7 @@ mod tests {
         for threads in [1, 2] {
             let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
             let _ = std::fs::remove_file(&streamed);
-            let (len, sha2) = pool
+            let written = pool
                 .install(|| write_streamed(&streamed, &sources, meta2.clone()))
                 .unwrap();
             assert_eq!(
@@ -574,14 +695,27 @@ mod tests {
                 bytes,
                 "streamed ({threads} threads) and in-memory shards are identical"
             );
-            assert_eq!((len, sha2), (bytes.len() as u64, data_sha.clone()), "{threads} threads");
+            assert_eq!(
+                (written.bytes, &written.data_blake3),
+                (bytes.len() as u64, &data_sha),
+                "{threads} threads"
+            );
+            assert_eq!(
+                written.header_blake3,
+                ShardReader::open(&streamed).unwrap().header_blake3
+            );
         }
         let mut r = ShardReader::open(&p).unwrap();
         r.verify().unwrap();
+        assert_eq!(r.n_rows(), 2);
         assert_eq!(r.read_f32("a").unwrap()[5], f32::INFINITY);
         assert_eq!(r.read_f32("b").unwrap(), vec![0.5, -1.0]);
-        assert_eq!(r.read_u32("c").unwrap(), vec![7, 8, 9]);
+        assert_eq!(r.read_u32("c").unwrap(), vec![7, 8, 9, 10, 11, 12]);
         assert_eq!(r.read_rows_raw("a", 1, 1).unwrap().len(), 12);
+        assert!(
+            r.read_rows_raw("a", 1, usize::MAX).is_err(),
+            "row ranges are checked, not wrapped"
+        );
         assert_eq!(r.metadata["k"], "v");
         assert_eq!(r.metadata[CHECKSUM_KEY], data_sha);
         assert_eq!(
@@ -596,20 +730,6 @@ mod tests {
         std::fs::write(&p, &bad).unwrap();
         let e = ShardReader::open(&p).unwrap().verify().unwrap_err().to_string();
         assert!(e.contains("s.safetensors") && e.contains("checksum"), "{e}");
-        // verify_file checks the header against the scene record's checksum, then the data.
-        assert!(verify_file(&p, &data_sha)
-            .unwrap_err()
-            .to_string()
-            .contains("does not match"));
-        std::fs::write(&p, &bytes).unwrap();
-        verify_file(&p, &data_sha).unwrap();
-        let other = blake3::hash(b"another shard").to_hex().to_string();
-        let e = verify_file(&p, &other).unwrap_err().to_string();
-        assert!(
-            e.contains("s.safetensors") && e.contains(&format!("its scene record {other}")),
-            "{e}"
-        );
-        std::fs::write(&p, &bad).unwrap();
         // A format-1 shard (sha256 under data_sha256) still opens and verifies, and its
         // checksum still catches a flipped byte.
         let data = &bytes[r.data_start as usize..];
@@ -631,7 +751,7 @@ mod tests {
         let mut r1 = ShardReader::open(&p1).unwrap();
         r1.verify().unwrap();
         assert_eq!(r1.recorded_checksum(), hex(&Sha256::digest(data)));
-        assert_eq!(r1.read_u32("c").unwrap(), vec![7, 8, 9]);
+        assert_eq!(r1.read_u32("c").unwrap(), vec![7, 8, 9, 10, 11, 12]);
         let last = v1.len() - 1;
         v1[last] ^= 1;
         std::fs::write(&p1, &v1).unwrap();
@@ -641,5 +761,107 @@ mod tests {
         std::fs::write(&p, &bytes[..bytes.len() - 5]).unwrap();
         let e = ShardReader::open(&p).err().unwrap().to_string();
         assert!(e.contains("corrupt shard"), "{e}");
+    }
+
+    /// The shard's header JSON, edited by `edit`, in front of the same data.
+    fn edited(bytes: &[u8], edit: impl FnOnce(&mut serde_json::Map<String, serde_json::Value>)) -> Vec<u8> {
+        let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+        let mut header: serde_json::Map<String, serde_json::Value> = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+        edit(&mut header);
+        let mut json = serde_json::to_vec(&header).unwrap();
+        while (8 + json.len()) % 8 != 0 {
+            json.push(b' ');
+        }
+        let mut out = (json.len() as u64).to_le_bytes().to_vec();
+        out.extend_from_slice(&json);
+        out.extend_from_slice(&bytes[8 + n..]);
+        out
+    }
+
+    #[test]
+    fn verify_file_checks_the_header_rows_layout_and_data_against_the_record() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("s.safetensors");
+        let (bytes, data) = encode(&ray_tensors(4), BTreeMap::new());
+        std::fs::write(&p, &bytes).unwrap();
+        let header = ShardReader::open(&p).unwrap().header_blake3;
+        let good = Expected {
+            data_blake3: &data,
+            header_blake3: Some(&header),
+            rays: 4,
+            max_hits: 2,
+        };
+        verify_file(&p, &good).unwrap();
+        // A record of format 2 without a header hash: the structure is still checked.
+        verify_file(
+            &p,
+            &Expected {
+                header_blake3: None,
+                ..good
+            },
+        )
+        .unwrap();
+        let check = |e: Result<(), ShardError>, needle: &str| {
+            let e = e.unwrap_err().to_string();
+            assert!(e.contains("s.safetensors") && e.contains(needle), "{needle}: {e}");
+        };
+        let other = blake3::hash(b"another shard").to_hex().to_string();
+        check(
+            verify_file(
+                &p,
+                &Expected {
+                    data_blake3: &other,
+                    ..good
+                },
+            ),
+            &format!("its scene record {other}"),
+        );
+        check(
+            verify_file(&p, &Expected { rays: 5, ..good }),
+            "holds 4 rays, its scene record 5",
+        );
+        check(
+            verify_file(&p, &Expected { max_hits: 4, ..good }),
+            "tensor hit_t is F32 [4, 2]",
+        );
+
+        // A shape whose element count overflows 64 bits, with offsets [0, 0]: refused on open
+        // (it wrapped to zero bytes and passed as an empty tensor).
+        let huge = edited(&bytes, |h| {
+            h.insert(
+                "zz".into(),
+                serde_json::json!({"dtype": "F32", "shape": [1u64 << 32, 1u64 << 32, 3], "data_offsets": [0, 0]}),
+            );
+        });
+        std::fs::write(&p, &huge).unwrap();
+        check(ShardReader::open(&p).map(|_| ()), "overflows");
+        // One tensor with another row count than the rest.
+        let short = edited(&bytes, |h| {
+            let end = h["hit_t"]["data_offsets"][1].as_u64().unwrap();
+            h.insert(
+                "hit_t".into(),
+                serde_json::json!({"dtype": "F32", "shape": [2, 4], "data_offsets": [end - 32, end]}),
+            );
+        });
+        std::fs::write(&p, &short).unwrap();
+        check(ShardReader::open(&p).map(|_| ()), "rows");
+        // An edit that keeps the structure consistent (hit_t read as [8, 1]... of 4 rays is not
+        // consistent, so: a metadata change) is caught by the header hash alone.
+        let meta = edited(&bytes, |h| {
+            h["__metadata__"]
+                .as_object_mut()
+                .unwrap()
+                .insert("scene".into(), "other".into());
+        });
+        std::fs::write(&p, &meta).unwrap();
+        check(verify_file(&p, &good), "header was changed");
+        verify_file(
+            &p,
+            &Expected {
+                header_blake3: None,
+                ..good
+            },
+        )
+        .unwrap();
     }
 }

@@ -8,7 +8,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 
 use mesh2nerf::camera::{CameraList, Intrinsics};
-use mesh2nerf::train::config::{Supervision, TrainConfig};
+use mesh2nerf::train::config::{Supervision, TrainConfig, MAX_EVAL_SAMPLES};
 use mesh2nerf::train::fit::{
     evaluate, fit, load_checkpoint, render_view, EvalResult, ExistingRun, FitReport, NgpField, Scene, StepLoss,
     TrainProgress,
@@ -148,7 +148,8 @@ fn summary(r: &FitReport) -> serde_json::Value {
 pub fn cmd_train_scene(a: TrainSceneArgs) -> Result<()> {
     let mut jobs: Vec<(PathBuf, PathBuf, TrainConfig, String)> = Vec::new();
     if let Some(m) = &a.manifest {
-        let text = std::fs::read_to_string(m).with_context(|| format!("{}: cannot read", m.display()))?;
+        let text = mesh2nerf::fsio::read_text(m, mesh2nerf::fsio::MAX_JSON_BYTES)
+            .with_context(|| format!("{}: cannot read", m.display()))?;
         let man: TrainManifest =
             serde_json::from_str(&text).with_context(|| format!("{}: not a training manifest", m.display()))?;
         let base = m.parent().unwrap_or(Path::new("."));
@@ -235,7 +236,8 @@ pub fn cmd_train_scene(a: TrainSceneArgs) -> Result<()> {
             .ok_or_else(|| anyhow::anyhow!("give --manifest, or --scene with --out"))?;
         let mut c: TrainConfig = match &a.config {
             Some(p) => serde_json::from_str(
-                &std::fs::read_to_string(p).with_context(|| format!("{}: cannot read", p.display()))?,
+                &mesh2nerf::fsio::read_text(p, mesh2nerf::fsio::MAX_JSON_BYTES)
+                    .with_context(|| format!("{}: cannot read", p.display()))?,
             )
             .with_context(|| format!("{}: not a training configuration", p.display()))?,
             None => TrainConfig::default(),
@@ -415,13 +417,22 @@ pub struct RenderArgs {
     pub samples: usize,
 }
 
-pub fn cmd_render(a: RenderArgs) -> Result<()> {
-    if a.samples == 0 {
+/// Refuses a per-ray sample count of 0 or above [`MAX_EVAL_SAMPLES`].
+fn check_samples(samples: usize) -> Result<()> {
+    if samples == 0 {
         bail!("--samples must be at least 1");
     }
-    let device = Device::flex();
-    let ck = load_checkpoint(&a.checkpoint, &device)?;
-    let text = std::fs::read_to_string(&a.cameras).with_context(|| format!("{}: cannot read", a.cameras.display()))?;
+    if samples > MAX_EVAL_SAMPLES {
+        bail!("--samples {samples} is more than the {MAX_EVAL_SAMPLES} samples per ray allowed");
+    }
+    Ok(())
+}
+
+pub fn cmd_render(a: RenderArgs) -> Result<()> {
+    check_samples(a.samples)?;
+    // The views first: a size no machine can render is refused before the checkpoint loads.
+    let text = mesh2nerf::fsio::read_text(&a.cameras, mesh2nerf::fsio::MAX_JSON_BYTES)
+        .with_context(|| format!("{}: cannot read", a.cameras.display()))?;
     let cams: CameraList =
         serde_json::from_str(&text).with_context(|| format!("{}: not a camera list", a.cameras.display()))?;
     let poses = cams
@@ -439,7 +450,10 @@ pub fn cmd_render(a: RenderArgs) -> Result<()> {
             cy: k.cy * s,
         };
         k.validate().map_err(|e| anyhow::anyhow!("--res {w}: {e}"))?;
+        mesh2nerf::camera::check_views(&k, &poses).map_err(|e| anyhow::anyhow!("--res {w}: {e}"))?;
     }
+    let device = Device::flex();
+    let ck = load_checkpoint(&a.checkpoint, &device)?;
     std::fs::create_dir_all(&a.out).with_context(|| format!("{}: cannot create", a.out.display()))?;
     let field = NgpField {
         model: &ck.model,
@@ -484,8 +498,8 @@ pub struct EvalArgs {
 }
 
 pub fn cmd_eval(a: EvalArgs) -> Result<()> {
-    if a.samples == Some(0) {
-        bail!("--samples must be at least 1");
+    if let Some(n) = a.samples {
+        check_samples(n)?;
     }
     let device = Device::flex();
     let ck = load_checkpoint(&a.checkpoint, &device)?;

@@ -466,10 +466,12 @@ fn every_kind_of_bad_input_gets_a_clear_error_and_the_rest_bakes() {
         }
         assert!(!d.join("out").join(name).exists(), "{name} left output behind");
     }
+    // The scenes' lock files (OUT/.mesh2nerf-locks/) are the only other entry.
     let leftovers: Vec<_> = std::fs::read_dir(d.join("out"))
         .unwrap()
         .flatten()
         .map(|e| e.file_name())
+        .filter(|n| n != mesh2nerf::bake::publish::LOCK_DIR)
         .collect();
     assert_eq!(leftovers.len(), 1, "only the good scene's folder: {leftovers:?}");
 

@@ -52,7 +52,13 @@ fn compare(fixture: &Path) -> Stats {
         "--quiet",
     ]);
     assert!(o.status.success(), "{}: {}", fixture.display(), stderr(&o));
-    let scene = std::fs::read_dir(out.path()).unwrap().flatten().next().unwrap().path();
+    // The one scene folder (the scenes' lock folder, `.mesh2nerf-locks`, sits beside it).
+    let scene = std::fs::read_dir(out.path())
+        .unwrap()
+        .flatten()
+        .find(|e| !e.file_name().to_string_lossy().starts_with('.'))
+        .unwrap()
+        .path();
     let (mut agree, mut total) = (0usize, 0usize);
     let (mut depth_err, mut color_err) = (Vec::new(), Vec::new());
     for v in 0..cams.cam2world_opencv.len() {

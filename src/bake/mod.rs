@@ -7,6 +7,7 @@
 //! byte-identical for any thread count.
 
 pub mod outputs;
+pub mod publish;
 
 use std::collections::BTreeMap;
 use std::panic::AssertUnwindSafe;
@@ -41,6 +42,9 @@ pub trait Progress: Sync {
     fn rays_done(&self, _n_rays: u64) {}
     fn views_done(&self, _n_views: usize) {}
     fn scene_end(&self, _name: &str, _outcome: &SceneOutcome) {}
+    /// Another process (pid `holder`, where known) is baking scene `name` into the same output
+    /// folder; this bake waits for it before it looks at the scene.
+    fn waiting(&self, _name: &str, _holder: Option<u32>) {}
 }
 
 /// A progress sink that ignores everything.
@@ -116,6 +120,10 @@ pub struct SceneRecord {
     pub counts: Counts,
     pub bytes: Bytes,
     pub shards: Vec<ShardRecord>,
+    /// Every file of the scene folder but scene.json, with its size in bytes (the incremental
+    /// shortcut checks them; absent in records written before it was kept).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub files: BTreeMap<String, u64>,
     pub timings: Timings,
     pub tool: String,
 }
@@ -156,6 +164,22 @@ pub struct ShardRecord {
     /// this field, and compared with its shards' own format-1 headers.
     #[serde(alias = "data_sha256")]
     pub data_blake3: String,
+    /// BLAKE3 of the shard's header (length prefix included), which its data checksum cannot
+    /// cover; absent in records written before it was kept.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub header_blake3: Option<String>,
+}
+
+impl ShardRecord {
+    /// What [`shard::verify_file`] checks the shard against, for a scene of `max_hits` hits.
+    pub fn expected(&self, max_hits: u32) -> shard::Expected<'_> {
+        shard::Expected {
+            data_blake3: &self.data_blake3,
+            header_blake3: self.header_blake3.as_deref(),
+            rays: self.rays,
+            max_hits: max_hits as usize,
+        }
+    }
 }
 
 #[derive(Clone, Debug, Default, Serialize, Deserialize, PartialEq)]
@@ -184,7 +208,8 @@ pub fn bake_plan(plan: &Plan, opts: &BakeOptions, progress: &dyn Progress) -> Re
         path: plan.out.clone(),
         source,
     })?;
-    remove_stale_temporaries(&plan.out).map_err(|source| BakeError::Io {
+    let names: std::collections::HashSet<&str> = plan.scenes.iter().map(|s| s.name.as_str()).collect();
+    let stale = publish::temporaries_by_scene(&plan.out, &names).map_err(|source| BakeError::Io {
         path: plan.out.clone(),
         source,
     })?;
@@ -192,7 +217,8 @@ pub fn bake_plan(plan: &Plan, opts: &BakeOptions, progress: &dyn Progress) -> Re
     for (i, scene) in plan.scenes.iter().enumerate() {
         let n_rays = scene.poses.len() as u64 * scene.config.intrinsics.n_pixels() as u64;
         progress.scene_start(i, plan.scenes.len(), &scene.name, scene.poses.len(), n_rays);
-        let outcome = match bake_scene(scene, &plan.out, plan, opts, progress) {
+        let stale = stale.get(&scene.name).map_or(&[][..], Vec::as_slice);
+        let outcome = match bake_locked(scene, stale, &plan.out, plan, opts, progress) {
             Ok(o) => o,
             Err(message) => SceneOutcome::Failed(message),
         };
@@ -217,32 +243,6 @@ pub fn bake_plan_on(
             message: e.to_string(),
         })?;
     pool.install(|| bake_plan(plan, opts, progress))
-}
-
-/// Temporary folders of an interrupted run (`.tmp-*`, `.old-*`) are never valid output.
-fn remove_stale_temporaries(out: &Path) -> std::io::Result<()> {
-    for entry in std::fs::read_dir(out)? {
-        let entry = entry?;
-        let name = entry.file_name().to_string_lossy().into_owned();
-        if (name.starts_with(".tmp-") || name.starts_with(".old-")) && !owned_by_another_live_bake(&name) {
-            let p = entry.path();
-            if p.is_dir() {
-                std::fs::remove_dir_all(&p)?;
-            } else {
-                std::fs::remove_file(&p)?;
-            }
-        }
-    }
-    Ok(())
-}
-
-/// Temporaries end in `-<pid>`: one of a bake still running in another process (another scene
-/// set baking into the same folder) must be left alone; a dead process's is stale.
-fn owned_by_another_live_bake(name: &str) -> bool {
-    let Some(pid) = name.rsplit('-').next().and_then(|p| p.parse::<u32>().ok()) else {
-        return false;
-    };
-    pid != std::process::id() && Path::new(&format!("/proc/{pid}")).exists()
 }
 
 /// The hash that decides whether a baked scene is up to date: baker version, mesh path and the
@@ -278,28 +278,85 @@ fn hash_inputs(
     Ok(out)
 }
 
-fn is_up_to_date(final_dir: &Path, scene: &ScenePlan, lock_dir: &Path, data_root: Option<&Path>) -> bool {
-    let Ok(text) = std::fs::read_to_string(final_dir.join("scene.json")) else {
-        return false;
+/// Whether the scene at `final_dir` may be kept as it is: its record has this scene's
+/// configuration hash, every input hashes as recorded, and every file it records is there with
+/// its recorded size (a deleted or truncated shard rebakes; records from before file sizes were
+/// kept check their shards). An input that the lock pins otherwise is an error, as it is when
+/// the scene is rebaked: the shortcut never hides it.
+fn is_up_to_date(
+    final_dir: &Path,
+    scene: &ScenePlan,
+    lock_dir: &Path,
+    data_root: Option<&Path>,
+    check_lock: impl Fn(&BTreeMap<String, String>) -> Result<(), String>,
+) -> Result<bool, String> {
+    let Ok(bytes) = crate::fsio::read_regular(&final_dir.join("scene.json"), crate::fsio::MAX_JSON_BYTES) else {
+        return Ok(false);
     };
-    let Ok(rec) = serde_json::from_str::<SceneRecord>(&text) else {
-        return false;
+    let Ok(rec) = serde_json::from_slice::<SceneRecord>(&bytes) else {
+        return Ok(false);
     };
     if rec.config_sha256 != config_hash(scene) {
-        return false;
+        return Ok(false);
+    }
+    let mut sizes: Vec<(String, u64)> = rec.files.iter().map(|(f, &n)| (f.clone(), n)).collect();
+    if sizes.is_empty() {
+        sizes = rec.shards.iter().map(|s| (s.file.clone(), s.bytes)).collect();
+    }
+    for (file, size) in sizes {
+        let Ok(path) = SceneRecord::file_in(final_dir, &file) else {
+            return Ok(false);
+        };
+        match std::fs::symlink_metadata(&path) {
+            Ok(m) if m.is_file() && m.len() == size => {}
+            _ => return Ok(false),
+        }
     }
     // Every recorded input must still hash the same (keys are lock keys, files re-found by them).
     let files: Vec<PathBuf> = rec.inputs.keys().map(|k| key_to_path(k, lock_dir, data_root)).collect();
     match hash_inputs(&files, lock_dir, data_root, None) {
-        Ok(now) => now == rec.inputs,
-        Err(_) => false,
+        Ok(now) if now == rec.inputs => {}
+        _ => return Ok(false),
+    }
+    check_lock(&rec.inputs)?;
+    Ok(true)
+}
+
+impl SceneRecord {
+    /// The path of `file`, a file a scene record names, inside the scene folder `dir`: a relative
+    /// path without `..` that, symbolic links resolved, stays inside `dir`. A record that names
+    /// `/etc/passwd` or `../x` as a shard is refused, not followed.
+    pub fn file_in(dir: &Path, file: &str) -> Result<PathBuf, String> {
+        let rel = Path::new(file);
+        let plain = !file.is_empty()
+            && rel
+                .components()
+                .all(|c| matches!(c, std::path::Component::Normal(_) | std::path::Component::CurDir));
+        if !plain {
+            return Err(format!(
+                "{}: the scene record names {file:?}, which is not a path inside the scene folder",
+                dir.join("scene.json").display()
+            ));
+        }
+        let path = dir.join(rel);
+        if let (Ok(target), Ok(root)) = (path.canonicalize(), dir.canonicalize()) {
+            if !target.starts_with(&root) {
+                return Err(format!(
+                    "{}: {file} leads to {}, outside the scene folder",
+                    dir.join("scene.json").display(),
+                    target.display()
+                ));
+            }
+        }
+        Ok(path)
     }
 }
 
 fn key_to_path(key: &str, lock_dir: &Path, data_root: Option<&Path>) -> PathBuf {
+    use crate::manifest::text_path;
     match (key.strip_prefix("$DATA_ROOT/"), data_root) {
-        (Some(rest), Some(root)) => root.join(rest),
-        _ => lock_dir.join(key),
+        (Some(rest), Some(root)) => root.join(text_path(rest)),
+        _ => lock_dir.join(text_path(key)),
     }
 }
 
@@ -338,6 +395,8 @@ struct TileOut {
     alpha: Vec<u8>,
     sample_t: Vec<f32>,
     n_hit: u64,
+    /// The first pixel (x, y) whose colour or normal is not finite in the shard's dtype, with them.
+    non_finite: Option<(u32, u32, Vec3, Vec3)>,
 }
 
 impl TileOut {
@@ -362,6 +421,7 @@ impl TileOut {
         self.alpha.clear();
         self.alpha.reserve_exact(n * samples.div_ceil(8));
         self.n_hit = 0;
+        self.non_finite = None;
     }
 }
 
@@ -389,6 +449,11 @@ impl SceneCtx<'_> {
         let rays = PixelRays::new(&self.k, pose);
         let h = c.schedule.half_thickness();
         let background = Vec3::from(c.background);
+        // Colours are stored as f16 by default, where anything above 65504 is infinite.
+        let largest = match c.color_dtype {
+            FloatDtype::F16 => half::f16::MAX.to_f32(),
+            FloatDtype::F32 => f32::MAX,
+        };
         let mut bvh_hits: Vec<Hit> = Vec::with_capacity(2 * kmax);
         let mut t_hits: Vec<f32> = Vec::with_capacity(kmax);
         let mut samples: Vec<f32> = Vec::with_capacity(n_samples);
@@ -443,6 +508,9 @@ impl SceneCtx<'_> {
                     }
                     None => (background, Vec3::ZERO),
                 };
+                if !(rgb.abs().max_element() <= largest && normal.is_finite()) && out.non_finite.is_none() {
+                    out.non_finite = Some((x, y, rgb, normal));
+                }
                 // 3. Samples between the ray's entry and exit of the cube, plus the shell.
                 let (t_near, t_far) = self.cube.intersect(&ray).unwrap_or((0.0, 0.0));
                 let pixel_index = (y * self.k.width + x) as u64;
@@ -477,7 +545,7 @@ impl SceneCtx<'_> {
     }
 }
 
-/// Writes a file inside a scene's temporary folder. Not synced one by one: [`publish`] flushes the
+/// Writes a file inside a scene's temporary folder. Not synced one by one: [`publish::publish`] flushes the
 /// whole file system once (`syncfs`) before the folder is renamed into place, which costs one
 /// flush per scene instead of one per file.
 fn write_file(path: &Path, bytes: &[u8]) -> Result<(), String> {
@@ -485,7 +553,7 @@ fn write_file(path: &Path, bytes: &[u8]) -> Result<(), String> {
 }
 
 /// Flushes every dirty page of the file system that holds `dir` (Linux `syncfs`).
-fn sync_file_system(dir: &Path) -> std::io::Result<()> {
+pub(crate) fn sync_file_system(dir: &Path) -> std::io::Result<()> {
     use std::os::fd::AsRawFd;
     let f = std::fs::File::open(dir)?;
     // SAFETY: a valid, open file descriptor for the duration of the call.
@@ -497,7 +565,7 @@ fn sync_file_system(dir: &Path) -> std::io::Result<()> {
 
 /// Asks the kernel to start writing `path`'s dirty pages to disk now, without waiting for them
 /// (Linux `sync_file_range` with `SYNC_FILE_RANGE_WRITE`). A shard written while the next one is
-/// traced is then mostly on disk when [`publish`]'s flush comes, which waited about 200 ms for a
+/// traced is then mostly on disk when [`publish::publish`]'s flush comes, which waited about 200 ms for a
 /// 32-view bunny bake's 40 MB without it. Only a hint: the flush before the rename still
 /// guarantees durability and reports any error, so a failure here is ignored.
 fn start_writeback(path: &Path) {
@@ -510,6 +578,30 @@ fn start_writeback(path: &Path) {
 
 fn mkdir(path: &Path) -> Result<(), String> {
     std::fs::create_dir_all(path).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+/// [`bake_scene`] under the scene's lock, after its stale temporaries are swept: two bakes into
+/// one folder take turns on a scene (the second waits, and says so) instead of renaming each
+/// other's folders away.
+fn bake_locked(
+    scene: &ScenePlan,
+    stale: &[PathBuf],
+    out: &Path,
+    plan: &Plan,
+    opts: &BakeOptions,
+    progress: &dyn Progress,
+) -> Result<SceneOutcome, String> {
+    let lock_error =
+        |e: std::io::Error| format!("{}: cannot lock the scene: {e}", out.join(publish::LOCK_DIR).display());
+    let _lock = match publish::SceneLock::acquire(out, &scene.name).map_err(lock_error)? {
+        publish::Acquired::Free(lock) => lock,
+        publish::Acquired::Busy { holder, waiter } => {
+            progress.waiting(&scene.name, holder);
+            waiter.wait().map_err(lock_error)?
+        }
+    };
+    publish::remove_stale_temporaries(stale).map_err(|e| format!("{}: {e}", out.display()))?;
+    bake_scene(scene, out, plan, opts, progress)
 }
 
 fn bake_scene(
@@ -531,7 +623,14 @@ fn bake_scene(
             .to_path_buf(),
     };
     let data_root = plan.data_root.as_deref();
-    if !opts.force && is_up_to_date(&final_dir, scene, &lock_dir, data_root) {
+    // Nothing of the user's is replaced or read from inside what this scene's output replaces.
+    publish::check_replaceable(&final_dir)?;
+    publish::check_inputs_outside(&final_dir, std::slice::from_ref(&scene.mesh))?;
+    let check_lock = |inputs: &BTreeMap<String, String>| match &opts.lock {
+        Some((lock_path, lock)) => check_against_lock(inputs, lock, lock_path, &plan.manifest, &lock_dir),
+        None => Ok(()),
+    };
+    if !opts.force && is_up_to_date(&final_dir, scene, &lock_dir, data_root, check_lock)? {
         return Ok(SceneOutcome::UpToDate);
     }
 
@@ -539,7 +638,7 @@ fn bake_scene(
     // mesh file beside it: on the bunny the hash is a third of the parse's time, and with two
     // threads it overlaps it.
     let (loaded, mesh_hash) = rayon::join(
-        || std::panic::catch_unwind(AssertUnwindSafe(|| Mesh::load(&scene.mesh))),
+        || std::panic::catch_unwind(AssertUnwindSafe(|| Mesh::load_with(&scene.mesh, &scene.references))),
         || sha256_file(&scene.mesh),
     );
     let mut mesh = match loaded {
@@ -554,10 +653,9 @@ fn bake_scene(
     };
     let mut input_files = mesh.inputs.clone();
     input_files.extend(scene.extra_inputs.iter().cloned());
+    publish::check_inputs_outside(&final_dir, &input_files)?;
     let inputs = hash_inputs(&input_files, &lock_dir, data_root, Some((&scene.mesh, &mesh_hash)))?;
-    if let Some((lock_path, lock)) = &opts.lock {
-        check_against_lock(&inputs, lock, lock_path, &plan.manifest, &lock_dir)?;
-    }
+    check_lock(&inputs)?;
     let normalisation = mesh.normalise(scene.config.normalisation).map_err(|e| e.to_string())?;
     let load_s = t_start.elapsed().as_secs_f64();
 
@@ -588,10 +686,8 @@ fn bake_scene(
         scene_key: name_hash(&scene.name),
     };
 
-    let tmp = out.join(format!(".tmp-{}-{}", scene.name, std::process::id()));
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(|e| format!("{}: {e}", tmp.display()))?;
-    }
+    // Any folder of this name is a stale temporary of ours, swept under the scene's lock.
+    let tmp = publish::temporary_dir(out, &scene.name);
     // The mesh file's hash, from the input hashes already taken (the mesh is read first).
     let mesh_sha = mesh
         .inputs
@@ -622,6 +718,7 @@ fn bake_scene(
             },
             counts,
             shards,
+            files: BTreeMap::new(),
             timings: Timings {
                 load_s,
                 bvh_s,
@@ -632,7 +729,9 @@ fn bake_scene(
             },
             tool: format!("mesh2nerf {}", env!("CARGO_PKG_VERSION")),
         };
-        record.bytes.scene_total = dir_size(&tmp);
+        // Every file but scene.json itself, which lists them (and is not in the total either).
+        record.files = dir_files(&tmp);
+        record.bytes.scene_total = record.files.values().sum();
         record.timings.total_s = t_start.elapsed().as_secs_f64();
         record.timings.rays_per_s = record.counts.rays as f64 / trace_s.max(1e-9);
         let json = serde_json::to_string_pretty(&record).expect("scene record serialises") + "\n";
@@ -646,7 +745,7 @@ fn bake_scene(
             return Err(e);
         }
     };
-    publish(&tmp, &final_dir, out)?;
+    publish::publish(&tmp, &final_dir, out)?;
     Ok(SceneOutcome::Baked {
         rays: record.counts.rays,
         seconds: record.timings.total_s,
@@ -678,38 +777,23 @@ fn check_against_lock(
     Ok(())
 }
 
-/// Moves a complete temporary folder into place, replacing an older bake of the scene.
-fn publish(tmp: &Path, final_dir: &Path, out: &Path) -> Result<(), String> {
-    let sync_dir = |d: &Path| std::fs::File::open(d).and_then(|f| f.sync_all());
-    sync_file_system(tmp).map_err(|e| format!("{}: {e}", tmp.display()))?;
-    if final_dir.exists() {
-        let name = final_dir
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        let old = out.join(format!(".old-{name}-{}", std::process::id()));
-        std::fs::rename(final_dir, &old).map_err(|e| format!("{}: {e}", final_dir.display()))?;
-        std::fs::rename(tmp, final_dir).map_err(|e| format!("{}: {e}", final_dir.display()))?;
-        std::fs::remove_dir_all(&old).map_err(|e| format!("{}: {e}", old.display()))?;
-    } else {
-        std::fs::rename(tmp, final_dir).map_err(|e| format!("{}: {e}", final_dir.display()))?;
-    }
-    sync_dir(out).map_err(|e| format!("{}: {e}", out.display()))
-}
-
-fn dir_size(dir: &Path) -> u64 {
-    let mut total = 0;
+/// Every file under `dir` (relative path, size), folders walked, links not followed.
+fn dir_files(dir: &Path) -> BTreeMap<String, u64> {
+    let mut files = BTreeMap::new();
     let mut stack = vec![dir.to_path_buf()];
     while let Some(d) = stack.pop() {
         for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
             match e.metadata() {
                 Ok(m) if m.is_dir() => stack.push(e.path()),
-                Ok(m) => total += m.len(),
+                Ok(m) => {
+                    let rel = e.path().strip_prefix(dir).map(Path::to_path_buf).unwrap_or_default();
+                    files.insert(rel.display().to_string(), m.len());
+                }
                 Err(_) => {}
             }
         }
     }
-    total
+    files
 }
 
 /// Traces all views shard by shard and writes every file of the scene into `tmp`.
@@ -785,6 +869,20 @@ fn write_scene(
                 }
             });
         trace_s += t0.elapsed().as_secs_f64();
+        // Supervision must be finite as stored: a shininess or light that gives an infinite
+        // colour fails the scene here, naming the first pixel, instead of writing inf.
+        for (i, t) in outs.iter().enumerate() {
+            if let Some((x, y, rgb, normal)) = t.non_finite {
+                return Err(format!(
+                    "view {} pixel ({x}, {y}): colour {:?} or normal {:?} is not finite as {:?} \
+                     (check the shading's light and the materials' colours)",
+                    views.start + i / tiles_per_view,
+                    rgb.to_array(),
+                    normal.to_array(),
+                    c.color_dtype
+                ));
+            }
+        }
 
         // 2. Per-view files, in parallel over views.
         let t1 = Instant::now();
@@ -872,7 +970,7 @@ fn write_scene(
         }
         let meta = shard_metadata(ctx, scene, mesh_sha, views.start, views.len());
         let file = format!("shards/shard_{shard_index:04}.safetensors");
-        let (bytes, data_blake3) = shard::write_streamed(&tmp.join(&file), &tensors, meta)
+        let written = shard::write_streamed(&tmp.join(&file), &tensors, meta)
             .map_err(|e| format!("{}: {e}", tmp.join(&file).display()))?;
         start_writeback(&tmp.join(&file));
         write_s += t1.elapsed().as_secs_f64();
@@ -881,8 +979,9 @@ fn write_scene(
             first_view: views.start,
             n_views: views.len(),
             rays: n_rays as u64,
-            bytes,
-            data_blake3,
+            bytes: written.bytes,
+            data_blake3: written.data_blake3,
+            header_blake3: Some(written.header_blake3),
         });
         counts.rays += n_rays as u64;
         counts.hit_rays += outs.iter().map(|t| t.n_hit).sum::<u64>();
@@ -959,16 +1058,27 @@ fn shard_metadata(
 }
 
 /// Lock entries for the files a plan reads (used by `mesh2nerf lock`). Scenes whose mesh fails
-/// to load are returned as errors so the caller can name them.
-pub fn plan_inputs(plan: &Plan, lock_dir: &Path) -> (BTreeMap<String, LockEntry>, Vec<String>) {
+/// to load are returned as errors so the caller can name them. With `relocate` = (from, to),
+/// files under `from` are pinned as if they lay under `to` (`lock --check` reads the generated
+/// dataset from a scratch copy, never writing into the user's tree).
+pub fn plan_inputs(
+    plan: &Plan,
+    lock_dir: &Path,
+    relocate: Option<(&Path, &Path)>,
+) -> (BTreeMap<String, LockEntry>, Vec<String>) {
     let mut entries = BTreeMap::new();
     let mut errors = Vec::new();
     let gen_dir = plan
         .generate
         .as_ref()
         .map(|(d, s)| (crate::manifest::normalize_lexically(d), s.clone()));
+    let pinned_as = |f: &Path| match relocate.and_then(|(from, to)| f.strip_prefix(from).ok().map(|r| to.join(r))) {
+        Some(p) => p,
+        None => f.to_path_buf(),
+    };
     for scene in &plan.scenes {
-        let mesh = match std::panic::catch_unwind(AssertUnwindSafe(|| Mesh::load(&scene.mesh))) {
+        let mesh = match std::panic::catch_unwind(AssertUnwindSafe(|| Mesh::load_with(&scene.mesh, &scene.references)))
+        {
             Ok(Ok(m)) => m,
             Ok(Err(e)) => {
                 errors.push(format!("scene {}: {e}", scene.name));
@@ -987,8 +1097,9 @@ pub fn plan_inputs(plan: &Plan, lock_dir: &Path) -> (BTreeMap<String, LockEntry>
                     continue;
                 }
             };
+            let as_pinned = pinned_as(f);
             let generator = gen_dir.as_ref().and_then(|(d, s)| {
-                crate::manifest::normalize_lexically(f)
+                crate::manifest::normalize_lexically(&as_pinned)
                     .starts_with(d)
                     .then(|| GeneratorStamp {
                         name: "mesh2nerf datagen".into(),
@@ -997,7 +1108,7 @@ pub fn plan_inputs(plan: &Plan, lock_dir: &Path) -> (BTreeMap<String, LockEntry>
                     })
             });
             entries.insert(
-                lock_key(f, lock_dir, plan.data_root.as_deref()),
+                lock_key(&as_pinned, lock_dir, plan.data_root.as_deref()),
                 LockEntry { sha256: sha, generator },
             );
         }
@@ -1019,21 +1130,5 @@ mod tests {
         assert_eq!(r.data_blake3, "ab12");
         let v2 = v1.replace("data_sha256", "data_blake3");
         assert_eq!(serde_json::from_str::<ShardRecord>(&v2).unwrap(), r);
-    }
-
-    #[test]
-    fn stale_temporaries_go_but_a_live_bakes_stay() {
-        let dir = tempfile::tempdir().unwrap();
-        // pid 1 is always alive (init); a huge pid is not; our own pid is ours to sweep.
-        let live = dir.path().join(".tmp-a-1");
-        let dead = dir.path().join(".tmp-b-4000000000");
-        let ours = dir.path().join(format!(".old-c-{}", std::process::id()));
-        let scene = dir.path().join("scene");
-        for p in [&live, &dead, &ours, &scene] {
-            std::fs::create_dir(p).unwrap();
-        }
-        remove_stale_temporaries(dir.path()).unwrap();
-        assert!(live.exists() && scene.exists());
-        assert!(!dead.exists() && !ours.exists());
     }
 }

@@ -62,7 +62,9 @@ pub fn read_depth_exr(path: &Path) -> Result<(u32, u32, Vec<f32>), String> {
         .first_valid_layer()
         .all_attributes()
         .non_parallel()
-        .from_file(path)
+        .from_buffered(std::io::BufReader::new(
+            crate::fsio::open_regular(path).map_err(|e| format!("{}: {e}", path.display()))?,
+        ))
         .map_err(|e| e.to_string())?;
     let layer = image.layer_data;
     let size = layer.size;

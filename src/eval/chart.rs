@@ -79,20 +79,29 @@ fn register_font() -> Result<(), ChartError> {
     })
 }
 
-fn range(values: impl Iterator<Item = f64>, log: bool) -> Option<(f64, f64)> {
+/// The axis range for `values` (finite ones, positive ones on a log axis), padded. An axis whose
+/// extent is not a finite float is refused: points at ±1e308 made the padding infinite, and
+/// plotters then looped forever laying out ticks.
+fn range(values: impl Iterator<Item = f64>, log: bool, axis: &str) -> Result<(f64, f64), String> {
     let v: Vec<f64> = values.filter(|x| x.is_finite() && (!log || *x > 0.0)).collect();
     let (lo, hi) = v
         .iter()
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| (a.min(x), b.max(x)));
     if !lo.is_finite() {
-        return None;
+        return Err(format!("no finite {axis} values"));
     }
-    Some(if log {
+    let (a, b) = if log {
         (lo / 1.5, hi * 1.5)
     } else {
         let pad = ((hi - lo) * 0.08).max(hi.abs() * 0.05).max(1e-12);
         ((lo - pad).min(if lo >= 0.0 { 0.0 } else { lo - pad }), hi + pad)
-    })
+    };
+    if !(a.is_finite() && b.is_finite() && (b - a).is_finite() && a < b && (!log || a > 0.0)) {
+        return Err(format!(
+            "the {axis} values span {lo:e} to {hi:e}, more than an axis can show (its padded range is not a finite float)"
+        ));
+    }
+    Ok((a, b))
 }
 
 /// Tick labels that stay readable from 1e-6 to 1e6.
@@ -126,8 +135,8 @@ fn tick(v: f64) -> String {
 fn draw_panel<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, c: &Chart) -> Result<(), String> {
     let xs = c.series.iter().flat_map(|s| s.points.iter().map(|p| p[0]));
     let ys = c.series.iter().flat_map(|s| s.points.iter().map(|p| p[1]));
-    let (x0, x1) = range(xs, c.log_x).ok_or("no finite x values")?;
-    let (y0, y1) = range(ys, c.log_y).ok_or("no finite y values")?;
+    let (x0, x1) = range(xs, c.log_x, "x")?;
+    let (y0, y1) = range(ys, c.log_y, "y")?;
     let mut builder = ChartBuilder::on(area);
     builder
         .caption(&c.title, ("sans-serif", 18))
@@ -248,6 +257,39 @@ mod tests {
             .map(|&v| log_tick(v))
             .collect();
         assert_eq!(labels, ["100", "200", "", "500", "", "1000", "0.05", ""]);
+    }
+
+    #[test]
+    fn axes_that_no_float_can_span_are_refused_not_drawn_forever() {
+        for (points, log) in [
+            (vec![[0.0, -1e308], [1.0, 1e308]], false),
+            (vec![[0.0, 1.7e308], [1.0, 1.79e308]], false),
+            (vec![[0.0, 1e300], [1.0, 1.5e308]], true),
+        ] {
+            let c = Chart {
+                title: "huge".into(),
+                x_label: "x".into(),
+                y_label: "y".into(),
+                log_x: false,
+                log_y: log,
+                series: vec![Series {
+                    name: "s".into(),
+                    points,
+                    labels: vec![],
+                    points_only: false,
+                }],
+            };
+            let f = Figure {
+                title: "f".into(),
+                caption: None,
+                panels: vec![c],
+            };
+            let dir = tempfile::tempdir().unwrap();
+            let e = draw(&f, &dir.path().join("chart")).unwrap_err().to_string();
+            assert!(e.contains("huge") && e.contains("y values span"), "{e}");
+        }
+        // Large but drawable values still draw.
+        assert!(range([1e300, 2e300].into_iter(), false, "y").is_ok());
     }
 
     #[test]

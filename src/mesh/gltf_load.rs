@@ -4,21 +4,23 @@
 //! beside the model (never outside its folder).
 
 use std::collections::HashMap;
-use std::path::{Component, Path, PathBuf};
+use std::path::{Path, PathBuf};
 
 use gltf::mesh::Mode;
 use gltf::texture::WrappingMode;
 
-use super::{decode_texture, Material, Mesh, MeshError, Texture, Wrap};
+use super::gltf_access::{self, Semantic};
+use super::{decode_texture, Material, Mesh, MeshError, Texture, Wrap, MAX_TRIANGLES};
+use crate::fsio::{self, References};
 use crate::geom::{DMat3, DMat4, DVec3, Vec2, Vec3};
 
-pub(super) fn load(path: &Path) -> Result<Mesh, MeshError> {
+pub(super) fn load(path: &Path, refs: &References) -> Result<Mesh, MeshError> {
     let parse = |message: String| MeshError::Parse {
         path: path.to_path_buf(),
         format: "glTF",
         message,
     };
-    let bytes = std::fs::read(path).map_err(|source| MeshError::Io {
+    let bytes = fsio::read_regular(path, fsio::MAX_MESH_BYTES).map_err(|source| MeshError::Io {
         path: path.to_path_buf(),
         source,
     })?;
@@ -37,9 +39,8 @@ pub(super) fn load(path: &Path) -> Result<Mesh, MeshError> {
                     buffer.index()
                 ))
             })?,
-            gltf::buffer::Source::Uri(uri) => {
-                read_uri(path, dir, uri, &mut inputs).map_err(|m| parse(format!("buffer {}: {m}", buffer.index())))?
-            }
+            gltf::buffer::Source::Uri(uri) => read_uri(path, dir, uri, refs, fsio::MAX_MESH_BYTES, &mut inputs)
+                .map_err(|m| parse(format!("buffer {}: {m}", buffer.index())))?,
         };
         if data.len() < buffer.length() {
             return Err(parse(format!(
@@ -51,6 +52,9 @@ pub(super) fn load(path: &Path) -> Result<Mesh, MeshError> {
         }
         buffers.push(data);
     }
+    // What an accessor without a buffer view may fill with zeros: no more than the file and its
+    // buffers hold (a 542-byte file asked for 10^8 vertices that way).
+    let zero_budget = (bytes.len() as u64 + buffers.iter().map(|b| b.len() as u64).sum::<u64>()).max(1 << 20);
 
     // Textures are decoded lazily, once per image, when a material uses them.
     let mut textures: Vec<Texture> = Vec::new();
@@ -62,9 +66,9 @@ pub(super) fn load(path: &Path) -> Result<Mesh, MeshError> {
         let (name, encoded) = match image.source() {
             gltf::image::Source::View { view, .. } => {
                 let buf = &buffers[view.buffer().index()];
-                let end = view.offset() + view.length();
                 let name = format!("image {} (embedded)", image.index());
-                let bytes = buf.get(view.offset()..end).ok_or_else(|| MeshError::Texture {
+                let range = view.offset().checked_add(view.length()).map(|end| view.offset()..end);
+                let bytes = range.and_then(|r| buf.get(r)).ok_or_else(|| MeshError::Texture {
                     path: path.to_path_buf(),
                     texture: name.clone(),
                     message: "its buffer view lies outside the buffer".into(),
@@ -77,11 +81,14 @@ pub(super) fn load(path: &Path) -> Result<Mesh, MeshError> {
                 } else {
                     uri.to_string()
                 };
-                let bytes = read_uri(path, dir, uri, &mut inputs).map_err(|message| MeshError::Texture {
-                    path: path.to_path_buf(),
-                    texture: name.clone(),
-                    message,
-                })?;
+                let bytes =
+                    read_uri(path, dir, uri, refs, fsio::MAX_IMAGE_FILE_BYTES, &mut inputs).map_err(|message| {
+                        MeshError::Texture {
+                            path: path.to_path_buf(),
+                            texture: name.clone(),
+                            message,
+                        }
+                    })?;
                 (name, bytes)
             }
         };
@@ -128,39 +135,106 @@ pub(super) fn load(path: &Path) -> Result<Mesh, MeshError> {
 
     let mut mesh = Mesh::with_materials(path, materials, textures, inputs);
 
-    // Walk the scene graph (the default scene, else the first, else every root node).
-    let roots: Vec<gltf::Node> = match doc.default_scene().or_else(|| doc.scenes().next()) {
-        Some(scene) => scene.nodes().collect(),
-        None => {
-            let mut is_child = vec![false; doc.nodes().len()];
-            for n in doc.nodes() {
-                for c in n.children() {
-                    is_child[c.index()] = true;
-                }
+    // Walk the scene graph (the default scene, else the first, else every root node), after
+    // checking that it is a forest as glTF requires (one parent per node, roots of a scene have
+    // none) and counting the triangles its instances add up to: a 2.3 KB file whose 40 levels
+    // of nodes each had two parents asked for 2^40 instances.
+    let instances = node_instances(doc).map_err(parse)?;
+    let mut n_triangles: u64 = 0;
+    for (node, _) in &instances {
+        if let Some(gmesh) = node.mesh() {
+            for prim in gmesh.primitives() {
+                n_triangles += primitive_triangles(&prim);
             }
-            doc.nodes().filter(|n| !is_child[n.index()]).collect()
         }
-    };
-    let mut stack: Vec<(gltf::Node, DMat4, usize)> = roots.into_iter().map(|n| (n, DMat4::IDENTITY, 0)).collect();
-    while let Some((node, parent, depth)) = stack.pop() {
-        if depth > 256 {
-            return Err(parse("the node hierarchy is deeper than 256 levels (a cycle?)".into()));
-        }
-        let local = DMat4::from_cols_array_2d(&node.transform().matrix().map(|c| c.map(f64::from)));
-        let world = parent * local;
+    }
+    if n_triangles > MAX_TRIANGLES as u64 {
+        return Err(parse(format!(
+            "its node instances add up to {n_triangles} triangles, more than the {MAX_TRIANGLES} a mesh may have"
+        )));
+    }
+    for (node, world) in instances {
         if let Some(gmesh) = node.mesh() {
             for prim in gmesh.primitives() {
                 let material = prim.material().index().map(|i| i as u32).unwrap_or(default_material);
                 let (uv_set, uv_transform) = material_uv[material as usize];
-                add_primitive(&mut mesh, &prim, &buffers, world, material, uv_set, uv_transform)
-                    .map_err(|m| parse(format!("mesh {} primitive {}: {m}", gmesh.index(), prim.index())))?;
+                add_primitive(
+                    &mut mesh,
+                    &prim,
+                    &buffers,
+                    zero_budget,
+                    world,
+                    material,
+                    uv_set,
+                    uv_transform,
+                )
+                .map_err(|m| parse(format!("mesh {} primitive {}: {m}", gmesh.index(), prim.index())))?;
             }
-        }
-        for child in node.children() {
-            stack.push((child, world, depth + 1));
         }
     }
     Ok(mesh)
+}
+
+/// Every node to draw with its world transform: the roots (of the default scene, else the first
+/// scene, else every node without a parent) and what lies below them. Refuses a node with two
+/// parents, a scene root that is some node's child, and a node reached twice (glTF 2.0 §3.5.3:
+/// "the node hierarchy must be a set of disjoint strict trees").
+fn node_instances(doc: &gltf::Document) -> Result<Vec<(gltf::Node<'_>, DMat4)>, String> {
+    let mut parent: Vec<Option<usize>> = vec![None; doc.nodes().len()];
+    for n in doc.nodes() {
+        for c in n.children() {
+            if let Some(p) = parent[c.index()] {
+                return Err(format!(
+                    "node {} is a child of nodes {p} and {}; a glTF node has at most one parent",
+                    c.index(),
+                    n.index()
+                ));
+            }
+            parent[c.index()] = Some(n.index());
+        }
+    }
+    let roots: Vec<gltf::Node> = match doc.default_scene().or_else(|| doc.scenes().next()) {
+        Some(scene) => scene.nodes().collect(),
+        None => doc.nodes().filter(|n| parent[n.index()].is_none()).collect(),
+    };
+    if let Some(r) = roots.iter().find(|r| parent[r.index()].is_some()) {
+        return Err(format!(
+            "node {} is a root of the scene and a child of node {}; scene roots have no parent",
+            r.index(),
+            parent[r.index()].expect("checked")
+        ));
+    }
+    let mut seen = vec![false; doc.nodes().len()];
+    let mut out = Vec::new();
+    let mut stack: Vec<(gltf::Node, DMat4)> = roots.into_iter().map(|n| (n, DMat4::IDENTITY)).collect();
+    while let Some((node, parent_world)) = stack.pop() {
+        if std::mem::replace(&mut seen[node.index()], true) {
+            return Err(format!(
+                "node {} is reached twice (a cycle, or a root listed twice)",
+                node.index()
+            ));
+        }
+        let local = DMat4::from_cols_array_2d(&node.transform().matrix().map(|c| c.map(f64::from)));
+        let world = parent_world * local;
+        for child in node.children() {
+            stack.push((child, world));
+        }
+        out.push((node, world));
+    }
+    Ok(out)
+}
+
+/// The triangles a primitive adds, from its accessors' counts alone (nothing is read).
+fn primitive_triangles(prim: &gltf::Primitive) -> u64 {
+    let n = match prim.indices() {
+        Some(i) => i.count(),
+        None => prim.get(&gltf::Semantic::Positions).map_or(0, |a| a.count()),
+    } as u64;
+    match prim.mode() {
+        Mode::Triangles => n / 3,
+        Mode::TriangleStrip | Mode::TriangleFan => n.saturating_sub(2),
+        _ => 0,
+    }
 }
 
 fn wrap(mode: WrappingMode) -> Wrap {
@@ -198,23 +272,24 @@ impl UvTransform {
     }
 }
 
+#[allow(clippy::too_many_arguments)]
 fn add_primitive(
     mesh: &mut Mesh,
     prim: &gltf::Primitive,
     buffers: &[Vec<u8>],
+    zero_budget: u64,
     world_from_object: DMat4,
     material: u32,
     uv_set: u32,
     uv_transform: Option<UvTransform>,
 ) -> Result<(), String> {
-    let reader = prim.reader(|b| buffers.get(b.index()).map(Vec::as_slice));
-    let positions: Vec<[f32; 3]> = match reader.read_positions() {
-        Some(p) => p.collect(),
+    let positions: Vec<[f32; 3]> = match prim.get(&gltf::Semantic::Positions) {
+        Some(a) => gltf_access::read(&a, Semantic::Vec3Float("POSITION"), buffers, zero_budget)?,
         None => return Err("has no POSITION attribute".into()),
     };
-    let n = positions.len() as u32;
-    let indices: Vec<u32> = match reader.read_indices() {
-        Some(i) => i.into_u32().collect(),
+    let n = u32::try_from(positions.len()).map_err(|_| format!("{} vertices are too many", positions.len()))?;
+    let indices: Vec<u32> = match prim.indices() {
+        Some(a) => gltf_access::read_indices(&a, buffers, zero_budget)?,
         None => (0..n).collect(),
     };
     if let Some(&i) = indices.iter().find(|&&i| i >= n) {
@@ -238,8 +313,14 @@ fn add_primitive(
         // Points and lines have no surface to hit.
         _ => return Ok(()),
     };
-    let normals: Option<Vec<[f32; 3]>> = reader.read_normals().map(|r| r.collect());
-    let uvs: Option<Vec<[f32; 2]>> = reader.read_tex_coords(uv_set).map(|r| r.into_f32().collect());
+    let normals: Option<Vec<[f32; 3]>> = prim
+        .get(&gltf::Semantic::Normals)
+        .map(|a| gltf_access::read(&a, Semantic::Vec3Float("NORMAL"), buffers, zero_budget))
+        .transpose()?;
+    let uvs: Option<Vec<[f32; 2]>> = prim
+        .get(&gltf::Semantic::TexCoords(uv_set))
+        .map(|a| gltf_access::read(&a, Semantic::TexCoord(uv_set), buffers, zero_budget))
+        .transpose()?;
     if normals.as_ref().is_some_and(|v| v.len() != positions.len())
         || uvs.as_ref().is_some_and(|v| v.len() != positions.len())
     {
@@ -285,8 +366,17 @@ fn add_primitive(
     Ok(())
 }
 
-/// Reads a buffer or image URI: a base64 `data:` URI, or a relative file inside the model's folder.
-fn read_uri(model: &Path, dir: &Path, uri: &str, inputs: &mut Vec<PathBuf>) -> Result<Vec<u8>, String> {
+/// Reads a buffer or image URI: a base64 `data:` URI, or a relative file that `refs` allows
+/// (by default inside the model's folder, symbolic links resolved), a regular file of at most
+/// `max_bytes`.
+fn read_uri(
+    model: &Path,
+    dir: &Path,
+    uri: &str,
+    refs: &References,
+    max_bytes: u64,
+    inputs: &mut Vec<PathBuf>,
+) -> Result<Vec<u8>, String> {
     if let Some(rest) = uri.strip_prefix("data:") {
         let (header, payload) = rest.split_once(',').ok_or("malformed data URI (no comma)")?;
         if !header.ends_with(";base64") {
@@ -301,35 +391,45 @@ fn read_uri(model: &Path, dir: &Path, uri: &str, inputs: &mut Vec<PathBuf>) -> R
     }
     let decoded = percent_decode(uri);
     let rel = Path::new(&decoded);
-    let mut depth: i32 = 0;
-    for c in rel.components() {
-        match c {
-            Component::Normal(_) => depth += 1,
-            Component::CurDir => {}
-            Component::ParentDir => depth -= 1,
-            Component::RootDir | Component::Prefix(_) => depth = -1,
-        }
-        if depth < 0 {
-            return Err(format!(
-                "URI {uri} escapes the folder of {}; refusing to read it",
-                model.display()
-            ));
-        }
+    // Lexically first (a quick, clear message for `../` and absolute paths), then through
+    // symbolic links by `refs`, which may widen the root or trust the data.
+    let escapes = rel
+        .components()
+        .try_fold(0i32, |depth, c| {
+            let d = match c {
+                std::path::Component::Normal(_) => depth + 1,
+                std::path::Component::ParentDir => depth - 1,
+                std::path::Component::CurDir => depth,
+                std::path::Component::RootDir | std::path::Component::Prefix(_) => -1,
+            };
+            (d >= 0).then_some(d)
+        })
+        .is_none();
+    if escapes && *refs == References::MeshFolder {
+        return Err(format!(
+            "URI {uri} escapes the folder of {}; refusing to read it",
+            model.display()
+        ));
     }
-    let full: PathBuf = dir.join(rel);
-    let bytes = std::fs::read(&full).map_err(|e| format!("cannot read {}: {e}", full.display()))?;
+    let full = refs.resolve(model, dir, rel).map_err(|e| format!("URI {uri}: {e}"))?;
+    let bytes = fsio::read_regular(&full, max_bytes).map_err(|e| format!("cannot read {}: {e}", full.display()))?;
     inputs.push(full);
     Ok(bytes)
 }
 
+/// `%XX` escapes decoded (on bytes: the text around an escape may be any UTF-8).
 fn percent_decode(s: &str) -> String {
     let bytes = s.as_bytes();
+    let hex = |b: u8| (b as char).to_digit(16).map(|d| d as u8);
     let mut out = Vec::with_capacity(bytes.len());
     let mut i = 0;
     while i < bytes.len() {
-        if bytes[i] == b'%' && i + 2 < bytes.len() + 0 && i + 2 <= bytes.len() - 1 {
-            if let Ok(v) = u8::from_str_radix(&s[i + 1..i + 3], 16) {
-                out.push(v);
+        if bytes[i] == b'%' {
+            if let (Some(h), Some(l)) = (
+                bytes.get(i + 1).copied().and_then(hex),
+                bytes.get(i + 2).copied().and_then(hex),
+            ) {
+                out.push(h << 4 | l);
                 i += 3;
                 continue;
             }
@@ -380,14 +480,22 @@ mod tests {
     #[test]
     fn uris_may_not_escape_the_model_folder() {
         let model = Path::new("/x/m.gltf");
+        let refs = References::MeshFolder;
         for bad in ["../secret.bin", "a/../../b.bin", "/etc/passwd"] {
-            let e = read_uri(model, Path::new("/x"), bad, &mut Vec::new()).unwrap_err();
+            let e = read_uri(model, Path::new("/x"), bad, &refs, 100, &mut Vec::new()).unwrap_err();
             assert!(e.contains("escapes"), "{bad}: {e}");
         }
-        assert!(read_uri(model, Path::new("/x"), "http://host/b.bin", &mut Vec::new())
-            .unwrap_err()
-            .contains("remote"));
+        assert!(
+            read_uri(model, Path::new("/x"), "http://host/b.bin", &refs, 100, &mut Vec::new())
+                .unwrap_err()
+                .contains("remote")
+        );
         assert_eq!(percent_decode("a%20b.png"), "a b.png");
+        // A multi-byte character right after '%' is not an escape (it sliced a char boundary).
+        assert_eq!(percent_decode("%aé.bin"), "%aé.bin");
+        assert_eq!(percent_decode("%é"), "%é");
+        assert_eq!(percent_decode("x%4"), "x%4");
+        assert_eq!(percent_decode("%C3%A9"), "é");
     }
 
     fn base64(bytes: &[u8]) -> String {
@@ -427,7 +535,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("t.gltf");
         std::fs::write(&p, json).unwrap();
-        let m = load(&p).unwrap();
+        let m = load(&p, &References::MeshFolder).unwrap();
         assert_eq!(m.n_triangles(), 2);
         let tri_of = |t: usize| m.triangles[t].map(|i| m.positions[i as usize]);
         // The stack pops the mirroring node first; find each instance by its x range.

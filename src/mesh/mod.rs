@@ -5,6 +5,7 @@
 //! loader flips v when it reads a file, so shading never needs to know where a mesh came from.
 //! Texel values are kept as stored in the file (no sRGB decoding), as PyTorch3D does.
 
+mod gltf_access;
 mod gltf_load;
 mod obj;
 
@@ -12,7 +13,11 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use crate::fsio::References;
 use crate::geom::{Aabb, DVec3, Vec2, Vec3};
+
+/// The most triangles a mesh may have, after instancing (about 3 GB in memory as a [`Mesh`]).
+pub const MAX_TRIANGLES: usize = 1 << 25;
 
 /// What went wrong while reading or checking a mesh; every variant names the file.
 #[derive(Debug, thiserror::Error)]
@@ -217,16 +222,22 @@ impl Mesh {
         }
     }
 
-    /// Loads an OBJ (with its MTL files and textures) or a glTF / GLB file.
+    /// Loads an OBJ (with its MTL files and textures) or a glTF / GLB file, reading the files it
+    /// names only inside its own folder.
     pub fn load(path: &Path) -> Result<Mesh, MeshError> {
+        Mesh::load_with(path, &References::MeshFolder)
+    }
+
+    /// [`Mesh::load`] with the files the mesh names allowed where `refs` says.
+    pub fn load_with(path: &Path, refs: &References) -> Result<Mesh, MeshError> {
         let ext = path
             .extension()
             .and_then(|e| e.to_str())
             .map(|e| e.to_ascii_lowercase())
             .unwrap_or_default();
         let mesh = match ext.as_str() {
-            "obj" => obj::load(path)?,
-            "gltf" | "glb" => gltf_load::load(path)?,
+            "obj" => obj::load(path, refs)?,
+            "gltf" | "glb" => gltf_load::load(path, refs)?,
             _ => {
                 return Err(MeshError::UnknownFormat {
                     path: path.to_path_buf(),
@@ -250,6 +261,12 @@ impl Mesh {
         };
         if self.triangles.is_empty() {
             return Err(invalid("the mesh has no triangles".into()));
+        }
+        if self.triangles.len() > MAX_TRIANGLES {
+            return Err(invalid(format!(
+                "the mesh has {} triangles, more than the {MAX_TRIANGLES} a mesh may have",
+                self.triangles.len()
+            )));
         }
         if let Some(i) = self.positions.iter().position(|p| !p.is_finite()) {
             return Err(invalid(format!(
@@ -392,10 +409,12 @@ pub(crate) fn decode_texture(bytes: &[u8], name: &str) -> Result<Texture, String
         let img =
             image::load_from_memory_with_format(bytes, format).map_err(|e| format!("cannot decode image: {e}"))?;
         let (w, h) = (img.width(), img.height());
+        let rgb8 = matches!(img.color(), image::ColorType::Rgb8 | image::ColorType::Rgba8);
+        check_texture_size(w as usize, h as usize, if rgb8 { 3 } else { 12 })?;
         // `image` scales an 8-bit RGB or RGBA channel to f32 as c / 255 (a test checks it against
         // `UNIT_U8`), so those bytes are kept. Grey PNGs keep their floats: `image` turns grey
         // into RGB floats 1 ulp away from c / 255 for some values. 16-bit PNGs keep theirs too.
-        let texels = if matches!(img.color(), image::ColorType::Rgb8 | image::ColorType::Rgba8) {
+        let texels = if rgb8 {
             Texels::U8(img.to_rgb8().pixels().map(|p| p.0).collect())
         } else {
             Texels::F32(img.to_rgb32f().pixels().map(|p| p.0).collect())
@@ -413,18 +432,61 @@ pub(crate) fn decode_texture(bytes: &[u8], name: &str) -> Result<Texture, String
     })
 }
 
+/// Refuses a decoded size above [`crate::fsio::MAX_TEXTURE_BYTES`], for every format.
+fn check_texture_size(width: usize, height: usize, bytes_per_texel: usize) -> Result<(), String> {
+    let bytes = (width as u64)
+        .saturating_mul(height as u64)
+        .saturating_mul(bytes_per_texel as u64);
+    if bytes > crate::fsio::MAX_TEXTURE_BYTES {
+        return Err(format!(
+            "cannot decode image: {width}x{height} would take {} decoded, more than the {} limit",
+            crate::fsio::human_bytes(bytes),
+            crate::fsio::human_bytes(crate::fsio::MAX_TEXTURE_BYTES)
+        ));
+    }
+    Ok(())
+}
+
+/// libjpeg's warnings that mean data is missing: a file cut short decodes with grey where its
+/// end was (`JWRN_JPEG_EOF`, "Premature end of JPEG file"; `JWRN_HIT_MARKER`, "premature end of
+/// data segment"). PNG refuses a truncated file; so does this. Other warnings (extraneous bytes
+/// between markers, for instance) are accepted, as PIL accepts them.
+extern "C-unwind" fn refuse_missing_data(cinfo: &mut mozjpeg_sys::jpeg_common_struct, level: std::os::raw::c_int) {
+    // SAFETY: libjpeg calls this with its own, valid error manager installed.
+    let code = unsafe { cinfo.err.as_ref() }.map_or(0, |e| e.msg_code);
+    let missing = code == mozjpeg_sys::JWRN_JPEG_EOF as std::os::raw::c_int
+        || code == mozjpeg_sys::JWRN_HIT_MARKER as std::os::raw::c_int;
+    if level < 0 && missing {
+        std::panic::resume_unwind(Box::new(
+            "the file is truncated (premature end of JPEG data)".to_string(),
+        ));
+    }
+}
+
 /// libjpeg reports errors by unwinding out of its callback; catch that and return the message.
 fn decode_jpeg(bytes: &[u8]) -> Result<(u32, u32, Texels), String> {
-    let result = std::panic::catch_unwind(|| -> std::io::Result<(usize, usize, Vec<[u8; 3]>)> {
-        let mut started = mozjpeg::Decompress::new_mem(bytes)?.rgb()?;
+    let result = std::panic::catch_unwind(|| -> Result<(usize, usize, Vec<[u8; 3]>), String> {
+        let io = |e: std::io::Error| format!("cannot decode JPEG: {e}");
+        // SAFETY: jpeg_std_error fills every field of a zeroed error manager.
+        let mut err: mozjpeg_sys::jpeg_error_mgr = unsafe { std::mem::zeroed() };
+        unsafe { mozjpeg_sys::jpeg_std_error(&mut err) };
+        err.error_exit = Some(unwind_error_exit);
+        err.emit_message = Some(refuse_missing_data);
+        let header = mozjpeg::Decompress::builder()
+            .with_err(err)
+            .from_mem(bytes)
+            .map_err(io)?;
+        // The header gives the size: refuse before a 4 KB file's claimed 30000x30000 is decoded.
+        check_texture_size(header.width(), header.height(), 3)?;
+        let mut started = header.rgb().map_err(io)?;
         let (w, h) = (started.width(), started.height());
-        let px: Vec<[u8; 3]> = started.read_scanlines()?;
-        started.finish()?;
+        let px: Vec<[u8; 3]> = started.read_scanlines().map_err(io)?;
+        started.finish().map_err(io)?;
         Ok((w, h, px))
     });
     let (w, h, px) = match result {
         Ok(Ok(v)) => v,
-        Ok(Err(e)) => return Err(format!("cannot decode JPEG: {e}")),
+        Ok(Err(e)) => return Err(e),
         Err(panic) => {
             let msg = panic
                 .downcast_ref::<String>()
@@ -440,6 +502,28 @@ fn decode_jpeg(bytes: &[u8]) -> Result<(u32, u32, Texels), String> {
         return Err(format!("cannot decode JPEG: {} pixels for {w}x{h}", px.len()));
     }
     Ok((w as u32, h as u32, Texels::U8(px)))
+}
+
+/// libjpeg's fatal errors, unwound out of its callback with the formatted message.
+extern "C-unwind" fn unwind_error_exit(cinfo: &mut mozjpeg_sys::jpeg_common_struct) {
+    let mut buffer = [0u8; 80];
+    // SAFETY: libjpeg's own message formatter, with its own error manager and an 80-byte buffer
+    // (JMSG_LENGTH_MAX).
+    let message = unsafe {
+        match cinfo.err.as_ref().and_then(|e| e.format_message) {
+            Some(format) => {
+                // The binding declares the buffer `&[u8; 80]`, but libjpeg writes into it: call
+                // it through a pointer, as the mozjpeg crate does.
+                let format: unsafe extern "C-unwind" fn(&mut mozjpeg_sys::jpeg_common_struct, *mut u8) =
+                    std::mem::transmute(format);
+                format(cinfo, buffer.as_mut_ptr());
+                let text = buffer.split(|&c| c == 0).next().unwrap_or_default();
+                String::from_utf8_lossy(text).into_owned()
+            }
+            None => "corrupt data".into(),
+        }
+    };
+    std::panic::resume_unwind(Box::new(message));
 }
 
 #[cfg(test)]

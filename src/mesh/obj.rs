@@ -6,12 +6,13 @@ use std::collections::HashMap;
 use std::io::BufReader;
 use std::path::{Path, PathBuf};
 
-use super::{decode_texture, Material, Mesh, MeshError, Texture, Wrap};
+use super::{decode_texture, Material, Mesh, MeshError, Texture, Wrap, MAX_TRIANGLES};
+use crate::fsio::{self, References};
 use crate::geom::{Vec2, Vec3};
 
-pub(super) fn load(path: &Path) -> Result<Mesh, MeshError> {
+pub(super) fn load(path: &Path, refs: &References) -> Result<Mesh, MeshError> {
     let dir = path.parent().unwrap_or(Path::new("")).to_path_buf();
-    let bytes = std::fs::read(path).map_err(|source| MeshError::Io {
+    let bytes = fsio::read_regular(path, fsio::MAX_MESH_BYTES).map_err(|source| MeshError::Io {
         path: path.to_path_buf(),
         source,
     })?;
@@ -25,12 +26,21 @@ pub(super) fn load(path: &Path) -> Result<Mesh, MeshError> {
     // tobj reports a failed material library without its name: remember what was asked for.
     let mtl_files: RefCell<Vec<(PathBuf, Option<String>)>> = RefCell::new(Vec::new());
     let (models, materials) = tobj::load_obj_buf(&mut BufReader::new(bytes.as_slice()), &options, |mtl_path| {
-        let full = dir.join(mtl_path);
-        let result = match std::fs::read(&full) {
-            Ok(bytes) => tobj::load_mtl_buf(&mut bytes.as_slice()),
-            Err(_) => Err(tobj::LoadError::OpenFileFailed),
+        let (full, read) = match refs.resolve(path, &dir, mtl_path) {
+            Ok(full) => {
+                let read = fsio::read_regular(&full, fsio::MAX_JSON_BYTES).map_err(|e| e.to_string());
+                (full, read)
+            }
+            Err(e) => (dir.join(mtl_path), Err(e)),
         };
-        let problem = result.as_ref().err().map(|e| e.to_string());
+        let (result, problem) = match read {
+            Ok(bytes) => {
+                let r = tobj::load_mtl_buf(&mut bytes.as_slice());
+                let problem = r.as_ref().err().map(|e| e.to_string());
+                (r, problem)
+            }
+            Err(e) => (Err(tobj::LoadError::OpenFileFailed), Some(e)),
+        };
         mtl_files.borrow_mut().push((full, problem));
         result
     })
@@ -65,7 +75,11 @@ pub(super) fn load(path: &Path) -> Result<Mesh, MeshError> {
     for m in &obj_materials {
         let texture = match &m.diffuse_texture {
             Some(spec) => {
-                let file = texture_file_name(spec);
+                let file = texture_file_name(spec).map_err(|message| MeshError::Texture {
+                    path: path.to_path_buf(),
+                    texture: spec.clone(),
+                    message: format!("{message}, in material {}", m.name),
+                })?;
                 let tex_path = tex_dir.join(&file);
                 let index = match texture_index.get(&tex_path) {
                     Some(&i) => i,
@@ -75,7 +89,8 @@ pub(super) fn load(path: &Path) -> Result<Mesh, MeshError> {
                             texture: tex_path.display().to_string(),
                             message,
                         };
-                        let bytes = std::fs::read(&tex_path).map_err(|e| {
+                        refs.resolve(path, &tex_dir, Path::new(&file)).map_err(&texture_error)?;
+                        let bytes = fsio::read_regular(&tex_path, fsio::MAX_IMAGE_FILE_BYTES).map_err(|e| {
                             texture_error(format!("cannot read it ({e}), named by material {}", m.name))
                         })?;
                         let tex = decode_texture(&bytes, &tex_path.display().to_string()).map_err(texture_error)?;
@@ -110,6 +125,12 @@ pub(super) fn load(path: &Path) -> Result<Mesh, MeshError> {
     // Sized up front: growing by doubling copies each array and leaves up to half of it unused
     // (on a 1.1M-triangle OBJ the bake's peak RSS fell from 453-467 to 416-427 MB).
     let n_triangles: usize = models.iter().map(|m| m.mesh.indices.len() / 3).sum();
+    if n_triangles > MAX_TRIANGLES {
+        return Err(MeshError::Invalid {
+            path: path.to_path_buf(),
+            message: format!("the mesh has {n_triangles} triangles, more than the {MAX_TRIANGLES} a mesh may have"),
+        });
+    }
     mesh.positions
         .reserve_exact(models.iter().map(|m| m.mesh.positions.len() / 3).sum());
     mesh.triangles.reserve_exact(n_triangles);
@@ -171,16 +192,42 @@ pub(super) fn load(path: &Path) -> Result<Mesh, MeshError> {
     Ok(mesh)
 }
 
-/// `map_Kd` may carry options before the file name (`-bm 1.0 tex.png`, `-s 1 1 1 tex.png`):
-/// the file name is what follows the last option. Windows separators are accepted.
-fn texture_file_name(spec: &str) -> String {
-    let spec = spec.trim();
-    let name = if spec.starts_with('-') {
-        spec.split_whitespace().last().unwrap_or(spec)
-    } else {
-        spec
-    };
-    name.replace('\\', "/")
+/// `map_Kd` may carry options before the file name (`-bm 1.0 tex.png`, `-s 1 1 1 tex.png`;
+/// the MTL specification's list): they are skipped with their arguments, and the rest of the line
+/// is the file name, spaces included (`-bm 1 my tex.png` names `my tex.png`). An unknown option
+/// is an error rather than a guess. Windows separators are accepted.
+fn texture_file_name(spec: &str) -> Result<String, String> {
+    /// The first whitespace-separated token of `s` and what follows it (leading space removed).
+    fn token(s: &str) -> (&str, &str) {
+        let end = s.find(char::is_whitespace).unwrap_or(s.len());
+        (&s[..end], s[end..].trim_start())
+    }
+    let mut rest = spec.trim();
+    while rest.starts_with('-') {
+        let (option, mut after) = token(rest);
+        // (least, most) arguments; -o, -s and -t take one to three numbers.
+        let (least, most) = match option {
+            "-blendu" | "-blendv" | "-cc" | "-clamp" | "-boost" | "-bm" | "-texres" | "-imfchan" | "-type" => (1, 1),
+            "-mm" => (2, 2),
+            "-o" | "-s" | "-t" => (1, 3),
+            other => return Err(format!("map_Kd option {other} is not one the MTL format defines")),
+        };
+        for k in 0..most {
+            let (arg, next) = token(after);
+            if k >= least && arg.parse::<f32>().is_err() {
+                break;
+            }
+            if arg.is_empty() {
+                return Err(format!("map_Kd option {option} is missing its argument"));
+            }
+            after = next;
+        }
+        rest = after;
+    }
+    if rest.is_empty() {
+        return Err("map_Kd names no file after its options".into());
+    }
+    Ok(rest.replace('\\', "/"))
 }
 
 #[cfg(test)]
@@ -189,8 +236,17 @@ mod tests {
 
     #[test]
     fn texture_options_are_stripped() {
-        assert_eq!(texture_file_name("Textures/colormap.png"), "Textures/colormap.png");
-        assert_eq!(texture_file_name("-bm 1.000000 textures/a.exr"), "textures/a.exr");
-        assert_eq!(texture_file_name("tex\\b.png"), "tex/b.png");
+        let name = |s: &str| texture_file_name(s).unwrap();
+        assert_eq!(name("Textures/colormap.png"), "Textures/colormap.png");
+        assert_eq!(name("-bm 1.000000 textures/a.exr"), "textures/a.exr");
+        assert_eq!(name("tex\\b.png"), "tex/b.png");
+        // A name with spaces keeps them, after options of every arity.
+        assert_eq!(name("-bm 1 my tex.png"), "my tex.png");
+        assert_eq!(name("-s 1 1 1 -o 0.5 a b.png"), "a b.png");
+        assert_eq!(name("-s 2 -clamp on -mm 0 1 x.png"), "x.png");
+        assert_eq!(name("my tex.png"), "my tex.png");
+        for bad in ["-bm", "-zz 1 tex.png", "-bm 1"] {
+            assert!(texture_file_name(bad).is_err(), "{bad}");
+        }
     }
 }

@@ -113,6 +113,15 @@ impl Default for OccupancyConfig {
     }
 }
 
+/// Training samples per ray (mesh: stratified + shell + front; image: `image_samples`).
+pub const MAX_SAMPLES_PER_RAY: usize = 4096;
+/// Samples per ray when rendering or evaluating.
+pub const MAX_EVAL_SAMPLES: usize = 1 << 16;
+/// Rays per training step.
+pub const MAX_BATCH_RAYS: usize = 1 << 20;
+/// Cells per side of the occupancy grid (512³ = 134M cells).
+pub const MAX_OCCUPANCY_RESOLUTION: usize = 512;
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrainConfig {
@@ -285,8 +294,28 @@ impl TrainConfig {
         if !self.max_lr.is_finite() {
             return Err(format!("max_lr {} must be finite", self.max_lr));
         }
-        if self.supervision == Supervision::Mesh && self.n_strat + self.n_shell == 0 {
+        // Counted in u64: n_strat 4294967295 wrapped the u32 sum.
+        let per_ray = self.n_strat as u64 + self.n_shell as u64 + self.n_front as u64;
+        if self.supervision == Supervision::Mesh && self.n_strat as u64 + self.n_shell as u64 == 0 {
             return Err("n_strat + n_shell must be positive".into());
+        }
+        // What a size implies is bounded before anything is allocated: each of these multiplies
+        // a step's or an evaluation's tensors (1e12 image samples aborted on allocation).
+        let at_most = [
+            ("n_strat + n_shell + n_front", per_ray, MAX_SAMPLES_PER_RAY as u64),
+            ("image_samples", self.image_samples as u64, MAX_SAMPLES_PER_RAY as u64),
+            ("eval_samples", self.eval_samples as u64, MAX_EVAL_SAMPLES as u64),
+            ("batch_rays", self.batch_rays as u64, MAX_BATCH_RAYS as u64),
+            (
+                "occupancy.resolution",
+                self.occupancy.resolution as u64,
+                MAX_OCCUPANCY_RESOLUTION as u64,
+            ),
+        ];
+        for (name, value, most) in at_most {
+            if value > most {
+                return Err(format!("{name} is {value}, more than the {most} allowed"));
+            }
         }
         if !(self.front_width > 0.0 && self.front_width < 2.0) {
             return Err(format!("front_width {} must lie in (0, 2)", self.front_width));

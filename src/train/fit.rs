@@ -230,11 +230,11 @@ pub struct Scene {
 impl Scene {
     pub fn open(dir: &Path) -> Result<Scene, TrainError> {
         let path = dir.join("scene.json");
-        let text = std::fs::read_to_string(&path).map_err(io(&path))?;
+        let text = crate::fsio::read_text(&path, crate::fsio::MAX_JSON_BYTES).map_err(io(&path))?;
         let record: SceneRecord =
             serde_json::from_str(&text).map_err(|e| input(&path, format!("not a baked scene record: {e}")))?;
         let cam_path = dir.join("cameras.json");
-        let text = std::fs::read_to_string(&cam_path).map_err(io(&cam_path))?;
+        let text = crate::fsio::read_text(&cam_path, crate::fsio::MAX_JSON_BYTES).map_err(io(&cam_path))?;
         let cameras: CameraList =
             serde_json::from_str(&text).map_err(|e| input(&cam_path, format!("not a camera list: {e}")))?;
         cameras.poses().map_err(|e| input(&cam_path, e))?;
@@ -268,7 +268,8 @@ impl Scene {
     /// the model on wrong hits.
     pub fn verify_shards(&self) -> Result<(), TrainError> {
         for s in &self.record.shards {
-            crate::shard::verify_file(&self.dir.join(&s.file), &s.data_blake3)
+            let path = SceneRecord::file_in(&self.dir, &s.file).map_err(|e| input(&self.dir, e))?;
+            crate::shard::verify_file(&path, &s.expected(self.record.counts.max_hits))
                 .map_err(|e| input(&self.dir, e.to_string()))?;
         }
         Ok(())
@@ -300,7 +301,8 @@ impl Scene {
     /// The baked colour image of `view` (16-bit PNG, linear values in [0, 1]).
     pub fn image(&self, view: usize) -> Result<Image, TrainError> {
         let path = self.dir.join(format!("color_{view:03}.png"));
-        let img = image::open(&path)
+        let bytes = crate::fsio::read_regular(&path, crate::fsio::MAX_IMAGE_FILE_BYTES).map_err(io(&path))?;
+        let img = image::load_from_memory_with_format(&bytes, image::ImageFormat::Png)
             .map_err(|e| input(&path, format!("cannot read the ground-truth image: {e}")))?
             .to_rgb32f();
         let (w, h) = img.dimensions();
@@ -971,7 +973,7 @@ pub fn latest_checkpoint(out: &Path) -> Option<PathBuf> {
     if out.join("state.json").is_file() {
         return Some(out.to_path_buf());
     }
-    let name = std::fs::read_to_string(checkpoint_dir(out).join("latest")).ok()?;
+    let name = crate::fsio::read_text(&checkpoint_dir(out).join("latest"), 4096).ok()?;
     let p = checkpoint_dir(out).join(name.trim());
     p.join("state.json").is_file().then_some(p)
 }
@@ -1007,7 +1009,7 @@ pub fn load_checkpoint(path: &Path, device: &Device) -> Result<Checkpoint, Train
     let dir = latest_checkpoint(path)
         .ok_or_else(|| input(path, "no checkpoint here (no state.json, no checkpoints/latest)"))?;
     let sp = dir.join("state.json");
-    let text = std::fs::read_to_string(&sp).map_err(io(&sp))?;
+    let text = crate::fsio::read_text(&sp, crate::fsio::MAX_JSON_BYTES).map_err(io(&sp))?;
     let state = parse_checkpoint_state(&text).map_err(|e| input(&sp, format!("not a checkpoint state: {e}")))?;
     if state.format != CHECKPOINT_FORMAT {
         return Err(input(
@@ -1016,10 +1018,12 @@ pub fn load_checkpoint(path: &Path, device: &Device) -> Result<Checkpoint, Train
         ));
     }
     let mp = dir.join("model.bpk");
+    // burn opens the file itself: make sure it is a regular file first (a FIFO blocks forever).
+    crate::fsio::open_regular(&mp).map_err(io(&mp))?;
     let record = ModuleRecord::load(&mp).map_err(|e| input(&mp, format!("cannot read the model record: {e}")))?;
     let model = Ngp::new(state.model.clone(), 0, device).load_record(record);
     let op = dir.join("occupancy.bin");
-    let bytes = std::fs::read(&op).map_err(io(&op))?;
+    let bytes = crate::fsio::read_regular(&op, crate::fsio::MAX_MESH_BYTES).map_err(io(&op))?;
     let occupancy = OccupancyGrid::from_cells(
         state.occupancy_resolution,
         state.occupancy_bound,
@@ -1091,7 +1095,7 @@ fn save_checkpoint(
     let _ = std::fs::remove_dir_all(&dest);
     std::fs::rename(&tmp, &dest).map_err(io(&dest))?;
     let lp = root.join("latest");
-    let previous = std::fs::read_to_string(&lp).ok();
+    let previous = crate::fsio::read_text(&lp, 4096).ok();
     crate::shard::write_atomic(&lp, name.as_bytes()).map_err(io(&lp))?;
     // Keep the newest two.
     if let Some(prev) = previous {
@@ -1252,6 +1256,7 @@ pub fn fit(
                 ));
             }
             let op = ck.dir.join("optim.bpk");
+            crate::fsio::open_regular(&op).map_err(io(&op))?;
             let optim = adam(&ck.state.config)
                 .load(&op)
                 .map_err(|e| input(&op, format!("cannot read the optimiser state: {e}")))?;

@@ -75,7 +75,7 @@ impl RayStream {
             path: path.clone(),
             message,
         };
-        let text = std::fs::read_to_string(&path).map_err(|e| err(e.to_string()))?;
+        let text = crate::fsio::read_text(&path, crate::fsio::MAX_JSON_BYTES).map_err(|e| err(e.to_string()))?;
         let rec: SceneRecord = serde_json::from_str(&text).map_err(|e| err(format!("not a scene record: {e}")))?;
         if chunk_rays == 0 || buffer_chunks == 0 {
             return Err(err("chunk_rays and buffer_chunks must be positive".into()));
@@ -83,8 +83,12 @@ impl RayStream {
         let shards = rec
             .shards
             .iter()
-            .map(|s| (scene_dir.join(&s.file), s.rays as usize))
-            .collect();
+            .map(|s| {
+                SceneRecord::file_in(scene_dir, &s.file)
+                    .map(|p| (p, s.rays as usize))
+                    .map_err(&err)
+            })
+            .collect::<Result<_, _>>()?;
         Ok(RayStream {
             shards,
             max_hits: rec.counts.max_hits as usize,
@@ -138,7 +142,17 @@ impl RayStream {
             for &(s, start) in group {
                 let n = self.chunk_rays.min(self.shards[s].1 - start);
                 if readers[s].is_none() {
-                    readers[s] = Some(ShardReader::open(&self.shards[s].0)?);
+                    let r = ShardReader::open(&self.shards[s].0)?;
+                    // The rows this stream reads must be there with the format's columns (a
+                    // shard that `train-scene` verified passes; this guards other callers).
+                    r.check_ray_layout(self.max_hits)?;
+                    if r.n_rows() != self.shards[s].1 {
+                        return Err(StreamError::Scene {
+                            path: self.shards[s].0.clone(),
+                            message: format!("{} rays, its scene record says {}", r.n_rows(), self.shards[s].1),
+                        });
+                    }
+                    readers[s] = Some(r);
                 }
                 let r = readers[s].as_mut().expect("opened above");
                 read_rows(r, start, n, self.max_hits, &mut buf)?;
