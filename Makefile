@@ -4,6 +4,9 @@ PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
 BIN    := target/release/mesh2nerf
+# The real meshes the tests and benchmarks read (Kenney, Khronos, Poly Haven and others; see
+# their README); the tests find them through MESH2NERF_SHARED_MESHES.
+SHARED_MESHES ?= ../shared/meshes
 # Blender as a Python module, for the oracle fixtures and bench-blender only (defined up here:
 # make expands a rule's prerequisites where it reads the rule).
 BLENDER_PYTHON ?= python3.11
@@ -13,7 +16,7 @@ BPY            := $(BLENDER_VENV)/bin/python
 apt_need = if [ ! -e $(1) ]; then echo "installing $(2)"; \
   apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(2); fi
 
-.PHONY: ablation-halo train-shared train-sizes train-sizes-defaults ablation eval-samples bench-train train-scene ssim-fixtures bench-hashgrid all build bake bake-shared test venv lock-check lock-update bench bench-instructions bench-bake bench-chart bench-blender clean fixtures bench-raycast
+.PHONY: ablation-halo train-shared train-sizes train-sizes-defaults ablation train bench-deps build-bake-only eval-samples bench-train train-scene ssim-fixtures bench-hashgrid all build bake bake-shared test venv lock-check lock-update bench bench-instructions bench-bake bench-chart bench-blender clean fixtures bench-raycast
 
 all: build
 
@@ -24,45 +27,42 @@ build:
 bake: build
 	$(BIN) bake --manifest manifests/default.json
 
-## Stage two on the embedded default scene: bake, then fit the same NGP model to car_000 from the
-## mesh and from its images, each run stopping at 1200 steps or 330 s of training (14 minutes on
-## 2 cores, measured 2026-12-12 when 1200 steps came first); prints each run's held-out PSNR and
-## SSIM and draws runs/train-default/car_000/psnr_vs_time.{png,svg}.
-train-scene: bake
-	$(BIN) train-scene --manifest manifests/train/default.json --force
+## Stage two: fit NGP models as a training manifest says (scenes × runs, both supervisions, seeds),
+## after the bake its scenes come from; prints each run's held-out PSNR and SSIM and draws the
+## comparison under the manifest's `out`. The make train-* targets below are this with their
+## manifest; each one's duration is in BENCHMARKS.md.
+MANIFEST ?= manifests/train/default.json
+train: bake
+	$(BIN) train-scene --manifest $(MANIFEST) --force
 
-## Both supervisions on three shared real meshes (car, Poly Haven statue, table; ~25 minutes).
+## The embedded default car, from the mesh and from its images (1200 steps or 330 s each).
+train-scene:
+	$(MAKE) train MANIFEST=manifests/train/default.json
+## Both supervisions on three shared real meshes (car, Poly Haven statue, table).
 train-shared: bake-shared
-	$(BIN) train-scene --manifest manifests/train/shared.json --force
-
-## PSNR against model bytes: the auto size, the default 2048 / 2^19 and two between
-## (31 minutes on 2 cores, measured 2026-12-16 on a slow machine).
-train-sizes: bake
-	$(BIN) train-scene --manifest manifests/train/sizes.json --force
-
+	$(MAKE) train MANIFEST=manifests/train/shared.json
+## PSNR against model bytes: the auto size, the default 2048 / 2^19 and two between.
+train-sizes:
+	$(MAKE) train MANIFEST=manifests/train/sizes.json
 ## The auto size against the default 2048 / 2^19 with today's default mesh supervision.
-train-sizes-defaults: bake
-	$(BIN) train-scene --manifest manifests/train/sizes-defaults.json --force
-
-## The integral-loss ablation V1-V5 and the thickness sweep, three seeds each, 200 steps
-## (each part about 35 minutes on 2 cores, measured 2026-12-16);
+train-sizes-defaults:
+	$(MAKE) train MANIFEST=manifests/train/sizes-defaults.json
+## The integral-loss ablation V1-V5 and the thickness sweep, three seeds each, 200 steps;
 ## writes runs/ablation-*/car_000/ablation.{json,png,svg}.
-ablation: bake
-	$(BIN) train-scene --manifest manifests/train/ablation-integral.json --force
-	$(BIN) train-scene --manifest manifests/train/ablation-thickness.json --force
-
-## The density halo: the paper's form of the losses against the shipped default (L_integral with
-## the samples' spacing and the ray's opacity, 32 samples in front of the shell); three seeds,
-## 200 steps (about 20 minutes on 2 cores); writes runs/ablation-halo/car_000/ablation.{json,png,svg}.
-ablation-halo: bake
-	$(BIN) train-scene --manifest manifests/train/ablation-halo.json --force
+ablation:
+	$(MAKE) train MANIFEST=manifests/train/ablation-integral.json
+	$(MAKE) train MANIFEST=manifests/train/ablation-thickness.json
+## The density halo: the paper's form of the losses against the shipped default; three seeds,
+## 200 steps; writes runs/ablation-halo/car_000/ablation.{json,png,svg}.
+ablation-halo:
+	$(MAKE) train MANIFEST=manifests/train/ablation-halo.json
 
 ## PSNR against samples per ray on the make train-scene checkpoints (docs/eval-samples.*).
 eval-samples: build
 	$(PYTHON) benches/eval_samples.py --bin $(BIN) --scene out/default/car_000 \
 	  --run mesh=runs/train-default/car_000/mesh --run image=runs/train-default/car_000/image
 
-## The real meshes of ../shared/meshes (about 3 minutes on 2 cores).
+## The real meshes of ../shared/meshes.
 bake-shared: build
 	$(BIN) bake --manifest manifests/shared-real.json
 
@@ -75,11 +75,29 @@ $(VENV)/.stamp: tests/requirements.txt
 
 ## Unit and integration tests, including the Embree agreement on the shared meshes.
 test: venv
-	MESH2NERF_PYTHON=$(abspath $(PY)) $(CARGO) test --release --locked
+	@test -d $(SHARED_MESHES)/kenney-car-kit || { \
+	  echo "make test needs the shared test meshes in $(SHARED_MESHES) (Kenney car kit, Khronos"; \
+	  echo "samples, Poly Haven, Stanford bunny...): put them there, or point at them with"; \
+	  echo "make test SHARED_MESHES=/path/to/meshes"; exit 2; }
+	MESH2NERF_SHARED_MESHES=$(abspath $(SHARED_MESHES)) MESH2NERF_PYTHON=$(abspath $(PY)) \
+	  $(CARGO) test --release --locked
+	$(CARGO) build --release --locked --benches --examples
 	$(BIN) lock --check
 
+## The bake-only binary (no burn: bake, raycast, inspect, lock, generate, chart), for workers
+## that only bake; target/bake-only/release/mesh2nerf.
+build-bake-only:
+	$(CARGO) build --release --locked --no-default-features --target-dir target/bake-only
+
 ## Benchmarks (numbers go to BENCHMARKS.md with the command that produced them).
-bench: bench-bake bench-chart bench-blender bench-raycast bench-instructions bench-hashgrid bench-train
+bench: bench-deps bench-bake bench-chart bench-blender bench-raycast bench-instructions bench-hashgrid bench-train
+
+## Everything the benchmarks need beyond the tests' venv, installed once: native Embree 3
+## (Debian's libembree-dev) for the Embree comparisons, valgrind for the instruction counts,
+## Blender as a Python module (about 1 GB) for bench-blender.
+bench-deps: venv $(BLENDER_VENV)/.stamp
+	@$(call apt_need,/usr/include/embree3/rtcore.h,libembree-dev)
+	@$(call apt_need,/usr/bin/valgrind,valgrind)
 
 bench-bake:
 	$(CARGO) bench --locked --bench bake
@@ -96,10 +114,9 @@ bench-hashgrid:
 bench-chart:
 	$(CARGO) bench --locked --bench speed_accuracy
 
-## Whole bake per view against Blender's render of the same views (installs bpy: ~1 GB).
-bench-blender: build $(BLENDER_VENV)/.stamp
-	@$(call apt_need,/usr/include/embree3/rtcore.h,libembree-dev)
-	$(BPY) benches/bake_vs_blender.py --bin $(BIN) --out docs/bench-data/bake_vs_blender.json
+## Whole bake per view against Blender's render of the same views.
+bench-blender: build bench-deps
+	$(BPY) benches/bake_vs_blender.py --bin $(BIN) --out docs/bench/data/bake_vs_blender.json
 
 lock-check: build
 	$(BIN) lock --check
@@ -119,7 +136,7 @@ clean:
 ## renders planar depth + Diffuse Color of a few shared meshes from 8 seeded 96x96 cameras.
 ## Blender is only a test oracle; nothing else needs this venv (about 1 GB).
 BLENDER_FIXTURES := tests/fixtures/blender
-FIXTURE_MESH_DIR := ../shared/meshes
+FIXTURE_MESH_DIR := $(SHARED_MESHES)
 # name:camera-seed:mesh (relative to FIXTURE_MESH_DIR)
 FIXTURE_MESHES := \
 	kenney-sedan:1:kenney-car-kit/obj/sedan.obj \
@@ -157,19 +174,15 @@ fixtures-compare: build $(BLENDER_VENV)/.stamp
 	$(BPY) tests/crosscheck/compare_blender.py --fixtures $(BLENDER_FIXTURES) --bin $(BIN)
 
 ## Ray casting against Embree, same mesh and rays: ours vs native Embree (benches/embree_native.c on
-## Debian's libembree-dev, Embree 3) vs embreex, camera and incoherent rays, 1 and 2 threads
-## (1-4 minutes on 2 cores: it waits for other processes to go idle; JSON to
-## docs/bench-data/raycast.json, Markdown table on stdout).
-bench-raycast: build venv
-	@$(call apt_need,/usr/include/embree3/rtcore.h,libembree-dev)
-	$(PY) benches/raycast_compare.py --out docs/bench-data/raycast.json
+## Debian's libembree-dev, Embree 3) vs embreex, camera and incoherent rays, 1 and 2 threads (it
+## waits for other processes to go idle; JSON to docs/bench/data/raycast.json, Markdown on stdout).
+bench-raycast: build bench-deps
+	$(PY) benches/raycast_compare.py --out docs/bench/data/raycast.json
 
 ## Instructions and simulated branch mispredictions per ray, ours against native Embree's single
 ## rays (default and robust scenes), under valgrind's cachegrind, on the benchmark's camera rays
 ## and on the bake's views of bench-blender's meshes: counts that the machine's load does not
-## change (about 6 minutes; JSON to docs/bench-data/raycast_instructions.json); then per baked view.
-bench-instructions: build venv
-	@$(call apt_need,/usr/include/embree3/rtcore.h,libembree-dev)
-	@$(call apt_need,/usr/bin/valgrind,valgrind)
-	$(PY) benches/raycast_instructions.py --out docs/bench-data/raycast_instructions.json
-	$(PY) benches/bake_instructions.py --bin $(BIN) --out docs/bench-data/bake_instructions.json
+## change (JSON to docs/bench/data/raycast_instructions.json); then per baked view.
+bench-instructions: build bench-deps
+	$(PY) benches/raycast_instructions.py --out docs/bench/data/raycast_instructions.json
+	$(PY) benches/bake_instructions.py --bin $(BIN) --out docs/bench/data/bake_instructions.json

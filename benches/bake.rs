@@ -6,7 +6,8 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use mesh2nerf::bake::{bake_plan_on, BakeOptions, NoProgress, SceneRecord};
+use mesh2nerf::bake::{bake_plan_on, BakeOptions, NoProgress};
+use mesh2nerf::dataset::SceneRecord;
 use mesh2nerf::manifest::{resolve, CliOverrides, Manifest, SceneEntry};
 
 #[global_allocator]
@@ -29,8 +30,8 @@ const CARS: [&str; 12] = [
 
 fn main() {
     let repo = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
-    let meshes = repo.join("../shared/meshes/kenney-car-kit/obj");
-    assert!(meshes.is_dir(), "needs ../shared/meshes");
+    let meshes = mesh2nerf::fsio::shared_meshes().join("kenney-car-kit/obj");
+    assert!(meshes.is_dir(), "needs the shared meshes: {} (set MESH2NERF_SHARED_MESHES)", meshes.display());
     let defaults = serde_json::json!({
         "normalisation": "srn",
         "cameras": {"rig": "random", "n_views": 50, "radius": 2.6, "seed": 0},
@@ -96,7 +97,7 @@ fn bake_once(manifest: &Manifest, repo: &std::path::Path, threads: usize) -> Run
     let out = tempfile::tempdir().expect("temp dir");
     let cli = CliOverrides {
         out: Some(out.path().to_path_buf()),
-        data_root: None,
+        ..Default::default()
     };
     let plan = resolve(manifest, &repo.join("manifests/bench.json"), &cli).expect("plan resolves");
     let start = Instant::now();
@@ -121,9 +122,7 @@ fn bake_once(manifest: &Manifest, repo: &std::path::Path, threads: usize) -> Run
         bytes: 0,
     };
     for c in CARS {
-        let rec: SceneRecord =
-            serde_json::from_slice(&std::fs::read(out.path().join(c).join("scene.json")).expect("scene.json"))
-                .expect("record");
+        let rec = SceneRecord::read(&out.path().join(c)).expect("scene record");
         run.rays += rec.counts.rays;
         run.views += rec.counts.views;
         run.trace += rec.timings.trace_s;

@@ -17,7 +17,7 @@ Embree's closest hits alone take longer than Blender / 20, the goal is out of re
 that casts rays as fast as Embree.
 
 Usage: .venv-blender/bin/python benches/bake_vs_blender.py --bin target/release/mesh2nerf \
-           --out docs/bench-data/bake_vs_blender.json
+           --out docs/bench/data/bake_vs_blender.json
 """
 import argparse
 import json
@@ -57,7 +57,7 @@ def run(cmd, **kw):
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--bin", default=str(REPO / "target/release/mesh2nerf"))
-    ap.add_argument("--out", default=str(REPO / "docs/bench-data/bake_vs_blender.json"))
+    ap.add_argument("--out", default=str(REPO / "docs/bench/data/bake_vs_blender.json"))
     args = ap.parse_args()
     py = sys.executable
     rc.build_harness()

@@ -1,5 +1,5 @@
 """Held-out PSNR against samples per ray: evaluates finished runs' checkpoints with
-`mesh2nerf eval --samples N` for several N, writes docs/bench-data/eval_samples.json and draws
+`mesh2nerf eval --samples N` for several N, writes docs/bench/data/eval_samples.json and draws
 docs/eval-samples.{png,svg} with `mesh2nerf chart`. Standard library only.
 
     python3 benches/eval_samples.py --bin target/release/mesh2nerf \
@@ -16,7 +16,7 @@ ap.add_argument("--bin", required=True)
 ap.add_argument("--scene", required=True)
 ap.add_argument("--run", action="append", required=True, help="NAME=RUN_DIR")
 ap.add_argument("--samples", default="50,100,200,400,800,1600")
-ap.add_argument("--data", default="docs/bench-data/eval_samples.json")
+ap.add_argument("--data", default="docs/bench/data/eval_samples.json")
 ap.add_argument("--chart", default="docs/eval-samples")
 a = ap.parse_args()
 

@@ -7,7 +7,7 @@ where 30-39% of the rays hit against 17-22% in "camera".
 Usage:
   .venv/bin/python benches/raycast_ab.py --variant old=OLD_BIN --variant new=target/release/mesh2nerf \\
       [--variant nothp=target/release/mesh2nerf:MIMALLOC_ALLOW_THP=0] [--rounds 8] [--threads 1,2] \\
-      [--sets camera,incoherent,bake] [--native single,single-robust] --out docs/bench-data/SOMETHING.json
+      [--sets camera,incoherent,bake] [--native single,single-robust] --out docs/bench/data/SOMETHING.json
 
 A variant is NAME=BINARY, optionally followed by :VAR=VALUE,... for its environment. Every round
 runs each variant once (3 passes, the fastest kept), in an order that alternates between rounds,

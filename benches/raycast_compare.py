@@ -1,7 +1,7 @@
 """Ray casting, same mesh and same rays, one run: `mesh2nerf raycast` against native Embree
 (benches/embree_native.c on Debian's libembree-dev) and against Embree through embreex.
 
-Usage: .venv/bin/python benches/raycast_compare.py --out docs/bench-data/raycast.json
+Usage: .venv/bin/python benches/raycast_compare.py --out docs/bench/data/raycast.json
 
 Meshes: the shared Kenney sedan and the Stanford bunny after one midpoint subdivision
 (69,451 -> 277,804 triangles, written to target/bench/bunny_sub1.obj). Ray sets per mesh:
@@ -442,7 +442,7 @@ def fmt_rate(x: float) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", type=Path, default=ROOT / "docs/bench-data/raycast.json")
+    ap.add_argument("--out", type=Path, default=ROOT / "docs/bench/data/raycast.json")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--rounds", type=int, default=3,
                     help="interleaved rounds of ours and native Embree per row; each keeps its fastest")

@@ -3,7 +3,7 @@ Embree's single rays, default and robust scenes, on the same rays (valgrind's ca
 VM exposes no hardware counters, and its speed drifts by 20-40% between minutes, so counts that
 do not depend on the machine's load say where a gap in rays/s comes from.
 
-Usage: .venv/bin/python benches/raycast_instructions.py --out docs/bench-data/raycast_instructions.json
+Usage: .venv/bin/python benches/raycast_instructions.py --out docs/bench/data/raycast_instructions.json
 
 Ray sets, from the camera rays of benches/raycast_compare.py (64 views x 128^2 around the mesh),
 split by whether the ray hits (by our raycast): the first --hit rays that hit and the first
@@ -89,7 +89,7 @@ def per_ray(run, n: int) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", type=Path, default=rc.ROOT / "docs/bench-data/raycast_instructions.json")
+    ap.add_argument("--out", type=Path, default=rc.ROOT / "docs/bench/data/raycast_instructions.json")
     ap.add_argument("--hit", type=int, default=32768, help="camera rays that hit, per mesh")
     ap.add_argument("--miss", type=int, default=100000, help="camera rays that miss, per mesh")
     ap.add_argument("--rounds", type=int, default=5, help="rounds of the timed ISA check")

@@ -5,7 +5,7 @@ among their 4 neighbours) and the rest of the background. Writes a JSON summary.
 
     .venv/bin/python benches/ring_error.py --bin target/release/mesh2nerf \
         --scene out/default/car_000 --views 5,15,25,35,45 \
-        --run auto=runs/train-sizes/car_000/mesh-auto --out docs/bench-data/ring_error.json
+        --run auto=runs/train-sizes/car_000/mesh-auto --out docs/bench/data/ring_error.json
 
 The mask is "the baked colour differs from the scene's background", which is exact for the
 baker's one-ray-per-pixel images unless a shaded pixel equals the background colour exactly.

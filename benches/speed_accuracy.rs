@@ -1,6 +1,6 @@
 //! Speed against accuracy, measured on the Blender fixtures (tests/fixtures/blender: 7 shared
 //! meshes × 8 views at 96²), drawn by the project into docs/speed-accuracy.{png,svg} with the
-//! data in docs/bench-data/speed_accuracy.json. Run with `make bench-chart`.
+//! data in docs/bench/data/speed_accuracy.json. Run with `make bench-chart`.
 //!
 //! - BVH build presets: closest-hit rays/s (1 thread) against the planar-depth error vs Blender.
 //! - Sample counts S (stratified only, the paper's inference setting, thickness 0.005): whole-bake
@@ -10,15 +10,16 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use mesh2nerf::bake::outputs::read_exr_channels;
-use mesh2nerf::bake::{bake_plan_on, BakeOptions, NoProgress, SceneRecord};
+use mesh2nerf::bake::{bake_plan_on, BakeOptions, NoProgress};
+use mesh2nerf::dataset::SceneRecord;
 use mesh2nerf::camera::{pixel_ray, CameraList};
+use mesh2nerf::dataset::files::read_exr_channels;
+use mesh2nerf::dataset::shard::ShardReader;
 use mesh2nerf::eval::chart::{draw, Chart, Figure, Series};
 use mesh2nerf::geom::DVec3;
 use mesh2nerf::manifest::{resolve, CliOverrides, Manifest, SceneEntry};
 use mesh2nerf::mesh::{Mesh, Normalisation};
 use mesh2nerf::raycast::{BvhPreset, RayCaster};
-use mesh2nerf::shard::ShardReader;
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
@@ -149,7 +150,7 @@ fn samples_run(repo: &Path, fixtures: &[Fixture], s: u32) -> (f64, f64, f64, f64
             };
             let cli = CliOverrides {
                 out: Some(out.path().to_path_buf()),
-                data_root: None,
+                ..Default::default()
             };
             let plan = resolve(&m, &repo.join("manifests/speed.json"), &cli).unwrap();
             let report = bake_plan_on(
@@ -165,7 +166,7 @@ fn samples_run(repo: &Path, fixtures: &[Fixture], s: u32) -> (f64, f64, f64, f64
             .unwrap();
             assert_eq!(report.n_failed(), 0);
             let dir = out.path().join(format!("f{i}"));
-            let rec: SceneRecord = serde_json::from_slice(&std::fs::read(dir.join("scene.json")).unwrap()).unwrap();
+            let rec = SceneRecord::read(&dir).unwrap();
             if !store {
                 timing.0 += rec.counts.rays;
                 timing.1 += rec.timings.trace_s + rec.timings.write_s;
@@ -302,14 +303,14 @@ fn main() {
             },
         ],
     };
-    std::fs::create_dir_all(repo.join("docs/bench-data")).unwrap();
+    std::fs::create_dir_all(repo.join("docs/bench/data")).unwrap();
     std::fs::write(
-        repo.join("docs/bench-data/speed_accuracy.json"),
+        repo.join("docs/bench/data/speed_accuracy.json"),
         serde_json::to_string_pretty(&data).unwrap() + "\n",
     )
     .unwrap();
     std::fs::write(
-        repo.join("docs/bench-data/speed_accuracy.figure.json"),
+        repo.join("docs/bench/data/speed_accuracy.figure.json"),
         serde_json::to_string_pretty(&fig).unwrap() + "\n",
     )
     .unwrap();

@@ -10,24 +10,25 @@
 //! instead of reporting errors.
 use std::path::Path;
 
-use burn::tensor::Device;
-use mesh2nerf::bake::outputs::read_depth_exr;
 use mesh2nerf::camera::PixelRays;
+use mesh2nerf::dataset::files::read_depth_exr;
+use mesh2nerf::dataset::Scene;
+use mesh2nerf::field::{DeviceChoice, TensorField};
 use mesh2nerf::render::BatchField;
-use mesh2nerf::train::fit::{load_checkpoint, NgpField, Scene};
+use mesh2nerf::train::checkpoint::load_checkpoint;
 
 const OFFSETS: [f32; 8] = [0.0, 0.0025, 0.005, 0.01, 0.02, 0.03, 0.05, 0.08];
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let scene = Scene::open(Path::new(&args[1])).unwrap();
-    let device = Device::flex();
-    let k = scene.cameras.intrinsics();
-    let poses = scene.cameras.poses().unwrap();
+    let device = DeviceChoice::Cpu.inference();
+    let k = scene.intrinsics();
+    let poses = &scene.poses;
     // The probe points: OFFSETS.len() per hit pixel, in front of the hit along its ray.
     let (mut points, mut dirs) = (Vec::new(), Vec::new());
     for v in [5usize, 15, 25, 35, 45] {
-        let (w, h, depth) = read_depth_exr(&scene.dir.join(format!("depth_{v:03}.exr"))).unwrap();
+        let (w, h, depth) = read_depth_exr(&scene.depth_path(v)).unwrap();
         let px = PixelRays::new(&k, &poses[v]);
         for y in 0..h {
             for x in 0..w {
@@ -44,10 +45,7 @@ fn main() {
     }
     for run in &args[2..] {
         let ck = load_checkpoint(Path::new(run), &device).unwrap();
-        let field = NgpField {
-            model: &ck.model,
-            device: device.clone(),
-        };
+        let field = TensorField { field: &ck.model };
         let (sigma, _) = field.density_and_color(&points, &dirs);
         let mut line = format!("{run}\n  α(δ = 0.0045) at t_hit − s, median [p10]:");
         for (j, s) in OFFSETS.iter().enumerate() {

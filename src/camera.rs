@@ -41,33 +41,82 @@ impl Intrinsics {
         [[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]]
     }
 
-    pub fn validate(&self) -> Result<(), String> {
-        if self.width == 0 || self.height == 0 {
-            return Err(format!("image size {}x{} is empty", self.width, self.height));
+    pub fn validate(&self) -> Result<(), CameraError> {
+        let (width, height) = (self.width, self.height);
+        if width == 0 || height == 0 {
+            return Err(CameraError::Empty { width, height });
         }
         // The bake's camera kernel stores pixel coordinates in 16 bits.
-        if self.width > u16::MAX as u32 || self.height > u16::MAX as u32 {
-            return Err(format!(
-                "image size {}x{} is larger than 65535 pixels a side",
-                self.width, self.height
-            ));
+        if width > u16::MAX as u32 || height > u16::MAX as u32 {
+            return Err(CameraError::TooWide { width, height });
         }
         // A view is traced and written whole: its rays' buffers (about 100 bytes a ray) and its
         // images are held at once, so its pixel count bounds a bake's memory.
-        if self.width as u64 * self.height as u64 > MAX_VIEW_PIXELS {
-            return Err(format!(
-                "image size {}x{} has more than the {MAX_VIEW_PIXELS} pixels (8192 x 8192) a view may have",
-                self.width, self.height
-            ));
+        if width as u64 * height as u64 > MAX_VIEW_PIXELS {
+            return Err(CameraError::TooManyPixels { width, height });
         }
         if !(self.fx.is_finite() && self.fy.is_finite() && self.fx > 0.0 && self.fy > 0.0) {
-            return Err(format!("focal lengths fx={} fy={} must be positive", self.fx, self.fy));
+            return Err(CameraError::Focal {
+                fx: self.fx,
+                fy: self.fy,
+            });
         }
         if !(self.cx.is_finite() && self.cy.is_finite()) {
-            return Err("principal point is not finite".into());
+            return Err(CameraError::PrincipalPoint);
         }
         Ok(())
     }
+}
+
+/// What is wrong with a camera, a camera list or its file.
+#[derive(Debug, thiserror::Error)]
+pub enum CameraError {
+    #[error("image size {width}x{height} is empty")]
+    Empty { width: u32, height: u32 },
+    #[error("image size {width}x{height} is larger than 65535 pixels a side")]
+    TooWide { width: u32, height: u32 },
+    #[error("image size {width}x{height} has more than the {MAX_VIEW_PIXELS} pixels (8192 x 8192) a view may have")]
+    TooManyPixels { width: u32, height: u32 },
+    #[error("focal lengths fx={fx} fy={fy} must be positive")]
+    Focal { fx: f64, fy: f64 },
+    #[error("principal point is not finite")]
+    PrincipalPoint,
+    #[error("view {view}: the camera centre {eye:?} is not finite as a 32-bit float")]
+    Centre { view: usize, eye: [f64; 3] },
+    #[error(
+        "view {view}: the ray through pixel ({x}, {y}) has direction {dir:?}; check fx, fy ({fx}, {fy}) \
+         and the camera matrix"
+    )]
+    Direction {
+        view: usize,
+        x: u32,
+        y: u32,
+        dir: [f32; 3],
+        fx: f64,
+        fy: f64,
+    },
+    #[error("cam2world_opencv is empty")]
+    NoCameras,
+    #[error("{0} cameras, more than the {MAX_VIEWS} a list may have")]
+    TooManyCameras(usize),
+    #[error("cam2world_opencv[{index}]")]
+    Pose {
+        index: usize,
+        #[source]
+        source: crate::geom::PoseError,
+    },
+    #[error("cannot read camera list {path}")]
+    Read {
+        path: std::path::PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("camera list {path}")]
+    Parse {
+        path: std::path::PathBuf,
+        #[source]
+        source: serde_json::Error,
+    },
 }
 
 /// The most pixels one view may have (8192²).
@@ -79,26 +128,26 @@ pub const MAX_VIEWS: usize = 100_000;
 /// the directions through the four corner pixels (a direction is linear in the pixel before it is
 /// normalised, so the corners bound every pixel's). A rig radius of 1e300 or 1e-300, or an fx of
 /// 1e-308, wrote infinite origins or NaN directions.
-pub fn check_views(k: &Intrinsics, poses: &[Pose]) -> Result<(), String> {
-    for (i, pose) in poses.iter().enumerate() {
+pub fn check_views(k: &Intrinsics, poses: &[Pose]) -> Result<(), CameraError> {
+    for (view, pose) in poses.iter().enumerate() {
         let rays = PixelRays::new(k, pose);
-        let o = rays.origin();
-        if !o.is_finite() {
-            return Err(format!(
-                "view {i}: the camera centre {:?} is not finite as a 32-bit float",
-                pose.eye().to_array()
-            ));
+        if !rays.origin().is_finite() {
+            return Err(CameraError::Centre {
+                view,
+                eye: pose.eye().to_array(),
+            });
         }
         for (x, y) in [(0, 0), (k.width - 1, 0), (0, k.height - 1), (k.width - 1, k.height - 1)] {
             let d = rays.ray(x, y).dir;
             if !(d.is_finite() && d.length() > 0.5) {
-                return Err(format!(
-                    "view {i}: the ray through pixel ({x}, {y}) has direction {:?}; check fx, fy \
-                     ({}, {}) and the camera matrix",
-                    d.to_array(),
-                    k.fx,
-                    k.fy
-                ));
+                return Err(CameraError::Direction {
+                    view,
+                    x,
+                    y,
+                    dir: d.to_array(),
+                    fx: k.fx,
+                    fy: k.fy,
+                });
             }
         }
     }
@@ -287,23 +336,33 @@ impl CameraList {
         }
     }
 
-    /// Checks the intrinsics and that every matrix is a rigid transform.
-    pub fn poses(&self) -> Result<Vec<Pose>, String> {
+    /// Reads a camera list (the `--cameras` JSON); [`CameraList::poses`] checks it.
+    pub fn load(path: &std::path::Path) -> Result<CameraList, CameraError> {
+        let text = crate::fsio::read_text(path, crate::fsio::MAX_JSON_BYTES).map_err(|source| CameraError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        serde_json::from_str(&text).map_err(|source| CameraError::Parse {
+            path: path.to_path_buf(),
+            source,
+        })
+    }
+
+    /// Checks the intrinsics, that every matrix is a rigid transform and that every view's rays
+    /// are finite ([`check_views`]).
+    pub fn poses(&self) -> Result<Vec<Pose>, CameraError> {
         self.intrinsics().validate()?;
         if self.cam2world_opencv.is_empty() {
-            return Err("cam2world_opencv is empty".into());
+            return Err(CameraError::NoCameras);
         }
         if self.cam2world_opencv.len() > MAX_VIEWS {
-            return Err(format!(
-                "{} cameras, more than the {MAX_VIEWS} a list may have",
-                self.cam2world_opencv.len()
-            ));
+            return Err(CameraError::TooManyCameras(self.cam2world_opencv.len()));
         }
         let poses: Vec<Pose> = self
             .cam2world_opencv
             .iter()
             .enumerate()
-            .map(|(i, m)| Pose::from_rows(*m).map_err(|e| format!("cam2world_opencv[{i}]: {e}")))
+            .map(|(index, m)| Pose::from_rows(*m).map_err(|source| CameraError::Pose { index, source }))
             .collect::<Result<_, _>>()?;
         check_views(&self.intrinsics(), &poses)?;
         Ok(poses)
@@ -328,7 +387,7 @@ mod tests {
 
     #[test]
     fn an_image_over_65535_pixels_a_side_is_refused_and_the_limit_itself_is_not() {
-        let e = Intrinsics::from_fov(65536, 4, 50.0).validate().unwrap_err();
+        let e = Intrinsics::from_fov(65536, 4, 50.0).validate().unwrap_err().to_string();
         assert!(e.contains("65536x4") && e.contains("65535"), "{e}");
         assert!(Intrinsics::from_fov(4, 65536, 50.0).validate().is_err());
         assert!(Intrinsics::from_fov(65535, 4, 50.0).validate().is_ok());

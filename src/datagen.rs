@@ -9,7 +9,6 @@
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
-use std::io::Write as _;
 use std::path::{Path, PathBuf};
 
 use glam::{Vec2, Vec3};
@@ -22,7 +21,7 @@ pub const GENERATOR_VERSION: u32 = 1;
 
 #[derive(Debug, thiserror::Error)]
 pub enum DatagenError {
-    #[error("cannot write {path}: {source}")]
+    #[error("cannot write {path}")]
     Io {
         path: PathBuf,
         #[source]
@@ -30,6 +29,8 @@ pub enum DatagenError {
     },
     #[error("cannot encode {path}: {message}")]
     Encode { path: PathBuf, message: String },
+    #[error("--n-cars {n} is more than the {most} cars a dataset may have")]
+    TooManyCars { n: usize, most: usize },
 }
 
 /// One file written by [`generate`].
@@ -51,13 +52,12 @@ impl DatasetSpec {
     pub const MAX_CARS: usize = 10_000;
 
     /// The spec, if its sizes are ones [`generate`] can write.
-    pub fn check(self) -> Result<DatasetSpec, String> {
+    pub fn check(self) -> Result<DatasetSpec, DatagenError> {
         if self.n_cars > Self::MAX_CARS {
-            return Err(format!(
-                "--n-cars {} is more than the {} cars a dataset may have",
-                self.n_cars,
-                Self::MAX_CARS
-            ));
+            return Err(DatagenError::TooManyCars {
+                n: self.n_cars,
+                most: Self::MAX_CARS,
+            });
         }
         Ok(self)
     }
@@ -209,33 +209,14 @@ pub fn dataset_files(out_dir: &Path, spec: &DatasetSpec) -> Result<Vec<(String, 
 }
 
 fn write_atomic(out_dir: &Path, rel_path: &str, bytes: &[u8]) -> Result<(), DatagenError> {
-    let io_err = |path: &Path| {
-        let path = path.to_path_buf();
-        move |source| DatagenError::Io { path, source }
-    };
     let mut path = out_dir.to_path_buf();
     path.extend(rel_path.split('/'));
     let dir = path.parent().expect("a joined relative path has a parent folder");
-    std::fs::create_dir_all(dir).map_err(io_err(dir))?;
-    let file_name = path
-        .file_name()
-        .expect("rel paths end in a file name")
-        .to_string_lossy();
-    // The pid keeps two concurrent generators from sharing a temporary.
-    let tmp = dir.join(format!(".{file_name}.{}.tmp", std::process::id()));
-    let write = || -> std::io::Result<()> {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()
-    };
-    if let Err(e) = write() {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(io_err(&tmp)(e));
-    }
-    std::fs::rename(&tmp, &path).map_err(|e| {
-        let _ = std::fs::remove_file(&tmp);
-        io_err(&path)(e)
-    })
+    std::fs::create_dir_all(dir).map_err(|source| DatagenError::Io {
+        path: dir.to_path_buf(),
+        source,
+    })?;
+    crate::dataset::files::write_atomic(&path, bytes).map_err(|source| DatagenError::Io { path, source })
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -94,6 +94,28 @@ pub fn read_text(path: &Path, max_bytes: u64) -> std::io::Result<String> {
     String::from_utf8(read_regular(path, max_bytes)?).map_err(|e| invalid(format!("not UTF-8 text: {e}")))
 }
 
+/// Lower-case hex of `bytes`.
+pub fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// sha256 of a regular file, streamed (the hash that pins inputs in `datasets.lock` and
+/// `scene.json`).
+pub fn sha256_file(path: &Path) -> std::io::Result<String> {
+    use sha2::Digest;
+    let mut f = open_regular(path)?;
+    let mut h = sha2::Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = f.read(&mut buf)?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+    }
+    Ok(hex(&h.finalize()))
+}
+
 /// `1.5 GiB`-style sizes for messages.
 pub fn human_bytes(n: u64) -> String {
     const UNITS: [&str; 5] = ["B", "KiB", "MiB", "GiB", "TiB"];
@@ -108,6 +130,14 @@ pub fn human_bytes(n: u64) -> String {
     } else {
         format!("{v:.1} {}", UNITS[unit])
     }
+}
+
+/// The shared test meshes (Kenney, Khronos, Poly Haven and others) that tests and benchmarks
+/// read: `$MESH2NERF_SHARED_MESHES`, else `../shared/meshes` beside the checkout.
+pub fn shared_meshes() -> PathBuf {
+    std::env::var_os("MESH2NERF_SHARED_MESHES")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/meshes"))
 }
 
 /// Where the files a mesh names (MTL libraries, textures, glTF buffers and images) may be.

@@ -129,14 +129,14 @@ impl Pose {
     }
 
     /// Builds a pose from row-major 4x4 values, checking it is a rigid transform.
-    pub fn from_rows(rows: [[f64; 4]; 4]) -> Result<Pose, String> {
+    pub fn from_rows(rows: [[f64; 4]; 4]) -> Result<Pose, PoseError> {
         let m = DMat4::from_cols_array_2d(&rows).transpose();
         if !m.is_finite() {
-            return Err("matrix has non-finite entries".into());
+            return Err(PoseError::NonFinite);
         }
         let last = m.row(3);
         if (last - glam::DVec4::new(0.0, 0.0, 0.0, 1.0)).abs().max_element() > 1e-6 {
-            return Err(format!("last row is {last:?}, expected [0, 0, 0, 1]"));
+            return Err(PoseError::LastRow(last.to_array()));
         }
         let r = DMat3::from_mat4(m);
         let err = (r.transpose() * r - DMat3::IDENTITY)
@@ -144,12 +144,21 @@ impl Pose {
             .iter()
             .fold(0.0f64, |a, v| a.max(v.abs()));
         if err > 1e-4 || r.determinant() < 0.0 {
-            return Err(format!(
-                "rotation part is not a proper rotation (orthonormality error {err:.2e})"
-            ));
+            return Err(PoseError::NotRotation(err));
         }
         Ok(Pose { world_from_camera: m })
     }
+}
+
+/// Why a matrix is not a camera pose.
+#[derive(Debug, thiserror::Error)]
+pub enum PoseError {
+    #[error("matrix has non-finite entries")]
+    NonFinite,
+    #[error("last row is {0:?}, expected [0, 0, 0, 1]")]
+    LastRow([f64; 4]),
+    #[error("rotation part is not a proper rotation (orthonormality error {0:.2e})")]
+    NotRotation(f64),
 }
 
 #[cfg(test)]

@@ -120,7 +120,7 @@ fn write(path: &Path, descr: &str, shape: &[usize], data: &[u8]) -> Result<(), N
     out.extend_from_slice(&(header.len() as u16).to_le_bytes());
     out.extend_from_slice(header.as_bytes());
     out.extend_from_slice(data);
-    crate::shard::write_atomic(path, &out).map_err(|e| err(path, e.to_string()))
+    crate::dataset::files::write_atomic(path, &out).map_err(|e| err(path, e.to_string()))
 }
 
 pub fn write_f32(path: &Path, shape: &[usize], v: &[f32]) -> Result<(), NpyError> {

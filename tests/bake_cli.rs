@@ -8,8 +8,8 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use common::*;
-use mesh2nerf::bake::outputs::read_depth_exr;
-use mesh2nerf::shard::ShardReader;
+use mesh2nerf::dataset::files::read_depth_exr;
+use mesh2nerf::dataset::shard::ShardReader;
 
 const CUBE_OBJ: &str = "v -1 -1 -1\nv 1 -1 -1\nv 1 1 -1\nv -1 1 -1\nv -1 -1 1\nv 1 -1 1\nv 1 1 1\nv -1 1 1\n\
 f 1 4 3 2\nf 5 6 7 8\nf 1 2 6 5\nf 2 3 7 6\nf 3 4 8 7\nf 4 1 5 8\n";
@@ -65,7 +65,7 @@ fn default_manifest_bakes_every_scene_with_consistent_files() {
     let s = out.join("car_000");
     let mut shard = ShardReader::open(&s.join("shards/shard_0000.safetensors")).unwrap();
     shard.verify().unwrap();
-    let mesh_sha = mesh2nerf::shard::sha256_file(&repo().join("data/default/cars/car_000.obj")).unwrap();
+    let mesh_sha = mesh2nerf::fsio::sha256_file(&repo().join("data/default/cars/car_000.obj")).unwrap();
     assert_eq!(
         shard.metadata["mesh_sha256"], mesh_sha,
         "the shard names the mesh file it was baked from"
@@ -268,7 +268,7 @@ fn killed_bakes_leave_no_partial_scene_and_a_rerun_completes_it_exactly() {
             if name.starts_with('.') {
                 continue; // temporaries are never read and are swept by the next run
             }
-            let rec: mesh2nerf::bake::SceneRecord =
+            let rec: mesh2nerf::dataset::SceneRecord =
                 serde_json::from_slice(&std::fs::read(entry.path().join("scene.json")).unwrap()).unwrap();
             for s in &rec.shards {
                 let mut r = ShardReader::open(&entry.path().join(&s.file)).unwrap();
@@ -471,7 +471,7 @@ fn every_kind_of_bad_input_gets_a_clear_error_and_the_rest_bakes() {
         .unwrap()
         .flatten()
         .map(|e| e.file_name())
-        .filter(|n| n != mesh2nerf::bake::publish::LOCK_DIR)
+        .filter(|n| n != mesh2nerf::dataset::store::LOCK_DIR)
         .collect();
     assert_eq!(leftovers.len(), 1, "only the good scene's folder: {leftovers:?}");
 

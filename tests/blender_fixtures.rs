@@ -11,8 +11,8 @@ mod common;
 use std::path::Path;
 
 use common::*;
-use mesh2nerf::bake::outputs::{read_depth_exr, read_exr_channels};
 use mesh2nerf::camera::CameraList;
+use mesh2nerf::dataset::files::{read_depth_exr, read_exr_channels};
 
 fn quantile(v: &mut [f64], q: f64) -> f64 {
     if v.is_empty() {

@@ -576,7 +576,7 @@ fn the_up_to_date_shortcut_checks_the_lock_and_the_recorded_files() {
 
     // A changed pin: the shortcut must not hide it (only --force reported it).
     let text = std::fs::read_to_string(&lock).unwrap();
-    let pinned = mesh2nerf::shard::sha256_file(&mesh).unwrap();
+    let pinned = mesh2nerf::fsio::sha256_file(&mesh).unwrap();
     std::fs::write(&lock, text.replace(&pinned, &"0".repeat(64))).unwrap();
     let o = bake();
     assert_eq!(o.status.code(), Some(1), "{}", stderr(&o));

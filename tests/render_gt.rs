@@ -6,10 +6,59 @@
 mod common;
 
 use common::*;
+use mesh2nerf::dataset::shard::ShardReader;
 use mesh2nerf::geom::{Aabb, Ray, Vec3};
-use mesh2nerf::render::{render_uniform, render_uniform_skipping, MeshField, OccupancyGrid};
-use mesh2nerf::shard::ShardReader;
-use mesh2nerf::supervision::AlphaMode;
+use mesh2nerf::render::{composite, Composite, OccupancyGrid};
+use mesh2nerf::supervision::{alpha, AlphaMode};
+
+/// The ground-truth field a mesh defines along one baked ray: binary alpha in the shell around
+/// the ray's hits (the supervision's own definition), the first hit's shaded colour everywhere.
+struct MeshField<'a> {
+    hit_t: &'a [f32],
+    hit_rgb: [f32; 3],
+    half_thickness: f32,
+    mode: AlphaMode,
+}
+
+impl MeshField<'_> {
+    /// Composites the field at samples `t` over `background`.
+    fn render(&self, t: &[f32], background: [f32; 3]) -> Composite {
+        let a: Vec<f32> = t
+            .iter()
+            .map(|&ti| alpha(ti, self.hit_t, self.half_thickness, self.mode) as u8 as f32)
+            .collect();
+        composite(t, &a, &vec![self.hit_rgb; t.len()], background)
+    }
+}
+
+/// `n` samples at the centres of n equal steps of [t_near, t_far] (evaluation's uniform
+/// sampling; the paper uses 800 inside the cube).
+fn uniform(t_near: f32, t_far: f32, n: usize) -> Vec<f32> {
+    let step = (t_far - t_near).max(0.0) / n.max(1) as f32;
+    (0..n).map(|i| t_near + (i as f32 + 0.5) * step).collect()
+}
+
+fn render_uniform(field: &MeshField, _ray: &Ray, t0: f32, t1: f32, n: usize, bg: [f32; 3]) -> Composite {
+    field.render(&uniform(t0, t1, n), bg)
+}
+
+/// [`render_uniform`] over the samples in occupied cells only (the others have α = 0), and how
+/// many it kept.
+fn render_uniform_skipping(
+    field: &MeshField,
+    grid: &OccupancyGrid,
+    ray: &Ray,
+    t0: f32,
+    t1: f32,
+    n: usize,
+    bg: [f32; 3],
+) -> (Composite, usize) {
+    let t: Vec<f32> = uniform(t0, t1, n)
+        .into_iter()
+        .filter(|&t| grid.occupied(ray.at(t)))
+        .collect();
+    (field.render(&t, bg), t.len())
+}
 
 #[test]
 fn the_analytic_field_renders_the_baked_colours() {

@@ -500,7 +500,7 @@ fn srn_spiral_reproduces_ssdnerfs_shipped_poses() {
         cx: 64.0,
         cy: 64.0,
     };
-    let ours = mesh2nerf::bake::outputs::srn_intrinsics_text(&k);
+    let ours = mesh2nerf::dataset::files::srn_intrinsics_text(&k);
     let nums = |s: &str| {
         s.split_whitespace()
             .map(|x| x.parse::<f64>().unwrap())

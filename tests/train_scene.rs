@@ -8,8 +8,8 @@ mod common;
 use std::path::{Path, PathBuf};
 
 use common::*;
-use mesh2nerf::field::ngp::to_vec;
-use mesh2nerf::train::fit::load_checkpoint;
+use mesh2nerf::field::to_vec;
+use mesh2nerf::train::checkpoint::load_checkpoint;
 
 /// Bakes the generated checker cube: 20 views at 32×32 (the test scene of this file).
 fn baked_scene(dir: &Path) -> PathBuf {
@@ -217,12 +217,10 @@ fn a_nan_stops_the_run_keeps_the_last_checkpoint_and_resume_matches_the_uninterr
         "--out",
         crashed.to_str().unwrap(),
         "--quiet",
+        "--inject-nan-at-step",
+        "25",
     ]);
-    let o = std::process::Command::new(bin())
-        .args(&args)
-        .env("MESH2NERF_FAULT_NAN_AT_STEP", "25")
-        .output()
-        .unwrap();
+    let o = std::process::Command::new(bin()).args(&args).output().unwrap();
     assert_eq!(o.status.code(), Some(1));
     let err = stderr(&o);
     assert!(

@@ -14,6 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use super::encoding::{encode, encode_plain};
 use super::hashgrid::{HashGrid, HashGridConfig};
+use super::{Field, FieldOut};
 
 /// Which implementation of the encoding runs (they compute the same function).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -155,14 +156,6 @@ fn run_mlp(layers: &[Linear], mut h: Tensor<2>) -> Tensor<2> {
     h
 }
 
-/// What the field gives at a batch of points.
-pub struct FieldOut {
-    /// [N, 1] density (≥ 0).
-    pub sigma: Tensor<2>,
-    /// [N, 3] colour in [0, 1].
-    pub rgb: Tensor<2>,
-}
-
 impl Ngp {
     /// A model with parameters drawn from `seed`.
     pub fn new(config: NgpConfig, seed: u64, device: &Device) -> Ngp {
@@ -239,22 +232,16 @@ pub fn trunc_exp(x: Tensor<2>) -> Tensor<2> {
     (x - over).exp()
 }
 
-/// Degree-4 SH of many directions as a [N, 16] tensor.
-pub fn sh_tensor(dirs: &[[f32; 3]], device: &Device) -> Tensor<2> {
-    let mut v = Vec::with_capacity(dirs.len() * SH_COEFFS);
-    for d in dirs {
-        v.extend_from_slice(&sh4(*d));
+impl Field for Ngp {
+    fn forward(&self, points: Tensor<2>, sh: Tensor<2>) -> FieldOut {
+        Ngp::forward(self, points, sh)
     }
-    Tensor::from_data(TensorData::new(v, [dirs.len(), SH_COEFFS]), device)
-}
 
-/// A host [N, 3] point array as a tensor.
-pub fn points_tensor(points: &[[f32; 3]], device: &Device) -> Tensor<2> {
-    let flat: Vec<f32> = bytemuck::cast_slice(points).to_vec();
-    Tensor::from_data(TensorData::new(flat, [points.len(), 3]), device)
-}
+    fn sigma(&self, points: Tensor<2>) -> Tensor<2> {
+        self.density(points).0
+    }
 
-/// A tensor's f32 values on the host.
-pub fn to_vec(t: Tensor<2>) -> Vec<f32> {
-    t.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 data")
+    fn device(&self) -> Device {
+        self.table.val().device()
+    }
 }

@@ -22,7 +22,7 @@ pub const MAX_TRIANGLES: usize = 1 << 25;
 /// What went wrong while reading or checking a mesh; every variant names the file.
 #[derive(Debug, thiserror::Error)]
 pub enum MeshError {
-    #[error("{path}: cannot read: {source}")]
+    #[error("{path}: cannot read")]
     Io {
         path: PathBuf,
         #[source]
@@ -532,8 +532,8 @@ mod tests {
 
     #[test]
     fn corrupt_and_truncated_jpegs_are_errors_not_crashes() {
-        let cat = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../shared/meshes/polyhaven-concrete_cat_statue/textures/concrete_cat_statue_diff_1k.jpg");
+        let cat =
+            crate::fsio::shared_meshes().join("polyhaven-concrete_cat_statue/textures/concrete_cat_statue_diff_1k.jpg");
         let bytes = std::fs::read(&cat).expect("the shared cat texture");
         let ok = decode_texture(&bytes, "cat").unwrap();
         assert_eq!((ok.width, ok.height), (1024, 1024));

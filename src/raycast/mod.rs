@@ -14,6 +14,7 @@
 //! only [`intersect_watertight`] decides hits.
 
 #[cfg(target_arch = "x86_64")]
+pub mod batch;
 mod packet;
 pub mod pinhole;
 mod sah;

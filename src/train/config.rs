@@ -267,7 +267,7 @@ impl TrainConfig {
         out
     }
 
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), ConfigError> {
         let positive = [
             ("steps", self.steps as f64),
             ("batch_rays", self.batch_rays as f64),
@@ -281,23 +281,27 @@ impl TrainConfig {
         ];
         for (name, v) in positive {
             if !(v > 0.0) {
-                return Err(format!("{name} must be positive"));
+                return Err(ConfigError::NotPositive(name));
             }
         }
         // A NaN limit never ends a run and an infinite rate is no rate: both are refused, as is
         // a time limit of zero (no step at all), which `steps` cannot be either.
         if let Some(t) = self.max_seconds {
             if !(t.is_finite() && t > 0.0) {
-                return Err(format!("max_seconds {t} must be a positive number of seconds"));
+                return Err(ConfigError::MaxSeconds(t));
             }
         }
         if !self.max_lr.is_finite() {
-            return Err(format!("max_lr {} must be finite", self.max_lr));
+            return Err(ConfigError::Range {
+                name: "max_lr",
+                value: self.max_lr,
+                rule: "must be finite",
+            });
         }
         // Counted in u64: n_strat 4294967295 wrapped the u32 sum.
         let per_ray = self.n_strat as u64 + self.n_shell as u64 + self.n_front as u64;
         if self.supervision == Supervision::Mesh && self.n_strat as u64 + self.n_shell as u64 == 0 {
-            return Err("n_strat + n_shell must be positive".into());
+            return Err(ConfigError::NotPositive("n_strat + n_shell"));
         }
         // What a size implies is bounded before anything is allocated: each of these multiplies
         // a step's or an evaluation's tensors (1e12 image samples aborted on allocation).
@@ -314,24 +318,40 @@ impl TrainConfig {
         ];
         for (name, value, most) in at_most {
             if value > most {
-                return Err(format!("{name} is {value}, more than the {most} allowed"));
+                return Err(ConfigError::TooLarge { name, value, most });
             }
         }
         if !(self.front_width > 0.0 && self.front_width < 2.0) {
-            return Err(format!("front_width {} must lie in (0, 2)", self.front_width));
+            return Err(ConfigError::Range {
+                name: "front_width",
+                value: self.front_width as f64,
+                rule: "must lie in (0, 2)",
+            });
         }
         if let Some(c) = self.max_log_density {
             if !(c.is_finite() && c > 0.0) {
-                return Err(format!("max_log_density {c} must be positive"));
+                return Err(ConfigError::Range {
+                    name: "max_log_density",
+                    value: c as f64,
+                    rule: "must be positive",
+                });
             }
         }
         if let Some(t) = self.thickness {
             if !(t > 0.0 && t < 1.0) {
-                return Err(format!("thickness {t} must lie in (0, 1)"));
+                return Err(ConfigError::Range {
+                    name: "thickness",
+                    value: t as f64,
+                    rule: "must lie in (0, 1)",
+                });
             }
         }
         if !(0.0..1.0).contains(&self.pct_start) {
-            return Err("pct_start must lie in [0, 1)".into());
+            return Err(ConfigError::Range {
+                name: "pct_start",
+                value: self.pct_start,
+                rule: "must lie in [0, 1)",
+            });
         }
         if let ModelSize::Explicit {
             finest_resolution,
@@ -339,9 +359,38 @@ impl TrainConfig {
         } = self.model
         {
             if !(finest_resolution >= 16.0) || !(10..=24).contains(&log2_table) {
-                return Err("model.explicit needs finest_resolution >= 16 and log2_table in 10..=24".into());
+                return Err(ConfigError::ExplicitModel);
             }
+        }
+        // Two settings for the same samples: occupied-space sampling already places a miss's
+        // second group in the occupied cells, so `near_surface` would be silently ignored.
+        if self.sample_space == SampleSpace::Occupied && self.miss_samples == MissSamples::NearSurface {
+            return Err(ConfigError::Contradiction(
+                "miss_samples \"near_surface\" has no effect with sample_space \"occupied\" (which places every \
+                 miss sample in occupied space); use sample_space \"cube\" with it",
+            ));
         }
         Ok(())
     }
+}
+
+/// A training option outside what it may be.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("{0} must be positive")]
+    NotPositive(&'static str),
+    #[error("max_seconds {0} must be a positive number of seconds")]
+    MaxSeconds(f64),
+    #[error("{name} {value} {rule}")]
+    Range {
+        name: &'static str,
+        value: f64,
+        rule: &'static str,
+    },
+    #[error("{name} is {value}, more than the {most} allowed")]
+    TooLarge { name: &'static str, value: u64, most: u64 },
+    #[error("model.explicit needs finest_resolution >= 16 and log2_table in 10..=24")]
+    ExplicitModel,
+    #[error("{0}")]
+    Contradiction(&'static str),
 }

@@ -1,9 +1,15 @@
-//! Training: schedules, the Mesh2NeRF losses and streaming rays out of shards. The model side
-//! (burn) comes with the radiance fields; these parts need no tensors and are the reference the
-//! tensor versions are tested against.
+//! Stage two's training: the configuration ([`config`]), the rays streamed out of a scene's
+//! shards ([`stream`]), each step's samples and ground truth ([`samples`]), the Mesh2NeRF losses
+//! with their plain reference ([`losses`]), the one-cycle schedule ([`schedule`]), the model sized
+//! to the scene ([`sizing`]), the learned occupancy grid ([`occupancy`]), checkpoints
+//! ([`checkpoint`]) and the scene trainer that ties them together ([`fit`]).
 
+pub mod checkpoint;
 pub mod config;
 pub mod fit;
 pub mod losses;
+pub mod occupancy;
+pub mod samples;
 pub mod schedule;
+pub mod sizing;
 pub mod stream;

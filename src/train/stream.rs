@@ -6,38 +6,19 @@
 
 use std::path::{Path, PathBuf};
 
-use crate::bake::SceneRecord;
+pub use crate::dataset::shard::RayBatch;
+use crate::dataset::shard::{ShardError, ShardReader};
+use crate::dataset::{DatasetError, SceneRecord};
 use crate::rng::Stream;
-use crate::shard::{ShardError, ShardReader};
 
 #[derive(Debug, thiserror::Error)]
 pub enum StreamError {
     #[error("{path}: {message}")]
     Scene { path: PathBuf, message: String },
     #[error(transparent)]
+    Dataset(#[from] DatasetError),
+    #[error(transparent)]
     Shard(#[from] ShardError),
-}
-
-/// A batch of rays, struct of arrays.
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct RayBatch {
-    pub origins: Vec<[f32; 3]>,
-    pub dirs: Vec<[f32; 3]>,
-    /// [R × K] hit distances, +inf padded.
-    pub hit_t: Vec<f32>,
-    pub hit_rgb: Vec<[f32; 3]>,
-    /// (view, x, y) of each ray.
-    pub pixel: Vec<[u32; 3]>,
-}
-
-impl RayBatch {
-    pub fn len(&self) -> usize {
-        self.origins.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.origins.is_empty()
-    }
 }
 
 pub struct RayStream {
@@ -70,24 +51,17 @@ impl RayStream {
         buffer_chunks: usize,
         seed: u64,
     ) -> Result<RayStream, StreamError> {
-        let path = scene_dir.join("scene.json");
-        let err = |message: String| StreamError::Scene {
-            path: path.clone(),
-            message,
-        };
-        let text = crate::fsio::read_text(&path, crate::fsio::MAX_JSON_BYTES).map_err(|e| err(e.to_string()))?;
-        let rec: SceneRecord = serde_json::from_str(&text).map_err(|e| err(format!("not a scene record: {e}")))?;
         if chunk_rays == 0 || buffer_chunks == 0 {
-            return Err(err("chunk_rays and buffer_chunks must be positive".into()));
+            return Err(StreamError::Scene {
+                path: scene_dir.to_path_buf(),
+                message: "chunk_rays and buffer_chunks must be positive".into(),
+            });
         }
+        let rec = SceneRecord::read(scene_dir)?;
         let shards = rec
             .shards
             .iter()
-            .map(|s| {
-                SceneRecord::file_in(scene_dir, &s.file)
-                    .map(|p| (p, s.rays as usize))
-                    .map_err(&err)
-            })
+            .map(|s| SceneRecord::file_in(scene_dir, &s.file).map(|p| (p, s.rays as usize)))
             .collect::<Result<_, _>>()?;
         Ok(RayStream {
             shards,
@@ -155,7 +129,7 @@ impl RayStream {
                     readers[s] = Some(r);
                 }
                 let r = readers[s].as_mut().expect("opened above");
-                read_rows(r, start, n, self.max_hits, &mut buf)?;
+                r.read_rays(start, n, self.max_hits, &mut buf)?;
             }
             // Shuffle the buffer's rays together (an index permutation applied to every field).
             let mut order: Vec<usize> = (0..buf.len()).collect();
@@ -191,37 +165,4 @@ impl RayStream {
         }
         Ok(())
     }
-}
-
-fn read_rows(r: &mut ShardReader, start: usize, n: usize, k: usize, out: &mut RayBatch) -> Result<(), StreamError> {
-    let f32s = |b: Vec<u8>| {
-        b.chunks_exact(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect::<Vec<f32>>()
-    };
-    let origins = f32s(r.read_rows_raw("origins", start, n)?);
-    let dirs = f32s(r.read_rows_raw("dirs", start, n)?);
-    let hit_t = f32s(r.read_rows_raw("hit_t", start, n)?);
-    let rgb_raw = r.read_rows_raw("hit_rgb", start, n)?;
-    let rgb: Vec<f32> = match r.info("hit_rgb")?.dtype {
-        crate::shard::Dtype::F16 => rgb_raw
-            .chunks_exact(2)
-            .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
-            .collect(),
-        _ => f32s(rgb_raw),
-    };
-    let pixel: Vec<u32> = r
-        .read_rows_raw("pixel", start, n)?
-        .chunks_exact(4)
-        .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect();
-    for i in 0..n {
-        out.origins
-            .push([origins[3 * i], origins[3 * i + 1], origins[3 * i + 2]]);
-        out.dirs.push([dirs[3 * i], dirs[3 * i + 1], dirs[3 * i + 2]]);
-        out.hit_rgb.push([rgb[3 * i], rgb[3 * i + 1], rgb[3 * i + 2]]);
-        out.pixel.push([pixel[3 * i], pixel[3 * i + 1], pixel[3 * i + 2]]);
-    }
-    out.hit_t.extend_from_slice(&hit_t[..n * k]);
-    Ok(())
 }

@@ -13,10 +13,15 @@ pub fn repo() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
 
-/// `../shared/meshes` beside the checkout; the tests that use it fail (not skip) without it.
+/// The shared test meshes: `$MESH2NERF_SHARED_MESHES`, else `../shared/meshes` beside the
+/// checkout; the tests that use them fail (not skip) without them, saying where they looked.
 pub fn shared_meshes() -> PathBuf {
-    let p = repo().join("../shared/meshes");
-    assert!(p.is_dir(), "the shared meshes are missing: expected {}", p.display());
+    let p = mesh2nerf::fsio::shared_meshes();
+    assert!(
+        p.is_dir(),
+        "the shared test meshes are missing: expected {} (set MESH2NERF_SHARED_MESHES, or `make test SHARED_MESHES=...`)",
+        p.display()
+    );
     p
 }
 

@@ -24,7 +24,7 @@ const MAX_HEADER: u64 = 100 << 20;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ShardError {
-    #[error("{path}: {source}")]
+    #[error("{path}")]
     Io {
         path: PathBuf,
         #[source]
@@ -305,41 +305,6 @@ pub fn encode(tensors: &[Tensor], metadata: BTreeMap<String, String>) -> (Vec<u8
     (out, sha)
 }
 
-pub fn hex(bytes: &[u8]) -> String {
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
-}
-
-/// sha256 of a file, streamed.
-pub fn sha256_file(path: &Path) -> std::io::Result<String> {
-    let mut f = crate::fsio::open_regular(path)?;
-    let mut h = Sha256::new();
-    let mut buf = vec![0u8; 1 << 20];
-    loop {
-        let n = f.read(&mut buf)?;
-        if n == 0 {
-            break;
-        }
-        h.update(&buf[..n]);
-    }
-    Ok(hex(&h.finalize()))
-}
-
-/// Writes `bytes` to `path` durably: a temporary name beside it, fsync, rename.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    let dir = path.parent().unwrap_or(Path::new("."));
-    let name = path
-        .file_name()
-        .map(|n| n.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
-    {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-    }
-    std::fs::rename(&tmp, path)
-}
-
 /// One tensor's entry in a shard header.
 #[derive(Clone, Debug, PartialEq)]
 pub struct TensorInfo {
@@ -589,7 +554,7 @@ impl ShardReader {
             }
         }
         let got = if v1 {
-            hex(&sha.finalize())
+            crate::fsio::hex(&sha.finalize())
         } else {
             b3.finalize().to_hex().to_string()
         };
@@ -599,6 +564,67 @@ impl ShardReader {
                 message: format!("data checksum {got} does not match the recorded {expected}"),
             });
         }
+        Ok(())
+    }
+}
+
+/// Rays of a shard, struct of arrays: what a trainer reads.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct RayBatch {
+    pub origins: Vec<[f32; 3]>,
+    pub dirs: Vec<[f32; 3]>,
+    /// [R × K] hit distances, +inf padded.
+    pub hit_t: Vec<f32>,
+    pub hit_rgb: Vec<[f32; 3]>,
+    /// (view, x, y) of each ray.
+    pub pixel: Vec<[u32; 3]>,
+}
+
+impl RayBatch {
+    pub fn len(&self) -> usize {
+        self.origins.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.origins.is_empty()
+    }
+}
+
+impl ShardReader {
+    /// Rows `[start, start + n)` of the ray tensors, decoded (little-endian; F16 colours widened)
+    /// and appended to `out`; `k` is the hits kept per ray (checked by [`check_ray_layout`]).
+    ///
+    /// [`check_ray_layout`]: ShardReader::check_ray_layout
+    pub fn read_rays(&mut self, start: usize, n: usize, k: usize, out: &mut RayBatch) -> Result<(), ShardError> {
+        let f32s = |b: Vec<u8>| {
+            b.chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect::<Vec<f32>>()
+        };
+        let origins = f32s(self.read_rows_raw("origins", start, n)?);
+        let dirs = f32s(self.read_rows_raw("dirs", start, n)?);
+        let hit_t = f32s(self.read_rows_raw("hit_t", start, n)?);
+        let rgb_raw = self.read_rows_raw("hit_rgb", start, n)?;
+        let rgb: Vec<f32> = match self.info("hit_rgb")?.dtype {
+            Dtype::F16 => rgb_raw
+                .chunks_exact(2)
+                .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
+                .collect(),
+            _ => f32s(rgb_raw),
+        };
+        let pixel: Vec<u32> = self
+            .read_rows_raw("pixel", start, n)?
+            .chunks_exact(4)
+            .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
+        for i in 0..n {
+            out.origins
+                .push([origins[3 * i], origins[3 * i + 1], origins[3 * i + 2]]);
+            out.dirs.push([dirs[3 * i], dirs[3 * i + 1], dirs[3 * i + 2]]);
+            out.hit_rgb.push([rgb[3 * i], rgb[3 * i + 1], rgb[3 * i + 2]]);
+            out.pixel.push([pixel[3 * i], pixel[3 * i + 1], pixel[3 * i + 2]]);
+        }
+        out.hit_t.extend_from_slice(&hit_t[..n * k]);
         Ok(())
     }
 }
@@ -669,7 +695,7 @@ mod tests {
         let mut meta = BTreeMap::new();
         meta.insert("k".into(), "v".into());
         let (bytes, data_sha) = encode(&t, meta);
-        write_atomic(&p, &bytes).unwrap();
+        crate::dataset::files::write_atomic(&p, &bytes).unwrap();
         let streamed = dir.path().join("streamed.safetensors");
         let mut meta2 = BTreeMap::new();
         meta2.insert("k".into(), "v".into());
@@ -738,7 +764,7 @@ mod tests {
         let meta = header["__metadata__"].as_object_mut().unwrap();
         meta.remove(CHECKSUM_KEY);
         meta.insert("format".into(), FORMAT_V1.into());
-        meta.insert("data_sha256".into(), hex(&Sha256::digest(data)).into());
+        meta.insert("data_sha256".into(), crate::fsio::hex(&Sha256::digest(data)).into());
         let mut json = serde_json::to_vec(&header).unwrap();
         while json.len() % 8 != 0 {
             json.push(b' ');
@@ -750,7 +776,7 @@ mod tests {
         std::fs::write(&p1, &v1).unwrap();
         let mut r1 = ShardReader::open(&p1).unwrap();
         r1.verify().unwrap();
-        assert_eq!(r1.recorded_checksum(), hex(&Sha256::digest(data)));
+        assert_eq!(r1.recorded_checksum(), crate::fsio::hex(&Sha256::digest(data)));
         assert_eq!(r1.read_u32("c").unwrap(), vec![7, 8, 9, 10, 11, 12]);
         let last = v1.len() - 1;
         v1[last] ^= 1;

@@ -4,13 +4,45 @@
 //! with +inf for background, one f32 channel `Y`, RLE compressed (ZIP16 took 13% of a bunny
 //! bake's instructions for files 2.2× smaller, 20 KB against 45 KB beside a 1.2 MB shard per view).
 
-use std::io::Cursor;
-use std::path::Path;
+use std::io::{Cursor, Write};
+use std::path::{Path, PathBuf};
 
 use image::codecs::png::{CompressionType, FilterType, PngEncoder};
 
+use super::ViewImage;
 use crate::camera::Intrinsics;
 use crate::geom::Pose;
+
+/// What can go wrong encoding or reading a per-view file.
+#[derive(Debug, thiserror::Error)]
+pub enum FileError {
+    #[error("a {width}x{height} image needs {} values, got {values}", 3 * *width as usize * *height as usize)]
+    Size { width: u32, height: u32, values: usize },
+    #[error("cannot encode the PNG")]
+    Png(#[source] image::ImageError),
+    #[error("cannot encode the EXR")]
+    Exr(#[source] exr::error::Error),
+    #[error("{path}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: cannot read the image")]
+    Image {
+        path: PathBuf,
+        #[source]
+        source: image::ImageError,
+    },
+    #[error("{path}: cannot read the EXR")]
+    ReadExr {
+        path: PathBuf,
+        #[source]
+        source: exr::error::Error,
+    },
+    #[error("{path}: the EXR has no channels")]
+    NoChannels { path: PathBuf },
+}
 
 /// A linear colour in [0, 1] as a 16-bit PNG value: `(c · 65535).round()`, clamped. Rounded
 /// half away from zero as `f32::round` would, without libm's `roundf` (2.6% of a bake): x + 0.5
@@ -21,19 +53,22 @@ fn unorm16(c: f32) -> u16 {
 }
 
 /// 16-bit RGB PNG bytes of linear colours in [0, 1] (row-major, RGB interleaved).
-pub fn png16(width: u32, height: u32, rgb: &[f32]) -> Result<Vec<u8>, String> {
+pub fn png16(width: u32, height: u32, rgb: &[f32]) -> Result<Vec<u8>, FileError> {
     let px: Vec<u16> = rgb.iter().map(|&c| unorm16(c)).collect();
-    let img = image::ImageBuffer::<image::Rgb<u16>, Vec<u16>>::from_raw(width, height, px)
-        .ok_or("pixel buffer has the wrong size")?;
+    let img = image::ImageBuffer::<image::Rgb<u16>, Vec<u16>>::from_raw(width, height, px).ok_or(FileError::Size {
+        width,
+        height,
+        values: rgb.len(),
+    })?;
     // Fast deflate: a third of the default level's encode time for about 10% more bytes.
     let mut out = Cursor::new(Vec::with_capacity(rgb.len() * 2 + 4096));
     let encoder = PngEncoder::new_with_quality(&mut out, CompressionType::Fast, FilterType::Adaptive);
-    img.write_with_encoder(encoder).map_err(|e| e.to_string())?;
+    img.write_with_encoder(encoder).map_err(FileError::Png)?;
     Ok(out.into_inner())
 }
 
-/// A one-channel f32 EXR written to `path`.
-pub fn write_depth_exr(path: &Path, width: u32, height: u32, depth: &[f32]) -> Result<(), String> {
+/// The bytes of a one-channel f32 EXR (channel `Y`, RLE compressed).
+pub fn depth_exr(width: u32, height: u32, depth: &[f32]) -> Result<Vec<u8>, FileError> {
     use exr::prelude::*;
     let channel = AnyChannel::new("Y", FlatSamples::F32(depth.to_vec()));
     let layer = Layer::new(
@@ -45,16 +80,22 @@ pub fn write_depth_exr(path: &Path, width: u32, height: u32, depth: &[f32]) -> R
         },
         AnyChannels::sort(SmallVec::from_vec(vec![channel])),
     );
+    let mut out = Cursor::new(Vec::new());
     Image::from_layer(layer)
         .write()
         .non_parallel()
-        .to_file(path)
-        .map_err(|e| e.to_string())
+        .to_buffered(&mut out)
+        .map_err(FileError::Exr)?;
+    Ok(out.into_inner())
 }
 
-/// Reads a one-channel f32 EXR (as written by [`write_depth_exr`]).
-pub fn read_depth_exr(path: &Path) -> Result<(u32, u32, Vec<f32>), String> {
+/// Reads a one-channel f32 EXR (as [`depth_exr`] writes it): (width, height, values).
+pub fn read_depth_exr(path: &Path) -> Result<(u32, u32, Vec<f32>), FileError> {
     use exr::prelude::*;
+    let file = crate::fsio::open_regular(path).map_err(|source| FileError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
     let image = read()
         .no_deep_data()
         .largest_resolution_level()
@@ -62,22 +103,73 @@ pub fn read_depth_exr(path: &Path) -> Result<(u32, u32, Vec<f32>), String> {
         .first_valid_layer()
         .all_attributes()
         .non_parallel()
-        .from_buffered(std::io::BufReader::new(
-            crate::fsio::open_regular(path).map_err(|e| format!("{}: {e}", path.display()))?,
-        ))
-        .map_err(|e| e.to_string())?;
+        .from_buffered(std::io::BufReader::new(file))
+        .map_err(|source| FileError::ReadExr {
+            path: path.to_path_buf(),
+            source,
+        })?;
     let layer = image.layer_data;
     let size = layer.size;
-    let channel = layer.channel_data.list.first().ok_or("no channels")?;
+    let channel = layer.channel_data.list.first().ok_or_else(|| FileError::NoChannels {
+        path: path.to_path_buf(),
+    })?;
     let values: Vec<f32> = channel.sample_data.values_as_f32().collect();
     Ok((size.0 as u32, size.1 as u32, values))
 }
 
+/// A view's colour PNG (16-bit, as [`png16`] writes it) as linear floats in [0, 1].
+pub fn read_color_png(path: &Path) -> Result<ViewImage, FileError> {
+    let bytes = crate::fsio::read_regular(path, crate::fsio::MAX_IMAGE_FILE_BYTES).map_err(|source| FileError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let img = image::load_from_memory_with_format(&bytes, image::ImageFormat::Png)
+        .map_err(|source| FileError::Image {
+            path: path.to_path_buf(),
+            source,
+        })?
+        .to_rgb32f();
+    let (width, height) = img.dimensions();
+    Ok(ViewImage {
+        width,
+        height,
+        rgb: img.into_raw(),
+    })
+}
+
+/// Writes `bytes` to `path` durably: a temporary name beside it (with the pid, so two writers
+/// never share one), fsync, rename.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    let dir = path.parent().unwrap_or(Path::new("."));
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let tmp = dir.join(format!(".{name}.tmp{}", std::process::id()));
+    let write = || -> std::io::Result<()> {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()
+    };
+    if let Err(e) = write() {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e);
+    }
+    std::fs::rename(&tmp, path).inspect_err(|_| {
+        let _ = std::fs::remove_file(&tmp);
+    })
+}
+
 /// Every channel of a (multi-part) EXR by its full name, e.g. `ViewLayer.Depth.Z` in Blender's
 /// multilayer files; returns (width, height, channels).
-pub fn read_exr_channels(path: &Path) -> Result<(usize, usize, std::collections::BTreeMap<String, Vec<f32>>), String> {
+pub fn read_exr_channels(
+    path: &Path,
+) -> Result<(usize, usize, std::collections::BTreeMap<String, Vec<f32>>), FileError> {
     use exr::prelude::*;
-    let image = read_all_flat_layers_from_file(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let image = read_all_flat_layers_from_file(path).map_err(|source| FileError::ReadExr {
+        path: path.to_path_buf(),
+        source,
+    })?;
     let mut out = std::collections::BTreeMap::new();
     let (mut w, mut h) = (0, 0);
     for layer in &image.layer_data {
@@ -134,6 +226,24 @@ pub fn srn_intrinsics_text(k: &Intrinsics) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn depth_exr_bytes_read_back_exactly_and_a_write_is_atomic() {
+        let dir = tempfile::tempdir().unwrap();
+        let depth = [1.5f32, f32::INFINITY, 0.25, 7.0, f32::INFINITY, 2.0];
+        let p = dir.path().join("d.exr");
+        write_atomic(&p, &depth_exr(3, 2, &depth).unwrap()).unwrap();
+        let (w, h, back) = read_depth_exr(&p).unwrap();
+        assert_eq!((w, h), (3, 2));
+        assert_eq!(
+            back.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            depth.map(f32::to_bits).to_vec()
+        );
+        // Nothing but the file is left beside it.
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
+        let e = png16(2, 2, &[0.0; 5]).unwrap_err().to_string();
+        assert!(e.contains("2x2 image needs 12 values, got 5"), "{e}");
+    }
 
     #[test]
     fn unorm16_rounds_as_f32_round_does() {

@@ -1,0 +1,52 @@
+//! The contract between the stages: what stage one writes for a scene and stage two reads.
+//!
+//! - [`record`]: `scene.json` (read in one place), a baked scene folder opened for reading, the
+//!   view split;
+//! - [`shard`]: the shard format (safetensors), its streamed writer, checked reader and typed
+//!   ray rows;
+//! - [`files`]: the per-view files a Blender depth renderer writes (colour PNG, depth EXR,
+//!   camera files) and the SRN layout;
+//! - [`store`]: where a scene's files go (a `Store` stages a scene, takes its files and commits
+//!   them whole), with the local folder's atomic publish, per-scene locks and temporaries.
+
+pub mod files;
+pub mod record;
+pub mod shard;
+pub mod store;
+
+use std::path::PathBuf;
+
+pub use record::{Bytes, Counts, MeshStats, Scene, SceneRecord, ShardRecord, Timings, ViewImage, SCENE_FORMAT};
+
+/// What can go wrong reading or writing a scene's files; every variant names the file.
+#[derive(Debug, thiserror::Error)]
+pub enum DatasetError {
+    #[error("{path}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: not a scene record")]
+    Record {
+        path: PathBuf,
+        #[source]
+        source: serde_json::Error,
+    },
+    #[error("{path}: {message}")]
+    Invalid { path: PathBuf, message: String },
+    #[error("{path}")]
+    Camera {
+        path: PathBuf,
+        #[source]
+        source: crate::camera::CameraError,
+    },
+    #[error(transparent)]
+    CameraList(#[from] crate::camera::CameraError),
+    #[error(transparent)]
+    Shard(#[from] shard::ShardError),
+    #[error(transparent)]
+    File(#[from] files::FileError),
+    #[error(transparent)]
+    Store(#[from] store::StoreError),
+}

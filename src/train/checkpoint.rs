@@ -1,0 +1,273 @@
+//! Checkpoints: the model's burn record, the optimiser state, the learned or mesh occupancy
+//! grid and the state of the run (its resolved configuration, views, step, history), written
+//! atomically into `checkpoints/step_N/`, the newest two kept; and reading them back, filling
+//! options that older checkpoints predate with the values they trained with.
+
+use std::path::{Path, PathBuf};
+
+use burn::module::Module;
+use burn::optim::ModuleOptimizer;
+use burn::store::ModuleRecord;
+use burn::tensor::Device;
+use serde::{Deserialize, Serialize};
+
+use crate::dataset::files::write_atomic;
+use crate::dataset::Scene;
+use crate::field::ngp::{Ngp, NgpConfig};
+use crate::render::OccupancyGrid;
+use crate::train::config::TrainConfig;
+use crate::train::fit::{input, io, HistoryPoint, TrainError};
+
+pub const CHECKPOINT_FORMAT: &str = "mesh2nerf-checkpoint/1";
+
+/// What a checkpoint records besides the tensors.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CheckpointState {
+    pub format: String,
+    pub scene_dir: PathBuf,
+    pub scene: String,
+    pub config: TrainConfig,
+    pub model: NgpConfig,
+    pub model_bytes: usize,
+    /// Views trained on and held out.
+    pub train_views: Vec<usize>,
+    pub test_views: Vec<usize>,
+    pub background: [f32; 3],
+    pub step: u64,
+    pub train_seconds: f64,
+    /// Mean loss of the first steps (the divergence test's reference).
+    pub reference_loss: Option<f32>,
+    pub history: Vec<HistoryPoint>,
+    pub occupancy_resolution: usize,
+    pub occupancy_bound: f32,
+}
+
+/// Where the checkpoints of a run live.
+pub fn checkpoint_dir(out: &Path) -> PathBuf {
+    out.join("checkpoints")
+}
+
+/// The latest complete checkpoint of a run folder (or the folder itself when it is one).
+pub fn latest_checkpoint(out: &Path) -> Option<PathBuf> {
+    if out.join("state.json").is_file() {
+        return Some(out.to_path_buf());
+    }
+    let name = crate::fsio::read_text(&checkpoint_dir(out).join("latest"), 4096).ok()?;
+    let p = checkpoint_dir(out).join(name.trim());
+    p.join("state.json").is_file().then_some(p)
+}
+
+/// A loaded checkpoint: the model on `device`, its occupancy grid and its state.
+pub struct Checkpoint {
+    pub dir: PathBuf,
+    pub state: CheckpointState,
+    pub model: Ngp,
+    pub occupancy: OccupancyGrid,
+}
+
+impl Checkpoint {
+    /// Refuses a scene other than the one this checkpoint was trained on: resuming on it, or
+    /// evaluating against its images, would mean nothing.
+    pub fn check_scene(&self, scene: &Scene) -> Result<(), TrainError> {
+        if self.state.scene == scene.record.scene {
+            return Ok(());
+        }
+        Err(input(
+            &self.dir,
+            format!(
+                "the checkpoint is of scene {}, and {} holds scene {}",
+                self.state.scene,
+                scene.dir.display(),
+                scene.record.scene
+            ),
+        ))
+    }
+}
+
+pub fn load_checkpoint(path: &Path, device: &Device) -> Result<Checkpoint, TrainError> {
+    let dir = latest_checkpoint(path)
+        .ok_or_else(|| input(path, "no checkpoint here (no state.json, no checkpoints/latest)"))?;
+    let sp = dir.join("state.json");
+    let text = crate::fsio::read_text(&sp, crate::fsio::MAX_JSON_BYTES).map_err(io(&sp))?;
+    let state = parse_checkpoint_state(&text).map_err(|source| TrainError::State {
+        path: sp.clone(),
+        source,
+    })?;
+    if state.format != CHECKPOINT_FORMAT {
+        return Err(input(
+            &sp,
+            format!("format {} is not {CHECKPOINT_FORMAT}", state.format),
+        ));
+    }
+    let mp = dir.join("model.bpk");
+    // burn opens the file itself: make sure it is a regular file first (a FIFO blocks forever).
+    crate::fsio::open_regular(&mp).map_err(io(&mp))?;
+    let record = ModuleRecord::load(&mp).map_err(|source| TrainError::Record {
+        path: mp.clone(),
+        what: "read the model record",
+        source,
+    })?;
+    let model = Ngp::new(state.model.clone(), 0, device).load_record(record);
+    let op = dir.join("occupancy.bin");
+    let bytes = crate::fsio::read_regular(&op, crate::fsio::MAX_MESH_BYTES).map_err(io(&op))?;
+    let occupancy = OccupancyGrid::from_cells(
+        state.occupancy_resolution,
+        state.occupancy_bound,
+        bytes.iter().map(|&b| b != 0).collect(),
+    )
+    .ok_or_else(|| input(&op, "the occupancy grid has the wrong number of cells"))?;
+    Ok(Checkpoint {
+        dir,
+        state,
+        model,
+        occupancy,
+    })
+}
+
+/// The options a checkpoint's configuration may lack because it was written before they
+/// existed, with the value that such a run trained with (the paper's form of the losses). Missing
+/// fields otherwise take today's defaults, which would switch an old run's losses on resume.
+fn options_added_later() -> [(&'static str, serde_json::Value); 4] {
+    [
+        ("n_front", serde_json::json!(0)),
+        ("integral_quadrature", serde_json::json!(false)),
+        ("integral_opacity", serde_json::json!(false)),
+        ("sample_space", serde_json::json!("cube")),
+    ]
+}
+
+/// Reads a checkpoint's `state.json`, filling [`options_added_later`] where its configuration
+/// has no such field.
+pub(crate) fn parse_checkpoint_state(text: &str) -> Result<CheckpointState, serde_json::Error> {
+    let mut v: serde_json::Value = serde_json::from_str(text)?;
+    if let Some(config) = v.get_mut("config").and_then(|c| c.as_object_mut()) {
+        for (key, old) in options_added_later() {
+            config.entry(key).or_insert(old);
+        }
+    }
+    serde_json::from_value(v)
+}
+
+pub(crate) fn save_checkpoint(
+    out: &Path,
+    state: &CheckpointState,
+    model: &Ngp,
+    optim: &ModuleOptimizer,
+    occupancy: &OccupancyGrid,
+) -> Result<PathBuf, TrainError> {
+    let root = checkpoint_dir(out);
+    std::fs::create_dir_all(&root).map_err(io(&root))?;
+    let name = format!("step_{:08}", state.step);
+    let tmp = root.join(format!(".{name}.tmp-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+    let mp = tmp.join("model.bpk");
+    model
+        .clone()
+        .into_record()
+        .save(&mp)
+        .map_err(|source| TrainError::Record {
+            path: mp.clone(),
+            what: "write the model record",
+            source,
+        })?;
+    let op = tmp.join("optim.bpk");
+    optim.save(&op).map_err(|source| TrainError::Record {
+        path: op.clone(),
+        what: "write the optimiser state",
+        source,
+    })?;
+    let gp = tmp.join("occupancy.bin");
+    let cells: Vec<u8> = occupancy.cells().iter().map(|&c| c as u8).collect();
+    write_atomic(&gp, &cells).map_err(io(&gp))?;
+    let sp = tmp.join("state.json");
+    let json = serde_json::to_vec_pretty(state).expect("state serialises");
+    write_atomic(&sp, &json).map_err(io(&sp))?;
+    let dest = root.join(&name);
+    let _ = std::fs::remove_dir_all(&dest);
+    std::fs::rename(&tmp, &dest).map_err(io(&dest))?;
+    let lp = root.join("latest");
+    let previous = crate::fsio::read_text(&lp, 4096).ok();
+    write_atomic(&lp, name.as_bytes()).map_err(io(&lp))?;
+    // Keep the newest two.
+    if let Some(prev) = previous {
+        let prev = prev.trim().to_string();
+        if prev != name {
+            let mut all: Vec<String> = std::fs::read_dir(&root)
+                .map_err(io(&root))?
+                .filter_map(|e| e.ok()?.file_name().into_string().ok())
+                .filter(|n| n.starts_with("step_") && *n != name && *n != prev)
+                .collect();
+            all.sort();
+            for old in all {
+                let _ = std::fs::remove_dir_all(root.join(old));
+            }
+        }
+    }
+    Ok(dest)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::config::SampleSpace;
+
+    #[test]
+    fn a_checkpoint_from_before_the_halo_options_resumes_in_the_paper_form() {
+        let state = CheckpointState {
+            format: CHECKPOINT_FORMAT.into(),
+            scene_dir: "out/default/car_000".into(),
+            scene: "car_000".into(),
+            config: TrainConfig::default(),
+            model: NgpConfig::ngp(512.0, 14, 1.0),
+            model_bytes: 0,
+            train_views: vec![0, 1],
+            test_views: vec![2],
+            background: [1.0; 3],
+            step: 10,
+            train_seconds: 1.0,
+            reference_loss: None,
+            history: Vec::new(),
+            occupancy_resolution: 8,
+            occupancy_bound: 1.0,
+        };
+        let mut v = serde_json::to_value(&state).unwrap();
+        // Today's checkpoints keep what they record.
+        let now = parse_checkpoint_state(&v.to_string()).unwrap();
+        assert_eq!(
+            (
+                now.config.n_front,
+                now.config.integral_quadrature,
+                now.config.integral_opacity
+            ),
+            (16, true, true)
+        );
+        assert_eq!(now.config.sample_space, SampleSpace::Occupied);
+        // One written after the halo options but before `sample_space` drew its samples over
+        // the cube, and keeps the rest.
+        let config = v["config"].as_object_mut().unwrap();
+        config.remove("sample_space");
+        let mid = parse_checkpoint_state(&v.to_string()).unwrap();
+        assert_eq!(mid.config.sample_space, SampleSpace::Cube);
+        assert_eq!((mid.config.n_front, mid.config.integral_opacity), (16, true));
+        // One written before the options existed trained without them, and resumes so.
+        let config = v["config"].as_object_mut().unwrap();
+        for key in ["n_front", "integral_quadrature", "integral_opacity"] {
+            config.remove(key);
+        }
+        let old = parse_checkpoint_state(&v.to_string()).unwrap();
+        assert_eq!(
+            (
+                old.config.n_front,
+                old.config.integral_quadrature,
+                old.config.integral_opacity
+            ),
+            (0, false, false)
+        );
+        assert_eq!(
+            old.config.n_strat, state.config.n_strat,
+            "every other field as recorded"
+        );
+    }
+}
