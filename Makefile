@@ -82,6 +82,9 @@ test: venv
 	MESH2NERF_SHARED_MESHES=$(abspath $(SHARED_MESHES)) MESH2NERF_PYTHON=$(abspath $(PY)) \
 	  $(CARGO) test --release --locked
 	$(CARGO) build --release --locked --benches --examples
+	$(PY) tests/crosscheck/doc_links.py
+	@! $(CARGO) tree --locked --no-default-features -e normal | grep -q burn || \
+	  { echo "the bake-only build (--no-default-features) depends on burn"; exit 1; }
 	$(BIN) lock --check
 
 ## The bake-only binary (no burn: bake, raycast, inspect, lock, generate, chart), for workers

@@ -31,7 +31,11 @@ const CARS: [&str; 12] = [
 fn main() {
     let repo = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
     let meshes = mesh2nerf::fsio::shared_meshes().join("kenney-car-kit/obj");
-    assert!(meshes.is_dir(), "needs the shared meshes: {} (set MESH2NERF_SHARED_MESHES)", meshes.display());
+    assert!(
+        meshes.is_dir(),
+        "needs the shared meshes: {} (set MESH2NERF_SHARED_MESHES)",
+        meshes.display()
+    );
     let defaults = serde_json::json!({
         "normalisation": "srn",
         "cameras": {"rig": "random", "n_views": 50, "radius": 2.6, "seed": 0},

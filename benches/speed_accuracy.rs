@@ -11,10 +11,10 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use mesh2nerf::bake::{bake_plan_on, BakeOptions, NoProgress};
-use mesh2nerf::dataset::SceneRecord;
 use mesh2nerf::camera::{pixel_ray, CameraList};
 use mesh2nerf::dataset::files::read_exr_channels;
 use mesh2nerf::dataset::shard::ShardReader;
+use mesh2nerf::dataset::SceneRecord;
 use mesh2nerf::eval::chart::{draw, Chart, Figure, Series};
 use mesh2nerf::geom::DVec3;
 use mesh2nerf::manifest::{resolve, CliOverrides, Manifest, SceneEntry};

@@ -157,7 +157,7 @@ impl References {
     /// that names it), and checks that the file it reaches, symbolic links followed, lies inside
     /// the allowed root. Returns the path to read (as written, not canonicalised, so messages
     /// and lock keys keep the user's spelling).
-    pub fn resolve(&self, mesh: &Path, base: &Path, name: &Path) -> Result<PathBuf, String> {
+    pub fn resolve(&self, mesh: &Path, base: &Path, name: &Path) -> Result<PathBuf, ReferenceError> {
         let full = base.join(name);
         let root = match self {
             References::Trusted => return Ok(full),
@@ -165,41 +165,56 @@ impl References {
             References::Within(root) => root.clone(),
         };
         let root_text = if root.as_os_str().is_empty() {
-            Path::new(".")
+            PathBuf::from(".")
         } else {
-            &root
+            root
         };
-        let root_c = root_text
-            .canonicalize()
-            .map_err(|e| format!("cannot resolve the folder {}: {e}", root_text.display()))?;
+        let root_c = root_text.canonicalize().map_err(|source| ReferenceError::Root {
+            root: root_text.clone(),
+            source,
+        })?;
+        let outside = |target: PathBuf| ReferenceError::Outside {
+            name: name.to_path_buf(),
+            target,
+            root: root_text.clone(),
+            mesh_folder: *self == References::MeshFolder,
+        };
         // A file that does not exist cannot escape; the read that follows names it.
         let Ok(target) = full.canonicalize() else {
             let lexical = crate::manifest::normalize_lexically(&std::path::absolute(&full).unwrap_or(full.clone()));
-            let root_abs = crate::manifest::normalize_lexically(&std::path::absolute(root_text).unwrap_or_default());
+            let root_abs = crate::manifest::normalize_lexically(&std::path::absolute(&root_text).unwrap_or_default());
             if !lexical.starts_with(&root_abs) && !lexical.starts_with(&root_c) {
-                return Err(escape_message(name, &full, root_text, self));
+                return Err(outside(full));
             }
             return Ok(full);
         };
         if !target.starts_with(&root_c) {
-            return Err(escape_message(name, &target, root_text, self));
+            return Err(outside(target));
         }
         Ok(full)
     }
 }
 
-fn escape_message(name: &Path, target: &Path, root: &Path, refs: &References) -> String {
-    let whose = match refs {
-        References::MeshFolder => "the mesh's folder",
-        _ => "the allowed folder",
-    };
-    format!(
-        "{} reaches {}, outside {whose} {}; refusing to read it (for trusted data, \
+/// A file a mesh names that lies where it may not be read.
+#[derive(Debug, thiserror::Error)]
+pub enum ReferenceError {
+    #[error("cannot resolve the folder {root}")]
+    Root {
+        root: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error(
+        "{name} reaches {target}, outside {} {root}; refusing to read it (for trusted data, \
          `\"references\": \"trusted\"` in the manifest or --trust-references allows it)",
-        name.display(),
-        target.display(),
-        root.display()
-    )
+        if *.mesh_folder { "the mesh's folder" } else { "the allowed folder" }
+    )]
+    Outside {
+        name: PathBuf,
+        target: PathBuf,
+        root: PathBuf,
+        mesh_folder: bool,
+    },
 }
 
 #[cfg(test)]
@@ -248,7 +263,7 @@ mod tests {
             d.join("m/tex/a.png")
         );
         for bad in ["passwd.bin", "../images/b.png", "/etc/passwd", "tex/../../images/b.png"] {
-            let e = refs.resolve(&mesh, &base, Path::new(bad)).unwrap_err();
+            let e = refs.resolve(&mesh, &base, Path::new(bad)).unwrap_err().to_string();
             assert!(e.contains("outside") && e.contains("--trust-references"), "{bad}: {e}");
         }
         // A missing file inside the folder resolves (its read fails later, named); one outside does not.

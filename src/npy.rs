@@ -4,22 +4,34 @@
 use std::path::Path;
 
 #[derive(Debug, thiserror::Error)]
-#[error("{path}: {message}")]
-pub struct NpyError {
-    pub path: String,
-    pub message: String,
+pub enum NpyError {
+    #[error("{path}")]
+    Io {
+        path: std::path::PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: {message}")]
+    Format { path: std::path::PathBuf, message: String },
 }
 
 fn err(path: &Path, message: impl Into<String>) -> NpyError {
-    NpyError {
-        path: path.display().to_string(),
+    NpyError::Format {
+        path: path.to_path_buf(),
         message: message.into(),
+    }
+}
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> NpyError + '_ {
+    move |source| NpyError::Io {
+        path: path.to_path_buf(),
+        source,
     }
 }
 
 /// Reads a float array (f32 or f64) as f32 values with its shape.
 pub fn read_f32(path: &Path) -> Result<(Vec<usize>, Vec<f32>), NpyError> {
-    let bytes = crate::fsio::read_regular(path, crate::fsio::MAX_NPY_BYTES).map_err(|e| err(path, e.to_string()))?;
+    let bytes = crate::fsio::read_regular(path, crate::fsio::MAX_NPY_BYTES).map_err(io(path))?;
     if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
         return Err(err(path, "not a .npy file (bad magic)"));
     }
@@ -120,7 +132,7 @@ fn write(path: &Path, descr: &str, shape: &[usize], data: &[u8]) -> Result<(), N
     out.extend_from_slice(&(header.len() as u16).to_le_bytes());
     out.extend_from_slice(header.as_bytes());
     out.extend_from_slice(data);
-    crate::dataset::files::write_atomic(path, &out).map_err(|e| err(path, e.to_string()))
+    crate::dataset::files::write_atomic(path, &out).map_err(io(path))
 }
 
 pub fn write_f32(path: &Path, shape: &[usize], v: &[f32]) -> Result<(), NpyError> {

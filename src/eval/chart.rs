@@ -5,6 +5,7 @@
 use std::path::{Path, PathBuf};
 
 use plotters::coord::Shift;
+use plotters::drawing::DrawingAreaErrorKind;
 use plotters::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -12,8 +13,37 @@ use serde::{Deserialize, Serialize};
 pub enum ChartError {
     #[error("{path}: {message}")]
     Io { path: PathBuf, message: String },
+    #[error("{path}: cannot write")]
+    Write {
+        path: PathBuf,
+        #[source]
+        source: image::ImageError,
+    },
     #[error("chart {title:?}: {message}")]
     Data { title: String, message: String },
+    #[error("chart {title:?}")]
+    Axis {
+        title: String,
+        #[source]
+        source: AxisError,
+    },
+    #[error("chart {title:?}: cannot draw")]
+    Draw {
+        title: String,
+        #[source]
+        source: Box<dyn std::error::Error + Send + Sync>,
+    },
+}
+
+/// An axis that cannot be drawn.
+#[derive(Debug, thiserror::Error)]
+pub enum AxisError {
+    #[error("no finite {axis} values")]
+    NoValues { axis: &'static str },
+    #[error(
+        "the {axis} values span {lo:e} to {hi:e}, more than an axis can show (its padded range is not a finite float)"
+    )]
+    Span { axis: &'static str, lo: f64, hi: f64 },
 }
 
 /// A figure: panels laid out in one row.
@@ -82,13 +112,13 @@ fn register_font() -> Result<(), ChartError> {
 /// The axis range for `values` (finite ones, positive ones on a log axis), padded. An axis whose
 /// extent is not a finite float is refused: points at ±1e308 made the padding infinite, and
 /// plotters then looped forever laying out ticks.
-fn range(values: impl Iterator<Item = f64>, log: bool, axis: &str) -> Result<(f64, f64), String> {
+fn range(values: impl Iterator<Item = f64>, log: bool, axis: &'static str) -> Result<(f64, f64), AxisError> {
     let v: Vec<f64> = values.filter(|x| x.is_finite() && (!log || *x > 0.0)).collect();
     let (lo, hi) = v
         .iter()
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| (a.min(x), b.max(x)));
     if !lo.is_finite() {
-        return Err(format!("no finite {axis} values"));
+        return Err(AxisError::NoValues { axis });
     }
     let (a, b) = if log {
         (lo / 1.5, hi * 1.5)
@@ -97,9 +127,7 @@ fn range(values: impl Iterator<Item = f64>, log: bool, axis: &str) -> Result<(f6
         ((lo - pad).min(if lo >= 0.0 { 0.0 } else { lo - pad }), hi + pad)
     };
     if !(a.is_finite() && b.is_finite() && (b - a).is_finite() && a < b && (!log || a > 0.0)) {
-        return Err(format!(
-            "the {axis} values span {lo:e} to {hi:e}, more than an axis can show (its padded range is not a finite float)"
-        ));
+        return Err(AxisError::Span { axis, lo, hi });
     }
     Ok((a, b))
 }
@@ -132,11 +160,22 @@ fn tick(v: f64) -> String {
     }
 }
 
-fn draw_panel<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, c: &Chart) -> Result<(), String> {
+fn draw_panel<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, c: &Chart) -> Result<(), ChartError>
+where
+    DB::ErrorType: 'static,
+{
+    let axis = |source| ChartError::Axis {
+        title: c.title.clone(),
+        source,
+    };
+    let draw = |e: DrawingAreaErrorKind<DB::ErrorType>| ChartError::Draw {
+        title: c.title.clone(),
+        source: Box::new(e),
+    };
     let xs = c.series.iter().flat_map(|s| s.points.iter().map(|p| p[0]));
     let ys = c.series.iter().flat_map(|s| s.points.iter().map(|p| p[1]));
-    let (x0, x1) = range(xs, c.log_x, "x")?;
-    let (y0, y1) = range(ys, c.log_y, "y")?;
+    let (x0, x1) = range(xs, c.log_x, "x").map_err(axis)?;
+    let (y0, y1) = range(ys, c.log_y, "y").map_err(axis)?;
     let mut builder = ChartBuilder::on(area);
     builder
         .caption(&c.title, ("sans-serif", 18))
@@ -145,7 +184,7 @@ fn draw_panel<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, c: &Chart) -> R
         .y_label_area_size(70);
     macro_rules! body {
         ($chart:expr) => {{
-            let mut chart = $chart.map_err(|e| e.to_string())?;
+            let mut chart = $chart.map_err(draw)?;
             chart
                 .configure_mesh()
                 .x_desc(&c.x_label)
@@ -154,18 +193,18 @@ fn draw_panel<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, c: &Chart) -> R
                 .y_label_formatter(&|v| if c.log_y { log_tick(*v) } else { tick(*v) })
                 .label_style(("sans-serif", 12))
                 .draw()
-                .map_err(|e| e.to_string())?;
+                .map_err(draw)?;
             for (i, s) in c.series.iter().enumerate() {
                 let color = COLORS[i % COLORS.len()];
                 let pts: Vec<(f64, f64)> = s.points.iter().map(|p| (p[0], p[1])).collect();
                 if !s.points_only {
                     chart
                         .draw_series(LineSeries::new(pts.clone(), color.stroke_width(2)))
-                        .map_err(|e| e.to_string())?;
+                        .map_err(draw)?;
                 }
                 chart
                     .draw_series(pts.iter().map(|&p| Circle::new(p, 4, color.filled())))
-                    .map_err(|e| e.to_string())?
+                    .map_err(draw)?
                     .label(&s.name)
                     .legend(move |(x, y)| Circle::new((x + 10, y), 4, color.filled()));
                 for (p, label) in pts.iter().zip(&s.labels) {
@@ -175,7 +214,7 @@ fn draw_panel<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, c: &Chart) -> R
                             *p,
                             ("sans-serif", 11).into_font().color(&color),
                         )))
-                        .map_err(|e| e.to_string())?;
+                        .map_err(draw)?;
                 }
             }
             chart
@@ -184,7 +223,7 @@ fn draw_panel<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, c: &Chart) -> R
                 .border_style(BLACK)
                 .label_font(("sans-serif", 12))
                 .draw()
-                .map_err(|e| e.to_string())?;
+                .map_err(draw)?;
         }};
     }
     match (c.log_x, c.log_y) {
@@ -196,31 +235,31 @@ fn draw_panel<DB: DrawingBackend>(area: &DrawingArea<DB, Shift>, c: &Chart) -> R
     Ok(())
 }
 
-fn draw_figure<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, f: &Figure) -> Result<(), ChartError> {
-    let err = |message: String| ChartError::Data {
+fn draw_figure<DB: DrawingBackend>(root: DrawingArea<DB, Shift>, f: &Figure) -> Result<(), ChartError>
+where
+    DB::ErrorType: 'static,
+{
+    let err = |e: DrawingAreaErrorKind<DB::ErrorType>| ChartError::Draw {
         title: f.title.clone(),
-        message,
+        source: Box::new(e),
     };
-    root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+    root.fill(&WHITE).map_err(err)?;
     let (top, body) = root.split_vertically(if f.caption.is_some() { 56 } else { 36 });
     top.draw(&Text::new(f.title.clone(), (12, 8), ("sans-serif", 20)))
-        .map_err(|e| err(e.to_string()))?;
+        .map_err(err)?;
     if let Some(c) = &f.caption {
         top.draw(&Text::new(
             c.clone(),
             (12, 34),
             ("sans-serif", 12).into_font().color(&RGBColor(90, 90, 90)),
         ))
-        .map_err(|e| err(e.to_string()))?;
+        .map_err(err)?;
     }
     let panels = body.split_evenly((1, f.panels.len().max(1)));
     for (area, c) in panels.iter().zip(&f.panels) {
-        draw_panel(area, c).map_err(|m| ChartError::Data {
-            title: c.title.clone(),
-            message: m,
-        })?;
+        draw_panel(area, c)?;
     }
-    root.present().map_err(|e| err(e.to_string()))
+    root.present().map_err(err)
 }
 
 /// Draws `figure` to `<stem>.svg` and `<stem>.png` (about 560 px per panel).
@@ -239,9 +278,9 @@ pub fn draw(figure: &Figure, stem: &Path) -> Result<(PathBuf, PathBuf), ChartErr
     let mut buf = vec![0u8; (size.0 * size.1 * 3) as usize];
     draw_figure(BitMapBackend::with_buffer(&mut buf, size).into_drawing_area(), figure)?;
     let img = image::RgbImage::from_raw(size.0, size.1, buf).expect("buffer matches the size");
-    img.save(&png).map_err(|e| ChartError::Io {
+    img.save(&png).map_err(|source| ChartError::Write {
         path: png.clone(),
-        message: e.to_string(),
+        source,
     })?;
     Ok((svg, png))
 }
@@ -257,6 +296,10 @@ mod tests {
             .map(|&v| log_tick(v))
             .collect();
         assert_eq!(labels, ["100", "200", "", "500", "", "1000", "0.05", ""]);
+    }
+
+    fn mesh2nerf_chain(e: &ChartError) -> String {
+        crate::error::chain(e)
     }
 
     #[test]
@@ -285,7 +328,7 @@ mod tests {
                 panels: vec![c],
             };
             let dir = tempfile::tempdir().unwrap();
-            let e = draw(&f, &dir.path().join("chart")).unwrap_err().to_string();
+            let e = mesh2nerf_chain(&draw(&f, &dir.path().join("chart")).unwrap_err());
             assert!(e.contains("huge") && e.contains("y values span"), "{e}");
         }
         // Large but drawable values still draw.

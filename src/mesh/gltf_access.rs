@@ -6,6 +6,8 @@
 
 use gltf::accessor::{DataType, Dimensions};
 
+use super::{AccessorError, AccessorProblem, ViewError};
+
 /// What a semantic may hold, from the specification's attribute table.
 #[derive(Clone, Copy, Debug)]
 pub(super) enum Semantic {
@@ -68,21 +70,19 @@ fn type_name(t: DataType) -> &'static str {
 }
 
 /// The bytes of a buffer view, checked to lie inside its buffer.
-fn view_bytes<'b>(view: &gltf::buffer::View, buffers: &'b [Vec<u8>]) -> Result<&'b [u8], String> {
+fn view_bytes<'b>(view: &gltf::buffer::View, buffers: &'b [Vec<u8>]) -> Result<&'b [u8], ViewError> {
     let buffer = buffers
         .get(view.buffer().index())
-        .ok_or_else(|| format!("buffer view {} names a missing buffer", view.index()))?;
+        .ok_or(ViewError::MissingBuffer { view: view.index() })?;
     let end = view.offset().checked_add(view.length());
-    end.and_then(|end| buffer.get(view.offset()..end)).ok_or_else(|| {
-        format!(
-            "buffer view {} (bytes {} + {}) lies outside buffer {} ({} bytes)",
-            view.index(),
-            view.offset(),
-            view.length(),
-            view.buffer().index(),
-            buffer.len()
-        )
-    })
+    end.and_then(|end| buffer.get(view.offset()..end))
+        .ok_or(ViewError::Outside {
+            view: view.index(),
+            offset: view.offset(),
+            length: view.length(),
+            buffer: view.buffer().index(),
+            len: buffer.len(),
+        })
 }
 
 /// The bytes `count` elements of `elem` bytes at `offset` with `stride` span, checked against a
@@ -126,31 +126,44 @@ pub(super) fn read<const N: usize>(
     semantic: Semantic,
     buffers: &[Vec<u8>],
     zero_budget: u64,
-) -> Result<Vec<[f32; N]>, String> {
+) -> Result<Vec<[f32; N]>, AccessorError> {
     Ok(read_raw(accessor, semantic, buffers, zero_budget, N)?
         .chunks_exact(N)
         .map(|c| c.try_into().expect("N components"))
         .collect())
 }
 
-fn header(accessor: &gltf::Accessor, semantic: Semantic) -> Result<(DataType, usize), String> {
-    let name = semantic.name();
+/// An accessor's error, named.
+fn error(accessor: &gltf::Accessor, semantic: Semantic, problem: AccessorProblem) -> AccessorError {
+    AccessorError {
+        accessor: accessor.index(),
+        semantic: semantic.name(),
+        problem,
+    }
+}
+
+fn header(accessor: &gltf::Accessor, semantic: Semantic) -> Result<(DataType, usize), AccessorError> {
     let t = accessor.data_type();
     let n = accessor.dimensions().multiplicity();
     if accessor.dimensions() != semantic.dimensions() {
-        return Err(format!(
-            "accessor {} ({name}) has type {:?}; {name} must be {:?}",
-            accessor.index(),
-            accessor.dimensions(),
-            semantic.dimensions()
+        return Err(error(
+            accessor,
+            semantic,
+            AccessorProblem::Type {
+                found: accessor.dimensions(),
+                expected: semantic.dimensions(),
+            },
         ));
     }
     semantic.allows(t, accessor.normalized()).map_err(|rule| {
-        format!(
-            "accessor {} ({name}) has componentType {}{}; {name} must be {rule}",
-            accessor.index(),
-            type_name(t),
-            if accessor.normalized() { ", normalized" } else { "" }
+        error(
+            accessor,
+            semantic,
+            AccessorProblem::ComponentType {
+                found: type_name(t),
+                normalized: accessor.normalized(),
+                rule,
+            },
         )
     })?;
     Ok((t, n))
@@ -163,56 +176,48 @@ fn dense<'b>(
     semantic: Semantic,
     buffers: &'b [Vec<u8>],
     zero_budget: u64,
-) -> Result<Option<(&'b [u8], usize)>, String> {
-    let name = semantic.name();
+) -> Result<Option<(&'b [u8], usize)>, AccessorError> {
+    let err = |problem| error(accessor, semantic, problem);
     let elem = accessor.size();
     let count = accessor.count();
     let Some(view) = accessor.view() else {
         let bytes = (count as u64).saturating_mul(elem as u64);
         if bytes > zero_budget {
-            return Err(format!(
-                "accessor {} ({name}) has no bufferView and {count} elements: {} of zeros that \
-                 nothing in the file backs (at most {} here); refusing it",
-                accessor.index(),
-                crate::fsio::human_bytes(bytes),
-                crate::fsio::human_bytes(zero_budget)
-            ));
+            return Err(err(AccessorProblem::ZeroFill {
+                count,
+                bytes,
+                budget: zero_budget,
+            }));
         }
         return Ok(None);
     };
-    let bytes = view_bytes(&view, buffers).map_err(|e| format!("accessor {} ({name}): {e}", accessor.index()))?;
+    let bytes = view_bytes(&view, buffers).map_err(|e| err(e.into()))?;
     let stride = view.stride().unwrap_or(elem);
     if matches!(semantic, Semantic::Indices) && view.stride().is_some() {
-        return Err(format!(
-            "accessor {} ({name}): buffer view {} has a byteStride, which index views may not have",
-            accessor.index(),
-            view.index()
-        ));
+        return Err(err(AccessorProblem::IndexStride { view: view.index() }));
     }
     if stride < elem {
-        return Err(format!(
-            "accessor {} ({name}): buffer view {} has byteStride {stride}, less than the {elem}-byte element",
-            accessor.index(),
-            view.index()
-        ));
+        return Err(err(AccessorProblem::Stride {
+            view: view.index(),
+            stride,
+            elem,
+        }));
     }
     if accessor.offset() % accessor.data_type().size() != 0 {
-        return Err(format!(
-            "accessor {} ({name}): byteOffset {} is not a multiple of its component size {}",
-            accessor.index(),
-            accessor.offset(),
-            accessor.data_type().size()
-        ));
+        return Err(err(AccessorProblem::Offset {
+            offset: accessor.offset(),
+            size: accessor.data_type().size(),
+        }));
     }
     if span(count, elem, stride, accessor.offset(), bytes.len()).is_none() {
-        return Err(format!(
-            "accessor {} ({name}): {count} elements of {elem} bytes from byteOffset {} with stride \
-             {stride} run past the end of buffer view {} ({} bytes)",
-            accessor.index(),
-            accessor.offset(),
-            view.index(),
-            bytes.len()
-        ));
+        return Err(err(AccessorProblem::PastView {
+            count,
+            elem,
+            offset: accessor.offset(),
+            stride,
+            view: view.index(),
+            len: bytes.len(),
+        }));
     }
     Ok(Some((&bytes[accessor.offset()..], stride)))
 }
@@ -222,15 +227,17 @@ fn sparse<'b>(
     accessor: &gltf::Accessor,
     semantic: Semantic,
     buffers: &'b [Vec<u8>],
-) -> Result<Vec<(usize, &'b [u8])>, String> {
+) -> Result<Vec<(usize, &'b [u8])>, AccessorError> {
     let Some(sparse) = accessor.sparse() else {
         return Ok(Vec::new());
     };
-    let name = semantic.name();
-    let err = |m: String| format!("accessor {} ({name}), sparse: {m}", accessor.index());
+    let err = |problem| error(accessor, semantic, problem);
     let n = sparse.count();
     if n > accessor.count() {
-        return Err(err(format!("{n} substitutions for {} elements", accessor.count())));
+        return Err(err(AccessorProblem::SparseCount {
+            n,
+            count: accessor.count(),
+        }));
     }
     let elem = accessor.size();
     let iv = sparse.indices();
@@ -239,21 +246,21 @@ fn sparse<'b>(
         gltf::accessor::sparse::IndexType::U16 => DataType::U16,
         gltf::accessor::sparse::IndexType::U32 => DataType::U32,
     };
-    let ibytes = view_bytes(&iv.view(), buffers).map_err(&err)?;
+    let ibytes = view_bytes(&iv.view(), buffers).map_err(|e| err(e.into()))?;
     let isize = index_type.size();
     span(n, isize, isize, iv.offset(), ibytes.len())
-        .ok_or_else(|| err("its indices run past their buffer view".into()))?;
+        .ok_or_else(|| err(AccessorProblem::SparsePast { what: "indices" }))?;
     let vv = sparse.values();
-    let vbytes = view_bytes(&vv.view(), buffers).map_err(&err)?;
+    let vbytes = view_bytes(&vv.view(), buffers).map_err(|e| err(e.into()))?;
     span(n, elem, elem, vv.offset(), vbytes.len())
-        .ok_or_else(|| err("its values run past their buffer view".into()))?;
+        .ok_or_else(|| err(AccessorProblem::SparsePast { what: "values" }))?;
     let mut out = Vec::with_capacity(n);
     let mut previous: Option<u32> = None;
     for k in 0..n {
         let at = iv.offset() + k * isize;
         let i = index_value(&ibytes[at..at + isize], index_type);
         if i as usize >= accessor.count() || previous.is_some_and(|p| i <= p) {
-            return Err(err(format!("index {i} (entry {k}) is out of range or not increasing")));
+            return Err(err(AccessorProblem::SparseIndex { index: i, entry: k }));
         }
         previous = Some(i);
         let v = vv.offset() + k * elem;
@@ -268,7 +275,7 @@ fn read_raw(
     buffers: &[Vec<u8>],
     zero_budget: u64,
     n: usize,
-) -> Result<Vec<f32>, String> {
+) -> Result<Vec<f32>, AccessorError> {
     let (t, dims) = header(accessor, semantic)?;
     debug_assert_eq!(dims, n);
     let normalized = accessor.normalized();
@@ -277,7 +284,7 @@ fn read_raw(
     let subs = sparse(accessor, semantic, buffers)?;
     let mut out = Vec::new();
     out.try_reserve_exact(count * n)
-        .map_err(|_| format!("accessor {}: cannot allocate {count} elements", accessor.index()))?;
+        .map_err(|_| error(accessor, semantic, AccessorProblem::Alloc(count)))?;
     match dense {
         Some((bytes, stride)) => {
             for e in 0..count {
@@ -300,7 +307,7 @@ pub(super) fn read_indices(
     accessor: &gltf::Accessor,
     buffers: &[Vec<u8>],
     zero_budget: u64,
-) -> Result<Vec<u32>, String> {
+) -> Result<Vec<u32>, AccessorError> {
     let semantic = Semantic::Indices;
     let (t, _) = header(accessor, semantic)?;
     let count = accessor.count();
@@ -308,7 +315,7 @@ pub(super) fn read_indices(
     let subs = sparse(accessor, semantic, buffers)?;
     let mut out = Vec::new();
     out.try_reserve_exact(count)
-        .map_err(|_| format!("accessor {}: cannot allocate {count} indices", accessor.index()))?;
+        .map_err(|_| error(accessor, semantic, AccessorProblem::Alloc(count)))?;
     match dense {
         Some((bytes, stride)) => out.extend((0..count).map(|e| index_value(&bytes[e * stride..], t))),
         None => out.resize(count, 0),

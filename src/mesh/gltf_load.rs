@@ -10,21 +10,23 @@ use gltf::mesh::Mode;
 use gltf::texture::WrappingMode;
 
 use super::gltf_access::{self, Semantic};
-use super::{decode_texture, Material, Mesh, MeshError, Texture, Wrap, MAX_TRIANGLES};
+use super::{
+    decode_texture, GltfError, Material, Mesh, MeshError, PrimitiveError, Texture, TextureError, UriError, Wrap,
+    MAX_TRIANGLES,
+};
 use crate::fsio::{self, References};
 use crate::geom::{DMat3, DMat4, DVec3, Vec2, Vec3};
 
 pub(super) fn load(path: &Path, refs: &References) -> Result<Mesh, MeshError> {
-    let parse = |message: String| MeshError::Parse {
+    let invalid = |source: GltfError| MeshError::Gltf {
         path: path.to_path_buf(),
-        format: "glTF",
-        message,
+        source,
     };
     let bytes = fsio::read_regular(path, fsio::MAX_MESH_BYTES).map_err(|source| MeshError::Io {
         path: path.to_path_buf(),
         source,
     })?;
-    let gltf = gltf::Gltf::from_slice(&bytes).map_err(|e| parse(e.to_string()))?;
+    let gltf = gltf::Gltf::from_slice(&bytes).map_err(|e| invalid(e.into()))?;
     let dir = path.parent().unwrap_or(Path::new(""));
     let doc = &gltf.document;
 
@@ -33,22 +35,24 @@ pub(super) fn load(path: &Path, refs: &References) -> Result<Mesh, MeshError> {
     let mut buffers: Vec<Vec<u8>> = Vec::new();
     for buffer in doc.buffers() {
         let data = match buffer.source() {
-            gltf::buffer::Source::Bin => gltf.blob.clone().ok_or_else(|| {
-                parse(format!(
-                    "buffer {} refers to the GLB binary chunk, which is missing",
-                    buffer.index()
-                ))
-            })?,
+            gltf::buffer::Source::Bin => gltf
+                .blob
+                .clone()
+                .ok_or_else(|| invalid(GltfError::BinMissing { buffer: buffer.index() }))?,
             gltf::buffer::Source::Uri(uri) => read_uri(path, dir, uri, refs, fsio::MAX_MESH_BYTES, &mut inputs)
-                .map_err(|m| parse(format!("buffer {}: {m}", buffer.index())))?,
+                .map_err(|source| {
+                    invalid(GltfError::Buffer {
+                        buffer: buffer.index(),
+                        source,
+                    })
+                })?,
         };
         if data.len() < buffer.length() {
-            return Err(parse(format!(
-                "buffer {} is truncated: {} bytes, but the file declares {}",
-                buffer.index(),
-                data.len(),
-                buffer.length()
-            )));
+            return Err(invalid(GltfError::Truncated {
+                buffer: buffer.index(),
+                len: data.len(),
+                declared: buffer.length(),
+            }));
         }
         buffers.push(data);
     }
@@ -71,7 +75,7 @@ pub(super) fn load(path: &Path, refs: &References) -> Result<Mesh, MeshError> {
                 let bytes = range.and_then(|r| buf.get(r)).ok_or_else(|| MeshError::Texture {
                     path: path.to_path_buf(),
                     texture: name.clone(),
-                    message: "its buffer view lies outside the buffer".into(),
+                    source: TextureError::ViewOutside,
                 })?;
                 (name, bytes.to_vec())
             }
@@ -81,21 +85,20 @@ pub(super) fn load(path: &Path, refs: &References) -> Result<Mesh, MeshError> {
                 } else {
                     uri.to_string()
                 };
-                let bytes =
-                    read_uri(path, dir, uri, refs, fsio::MAX_IMAGE_FILE_BYTES, &mut inputs).map_err(|message| {
-                        MeshError::Texture {
-                            path: path.to_path_buf(),
-                            texture: name.clone(),
-                            message,
-                        }
-                    })?;
+                let bytes = read_uri(path, dir, uri, refs, fsio::MAX_IMAGE_FILE_BYTES, &mut inputs).map_err(|e| {
+                    MeshError::Texture {
+                        path: path.to_path_buf(),
+                        texture: name.clone(),
+                        source: e.into(),
+                    }
+                })?;
                 (name, bytes)
             }
         };
-        let tex = decode_texture(&encoded, &name).map_err(|message| MeshError::Texture {
+        let tex = decode_texture(&encoded, &name).map_err(|source| MeshError::Texture {
             path: path.to_path_buf(),
             texture: name.clone(),
-            message,
+            source,
         })?;
         textures.push(tex);
         texture_of_image.insert(image.index(), textures.len() - 1);
@@ -139,7 +142,7 @@ pub(super) fn load(path: &Path, refs: &References) -> Result<Mesh, MeshError> {
     // checking that it is a forest as glTF requires (one parent per node, roots of a scene have
     // none) and counting the triangles its instances add up to: a 2.3 KB file whose 40 levels
     // of nodes each had two parents asked for 2^40 instances.
-    let instances = node_instances(doc).map_err(parse)?;
+    let instances = node_instances(doc).map_err(invalid)?;
     let mut n_triangles: u64 = 0;
     for (node, _) in &instances {
         if let Some(gmesh) = node.mesh() {
@@ -149,9 +152,7 @@ pub(super) fn load(path: &Path, refs: &References) -> Result<Mesh, MeshError> {
         }
     }
     if n_triangles > MAX_TRIANGLES as u64 {
-        return Err(parse(format!(
-            "its node instances add up to {n_triangles} triangles, more than the {MAX_TRIANGLES} a mesh may have"
-        )));
+        return Err(invalid(GltfError::TooManyTriangles { triangles: n_triangles }));
     }
     for (node, world) in instances {
         if let Some(gmesh) = node.mesh() {
@@ -168,7 +169,13 @@ pub(super) fn load(path: &Path, refs: &References) -> Result<Mesh, MeshError> {
                     uv_set,
                     uv_transform,
                 )
-                .map_err(|m| parse(format!("mesh {} primitive {}: {m}", gmesh.index(), prim.index())))?;
+                .map_err(|source| {
+                    invalid(GltfError::Primitive {
+                        mesh: gmesh.index(),
+                        primitive: prim.index(),
+                        source,
+                    })
+                })?;
             }
         }
     }
@@ -179,16 +186,16 @@ pub(super) fn load(path: &Path, refs: &References) -> Result<Mesh, MeshError> {
 /// scene, else every node without a parent) and what lies below them. Refuses a node with two
 /// parents, a scene root that is some node's child, and a node reached twice (glTF 2.0 §3.5.3:
 /// "the node hierarchy must be a set of disjoint strict trees").
-fn node_instances(doc: &gltf::Document) -> Result<Vec<(gltf::Node<'_>, DMat4)>, String> {
+fn node_instances(doc: &gltf::Document) -> Result<Vec<(gltf::Node<'_>, DMat4)>, GltfError> {
     let mut parent: Vec<Option<usize>> = vec![None; doc.nodes().len()];
     for n in doc.nodes() {
         for c in n.children() {
             if let Some(p) = parent[c.index()] {
-                return Err(format!(
-                    "node {} is a child of nodes {p} and {}; a glTF node has at most one parent",
-                    c.index(),
-                    n.index()
-                ));
+                return Err(GltfError::TwoParents {
+                    node: c.index(),
+                    first: p,
+                    second: n.index(),
+                });
             }
             parent[c.index()] = Some(n.index());
         }
@@ -198,21 +205,17 @@ fn node_instances(doc: &gltf::Document) -> Result<Vec<(gltf::Node<'_>, DMat4)>, 
         None => doc.nodes().filter(|n| parent[n.index()].is_none()).collect(),
     };
     if let Some(r) = roots.iter().find(|r| parent[r.index()].is_some()) {
-        return Err(format!(
-            "node {} is a root of the scene and a child of node {}; scene roots have no parent",
-            r.index(),
-            parent[r.index()].expect("checked")
-        ));
+        return Err(GltfError::RootIsChild {
+            node: r.index(),
+            parent: parent[r.index()].expect("checked"),
+        });
     }
     let mut seen = vec![false; doc.nodes().len()];
     let mut out = Vec::new();
     let mut stack: Vec<(gltf::Node, DMat4)> = roots.into_iter().map(|n| (n, DMat4::IDENTITY)).collect();
     while let Some((node, parent_world)) = stack.pop() {
         if std::mem::replace(&mut seen[node.index()], true) {
-            return Err(format!(
-                "node {} is reached twice (a cycle, or a root listed twice)",
-                node.index()
-            ));
+            return Err(GltfError::ReachedTwice { node: node.index() });
         }
         let local = DMat4::from_cols_array_2d(&node.transform().matrix().map(|c| c.map(f64::from)));
         let world = parent_world * local;
@@ -282,18 +285,18 @@ fn add_primitive(
     material: u32,
     uv_set: u32,
     uv_transform: Option<UvTransform>,
-) -> Result<(), String> {
+) -> Result<(), PrimitiveError> {
     let positions: Vec<[f32; 3]> = match prim.get(&gltf::Semantic::Positions) {
         Some(a) => gltf_access::read(&a, Semantic::Vec3Float("POSITION"), buffers, zero_budget)?,
-        None => return Err("has no POSITION attribute".into()),
+        None => return Err(PrimitiveError::NoPosition),
     };
-    let n = u32::try_from(positions.len()).map_err(|_| format!("{} vertices are too many", positions.len()))?;
+    let n = u32::try_from(positions.len()).map_err(|_| PrimitiveError::TooManyVertices(positions.len()))?;
     let indices: Vec<u32> = match prim.indices() {
         Some(a) => gltf_access::read_indices(&a, buffers, zero_budget)?,
         None => (0..n).collect(),
     };
-    if let Some(&i) = indices.iter().find(|&&i| i >= n) {
-        return Err(format!("index {i} is out of range for {n} vertices"));
+    if let Some(&index) = indices.iter().find(|&&i| i >= n) {
+        return Err(PrimitiveError::IndexRange { index, n });
     }
     let tris: Vec<[u32; 3]> = match prim.mode() {
         Mode::Triangles => indices.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
@@ -324,7 +327,7 @@ fn add_primitive(
     if normals.as_ref().is_some_and(|v| v.len() != positions.len())
         || uvs.as_ref().is_some_and(|v| v.len() != positions.len())
     {
-        return Err("attribute counts differ from the POSITION count".into());
+        return Err(PrimitiveError::Counts);
     }
 
     let linear = DMat3::from_mat4(world_from_object);
@@ -376,18 +379,16 @@ fn read_uri(
     refs: &References,
     max_bytes: u64,
     inputs: &mut Vec<PathBuf>,
-) -> Result<Vec<u8>, String> {
+) -> Result<Vec<u8>, UriError> {
     if let Some(rest) = uri.strip_prefix("data:") {
-        let (header, payload) = rest.split_once(',').ok_or("malformed data URI (no comma)")?;
+        let (header, payload) = rest.split_once(',').ok_or(UriError::Malformed)?;
         if !header.ends_with(";base64") {
-            return Err("data URI is not base64-encoded".into());
+            return Err(UriError::NotBase64);
         }
-        return base64_decode(payload).ok_or_else(|| "data URI holds invalid base64".into());
+        return base64_decode(payload).ok_or(UriError::BadBase64);
     }
     if uri.contains("://") {
-        return Err(format!(
-            "URI {uri} is not a relative file path (remote files are not fetched)"
-        ));
+        return Err(UriError::Remote { uri: uri.to_string() });
     }
     let decoded = percent_decode(uri);
     let rel = Path::new(&decoded);
@@ -406,13 +407,19 @@ fn read_uri(
         })
         .is_none();
     if escapes && *refs == References::MeshFolder {
-        return Err(format!(
-            "URI {uri} escapes the folder of {}; refusing to read it",
-            model.display()
-        ));
+        return Err(UriError::Escapes {
+            uri: uri.to_string(),
+            model: model.to_path_buf(),
+        });
     }
-    let full = refs.resolve(model, dir, rel).map_err(|e| format!("URI {uri}: {e}"))?;
-    let bytes = fsio::read_regular(&full, max_bytes).map_err(|e| format!("cannot read {}: {e}", full.display()))?;
+    let full = refs.resolve(model, dir, rel).map_err(|source| UriError::Reference {
+        uri: uri.to_string(),
+        source,
+    })?;
+    let bytes = fsio::read_regular(&full, max_bytes).map_err(|source| UriError::Read {
+        path: full.clone(),
+        source,
+    })?;
     inputs.push(full);
     Ok(bytes)
 }
@@ -482,12 +489,15 @@ mod tests {
         let model = Path::new("/x/m.gltf");
         let refs = References::MeshFolder;
         for bad in ["../secret.bin", "a/../../b.bin", "/etc/passwd"] {
-            let e = read_uri(model, Path::new("/x"), bad, &refs, 100, &mut Vec::new()).unwrap_err();
+            let e = read_uri(model, Path::new("/x"), bad, &refs, 100, &mut Vec::new())
+                .unwrap_err()
+                .to_string();
             assert!(e.contains("escapes"), "{bad}: {e}");
         }
         assert!(
             read_uri(model, Path::new("/x"), "http://host/b.bin", &refs, 100, &mut Vec::new())
                 .unwrap_err()
+                .to_string()
                 .contains("remote")
         );
         assert_eq!(percent_decode("a%20b.png"), "a b.png");

@@ -5,9 +5,15 @@
 //! loader flips v when it reads a file, so shading never needs to know where a mesh came from.
 //! Texel values are kept as stored in the file (no sRGB decoding), as PyTorch3D does.
 
+mod error;
 mod gltf_access;
 mod gltf_load;
 mod obj;
+
+pub use error::{
+    AccessorError, AccessorProblem, GltfError, MapKdError, MeshError, MtlError, PrimitiveError, TextureError, UriError,
+    ViewError,
+};
 
 use std::path::{Path, PathBuf};
 
@@ -18,33 +24,6 @@ use crate::geom::{Aabb, DVec3, Vec2, Vec3};
 
 /// The most triangles a mesh may have, after instancing (about 3 GB in memory as a [`Mesh`]).
 pub const MAX_TRIANGLES: usize = 1 << 25;
-
-/// What went wrong while reading or checking a mesh; every variant names the file.
-#[derive(Debug, thiserror::Error)]
-pub enum MeshError {
-    #[error("{path}: cannot read")]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-    #[error("{path}: not a valid {format} file: {message}")]
-    Parse {
-        path: PathBuf,
-        format: &'static str,
-        message: String,
-    },
-    #[error("{path}: texture {texture}: {message}")]
-    Texture {
-        path: PathBuf,
-        texture: String,
-        message: String,
-    },
-    #[error("{path}: {message}")]
-    Invalid { path: PathBuf, message: String },
-    #[error("{path}: unsupported mesh format (expected .obj, .gltf or .glb)")]
-    UnknownFormat { path: PathBuf },
-}
 
 /// How texture coordinates outside [0, 1] are mapped back (glTF sampler wrap modes; OBJ repeats).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -398,16 +377,15 @@ impl Mesh {
 /// JPEGs go through libjpeg-turbo (vendored by the `mozjpeg` crate, ISLOW DCT, fancy upsampling),
 /// which gives exactly the texels PIL (and so PyTorch3D and Blender) sees; the `image` crate's
 /// zune-jpeg differs in 12-30% of texels by up to 5/255. Everything else goes through `image`.
-pub(crate) fn decode_texture(bytes: &[u8], name: &str) -> Result<Texture, String> {
+pub(crate) fn decode_texture(bytes: &[u8], name: &str) -> Result<Texture, TextureError> {
     let (width, height, texels) = if bytes.starts_with(&[0xFF, 0xD8, 0xFF]) {
         decode_jpeg(bytes)?
     } else {
         // TGA has no signature: a format the bytes do not reveal is taken from the file's name.
         let format = image::guess_format(bytes)
             .or_else(|_| image::ImageFormat::from_path(name))
-            .map_err(|e| format!("cannot decode image: {e}"))?;
-        let img =
-            image::load_from_memory_with_format(bytes, format).map_err(|e| format!("cannot decode image: {e}"))?;
+            .map_err(TextureError::Decode)?;
+        let img = image::load_from_memory_with_format(bytes, format).map_err(TextureError::Decode)?;
         let (w, h) = (img.width(), img.height());
         let rgb8 = matches!(img.color(), image::ColorType::Rgb8 | image::ColorType::Rgba8);
         check_texture_size(w as usize, h as usize, if rgb8 { 3 } else { 12 })?;
@@ -422,7 +400,7 @@ pub(crate) fn decode_texture(bytes: &[u8], name: &str) -> Result<Texture, String
         (w, h, texels)
     };
     if width == 0 || height == 0 {
-        return Err("image is empty".into());
+        return Err(TextureError::Empty);
     }
     Ok(Texture {
         name: name.to_string(),
@@ -433,16 +411,12 @@ pub(crate) fn decode_texture(bytes: &[u8], name: &str) -> Result<Texture, String
 }
 
 /// Refuses a decoded size above [`crate::fsio::MAX_TEXTURE_BYTES`], for every format.
-fn check_texture_size(width: usize, height: usize, bytes_per_texel: usize) -> Result<(), String> {
+fn check_texture_size(width: usize, height: usize, bytes_per_texel: usize) -> Result<(), TextureError> {
     let bytes = (width as u64)
         .saturating_mul(height as u64)
         .saturating_mul(bytes_per_texel as u64);
     if bytes > crate::fsio::MAX_TEXTURE_BYTES {
-        return Err(format!(
-            "cannot decode image: {width}x{height} would take {} decoded, more than the {} limit",
-            crate::fsio::human_bytes(bytes),
-            crate::fsio::human_bytes(crate::fsio::MAX_TEXTURE_BYTES)
-        ));
+        return Err(TextureError::TooLarge { width, height, bytes });
     }
     Ok(())
 }
@@ -464,9 +438,9 @@ extern "C-unwind" fn refuse_missing_data(cinfo: &mut mozjpeg_sys::jpeg_common_st
 }
 
 /// libjpeg reports errors by unwinding out of its callback; catch that and return the message.
-fn decode_jpeg(bytes: &[u8]) -> Result<(u32, u32, Texels), String> {
-    let result = std::panic::catch_unwind(|| -> Result<(usize, usize, Vec<[u8; 3]>), String> {
-        let io = |e: std::io::Error| format!("cannot decode JPEG: {e}");
+fn decode_jpeg(bytes: &[u8]) -> Result<(u32, u32, Texels), TextureError> {
+    let result = std::panic::catch_unwind(|| -> Result<(usize, usize, Vec<[u8; 3]>), TextureError> {
+        let io = TextureError::JpegIo;
         // SAFETY: jpeg_std_error fills every field of a zeroed error manager.
         let mut err: mozjpeg_sys::jpeg_error_mgr = unsafe { std::mem::zeroed() };
         unsafe { mozjpeg_sys::jpeg_std_error(&mut err) };
@@ -492,14 +466,15 @@ fn decode_jpeg(bytes: &[u8]) -> Result<(u32, u32, Texels), String> {
                 .downcast_ref::<String>()
                 .cloned()
                 .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()));
-            return Err(format!(
-                "cannot decode JPEG: {}",
-                msg.unwrap_or_else(|| "corrupt data".into())
-            ));
+            return Err(TextureError::Jpeg(msg.unwrap_or_else(|| "corrupt data".into())));
         }
     };
     if px.len() != w * h {
-        return Err(format!("cannot decode JPEG: {} pixels for {w}x{h}", px.len()));
+        return Err(TextureError::JpegPixels {
+            got: px.len(),
+            width: w,
+            height: h,
+        });
     }
     Ok((w as u32, h as u32, Texels::U8(px)))
 }
@@ -538,7 +513,7 @@ mod tests {
         let ok = decode_texture(&bytes, "cat").unwrap();
         assert_eq!((ok.width, ok.height), (1024, 1024));
         // A JPEG header and nothing else, and one whose entropy-coded data is garbage.
-        let e = decode_texture(&bytes[..600], "cut").unwrap_err();
+        let e = decode_texture(&bytes[..600], "cut").unwrap_err().to_string();
         assert!(e.contains("JPEG"), "{e}");
         let mut garbled = bytes.clone();
         for b in &mut garbled[2000..] {
@@ -646,7 +621,7 @@ mod tests {
             }
         }
         // Bytes that are no image, under a name that says nothing: a clear error.
-        let e = decode_texture(b"not an image", "texture 3").unwrap_err();
+        let e = decode_texture(b"not an image", "texture 3").unwrap_err().to_string();
         assert!(e.contains("cannot decode image"), "{e}");
     }
 

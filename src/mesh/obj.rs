@@ -6,7 +6,9 @@ use std::collections::HashMap;
 use std::io::BufReader;
 use std::path::{Path, PathBuf};
 
-use super::{decode_texture, Material, Mesh, MeshError, Texture, Wrap, MAX_TRIANGLES};
+use super::{
+    decode_texture, MapKdError, Material, Mesh, MeshError, MtlError, Texture, TextureError, Wrap, MAX_TRIANGLES,
+};
 use crate::fsio::{self, References};
 use crate::geom::{Vec2, Vec3};
 
@@ -24,19 +26,19 @@ pub(super) fn load(path: &Path, refs: &References) -> Result<Mesh, MeshError> {
         ..Default::default()
     };
     // tobj reports a failed material library without its name: remember what was asked for.
-    let mtl_files: RefCell<Vec<(PathBuf, Option<String>)>> = RefCell::new(Vec::new());
+    let mtl_files: RefCell<Vec<(PathBuf, Option<MtlError>)>> = RefCell::new(Vec::new());
     let (models, materials) = tobj::load_obj_buf(&mut BufReader::new(bytes.as_slice()), &options, |mtl_path| {
         let (full, read) = match refs.resolve(path, &dir, mtl_path) {
             Ok(full) => {
-                let read = fsio::read_regular(&full, fsio::MAX_JSON_BYTES).map_err(|e| e.to_string());
+                let read = fsio::read_regular(&full, fsio::MAX_JSON_BYTES).map_err(MtlError::from);
                 (full, read)
             }
-            Err(e) => (dir.join(mtl_path), Err(e)),
+            Err(e) => (dir.join(mtl_path), Err(e.into())),
         };
         let (result, problem) = match read {
             Ok(bytes) => {
                 let r = tobj::load_mtl_buf(&mut bytes.as_slice());
-                let problem = r.as_ref().err().map(|e| e.to_string());
+                let problem = r.as_ref().err().map(|e| MtlError::Parse(e.clone()));
                 (r, problem)
             }
             Err(e) => (Err(tobj::LoadError::OpenFileFailed), Some(e)),
@@ -44,23 +46,24 @@ pub(super) fn load(path: &Path, refs: &References) -> Result<Mesh, MeshError> {
         mtl_files.borrow_mut().push((full, problem));
         result
     })
-    .map_err(|e| MeshError::Parse {
+    .map_err(|source| MeshError::Obj {
         path: path.to_path_buf(),
-        format: "OBJ",
-        message: e.to_string(),
+        what: "",
+        source,
     })?;
-    let mtl_files = mtl_files.into_inner();
-    if let Some((mtl, Some(problem))) = mtl_files.iter().find(|(_, p)| p.is_some()) {
-        return Err(MeshError::Parse {
+    let mut mtl_files = mtl_files.into_inner();
+    if let Some(i) = mtl_files.iter().position(|(_, p)| p.is_some()) {
+        let (mtl, problem) = mtl_files.swap_remove(i);
+        return Err(MeshError::Mtl {
             path: path.to_path_buf(),
-            format: "OBJ",
-            message: format!("its material library {} cannot be loaded: {problem}", mtl.display()),
+            mtl,
+            source: problem.expect("found above"),
         });
     }
-    let obj_materials = materials.map_err(|e| MeshError::Parse {
+    let obj_materials = materials.map_err(|source| MeshError::Obj {
         path: path.to_path_buf(),
-        format: "OBJ",
-        message: format!("materials: {e}"),
+        what: " (its materials)",
+        source,
     })?;
     // Textures are named relative to the MTL file that names them (usually beside the OBJ).
     let tex_dir = mtl_files
@@ -75,23 +78,30 @@ pub(super) fn load(path: &Path, refs: &References) -> Result<Mesh, MeshError> {
     for m in &obj_materials {
         let texture = match &m.diffuse_texture {
             Some(spec) => {
-                let file = texture_file_name(spec).map_err(|message| MeshError::Texture {
+                let file = texture_file_name(spec).map_err(|source| MeshError::Texture {
                     path: path.to_path_buf(),
                     texture: spec.clone(),
-                    message: format!("{message}, in material {}", m.name),
+                    source: TextureError::Options {
+                        material: m.name.clone(),
+                        source,
+                    },
                 })?;
                 let tex_path = tex_dir.join(&file);
                 let index = match texture_index.get(&tex_path) {
                     Some(&i) => i,
                     None => {
-                        let texture_error = |message: String| MeshError::Texture {
+                        let texture_error = |source: TextureError| MeshError::Texture {
                             path: path.to_path_buf(),
                             texture: tex_path.display().to_string(),
-                            message,
+                            source,
                         };
-                        refs.resolve(path, &tex_dir, Path::new(&file)).map_err(&texture_error)?;
-                        let bytes = fsio::read_regular(&tex_path, fsio::MAX_IMAGE_FILE_BYTES).map_err(|e| {
-                            texture_error(format!("cannot read it ({e}), named by material {}", m.name))
+                        refs.resolve(path, &tex_dir, Path::new(&file))
+                            .map_err(|e| texture_error(e.into()))?;
+                        let bytes = fsio::read_regular(&tex_path, fsio::MAX_IMAGE_FILE_BYTES).map_err(|source| {
+                            texture_error(TextureError::Read {
+                                material: m.name.clone(),
+                                source,
+                            })
                         })?;
                         let tex = decode_texture(&bytes, &tex_path.display().to_string()).map_err(texture_error)?;
                         textures.push(tex);
@@ -196,7 +206,7 @@ pub(super) fn load(path: &Path, refs: &References) -> Result<Mesh, MeshError> {
 /// the MTL specification's list): they are skipped with their arguments, and the rest of the line
 /// is the file name, spaces included (`-bm 1 my tex.png` names `my tex.png`). An unknown option
 /// is an error rather than a guess. Windows separators are accepted.
-fn texture_file_name(spec: &str) -> Result<String, String> {
+fn texture_file_name(spec: &str) -> Result<String, MapKdError> {
     /// The first whitespace-separated token of `s` and what follows it (leading space removed).
     fn token(s: &str) -> (&str, &str) {
         let end = s.find(char::is_whitespace).unwrap_or(s.len());
@@ -210,7 +220,7 @@ fn texture_file_name(spec: &str) -> Result<String, String> {
             "-blendu" | "-blendv" | "-cc" | "-clamp" | "-boost" | "-bm" | "-texres" | "-imfchan" | "-type" => (1, 1),
             "-mm" => (2, 2),
             "-o" | "-s" | "-t" => (1, 3),
-            other => return Err(format!("map_Kd option {other} is not one the MTL format defines")),
+            other => return Err(MapKdError::Unknown(other.to_string())),
         };
         for k in 0..most {
             let (arg, next) = token(after);
@@ -218,14 +228,14 @@ fn texture_file_name(spec: &str) -> Result<String, String> {
                 break;
             }
             if arg.is_empty() {
-                return Err(format!("map_Kd option {option} is missing its argument"));
+                return Err(MapKdError::MissingArgument(option.to_string()));
             }
             after = next;
         }
         rest = after;
     }
     if rest.is_empty() {
-        return Err("map_Kd names no file after its options".into());
+        return Err(MapKdError::NoFile);
     }
     Ok(rest.replace('\\', "/"))
 }

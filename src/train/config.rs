@@ -80,7 +80,7 @@ pub enum SampleSpace {
     /// that evaluation and `render` look at (they skip empty cells, so the field's value there
     /// never shows). Rays that cross no occupied cell are left out of the batches for the same
     /// reason. Over the whole chord, most of a ray's 64 stratified samples fell in cells that
-    /// are never rendered. The default since 2026-12-16 (measured on car_000 at an equal 330 s,
+    /// are never rendered. The default (measured on car_000 at an equal 330 s,
     /// with the default 32 + 16 + 16 samples: 29.7 dB against image supervision's 23.1, which
     /// it passes after a tenth of the time; BENCHMARKS.md, "Samples where the render looks").
     /// Under it a miss's second group lies in the occupied space too, whatever `miss_samples`
@@ -133,7 +133,7 @@ pub struct TrainConfig {
     pub max_seconds: Option<f64>,
     pub batch_rays: usize,
     /// Mesh supervision: fresh stratified samples per ray every step. The default 32 with
-    /// `n_shell` 16 and `n_front` 16 (since 2026-12-16; was 64 / 64 / 32): in the occupied space
+    /// `n_shell` 16 and `n_front` 16 (they were 64 / 64 / 32): in the occupied space
     /// alone 32 samples still lie about 0.01 apart, and the cheaper step passed image
     /// supervision's final PSNR in 32 s against 111 s (BENCHMARKS.md, "Samples where the
     /// render looks").

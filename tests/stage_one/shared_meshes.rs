@@ -4,11 +4,9 @@
 //! the batch query find the ray caster's hits to the bit, and the `srn_spiral` rig reproduces
 //! SSDNeRF's shipped spiral poses.
 
-mod common;
-
 use std::path::Path;
 
-use common::*;
+use crate::common::*;
 use mesh2nerf::camera::{self, Intrinsics};
 use mesh2nerf::geom::{DMat3, Vec3};
 use mesh2nerf::mesh::Mesh;

@@ -1,9 +1,9 @@
-"""Checks the relative links of BENCHMARKS.md and docs/bench/**/*.md: every target file must exist,
+"""Checks the relative links of README.md, BENCHMARKS.md and docs/**/*.md: every target file must exist,
 and every #anchor must be an `<a id>` or a heading of the target. Also checks that every
 `docs/bench/data/...` path named in backticks or in a command block exists (bar placeholders and
 files directly in docs/bench/data/, where the scripts write a new run). From the repository root:
 
-    python3 docs/bench/check_links.py
+    python3 tests/crosscheck/doc_links.py      (run by `make test`)
 """
 import glob
 import os
@@ -32,7 +32,7 @@ def anchors(path):
 
 
 def main():
-    files = ['BENCHMARKS.md'] + sorted(glob.glob('docs/bench/**/*.md', recursive=True))
+    files = ['README.md', 'BENCHMARKS.md'] + sorted(glob.glob('docs/**/*.md', recursive=True))
     bad, n = [], 0
     for f in files:
         text = open(f, encoding='utf-8').read()

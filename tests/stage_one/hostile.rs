@@ -3,14 +3,12 @@
 //! promises: one scene's failure never stops the others, nothing partial is left, and nothing of
 //! the user's is deleted.
 
-mod common;
-
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::time::{Duration, Instant};
 
-use common::*;
+use crate::common::*;
 
 /// One triangle, the issue's `tri.obj`.
 const TRI_OBJ: &str = "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n";

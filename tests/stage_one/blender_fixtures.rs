@@ -6,11 +6,9 @@
 //! the baker's unlit colour (texel × base colour, Blender's texture convention) against Blender's
 //! Diffuse Color pass.
 
-mod common;
-
 use std::path::Path;
 
-use common::*;
+use crate::common::*;
 use mesh2nerf::camera::CameraList;
 use mesh2nerf::dataset::files::{read_depth_exr, read_exr_channels};
 

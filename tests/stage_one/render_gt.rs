@@ -3,9 +3,7 @@
 //! where a sample lands in the shell, with the share of rays whose 0.005 shell every sample
 //! misses measured and bounded.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 use mesh2nerf::dataset::shard::ShardReader;
 use mesh2nerf::geom::{Aabb, Ray, Vec3};
 use mesh2nerf::render::{composite, Composite, OccupancyGrid};

@@ -2,12 +2,10 @@
 //! depth-renderer and SRN layouts, determinism across thread counts, incremental reruns,
 //! atomicity under `kill -9`, and a clear message for every kind of bad input.
 
-mod common;
-
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use common::*;
+use crate::common::*;
 use mesh2nerf::dataset::files::read_depth_exr;
 use mesh2nerf::dataset::shard::ShardReader;
 

@@ -2,9 +2,7 @@
 //! formula on Embree's hits (tests/crosscheck/phong_check.py): the same rays from the shard,
 //! shaded twice by unrelated code.
 
-mod common;
-
-use common::*;
+use crate::common::*;
 
 #[test]
 fn phong_matches_an_independent_pytorch3d_reimplementation() {

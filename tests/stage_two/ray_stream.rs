@@ -2,11 +2,9 @@
 //! across views and shards, never more than the buffer in memory, the same order for the same
 //! (seed, epoch).
 
-mod common;
-
 use std::collections::BTreeSet;
 
-use common::*;
+use crate::common::*;
 use mesh2nerf::train::stream::RayStream;
 
 #[test]

@@ -1,9 +1,7 @@
 //! PSNR and SSIM against the values scikit-image computed on the committed images in
 //! tests/fixtures/ssim (tests/crosscheck/ssim_reference.py made them), in both settings.
 
-mod common;
-
-use common::repo;
+use crate::common::repo;
 use mesh2nerf::eval::metrics::{psnr, ssim, Image, SsimSettings};
 
 fn load(name: &str) -> Image {

@@ -3,11 +3,9 @@
 //! run's own evaluation, a NaN stops the run and keeps the last good checkpoint, and resuming
 //! from it gives exactly the uninterrupted run.
 
-mod common;
-
 use std::path::{Path, PathBuf};
 
-use common::*;
+use crate::common::*;
 use mesh2nerf::field::to_vec;
 use mesh2nerf::train::checkpoint::load_checkpoint;
 
