@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use super::{config_hash, SceneError};
 use crate::dataset::store::Store;
 use crate::fsio::sha256_file;
-use crate::manifest::{lock_key, text_path, Lock, ScenePlan};
+use crate::manifest::{lock_key, text_path, ScenePlan};
 
 /// Where the lock's keys are relative to, and the data root `$DATA_ROOT/` keys name.
 pub(super) struct KeyBase<'a> {
@@ -89,37 +89,4 @@ pub(super) fn is_up_to_date(
     }
     check_lock(&rec.inputs)?;
     Ok(true)
-}
-
-/// Checks every input's hash against the pins of `manifest` in `lock`.
-pub(super) fn check_against_lock(
-    inputs: &BTreeMap<String, String>,
-    lock: &Lock,
-    lock_path: &Path,
-    manifest: &Path,
-    lock_dir: &Path,
-) -> Result<(), SceneError> {
-    let key = lock_key(manifest, lock_dir, None);
-    let pinned = lock.manifests.get(&key);
-    for (file, sha) in inputs {
-        match pinned.and_then(|m| m.get(file)) {
-            Some(e) if &e.sha256 == sha => {}
-            Some(e) => {
-                return Err(SceneError::Pin {
-                    file: file.clone(),
-                    sha256: sha.clone(),
-                    lock: lock_path.to_path_buf(),
-                    pinned: e.sha256.clone(),
-                })
-            }
-            None => {
-                return Err(SceneError::Unpinned {
-                    file: file.clone(),
-                    lock: lock_path.to_path_buf(),
-                    manifest: key,
-                })
-            }
-        }
-    }
-    Ok(())
 }

@@ -92,22 +92,8 @@ pub enum SceneError {
         #[source]
         source: std::io::Error,
     },
-    #[error(
-        "input {file} has sha256 {sha256}, but {lock} pins {pinned}; if the change is intended, run \
-         `mesh2nerf lock --update`"
-    )]
-    Pin {
-        file: String,
-        sha256: String,
-        lock: PathBuf,
-        pinned: String,
-    },
-    #[error("input {file} is not pinned in {lock} (manifest {manifest}); run `mesh2nerf lock --update`")]
-    Unpinned {
-        file: String,
-        lock: PathBuf,
-        manifest: String,
-    },
+    #[error(transparent)]
+    Pin(#[from] crate::manifest::lock::PinError),
     #[error(transparent)]
     Store(#[from] StoreError),
     #[error("{file}")]
@@ -258,9 +244,12 @@ fn bake_scene(
     // 1. Nothing of the user's is replaced, or read from inside what this scene's output replaces.
     store.check_replaceable(&scene.name)?;
     store.check_inputs_outside(&scene.name, std::slice::from_ref(&scene.mesh))?;
-    let check_lock = |inputs: &BTreeMap<String, String>| match &opts.lock {
-        Some((lock_path, lock)) => inputs::check_against_lock(inputs, lock, lock_path, &plan.manifest, &lock_dir),
-        None => Ok(()),
+    let manifest_key = crate::manifest::lock_key(&plan.manifest, &lock_dir, None);
+    let check_lock = |inputs: &BTreeMap<String, String>| -> Result<(), SceneError> {
+        match &opts.lock {
+            Some((lock_path, lock)) => Ok(lock.check_inputs(inputs, lock_path, &manifest_key)?),
+            None => Ok(()),
+        }
     };
     if !opts.force && inputs::is_up_to_date(store, scene, &base, check_lock)? {
         return Ok(SceneOutcome::UpToDate);

@@ -55,6 +55,62 @@ impl Lock {
     }
 }
 
+impl Lock {
+    /// Checks every input's sha256 (by lock key) against what this lock, at `lock_path`, pins for
+    /// the manifest whose key is `manifest`: a bake refuses an input that changed, or one the lock
+    /// does not know, naming it and how to pin it.
+    pub fn check_inputs(
+        &self,
+        inputs: &BTreeMap<String, String>,
+        lock_path: &Path,
+        manifest: &str,
+    ) -> Result<(), PinError> {
+        let pinned = self.manifests.get(manifest);
+        for (file, sha) in inputs {
+            match pinned.and_then(|m| m.get(file)) {
+                Some(e) if &e.sha256 == sha => {}
+                Some(e) => {
+                    return Err(PinError::Changed {
+                        file: file.clone(),
+                        sha256: sha.clone(),
+                        lock: lock_path.to_path_buf(),
+                        pinned: e.sha256.clone(),
+                    })
+                }
+                None => {
+                    return Err(PinError::Unpinned {
+                        file: file.clone(),
+                        lock: lock_path.to_path_buf(),
+                        manifest: manifest.to_string(),
+                    })
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// An input that the lock does not pin as it is.
+#[derive(Debug, thiserror::Error)]
+pub enum PinError {
+    #[error(
+        "input {file} has sha256 {sha256}, but {lock} pins {pinned}; if the change is intended, run \
+         `mesh2nerf lock --update`"
+    )]
+    Changed {
+        file: String,
+        sha256: String,
+        lock: PathBuf,
+        pinned: String,
+    },
+    #[error("input {file} is not pinned in {lock} (manifest {manifest}); run `mesh2nerf lock --update`")]
+    Unpinned {
+        file: String,
+        lock: PathBuf,
+        manifest: String,
+    },
+}
+
 /// The lock key of a file: `$DATA_ROOT/...` for files under the data root, else the path relative
 /// to the lock's folder (with `..` where needed, as for `../shared/meshes/...`).
 pub fn lock_key(file: &Path, lock_dir: &Path, data_root: Option<&Path>) -> String {
