@@ -92,19 +92,12 @@ fn round_trip_and_corruption_is_detected() {
     // A format-1 shard (sha256 under data_sha256) still opens and verifies, and its
     // checksum still catches a flipped byte.
     let data = &bytes[r.data_start as usize..];
-    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
-    let mut header: serde_json::Map<String, serde_json::Value> = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
-    let meta = header["__metadata__"].as_object_mut().unwrap();
-    meta.remove(CHECKSUM_KEY);
-    meta.insert("format".into(), FORMAT_V1.into());
-    meta.insert("data_sha256".into(), crate::fsio::hex(&Sha256::digest(data)).into());
-    let mut json = serde_json::to_vec(&header).unwrap();
-    while json.len() % 8 != 0 {
-        json.push(b' ');
-    }
-    let mut v1 = (json.len() as u64).to_le_bytes().to_vec();
-    v1.extend_from_slice(&json);
-    v1.extend_from_slice(data);
+    let mut v1 = edited(&bytes, |header| {
+        let meta = header["__metadata__"].as_object_mut().unwrap();
+        meta.remove(CHECKSUM_KEY);
+        meta.insert("format".into(), FORMAT_V1.into());
+        meta.insert("data_sha256".into(), crate::fsio::hex(&Sha256::digest(data)).into());
+    });
     let p1 = dir.path().join("v1.safetensors");
     std::fs::write(&p1, &v1).unwrap();
     let mut r1 = ShardReader::open(&p1).unwrap();

@@ -40,14 +40,7 @@ pub struct GeneratorStamp {
 
 impl Lock {
     pub fn load(path: &Path) -> Result<Lock, ManifestError> {
-        let text = crate::fsio::read_text(path, crate::fsio::MAX_JSON_BYTES).map_err(|source| ManifestError::Io {
-            path: path.into(),
-            source,
-        })?;
-        serde_json::from_str(&text).map_err(|source| ManifestError::Parse {
-            path: path.into(),
-            source,
-        })
+        super::load_json(path)
     }
 
     pub fn to_json(&self) -> String {

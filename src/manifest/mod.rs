@@ -345,6 +345,19 @@ pub struct CliOverrides {
     pub trust_references: bool,
 }
 
+/// Reads the JSON file `path` into a `T` (a manifest, a lock, a training manifest), naming the
+/// file in either error.
+pub(crate) fn load_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, ManifestError> {
+    let text = crate::fsio::read_text(path, crate::fsio::MAX_JSON_BYTES).map_err(|source| ManifestError::Io {
+        path: path.into(),
+        source,
+    })?;
+    serde_json::from_str(&text).map_err(|source| ManifestError::Parse {
+        path: path.into(),
+        source,
+    })
+}
+
 /// Removes `.` and resolvable `..` components without touching the file system.
 pub fn normalize_lexically(p: &Path) -> PathBuf {
     let mut out = PathBuf::new();

@@ -16,14 +16,7 @@ use crate::supervision::{AlphaMode, Schedule};
 
 impl Manifest {
     pub fn load(path: &Path) -> Result<Manifest, ManifestError> {
-        let text = crate::fsio::read_text(path, crate::fsio::MAX_JSON_BYTES).map_err(|source| ManifestError::Io {
-            path: path.into(),
-            source,
-        })?;
-        serde_json::from_str(&text).map_err(|source| ManifestError::Parse {
-            path: path.into(),
-            source,
-        })
+        super::load_json(path)
     }
 }
 

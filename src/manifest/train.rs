@@ -73,14 +73,7 @@ pub struct JobOverrides {
 
 impl TrainManifest {
     pub fn load(path: &Path) -> Result<TrainManifest, ManifestError> {
-        let text = crate::fsio::read_text(path, crate::fsio::MAX_JSON_BYTES).map_err(|source| ManifestError::Io {
-            path: path.into(),
-            source,
-        })?;
-        serde_json::from_str(&text).map_err(|source| ManifestError::Parse {
-            path: path.into(),
-            source,
-        })
+        super::load_json(path)
     }
 
     /// Every (scene, run, seed) of the manifest at `path` as a job, in manifest order. Runs that

@@ -86,6 +86,18 @@ fn assert_each_fails(m: &Path, out: &Path, good: &[&str], cases: &[(&str, Vec<&s
     assert_each_fails_with(m, out, &[], good, cases)
 }
 
+/// A bad input of each case beside the good mesh `good`, baked by one manifest (written into
+/// `d`, baking into `d/out`): asserts each case's failure with its needles (with `extra` bake
+/// arguments) and returns the manifest.
+fn bake_good_beside_bad(d: &Path, good: &Path, cases: &[(&str, &Path, Vec<&str>)], extra: &[&str]) -> PathBuf {
+    let mut scenes: Vec<(&str, &Path)> = vec![("good", good)];
+    scenes.extend(cases.iter().map(|(n, p, _)| (*n, *p)));
+    let m = write_manifest(d, "m", &scenes, "");
+    let needles: Vec<(&str, Vec<&str>)> = cases.iter().map(|(n, _, v)| (*n, v.clone())).collect();
+    assert_each_fails_with(&m, &d.join("out"), extra, &["good"], &needles);
+    m
+}
+
 /// [`assert_each_fails`] with more `bake` arguments.
 fn assert_each_fails_with(m: &Path, out: &Path, extra: &[&str], good: &[&str], cases: &[(&str, Vec<&str>)]) {
     let (code, failures, err) = bake_failures(m, out, extra);
@@ -375,11 +387,7 @@ fn hostile_gltf_files_are_each_a_clear_error_and_the_rest_bakes() {
             vec!["short_positions.gltf", "POSITION", "UNSIGNED_SHORT (5123)"],
         ),
     ];
-    let mut scenes: Vec<(&str, &Path)> = vec![("good", good.as_path())];
-    scenes.extend(cases.iter().map(|(n, p, _)| (*n, *p)));
-    let m = write_manifest(d, "m", &scenes, "");
-    let cases: Vec<(&str, Vec<&str>)> = cases.into_iter().map(|(n, _, v)| (n, v)).collect();
-    assert_each_fails(&m, &d.join("out"), &["good"], &cases);
+    bake_good_beside_bad(d, &good, &cases, &[]);
     // The good triangle has its UVs: they were read, not silently dropped.
     let rec: serde_json::Value =
         serde_json::from_slice(&std::fs::read(d.join("out/good/scene.json")).unwrap()).unwrap();
@@ -425,13 +433,9 @@ fn fifos_and_devices_are_refused_at_once_wherever_an_input_is_read() {
         ),
         ("fifo_mesh", &fifo_mesh, vec!["fifo_mesh.obj", "FIFO"]),
     ];
-    let mut scenes: Vec<(&str, &Path)> = vec![("good", good.as_path())];
-    scenes.extend(cases.iter().map(|(n, p, _)| (*n, *p)));
-    let m = write_manifest(d, "m", &scenes, "");
-    let out = d.join("out");
-    let cases: Vec<(&str, Vec<&str>)> = cases.into_iter().map(|(n, _, v)| (n, v)).collect();
     // Trusted references, so that a link to /dev/zero gets as far as the read.
-    assert_each_fails_with(&m, &out, &["--trust-references"], &["good"], &cases);
+    let m = bake_good_beside_bad(d, &good, &cases, &["--trust-references"]);
+    let out = d.join("out");
 
     // A shard replaced by a FIFO: inspect and training refuse it instead of waiting forever.
     let shard = out.join("good/shards/shard_0000.safetensors");
@@ -798,11 +802,7 @@ fn references_outside_the_mesh_folder_are_refused_unless_trusted() {
         ("up_mtl", &up_mtl, vec!["up_mtl.obj", "../secret/lib.mtl", "outside"]),
         ("abs_tex", &abs_tex, vec!["abs_tex.obj", "tex.png", "outside"]),
     ];
-    let mut scenes: Vec<(&str, &Path)> = vec![("good", good.as_path())];
-    scenes.extend(cases.iter().map(|(n, p, _)| (*n, *p)));
-    let m = write_manifest(d, "m", &scenes, "");
-    let names: Vec<(&str, Vec<&str>)> = cases.iter().map(|(n, _, v)| (*n, v.clone())).collect();
-    assert_each_fails(&m, &d.join("out"), &["good"], &names);
+    let m = bake_good_beside_bad(d, &good, &cases, &[]);
     // Trusted data: the same scenes bake (the buffer link still fails, as /etc/passwd is no
     // glTF buffer of 36 bytes that holds a mesh; it is read, not refused).
     let o = run(&[
