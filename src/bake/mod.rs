@@ -9,6 +9,7 @@
 //! stored scene is up to date.
 
 mod inputs;
+pub mod surface;
 mod trace;
 mod write;
 
@@ -32,7 +33,7 @@ use crate::shade::SurfaceShader;
 
 /// Bumped whenever the baker's output changes for the same inputs and configuration, so old
 /// scenes are rebaked instead of skipped.
-pub const BAKE_VERSION: u32 = 2;
+pub const BAKE_VERSION: u32 = 3;
 
 /// Progress reports; the CLI draws them, libraries never print.
 pub trait Progress: Sync {
@@ -316,6 +317,23 @@ fn bake_scene(
         .cloned()
         .unwrap_or_default();
     let w = write::write_scene(&ctx, scene, &mesh_sha, &stage, progress)?;
+    // The surface samples, for supervision between the rays.
+    let t_surface = Instant::now();
+    let surface_record = if config.surface_samples > 0 {
+        let samples = surface::draw(
+            &mesh,
+            &ctx.shader,
+            config.surface_samples,
+            config.sample_seed,
+            ctx.scene_key,
+        );
+        let (bytes, record) = samples.encode();
+        stage.put(&record.file, &bytes)?;
+        Some(record)
+    } else {
+        None
+    };
+    let surface_s = t_surface.elapsed().as_secs_f64();
     let shard_bytes: u64 = w.shards.iter().map(|s| s.bytes).sum();
     // Every file but scene.json itself, which lists them (and is not in the total either).
     let files = stage.files();
@@ -340,12 +358,14 @@ fn bake_scene(
         },
         counts: w.counts,
         shards: w.shards,
+        surface: surface_record,
         files,
         timings: Timings {
             load_s,
             bvh_s,
             trace_s: w.trace_s,
             write_s: w.write_s,
+            surface_s,
             total_s: 0.0,
             rays_per_s: 0.0,
         },

@@ -303,6 +303,10 @@ pub struct EvalArgs {
     /// Evaluate every view of the folder instead of the run's held-out views.
     #[arg(long)]
     pub all_views: bool,
+    /// The folder is another bake of the trained object, with other cameras (a test rig): it is
+    /// accepted when its inputs, normalisation and bound are the run's; implies --all-views.
+    #[arg(long)]
+    pub other_rig: bool,
     /// Samples per ray inside the cube (default: the run's `eval_samples`).
     #[arg(long)]
     pub samples: Option<usize>,
@@ -317,8 +321,12 @@ pub fn cmd_eval(a: EvalArgs) -> Result<()> {
     }
     let ck = load_checkpoint(&a.checkpoint, &a.device.choice().inference())?;
     let scene = Scene::open(&a.scene)?;
-    ck.check_scene(&scene)?;
-    let views: Vec<usize> = if a.all_views {
+    if a.other_rig {
+        ck.check_object(&scene)?;
+    } else {
+        ck.check_scene(&scene)?;
+    }
+    let views: Vec<usize> = if a.all_views || a.other_rig {
         (0..scene.n_views()).collect()
     } else {
         ck.state.test_views.clone()

@@ -6,6 +6,8 @@
 //!   ray rows;
 //! - [`files`]: the per-view files a Blender depth renderer writes (colour PNG, depth EXR,
 //!   camera files) and the SRN layout;
+//! - [`surface`]: the surface samples (`surface.safetensors`), points on the mesh with their
+//!   normals and albedo, for supervision away from the rays;
 //! - [`store`]: where a scene's files go (a `Store` stages a scene, takes its files and commits
 //!   them whole), with the local folder's atomic publish, per-scene locks and temporaries.
 
@@ -13,6 +15,7 @@ pub mod files;
 pub mod record;
 pub mod shard;
 pub mod store;
+pub mod surface;
 
 use std::path::PathBuf;
 

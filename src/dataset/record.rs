@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use super::shard;
+use super::surface::{SurfaceRecord, SurfaceSamples};
 use super::DatasetError;
 use crate::camera::{CameraList, Intrinsics};
 use crate::geom::Pose;
@@ -34,6 +35,10 @@ pub struct SceneRecord {
     pub counts: Counts,
     pub bytes: Bytes,
     pub shards: Vec<ShardRecord>,
+    /// The surface samples' file (absent in scenes baked before they were, or with
+    /// `samples.surface` 0).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub surface: Option<SurfaceRecord>,
     /// Every file of the scene folder but scene.json, with its size in bytes (the incremental
     /// shortcut checks them; absent in records written before it was kept).
     #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
@@ -102,11 +107,31 @@ pub struct Timings {
     pub bvh_s: f64,
     pub trace_s: f64,
     pub write_s: f64,
+    /// Drawing and writing the surface samples (absent in older records).
+    #[serde(default)]
+    pub surface_s: f64,
     pub total_s: f64,
     pub rays_per_s: f64,
 }
 
 impl SceneRecord {
+    /// What identifies the object a scene shows, whatever its cameras: the sha256 of its input
+    /// files (sorted, so paths do not matter), its normalisation and its bound, hashed. Two
+    /// scenes baked from one mesh with different rigs have the same key, so a model trained on
+    /// one can be evaluated on the other's views.
+    pub fn object_key(&self) -> String {
+        use sha2::Digest;
+        let mut inputs: Vec<&String> = self.inputs.values().collect();
+        inputs.sort();
+        let key = serde_json::json!({
+            "inputs": inputs,
+            "normalisation": self.normalisation,
+            "bound": self.config.bound,
+            "normalise": self.config.normalisation,
+        });
+        crate::fsio::hex(&sha2::Sha256::digest(key.to_string().as_bytes()))
+    }
+
     /// The record of the scene folder `dir`.
     pub fn read(dir: &Path) -> Result<SceneRecord, DatasetError> {
         let path = dir.join("scene.json");
@@ -240,11 +265,24 @@ impl Scene {
     /// Checks every shard against what the record says of it (header hash, data checksum, rows,
     /// the ray tensors' layout), once before a consumer trusts its rows: they are read chunk by
     /// chunk, and a flipped bit inside a chunk would otherwise go unnoticed.
+    /// The surface samples are checked too.
     pub fn verify_shards(&self) -> Result<(), DatasetError> {
         for s in &self.record.shards {
             shard::verify_file(&self.shard_path(s)?, &s.expected(self.record.counts.max_hits))?;
         }
+        self.surface_samples()?;
         Ok(())
+    }
+
+    /// The scene's surface samples, checked against the record; `None` where it has none.
+    pub fn surface_samples(&self) -> Result<Option<SurfaceSamples>, DatasetError> {
+        match &self.record.surface {
+            Some(r) => Ok(Some(SurfaceSamples::read(
+                &SceneRecord::file_in(&self.dir, &r.file)?,
+                r,
+            )?)),
+            None => Ok(None),
+        }
     }
 
     /// (train, test) views ([`split_views`]).

@@ -236,6 +236,10 @@ pub struct SamplesSpec {
     pub alpha: Option<AlphaMode>,
     /// Also write the sample positions (`sample_t`), for consumers outside the project.
     pub store_sample_t: Option<bool>,
+    /// Points drawn on the mesh's surface by area, written to `surface.safetensors` with their
+    /// normal and albedo: what a trainer supervises density and colour with away from the
+    /// training rays (0: none).
+    pub surface: Option<usize>,
 }
 
 #[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
@@ -265,6 +269,7 @@ impl SceneOverrides {
                 seed: b.seed.or(a.seed),
                 alpha: b.alpha.or(a.alpha),
                 store_sample_t: b.store_sample_t.or(a.store_sample_t),
+                surface: b.surface.or(a.surface),
             }),
             (a, b) => b.clone().or(a.clone()),
         };
@@ -304,6 +309,9 @@ pub struct SceneConfig {
     pub schedule: Schedule,
     pub sample_seed: u64,
     pub store_sample_t: bool,
+    /// Surface samples in `surface.safetensors` (0 in records written before they were baked).
+    #[serde(default)]
+    pub surface_samples: usize,
     pub max_hits: u32,
     pub bound: f32,
     pub layouts: Vec<Layout>,

@@ -63,6 +63,12 @@ impl At<'_> {
     }
 }
 
+/// Surface samples a scene gets by default: 2^16 points, 2.4 MB (about 4% of a default scene's
+/// shards), which cover a car's surface with points about 0.01 apart.
+pub const DEFAULT_SURFACE_SAMPLES: usize = 1 << 16;
+/// The most surface samples a scene may ask for (2^24 points, 600 MB).
+pub const MAX_SURFACE_SAMPLES: usize = 1 << 24;
+
 /// The built-in defaults: ABO-style sphere of 50 views at radius 2.7, 128², Phong with the ABO
 /// light, 32 stratified + 32 shell samples, thickness 0.005, depth-renderer layout.
 pub fn builtin_defaults() -> SceneOverrides {
@@ -97,6 +103,7 @@ pub fn builtin_defaults() -> SceneOverrides {
             seed: Some(0),
             alpha: Some(AlphaMode::FirstHit),
             store_sample_t: Some(false),
+            surface: Some(DEFAULT_SURFACE_SAMPLES),
         }),
         max_hits: Some(4),
         bound: Some(1.0),
@@ -221,6 +228,14 @@ pub fn resolve_config(
             format!("{c} does not fit the shard's {color_dtype:?} colours (largest {largest})"),
         ));
     }
+    let surface_samples = s.surface.expect("default");
+    if surface_samples > MAX_SURFACE_SAMPLES {
+        return Err(invalid(
+            manifest,
+            f("samples.surface"),
+            format!("{surface_samples} is more than the {MAX_SURFACE_SAMPLES} allowed"),
+        ));
+    }
     let shard_max_rays = full.shard_max_rays.expect("default");
     if shard_max_rays == 0 {
         return Err(invalid(manifest, f("shard_max_rays"), "must be positive"));
@@ -245,6 +260,7 @@ pub fn resolve_config(
         schedule,
         sample_seed: s.seed.expect("default"),
         store_sample_t: s.store_sample_t.expect("default"),
+        surface_samples,
         max_hits,
         bound,
         layouts,

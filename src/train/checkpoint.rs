@@ -41,6 +41,10 @@ pub struct CheckpointState {
     pub history: Vec<HistoryPoint>,
     pub occupancy_resolution: usize,
     pub occupancy_bound: f32,
+    /// The trained scene's [`crate::dataset::SceneRecord::object_key`] (absent in checkpoints
+    /// written before it was kept): `eval` accepts another scene of the same object.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub object: Option<String>,
 }
 
 /// Where the checkpoints of a run live.
@@ -77,6 +81,25 @@ impl Checkpoint {
             &self.dir,
             format!(
                 "the checkpoint is of scene {}, and {} holds scene {}",
+                self.state.scene,
+                scene.dir.display(),
+                scene.record.scene
+            ),
+        ))
+    }
+
+    /// Refuses a scene of another object than the one this checkpoint was trained on (the same
+    /// scene, or another bake of the same mesh with other cameras, is accepted): evaluating on
+    /// another object's images would mean nothing.
+    pub fn check_object(&self, scene: &Scene) -> Result<(), TrainError> {
+        if self.state.scene == scene.record.scene || self.state.object.as_deref() == Some(&scene.record.object_key()) {
+            return Ok(());
+        }
+        Err(input(
+            &self.dir,
+            format!(
+                "the checkpoint is of scene {}, and {} holds scene {} of another object (other inputs, \
+                 normalisation or bound)",
                 self.state.scene,
                 scene.dir.display(),
                 scene.record.scene
@@ -128,8 +151,10 @@ pub fn load_checkpoint(path: &Path, device: &Device) -> Result<Checkpoint, Train
 /// The options a checkpoint's configuration may lack because it was written before they
 /// existed, with the value that such a run trained with (the paper's form of the losses). Missing
 /// fields otherwise take today's defaults, which would switch an old run's losses on resume.
-fn options_added_later() -> [(&'static str, serde_json::Value); 4] {
+fn options_added_later() -> [(&'static str, serde_json::Value); 6] {
     [
+        ("surface_points", serde_json::json!(0)),
+        ("surface_grid", serde_json::json!(false)),
         ("n_front", serde_json::json!(0)),
         ("integral_quadrature", serde_json::json!(false)),
         ("integral_opacity", serde_json::json!(false)),
@@ -231,6 +256,7 @@ mod tests {
             history: Vec::new(),
             occupancy_resolution: 8,
             occupancy_bound: 1.0,
+            object: None,
         };
         let mut v = serde_json::to_value(&state).unwrap();
         // Today's checkpoints keep what they record.

@@ -168,6 +168,21 @@ pub struct TrainConfig {
     /// of L_integral. The paper composites without background, so a miss ray's colour 0 is
     /// also met by an opaque black ray.
     pub integral_opacity: bool,
+    /// Mesh supervision: points per step drawn from the scene's surface samples
+    /// ([`crate::dataset::surface`]) and offset along their face normal by s, uniform in
+    /// (−`surface_band`, `surface_band`) half the time and in the shell (|s| < h) the other half:
+    /// α = 1 inside the shell, 0 outside, and inside it the shaded colour seen from a training
+    /// camera. They supervise the field between the training rays, where the per-ray losses say
+    /// nothing (with sparse rays the field was a cloud of points along them); 0 turns them off.
+    /// Their losses are summed over the points and divided by `batch_rays`, as a ray's samples are.
+    pub surface_points: usize,
+    /// Mesh supervision: the half-width of the band around the surface in which surface points are
+    /// offset (cube units).
+    pub surface_band: f32,
+    /// Mesh supervision: the occupancy grid also marks the cells of the surface samples, not only
+    /// those of the training rays' hits (with sparse rays some surface cells hold no hit, and
+    /// evaluation, which samples only marked cells, renders holes there).
+    pub surface_grid: bool,
     /// Image supervision: samples per ray, placed in occupied space.
     pub image_samples: usize,
     /// Image supervision: weight of the depth loss (0 = colour only; REFERENCE §7, Table 5).
@@ -216,6 +231,9 @@ impl Default for TrainConfig {
             max_log_density: None,
             integral_quadrature: true,
             integral_opacity: true,
+            surface_points: 8192,
+            surface_band: 0.02,
+            surface_grid: true,
             image_samples: 128,
             depth_weight: 0.0,
             weights: LossWeights::single_scene(),
@@ -310,6 +328,7 @@ impl TrainConfig {
             ("image_samples", self.image_samples as u64, MAX_SAMPLES_PER_RAY as u64),
             ("eval_samples", self.eval_samples as u64, MAX_EVAL_SAMPLES as u64),
             ("batch_rays", self.batch_rays as u64, MAX_BATCH_RAYS as u64),
+            ("surface_points", self.surface_points as u64, MAX_BATCH_RAYS as u64),
             (
                 "occupancy.resolution",
                 self.occupancy.resolution as u64,
@@ -320,6 +339,13 @@ impl TrainConfig {
             if value > most {
                 return Err(ConfigError::TooLarge { name, value, most });
             }
+        }
+        if !(self.surface_band > 0.0 && self.surface_band < 1.0) {
+            return Err(ConfigError::Range {
+                name: "surface_band",
+                value: self.surface_band as f64,
+                rule: "must lie in (0, 1)",
+            });
         }
         if !(self.front_width > 0.0 && self.front_width < 2.0) {
             return Err(ConfigError::Range {

@@ -43,6 +43,7 @@ use crate::train::samples::{crosses_occupied, image_inputs, mesh_inputs, FrontBa
 use crate::train::schedule::OneCycle;
 use crate::train::sizing::{mesh_occupancy, model_config};
 use crate::train::stream::{RayBatch, RayStream, StreamError};
+use crate::train::surface::SurfacePool;
 
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
@@ -125,6 +126,10 @@ pub struct StepLoss {
     pub color: f32,
     /// Mesh: L_integral; image: the depth term.
     pub integral: f32,
+    /// Mesh: the surface points' part of the total (weighted; 0 without them or in records
+    /// written before they existed).
+    #[serde(default)]
+    pub surface: f32,
     pub lr: f64,
 }
 
@@ -196,6 +201,8 @@ pub struct SceneTrainer {
     /// itself is restored, and the EMA refills within a few updates.
     learned_density: Vec<f32>,
     step_length: f32,
+    /// Mesh supervision with `surface_points`: the scene's surface samples.
+    surface: Option<SurfacePool>,
     max_hits: usize,
     rx: Option<mpsc::Receiver<Result<RayBatch, StreamError>>>,
     reader: Option<std::thread::JoinHandle<()>>,
@@ -251,6 +258,14 @@ impl SceneTrainer {
             (ExistingRun::Refuse, _) | (_, None) => None,
         };
         std::fs::create_dir_all(out).map_err(io(out))?;
+        // The surface samples, where mesh supervision uses them (checked above with the shards).
+        let wants_surface =
+            |c: &TrainConfig| c.supervision == Supervision::Mesh && (c.surface_points > 0 || c.surface_grid);
+        let surface_samples = if wants_surface(config) || resumed.is_some() {
+            scene.surface_samples()?
+        } else {
+            None
+        };
         let (config, model, optim, state, occupancy) = match resumed {
             Some(dir) => {
                 let ck = load_checkpoint(&dir, &device)?;
@@ -286,7 +301,12 @@ impl SceneTrainer {
                     ));
                 }
                 let thickness = config.thickness.unwrap_or(scene.record.config.schedule.thickness);
-                let (mesh_grid, surface) = mesh_occupancy(&scene, &train_views, 128, 0.5 * thickness)?;
+                let (mut mesh_grid, surface) = mesh_occupancy(&scene, &train_views, 128, 0.5 * thickness)?;
+                if config.supervision == Supervision::Mesh && config.surface_grid {
+                    for p in &need_surface(&surface_samples, &scene)?.point {
+                        mesh_grid.mark(crate::geom::Vec3::from_array(*p), 0.5 * thickness);
+                    }
+                }
                 let model_config = model_config(config, &scene, &surface);
                 let occupancy = match config.supervision {
                     Supervision::Mesh => mesh_grid,
@@ -312,11 +332,26 @@ impl SceneTrainer {
                     history: Vec::new(),
                     occupancy_resolution: occupancy.resolution,
                     occupancy_bound: occupancy.bound,
+                    object: Some(scene.record.object_key()),
                 };
                 (config.clone(), model, adam(config), state, occupancy)
             }
         };
         let thickness = config.thickness.unwrap_or(scene.record.config.schedule.thickness);
+        let surface = if config.supervision == Supervision::Mesh && config.surface_points > 0 {
+            let samples = need_surface(&surface_samples, &scene)?.clone();
+            Some(SurfacePool {
+                samples,
+                shading: scene.record.config.shading.clone(),
+                eyes: state
+                    .train_views
+                    .iter()
+                    .map(|&v| scene.poses[v].eye().as_vec3())
+                    .collect(),
+            })
+        } else {
+            None
+        };
         let sched = Schedule {
             n_strat: config.n_strat,
             n_shell: config.n_shell,
@@ -379,6 +414,7 @@ impl SceneTrainer {
             scene_key: name_hash(&scene.record.scene),
             learned_density: vec![0.0f32; occupancy.cells().len()],
             step_length: 2.0 * 3f32.sqrt() * scene.bound / config.image_samples as f32,
+            surface,
             scene,
             out: out.to_path_buf(),
             options,
@@ -459,9 +495,27 @@ impl SceneTrainer {
                 &self.cube,
             ),
         };
+        // The surface points, with the inference step over the cube's side as their interval.
+        let surface = self.surface.as_ref().map(|pool| {
+            let points = pool.draw(
+                config.surface_points,
+                self.sched.half_thickness(),
+                config.surface_band,
+                seed,
+                self.scene_key,
+            );
+            (points, 2.0 * self.scene.bound / config.eval_samples as f32)
+        });
         // 2. The loss and its terms.
         let poisoned = self.options.inject_nan_at_step == Some(step);
-        let (mut total, terms) = step_loss(self.model(), inputs, config, self.scene.background, &self.device);
+        let (mut total, terms) = step_loss(
+            self.model(),
+            inputs,
+            surface,
+            config,
+            self.scene.background,
+            &self.device,
+        );
         if poisoned {
             total = total * f32::NAN;
         }
@@ -478,6 +532,7 @@ impl SceneTrainer {
             alpha: t[1],
             color: t[2],
             integral: t[3],
+            surface: t[4],
             lr,
         };
         // 3. The guard: a non-finite loss, or one far above where the run started.
@@ -646,6 +701,21 @@ pub fn fit(
         trainer.step(progress)?;
     }
     trainer.finish(progress)
+}
+
+/// The scene's surface samples, or an error that says how to get them.
+fn need_surface<'a>(
+    samples: &'a Option<crate::dataset::surface::SurfaceSamples>,
+    scene: &Scene,
+) -> Result<&'a crate::dataset::surface::SurfaceSamples, TrainError> {
+    samples.as_ref().ok_or_else(|| {
+        input(
+            &scene.dir.join("scene.json"),
+            "the scene has no surface samples (it was baked before they were, or with samples.surface 0), \
+             which surface_points and surface_grid use: rebake it, or train with surface_points 0 and \
+             surface_grid false",
+        )
+    })
 }
 
 fn finite_params(model: &Ngp) -> bool {

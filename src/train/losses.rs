@@ -15,6 +15,7 @@ use crate::render::composite;
 use crate::render::tensor::weights;
 use crate::train::config::{Supervision, TrainConfig};
 use crate::train::samples::StepInputs;
+use crate::train::surface::SurfaceInputs;
 
 #[derive(Clone, Copy, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -121,10 +122,36 @@ pub fn mesh_loss(
     (total, terms)
 }
 
-/// The loss of one step and its terms (a [4] tensor of the scalars, read once).
+/// The surface points' losses ([`crate::train::surface`]) with the rays' weights and
+/// reduction: Σ_p w_alpha (α̂_p − α_p)² + w_color m_p ‖ĉ_p − c_p‖², divided by the step's ray
+/// count `b`, with α̂ = 1 − exp(−σ δ) at the interval `delta`.
+pub(crate) fn surface_loss(
+    model: &impl Field,
+    inp: SurfaceInputs,
+    delta: f32,
+    w: LossWeights,
+    b: usize,
+    device: &Device,
+) -> Tensor<1> {
+    let p = inp.points.len();
+    let out = model.forward(
+        points_tensor(&inp.points, device),
+        tensor2(inp.sh, [p, SH_COEFFS], device),
+    );
+    let alpha = -(out.sigma * (-delta)).exp() + 1.0;
+    let inv_b = 1.0 / b as f32;
+    let l_alpha = (alpha - tensor2(inp.gt_alpha, [p, 1], device)).powi_scalar(2).sum() * inv_b;
+    let diff = out.rgb - tensor2(inp.gt_rgb, [p, 3], device);
+    let l_color = (diff.powi_scalar(2) * tensor2(inp.color_mask, [p, 1], device)).sum() * inv_b;
+    l_alpha * w.w_alpha + l_color * w.w_color
+}
+
+/// The loss of one step and its terms (a [5] tensor of the scalars, read once: total, the three
+/// terms of the rays, the surface points' part of the total).
 pub(crate) fn step_loss(
     model: &impl Field,
     inp: StepInputs,
+    surface: Option<(SurfaceInputs, f32)>,
     config: &TrainConfig,
     background: [f32; 3],
     device: &Device,
@@ -159,7 +186,16 @@ pub(crate) fn step_loss(
                 ray_rgb = Tensor::cat(vec![ray_rgb, -t_after + 1.0], 1);
                 gt_ray = Tensor::cat(vec![gt_ray, tensor2(inp.gt_opacity, [b, 1], device)], 1);
             }
-            mesh_loss(alpha, rgb, ray_rgb, gt_alpha, gt_rgb, gt_ray, config.weights)
+            let (total, terms) = mesh_loss(alpha, rgb, ray_rgb, gt_alpha, gt_rgb, gt_ray, config.weights);
+            match surface {
+                Some((points, delta)) if !points.points.is_empty() => {
+                    let l_surface = surface_loss(model, points, delta, config.weights, b, device);
+                    let total = total + l_surface.clone();
+                    let terms = Tensor::cat(vec![total.clone(), terms.narrow(0, 1, 3), l_surface], 0);
+                    (total, terms)
+                }
+                _ => (total, Tensor::cat(vec![terms, Tensor::<1>::zeros([1], device)], 0)),
+            }
         }
         Supervision::Image => {
             let bg = Tensor::<2>::from_data(TensorData::new(background.to_vec(), [1, 3]), device);
@@ -176,7 +212,7 @@ pub(crate) fn step_loss(
                 total = total + l_depth.clone() * config.depth_weight;
             }
             let zero = Tensor::<1>::zeros([1], device);
-            let terms = Tensor::cat(vec![total.clone(), zero, l_color, l_depth], 0);
+            let terms = Tensor::cat(vec![total.clone(), zero.clone(), l_color, l_depth, zero], 0);
             (total, terms)
         }
     }

@@ -1,0 +1,230 @@
+"""Where each supervision fails (issue 28): mesh and image supervision at equal training time
+over training views, image sizes and test rigs, on real meshes, several seeds.
+
+From one base cell (64x64, 48 views on a sphere at the mesh's radius r), one axis varies at a
+time: views (12, 24, 48, 100) at 64x64 and image sizes (32, 64, 128) at 48 views. Every run is
+evaluated on its own held-out views and, with `mesh2nerf eval --other-rig`, on three test rigs
+of 8 views that it never saw: closer (0.75 r), the issue's (0.89 r, 2.4 for r = 2.7) and farther
+(1.3 r). The rig chart is the base cell's runs on all four.
+
+Runs: `mesh` (today's default mesh supervision), `image` (image supervision) and, with
+`--rays-only`, `mesh-rays` (mesh supervision with the per-ray losses only: surface_points 0,
+surface_grid false, the sampling before issue 28, and the paper's in where it draws).
+
+Writes DATA (one row per run and test rig), DATA's `_figure_*.json` and the charts
+CHART-views / CHART-sizes / CHART-rigs (.png, .svg) with `mesh2nerf chart`. Finished runs are
+kept under WORK and skipped when the sweep runs again (it can be stopped and resumed).
+Standard library only.
+
+    python3 benches/sparse_rays.py --bin target/release/mesh2nerf --seconds 60 \
+        --mesh sedan=../shared/meshes/kenney-car-kit/obj/sedan.obj:abo:2.7 ...
+"""
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+
+ap = argparse.ArgumentParser()
+ap.add_argument("--bin", required=True)
+ap.add_argument("--mesh", action="append", required=True, help="NAME=PATH:LIGHT:RADIUS (light abo|polyhaven)")
+ap.add_argument("--seconds", type=float, default=60.0, help="training time of every run")
+ap.add_argument("--seeds", default="0,1")
+ap.add_argument("--views", default="12,24,48,100")
+ap.add_argument("--sizes", default="32,64,128")
+ap.add_argument("--rays-only", action="store_true", help="also train mesh supervision without the surface points")
+ap.add_argument("--rays-only-seeds", default="0", help="seeds of the mesh-rays runs")
+ap.add_argument("--work", default="runs/sparse-rays")
+ap.add_argument("--data", default="docs/bench/data/sparse_rays.json")
+ap.add_argument("--chart", default="docs/sparse-rays")
+ap.add_argument("--charts-only", action="store_true", help="redraw from DATA without training")
+a = ap.parse_args()
+
+BASE_SIZE, BASE_VIEWS = 64, 48
+RIGS = {"closer": 0.75, "issue": 2.4 / 2.7, "farther": 1.3}
+RUNS = {
+    "mesh": {"supervision": "mesh"},
+    "image": {"supervision": "image"},
+    "mesh-rays": {"supervision": "mesh", "surface_points": 0, "surface_grid": False},
+}
+
+
+def meshes():
+    out = []
+    for spec in a.mesh:
+        name, rest = spec.split("=", 1)
+        path, light, radius = rest.rsplit(":", 2)
+        out.append((name, os.path.abspath(path), light, float(radius)))
+    return out
+
+
+def bake(name, mesh, light, size, views, radius, folder):
+    """Bakes one scene (white background, Phong with the mesh's light) unless it is there."""
+    scene = os.path.join(a.work, "bake", folder, name)
+    if os.path.exists(os.path.join(scene, "scene.json")):
+        return scene
+    manifest = {
+        "name": folder,
+        "out": ".",
+        "defaults": {
+            "shading": {"model": "phong", "preset": light},
+            "background": [1, 1, 1],
+            "intrinsics": {"width": size, "height": size, "fov_deg": 60},
+            "cameras": {"rig": "sphere", "n_views": views, "radius": radius},
+        },
+        "scenes": [{"name": name, "mesh": mesh}],
+    }
+    d = os.path.join(a.work, "bake", folder)
+    os.makedirs(d, exist_ok=True)
+    path = os.path.join(d, f"{name}.manifest.json")
+    with open(path, "w") as f:
+        json.dump(manifest, f, indent=1)
+    subprocess.run([a.bin, "bake", "--manifest", path, "--quiet"], check=True)
+    return scene
+
+
+def evaluate(run_dir, scene, other_rig):
+    cmd = [a.bin, "eval", "--checkpoint", run_dir, "--scene", scene] + (["--other-rig"] if other_rig else [])
+    return json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
+
+
+def train(name, scene, run, seed, cell, rigs):
+    """One run and its evaluations, cached in its folder's result.json."""
+    run_dir = os.path.join(a.work, "runs", cell, name, f"{run}_seed{seed}")
+    result = os.path.join(run_dir, "result.json")
+    if os.path.exists(result):
+        with open(result) as f:
+            return json.load(f)
+    config = dict(RUNS[run], seed=seed, steps=10**7, eval_views=None)
+    os.makedirs(run_dir, exist_ok=True)
+    cfg = os.path.join(run_dir, "config.json")
+    with open(cfg, "w") as f:
+        json.dump(config, f)
+    t = time.time()
+    subprocess.run([a.bin, "train-scene", "--scene", scene, "--config", cfg, "--seconds", str(a.seconds),
+                    "--out", run_dir, "--force", "--quiet"], check=True)
+    wall = time.time() - t
+    with open(os.path.join(run_dir, "report.json")) as f:
+        report = json.load(f)
+    rows = []
+    own = report["eval"]
+    for rig, rig_scene in [("own", None)] + list(rigs.items()):
+        e = own if rig_scene is None else evaluate(run_dir, rig_scene, True)
+        rows.append({
+            "mesh": name, "cell": cell, "run": run, "seed": seed, "rig": rig,
+            "psnr": e["psnr"], "ssim": e["ssim"], "iou": e["geometry"]["silhouette_iou"],
+            "steps": report["steps"], "train_seconds": report["train_seconds"], "wall_seconds": wall,
+            "model_bytes": report["model_bytes"],
+        })
+    # Only the scalars are kept: the checkpoints are large and rebuilt by rerunning.
+    with open(result, "w") as f:
+        json.dump(rows, f, indent=1)
+    for r in rows:
+        print(json.dumps(r), flush=True)
+    return rows
+
+
+def sweep():
+    rows = []
+    seeds = [int(s) for s in a.seeds.split(",")]
+    ro_seeds = [int(s) for s in a.rays_only_seeds.split(",")]
+    cells = [(BASE_SIZE, int(v)) for v in a.views.split(",")]
+    cells += [(int(s), BASE_VIEWS) for s in a.sizes.split(",") if (int(s), BASE_VIEWS) not in cells]
+    for name, mesh, light, radius in meshes():
+        for size, views in cells:
+            cell = f"{size}px_{views}v"
+            scene = bake(name, mesh, light, size, views, radius, cell)
+            rigs = {rig: bake(name, mesh, light, size, 8, radius * f, f"rig-{rig}-{size}px")
+                    for rig, f in RIGS.items()}
+            for run in RUNS:
+                if run == "mesh-rays" and not a.rays_only:
+                    continue
+                for seed in (ro_seeds if run == "mesh-rays" else seeds):
+                    rows += train(name, scene, run, seed, cell, rigs)
+                    with open(a.data, "w") as f:
+                        json.dump(rows, f, indent=1)
+    return rows
+
+
+def mean(rows, key):
+    return statistics.fmean(r[key] for r in rows)
+
+
+def charts(rows):
+    runs = list(dict.fromkeys(r["run"] for r in rows))
+    names = list(dict.fromkeys(r["mesh"] for r in rows))
+    caption = (f"python3 benches/sparse_rays.py --seconds {a.seconds:g} (equal training time per run; "
+               f"meshes {', '.join(names)}; mean over meshes and seeds)")
+
+    def figure(stem, title, x_label, xs, select, log_x=False):
+        panels = []
+        for metric, label in [("psnr", "PSNR (dB)"), ("iou", "silhouette IoU")]:
+            for rig, rig_label in [("own", "own held-out views"), ("issue", "other rig (0.89 r)")]:
+                series = []
+                for run in runs:
+                    pts = []
+                    for x in xs:
+                        sel = [r for r in rows if r["run"] == run and select(r, x, rig)]
+                        if sel:
+                            pts.append([x, mean(sel, metric)])
+                    series.append({"name": run, "points": pts})
+                panels.append({"title": f"{label}, {rig_label}", "x_label": x_label, "y_label": label,
+                               "log_x": log_x, "series": series})
+        fig = {"title": title, "caption": caption, "panels": panels}
+        path = a.data.replace(".json", f"_figure_{stem}.json")
+        with open(path, "w") as f:
+            json.dump(fig, f, indent=1)
+        subprocess.run([a.bin, "chart", "--figure", path, "--out", f"{a.chart}-{stem}"], check=True)
+
+    views = sorted({int(r["cell"].split("_")[1][:-1]) for r in rows if r["cell"].startswith(f"{BASE_SIZE}px_")})
+    figure("views", f"Both supervisions against training views ({BASE_SIZE}x{BASE_SIZE})", "training views (of which 1 in 10 held out)",
+           views, lambda r, x, rig: r["cell"] == f"{BASE_SIZE}px_{x}v" and r["rig"] == rig, log_x=True)
+    sizes = sorted({int(r["cell"].split("px")[0]) for r in rows if r["cell"].endswith(f"_{BASE_VIEWS}v")})
+    figure("sizes", f"Both supervisions against image size ({BASE_VIEWS} views)", "image side (pixels)",
+           sizes, lambda r, x, rig: r["cell"] == f"{x}px_{BASE_VIEWS}v" and r["rig"] == rig, log_x=True)
+    # The rig chart: the base cell on every rig, x = the rig's radius over the training radius.
+    factor = {"own": 1.0, **RIGS}
+    base = [r for r in rows if r["cell"] == f"{BASE_SIZE}px_{BASE_VIEWS}v"]
+    panels = []
+    for metric, label in [("psnr", "PSNR (dB)"), ("iou", "silhouette IoU")]:
+        series = []
+        for run in runs:
+            pts = [[factor[rig], mean([r for r in base if r["run"] == run and r["rig"] == rig], metric)]
+                   for rig in sorted(factor, key=factor.get) if any(r["run"] == run and r["rig"] == rig for r in base)]
+            series.append({"name": run, "points": pts})
+        panels.append({"title": f"{label} on test rigs ({BASE_SIZE}x{BASE_SIZE}, {BASE_VIEWS} views; 1.0 = own held-out)",
+                       "x_label": "test rig radius / training radius", "y_label": label, "series": series})
+    fig = {"title": "Both supervisions on cameras they never saw", "caption": caption, "panels": panels}
+    path = a.data.replace(".json", "_figure_rigs.json")
+    with open(path, "w") as f:
+        json.dump(fig, f, indent=1)
+    subprocess.run([a.bin, "chart", "--figure", path, "--out", f"{a.chart}-rigs"], check=True)
+
+
+def table(rows):
+    """The markdown table for BENCHMARKS.md: per cell and rig, mean PSNR / IoU of each run."""
+    runs = list(dict.fromkeys(r["run"] for r in rows))
+    keys = list(dict.fromkeys((r["cell"], r["rig"]) for r in rows))
+    out = ["| cell | test views | " + " | ".join(f"{r} PSNR / IoU" for r in runs) + " | mesh − image (dB) |",
+           "|---" * (3 + len(runs)) + "|"]
+    for cell, rig in keys:
+        vals = {}
+        for run in runs:
+            sel = [r for r in rows if (r["cell"], r["rig"], r["run"]) == (cell, rig, run)]
+            vals[run] = (mean(sel, "psnr"), mean(sel, "iou")) if sel else None
+        cells = [f"{v[0]:.2f} / {v[1]:.3f}" if v else "–" for v in vals.values()]
+        gap = f"{vals['mesh'][0] - vals['image'][0]:+.2f}" if vals.get("mesh") and vals.get("image") else "–"
+        out.append(f"| {cell} | {rig} | " + " | ".join(cells) + f" | {gap} |")
+    return "\n".join(out)
+
+
+if a.charts_only:
+    with open(a.data) as f:
+        rows = json.load(f)
+else:
+    rows = sweep()
+charts(rows)
+print(table(rows))
+sys.stdout.flush()
