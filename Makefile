@@ -16,7 +16,7 @@ BPY            := $(BLENDER_VENV)/bin/python
 apt_need = if [ ! -e $(1) ]; then echo "installing $(2)"; \
   apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(2); fi
 
-.PHONY: ablation-halo train-shared train-sizes train-sizes-defaults ablation train bench-deps build-bake-only eval-samples bench-train train-scene ssim-fixtures bench-hashgrid all build bake bake-shared test venv lock-check lock-update bench bench-instructions bench-bake bench-chart bench-blender clean fixtures bench-raycast
+.PHONY: sparse-rays sweep-sparse-rays ablation-halo train-shared train-sizes train-sizes-defaults ablation train bench-deps build-bake-only eval-samples bench-train train-scene ssim-fixtures bench-hashgrid all build bake bake-shared test venv lock-check lock-update bench bench-instructions bench-bake bench-chart bench-blender clean fixtures bench-raycast
 
 all: build
 
@@ -56,6 +56,24 @@ ablation:
 ## 200 steps; writes runs/ablation-halo/car_000/ablation.{json,png,svg}.
 ablation-halo:
 	$(MAKE) train MANIFEST=manifests/train/ablation-halo.json
+
+## Issue 28's case in full: the shared sedan from sparse rays (64x64, 48 views), each supervision
+## for 240 s, tested on another rig (8 views at radius 2.4) that neither sees; fails unless mesh
+## supervision reaches 25 dB there and beats image supervision in PSNR and silhouette IoU.
+sparse-rays: build
+	$(BIN) bake --manifest manifests/sparse-rays.json
+	$(BIN) train-scene --manifest manifests/train/sparse-rays.json --force
+	$(PYTHON) benches/sparse_case.py --bin $(BIN)
+
+## Where each supervision fails: training views, image sizes and test rigs at equal time (60 s a
+## run), two Kenney cars and a Poly Haven statue, two seeds (about 100 min); writes
+## docs/bench/data/sparse_rays.json and docs/sparse-rays-{views,sizes,rigs}.{png,svg}.
+SWEEP_MESHES = --mesh sedan=$(SHARED_MESHES)/kenney-car-kit/obj/sedan.obj:abo:2.7 \
+  --mesh suv=$(SHARED_MESHES)/kenney-car-kit/obj/suv.obj:abo:2.7 \
+  --mesh cat-statue=$(SHARED_MESHES)/polyhaven-concrete_cat_statue/concrete_cat_statue_1k.obj:polyhaven:2.0
+sweep-sparse-rays: build
+	$(PYTHON) benches/sparse_rays.py --bin $(BIN) --seconds 60 --rays-only $(SWEEP_MESHES) \
+	  --data docs/bench/data/sparse_rays.json --chart docs/sparse-rays
 
 ## PSNR against samples per ray on the make train-scene checkpoints (docs/eval-samples.*).
 eval-samples: build

@@ -13,7 +13,8 @@ surface_grid false, the sampling before issue 28, and the paper's in where it dr
 
 Writes DATA (one row per run and test rig), DATA's `_figure_*.json` and the charts
 CHART-views / CHART-sizes / CHART-rigs (.png, .svg) with `mesh2nerf chart`. Finished runs are
-kept under WORK and skipped when the sweep runs again (it can be stopped and resumed).
+kept under WORK and skipped when the sweep runs again (it can be stopped and resumed); while a
+file WORK/pause exists, no new run starts (runs are timed: keep the machine otherwise idle).
 Standard library only.
 
     python3 benches/sparse_rays.py --bin target/release/mesh2nerf --seconds 60 \
@@ -60,14 +61,12 @@ def meshes():
     return out
 
 
-def bake(name, mesh, light, size, views, radius, folder):
-    """Bakes one scene (white background, Phong with the mesh's light) unless it is there."""
-    scene = os.path.join(a.work, "bake", folder, name)
-    if os.path.exists(os.path.join(scene, "scene.json")):
-        return scene
+def scene_manifest(name, mesh, light, size, views, radius, folder):
+    """Writes the manifest of one scene (white background, Phong with the mesh's light) into
+    WORK/manifests; returns (manifest, scene folder)."""
     manifest = {
         "name": folder,
-        "out": ".",
+        "out": f"../bake/{folder}",
         "defaults": {
             "shading": {"model": "phong", "preset": light},
             "background": [1, 1, 1],
@@ -76,12 +75,18 @@ def bake(name, mesh, light, size, views, radius, folder):
         },
         "scenes": [{"name": name, "mesh": mesh}],
     }
-    d = os.path.join(a.work, "bake", folder)
+    d = os.path.join(a.work, "manifests")
     os.makedirs(d, exist_ok=True)
-    path = os.path.join(d, f"{name}.manifest.json")
+    path = os.path.join(d, f"{folder}-{name}.json")
     with open(path, "w") as f:
         json.dump(manifest, f, indent=1)
-    subprocess.run([a.bin, "bake", "--manifest", path, "--quiet"], check=True)
+    return path, os.path.join(a.work, "bake", folder, name)
+
+
+def bake(manifest, scene):
+    """Bakes a scene unless it is there (its inputs checked against WORK/datasets.lock)."""
+    if not os.path.exists(os.path.join(scene, "scene.json")):
+        subprocess.run([a.bin, "bake", "--manifest", manifest, "--quiet"], check=True)
     return scene
 
 
@@ -97,6 +102,10 @@ def train(name, scene, run, seed, cell, rigs):
     if os.path.exists(result):
         with open(result) as f:
             return json.load(f)
+    # Equal time means an otherwise idle machine: while WORK/pause exists (say, during a build),
+    # the sweep waits before its next run.
+    while os.path.exists(os.path.join(a.work, "pause")):
+        time.sleep(5)
     config = dict(RUNS[run], seed=seed, steps=10**7, eval_views=None)
     os.makedirs(run_dir, exist_ok=True)
     cfg = os.path.join(run_dir, "config.json")
@@ -132,19 +141,29 @@ def sweep():
     ro_seeds = [int(s) for s in a.rays_only_seeds.split(",")]
     cells = [(BASE_SIZE, int(v)) for v in a.views.split(",")]
     cells += [(int(s), BASE_VIEWS) for s in a.sizes.split(",") if (int(s), BASE_VIEWS) not in cells]
+    # Every scene's manifest first, then one lock that pins their inputs as they are now (the
+    # bakes check against it, as a user's would against theirs).
+    plan = []
     for name, mesh, light, radius in meshes():
         for size, views in cells:
             cell = f"{size}px_{views}v"
-            scene = bake(name, mesh, light, size, views, radius, cell)
-            rigs = {rig: bake(name, mesh, light, size, 8, radius * f, f"rig-{rig}-{size}px")
+            scene = scene_manifest(name, mesh, light, size, views, radius, cell)
+            rigs = {rig: scene_manifest(name, mesh, light, size, 8, radius * f, f"rig-{rig}-{size}px")
                     for rig, f in RIGS.items()}
-            for run in RUNS:
-                if run == "mesh-rays" and not a.rays_only:
-                    continue
-                for seed in (ro_seeds if run == "mesh-rays" else seeds):
-                    rows += train(name, scene, run, seed, cell, rigs)
-                    with open(a.data, "w") as f:
-                        json.dump(rows, f, indent=1)
+            plan.append((name, cell, scene, rigs))
+    lock = os.path.join(a.work, "datasets.lock")
+    subprocess.run([a.bin, "lock", "--update", "--lock", lock, "--manifests", os.path.join(a.work, "manifests")],
+                   check=True, capture_output=True)
+    for name, cell, scene, rigs in plan:
+        scene = bake(*scene)
+        rigs = {rig: bake(*m) for rig, m in rigs.items()}
+        for run in RUNS:
+            if run == "mesh-rays" and not a.rays_only:
+                continue
+            for seed in (ro_seeds if run == "mesh-rays" else seeds):
+                rows += train(name, scene, run, seed, cell, rigs)
+                with open(a.data, "w") as f:
+                    json.dump(rows, f, indent=1)
     return rows
 
 

@@ -352,6 +352,14 @@ pub fn cmd_inspect(path: &Path) -> Result<()> {
         shard::verify_file(&file, &s.expected(rec.counts.max_hits))?;
     }
     println!("  all shard checksums ok");
+    match &rec.surface {
+        Some(r) => {
+            let file = SceneRecord::file_in(path, &r.file)?;
+            mesh2nerf::dataset::surface::SurfaceSamples::read(&file, r)?;
+            println!("  {} surface samples ({} bytes), checksum ok", r.points, r.bytes);
+        }
+        None => println!("  no surface samples (baked before they were, or with samples.surface 0)"),
+    }
     Ok(())
 }
 

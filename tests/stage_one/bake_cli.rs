@@ -110,6 +110,10 @@ fn default_manifest_bakes_every_scene_with_consistent_files() {
     );
     assert_eq!(r["rays"], 16 * 128 * 128, "16 views of 128² fill a 2^18-ray shard");
     assert_eq!(r["failed"], serde_json::json!([]));
+    // So are the surface samples, and they lie on the surface the rays hit.
+    let r = python_json("read_surface.py", &[s.to_str().unwrap()]);
+    assert_eq!(r["points"], 65536);
+    assert_eq!(r["failed"], serde_json::json!([]));
 }
 
 #[test]
