@@ -69,6 +69,18 @@ pub enum MissSamples {
     NearSurface,
 }
 
+/// Mesh supervision: which cameras a surface point is seen from, for its colour (the bake's
+/// shading of the surface there, seen from that camera) and the direction the field is asked.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SurfaceViews {
+    /// One of the training views' cameras.
+    Training,
+    /// Anywhere on the sphere around the origin at the training cameras' mean distance: the
+    /// shading is known from every direction, not only the training views'.
+    Sphere,
+}
+
 /// Mesh supervision: where a ray's stratified samples (and a miss's second group, and the
 /// front band) are drawn.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -183,6 +195,8 @@ pub struct TrainConfig {
     /// those of the training rays' hits (with sparse rays some surface cells hold no hit, and
     /// evaluation, which samples only marked cells, renders holes there).
     pub surface_grid: bool,
+    /// Mesh supervision: the cameras a surface point's colour is shaded for.
+    pub surface_views: SurfaceViews,
     /// Image supervision: samples per ray, placed in occupied space.
     pub image_samples: usize,
     /// Image supervision: weight of the depth loss (0 = colour only; REFERENCE §7, Table 5).
@@ -234,6 +248,7 @@ impl Default for TrainConfig {
             surface_points: 8192,
             surface_band: 0.02,
             surface_grid: true,
+            surface_views: SurfaceViews::Sphere,
             image_samples: 128,
             depth_weight: 0.0,
             weights: LossWeights::single_scene(),

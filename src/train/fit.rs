@@ -36,14 +36,16 @@ use crate::supervision::Schedule;
 use crate::train::checkpoint::{
     checkpoint_dir, latest_checkpoint, load_checkpoint, save_checkpoint, CheckpointState, CHECKPOINT_FORMAT,
 };
-use crate::train::config::{AlphaInterval, ConfigError, MissSamples, SampleSpace, Supervision, TrainConfig};
+use crate::train::config::{
+    AlphaInterval, ConfigError, MissSamples, SampleSpace, Supervision, SurfaceViews, TrainConfig,
+};
 use crate::train::losses::step_loss;
 use crate::train::occupancy::update_learned_occupancy;
 use crate::train::samples::{crosses_occupied, image_inputs, mesh_inputs, FrontBand, MeshSampling};
 use crate::train::schedule::OneCycle;
 use crate::train::sizing::{mesh_occupancy, model_config};
 use crate::train::stream::{RayBatch, RayStream, StreamError};
-use crate::train::surface::SurfacePool;
+use crate::train::surface::{Cameras, SurfacePool};
 
 #[derive(Debug, thiserror::Error)]
 pub enum TrainError {
@@ -340,14 +342,21 @@ impl SceneTrainer {
         let thickness = config.thickness.unwrap_or(scene.record.config.schedule.thickness);
         let surface = if config.supervision == Supervision::Mesh && config.surface_points > 0 {
             let samples = need_surface(&surface_samples, &scene)?.clone();
+            let eyes: Vec<crate::geom::Vec3> = state
+                .train_views
+                .iter()
+                .map(|&v| scene.poses[v].eye().as_vec3())
+                .collect();
+            let cameras = match config.surface_views {
+                SurfaceViews::Training => Cameras::Training(eyes),
+                SurfaceViews::Sphere => {
+                    Cameras::Sphere(eyes.iter().map(|e| e.length()).sum::<f32>() / eyes.len().max(1) as f32)
+                }
+            };
             Some(SurfacePool {
                 samples,
                 shading: scene.record.config.shading.clone(),
-                eyes: state
-                    .train_views
-                    .iter()
-                    .map(|&v| scene.poses[v].eye().as_vec3())
-                    .collect(),
+                cameras,
             })
         } else {
             None

@@ -1,7 +1,10 @@
 //! Mesh supervision away from the training rays: each step draws points from the scene's surface
 //! samples ([`crate::dataset::surface`]) and offsets them along their face normal, with the
 //! alpha the mesh gives them (1 inside the shell of half-width h, 0 outside) and, inside the
-//! shell, the colour the bake's shading gives the surface seen from a training camera.
+//! shell, the colour the bake's shading gives the surface seen from a camera: by default one
+//! anywhere on the sphere of the training cameras' mean distance, since the mesh's shading is
+//! known from every direction and few training views leave most directions unsupervised
+//! (`surface_views: "training"` keeps to the training cameras).
 //!
 //! The per-ray losses supervise the field only along the training rays. With dense rays (128²,
 //! 50 views) that is everywhere that matters; with sparse ones (64², 48 views) the field between
@@ -25,8 +28,39 @@ const CAMERA_TRIES: u64 = 4;
 pub(crate) struct SurfacePool {
     pub samples: SurfaceSamples,
     pub shading: Shading,
+    pub cameras: Cameras,
+}
+
+/// Where the cameras are that surface points are seen from (`TrainConfig::surface_views`).
+pub(crate) enum Cameras {
     /// The training views' camera centres.
-    pub eyes: Vec<Vec3>,
+    Training(Vec<Vec3>),
+    /// Anywhere on the sphere of this radius around the origin.
+    Sphere(f32),
+}
+
+impl Cameras {
+    /// Camera `k` (< [`CAMERA_TRIES`]) of the point whose stream is `r`: draw 4 + k picks a
+    /// training view; draws 8 + 2k and 9 + 2k a place on the sphere.
+    fn draw(&self, r: &Stream, k: u64) -> Vec3 {
+        match self {
+            Cameras::Training(eyes) => {
+                let v = ((r.uniform(4 + k) * eyes.len() as f32) as usize).min(eyes.len() - 1);
+                eyes[v]
+            }
+            // Uniform on the sphere: z uniform in [-1, 1], the azimuth uniform.
+            Cameras::Sphere(radius) => {
+                let z = 1.0 - 2.0 * r.uniform(8 + 2 * k);
+                let phi = std::f32::consts::TAU * r.uniform(9 + 2 * k);
+                let rho = (1.0 - z * z).max(0.0).sqrt();
+                Vec3::new(rho * phi.cos(), z, rho * phi.sin()) * *radius
+            }
+        }
+    }
+
+    fn is_empty(&self) -> bool {
+        matches!(self, Cameras::Training(eyes) if eyes.is_empty())
+    }
 }
 
 /// One step's surface points and their ground truth, [P] layout.
@@ -55,7 +89,7 @@ impl SurfacePool {
             gt_rgb: Vec::with_capacity(3 * n),
             color_mask: Vec::with_capacity(n),
         };
-        if m == 0 || self.eyes.is_empty() {
+        if m == 0 || self.cameras.is_empty() {
             return out;
         }
         // Inside the shell strictly: a point at |s| = h exactly would be α = 0 on a ray.
@@ -77,8 +111,7 @@ impl SurfacePool {
             let mut eye = Vec3::ZERO;
             let mut front = false;
             for k in 0..CAMERA_TRIES {
-                let v = ((r.uniform(4 + k) * self.eyes.len() as f32) as usize).min(self.eyes.len() - 1);
-                eye = self.eyes[v];
+                eye = self.cameras.draw(&r, k);
                 if face.dot(eye - p) > 0.0 {
                     front = true;
                     break;
@@ -112,6 +145,8 @@ mod tests {
     use super::*;
     use crate::shade::PhongLight;
 
+    const EYE_ABOVE: Vec3 = Vec3::new(0.5, 0.5, 2.0);
+
     fn pool() -> SurfacePool {
         // A unit square's worth of samples on z = 0, facing +z, albedo (0.5, 0.25, 1).
         let n = 64;
@@ -127,7 +162,7 @@ mod tests {
             },
             shading: Shading::Phong(PhongLight::abo()),
             // One camera above the square and one below it.
-            eyes: vec![Vec3::new(0.5, 0.5, 2.0), Vec3::new(0.5, 0.5, -2.0)],
+            cameras: Cameras::Training(vec![EYE_ABOVE, Vec3::new(0.5, 0.5, -2.0)]),
         }
     }
 
@@ -160,12 +195,12 @@ mod tests {
                     normal: Vec3::Z,
                     albedo: Vec3::new(0.5, 0.25, 1.0),
                 };
-                let want = shade(&pool.shading, &surface, pool.eyes[0]);
+                let want = shade(&pool.shading, &surface, EYE_ABOVE);
                 for k in 0..3 {
                     assert!((rgb[k] - want[k]).abs() < 1e-3, "{rgb:?} vs {want:?}");
                 }
                 // The direction is the front camera's ray to the point (SH's first order is ∝ −y, z, −x).
-                let d = (Vec3::from_array(p) - pool.eyes[0]).normalize();
+                let d = (Vec3::from_array(p) - EYE_ABOVE).normalize();
                 let sh = &inp.sh[j * SH_COEFFS..(j + 1) * SH_COEFFS];
                 assert!((sh[2] / sh[0] - 0.48860251 * d.z / 0.28209479).abs() < 1e-4);
             } else {
@@ -181,6 +216,56 @@ mod tests {
         // A step's points are a function of its seed.
         assert_eq!(pool.draw(2000, h, band, 3, 5).points, inp.points);
         assert_ne!(pool.draw(2000, h, band, 4, 5).points, inp.points);
+    }
+
+    #[test]
+    fn sphere_cameras_lie_on_the_sphere_and_cover_it() {
+        let cameras = Cameras::Sphere(2.5);
+        let n = 4000;
+        let mut mean = Vec3::ZERO;
+        let mut above = 0;
+        for j in 0..n {
+            let r = Stream::new(7, 0, SURFACE_POINTS_STREAM, j);
+            let eye = cameras.draw(&r, 0);
+            assert!((eye.length() - 2.5).abs() < 1e-4, "{eye:?}");
+            // Each of a point's tries is a new place.
+            assert_ne!(cameras.draw(&r, 1), eye);
+            mean += eye / n as f32;
+            above += (eye.z > 0.0) as usize;
+        }
+        // Uniform on the sphere: centred, and each hemisphere holds half.
+        assert!(mean.length() < 0.1, "{mean:?}");
+        assert!((1850..2150).contains(&above), "{above}");
+    }
+
+    #[test]
+    fn sphere_cameras_colour_the_front_side_from_every_direction_above_it() {
+        let mut pool = pool();
+        pool.cameras = Cameras::Sphere(3.0);
+        let (h, band) = (0.0025, 0.02);
+        let inp = pool.draw(2000, h, band, 3, 5);
+        let (mut coloured, mut opaque) = (0, 0);
+        let (mut lo, mut hi) = (Vec3::ZERO, Vec3::ZERO);
+        for j in 0..2000 {
+            if inp.gt_alpha[j] != 1.0 {
+                continue;
+            }
+            opaque += 1;
+            if inp.color_mask[j] == 1.0 {
+                coloured += 1;
+                // SH's first order gives the direction back: (−y, z, −x) ∝ sh[1..4].
+                let sh = &inp.sh[j * SH_COEFFS..(j + 1) * SH_COEFFS];
+                let d = Vec3::new(-sh[3], -sh[1], sh[2]) / (0.48860251 / 0.28209479 * sh[0]);
+                // Seen from above the square, looking down at it.
+                assert!(d.z < 0.0, "{d:?}");
+                (lo, hi) = (lo.min(d), hi.max(d));
+            }
+        }
+        // A camera on the upper half of the sphere is found in 4 tries but for (1/2)^4.
+        assert!(coloured as f32 > 0.9 * opaque as f32, "{coloured} of {opaque}");
+        // The directions spread over the hemisphere, grazing ones included (a training camera
+        // would give one direction only).
+        assert!(lo.x < -0.8 && lo.y < -0.8 && hi.x > 0.8 && hi.y > 0.8, "{lo:?} {hi:?}");
     }
 
     #[test]
