@@ -226,8 +226,10 @@ def table(rows):
     """The markdown table for BENCHMARKS.md: per cell and rig, mean PSNR / IoU of each run."""
     runs = list(dict.fromkeys(r["run"] for r in rows))
     keys = list(dict.fromkeys((r["cell"], r["rig"]) for r in rows))
-    out = ["| cell | test views | " + " | ".join(f"{r} PSNR / IoU" for r in runs) + " | mesh − image (dB) |",
-           "|---" * (3 + len(runs)) + "|"]
+    names = list(dict.fromkeys(r["mesh"] for r in rows))
+    out = ["| cell | test views | " + " | ".join(f"{r} PSNR / IoU" for r in runs)
+           + " | mesh − image (dB) | meshes where mesh ≥ image: PSNR, IoU |",
+           "|---" * (4 + len(runs)) + "|"]
     for cell, rig in keys:
         vals = {}
         for run in runs:
@@ -235,7 +237,18 @@ def table(rows):
             vals[run] = (mean(sel, "psnr"), mean(sel, "iou")) if sel else None
         cells = [f"{v[0]:.2f} / {v[1]:.3f}" if v else "–" for v in vals.values()]
         gap = f"{vals['mesh'][0] - vals['image'][0]:+.2f}" if vals.get("mesh") and vals.get("image") else "–"
-        out.append(f"| {cell} | {rig} | " + " | ".join(cells) + f" | {gap} |")
+        # Per mesh (its seeds' mean): does mesh supervision hold in every mesh, not only on average?
+        wins = [0, 0]
+        both = 0
+        for name in names:
+            sel = {run: [r for r in rows if (r["cell"], r["rig"], r["run"], r["mesh"]) == (cell, rig, run, name)]
+                   for run in ("mesh", "image")}
+            if sel["mesh"] and sel["image"]:
+                both += 1
+                wins[0] += mean(sel["mesh"], "psnr") >= mean(sel["image"], "psnr")
+                wins[1] += mean(sel["mesh"], "iou") >= mean(sel["image"], "iou")
+        count = f"{wins[0]}/{both}, {wins[1]}/{both}" if both else "–"
+        out.append(f"| {cell} | {rig} | " + " | ".join(cells) + f" | {gap} | {count} |")
     return "\n".join(out)
 
 

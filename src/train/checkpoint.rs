@@ -151,8 +151,9 @@ pub fn load_checkpoint(path: &Path, device: &Device) -> Result<Checkpoint, Train
 /// The options a checkpoint's configuration may lack because it was written before they
 /// existed, with the value that such a run trained with (the paper's form of the losses). Missing
 /// fields otherwise take today's defaults, which would switch an old run's losses on resume.
-fn options_added_later() -> [(&'static str, serde_json::Value); 7] {
+fn options_added_later() -> [(&'static str, serde_json::Value); 8] {
     [
+        ("surface_hits", serde_json::json!(0)),
         ("surface_views", serde_json::json!("training")),
         ("surface_points", serde_json::json!(0)),
         ("surface_grid", serde_json::json!(false)),

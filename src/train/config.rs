@@ -183,11 +183,18 @@ pub struct TrainConfig {
     /// Mesh supervision: points per step drawn from the scene's surface samples
     /// ([`crate::dataset::surface`]) and offset along their face normal by s, uniform in
     /// (−`surface_band`, `surface_band`) half the time and in the shell (|s| < h) the other half:
-    /// α = 1 inside the shell, 0 outside, and inside it the shaded colour seen from a training
-    /// camera. They supervise the field between the training rays, where the per-ray losses say
+    /// α = 1 inside the shell, 0 outside, and inside it the shaded colour seen from a camera of
+    /// `surface_views`. They supervise the field between the training rays, where the per-ray losses say
     /// nothing (with sparse rays the field was a cloud of points along them); 0 turns them off.
     /// Their losses are summed over the points and divided by `batch_rays`, as a ray's samples are.
     pub surface_points: usize,
+    /// Mesh supervision: the training hits up to which a step draws all `surface_points`; past
+    /// them the count halves for every doubling of the training views' hit rays (rounded to the
+    /// nearest doubling), since dense rays supervise the surface themselves and the points then
+    /// cost step time for little (0 = always `surface_points`). 36,000 is about the hits of a
+    /// Kenney car's 43 training views at 64² (8,192 points); the default car's 45 views at 128²
+    /// hit with about 129,000 rays (2,048 points).
+    pub surface_hits: u64,
     /// Mesh supervision: the half-width of the band around the surface in which surface points are
     /// offset (cube units).
     pub surface_band: f32,
@@ -248,6 +255,7 @@ impl Default for TrainConfig {
             surface_points: 8192,
             surface_band: 0.02,
             surface_grid: true,
+            surface_hits: 36_000,
             surface_views: SurfaceViews::Sphere,
             image_samples: 128,
             depth_weight: 0.0,
@@ -298,6 +306,16 @@ impl TrainConfig {
         let mut out = Vec::new();
         walk("", &value(self), &value(asked), &mut out);
         out
+    }
+
+    /// The surface points a step draws when the training views hit the mesh with `train_hits`
+    /// rays (`surface_points` and `surface_hits`).
+    pub fn surface_points_for(&self, train_hits: u64) -> usize {
+        if self.surface_points == 0 || self.surface_hits == 0 || train_hits <= self.surface_hits {
+            return self.surface_points;
+        }
+        let halvings = (train_hits as f64 / self.surface_hits as f64).log2().round() as u32;
+        self.surface_points.checked_shr(halvings).unwrap_or(0).max(1)
     }
 
     pub fn validate(&self) -> Result<(), ConfigError> {
@@ -434,4 +452,33 @@ pub enum ConfigError {
     ExplicitModel,
     #[error("{0}")]
     Contradiction(&'static str),
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn surface_points_halve_for_every_doubling_of_the_training_hits() {
+        let c = TrainConfig::default();
+        assert_eq!((c.surface_points, c.surface_hits), (8192, 36_000));
+        // Sparse rays (the 12- to 48-view Kenney cars at 64²) get them all.
+        for hits in [0, 8_000, 35_275, 36_000] {
+            assert_eq!(c.surface_points_for(hits), 8192, "{hits}");
+        }
+        // Rounded to the nearest doubling: 1.41× is the boundary.
+        assert_eq!(c.surface_points_for(50_000), 8192);
+        assert_eq!(c.surface_points_for(52_000), 4096);
+        // The default car (45 views at 128², 128,682 training hits): 3.57×, two halvings.
+        assert_eq!(c.surface_points_for(128_682), 2048);
+        // Never below one point, and off when asked.
+        assert_eq!(c.surface_points_for(u64::MAX), 1);
+        let off = TrainConfig {
+            surface_hits: 0,
+            ..c.clone()
+        };
+        assert_eq!(off.surface_points_for(10_000_000), 8192);
+        let none = TrainConfig { surface_points: 0, ..c };
+        assert_eq!(none.surface_points_for(10_000_000), 0);
+    }
 }

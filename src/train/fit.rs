@@ -154,6 +154,9 @@ pub struct FitReport {
     pub train_seconds: f64,
     pub model: NgpConfig,
     pub model_bytes: usize,
+    /// Mesh supervision: the surface points each step drew (0 for none).
+    #[serde(default)]
+    pub surface_points_per_step: usize,
     pub final_loss: StepLoss,
     pub eval: EvalResult,
     pub checkpoint: PathBuf,
@@ -353,10 +356,14 @@ impl SceneTrainer {
                     Cameras::Sphere(eyes.iter().map(|e| e.length()).sum::<f32>() / eyes.len().max(1) as f32)
                 }
             };
+            // The training views' hit rays: the scene's, by their share of the views.
+            let counts = &scene.record.counts;
+            let train_hits = counts.hit_rays * state.train_views.len() as u64 / counts.views.max(1) as u64;
             Some(SurfacePool {
                 samples,
                 shading: scene.record.config.shading.clone(),
                 cameras,
+                per_step: config.surface_points_for(train_hits),
             })
         } else {
             None
@@ -507,7 +514,7 @@ impl SceneTrainer {
         // The surface points, with the inference step over the cube's side as their interval.
         let surface = self.surface.as_ref().map(|pool| {
             let points = pool.draw(
-                config.surface_points,
+                pool.per_step,
                 self.sched.half_thickness(),
                 config.surface_band,
                 seed,
@@ -668,6 +675,7 @@ impl SceneTrainer {
             train_seconds: self.state.train_seconds,
             model: self.state.model.clone(),
             model_bytes: self.state.model_bytes,
+            surface_points_per_step: self.surface.as_ref().map_or(0, |p| p.per_step),
             final_loss: self.last_loss,
             eval,
             checkpoint,

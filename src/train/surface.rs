@@ -29,6 +29,8 @@ pub(crate) struct SurfacePool {
     pub samples: SurfaceSamples,
     pub shading: Shading,
     pub cameras: Cameras,
+    /// Points a step draws (`TrainConfig::surface_points_for` the scene's training hits).
+    pub per_step: usize,
 }
 
 /// Where the cameras are that surface points are seen from (`TrainConfig::surface_views`).
@@ -77,7 +79,7 @@ pub(crate) struct SurfaceInputs {
 impl SurfacePool {
     /// `n` points of the step with seed `seed`: point j takes sample ⌊u₀·M⌋, an offset s along
     /// its face normal (|s| < `h`·(1 − 2⁻¹⁰) with probability ½, else h ≤ |s| < `band`) and a
-    /// training camera among [`CAMERA_TRIES`] draws, the first on the front side of its face (the
+    /// camera among [`CAMERA_TRIES`] draws of [`Cameras`], the first on the front side of its face (the
     /// last drawn when none is); the colour target is the surface's shading seen from that camera,
     /// and the direction the field is asked for is the camera's ray to the point.
     pub fn draw(&self, n: usize, h: f32, band: f32, seed: u64, scene_key: u64) -> SurfaceInputs {
@@ -163,6 +165,7 @@ mod tests {
             shading: Shading::Phong(PhongLight::abo()),
             // One camera above the square and one below it.
             cameras: Cameras::Training(vec![EYE_ABOVE, Vec3::new(0.5, 0.5, -2.0)]),
+            per_step: 2000,
         }
     }
 
