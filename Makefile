@@ -66,8 +66,8 @@ sparse-rays: build
 	$(PYTHON) benches/sparse_case.py --bin $(BIN)
 
 ## Where each supervision fails: training views, image sizes and test rigs at equal time (60 s a
-## run), two Kenney cars and a Poly Haven statue, two seeds (about 100 min); writes
-## docs/bench/data/sparse_rays.json and docs/sparse-rays-{views,sizes,rigs}.{png,svg}.
+## run), two Kenney cars and a Poly Haven statue, two seeds (about 2 h 10 min on the AMD EPYC); writes
+## docs/bench/data/sparse_rays.json and docs/sparse-rays-{views,sizes,rigs,per-mesh}.{png,svg}.
 SWEEP_MESHES = --mesh sedan=$(SHARED_MESHES)/kenney-car-kit/obj/sedan.obj:abo:2.7 \
   --mesh suv=$(SHARED_MESHES)/kenney-car-kit/obj/suv.obj:abo:2.7 \
   --mesh cat-statue=$(SHARED_MESHES)/polyhaven-concrete_cat_statue/concrete_cat_statue_1k.obj:polyhaven:2.0

@@ -12,7 +12,7 @@ Runs: `mesh` (today's default mesh supervision), `image` (image supervision) and
 surface_grid false, the sampling before issue 28, and the paper's in where it draws).
 
 Writes DATA (one row per run and test rig), DATA's `_figure_*.json` and the charts
-CHART-views / CHART-sizes / CHART-rigs (.png, .svg) with `mesh2nerf chart`. Finished runs are
+CHART-views / CHART-sizes / CHART-rigs / CHART-per-mesh (.png, .svg) with `mesh2nerf chart`. Finished runs are
 kept under WORK and skipped when the sweep runs again (it can be stopped and resumed); while a
 file WORK/pause exists, no new run starts (runs are timed: keep the machine otherwise idle).
 Standard library only.
@@ -177,6 +177,13 @@ def charts(rows):
     caption = (f"python3 benches/sparse_rays.py --seconds {a.seconds:g} (equal training time per run; "
                f"meshes {', '.join(names)}; mean over meshes and seeds)")
 
+    def draw(stem, title, panels):
+        fig = {"title": title, "caption": caption, "panels": panels}
+        path = a.data.replace(".json", f"_figure_{stem.replace('-', '_')}.json")
+        with open(path, "w") as f:
+            json.dump(fig, f, indent=1)
+        subprocess.run([a.bin, "chart", "--figure", path, "--out", f"{a.chart}-{stem}"], check=True)
+
     def figure(stem, title, x_label, xs, select, log_x=False):
         panels = []
         for metric, label in [("psnr", "PSNR (dB)"), ("iou", "silhouette IoU")]:
@@ -191,11 +198,7 @@ def charts(rows):
                     series.append({"name": run, "points": pts})
                 panels.append({"title": f"{label}, {rig_label}", "x_label": x_label, "y_label": label,
                                "log_x": log_x, "series": series})
-        fig = {"title": title, "caption": caption, "panels": panels}
-        path = a.data.replace(".json", f"_figure_{stem}.json")
-        with open(path, "w") as f:
-            json.dump(fig, f, indent=1)
-        subprocess.run([a.bin, "chart", "--figure", path, "--out", f"{a.chart}-{stem}"], check=True)
+        draw(stem, title, panels)
 
     views = sorted({int(r["cell"].split("_")[1][:-1]) for r in rows if r["cell"].startswith(f"{BASE_SIZE}px_")})
     figure("views", f"Both supervisions against training views ({BASE_SIZE}x{BASE_SIZE})", "training views (of which 1 in 10 held out)",
@@ -203,6 +206,24 @@ def charts(rows):
     sizes = sorted({int(r["cell"].split("px")[0]) for r in rows if r["cell"].endswith(f"_{BASE_VIEWS}v")})
     figure("sizes", f"Both supervisions against image size ({BASE_VIEWS} views)", "image side (pixels)",
            sizes, lambda r, x, rig: r["cell"] == f"{x}px_{BASE_VIEWS}v" and r["rig"] == rig, log_x=True)
+    # Per mesh (the means above can hide a mesh where one supervision loses): PSNR on the
+    # issue's rig against each axis.
+    panels = []
+    for axis, xs, cell_of, x_label in [
+            ("image side", sizes, lambda x: f"{x}px_{BASE_VIEWS}v", "image side (pixels)"),
+            ("training views", views, lambda x: f"{BASE_SIZE}px_{x}v", "training views")]:
+        for name in names:
+            series = []
+            for run in runs:
+                pts = []
+                for x in xs:
+                    sel = [r for r in rows if (r["mesh"], r["run"], r["rig"], r["cell"]) == (name, run, "issue", cell_of(x))]
+                    if sel:
+                        pts.append([x, mean(sel, "psnr")])
+                series.append({"name": run, "points": pts})
+            panels.append({"title": f"{name}: PSNR (dB), other rig, by {axis}", "x_label": x_label,
+                           "y_label": "PSNR (dB)", "log_x": True, "series": series})
+    draw("per-mesh", "Both supervisions per mesh", panels)
     # The rig chart: the base cell on every rig, x = the rig's radius over the training radius.
     factor = {"own": 1.0, **RIGS}
     base = [r for r in rows if r["cell"] == f"{BASE_SIZE}px_{BASE_VIEWS}v"]
@@ -215,11 +236,7 @@ def charts(rows):
             series.append({"name": run, "points": pts})
         panels.append({"title": f"{label} on test rigs ({BASE_SIZE}x{BASE_SIZE}, {BASE_VIEWS} views; 1.0 = own held-out)",
                        "x_label": "test rig radius / training radius", "y_label": label, "series": series})
-    fig = {"title": "Both supervisions on cameras they never saw", "caption": caption, "panels": panels}
-    path = a.data.replace(".json", "_figure_rigs.json")
-    with open(path, "w") as f:
-        json.dump(fig, f, indent=1)
-    subprocess.run([a.bin, "chart", "--figure", path, "--out", f"{a.chart}-rigs"], check=True)
+    draw("rigs", "Both supervisions on cameras they never saw", panels)
 
 
 def table(rows):
