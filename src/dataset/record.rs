@@ -265,13 +265,13 @@ impl Scene {
     /// Checks every shard against what the record says of it (header hash, data checksum, rows,
     /// the ray tensors' layout), once before a consumer trusts its rows: they are read chunk by
     /// chunk, and a flipped bit inside a chunk would otherwise go unnoticed.
-    /// The surface samples are checked too.
-    pub fn verify_shards(&self) -> Result<(), DatasetError> {
+    /// The surface samples are checked too, by reading them: they are returned, so that a
+    /// consumer does not read them twice.
+    pub fn verify_shards(&self) -> Result<Option<SurfaceSamples>, DatasetError> {
         for s in &self.record.shards {
             shard::verify_file(&self.shard_path(s)?, &s.expected(self.record.counts.max_hits))?;
         }
-        self.surface_samples()?;
-        Ok(())
+        self.surface_samples()
     }
 
     /// The scene's surface samples, checked against the record; `None` where it has none.

@@ -531,6 +531,31 @@ impl ShardReader {
         self.metadata.get("format").is_some_and(|f| f == FORMAT_V1)
     }
 
+    /// Compares the header's hash and the recorded data checksum with a scene record's
+    /// (`header_blake3` `None` for records older than it): a changed header, or a file that
+    /// records another checksum than the record, is refused before any data is read.
+    pub fn check_hashes(&self, header_blake3: Option<&str>, data_blake3: &str) -> Result<(), ShardError> {
+        let corrupt = |message: String| ShardError::Corrupt {
+            path: self.path.clone(),
+            message,
+        };
+        if let Some(h) = header_blake3 {
+            if self.header_blake3 != h {
+                return Err(corrupt(format!(
+                    "its header hashes to {}, but its scene record has {h} (the header was changed)",
+                    self.header_blake3
+                )));
+            }
+        }
+        let recorded = self.recorded_checksum();
+        if recorded != data_blake3 {
+            return Err(corrupt(format!(
+                "its header records data checksum {recorded}, its scene record {data_blake3}"
+            )));
+        }
+        Ok(())
+    }
+
     /// Recomputes the data section's checksum and compares it with the metadata's.
     pub fn verify(&mut self) -> Result<(), ShardError> {
         let expected = self.recorded_checksum().to_string();
@@ -635,31 +660,12 @@ impl ShardReader {
 /// covers on its own).
 pub fn verify_file(path: &Path, expected: &Expected) -> Result<(), ShardError> {
     let mut reader = ShardReader::open(path)?;
-    let corrupt = |message: String| ShardError::Corrupt {
-        path: path.to_path_buf(),
-        message,
-    };
-    if let Some(h) = expected.header_blake3 {
-        if reader.header_blake3 != h {
-            return Err(corrupt(format!(
-                "its header hashes to {}, but its scene record has {h} (the header was changed)",
-                reader.header_blake3
-            )));
-        }
-    }
-    let recorded = reader.recorded_checksum();
-    if recorded != expected.data_blake3 {
-        return Err(corrupt(format!(
-            "its header records data checksum {recorded}, its scene record {}",
-            expected.data_blake3
-        )));
-    }
+    reader.check_hashes(expected.header_blake3, expected.data_blake3)?;
     if reader.n_rows() as u64 != expected.rays {
-        return Err(corrupt(format!(
-            "it holds {} rays, its scene record {}",
-            reader.n_rows(),
-            expected.rays
-        )));
+        return Err(ShardError::Corrupt {
+            path: path.to_path_buf(),
+            message: format!("it holds {} rays, its scene record {}", reader.n_rows(), expected.rays),
+        });
     }
     reader.check_ray_layout(expected.max_hits)?;
     reader.verify()

@@ -84,21 +84,7 @@ impl SurfaceSamples {
             message,
         };
         let mut reader = ShardReader::open(path)?;
-        if reader.header_blake3 != record.header_blake3 {
-            return Err(corrupt(format!(
-                "its header hashes to {}, but its scene record has {} (the header was changed)",
-                reader.header_blake3, record.header_blake3
-            ))
-            .into());
-        }
-        if reader.recorded_checksum() != record.data_blake3 {
-            return Err(corrupt(format!(
-                "its header records data checksum {}, its scene record {}",
-                reader.recorded_checksum(),
-                record.data_blake3
-            ))
-            .into());
-        }
+        reader.check_hashes(Some(&record.header_blake3), &record.data_blake3)?;
         if reader.metadata.get("content").map(String::as_str) != Some(CONTENT) {
             return Err(corrupt(format!("its metadata does not say it holds {CONTENT}")).into());
         }

@@ -240,7 +240,7 @@ impl SceneTrainer {
         }
         // Before anything is replaced, the scene and the options of a fresh start are checked: a
         // corrupt shard or a typo must not cost the run that is there.
-        scene.verify_shards()?;
+        let mut surface_samples = scene.verify_shards()?;
         if existing != ExistingRun::Resume || previous.is_none() {
             config.validate().map_err(|source| TrainError::Config {
                 path: out.to_path_buf(),
@@ -263,14 +263,6 @@ impl SceneTrainer {
             (ExistingRun::Refuse, _) | (_, None) => None,
         };
         std::fs::create_dir_all(out).map_err(io(out))?;
-        // The surface samples, where mesh supervision uses them (checked above with the shards).
-        let wants_surface =
-            |c: &TrainConfig| c.supervision == Supervision::Mesh && (c.surface_points > 0 || c.surface_grid);
-        let surface_samples = if wants_surface(config) || resumed.is_some() {
-            scene.surface_samples()?
-        } else {
-            None
-        };
         let (config, model, optim, state, occupancy) = match resumed {
             Some(dir) => {
                 let ck = load_checkpoint(&dir, &device)?;
@@ -308,7 +300,7 @@ impl SceneTrainer {
                 let thickness = config.thickness.unwrap_or(scene.record.config.schedule.thickness);
                 let (mut mesh_grid, surface) = mesh_occupancy(&scene, &train_views, 128, 0.5 * thickness)?;
                 if config.supervision == Supervision::Mesh && config.surface_grid {
-                    for p in &need_surface(&surface_samples, &scene)?.point {
+                    for p in &need_surface(surface_samples.as_ref(), &scene)?.point {
                         mesh_grid.mark(crate::geom::Vec3::from_array(*p), 0.5 * thickness);
                     }
                 }
@@ -344,7 +336,7 @@ impl SceneTrainer {
         };
         let thickness = config.thickness.unwrap_or(scene.record.config.schedule.thickness);
         let surface = if config.supervision == Supervision::Mesh && config.surface_points > 0 {
-            let samples = need_surface(&surface_samples, &scene)?.clone();
+            let samples = need_surface(surface_samples.take(), &scene)?;
             let eyes: Vec<crate::geom::Vec3> = state
                 .train_views
                 .iter()
@@ -720,12 +712,9 @@ pub fn fit(
     trainer.finish(progress)
 }
 
-/// The scene's surface samples, or an error that says how to get them.
-fn need_surface<'a>(
-    samples: &'a Option<crate::dataset::surface::SurfaceSamples>,
-    scene: &Scene,
-) -> Result<&'a crate::dataset::surface::SurfaceSamples, TrainError> {
-    samples.as_ref().ok_or_else(|| {
+/// The scene's surface samples (owned or borrowed), or an error that says how to get them.
+fn need_surface<T>(samples: Option<T>, scene: &Scene) -> Result<T, TrainError> {
+    samples.ok_or_else(|| {
         input(
             &scene.dir.join("scene.json"),
             "the scene has no surface samples (it was baked before they were, or with samples.surface 0), \

@@ -12,7 +12,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 
 use crate::field::{points_tensor, tensor2, Field, SH_COEFFS};
 use crate::render::composite;
-use crate::render::tensor::weights;
+use crate::render::tensor::{alpha, weights};
 use crate::train::config::{Supervision, TrainConfig};
 use crate::train::samples::StepInputs;
 use crate::train::surface::SurfaceInputs;
@@ -138,7 +138,7 @@ pub(crate) fn surface_loss(
         points_tensor(&inp.points, device),
         tensor2(inp.sh, [p, SH_COEFFS], device),
     );
-    let alpha = -(out.sigma * (-delta)).exp() + 1.0;
+    let alpha = alpha(out.sigma * delta);
     let inv_b = 1.0 / b as f32;
     let l_alpha = (alpha - tensor2(inp.gt_alpha, [p, 1], device)).powi_scalar(2).sum() * inv_b;
     let diff = out.rgb - tensor2(inp.gt_rgb, [p, 3], device);

@@ -63,6 +63,22 @@ pub fn bake_ok(manifest: &Path, out: Option<&Path>, extra: &[&str]) -> Output {
     o
 }
 
+/// `mesh2nerf train-scene --scene S --config C --out DIR --quiet EXTRA...` (not asserted).
+pub fn train_scene(scene: &Path, config: &Path, out: &Path, extra: &[&str]) -> Output {
+    let mut args = vec![
+        "train-scene",
+        "--scene",
+        scene.to_str().expect("utf-8 path"),
+        "--config",
+        config.to_str().expect("utf-8 path"),
+        "--out",
+        out.to_str().expect("utf-8 path"),
+        "--quiet",
+    ];
+    args.extend_from_slice(extra);
+    run(&args)
+}
+
 pub fn stderr(o: &Output) -> String {
     String::from_utf8_lossy(&o.stderr).into_owned()
 }

@@ -41,16 +41,7 @@ fn train_and_test(tmp: &Path, name: &str, scene: &Path, rig: &Path, config: &str
     )
     .unwrap();
     let out = tmp.join(name);
-    let o = run(&[
-        "train-scene",
-        "--scene",
-        scene.to_str().unwrap(),
-        "--config",
-        cfg.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--quiet",
-    ]);
+    let o = train_scene(scene, &cfg, &out, &[]);
     assert!(o.status.success(), "{name}: {}", stderr(&o));
     let o = run(&[
         "eval",
@@ -103,18 +94,7 @@ fn a_scene_without_or_with_broken_surface_samples_is_refused_by_name() {
     assert!(surface.is_file(), "a bake writes the surface samples by default");
     let cfg = tmp.path().join("few.json");
     std::fs::write(&cfg, r#"{"steps": 2, "eval_samples": 32, "batch_rays": 64}"#).unwrap();
-    let train = |out: &str, cfg: &Path| {
-        run(&[
-            "train-scene",
-            "--scene",
-            scene.to_str().unwrap(),
-            "--config",
-            cfg.to_str().unwrap(),
-            "--out",
-            tmp.path().join(out).to_str().unwrap(),
-            "--quiet",
-        ])
-    };
+    let train = |out: &str, cfg: &Path| train_scene(&scene, cfg, &tmp.path().join(out), &[]);
     assert!(train("ok", &cfg).status.success());
 
     // A flipped byte in the samples: refused before anything trains, naming the file.

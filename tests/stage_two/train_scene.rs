@@ -38,20 +38,7 @@ const SMALL: &str = r#""model": {"explicit": {"finest_resolution": 64, "log2_tab
     "test_every": 5, "occupancy": {"warmup_steps": 20, "update_every": 10, "resolution": 32}"#;
 
 fn train(scene: &Path, out: &Path, supervision: &str, config: &Path, extra: &[&str]) -> std::process::Output {
-    let mut args = vec![
-        "train-scene",
-        "--scene",
-        scene.to_str().unwrap(),
-        "--supervision",
-        supervision,
-        "--config",
-        config.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--quiet",
-    ];
-    args.extend_from_slice(extra);
-    run(&args)
+    train_scene(scene, config, out, &[&["--supervision", supervision], extra].concat())
 }
 
 fn report(out: &Path) -> serde_json::Value {
