@@ -30,20 +30,25 @@ import time
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--bin", required=True)
-ap.add_argument("--mesh", action="append", required=True, help="NAME=PATH:LIGHT:RADIUS (light abo|polyhaven)")
+ap.add_argument("--mesh", action="append", required=True,
+                help="NAME[@SEEDS]=PATH:LIGHT:RADIUS (light abo|polyhaven; SEEDS, say 0 or 0,1, overrides --seeds)")
 ap.add_argument("--seconds", type=float, default=60.0, help="training time of every run")
 ap.add_argument("--seeds", default="0,1")
 ap.add_argument("--views", default="12,24,48,100")
 ap.add_argument("--sizes", default="32,64,128")
-ap.add_argument("--rays-only", action="store_true", help="also train mesh supervision without the surface points")
+ap.add_argument("--rays-only", default="", help="NAME,...: meshes that also train mesh supervision without the surface points")
 ap.add_argument("--rays-only-seeds", default="0", help="seeds of the mesh-rays runs")
 ap.add_argument("--work", default="runs/sparse-rays")
 ap.add_argument("--data", default="docs/bench/data/sparse_rays.json")
 ap.add_argument("--chart", default="docs/sparse-rays")
 ap.add_argument("--charts-only", action="store_true", help="redraw from DATA without training")
+ap.add_argument("--cached-only", action="store_true",
+                help="collect the finished runs under WORK (training none) and write DATA and the charts")
 a = ap.parse_args()
 
 BASE_SIZE, BASE_VIEWS = 64, 48
+# Meshes drawn as lines of their own in the per-mesh chart (the cars are points).
+OTHER_MESHES = ("cat-statue",)
 RIGS = {"closer": 0.75, "issue": 2.4 / 2.7, "farther": 1.3}
 RUNS = {
     "mesh": {"supervision": "mesh"},
@@ -52,12 +57,18 @@ RUNS = {
 }
 
 
+def seed_list(text):
+    return [int(s) for s in text.split(",")]
+
+
 def meshes():
+    """(name, path, light, radius, seeds) per --mesh."""
     out = []
     for spec in a.mesh:
         name, rest = spec.split("=", 1)
+        name, _, seeds = name.partition("@")
         path, light, radius = rest.rsplit(":", 2)
-        out.append((name, os.path.abspath(path), light, float(radius)))
+        out.append((name, os.path.abspath(path), light, float(radius), seed_list(seeds or a.seeds)))
     return out
 
 
@@ -102,6 +113,8 @@ def train(name, scene, run, seed, cell, rigs):
     if os.path.exists(result):
         with open(result) as f:
             return json.load(f)
+    if a.cached_only:
+        return []
     # Equal time means an otherwise idle machine: while WORK/pause exists (say, during a build),
     # the sweep waits before its next run.
     while os.path.exists(os.path.join(a.work, "pause")):
@@ -137,28 +150,29 @@ def train(name, scene, run, seed, cell, rigs):
 
 def sweep():
     rows = []
-    seeds = [int(s) for s in a.seeds.split(",")]
-    ro_seeds = [int(s) for s in a.rays_only_seeds.split(",")]
+    ro_seeds = seed_list(a.rays_only_seeds)
+    rays_only = set(filter(None, a.rays_only.split(",")))
     cells = [(BASE_SIZE, int(v)) for v in a.views.split(",")]
     cells += [(int(s), BASE_VIEWS) for s in a.sizes.split(",") if (int(s), BASE_VIEWS) not in cells]
     # Every scene's manifest first, then one lock that pins their inputs as they are now (the
     # bakes check against it, as a user's would against theirs).
     plan = []
-    for name, mesh, light, radius in meshes():
+    for name, mesh, light, radius, seeds in meshes():
         for size, views in cells:
             cell = f"{size}px_{views}v"
             scene = scene_manifest(name, mesh, light, size, views, radius, cell)
             rigs = {rig: scene_manifest(name, mesh, light, size, 8, radius * f, f"rig-{rig}-{size}px")
                     for rig, f in RIGS.items()}
-            plan.append((name, cell, scene, rigs))
+            plan.append((name, seeds, cell, scene, rigs))
     lock = os.path.join(a.work, "datasets.lock")
     subprocess.run([a.bin, "lock", "--update", "--lock", lock, "--manifests", os.path.join(a.work, "manifests")],
                    check=True, capture_output=True)
-    for name, cell, scene, rigs in plan:
-        scene = bake(*scene)
-        rigs = {rig: bake(*m) for rig, m in rigs.items()}
+    for name, seeds, cell, scene, rigs in plan:
+        if not a.cached_only:
+            scene = bake(*scene)
+            rigs = {rig: bake(*m) for rig, m in rigs.items()}
         for run in RUNS:
-            if run == "mesh-rays" and not a.rays_only:
+            if run == "mesh-rays" and name not in rays_only:
                 continue
             for seed in (ro_seeds if run == "mesh-rays" else seeds):
                 rows += train(name, scene, run, seed, cell, rigs)
@@ -168,14 +182,19 @@ def sweep():
 
 
 def mean(rows, key):
-    return statistics.fmean(r[key] for r in rows)
+    """The mean over meshes of each mesh's mean over its seeds (meshes weigh the same whatever
+    their number of seeds)."""
+    per_mesh = {}
+    for r in rows:
+        per_mesh.setdefault(r["mesh"], []).append(r[key])
+    return statistics.fmean(statistics.fmean(v) for v in per_mesh.values())
 
 
 def charts(rows):
     runs = list(dict.fromkeys(r["run"] for r in rows))
     names = list(dict.fromkeys(r["mesh"] for r in rows))
     caption = (f"python3 benches/sparse_rays.py --seconds {a.seconds:g} (equal training time per run; "
-               f"meshes {', '.join(names)}; mean over meshes and seeds)")
+               f"{len(names)} meshes; mean over meshes of each mesh's seed mean)")
 
     def draw(stem, title, panels):
         fig = {"title": title, "caption": caption, "panels": panels}
@@ -206,24 +225,30 @@ def charts(rows):
     sizes = sorted({int(r["cell"].split("px")[0]) for r in rows if r["cell"].endswith(f"_{BASE_VIEWS}v")})
     figure("sizes", f"Both supervisions against image size ({BASE_VIEWS} views)", "image side (pixels)",
            sizes, lambda r, x, rig: r["cell"] == f"{x}px_{BASE_VIEWS}v" and r["rig"] == rig, log_x=True)
-    # Per mesh (the means above can hide a mesh where one supervision loses): PSNR on the
-    # issue's rig against each axis.
+    # Per mesh (the means above can hide a mesh where one supervision loses): mesh minus image
+    # supervision on the issue's rig, each car a point, the statue (or any mesh not named like a
+    # Kenney car) a line of its own, and the line where both are equal.
+    kenney = [n for n in names if n not in OTHER_MESHES]
     panels = []
-    for axis, xs, cell_of, x_label in [
-            ("image side", sizes, lambda x: f"{x}px_{BASE_VIEWS}v", "image side (pixels)"),
-            ("training views", views, lambda x: f"{BASE_SIZE}px_{x}v", "training views")]:
-        for name in names:
-            series = []
-            for run in runs:
-                pts = []
-                for x in xs:
-                    sel = [r for r in rows if (r["mesh"], r["run"], r["rig"], r["cell"]) == (name, run, "issue", cell_of(x))]
-                    if sel:
-                        pts.append([x, mean(sel, "psnr")])
-                series.append({"name": run, "points": pts})
-            panels.append({"title": f"{name}: PSNR (dB), other rig, by {axis}", "x_label": x_label,
-                           "y_label": "PSNR (dB)", "log_x": True, "series": series})
-    draw("per-mesh", "Both supervisions per mesh", panels)
+    for metric, label in [("psnr", "PSNR (dB)"), ("iou", "silhouette IoU")]:
+        for axis, xs, cell_of, x_label in [
+                ("image side", sizes, lambda x: f"{x}px_{BASE_VIEWS}v", "image side (pixels)"),
+                ("training views", views, lambda x: f"{BASE_SIZE}px_{x}v", "training views")]:
+
+            def gap(name, x):
+                sel = {run: [r for r in rows if (r["mesh"], r["run"], r["rig"], r["cell"]) == (name, run, "issue", cell_of(x))]
+                       for run in ("mesh", "image")}
+                return mean(sel["mesh"], metric) - mean(sel["image"], metric) if sel["mesh"] and sel["image"] else None
+
+            cars = [[x, g] for x in xs for name in kenney if (g := gap(name, x)) is not None]
+            series = [{"name": f"each Kenney car ({len(kenney)})", "points": cars, "points_only": True}]
+            for name in names:
+                if name in OTHER_MESHES:
+                    series.append({"name": name, "points": [[x, g] for x in xs if (g := gap(name, x)) is not None]})
+            series.append({"name": "equal", "points": [[xs[0], 0.0], [xs[-1], 0.0]]})
+            panels.append({"title": f"mesh − image, {label}, other rig, by {axis}", "x_label": x_label,
+                           "y_label": f"mesh − image {label}", "log_x": True, "series": series})
+    draw("per-mesh", "Mesh minus image supervision per mesh (above 0: mesh supervision ahead)", panels)
     # The rig chart: the base cell on every rig, x = the rig's radius over the training radius.
     factor = {"own": 1.0, **RIGS}
     base = [r for r in rows if r["cell"] == f"{BASE_SIZE}px_{BASE_VIEWS}v"]
