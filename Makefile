@@ -67,7 +67,7 @@ sparse-rays: build
 
 ## Where each supervision fails: training views, image sizes and test rigs at equal time (60 s a
 ## run), the 12 shared Kenney cars and a Poly Haven statue (two seeds on the sedan, the SUV and the
-## statue, one on the other cars; the per-ray-only ablation on the first three): about 4 h 45 min
+## statue, one on the other cars; the per-ray-only ablation on the first three): about 5 h
 ## on the AMD EPYC, resumable; writes docs/bench/data/sparse_rays.json and
 ## docs/sparse-rays-{views,sizes,rigs,per-mesh}.{png,svg}.
 KENNEY = $(SHARED_MESHES)/kenney-car-kit/obj
