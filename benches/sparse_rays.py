@@ -164,9 +164,10 @@ def sweep():
             rigs = {rig: scene_manifest(name, mesh, light, size, 8, radius * f, f"rig-{rig}-{size}px")
                     for rig, f in RIGS.items()}
             plan.append((name, seeds, cell, scene, rigs))
-    lock = os.path.join(a.work, "datasets.lock")
-    subprocess.run([a.bin, "lock", "--update", "--lock", lock, "--manifests", os.path.join(a.work, "manifests")],
-                   check=True, capture_output=True)
+    if not a.cached_only:
+        lock = os.path.join(a.work, "datasets.lock")
+        subprocess.run([a.bin, "lock", "--update", "--lock", lock, "--manifests", os.path.join(a.work, "manifests")],
+                       check=True, capture_output=True)
     for name, seeds, cell, scene, rigs in plan:
         if not a.cached_only:
             scene = bake(*scene)
@@ -188,6 +189,18 @@ def mean(rows, key):
     for r in rows:
         per_mesh.setdefault(r["mesh"], []).append(r[key])
     return statistics.fmean(statistics.fmean(v) for v in per_mesh.values())
+
+
+def pick(rows, **keys):
+    """The rows whose fields equal KEYS."""
+    return [r for r in rows if all(r[k] == v for k, v in keys.items())]
+
+
+def gap(rows, metric, **keys):
+    """Mesh minus image supervision in METRIC (each a mean by `mean`) over the rows matching KEYS;
+    None where either has no row."""
+    sel = {run: pick(rows, run=run, **keys) for run in ("mesh", "image")}
+    return mean(sel["mesh"], metric) - mean(sel["image"], metric) if sel["mesh"] and sel["image"] else None
 
 
 def charts(rows):
@@ -235,16 +248,14 @@ def charts(rows):
                 ("image side", sizes, lambda x: f"{x}px_{BASE_VIEWS}v", "image side (pixels)"),
                 ("training views", views, lambda x: f"{BASE_SIZE}px_{x}v", "training views")]:
 
-            def gap(name, x):
-                sel = {run: [r for r in rows if (r["mesh"], r["run"], r["rig"], r["cell"]) == (name, run, "issue", cell_of(x))]
-                       for run in ("mesh", "image")}
-                return mean(sel["mesh"], metric) - mean(sel["image"], metric) if sel["mesh"] and sel["image"] else None
+            def gap_at(name, x):
+                return gap(rows, metric, mesh=name, rig="issue", cell=cell_of(x))
 
-            cars = [[x, g] for x in xs for name in kenney if (g := gap(name, x)) is not None]
+            cars = [[x, g] for x in xs for name in kenney if (g := gap_at(name, x)) is not None]
             series = [{"name": f"each Kenney car ({len(kenney)})", "points": cars, "points_only": True}]
             for name in names:
                 if name in OTHER_MESHES:
-                    series.append({"name": name, "points": [[x, g] for x in xs if (g := gap(name, x)) is not None]})
+                    series.append({"name": name, "points": [[x, g] for x in xs if (g := gap_at(name, x)) is not None]})
             series.append({"name": "equal", "points": [[xs[0], 0.0], [xs[-1], 0.0]]})
             panels.append({"title": f"mesh − image, {label}, other rig, by {axis}", "x_label": x_label,
                            "y_label": f"mesh − image {label}", "log_x": True, "series": series})
@@ -278,19 +289,18 @@ def table(rows):
             sel = [r for r in rows if (r["cell"], r["rig"], r["run"]) == (cell, rig, run)]
             vals[run] = (mean(sel, "psnr"), mean(sel, "iou")) if sel else None
         cells = [f"{v[0]:.2f} / {v[1]:.3f}" if v else "–" for v in vals.values()]
-        gap = f"{vals['mesh'][0] - vals['image'][0]:+.2f}" if vals.get("mesh") and vals.get("image") else "–"
+        mean_gap = f"{vals['mesh'][0] - vals['image'][0]:+.2f}" if vals.get("mesh") and vals.get("image") else "–"
         # Per mesh (its seeds' mean): does mesh supervision hold in every mesh, not only on average?
         wins = [0, 0]
         both = 0
         for name in names:
-            sel = {run: [r for r in rows if (r["cell"], r["rig"], r["run"], r["mesh"]) == (cell, rig, run, name)]
-                   for run in ("mesh", "image")}
-            if sel["mesh"] and sel["image"]:
+            g_psnr = gap(rows, "psnr", cell=cell, rig=rig, mesh=name)
+            if g_psnr is not None:
                 both += 1
-                wins[0] += mean(sel["mesh"], "psnr") >= mean(sel["image"], "psnr")
-                wins[1] += mean(sel["mesh"], "iou") >= mean(sel["image"], "iou")
+                wins[0] += g_psnr >= 0
+                wins[1] += gap(rows, "iou", cell=cell, rig=rig, mesh=name) >= 0
         count = f"{wins[0]}/{both}, {wins[1]}/{both}" if both else "–"
-        out.append(f"| {cell} | {rig} | " + " | ".join(cells) + f" | {gap} | {count} |")
+        out.append(f"| {cell} | {rig} | " + " | ".join(cells) + f" | {mean_gap} | {count} |")
     return "\n".join(out)
 
 
