@@ -66,25 +66,24 @@ sparse-rays: build
 	$(PYTHON) benches/sparse_case.py --bin $(BIN)
 
 ## Where each supervision fails: training views, image sizes and test rigs at equal time (60 s a
-## run), the 12 shared Kenney cars and a Poly Haven statue (two seeds on the sedan, the SUV and the
-## statue, one on the other cars; the per-ray-only ablation on the first three): about 5 h
-## on the AMD EPYC, resumable; writes docs/bench/data/sparse_rays.json and
-## docs/sparse-rays-{views,sizes,rigs,per-mesh}.{png,svg}.
+## run), the 12 shared Kenney cars and a Poly Haven statue, two seeds each (the per-ray-only
+## ablation on the sedan, the SUV and the statue, one seed): about 7 h on the AMD EPYC, resumable;
+## writes docs/bench/data/sparse_rays.json and docs/sparse-rays-{views,sizes,rigs,per-mesh}.{png,svg}.
 KENNEY = $(SHARED_MESHES)/kenney-car-kit/obj
 SWEEP_MESHES = --mesh sedan=$(KENNEY)/sedan.obj:abo:2.7 --mesh suv=$(KENNEY)/suv.obj:abo:2.7 \
   --mesh cat-statue=$(SHARED_MESHES)/polyhaven-concrete_cat_statue/concrete_cat_statue_1k.obj:polyhaven:2.0 \
-  --mesh ambulance@0=$(KENNEY)/ambulance.obj:abo:2.7 \
-  --mesh firetruck@0=$(KENNEY)/firetruck.obj:abo:2.7 \
-  --mesh garbage-truck@0=$(KENNEY)/garbage-truck.obj:abo:2.7 \
-  --mesh hatchback-sports@0=$(KENNEY)/hatchback-sports.obj:abo:2.7 \
-  --mesh race-future@0=$(KENNEY)/race-future.obj:abo:2.7 \
-  --mesh race@0=$(KENNEY)/race.obj:abo:2.7 \
-  --mesh taxi@0=$(KENNEY)/taxi.obj:abo:2.7 \
-  --mesh tractor@0=$(KENNEY)/tractor.obj:abo:2.7 \
-  --mesh truck@0=$(KENNEY)/truck.obj:abo:2.7 \
-  --mesh van@0=$(KENNEY)/van.obj:abo:2.7
+  --mesh ambulance=$(KENNEY)/ambulance.obj:abo:2.7 \
+  --mesh firetruck=$(KENNEY)/firetruck.obj:abo:2.7 \
+  --mesh garbage-truck=$(KENNEY)/garbage-truck.obj:abo:2.7 \
+  --mesh hatchback-sports=$(KENNEY)/hatchback-sports.obj:abo:2.7 \
+  --mesh race-future=$(KENNEY)/race-future.obj:abo:2.7 \
+  --mesh race=$(KENNEY)/race.obj:abo:2.7 \
+  --mesh taxi=$(KENNEY)/taxi.obj:abo:2.7 \
+  --mesh tractor=$(KENNEY)/tractor.obj:abo:2.7 \
+  --mesh truck=$(KENNEY)/truck.obj:abo:2.7 \
+  --mesh van=$(KENNEY)/van.obj:abo:2.7
 ## SWEEP_ARGS narrows a pass (say "--views 12,24 --sizes 32"); "--cached-only" redraws from the
-## finished runs without training.
+## finished runs without training; "--prior FILE" counts the runs of an earlier DATA file as finished.
 sweep-sparse-rays: build
 	$(PYTHON) benches/sparse_rays.py --bin $(BIN) --seconds 60 --rays-only sedan,suv,cat-statue $(SWEEP_MESHES) \
 	  --data docs/bench/data/sparse_rays.json --chart docs/sparse-rays $(SWEEP_ARGS)

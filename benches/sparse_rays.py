@@ -42,6 +42,9 @@ ap.add_argument("--work", default="runs/sparse-rays")
 ap.add_argument("--data", default="docs/bench/data/sparse_rays.json")
 ap.add_argument("--chart", default="docs/sparse-rays")
 ap.add_argument("--charts-only", action="store_true", help="redraw from DATA without training")
+ap.add_argument("--prior", action="append", default=[],
+                help="DATA file of an earlier sweep (say, another day's, whose WORK is gone): its runs count "
+                     "as finished and are not trained again")
 ap.add_argument("--cached-only", action="store_true",
                 help="collect the finished runs under WORK (training none) and write DATA and the charts")
 a = ap.parse_args()
@@ -106,8 +109,25 @@ def evaluate(run_dir, scene, other_rig):
     return json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
 
 
-def train(name, scene, run, seed, cell, rigs):
-    """One run and its evaluations, cached in its folder's result.json."""
+def prior_rows():
+    """The rows of the --prior files, by (mesh, cell, run, seed)."""
+    out = {}
+    for path in a.prior:
+        with open(path) as f:
+            for r in json.load(f):
+                r.setdefault("measured", path)
+                out.setdefault((r["mesh"], r["cell"], r["run"], r["seed"]), []).append(r)
+    return out
+
+
+PRIOR = prior_rows()
+
+
+def train(name, bake_scene, run, seed, cell):
+    """One run and its evaluations, cached in its folder's result.json (or found in a --prior
+    file). BAKE_SCENE bakes the training scene and its test rigs only when a run must train."""
+    if (name, cell, run, seed) in PRIOR:
+        return PRIOR[(name, cell, run, seed)]
     run_dir = os.path.join(a.work, "runs", cell, name, f"{run}_seed{seed}")
     result = os.path.join(run_dir, "result.json")
     if os.path.exists(result):
@@ -119,6 +139,7 @@ def train(name, scene, run, seed, cell, rigs):
     # the sweep waits before its next run.
     while os.path.exists(os.path.join(a.work, "pause")):
         time.sleep(5)
+    scene, rigs = bake_scene()
     config = dict(RUNS[run], seed=seed, steps=10**7, eval_views=None)
     os.makedirs(run_dir, exist_ok=True)
     cfg = os.path.join(run_dir, "config.json")
@@ -138,7 +159,7 @@ def train(name, scene, run, seed, cell, rigs):
             "mesh": name, "cell": cell, "run": run, "seed": seed, "rig": rig,
             "psnr": e["psnr"], "ssim": e["ssim"], "iou": e["geometry"]["silhouette_iou"],
             "steps": report["steps"], "train_seconds": report["train_seconds"], "wall_seconds": wall,
-            "model_bytes": report["model_bytes"],
+            "model_bytes": report["model_bytes"], "measured": time.strftime("%Y-%m-%d", time.gmtime()),
         })
     # Only the scalars are kept: the checkpoints are large and rebuilt by rerunning.
     with open(result, "w") as f:
@@ -169,14 +190,15 @@ def sweep():
         subprocess.run([a.bin, "lock", "--update", "--lock", lock, "--manifests", os.path.join(a.work, "manifests")],
                        check=True, capture_output=True)
     for name, seeds, cell, scene, rigs in plan:
-        if not a.cached_only:
-            scene = bake(*scene)
-            rigs = {rig: bake(*m) for rig, m in rigs.items()}
+
+        def bake_scene(scene=scene, rigs=rigs):
+            return bake(*scene), {rig: bake(*m) for rig, m in rigs.items()}
+
         for run in RUNS:
             if run == "mesh-rays" and name not in rays_only:
                 continue
             for seed in (ro_seeds if run == "mesh-rays" else seeds):
-                rows += train(name, scene, run, seed, cell, rigs)
+                rows += train(name, bake_scene, run, seed, cell)
                 with open(a.data, "w") as f:
                     json.dump(rows, f, indent=1)
     return rows
