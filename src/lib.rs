@@ -15,6 +15,8 @@ pub mod eval;
 #[cfg(feature = "learn")]
 pub mod field;
 pub mod fsio;
+#[cfg(feature = "learn")]
+pub mod generator;
 pub mod geom;
 pub mod manifest;
 pub mod mesh;

@@ -41,6 +41,16 @@ impl Stream {
     pub fn uniform_f64(&self, n: u64) -> f64 {
         (mix64(self.key ^ n) >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
     }
+
+    /// Standard normal (Box-Muller on draws 2n and 2n + 1, the cosine branch), in f64 and
+    /// rounded once to f32; exactly reproducible, like every draw here.
+    #[inline(always)]
+    pub fn normal(&self, n: u64) -> f32 {
+        // 1 − u ∈ (0, 1]: the logarithm is finite.
+        let u1 = 1.0 - self.uniform_f64(2 * n);
+        let u2 = self.uniform_f64(2 * n + 1);
+        ((-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
+    }
 }
 
 /// FNV-1a of a name, used to turn a scene name into the `scene` coordinate.
@@ -74,5 +84,19 @@ mod tests {
         assert_ne!(Stream::new(1, 2, 3, 4).uniform(0), Stream::new(1, 2, 4, 3).uniform(0));
         assert_eq!(Stream::new(9, 8, 7, 6).uniform(5), Stream::new(9, 8, 7, 6).uniform(5));
         assert_eq!(name_hash(""), 0xcbf2_9ce4_8422_2325);
+    }
+
+    #[test]
+    fn normal_has_the_first_four_moments_of_a_standard_normal() {
+        let s = Stream::new(3, 1, 4, 1);
+        let n = 200_000;
+        let x: Vec<f64> = (0..n).map(|i| s.normal(i) as f64).collect();
+        let m = |k: i32| x.iter().map(|v| v.powi(k)).sum::<f64>() / n as f64;
+        // Standard errors at 2e5 draws: mean 0.0022, variance 0.0032, E x³ 0.0087, E x⁴ 0.022.
+        assert!(m(1).abs() < 0.01, "mean {}", m(1));
+        assert!((m(2) - 1.0).abs() < 0.015, "variance {}", m(2));
+        assert!(m(3).abs() < 0.04, "third moment {}", m(3));
+        assert!((m(4) - 3.0).abs() < 0.1, "fourth moment {}", m(4));
+        assert!(x.iter().all(|v| v.is_finite()));
     }
 }

@@ -1,12 +1,16 @@
 //! Radiance fields as tensors: the [`Field`] trait that training steps through and rendering
 //! evaluates, the multiresolution hash-grid encoding (Instant-NGP's) as a fused CPU kernel with
 //! its own backward pass ([`hashgrid`]), the same encoding as burn operations, fused and plain
-//! ([`encoding`]), and the NGP model built on it ([`ngp`]). The one device choice of the program
-//! is [`DeviceChoice`].
+//! ([`encoding`]), and the NGP model built on it ([`ngp`]); SSDNeRF's triplane lookup the same
+//! way ([`triplane`], [`triplane_ops`]) and its decoder ([`triplane_field`]). The one device
+//! choice of the program is [`DeviceChoice`].
 
 pub mod encoding;
 pub mod hashgrid;
 pub mod ngp;
+pub mod triplane;
+pub mod triplane_field;
+pub mod triplane_ops;
 
 use burn::tensor::{Device, Tensor, TensorData};
 

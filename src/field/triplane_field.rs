@@ -1,0 +1,253 @@
+//! SSDNeRF's triplane decoder (`decoders/triplane_decoder.py` with the cars configuration;
+//! docs/generator.md): the 3·C features of a point go through Linear(3C, 64); density is
+//! exp(Linear(64, 1)(SiLU(h))) with the gradient's exp clamped to [1e-6, 1e6] (SSDNeRF's
+//! `TruncExp`); colour is sigmoid(Linear(64, 3)(SiLU(h + Linear(16, 64)(SH₄(d))))) stretched by
+//! 0.001 past each end. Xavier-uniform weights and zero biases, the direction layer all zero;
+//! 2,564 parameters at C = 6.
+//!
+//! One decoder serves every scene; a scene is its planes. [`TriplaneField`] is one scene as a
+//! [`Field`] (rendering, evaluation); [`TriplaneDecoder::decode`] takes a batch of scenes.
+
+use burn::module::{Module, Param};
+use burn::nn::{Linear, LinearConfig};
+use burn::tensor::activation::{sigmoid, silu};
+use burn::tensor::{Device, Tensor, TensorData};
+use serde::{Deserialize, Serialize};
+
+use super::triplane::Triplane;
+use super::triplane_ops::{lookup, lookup_plain};
+use super::{Field, FieldOut, SH_COEFFS};
+use crate::rng::Stream;
+
+/// Which implementation of the lookup runs (they compute the same function).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LookupImpl {
+    /// The fused CPU kernel with its hand-written backward pass.
+    #[default]
+    Fused,
+    /// Stock burn tensor ops, autodiff-derived backward: the reference twin.
+    Plain,
+}
+
+/// SSDNeRF's colour stretch: rgb · (1 + 2s) − s with s = 0.001.
+pub const SIGMOID_SATURATION: f32 = 0.001;
+
+#[derive(Module, Debug)]
+pub struct TriplaneDecoder {
+    pub base: Linear,
+    pub density: Linear,
+    pub dir: Linear,
+    pub color: Linear,
+    #[module(skip)]
+    pub tri: Triplane,
+    #[module(skip)]
+    pub hidden: usize,
+}
+
+/// A layer with Xavier-uniform weights (bound √(6/(fan_in + fan_out))) drawn from a
+/// counter-based stream, or all zero, and a zero bias.
+fn layer(d_in: usize, d_out: usize, stream: Option<Stream>, device: &Device) -> Linear {
+    let mut l = LinearConfig::new(d_in, d_out).init(device);
+    let bound = (6.0 / (d_in + d_out) as f32).sqrt();
+    let w: Vec<f32> = match stream {
+        Some(s) => (0..d_in * d_out)
+            .map(|i| (2.0 * s.uniform(i as u64) - 1.0) * bound)
+            .collect(),
+        None => vec![0.0; d_in * d_out],
+    };
+    l.weight = Param::from_tensor(Tensor::from_data(TensorData::new(w, [d_in, d_out]), device));
+    l.bias = Some(Param::from_tensor(Tensor::zeros([d_out], device)));
+    l
+}
+
+/// exp(x) whose gradient is exp(x) clamped to [1e-6, 1e6], as SSDNeRF's `trunc_exp` (unlike
+/// torch-ngp's, it does not bound the forward value).
+pub fn exp_clamped_grad(x: Tensor<2>) -> Tensor<2> {
+    let e = x.clone().exp().detach();
+    let slope = e.clone().clamp(1e-6, 1e6);
+    // (x − x̄) is 0 in value and has gradient 1: the sum's gradient is the clamped slope.
+    e + (x.clone() - x.detach()) * slope
+}
+
+impl TriplaneDecoder {
+    /// SSDNeRF's decoder for planes of shape `tri`, 64 wide, its weights drawn from `seed`.
+    pub fn new(tri: Triplane, seed: u64, device: &Device) -> TriplaneDecoder {
+        let hidden = 64;
+        let s = |which| Some(Stream::new(seed, 0x7472_6970_6c61_6e65, which, 0));
+        TriplaneDecoder {
+            base: layer(tri.n_features(), hidden, s(0), device),
+            density: layer(hidden, 1, s(1), device),
+            dir: layer(SH_COEFFS, hidden, None, device),
+            color: layer(hidden, 3, s(2), device),
+            tri,
+            hidden,
+        }
+    }
+
+    /// Triplane features of `points` [S·M, 3] (plane coordinates, [−1, 1] inside) in scenes'
+    /// `planes` [S, 3·C·R²].
+    pub fn features(&self, points: Tensor<2>, planes: Tensor<2>, how: LookupImpl) -> Tensor<2> {
+        match how {
+            LookupImpl::Fused => lookup(points, planes, self.tri),
+            LookupImpl::Plain => lookup_plain(points, planes, self.tri),
+        }
+    }
+
+    /// Density [N, 1] from features [N, 3·C].
+    pub fn density_of(&self, features: Tensor<2>) -> Tensor<2> {
+        exp_clamped_grad(self.density.forward(silu(self.base.forward(features))))
+    }
+
+    /// Density [N, 1] and colour [N, 3] from features [N, 3·C] and the view directions' SH [N, 16].
+    pub fn decode_features(&self, features: Tensor<2>, sh: Tensor<2>) -> FieldOut {
+        let h = self.base.forward(features);
+        let sigma = exp_clamped_grad(self.density.forward(silu(h.clone())));
+        let rgb = sigmoid(self.color.forward(silu(h + self.dir.forward(sh))));
+        FieldOut {
+            sigma,
+            rgb: rgb * (1.0 + 2.0 * SIGMOID_SATURATION) - SIGMOID_SATURATION,
+        }
+    }
+
+    /// A batch of scenes: `points` [S·M, 3] (M per scene, in order), `sh` [S·M, 16], `planes`
+    /// [S, 3·C·R²].
+    pub fn decode(&self, points: Tensor<2>, sh: Tensor<2>, planes: Tensor<2>, how: LookupImpl) -> FieldOut {
+        self.decode_features(self.features(points, planes, how), sh)
+    }
+}
+
+/// One scene's triplane with the shared decoder, as a [`Field`]. World points are divided by
+/// `bound` (SSDNeRF's is 1: the SRN-normalised car spans the planes).
+pub struct TriplaneField<'a> {
+    pub decoder: &'a TriplaneDecoder,
+    /// [1, 3·C·R²].
+    pub planes: Tensor<2>,
+    pub bound: f32,
+    pub lookup: LookupImpl,
+}
+
+impl Field for TriplaneField<'_> {
+    fn forward(&self, points: Tensor<2>, sh: Tensor<2>) -> FieldOut {
+        self.decoder
+            .decode(points / self.bound, sh, self.planes.clone(), self.lookup)
+    }
+
+    fn sigma(&self, points: Tensor<2>) -> Tensor<2> {
+        let f = self
+            .decoder
+            .features(points / self.bound, self.planes.clone(), self.lookup);
+        self.decoder.density_of(f)
+    }
+
+    fn device(&self) -> Device {
+        self.planes.device()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::field::{points_tensor, sh_tensor, to_vec};
+
+    const CARS: Triplane = Triplane {
+        channels: 6,
+        resolution: 32,
+    };
+
+    fn random(n: usize, seed: u64, lo: f32, hi: f32) -> Vec<f32> {
+        let s = Stream::new(seed, 0, 0, 0);
+        (0..n).map(|i| lo + (hi - lo) * s.uniform(i as u64)).collect()
+    }
+
+    #[test]
+    fn the_decoder_has_ssdnerfs_2564_parameters_and_starts_as_it_does() {
+        let device = Device::flex();
+        let d = TriplaneDecoder::new(CARS, 0, &device);
+        assert_eq!(d.num_params(), 2_564);
+        // The direction layer starts at zero, the biases at zero, the weights within Xavier's bound.
+        assert!(to_vec(d.dir.weight.val()).iter().all(|w| *w == 0.0));
+        let w = to_vec(d.base.weight.val());
+        let bound = (6.0f32 / (18 + 64) as f32).sqrt();
+        assert!(w.iter().all(|v| v.abs() <= bound) && w.iter().any(|v| v.abs() > 0.5 * bound));
+        // A zero code gives density exp(0) = 1 and colour sigmoid(0) stretched = 0.5 everywhere.
+        let f = TriplaneField {
+            decoder: &d,
+            planes: Tensor::zeros([1, CARS.scene_len()], &device),
+            bound: 1.0,
+            lookup: LookupImpl::Fused,
+        };
+        let pts = [[0.1, -0.5, 0.9], [2.0, 0.0, -3.0]];
+        let out = f.forward(
+            points_tensor(&pts, &device),
+            sh_tensor(&[[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]], &device),
+        );
+        assert!(to_vec(out.sigma).iter().all(|s| (*s - 1.0).abs() < 1e-6));
+        assert!(to_vec(out.rgb).iter().all(|c| (*c - 0.5).abs() < 1e-6));
+    }
+
+    #[test]
+    fn fused_and_plain_fields_agree_through_the_decoder_in_values_and_gradients() {
+        let device = Device::flex().autodiff();
+        let run = |how: LookupImpl| {
+            let d = TriplaneDecoder::new(CARS, 7, &device);
+            let planes = Tensor::<2>::from_data(
+                TensorData::new(random(2 * CARS.scene_len(), 1, -2.0, 2.0), [2, CARS.scene_len()]),
+                &device,
+            )
+            .require_grad();
+            let n = 600;
+            let pts: Vec<[f32; 3]> = random(3 * n, 2, -1.05, 1.05)
+                .chunks_exact(3)
+                .map(|c| [c[0], c[1], c[2]])
+                .collect();
+            let dirs: Vec<[f32; 3]> = pts
+                .iter()
+                .map(|p| {
+                    let l = (p[0] * p[0] + p[1] * p[1] + 1.0).sqrt();
+                    [p[1] / l, -p[0] / l, 1.0 / l]
+                })
+                .collect();
+            let out = d.decode(
+                points_tensor(&pts, &device),
+                sh_tensor(&dirs, &device),
+                planes.clone(),
+                how,
+            );
+            let loss = out.sigma.clone().log().sum() + (out.rgb.clone() * out.rgb.clone()).sum();
+            let grads = loss.backward();
+            let g_planes = to_vec(planes.grad(&grads).unwrap());
+            let g_base = to_vec(d.base.weight.val().grad(&grads).unwrap());
+            (to_vec(out.sigma.inner()), to_vec(out.rgb.inner()), g_planes, g_base)
+        };
+        let (a, b) = (run(LookupImpl::Fused), run(LookupImpl::Plain));
+        let close = |x: &[f32], y: &[f32], tol: f32, what: &str| {
+            let d = x
+                .iter()
+                .zip(y)
+                .map(|(p, q)| (p - q).abs() / (1.0 + q.abs()))
+                .fold(0.0, f32::max);
+            assert!(d <= tol, "{what} differ by {d}");
+        };
+        close(&a.0, &b.0, 1e-5, "densities");
+        close(&a.1, &b.1, 1e-5, "colours");
+        close(&a.2, &b.2, 1e-5, "plane gradients");
+        close(&a.3, &b.3, 1e-5, "decoder gradients");
+        assert!(a.2.iter().any(|g| *g != 0.0));
+    }
+
+    #[test]
+    fn exp_clamped_grad_is_exp_with_a_bounded_slope() {
+        let device = Device::flex().autodiff();
+        let x = Tensor::<2>::from_data(TensorData::new(vec![-20.0f32, 0.0, 2.0, 20.0], [4, 1]), &device).require_grad();
+        let y = exp_clamped_grad(x.clone());
+        let v = to_vec(y.clone().inner());
+        for (got, x) in v.iter().zip([-20.0f32, 0.0, 2.0, 20.0]) {
+            assert!((got / x.exp() - 1.0).abs() < 1e-6);
+        }
+        let g = to_vec(x.grad(&y.sum().backward()).unwrap());
+        assert_eq!(g[0], 1e-6);
+        assert!((g[2] - 2.0f32.exp()).abs() < 1e-5);
+        assert_eq!(g[3], 1e6);
+    }
+}
