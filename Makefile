@@ -16,7 +16,7 @@ BPY            := $(BLENDER_VENV)/bin/python
 apt_need = if [ ! -e $(1) ]; then echo "installing $(2)"; \
   apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(2); fi
 
-.PHONY: sparse-rays sweep-sparse-rays ablation-halo train-shared train-sizes train-sizes-defaults ablation train bench-deps build-bake-only eval-samples bench-train train-scene ssim-fixtures bench-hashgrid all build bake bake-shared test venv lock-check lock-update bench bench-instructions bench-bake bench-chart bench-blender clean fixtures bench-raycast
+.PHONY: bench-generator sparse-rays sweep-sparse-rays ablation-halo train-shared train-sizes train-sizes-defaults ablation train bench-deps build-bake-only eval-samples bench-train train-scene ssim-fixtures bench-hashgrid all build bake bake-shared test venv lock-check lock-update bench bench-instructions bench-bake bench-chart bench-blender clean fixtures bench-raycast
 
 all: build
 
@@ -124,7 +124,7 @@ build-bake-only:
 	$(CARGO) build --release --locked --no-default-features --target-dir target/bake-only
 
 ## Benchmarks (numbers go to BENCHMARKS.md with the command that produced them).
-bench: bench-deps bench-bake bench-chart bench-blender bench-raycast bench-instructions bench-hashgrid bench-train
+bench: bench-deps bench-bake bench-chart bench-blender bench-raycast bench-instructions bench-hashgrid bench-train bench-generator
 
 ## Everything the benchmarks need beyond the tests' venv, installed once: native Embree 3
 ## (Debian's libembree-dev) for the Embree comparisons, valgrind for the instruction counts,
@@ -139,6 +139,11 @@ bench-bake:
 ## One NGP training step, fused hash-grid kernel vs its plain burn-tensor twin (samples/s).
 bench-train:
 	$(CARGO) bench --locked --bench train_step
+
+## The car generator's parts on this CPU (issue 24): the plan's U-Net, a rendering pass with the
+## fused and the plain triplane lookup, one guided DDIM step.
+bench-generator:
+	$(CARGO) bench --locked --bench generator
 
 ## The hash-grid encoding kernel alone (forward and backward throughput).
 bench-hashgrid:

@@ -2,9 +2,10 @@
 //! evaluates, the multiresolution hash-grid encoding (Instant-NGP's) as a fused CPU kernel with
 //! its own backward pass ([`hashgrid`]), the same encoding as burn operations, fused and plain
 //! ([`encoding`]), and the NGP model built on it ([`ngp`]); SSDNeRF's triplane lookup the same
-//! way ([`triplane`], [`triplane_ops`]) and its decoder ([`triplane_field`]). The one device
-//! choice of the program is [`DeviceChoice`].
+//! way ([`triplane`], [`triplane_ops`]), its decoder ([`triplane_field`]) and both fused in one
+//! kernel ([`decoder_kernel`]). The one device choice of the program is [`DeviceChoice`].
 
+pub mod decoder_kernel;
 pub mod encoding;
 pub mod hashgrid;
 pub mod ngp;

@@ -46,7 +46,7 @@ impl Triplane {
     /// the column, b the row. Past the last texel the second tap repeats the first with
     /// weight 0.
     #[inline(always)]
-    fn taps(&self, a: f32, b: f32) -> [(usize, f32); 4] {
+    pub(crate) fn taps(&self, a: f32, b: f32) -> [(usize, f32); 4] {
         let r = self.resolution;
         let (u, v) = (self.texel(a), self.texel(b));
         let (u0, v0) = (u.floor(), v.floor());

@@ -6,59 +6,39 @@
 //! 2,564 parameters at C = 6.
 //!
 //! One decoder serves every scene; a scene is its planes. [`TriplaneField`] is one scene as a
-//! [`Field`] (rendering, evaluation); [`TriplaneDecoder::decode`] takes a batch of scenes.
+//! [`Field`] (rendering, evaluation); [`TriplaneDecoder::decode`] takes a batch of scenes,
+//! through the fused kernel of [`super::decoder_kernel`] or its plain burn twin.
 
 use burn::module::{Module, Param};
-use burn::nn::{Linear, LinearConfig};
 use burn::tensor::activation::{sigmoid, silu};
 use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
+pub use super::decoder_kernel::SIGMOID_SATURATION;
+use super::decoder_kernel::{DecoderLayout, FieldKernel, HIDDEN};
 use super::triplane::Triplane;
-use super::triplane_ops::{lookup, lookup_plain};
+use super::triplane_ops::{field, lookup_plain};
 use super::{Field, FieldOut, SH_COEFFS};
 use crate::rng::Stream;
 
-/// Which implementation of the lookup runs (they compute the same function).
+/// Which implementation of the field runs (they compute the same function).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum LookupImpl {
-    /// The fused CPU kernel with its hand-written backward pass.
+    /// The fused CPU kernel of lookup and decoder with its hand-written backward pass.
     #[default]
     Fused,
-    /// Stock burn tensor ops, autodiff-derived backward: the reference twin.
+    /// Stock burn tensor ops (gathers, matmuls), autodiff-derived backward: the reference twin.
     Plain,
 }
 
-/// SSDNeRF's colour stretch: rgb · (1 + 2s) − s with s = 0.001.
-pub const SIGMOID_SATURATION: f32 = 0.001;
-
+/// The decoder: its parameters in one vector, laid out as [`DecoderLayout`] says (the fused
+/// kernel reads them in place; the plain twin takes views of the same vector).
 #[derive(Module, Debug)]
 pub struct TriplaneDecoder {
-    pub base: Linear,
-    pub density: Linear,
-    pub dir: Linear,
-    pub color: Linear,
+    pub params: Param<Tensor<1>>,
     #[module(skip)]
     pub tri: Triplane,
-    #[module(skip)]
-    pub hidden: usize,
-}
-
-/// A layer with Xavier-uniform weights (bound √(6/(fan_in + fan_out))) drawn from a
-/// counter-based stream, or all zero, and a zero bias.
-fn layer(d_in: usize, d_out: usize, stream: Option<Stream>, device: &Device) -> Linear {
-    let mut l = LinearConfig::new(d_in, d_out).init(device);
-    let bound = (6.0 / (d_in + d_out) as f32).sqrt();
-    let w: Vec<f32> = match stream {
-        Some(s) => (0..d_in * d_out)
-            .map(|i| (2.0 * s.uniform(i as u64) - 1.0) * bound)
-            .collect(),
-        None => vec![0.0; d_in * d_out],
-    };
-    l.weight = Param::from_tensor(Tensor::from_data(TensorData::new(w, [d_in, d_out]), device));
-    l.bias = Some(Param::from_tensor(Tensor::zeros([d_out], device)));
-    l
 }
 
 /// exp(x) whose gradient is exp(x) clamped to [1e-6, 1e6], as SSDNeRF's `trunc_exp` (unlike
@@ -70,50 +50,91 @@ pub fn exp_clamped_grad(x: Tensor<2>) -> Tensor<2> {
     e + (x.clone() - x.detach()) * slope
 }
 
+/// The decoder's layers as views of its parameter vector (the plain twin's matrices).
+struct Layers {
+    w_base: Tensor<2>,
+    b_base: Tensor<2>,
+    w_density: Tensor<2>,
+    b_density: Tensor<2>,
+    w_dir: Tensor<2>,
+    b_dir: Tensor<2>,
+    w_color: Tensor<2>,
+    b_color: Tensor<2>,
+}
+
 impl TriplaneDecoder {
-    /// SSDNeRF's decoder for planes of shape `tri`, 64 wide, its weights drawn from `seed`.
+    /// SSDNeRF's decoder for planes of shape `tri`, 64 wide: Xavier-uniform weights (bound
+    /// √(6/(fan_in + fan_out))) drawn from `seed`, zero biases, the direction layer all zero.
     pub fn new(tri: Triplane, seed: u64, device: &Device) -> TriplaneDecoder {
-        let hidden = 64;
-        let s = |which| Some(Stream::new(seed, 0x7472_6970_6c61_6e65, which, 0));
+        let l = DecoderLayout {
+            features: tri.n_features(),
+        };
+        let mut v = vec![0.0f32; l.len()];
+        let mut xavier = |offset: usize, fan_in: usize, fan_out: usize, which: u64| {
+            let s = Stream::new(seed, 0x7472_6970_6c61_6e65, which, 0);
+            let bound = (6.0 / (fan_in + fan_out) as f32).sqrt();
+            for i in 0..fan_in * fan_out {
+                v[offset + i] = (2.0 * s.uniform(i as u64) - 1.0) * bound;
+            }
+        };
+        xavier(l.w_base(), l.features, HIDDEN, 0);
+        xavier(l.w_density(), HIDDEN, 1, 1);
+        xavier(l.w_color(), HIDDEN, 3, 2);
+        let n = v.len();
         TriplaneDecoder {
-            base: layer(tri.n_features(), hidden, s(0), device),
-            density: layer(hidden, 1, s(1), device),
-            dir: layer(SH_COEFFS, hidden, None, device),
-            color: layer(hidden, 3, s(2), device),
+            params: Param::from_tensor(Tensor::from_data(TensorData::new(v, [n]), device)),
             tri,
-            hidden,
         }
     }
 
-    /// Triplane features of `points` [S·M, 3] (plane coordinates, [−1, 1] inside) in scenes'
-    /// `planes` [S, 3·C·R²].
-    pub fn features(&self, points: Tensor<2>, planes: Tensor<2>, how: LookupImpl) -> Tensor<2> {
-        match how {
-            LookupImpl::Fused => lookup(points, planes, self.tri),
-            LookupImpl::Plain => lookup_plain(points, planes, self.tri),
+    fn kernel(&self) -> FieldKernel {
+        FieldKernel { tri: self.tri }
+    }
+
+    fn layers(&self) -> Layers {
+        let l = self.kernel().layout();
+        let p = self.params.val();
+        let view =
+            |offset: usize, rows: usize, cols: usize| p.clone().narrow(0, offset, rows * cols).reshape([rows, cols]);
+        Layers {
+            w_base: view(l.w_base(), l.features, HIDDEN),
+            b_base: view(l.b_base(), 1, HIDDEN),
+            w_density: view(l.w_density(), HIDDEN, 1),
+            b_density: view(l.b_density(), 1, 1),
+            w_dir: view(l.w_dir(), SH_COEFFS, HIDDEN),
+            b_dir: view(l.b_dir(), 1, HIDDEN),
+            w_color: view(l.w_color(), HIDDEN, 3),
+            b_color: view(l.b_color(), 1, 3),
         }
     }
 
-    /// Density [N, 1] from features [N, 3·C].
-    pub fn density_of(&self, features: Tensor<2>) -> Tensor<2> {
-        exp_clamped_grad(self.density.forward(silu(self.base.forward(features))))
-    }
-
-    /// Density [N, 1] and colour [N, 3] from features [N, 3·C] and the view directions' SH [N, 16].
+    /// Density [N, 1] and colour [N, 3] from features [N, 3·C] and the view directions' SH
+    /// [N, 16], in burn ops (the twin).
     pub fn decode_features(&self, features: Tensor<2>, sh: Tensor<2>) -> FieldOut {
-        let h = self.base.forward(features);
-        let sigma = exp_clamped_grad(self.density.forward(silu(h.clone())));
-        let rgb = sigmoid(self.color.forward(silu(h + self.dir.forward(sh))));
+        let w = self.layers();
+        let h = features.matmul(w.w_base) + w.b_base;
+        let sigma = exp_clamped_grad(silu(h.clone()).matmul(w.w_density) + w.b_density);
+        let g = h + sh.matmul(w.w_dir) + w.b_dir;
+        let rgb = sigmoid(silu(g).matmul(w.w_color) + w.b_color);
         FieldOut {
             sigma,
             rgb: rgb * (1.0 + 2.0 * SIGMOID_SATURATION) - SIGMOID_SATURATION,
         }
     }
 
-    /// A batch of scenes: `points` [S·M, 3] (M per scene, in order), `sh` [S·M, 16], `planes`
-    /// [S, 3·C·R²].
+    /// A batch of scenes: `points` [S·M, 3] (plane coordinates, [−1, 1] inside; M per scene,
+    /// in order), `sh` [S·M, 16], `planes` [S, 3·C·R²].
     pub fn decode(&self, points: Tensor<2>, sh: Tensor<2>, planes: Tensor<2>, how: LookupImpl) -> FieldOut {
-        self.decode_features(self.features(points, planes, how), sh)
+        match how {
+            LookupImpl::Fused => {
+                let out = field(points, sh, planes, self.params.val(), self.kernel());
+                FieldOut {
+                    sigma: out.clone().narrow(1, 0, 1),
+                    rgb: out.narrow(1, 1, 3),
+                }
+            }
+            LookupImpl::Plain => self.decode_features(lookup_plain(points, planes, self.tri), sh),
+        }
     }
 }
 
@@ -133,11 +154,13 @@ impl Field for TriplaneField<'_> {
             .decode(points / self.bound, sh, self.planes.clone(), self.lookup)
     }
 
+    /// The density through the same decoder, seen along +z (the density does not depend on
+    /// the direction).
     fn sigma(&self, points: Tensor<2>) -> Tensor<2> {
-        let f = self
-            .decoder
-            .features(points / self.bound, self.planes.clone(), self.lookup);
-        self.decoder.density_of(f)
+        let n = points.dims()[0];
+        let device = points.device();
+        let sh = super::sh_tensor(&vec![[0.0, 0.0, 1.0]; n], &device);
+        self.forward(points, sh).sigma
     }
 
     fn device(&self) -> Device {
@@ -166,8 +189,12 @@ mod tests {
         let d = TriplaneDecoder::new(CARS, 0, &device);
         assert_eq!(d.num_params(), 2_564);
         // The direction layer starts at zero, the biases at zero, the weights within Xavier's bound.
-        assert!(to_vec(d.dir.weight.val()).iter().all(|w| *w == 0.0));
-        let w = to_vec(d.base.weight.val());
+        let l = DecoderLayout { features: 18 };
+        let p: Vec<f32> = d.params.val().into_data().convert::<f32>().try_into_vec().unwrap();
+        assert!(p[l.w_dir()..l.w_color()].iter().all(|w| *w == 0.0), "W_dir and b_dir");
+        assert!(p[l.b_base()..l.w_density()].iter().all(|w| *w == 0.0));
+        assert_eq!((p[l.b_density()], &p[l.b_color()..]), (0.0, &[0.0f32, 0.0, 0.0][..]));
+        let w = &p[l.w_base()..l.b_base()];
         let bound = (6.0f32 / (18 + 64) as f32).sqrt();
         assert!(w.iter().all(|v| v.abs() <= bound) && w.iter().any(|v| v.abs() > 0.5 * bound));
         // A zero code gives density exp(0) = 1 and colour sigmoid(0) stretched = 0.5 everywhere.
@@ -190,7 +217,14 @@ mod tests {
     fn fused_and_plain_fields_agree_through_the_decoder_in_values_and_gradients() {
         let device = Device::flex().autodiff();
         let run = |how: LookupImpl| {
-            let d = TriplaneDecoder::new(CARS, 7, &device);
+            // Every parameter away from its start (the direction layer starts at zero), so that
+            // every path through the decoder is compared.
+            let mut d = TriplaneDecoder::new(CARS, 7, &device);
+            let n_params = d.params.val().dims()[0];
+            d.params = Param::from_tensor(
+                Tensor::<1>::from_data(TensorData::new(random(n_params, 3, -0.5, 0.5), [n_params]), &device)
+                    .require_grad(),
+            );
             let planes = Tensor::<2>::from_data(
                 TensorData::new(random(2 * CARS.scene_len(), 1, -2.0, 2.0), [2, CARS.scene_len()]),
                 &device,
@@ -217,10 +251,24 @@ mod tests {
             let loss = out.sigma.clone().log().sum() + (out.rgb.clone() * out.rgb.clone()).sum();
             let grads = loss.backward();
             let g_planes = to_vec(planes.grad(&grads).unwrap());
-            let g_base = to_vec(d.base.weight.val().grad(&grads).unwrap());
-            (to_vec(out.sigma.inner()), to_vec(out.rgb.inner()), g_planes, g_base)
+            let g_params: Vec<f32> = d
+                .params
+                .val()
+                .grad(&grads)
+                .unwrap()
+                .into_data()
+                .convert::<f32>()
+                .try_into_vec()
+                .unwrap();
+            (to_vec(out.sigma.inner()), to_vec(out.rgb.inner()), g_planes, g_params)
         };
         let (a, b) = (run(LookupImpl::Fused), run(LookupImpl::Plain));
+        let again = run(LookupImpl::Fused);
+        assert_eq!(
+            (&a.2, &a.3),
+            (&again.2, &again.3),
+            "the fused gradients repeat bit for bit"
+        );
         let close = |x: &[f32], y: &[f32], tol: f32, what: &str| {
             let d = x
                 .iter()
@@ -233,6 +281,7 @@ mod tests {
         close(&a.1, &b.1, 1e-5, "colours");
         close(&a.2, &b.2, 1e-5, "plane gradients");
         close(&a.3, &b.3, 1e-5, "decoder gradients");
+        assert_eq!(a.3.len(), 2_564);
         assert!(a.2.iter().any(|g| *g != 0.0));
     }
 

@@ -19,9 +19,11 @@ use burn::backend::tensor::FloatTensor;
 use burn::backend::{backend_extension, Backend, Flex};
 use burn::tensor::{DType, Int, Tensor, TensorData};
 
+use super::decoder_kernel::FieldKernel;
 use super::triplane::{Triplane, PLANE_AXES};
 
-/// Backends that run the fused triplane kernel.
+/// Backends that run the fused triplane kernels: the lookup alone, and the whole field
+/// (lookup and decoder, [`super::decoder_kernel`]).
 #[backend_extension(Flex, Autodiff)]
 pub trait TriplaneBackend: Backend {
     /// Features of `points` [S·M, 3] from `planes` [S, 3·C·R²] (S = `scenes`): [S·M, 3·C].
@@ -38,6 +40,26 @@ pub trait TriplaneBackend: Backend {
         tri: Triplane,
         scenes: usize,
     ) -> FloatTensor<Self>;
+    /// (σ, r, g, b) [S·M, 4] of `points` [S·M, 3] seen through `sh` [S·M, 16], from `planes`
+    /// [S, 3·C·R²] and the decoder's flat `params`.
+    fn triplane_field_forward(
+        points: FloatTensor<Self>,
+        sh: FloatTensor<Self>,
+        planes: FloatTensor<Self>,
+        params: FloatTensor<Self>,
+        kernel: FieldKernel,
+        scenes: usize,
+    ) -> FloatTensor<Self>;
+    /// (∂L/∂planes, ∂L/∂params) from ∂L/∂out [S·M, 4].
+    fn triplane_field_backward(
+        points: FloatTensor<Self>,
+        sh: FloatTensor<Self>,
+        planes: FloatTensor<Self>,
+        params: FloatTensor<Self>,
+        grad_out: FloatTensor<Self>,
+        kernel: FieldKernel,
+        scenes: usize,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>);
 }
 
 fn flex_f32(t: &burn::backend::flex::FlexTensor) -> std::borrow::Cow<'_, [f32]> {
@@ -79,6 +101,40 @@ impl TriplaneBackend for Flex {
         let mut grad = vec![0.0f32; scenes * tri.scene_len()];
         tri.backward(as_points(&p), &g, &mut grad);
         burn::backend::flex::FlexTensor::from_data(TensorData::new(grad, [scenes, tri.scene_len()]))
+    }
+
+    fn triplane_field_forward(
+        points: FloatTensor<Self>,
+        sh: FloatTensor<Self>,
+        planes: FloatTensor<Self>,
+        params: FloatTensor<Self>,
+        kernel: FieldKernel,
+        _scenes: usize,
+    ) -> FloatTensor<Self> {
+        let (p, e, pl, w) = (flex_f32(&points), flex_f32(&sh), flex_f32(&planes), flex_f32(&params));
+        let pts = as_points(&p);
+        let mut out = vec![0.0f32; pts.len() * 4];
+        kernel.forward(pts, &e, &pl, &w, &mut out);
+        burn::backend::flex::FlexTensor::from_data(TensorData::new(out, [pts.len(), 4]))
+    }
+
+    fn triplane_field_backward(
+        points: FloatTensor<Self>,
+        sh: FloatTensor<Self>,
+        planes: FloatTensor<Self>,
+        params: FloatTensor<Self>,
+        grad_out: FloatTensor<Self>,
+        kernel: FieldKernel,
+        scenes: usize,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>) {
+        let (p, e, pl, w) = (flex_f32(&points), flex_f32(&sh), flex_f32(&planes), flex_f32(&params));
+        let g = flex_f32(&grad_out);
+        let (gp, gw) = kernel.backward(as_points(&p), &e, &pl, &w, &g);
+        let n_params = gw.len();
+        (
+            burn::backend::flex::FlexTensor::from_data(TensorData::new(gp, [scenes, kernel.tri.scene_len()])),
+            burn::backend::flex::FlexTensor::from_data(TensorData::new(gw, [n_params])),
+        )
     }
 }
 
@@ -123,6 +179,104 @@ impl<B: Backend + TriplaneBackend, C: CheckpointStrategy> TriplaneBackend for Au
         let g = B::triplane_backward(points.into_primitive(), grad_out.into_primitive(), tri, scenes);
         <Self as burn::backend::AutodiffBackend>::from_inner(g)
     }
+
+    fn triplane_field_forward(
+        points: FloatTensor<Self>,
+        sh: FloatTensor<Self>,
+        planes: FloatTensor<Self>,
+        params: FloatTensor<Self>,
+        kernel: FieldKernel,
+        scenes: usize,
+    ) -> FloatTensor<Self> {
+        #[derive(Debug)]
+        struct Decode;
+
+        impl<B: Backend + TriplaneBackend> Backward<B, 2> for Decode {
+            // The points and SH (constants), the planes and parameters as they were.
+            type State = (
+                B::FloatTensorPrimitive,
+                B::FloatTensorPrimitive,
+                B::FloatTensorPrimitive,
+                B::FloatTensorPrimitive,
+                FieldKernel,
+                usize,
+            );
+
+            fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+                let (points, sh, planes, params, kernel, scenes) = ops.state;
+                let grad = grads.consume::<B>(&ops.node);
+                let (g_planes, g_params) = B::triplane_field_backward(points, sh, planes, params, grad, kernel, scenes);
+                let [planes_node, params_node] = ops.parents;
+                if let Some(node) = planes_node {
+                    grads.register::<B>(node.id, g_planes);
+                }
+                if let Some(node) = params_node {
+                    grads.register::<B>(node.id, g_params);
+                }
+            }
+        }
+
+        let points = points.into_primitive();
+        let sh = sh.into_primitive();
+        let (planes, planes_guard) = planes.into_parts();
+        let (params, params_guard) = params.into_parts();
+        let out = B::triplane_field_forward(
+            points.clone(),
+            sh.clone(),
+            planes.clone(),
+            params.clone(),
+            kernel,
+            scenes,
+        );
+        match Decode
+            .prepare::<C>([planes_guard, params_guard])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(prep) => prep.finish((points, sh, planes, params, kernel, scenes), out),
+            OpsKind::UnTracked(prep) => prep.finish(out),
+        }
+    }
+
+    fn triplane_field_backward(
+        points: FloatTensor<Self>,
+        sh: FloatTensor<Self>,
+        planes: FloatTensor<Self>,
+        params: FloatTensor<Self>,
+        grad_out: FloatTensor<Self>,
+        kernel: FieldKernel,
+        scenes: usize,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>) {
+        let (gp, gw) = B::triplane_field_backward(
+            points.into_primitive(),
+            sh.into_primitive(),
+            planes.into_primitive(),
+            params.into_primitive(),
+            grad_out.into_primitive(),
+            kernel,
+            scenes,
+        );
+        (
+            <Self as burn::backend::AutodiffBackend>::from_inner(gp),
+            <Self as burn::backend::AutodiffBackend>::from_inner(gw),
+        )
+    }
+}
+
+/// The fused field: (σ, r, g, b) [S·M, 4] of `points` [S·M, 3] with view SH `sh` [S·M, 16],
+/// from `planes` [S, 3·C·R²] and the decoder's flat `params`.
+pub fn field(points: Tensor<2>, sh: Tensor<2>, planes: Tensor<2>, params: Tensor<1>, kernel: FieldKernel) -> Tensor<2> {
+    let [scenes, len] = planes.dims();
+    assert_eq!(len, kernel.tri.scene_len(), "planes must be [S, 3·C·R²]");
+    let out = <burn::backend::Dispatch as TriplaneBackend>::triplane_field_forward(
+        points.into_dispatch(),
+        sh.into_dispatch(),
+        planes.into_dispatch(),
+        params.into_dispatch(),
+        kernel,
+        scenes,
+    );
+    Tensor::from_dispatch(out)
 }
 
 /// The fused lookup: `points` [S·M, 3], `planes` [S, 3·C·R²] → features [S·M, 3·C].
