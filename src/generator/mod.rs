@@ -2,9 +2,70 @@
 //! docs/generator.md). Triplane codes, one per training scene, decoded by one shared decoder
 //! ([`crate::field::triplane_field`]), with a diffusion prior over the codes: the schedule,
 //! v-prediction loss, DDIM and guidance step ([`diffusion`]), the denoising U-Net ([`unet`]) and
-//! the moving average of its weights ([`ema`]).
-//! Built in the order docs/generator.md gives.
+//! the moving average of its weights ([`ema`]). [`autodecode`] fits codes and decoder to baked
+//! scenes without the prior. Built in the order docs/generator.md gives.
 
+pub mod autodecode;
 pub mod diffusion;
 pub mod ema;
 pub mod unet;
+
+use serde::{Deserialize, Serialize};
+
+use crate::field::triplane::Triplane;
+
+/// The generator's shapes as a manifest gives them (`manifests/generator/*.json`): the codes'
+/// triplanes and the denoiser.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GeneratorModel {
+    #[serde(default)]
+    pub description: String,
+    pub triplane: Triplane,
+    pub unet: unet::UnetConfig,
+}
+
+impl GeneratorModel {
+    /// Refuses shapes that do not fit together: the U-Net sees the triplane as 3·C channels of
+    /// its side.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.unet.in_channels != self.triplane.n_features() || self.unet.side != self.triplane.resolution {
+            return Err(format!(
+                "the U-Net takes {} channels of side {}, the triplane is {} channels of side {}",
+                self.unet.in_channels,
+                self.unet.side,
+                self.triplane.n_features(),
+                self.triplane.resolution
+            ));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::module::Module;
+    use burn::tensor::Device;
+
+    #[test]
+    fn the_papers_manifest_has_the_papers_parameter_counts() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("manifests/generator/paper.json");
+        let m: GeneratorModel = serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+        m.validate().unwrap();
+        assert_eq!(m.unet, unet::UnetConfig::paper());
+        let device = Device::flex();
+        assert_eq!(unet::Unet::new(m.unet.clone(), 0, &device).num_params(), 122_434_194);
+        let decoder = crate::field::triplane_field::TriplaneDecoder::new(m.triplane, 0, &device);
+        assert_eq!(decoder.num_params(), 2_564);
+        // A triplane that the U-Net does not fit is refused.
+        let wrong = GeneratorModel {
+            triplane: Triplane {
+                channels: 6,
+                resolution: 64,
+            },
+            ..m
+        };
+        assert!(wrong.validate().unwrap_err().contains("side 128"));
+    }
+}

@@ -5,6 +5,7 @@
 #[path = "../common/mod.rs"]
 mod common;
 
+mod autodecode;
 mod ray_stream;
 mod sparse_rays;
 mod train_scene;

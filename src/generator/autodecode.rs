@@ -1,0 +1,474 @@
+//! Auto-decoding, the generator's step 3 (docs/generator.md): one triplane code per scene and
+//! the shared decoder, fitted together to baked scenes without the diffusion prior. It checks
+//! that the shards stream scene by scene, that the codes converge, and what a rendering pass
+//! costs; the prior goes in on top of it (its gradient is added to the codes' own).
+//!
+//! - A code is SSDNeRF's: raw values uniform in ±1e-4, the planes 2·tanh(raw). Each code has
+//!   its own Adam state on the host (the issue's per-scene cache: one file per scene on disk
+//!   once the set is large).
+//! - An iteration takes `scenes_per_iteration` scenes in a seeded order (every scene once per
+//!   epoch) and draws `rays_per_scene` training rays from each: runs of 16 shard rows at seeded
+//!   positions, held-out views skipped. A draw is a pure function of (seed, scene, iteration),
+//!   so nothing is held in memory but the iteration's rays and resuming needs no replay.
+//! - Each scene's rays go through `train-scene`'s own samples and losses ([`step_loss`]) on a
+//!   [`TriplaneField`]; SSDNeRF's code penalty 3e-3·mean(code²) is added. The scenes' losses
+//!   are averaged; the decoder takes one Adam step, every code of the iteration one of its own.
+//!
+//! Mesh supervision draws issue 28's surface points too, as many per ray as `train-scene` does.
+//! Not yet: a learned occupancy grid for image supervision (it samples the whole cube).
+
+use std::path::{Path, PathBuf};
+
+use burn::module::{Module, Param};
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::tensor::{Device, Tensor, TensorData};
+
+use crate::dataset::shard::ShardReader;
+use crate::dataset::{Scene, SceneRecord};
+use crate::eval::view::{evaluate, EvalResult};
+use crate::field::triplane::Triplane;
+use crate::field::triplane_field::{LookupImpl, TriplaneDecoder, TriplaneField};
+use crate::field::{DeviceChoice, TensorField};
+use crate::geom::Aabb;
+use crate::render::OccupancyGrid;
+use crate::rng::{mix64, name_hash, Stream};
+use crate::supervision::Schedule;
+use crate::train::config::{AlphaInterval, MissSamples, SampleSpace, Supervision, SurfaceViews, TrainConfig};
+use crate::train::fit::TrainError;
+use crate::train::losses::step_loss;
+use crate::train::samples::{crosses_occupied, image_inputs, mesh_inputs, FrontBand, MeshSampling};
+use crate::train::sizing::mesh_occupancy;
+use crate::train::stream::{RayBatch, StreamError};
+use crate::train::surface::{Cameras, SurfacePool};
+
+/// What an auto-decoding run does.
+#[derive(Clone, Debug)]
+pub struct AutoDecodeConfig {
+    pub triplane: Triplane,
+    pub scenes_per_iteration: usize,
+    pub rays_per_scene: usize,
+    /// SSDNeRF's: 1e-2 for the codes, 1e-3 for the decoder.
+    pub code_lr: f64,
+    pub decoder_lr: f64,
+    /// The weight of mean(code²) (SSDNeRF's 3e-3).
+    pub code_l2: f32,
+    pub seed: u64,
+    /// The supervision, its samples and losses, and the view split, as `train-scene` takes them.
+    pub train: TrainConfig,
+}
+
+impl AutoDecodeConfig {
+    /// The 2-core plan's triplanes, 4 scenes × 256 rays an iteration (bench-generator: about
+    /// 0.1 s a pass), today's `train-scene` defaults for the losses.
+    pub fn plan() -> AutoDecodeConfig {
+        AutoDecodeConfig {
+            triplane: Triplane {
+                channels: 6,
+                resolution: 32,
+            },
+            scenes_per_iteration: 4,
+            rays_per_scene: 256,
+            code_lr: 1e-2,
+            decoder_lr: 1e-3,
+            code_l2: 3e-3,
+            seed: 0,
+            train: TrainConfig::default(),
+        }
+    }
+}
+
+/// One scene's code and its Adam moments.
+#[derive(Clone, Debug)]
+pub struct Code {
+    pub raw: Vec<f32>,
+    m: Vec<f32>,
+    v: Vec<f32>,
+    steps: i32,
+}
+
+impl Code {
+    /// Uniform in ±1e-4, drawn from (seed, scene).
+    pub fn new(len: usize, seed: u64, scene: u64) -> Code {
+        let s = Stream::new(seed, scene, 0x636f_6465, 0);
+        Code {
+            raw: (0..len).map(|i| (2.0 * s.uniform(i as u64) - 1.0) * 1e-4).collect(),
+            m: vec![0.0; len],
+            v: vec![0.0; len],
+            steps: 0,
+        }
+    }
+
+    /// The planes: 2·tanh(raw).
+    pub fn planes(&self) -> Vec<f32> {
+        self.raw.iter().map(|r| 2.0 * r.tanh()).collect()
+    }
+
+    /// One Adam step (β 0.9, 0.999, ε 1e-8, bias-corrected) with gradient `grad` at rate `lr`.
+    pub fn adam(&mut self, grad: &[f32], lr: f64) {
+        assert_eq!(grad.len(), self.raw.len(), "one gradient per code value");
+        self.steps += 1;
+        let (b1, b2, eps) = (0.9f64, 0.999f64, 1e-8f64);
+        let c1 = 1.0 - b1.powi(self.steps);
+        let c2 = 1.0 - b2.powi(self.steps);
+        for i in 0..grad.len() {
+            let g = grad[i] as f64;
+            let m = b1 * self.m[i] as f64 + (1.0 - b1) * g;
+            let v = b2 * self.v[i] as f64 + (1.0 - b2) * g * g;
+            self.m[i] = m as f32;
+            self.v[i] = v as f32;
+            self.raw[i] -= (lr * (m / c1) / ((v / c2).sqrt() + eps)) as f32;
+        }
+    }
+}
+
+/// A scene the run reads: its record, split, mesh occupancy and shards.
+struct Source {
+    scene: Scene,
+    train_mask: Vec<bool>,
+    test_views: Vec<usize>,
+    occupancy: OccupancyGrid,
+    /// All cells: image supervision samples the whole cube.
+    everywhere: OccupancyGrid,
+    key: u64,
+    cube: Aabb,
+    shards: Vec<(PathBuf, usize)>,
+    max_hits: usize,
+    /// Mesh supervision with `surface_points`: the scene's surface samples, and as many points
+    /// an iteration as `train-scene` draws for as many rays.
+    surface: Option<SurfacePool>,
+}
+
+const RUN: usize = 16;
+
+impl Source {
+    fn open(dir: &Path, config: &TrainConfig, rays: usize) -> Result<Source, TrainError> {
+        let scene = Scene::open(dir)?;
+        let samples = scene.verify_shards()?;
+        let (train, test) = scene.split(config.test_every, config.train_views);
+        if train.is_empty() || test.is_empty() {
+            return Err(TrainError::Input {
+                path: dir.to_path_buf(),
+                message: "the view split leaves no training or no held-out views".into(),
+            });
+        }
+        let thickness = config.thickness.unwrap_or(scene.record.config.schedule.thickness);
+        let (occupancy, _) = mesh_occupancy(&scene, &train, 128, 0.5 * thickness)?;
+        let r = config.occupancy.resolution;
+        let everywhere = OccupancyGrid::from_cells(r, scene.bound, vec![true; r * r * r]).expect("sized");
+        let shards = scene
+            .record
+            .shards
+            .iter()
+            .map(|s| SceneRecord::file_in(dir, &s.file).map(|p| (p, s.rays as usize)))
+            .collect::<Result<Vec<_>, _>>()?;
+        let surface = if config.supervision == Supervision::Mesh && config.surface_points > 0 {
+            let samples = samples.ok_or_else(|| TrainError::Input {
+                path: dir.join("scene.json"),
+                message: "the scene has no surface samples, which surface_points uses: rebake it, or set \
+                          surface_points 0"
+                    .into(),
+            })?;
+            let eyes: Vec<crate::geom::Vec3> = train.iter().map(|&v| scene.poses[v].eye().as_vec3()).collect();
+            let cameras = match config.surface_views {
+                SurfaceViews::Training => Cameras::Training(eyes),
+                SurfaceViews::Sphere => {
+                    Cameras::Sphere(eyes.iter().map(|e| e.length()).sum::<f32>() / eyes.len().max(1) as f32)
+                }
+            };
+            let counts = &scene.record.counts;
+            let train_hits = counts.hit_rays * train.len() as u64 / counts.views.max(1) as u64;
+            let per_batch = config.surface_points_for(train_hits);
+            Some(SurfacePool {
+                samples,
+                shading: scene.record.config.shading.clone(),
+                cameras,
+                per_step: (per_batch * rays).div_ceil(config.batch_rays).max(1),
+            })
+        } else {
+            None
+        };
+        Ok(Source {
+            surface,
+            train_mask: scene.view_mask(&train),
+            test_views: test,
+            occupancy,
+            everywhere,
+            key: name_hash(&scene.record.scene),
+            cube: Aabb::cube(scene.bound),
+            shards,
+            max_hits: scene.record.counts.max_hits as usize,
+            scene,
+        })
+    }
+
+    /// `n` training rays for `(seed, visit)`: runs of [`RUN`] consecutive shard rows at seeded
+    /// positions, rays of held-out views (and, with occupied-space sampling, misses that cross
+    /// no occupied cell) left out.
+    fn draw(&self, n: usize, seed: u64, visit: u64, occupied_only: bool) -> Result<RayBatch, TrainError> {
+        let total: usize = self.shards.iter().map(|s| s.1).sum();
+        let s = Stream::new(seed, self.key, visit, 0x6472_6177);
+        let mut readers: Vec<Option<ShardReader>> = (0..self.shards.len()).map(|_| None).collect();
+        let mut out = RayBatch::default();
+        let k = self.max_hits;
+        let mut attempt = 0u64;
+        while out.len() < n {
+            if attempt > 64 + 16 * n as u64 {
+                return Err(TrainError::Input {
+                    path: self.scene.dir.clone(),
+                    message: format!("{n} training rays could not be drawn (too few in the training views)"),
+                });
+            }
+            let mut pos = (s.uniform_f64(attempt) * total as f64) as usize;
+            attempt += 1;
+            let mut shard = 0;
+            while pos >= self.shards[shard].1 {
+                pos -= self.shards[shard].1;
+                shard += 1;
+            }
+            let len = RUN.min(self.shards[shard].1 - pos);
+            if readers[shard].is_none() {
+                let r = ShardReader::open(&self.shards[shard].0).map_err(StreamError::from)?;
+                r.check_ray_layout(k).map_err(StreamError::from)?;
+                readers[shard] = Some(r);
+            }
+            let mut run = RayBatch::default();
+            readers[shard]
+                .as_mut()
+                .expect("opened")
+                .read_rays(pos, len, k, &mut run)
+                .map_err(StreamError::from)?;
+            for i in 0..run.len() {
+                if out.len() == n {
+                    break;
+                }
+                let view = run.pixel[i][0] as usize;
+                if !self.train_mask.get(view).copied().unwrap_or(false) {
+                    continue;
+                }
+                let hits = &run.hit_t[i * k..(i + 1) * k];
+                let hit = hits.first().is_some_and(|t| t.is_finite());
+                if occupied_only
+                    && !hit
+                    && !crosses_occupied(&self.occupancy, &run.origins[i], &run.dirs[i], &self.cube)
+                {
+                    continue;
+                }
+                out.origins.push(run.origins[i]);
+                out.dirs.push(run.dirs[i]);
+                out.hit_t.extend_from_slice(hits);
+                out.hit_rgb.push(run.hit_rgb[i]);
+                out.pixel.push(run.pixel[i]);
+            }
+        }
+        Ok(out)
+    }
+}
+
+/// An auto-decoding run over a set of baked scenes.
+pub struct AutoDecoder {
+    pub config: AutoDecodeConfig,
+    sources: Vec<Source>,
+    pub codes: Vec<Code>,
+    /// `None` only inside [`AutoDecoder::step`], while the optimiser owns it.
+    decoder: Option<TriplaneDecoder>,
+    optim: ModuleOptimizer,
+    pub iteration: u64,
+    device: Device,
+}
+
+impl AutoDecoder {
+    pub fn new(scene_dirs: &[PathBuf], config: AutoDecodeConfig) -> Result<AutoDecoder, TrainError> {
+        if scene_dirs.is_empty() || config.scenes_per_iteration == 0 || config.rays_per_scene == 0 {
+            return Err(TrainError::Input {
+                path: PathBuf::from("."),
+                message: "auto-decoding needs scenes, and scenes and rays per iteration".into(),
+            });
+        }
+        config.train.validate().map_err(|source| TrainError::Config {
+            path: PathBuf::from("."),
+            source,
+        })?;
+        let sources = scene_dirs
+            .iter()
+            .map(|d| Source::open(d, &config.train, config.rays_per_scene))
+            .collect::<Result<Vec<_>, _>>()?;
+        let len = config.triplane.scene_len();
+        let codes = sources.iter().map(|s| Code::new(len, config.seed, s.key)).collect();
+        let device = DeviceChoice::Cpu.training();
+        Ok(AutoDecoder {
+            decoder: Some(TriplaneDecoder::new(config.triplane, config.seed, &device)),
+            optim: AdamConfig::new().with_epsilon(1e-8).init(),
+            sources,
+            codes,
+            iteration: 0,
+            device,
+            config,
+        })
+    }
+
+    /// The scenes of iteration `it`: consecutive places of epoch it·S / N's seeded order.
+    pub fn scenes_of(&self, it: u64) -> Vec<usize> {
+        let n = self.sources.len();
+        let per = self.config.scenes_per_iteration.min(n);
+        (0..per)
+            .map(|j| {
+                let place = it as usize * per + j;
+                let (epoch, i) = (place / n, place % n);
+                let mut order: Vec<usize> = (0..n).collect();
+                let s = Stream::new(self.config.seed, 0x6570_6f63, epoch as u64, 0);
+                for a in (1..n).rev() {
+                    let b = ((s.uniform_f64(a as u64) * (a + 1) as f64) as usize).min(a);
+                    order.swap(a, b);
+                }
+                order[i]
+            })
+            .collect()
+    }
+
+    /// One iteration; returns the mean loss of its scenes.
+    pub fn step(&mut self) -> Result<f32, TrainError> {
+        let cfg = &self.config.train;
+        let it = self.iteration;
+        let scenes = self.scenes_of(it);
+        let len = self.config.triplane.scene_len();
+        let raw: Vec<f32> = scenes.iter().flat_map(|&s| self.codes[s].raw.iter().copied()).collect();
+        let raw = Tensor::<2>::from_data(TensorData::new(raw, [scenes.len(), len]), &self.device).require_grad();
+        let planes = raw.clone().tanh() * 2.0;
+        let decoder = self.decoder.take().expect("the decoder is back after every step");
+        let mut total: Option<Tensor<1>> = None;
+        for (j, &si) in scenes.iter().enumerate() {
+            let src = &self.sources[si];
+            let seed = mix64(self.config.seed ^ mix64(it + 1));
+            let occupied_only = cfg.supervision == Supervision::Mesh && cfg.sample_space == SampleSpace::Occupied;
+            let batch = match src.draw(self.config.rays_per_scene, self.config.seed, it, occupied_only) {
+                Ok(b) => b,
+                Err(e) => {
+                    self.decoder = Some(decoder);
+                    return Err(e);
+                }
+            };
+            let thickness = cfg.thickness.unwrap_or(src.scene.record.config.schedule.thickness);
+            let sched = Schedule {
+                n_strat: cfg.n_strat,
+                n_shell: cfg.n_shell,
+                thickness,
+                alpha: src.scene.record.config.schedule.alpha,
+            };
+            let inputs = match cfg.supervision {
+                Supervision::Mesh => {
+                    let sampling = MeshSampling {
+                        sched,
+                        front: FrontBand {
+                            n: cfg.n_front,
+                            width: cfg.front_width,
+                        },
+                        interval: (cfg.alpha_interval == AlphaInterval::Inference).then_some(cfg.eval_samples),
+                        near_surface: (cfg.miss_samples == MissSamples::NearSurface).then_some(&src.occupancy),
+                        occupied: (cfg.sample_space == SampleSpace::Occupied).then_some(&src.occupancy),
+                    };
+                    mesh_inputs(&batch, src.max_hits, &sampling, seed, src.key, &src.cube)
+                }
+                Supervision::Image => image_inputs(
+                    &batch,
+                    src.max_hits,
+                    cfg.image_samples,
+                    &src.everywhere,
+                    seed,
+                    src.key,
+                    &src.cube,
+                ),
+            };
+            let code = planes.clone().narrow(0, j, 1);
+            let field = TriplaneField {
+                decoder: &decoder,
+                planes: code.clone(),
+                bound: src.scene.bound,
+                lookup: LookupImpl::Fused,
+            };
+            let surface = src.surface.as_ref().map(|pool| {
+                let points = pool.draw(pool.per_step, sched.half_thickness(), cfg.surface_band, seed, src.key);
+                (points, 2.0 * src.scene.bound / cfg.eval_samples as f32)
+            });
+            let (loss, _) = step_loss(&field, inputs, surface, cfg, src.scene.background, &self.device);
+            let loss = loss + code.powi_scalar(2).mean() * self.config.code_l2;
+            total = Some(match total {
+                Some(t) => t + loss,
+                None => loss,
+            });
+        }
+        let total = total.expect("at least one scene") / scenes.len() as f32;
+        let value = total.clone().into_scalar::<f32>();
+        if !value.is_finite() {
+            self.decoder = Some(decoder);
+            return Err(TrainError::Diverged {
+                step: it,
+                loss: value,
+                why: "not finite".into(),
+                checkpoint: None,
+            });
+        }
+        let grads = total.backward();
+        let g_raw: Vec<f32> = raw
+            .grad(&grads)
+            .expect("the codes are differentiated")
+            .into_data()
+            .convert::<f32>()
+            .try_into_vec()
+            .expect("f32");
+        let grads = GradientsParams::from_grads(grads, &decoder);
+        self.decoder = Some(self.optim.step(self.config.decoder_lr, decoder, grads));
+        for (j, &si) in scenes.iter().enumerate() {
+            self.codes[si].adam(&g_raw[j * len..(j + 1) * len], self.config.code_lr);
+        }
+        self.iteration += 1;
+        Ok(value)
+    }
+
+    /// The number of scenes.
+    pub fn n_scenes(&self) -> usize {
+        self.sources.len()
+    }
+
+    /// Scene `i`'s held-out evaluation with its current code.
+    pub fn evaluate(&self, i: usize) -> Result<EvalResult, TrainError> {
+        self.evaluate_views(i, &self.sources[i].test_views)
+    }
+
+    /// Scene `i`'s training views.
+    pub fn train_views(&self, i: usize) -> Vec<usize> {
+        let mask = &self.sources[i].train_mask;
+        (0..mask.len()).filter(|&v| mask[v]).collect()
+    }
+
+    /// Scene `i` rendered with its current code on `views`, scored against its bake.
+    pub fn evaluate_views(&self, i: usize, views: &[usize]) -> Result<EvalResult, TrainError> {
+        let infer = DeviceChoice::Cpu.inference();
+        let decoder = self
+            .decoder
+            .as_ref()
+            .expect("the decoder is back after every step")
+            .valid();
+        let src = &self.sources[i];
+        let len = self.config.triplane.scene_len();
+        let field = TriplaneField {
+            decoder: &decoder,
+            planes: Tensor::from_data(TensorData::new(self.codes[i].planes(), [1, len]), &infer),
+            bound: src.scene.bound,
+            lookup: LookupImpl::Fused,
+        };
+        Ok(evaluate(
+            &TensorField { field: &field },
+            &src.occupancy,
+            &src.scene,
+            views,
+            self.config.train.eval_samples,
+        )?)
+    }
+
+    /// The decoder's parameters (for checks).
+    pub fn decoder_params(&self) -> Vec<f32> {
+        let d = self.decoder.as_ref().expect("the decoder is back after every step");
+        let p: &Param<Tensor<1>> = &d.params;
+        p.val().into_data().convert::<f32>().try_into_vec().expect("f32")
+    }
+}

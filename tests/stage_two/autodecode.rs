@@ -1,0 +1,102 @@
+//! The generator's auto-decoding (issue 24, step 3) on two small baked scenes: one code per
+//! scene and the shared decoder fitted from the shards. The codes converge (each scene's
+//! held-out PSNR rises well above its untrained value), the scenes' codes part ways, every
+//! epoch visits every scene, and a run repeats bit for bit from its seed.
+//!
+//! The pair is hard on purpose (20 views of 32², 4 held out): measured on 2026-12-22, 150
+//! iterations take the held-out PSNR from 5.0 / 6.6 dB to 10.3 / 14.8 (cube / sphere), 600 to
+//! 12.9 / 14.8; `train-scene`'s NGP on the same rays (600 steps of 256) reaches 9.3 / 14.5.
+
+use std::path::{Path, PathBuf};
+
+use crate::common::*;
+use mesh2nerf::generator::autodecode::{AutoDecodeConfig, AutoDecoder};
+use mesh2nerf::train::config::TrainConfig;
+
+/// Bakes the generated checker cube and UV sphere: 20 views at 32×32.
+fn baked_scenes(dir: &Path) -> Vec<PathBuf> {
+    let data = dir.join("data");
+    let o = run(&["generate", "--out", data.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let manifest = write_manifest(
+        dir,
+        "pair",
+        &[
+            ("cube", &data.join("primitives/checker_cube.obj")),
+            ("sphere", &data.join("primitives/uv_sphere.glb")),
+        ],
+        r#"{"cameras": {"rig": "sphere", "n_views": 20, "radius": 2.7},
+            "intrinsics": {"width": 32, "height": 32, "fov_deg": 50},
+            "background": [1, 1, 1]}"#,
+    );
+    bake_ok(&manifest, None, &[]);
+    vec![dir.join("out/cube"), dir.join("out/sphere")]
+}
+
+fn config() -> AutoDecodeConfig {
+    let mut c = AutoDecodeConfig::plan();
+    c.scenes_per_iteration = 2;
+    c.train = TrainConfig {
+        test_every: 5,
+        eval_samples: 96,
+        ..TrainConfig::default()
+    };
+    c
+}
+
+#[test]
+fn codes_and_decoder_fit_two_scenes_from_their_shards() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scenes = baked_scenes(tmp.path());
+    let mut run = AutoDecoder::new(&scenes, config()).unwrap();
+    assert_eq!(run.n_scenes(), 2);
+    let before: Vec<f64> = (0..2).map(|i| run.evaluate(i).unwrap().psnr).collect();
+    let mut losses = Vec::new();
+    for _ in 0..150 {
+        losses.push(run.step().unwrap());
+    }
+    let after: Vec<f64> = (0..2).map(|i| run.evaluate(i).unwrap().psnr).collect();
+    eprintln!("held-out PSNR before {before:.2?}, after 150 iterations {after:.2?}");
+    for i in 0..2 {
+        assert!(
+            after[i] > before[i] + 4.0,
+            "scene {i}: held-out PSNR {:.2} dB after 150 iterations, {:.2} before",
+            after[i],
+            before[i]
+        );
+    }
+    let first: f32 = losses[..10].iter().sum::<f32>() / 10.0;
+    let last: f32 = losses[losses.len() - 10..].iter().sum::<f32>() / 10.0;
+    eprintln!("loss, mean of the first and the last 10 iterations: {first} → {last}");
+    assert!(last < 0.67 * first, "the loss falls by a third: {first} → {last}");
+    // The two scenes' codes differ by far more than their ±1e-4 starts.
+    let d: f32 = run.codes[0]
+        .raw
+        .iter()
+        .zip(&run.codes[1].raw)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f32::max);
+    assert!(d > 0.05, "the codes part ways: {d}");
+}
+
+#[test]
+fn a_run_repeats_bit_for_bit_and_its_scenes_take_turns() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scenes = baked_scenes(tmp.path());
+    let mut c = config();
+    c.scenes_per_iteration = 1;
+    let go = || {
+        let mut run = AutoDecoder::new(&scenes, c.clone()).unwrap();
+        let losses: Vec<f32> = (0..6).map(|_| run.step().unwrap()).collect();
+        (losses, run.decoder_params(), run.codes[1].raw.clone())
+    };
+    let (a, b) = (go(), go());
+    assert_eq!(a, b, "the same seed, the same run");
+    // One scene an iteration: every epoch of two iterations visits both scenes.
+    let run = AutoDecoder::new(&scenes, c).unwrap();
+    for epoch in 0..5u64 {
+        let mut seen: Vec<usize> = (0..2).flat_map(|j| run.scenes_of(2 * epoch + j)).collect();
+        seen.sort();
+        assert_eq!(seen, [0, 1]);
+    }
+}
