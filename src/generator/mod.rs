@@ -2,12 +2,13 @@
 //! docs/generator.md). Triplane codes, one per training scene, decoded by one shared decoder
 //! ([`crate::field::triplane_field`]), with a diffusion prior over the codes: the schedule,
 //! v-prediction loss, DDIM and guidance step ([`diffusion`]), the denoising U-Net ([`unet`]) and
-//! the moving average of its weights ([`ema`]). [`autodecode`] fits codes and decoder to baked
-//! scenes without the prior. Built in the order docs/generator.md gives.
+//! the moving average of its weights ([`ema`]), the guided step of reconstruction
+//! ([`guidance`]). [`autodecode`] fits codes and decoder to baked scenes without the prior. Built in the order docs/generator.md gives.
 
 pub mod autodecode;
 pub mod diffusion;
 pub mod ema;
+pub mod guidance;
 pub mod unet;
 
 use serde::{Deserialize, Serialize};
