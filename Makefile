@@ -16,7 +16,7 @@ BPY            := $(BLENDER_VENV)/bin/python
 apt_need = if [ ! -e $(1) ]; then echo "installing $(2)"; \
   apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(2); fi
 
-.PHONY: bench-generator sparse-rays sweep-sparse-rays ablation-halo train-shared train-sizes train-sizes-defaults ablation train bench-deps build-bake-only eval-samples bench-train train-scene ssim-fixtures bench-hashgrid all build bake bake-shared test venv lock-check lock-update bench bench-instructions bench-bake bench-chart bench-blender clean fixtures bench-raycast
+.PHONY: bake-cars bench-generator sparse-rays sweep-sparse-rays ablation-halo train-shared train-sizes train-sizes-defaults ablation train bench-deps build-bake-only eval-samples bench-train train-scene ssim-fixtures bench-hashgrid all build bake bake-shared test venv lock-check lock-update bench bench-instructions bench-bake bench-chart bench-blender clean fixtures bench-raycast
 
 all: build
 
@@ -117,6 +117,14 @@ test: venv
 	@! $(CARGO) tree --locked --no-default-features -e normal | grep -q burn || \
 	  { echo "the bake-only build (--no-default-features) depends on burn"; exit 1; }
 	$(BIN) lock --check
+	$(BIN) lock --check --lock manifests/generator/bake/datasets.lock --manifests manifests/generator/bake
+
+## Issue 24's car set (the varied family and 12 shared Kenney cars) as SRN cars: training split
+## on 50 random views, validation and test on the 251-view spiral (out/generator-cars/).
+bake-cars: build
+	$(BIN) bake --manifest manifests/generator/bake/train.json
+	$(BIN) bake --manifest manifests/generator/bake/val.json
+	$(BIN) bake --manifest manifests/generator/bake/test.json
 
 ## The bake-only binary (no burn: bake, raycast, inspect, lock, generate, chart), for workers
 ## that only bake; target/bake-only/release/mesh2nerf.

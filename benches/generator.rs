@@ -117,7 +117,8 @@ fn unet_seconds() -> (f64, f64) {
     (forward, step)
 }
 
-/// Random sample points along rays through the cube and unit view directions' SH.
+/// Sample points drawn uniformly in the cube (not along rays: the kernel's cost does not depend on
+/// where they lie) and random unit view directions' SH.
 fn points_and_sh(n: usize, device: &Device) -> (Tensor<2>, Tensor<2>) {
     let pts = Tensor::<2>::from_data(TensorData::new(random(3 * n, 6, -1.0, 1.0), [n, 3]), device);
     let dirs: Vec<[f32; 3]> = random(3 * n, 7, -1.0, 1.0)

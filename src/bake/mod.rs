@@ -159,6 +159,7 @@ pub fn bake_plan(plan: &Plan, opts: &BakeOptions, progress: &dyn Progress) -> Re
         let spec = datagen::DatasetSpec {
             seed: spec.seed,
             n_cars: spec.n_cars,
+            family: spec.family,
         };
         datagen::generate(dir, &spec).map_err(|source| BakeError::Generate {
             path: dir.clone(),

@@ -448,8 +448,8 @@ pub fn cmd_lock(a: LockArgs) -> Result<ExitCode> {
 }
 
 /// `mesh2nerf generate`: the embedded dataset, its size checked first.
-pub fn cmd_generate(out: &Path, seed: u64, n_cars: usize) -> Result<ExitCode> {
-    let spec = datagen::DatasetSpec { seed, n_cars }.check()?;
+pub fn cmd_generate(out: &Path, seed: u64, n_cars: usize, family: datagen::Family) -> Result<ExitCode> {
+    let spec = datagen::DatasetSpec { seed, n_cars, family }.check()?;
     let files = datagen::generate(out, &spec)?;
     eprintln!("wrote {} files under {}", files.len(), out.display());
     Ok(ExitCode::SUCCESS)

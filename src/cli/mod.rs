@@ -62,7 +62,26 @@ enum Command {
         /// How many cars.
         #[arg(long, default_value_t = 4)]
         n_cars: usize,
+        /// Which cars: the embedded dataset's family (`default`) or the varied one (`varied`).
+        #[arg(long, value_enum, default_value_t = FamilyArg::Default)]
+        family: FamilyArg,
     },
+}
+
+/// `--family` of `generate`.
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+pub enum FamilyArg {
+    Default,
+    Varied,
+}
+
+impl From<FamilyArg> for mesh2nerf::datagen::Family {
+    fn from(f: FamilyArg) -> Self {
+        match f {
+            FamilyArg::Default => mesh2nerf::datagen::Family::Default,
+            FamilyArg::Varied => mesh2nerf::datagen::Family::Varied,
+        }
+    }
 }
 
 /// Parses the command line, runs the command and turns its outcome into an exit code; an error
@@ -81,7 +100,12 @@ pub fn run() -> ExitCode {
         Command::Render(a) => train::cmd_render(a).map(|_| ExitCode::SUCCESS),
         #[cfg(feature = "learn")]
         Command::Eval(a) => train::cmd_eval(a).map(|_| ExitCode::SUCCESS),
-        Command::Generate { out, seed, n_cars } => bake::cmd_generate(&out, seed, n_cars),
+        Command::Generate {
+            out,
+            seed,
+            n_cars,
+            family,
+        } => bake::cmd_generate(&out, seed, n_cars, family.into()),
     };
     match result {
         Ok(code) => code,

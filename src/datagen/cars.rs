@@ -30,8 +30,13 @@ pub(crate) enum Cell {
     Rim,
     Headlight,
     Taillight,
+    /// A racing stripe (varied family only; the default cars leave the cell mid grey).
+    Stripe,
 }
-pub(crate) const CELL_COUNT: usize = 7;
+pub(crate) const CELL_COUNT: usize = 8;
+
+/// The palette's colour of a cell no part uses.
+pub(crate) const UNUSED_CELL: [u8; 3] = [128, 128, 128];
 
 pub(crate) fn cell_uv(cell: Cell) -> Paint {
     let k = cell as u32;
@@ -60,6 +65,13 @@ pub(crate) struct CarParams {
     pub(crate) cabin_top_width: f32,
     pub(crate) windshield_run: f32,
     pub(crate) rear_run: f32,
+    /// The hood's drop, as a fraction of the body height, and its run (m).
+    pub(crate) hood_drop: f32,
+    pub(crate) hood_run: f32,
+    /// (run, drop) of the rear top chamfer (m).
+    pub(crate) trunk: (f32, f32),
+    /// A stripe of this width (m) along the top, front to back.
+    pub(crate) stripe: Option<f32>,
     pub(crate) colours: [[u8; 3]; CELL_COUNT],
 }
 
@@ -101,6 +113,10 @@ pub(crate) fn car_params(seed: u64, index: usize) -> CarParams {
         cabin_top_width: rng.range(0.76, 0.9),
         windshield_run: cabin_height * rng.range(0.7, 1.2),
         rear_run: cabin_height * rng.range(0.3, 0.9),
+        hood_drop: 0.3,
+        hood_run: 0.3,
+        trunk: (0.15, 0.1),
+        stripe: None,
         colours: [
             body,
             cabin,
@@ -109,8 +125,210 @@ pub(crate) fn car_params(seed: u64, index: usize) -> CarParams {
             [190, 190, 195],
             [245, 240, 200],
             [200, 20, 20],
+            UNUSED_CELL,
         ],
     }
+}
+
+/// The body styles of the varied family.
+pub(crate) const STYLES: [&str; 6] = ["sedan", "hatchback", "wagon", "suv", "van", "coupe"];
+
+/// Car `index` of the varied family (a category to train a generator on, issue 24): six body
+/// styles with their own proportions, cabins and wheels, twelve paints, two-tone cabins, window
+/// tints, rim finishes and stripes. Its stream is not the default family's, so those cars
+/// are untouched. Returns the style's index and the parameters.
+pub(crate) fn car_params_varied(seed: u64, index: usize) -> (usize, CarParams) {
+    let mut rng = SplitMix64(mix64(seed ^ mix64(index as u64 + 1) ^ 0x7661_7269_6564));
+    const PAINTS: [[u8; 3]; 12] = [
+        [200, 30, 30],
+        [30, 70, 190],
+        [230, 190, 40],
+        [40, 140, 70],
+        [235, 235, 235],
+        [30, 30, 35],
+        [170, 175, 180],
+        [235, 120, 30],
+        [120, 40, 140],
+        [20, 130, 150],
+        [110, 70, 40],
+        [150, 200, 60],
+    ];
+    let style = rng.below(STYLES.len() as u64) as usize;
+    let pick = |rng: &mut SplitMix64| PAINTS[rng.below(PAINTS.len() as u64) as usize];
+    let jitter =
+        |c: [u8; 3], rng: &mut SplitMix64| c.map(|v| (v as i64 + rng.below(31) as i64 - 15).clamp(0, 255) as u8);
+    let paint = pick(&mut rng);
+    let body = jitter(paint, &mut rng);
+    let cabin = match rng.below(4) {
+        0 | 1 => body,
+        2 => [240, 240, 240],
+        _ => [25, 25, 28],
+    };
+    // (length, width, body height, wheel radius, cabin length / length, cabin height, cabin
+    // shift / length, windshield and rear runs / cabin height, hood run, trunk run and drop)
+    type R = (f32, f32);
+    #[allow(clippy::type_complexity)]
+    let ranges: [(R, R, R, R, R, R, R, R, R, R, R, R); 6] = [
+        // sedan
+        (
+            (4.2, 4.9),
+            (1.7, 1.9),
+            (0.5, 0.65),
+            (0.3, 0.36),
+            (0.42, 0.52),
+            (0.38, 0.48),
+            (-0.08, -0.02),
+            (0.8, 1.2),
+            (0.5, 0.9),
+            (0.35, 0.55),
+            (0.25, 0.45),
+            (0.08, 0.15),
+        ),
+        // hatchback
+        (
+            (3.6, 4.2),
+            (1.65, 1.8),
+            (0.5, 0.62),
+            (0.29, 0.34),
+            (0.5, 0.6),
+            (0.42, 0.52),
+            (-0.16, -0.1),
+            (0.7, 1.1),
+            (0.1, 0.3),
+            (0.3, 0.45),
+            (0.06, 0.12),
+            (0.04, 0.08),
+        ),
+        // wagon
+        (
+            (4.4, 5.0),
+            (1.75, 1.9),
+            (0.52, 0.64),
+            (0.31, 0.36),
+            (0.6, 0.68),
+            (0.42, 0.5),
+            (-0.14, -0.08),
+            (0.8, 1.1),
+            (0.05, 0.2),
+            (0.35, 0.5),
+            (0.06, 0.12),
+            (0.04, 0.08),
+        ),
+        // suv
+        (
+            (4.3, 4.9),
+            (1.85, 2.0),
+            (0.7, 0.9),
+            (0.38, 0.45),
+            (0.55, 0.65),
+            (0.5, 0.65),
+            (-0.1, -0.04),
+            (0.5, 0.8),
+            (0.1, 0.3),
+            (0.35, 0.5),
+            (0.1, 0.2),
+            (0.06, 0.12),
+        ),
+        // van
+        (
+            (4.5, 5.2),
+            (1.85, 2.0),
+            (0.75, 0.95),
+            (0.34, 0.4),
+            (0.72, 0.8),
+            (0.7, 0.9),
+            (-0.08, -0.04),
+            (0.4, 0.7),
+            (0.02, 0.1),
+            (0.2, 0.35),
+            (0.05, 0.1),
+            (0.04, 0.08),
+        ),
+        // coupe
+        (
+            (4.0, 4.6),
+            (1.75, 1.9),
+            (0.45, 0.55),
+            (0.32, 0.36),
+            (0.35, 0.45),
+            (0.32, 0.4),
+            (-0.06, 0.0),
+            (1.1, 1.5),
+            (0.9, 1.4),
+            (0.4, 0.6),
+            (0.2, 0.35),
+            (0.08, 0.14),
+        ),
+    ];
+    let (l, w, bh, wr, cl, ch, cs, wsr, rr, hr, tr, td) = ranges[style];
+    let mut r = |x: R| rng.range(x.0, x.1);
+    let length = r(l);
+    let width = r(w);
+    let body_height = r(bh);
+    let wheel_radius = r(wr);
+    let mut cabin_length = length * r(cl);
+    let cabin_height = r(ch);
+    let mut cabin_shift = length * r(cs);
+    let mut windshield_run = cabin_height * r(wsr);
+    let mut rear_run = cabin_height * r(rr);
+    let hood_run = r(hr);
+    let trunk = (r(tr), r(td));
+    let front_overhang = wheel_radius + r((0.35, 0.6));
+    let rear_overhang = wheel_radius + r((0.3, 0.55));
+    let wheel_width = r((0.2, 0.28));
+    let cabin_top_width = r((0.76, 0.92));
+    let hood_drop = r((0.2, 0.4));
+    // The cabin stays on the body's flat top (z from −L/2 + trunk run to L/2 − hood run, 2 cm
+    // clear of each end) and its roof longer than 0.3 m.
+    let (z0, z1) = (-length / 2.0 + trunk.0 + 0.02, length / 2.0 - hood_run - 0.02);
+    cabin_shift = cabin_shift.clamp(z0 + 0.6, z1 - 0.6);
+    cabin_length = cabin_length.min(2.0 * (cabin_shift - z0).min(z1 - cabin_shift));
+    let runs = windshield_run + rear_run;
+    if runs > cabin_length - 0.3 {
+        let k = (cabin_length - 0.3) / runs;
+        windshield_run *= k;
+        rear_run *= k;
+    }
+    let tints = [[90, 110, 130], [40, 45, 55], [120, 150, 160]];
+    let glass = tints[rng.below(3) as usize];
+    let rims = [[190, 190, 195], [30, 30, 32], [200, 170, 90]];
+    let rim = rims[rng.below(3) as usize];
+    let stripe = (rng.below(100) < 35).then(|| rng.range(0.15, 0.35));
+    let stripe_colour = match rng.below(3) {
+        0 => [240, 240, 240],
+        1 => [20, 20, 22],
+        _ => pick(&mut rng),
+    };
+    let params = CarParams {
+        length,
+        width,
+        body_height,
+        wheel_radius,
+        wheel_width,
+        front_overhang,
+        rear_overhang,
+        cabin_length,
+        cabin_height,
+        cabin_shift,
+        cabin_top_width,
+        windshield_run,
+        rear_run,
+        hood_drop,
+        hood_run,
+        trunk,
+        stripe,
+        colours: [
+            body,
+            cabin,
+            glass,
+            [35, 35, 38],
+            rim,
+            [245, 240, 200],
+            [200, 20, 20],
+            if stripe.is_some() { stripe_colour } else { UNUSED_CELL },
+        ],
+    };
+    (style, params)
 }
 
 pub(crate) fn palette_image(p: &CarParams) -> RgbImage {
@@ -119,7 +337,7 @@ pub(crate) fn palette_image(p: &CarParams) -> RgbImage {
         PALETTE_GRID * PALETTE_CELL_PX,
         |x, y| {
             let k = ((y / PALETTE_CELL_PX) * PALETTE_GRID + x / PALETTE_CELL_PX) as usize;
-            Rgb(p.colours.get(k).copied().unwrap_or([128, 128, 128]))
+            Rgb(p.colours.get(k).copied().unwrap_or(UNUSED_CELL))
         },
     )
 }
@@ -129,9 +347,9 @@ pub(crate) fn build_car(p: &CarParams) -> Vec<Part> {
     let yb = p.wheel_radius * 0.55; // ground clearance
     let yt = yb + p.body_height;
     let chamfer = 0.08; // bottom corners
-    let hood_drop = p.body_height * 0.3;
-    let hood_run = 0.3;
-    let trunk = (0.15, 0.1); // (run, drop) of the rear top chamfer
+    let hood_drop = p.body_height * p.hood_drop;
+    let hood_run = p.hood_run;
+    let trunk = p.trunk; // (run, drop) of the rear top chamfer
     let mut parts = Vec::new();
 
     // Body: a chamfered side profile (z, y) extruded across the width; quads kept.
@@ -211,6 +429,18 @@ pub(crate) fn build_car(p: &CarParams) -> Vec<Part> {
             false,
         );
         parts.push(w);
+    }
+
+    // A stripe: a thin box on the body's flat top, from the trunk's chamfer to the hood's, 8 mm
+    // proud (where the cabin sits on it, the cabin hides it).
+    if let Some(width) = p.stripe {
+        let (lo, hi) = (
+            v(-width / 2.0, yt - 0.01, -hl + trunk.0),
+            v(width / 2.0, yt + 0.008, hl - hood_run),
+        );
+        let mut stripe = Part::at("stripe", MAT_BODY, (lo + hi) / 2.0, false);
+        stripe.mesh.add_box(lo, hi, cell_uv(Cell::Stripe));
+        parts.push(stripe);
     }
 
     // Lights: small boxes poking out of the front and rear faces (+x is the car's left).

@@ -46,11 +46,25 @@ pub struct GeneratedFile {
     pub rel_path: String,
 }
 
-/// What to generate. Car `k` depends only on `(seed, k)`, so raising `n_cars` keeps earlier cars.
+/// Which cars: the embedded dataset's family, or the varied one a generator trains on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Family {
+    /// One body style in proportions and colours (the embedded dataset; its bytes are pinned).
+    #[default]
+    Default,
+    /// Six body styles (sedan, hatchback, wagon, SUV, van, coupé), twelve paints, two-tone
+    /// cabins, window tints, rim finishes and stripes (issue 24's car set).
+    Varied,
+}
+
+/// What to generate. Car `k` depends only on `(seed, k)` (and the family), so raising `n_cars`
+/// keeps earlier cars.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct DatasetSpec {
     pub seed: u64,
     pub n_cars: usize,
+    pub family: Family,
 }
 
 impl DatasetSpec {
@@ -71,7 +85,11 @@ impl DatasetSpec {
 
 impl Default for DatasetSpec {
     fn default() -> Self {
-        Self { seed: 2024, n_cars: 4 }
+        Self {
+            seed: 2024,
+            n_cars: 4,
+            family: Family::Default,
+        }
     }
 }
 
@@ -136,13 +154,22 @@ pub fn dataset_files(out_dir: &Path, spec: &DatasetSpec) -> Result<Vec<(String, 
     };
     let mut files = Vec::new();
     for index in 0..spec.n_cars {
-        let params = car_params(spec.seed, index);
+        let (params, family) = match spec.family {
+            Family::Default => (car_params(spec.seed, index), String::new()),
+            Family::Varied => {
+                let (style, p) = car_params_varied(spec.seed, index);
+                (p, format!(" varied {}", STYLES[style]))
+            }
+        };
         let parts = build_car(&params);
         let stem = format!("car_{index:03}");
         let png_rel = format!("cars/{stem}_palette.png");
         let png = encode_png(&palette_image(&params)).map_err(|m| encode_err(&png_rel, m))?;
         if index % 2 == 0 {
-            let header = format!("mesh2nerf datagen v{GENERATOR_VERSION} seed {} car {index}", spec.seed);
+            let header = format!(
+                "mesh2nerf datagen v{GENERATOR_VERSION} seed {}{family} car {index}",
+                spec.seed
+            );
             let mtl = mtl_text(
                 &header,
                 &CAR_MATERIALS.map(|name| (name, [1.0; 3], Some(format!("{stem}_palette.png")))),

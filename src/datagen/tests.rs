@@ -22,6 +22,7 @@ fn read_tree(dir: &Path, files: &[GeneratedFile]) -> Vec<(String, Vec<u8>)> {
 
 fn all_meshes(seed: u64) -> Vec<Part> {
     let mut parts: Vec<Part> = (0..6).flat_map(|i| build_car(&car_params(seed, i))).collect();
+    parts.extend((0..24).flat_map(|i| build_car(&car_params_varied(seed, i).1)));
     parts.extend([checker_cube(), uv_sphere(), plain_torus()]);
     parts
 }
@@ -78,8 +79,13 @@ fn seeds_and_indices_change_cars() {
         tempfile::tempdir().expect("tempdir"),
         tempfile::tempdir().expect("tempdir"),
     );
-    generate(a.path(), &DatasetSpec { seed: 1, n_cars: 1 }).expect("seed 1");
-    generate(b.path(), &DatasetSpec { seed: 2, n_cars: 1 }).expect("seed 2");
+    let spec = |seed| DatasetSpec {
+        seed,
+        n_cars: 1,
+        family: Family::Default,
+    };
+    generate(a.path(), &spec(1)).expect("seed 1");
+    generate(b.path(), &spec(2)).expect("seed 2");
     let read = |d: &Path| std::fs::read(d.join("cars/car_000.obj")).expect("obj");
     assert_ne!(read(a.path()), read(b.path()));
 }
@@ -243,4 +249,64 @@ fn obj_files_have_quads_materials_and_load() {
         (png.width(), png.height(), png.color()),
         (64, 64, image::ColorType::Rgb8)
     );
+}
+
+#[test]
+fn the_varied_family_is_a_category_within_its_constraints() {
+    let cars: Vec<(usize, CarParams)> = (0..80).map(|i| car_params_varied(7, i)).collect();
+    // Every style appears in 80 cars, and so do stripes and plain tops.
+    for (k, name) in STYLES.iter().enumerate() {
+        assert!(cars.iter().filter(|(s, _)| *s == k).count() >= 5, "{name}");
+    }
+    let striped = cars.iter().filter(|(_, p)| p.stripe.is_some()).count();
+    assert!((10..60).contains(&striped), "{striped} striped");
+    // Proportions spread well beyond the default family's ranges.
+    let spread = |f: &dyn Fn(&CarParams) -> f32| {
+        let v: Vec<f32> = cars.iter().map(|(_, p)| f(p)).collect();
+        v.iter().cloned().fold(f32::MIN, f32::max) - v.iter().cloned().fold(f32::MAX, f32::min)
+    };
+    assert!(spread(&|p| p.length) > 1.2, "lengths");
+    assert!(spread(&|p| p.body_height) > 0.35, "body heights");
+    assert!(spread(&|p| p.cabin_height) > 0.45, "cabin heights");
+    assert!(spread(&|p| p.cabin_length / p.length) > 0.3, "cabin shares");
+    let paints: std::collections::BTreeSet<[u8; 3]> = cars.iter().map(|(_, p)| p.colours[0]).collect();
+    assert!(paints.len() > 40, "{} body colours", paints.len());
+    for (i, (_, p)) in cars.iter().enumerate() {
+        // The cabin on the body's flat top, its roof longer than 0.3 m.
+        let (hl, z0, z1) = (
+            p.length / 2.0,
+            p.cabin_shift - p.cabin_length / 2.0,
+            p.cabin_shift + p.cabin_length / 2.0,
+        );
+        assert!(
+            z0 >= -hl + p.trunk.0 && z1 <= hl - p.hood_run,
+            "car {i}: cabin off the flat top"
+        );
+        assert!(
+            p.cabin_length - p.windshield_run - p.rear_run >= 0.3 - 1e-5,
+            "car {i}: roof too short"
+        );
+        assert!(
+            p.front_overhang > p.wheel_radius && p.rear_overhang > p.wheel_radius,
+            "car {i}: wheels outside"
+        );
+    }
+    // The same seed, the same cars; the default family is another stream.
+    assert_eq!(car_params_varied(7, 3), car_params_varied(7, 3));
+    assert_ne!(car_params_varied(7, 3).1, car_params(7, 3));
+    // The files name their family; the default family's stay as they were (datasets.lock pins
+    // their hashes, checked by make test).
+    let spec = DatasetSpec {
+        seed: 7,
+        n_cars: 2,
+        family: Family::Varied,
+    };
+    let files = dataset_files(Path::new("out"), &spec).expect("varied dataset");
+    let obj = &files
+        .iter()
+        .find(|(n, _)| n == "cars/car_000.obj")
+        .expect("car 0 is an OBJ")
+        .1;
+    let header = String::from_utf8_lossy(&obj[..120]).to_string();
+    assert!(header.contains("seed 7 varied "), "{header}");
 }

@@ -221,16 +221,20 @@ mod tests {
             // every path through the decoder is compared.
             let mut d = TriplaneDecoder::new(CARS, 7, &device);
             let n_params = d.params.val().dims()[0];
-            d.params = Param::from_tensor(
-                Tensor::<1>::from_data(TensorData::new(random(n_params, 3, -0.5, 0.5), [n_params]), &device)
-                    .require_grad(),
-            );
+            let mut p = random(n_params, 3, -0.5, 0.5);
+            // The density's logit near 13.8, where exp reaches the gradient's clamp at 1e6: some
+            // points on each side of it.
+            p[crate::field::decoder_kernel::DecoderLayout { features: 18 }.b_density()] = 13.5;
+            d.params =
+                Param::from_tensor(Tensor::<1>::from_data(TensorData::new(p, [n_params]), &device).require_grad());
             let planes = Tensor::<2>::from_data(
                 TensorData::new(random(2 * CARS.scene_len(), 1, -2.0, 2.0), [2, CARS.scene_len()]),
                 &device,
             )
             .require_grad();
-            let n = 600;
+            // Two scenes of 2,600 points: three of the backward's 2,048-point blocks, the scene
+            // boundary inside one of them.
+            let n = 5_200;
             let pts: Vec<[f32; 3]> = random(3 * n, 2, -1.05, 1.05)
                 .chunks_exact(3)
                 .map(|c| [c[0], c[1], c[2]])
@@ -280,7 +284,10 @@ mod tests {
         close(&a.0, &b.0, 1e-5, "densities");
         close(&a.1, &b.1, 1e-5, "colours");
         close(&a.2, &b.2, 1e-5, "plane gradients");
-        close(&a.3, &b.3, 1e-5, "decoder gradients");
+        // The decoder's gradients are sums over all 5,200 points, added in another order by each
+        // side (the kernel block by block, burn's matmul its own way): f32 rounding of such sums
+        // is some 1e-5 of their size, so they are held to 1e-4.
+        close(&a.3, &b.3, 1e-4, "decoder gradients");
         assert_eq!(a.3.len(), 2_564);
         assert!(a.2.iter().any(|g| *g != 0.0));
     }

@@ -6,8 +6,8 @@
 //! - A code is SSDNeRF's: raw values uniform in ±1e-4, the planes 2·tanh(raw). Each code has
 //!   its own Adam state on the host (the per-scene cache: one file per scene on disk
 //!   once the set is large).
-//! - An iteration takes `scenes_per_iteration` scenes in a seeded order (every scene once per
-//!   epoch) and draws `rays_per_scene` training rays from each: runs of 16 shard rows at seeded
+//! - An iteration takes `scenes_per_iteration` different scenes in a seeded order (every scene at
+//!   least once per epoch) and draws `rays_per_scene` training rays from each: runs of 16 shard rows at seeded
 //!   positions, held-out views skipped. A draw is a pure function of (seed, scene, iteration),
 //!   so nothing is held in memory but the iteration's rays and resuming needs no replay.
 //! - Each scene's rays go through `train-scene`'s own samples and losses ([`step_loss`]) on a
@@ -152,7 +152,15 @@ impl Source {
             });
         }
         let thickness = config.thickness.unwrap_or(scene.record.config.schedule.thickness);
-        let (occupancy, _) = mesh_occupancy(&scene, &train, 128, 0.5 * thickness)?;
+        let (mut occupancy, _) = mesh_occupancy(&scene, &train, 128, 0.5 * thickness)?;
+        // As train-scene: the surface samples' cells too, or the grid leaves holes.
+        if config.supervision == Supervision::Mesh && config.surface_grid {
+            if let Some(samples) = &samples {
+                for p in &samples.point {
+                    occupancy.mark(crate::geom::Vec3::from_array(*p), 0.5 * thickness);
+                }
+            }
+        }
         let r = config.occupancy.resolution;
         let everywhere = OccupancyGrid::from_cells(r, scene.bound, vec![true; r * r * r]).expect("sized");
         let shards = scene
@@ -161,6 +169,12 @@ impl Source {
             .iter()
             .map(|s| SceneRecord::file_in(dir, &s.file).map(|p| (p, s.rays as usize)))
             .collect::<Result<Vec<_>, _>>()?;
+        if shards.iter().all(|s| s.1 == 0) {
+            return Err(TrainError::Input {
+                path: dir.join("scene.json"),
+                message: "the scene has no rays".into(),
+            });
+        }
         let surface = if config.supervision == Supervision::Mesh && config.surface_points > 0 {
             let samples = samples.ok_or_else(|| TrainError::Input {
                 path: dir.join("scene.json"),
@@ -218,25 +232,32 @@ impl Source {
                     message: format!("{n} training rays could not be drawn (too few in the training views)"),
                 });
             }
-            let mut pos = (s.uniform_f64(attempt) * total as f64) as usize;
+            // A run's start is uniform over [−(RUN − 1), total), clipped to the rows, so that
+            // every row is as likely to be read as any other.
+            let start = (s.uniform_f64(attempt) * (total + RUN - 1) as f64) as usize;
             attempt += 1;
-            let mut shard = 0;
-            while pos >= self.shards[shard].1 {
-                pos -= self.shards[shard].1;
-                shard += 1;
-            }
-            let len = RUN.min(self.shards[shard].1 - pos);
-            if readers[shard].is_none() {
-                let r = ShardReader::open(&self.shards[shard].0).map_err(StreamError::from)?;
-                r.check_ray_layout(k).map_err(StreamError::from)?;
-                readers[shard] = Some(r);
-            }
+            let (mut lo, hi) = (start.saturating_sub(RUN - 1), (start + 1).min(total));
+            // The run's rows, across a shard's end where it crosses one.
             let mut run = RayBatch::default();
-            readers[shard]
-                .as_mut()
-                .expect("opened")
-                .read_rays(pos, len, k, &mut run)
-                .map_err(StreamError::from)?;
+            while lo < hi {
+                let (mut shard, mut pos) = (0, lo);
+                while pos >= self.shards[shard].1 {
+                    pos -= self.shards[shard].1;
+                    shard += 1;
+                }
+                let len = (hi - lo).min(self.shards[shard].1 - pos);
+                if readers[shard].is_none() {
+                    let r = ShardReader::open(&self.shards[shard].0).map_err(StreamError::from)?;
+                    r.check_ray_layout(k).map_err(StreamError::from)?;
+                    readers[shard] = Some(r);
+                }
+                readers[shard]
+                    .as_mut()
+                    .expect("opened")
+                    .read_rays(pos, len, k, &mut run)
+                    .map_err(StreamError::from)?;
+                lo += len;
+            }
             for i in 0..run.len() {
                 if out.len() == n {
                     break;
@@ -306,23 +327,24 @@ impl AutoDecoder {
         })
     }
 
-    /// The scenes of iteration `it`: consecutive places of epoch it·S / N's seeded order.
+    /// The scenes of iteration `it`, all different: an epoch is ⌈N/S⌉ iterations over a seeded
+    /// order of the N scenes, S at a time; an epoch's last iteration, where it is short, takes
+    /// the rest from the start of the same order. Every scene comes once an epoch or twice.
     pub fn scenes_of(&self, it: u64) -> Vec<usize> {
         let n = self.sources.len();
         let per = self.config.scenes_per_iteration.min(n);
-        (0..per)
-            .map(|j| {
-                let place = it as usize * per + j;
-                let (epoch, i) = (place / n, place % n);
-                let mut order: Vec<usize> = (0..n).collect();
-                let s = Stream::new(self.config.seed, 0x6570_6f63, epoch as u64, 0);
-                for a in (1..n).rev() {
-                    let b = ((s.uniform_f64(a as u64) * (a + 1) as f64) as usize).min(a);
-                    order.swap(a, b);
-                }
-                order[i]
-            })
-            .collect()
+        let per_epoch = n.div_ceil(per) as u64;
+        let (epoch, j) = (it / per_epoch, (it % per_epoch) as usize);
+        let mut order: Vec<usize> = (0..n).collect();
+        let s = Stream::new(self.config.seed, 0x6570_6f63, epoch, 0);
+        for a in (1..n).rev() {
+            let b = ((s.uniform_f64(a as u64) * (a + 1) as f64) as usize).min(a);
+            order.swap(a, b);
+        }
+        let mut out: Vec<usize> = order[j * per..((j + 1) * per).min(n)].to_vec();
+        // Disjoint from the tail above, since per ≤ n.
+        out.extend_from_slice(&order[..per - out.len()]);
+        out
     }
 
     /// One iteration; returns the mean loss of its scenes.
@@ -434,6 +456,13 @@ impl AutoDecoder {
         self.evaluate_views(i, &self.sources[i].test_views)
     }
 
+    /// The rays iteration `it` draws from scene `i` (for checks: a pure function of the seed).
+    pub fn rays_of(&self, i: usize, it: u64) -> Result<RayBatch, TrainError> {
+        let cfg = &self.config.train;
+        let occupied_only = cfg.supervision == Supervision::Mesh && cfg.sample_space == SampleSpace::Occupied;
+        self.sources[i].draw(self.config.rays_per_scene, self.config.seed, it, occupied_only)
+    }
+
     /// Scene `i`'s training views.
     pub fn train_views(&self, i: usize) -> Vec<usize> {
         let mask = &self.sources[i].train_mask;
@@ -456,9 +485,14 @@ impl AutoDecoder {
             bound: src.scene.bound,
             lookup: LookupImpl::Fused,
         };
+        // As train-scene: image supervision has no mesh grid to skip empty space with.
+        let grid = match self.config.train.supervision {
+            Supervision::Mesh => &src.occupancy,
+            Supervision::Image => &src.everywhere,
+        };
         Ok(evaluate(
             &TensorField { field: &field },
-            &src.occupancy,
+            grid,
             &src.scene,
             views,
             self.config.train.eval_samples,

@@ -30,6 +30,10 @@ impl GeneratorModel {
     /// Refuses shapes that do not fit together: the U-Net sees the triplane as 3·C channels of
     /// its side.
     pub fn validate(&self) -> Result<(), String> {
+        self.unet.validate()?;
+        if self.triplane.channels == 0 || self.triplane.resolution == 0 {
+            return Err("the triplane needs channels and a resolution".into());
+        }
         if self.unet.in_channels != self.triplane.n_features() || self.unet.side != self.triplane.resolution {
             return Err(format!(
                 "the U-Net takes {} channels of side {}, the triplane is {} channels of side {}",
@@ -48,6 +52,38 @@ mod tests {
     use super::*;
     use burn::module::Module;
     use burn::tensor::Device;
+
+    #[test]
+    fn the_car_sets_splits_are_disjoint_and_follow_their_rule() {
+        use crate::manifest::{resolve_file, CliOverrides};
+        use std::collections::BTreeSet;
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("manifests/generator/bake");
+        let plan = |n: &str| resolve_file(&dir.join(n), &CliOverrides::default()).unwrap();
+        let (train, val, test) = (plan("train.json"), plan("val.json"), plan("test.json"));
+        let names = |p: &crate::manifest::Plan| p.scenes.iter().map(|s| s.name.clone()).collect::<BTreeSet<_>>();
+        let (a, b, c) = (names(&train), names(&val), names(&test));
+        assert_eq!((a.len(), b.len(), c.len()), (74, 8, 10));
+        assert!(a.is_disjoint(&b) && a.is_disjoint(&c) && b.is_disjoint(&c));
+        // Procedural car i: validation if i mod 10 = 8, test if 9, training otherwise.
+        for i in 0..80 {
+            let name = format!("car_{i:03}");
+            let want = match i % 10 {
+                8 => &b,
+                9 => &c,
+                _ => &a,
+            };
+            assert!(want.contains(&name), "{name}");
+        }
+        assert!(c.contains("kenney-truck") && c.contains("kenney-van") && a.contains("kenney-sedan"));
+        // One generated family for all three; 50 random training views, the 251-view spiral for
+        // the others.
+        let family = |p: &crate::manifest::Plan| p.generate.as_ref().map(|(_, g)| g.clone()).unwrap();
+        assert_eq!(family(&train), family(&val));
+        assert_eq!(family(&train), family(&test));
+        assert_eq!(family(&train).family, crate::datagen::Family::Varied);
+        assert!(train.scenes.iter().all(|s| s.poses.len() == 50));
+        assert!(val.scenes.iter().chain(&test.scenes).all(|s| s.poses.len() == 251));
+    }
 
     #[test]
     fn the_papers_manifest_has_the_papers_parameter_counts() {

@@ -84,6 +84,46 @@ impl UnetConfig {
     fn embedding(&self) -> usize {
         4 * self.base
     }
+
+    /// Refuses shapes the U-Net cannot be built with (a manifest's typo must be an error, not a
+    /// panic): no levels, a side that does not halve between them, widths that GroupNorm's
+    /// groups or attention's heads do not divide.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.widths.is_empty() || self.widths.contains(&0) || self.base == 0 || self.in_channels == 0 {
+            return Err("the U-Net needs a base width, input channels and positive width factors".into());
+        }
+        let halvings = self.widths.len() - 1;
+        if self.side == 0 || halvings >= usize::BITS as usize || self.side % (1 << halvings) != 0 {
+            return Err(format!("side {} does not halve {halvings} times", self.side));
+        }
+        if self.groups == 0 || self.heads == 0 {
+            return Err("groups and heads must be positive".into());
+        }
+        if self.base % self.groups != 0 {
+            return Err(format!(
+                "GroupNorm's {} groups do not divide the base width {}",
+                self.groups, self.base
+            ));
+        }
+        let mut side = self.side;
+        for f in &self.widths {
+            let c = self.base * f;
+            if c % self.groups != 0 {
+                return Err(format!("GroupNorm's {} groups do not divide {c} channels", self.groups));
+            }
+            if self.attention_sides.contains(&side) && c % self.heads != 0 {
+                return Err(format!(
+                    "{} heads do not divide {c} channels at side {side}",
+                    self.heads
+                ));
+            }
+            side /= 2;
+        }
+        if !(0.0..1.0).contains(&self.dropout) || self.timesteps == 0 {
+            return Err("dropout must be in [0, 1) and timesteps positive".into());
+        }
+        Ok(())
+    }
 }
 
 /// Draws every layer's initial weights from one seed, a layer number apart.
@@ -479,7 +519,9 @@ mod tests {
     #[test]
     fn the_output_starts_at_zero_and_gradients_reach_the_input_layer() {
         // As Improved-DDPM (and mmgen), the output conv starts at zero: the first prediction is
-        // v̂ = 0 for any input, and gradients still reach every layer through it.
+        // v̂ = 0 for any input, and the output layer is the one that learns first (upstream of
+        // a zero layer every gradient is zero); once it is not zero, gradients reach the input
+        // layer.
         let device = Device::flex().autodiff();
         let unet = Unet::new(UnetConfig::plan(), 2, &device);
         let x = Tensor::<4>::ones([1, 18, 32, 32], &device).require_grad();
@@ -499,6 +541,42 @@ mod tests {
             .try_into_vec()
             .unwrap();
         assert!(g.iter().any(|g| *g != 0.0), "the output layer learns first");
+        let mut unet = unet;
+        let dims = unet.conv_out.weight.val().dims();
+        let w: Vec<f32> = (0..dims.iter().product::<usize>())
+            .map(|i| ((i % 7) as f32 - 3.0) * 0.01)
+            .collect();
+        unet.conv_out.weight = Param::from_tensor(Tensor::from_data(TensorData::new(w, dims), &device));
+        let out = unet.forward(x, &[500]);
+        let target = Tensor::<4>::ones([1, 18, 32, 32], &device);
+        let grads = (out - target).powi_scalar(2).mean().backward();
+        let g: Vec<f32> = unet
+            .conv_in
+            .weight
+            .val()
+            .grad(&grads)
+            .unwrap()
+            .into_data()
+            .convert::<f32>()
+            .try_into_vec()
+            .unwrap();
+        assert!(g.iter().any(|g| *g != 0.0), "the input layer's gradient");
+    }
+
+    #[test]
+    fn shapes_that_cannot_be_built_are_refused() {
+        assert_eq!(UnetConfig::plan().validate(), Ok(()));
+        assert_eq!(UnetConfig::paper().validate(), Ok(()));
+        let bad = |f: &dyn Fn(&mut UnetConfig)| {
+            let mut c = UnetConfig::plan();
+            f(&mut c);
+            c.validate().unwrap_err()
+        };
+        assert!(bad(&|c| c.widths.clear()).contains("positive width"));
+        assert!(bad(&|c| c.side = 20).contains("does not halve 3 times"));
+        assert!(bad(&|c| c.groups = 5).contains("groups"));
+        assert!(bad(&|c| c.heads = 3).contains("heads do not divide"));
+        assert!(bad(&|c| c.dropout = 1.0).contains("dropout"));
     }
 
     #[test]

@@ -304,6 +304,7 @@ pub fn pin(
             let spec = crate::datagen::DatasetSpec {
                 seed: spec.seed,
                 n_cars: spec.n_cars,
+                family: spec.family,
             };
             match mode {
                 PinMode::Update => crate::datagen::generate(&gdir, &spec)?,

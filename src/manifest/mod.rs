@@ -116,6 +116,9 @@ pub struct GenerateSpec {
     pub dir: String,
     pub seed: u64,
     pub n_cars: usize,
+    /// `default` (the embedded dataset's cars) or `varied` (a category, issue 24).
+    #[serde(default)]
+    pub family: crate::datagen::Family,
 }
 
 #[derive(Clone, Debug, Deserialize, Serialize)]

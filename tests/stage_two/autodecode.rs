@@ -4,8 +4,9 @@
 //! epoch visits every scene, and a run repeats bit for bit from its seed.
 //!
 //! The pair is hard on purpose (20 views of 32², 4 held out): measured on 2026-12-22, 150
-//! iterations take the held-out PSNR from 5.0 / 6.6 dB to 10.3 / 14.8 (cube / sphere), 600 to
-//! 12.9 / 14.8; `train-scene`'s NGP on the same rays (600 steps of 256) reaches 9.3 / 14.5.
+//! iterations take the held-out PSNR from 5.1 / 6.9 dB to 10.3 / 14.5 (cube / sphere);
+//! `train-scene`'s NGP reaches 9.3 / 14.5 in 600 steps of 256 rays on the same bake
+//! (docs/bench/log/2026-12-22.md#autodecode-probe).
 
 use std::path::{Path, PathBuf};
 
@@ -15,22 +16,31 @@ use mesh2nerf::train::config::TrainConfig;
 
 /// Bakes the generated checker cube and UV sphere: 20 views at 32×32.
 fn baked_scenes(dir: &Path) -> Vec<PathBuf> {
+    baked(dir, &["cube", "sphere"])
+}
+
+/// Bakes the named primitives of the generated dataset (cube, sphere, torus).
+fn baked(dir: &Path, names: &[&str]) -> Vec<PathBuf> {
     let data = dir.join("data");
     let o = run(&["generate", "--out", data.to_str().unwrap()]);
     assert!(o.status.success(), "{}", stderr(&o));
+    let file = |n: &str| match n {
+        "cube" => data.join("primitives/checker_cube.obj"),
+        "sphere" => data.join("primitives/uv_sphere.glb"),
+        _ => data.join("primitives/plain_torus.obj"),
+    };
+    let files: Vec<PathBuf> = names.iter().map(|n| file(n)).collect();
+    let scenes: Vec<(&str, &Path)> = names.iter().zip(&files).map(|(n, f)| (*n, f.as_path())).collect();
     let manifest = write_manifest(
         dir,
         "pair",
-        &[
-            ("cube", &data.join("primitives/checker_cube.obj")),
-            ("sphere", &data.join("primitives/uv_sphere.glb")),
-        ],
+        &scenes,
         r#"{"cameras": {"rig": "sphere", "n_views": 20, "radius": 2.7},
             "intrinsics": {"width": 32, "height": 32, "fov_deg": 50},
             "background": [1, 1, 1]}"#,
     );
     bake_ok(&manifest, None, &[]);
-    vec![dir.join("out/cube"), dir.join("out/sphere")]
+    names.iter().map(|n| dir.join("out").join(n)).collect()
 }
 
 fn config() -> AutoDecodeConfig {
@@ -98,5 +108,36 @@ fn a_run_repeats_bit_for_bit_and_its_scenes_take_turns() {
         let mut seen: Vec<usize> = (0..2).flat_map(|j| run.scenes_of(2 * epoch + j)).collect();
         seen.sort();
         assert_eq!(seen, [0, 1]);
+    }
+}
+
+#[test]
+fn an_iterations_scenes_differ_and_its_rays_come_from_training_views() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scenes = baked(tmp.path(), &["cube", "sphere", "torus"]);
+    let mut c = config();
+    c.scenes_per_iteration = 2;
+    let run = AutoDecoder::new(&scenes, c).unwrap();
+    // Three scenes, two an iteration: an epoch is two iterations, every scene in each, never a
+    // scene twice in one iteration.
+    for epoch in 0..6u64 {
+        let (a, b) = (run.scenes_of(2 * epoch), run.scenes_of(2 * epoch + 1));
+        assert!(a[0] != a[1] && b[0] != b[1], "epoch {epoch}: {a:?} {b:?}");
+        let mut all: Vec<usize> = a.iter().chain(&b).copied().collect();
+        all.sort();
+        all.dedup();
+        assert_eq!(all, [0, 1, 2], "epoch {epoch}");
+    }
+    for i in 0..3 {
+        let train = run.train_views(i);
+        let rays = run.rays_of(i, 7).unwrap();
+        assert_eq!(rays.len(), 256);
+        assert!(
+            rays.pixel.iter().all(|p| train.contains(&(p[0] as usize))),
+            "scene {i}: a held-out view's ray"
+        );
+        // Pure in (seed, scene, iteration).
+        assert_eq!(rays.pixel, run.rays_of(i, 7).unwrap().pixel);
+        assert_ne!(rays.pixel, run.rays_of(i, 8).unwrap().pixel);
     }
 }
