@@ -110,13 +110,22 @@ def evaluate(run_dir, scene, other_rig):
 
 
 def prior_rows():
-    """The rows of the --prior files, by (mesh, cell, run, seed)."""
-    out = {}
+    """The rows of the --prior files, by (mesh, cell, run, seed); a run found in several files
+    (a later file holds an earlier one's rows) counts once, from the first file naming it."""
+    out, seen = {}, set()
     for path in a.prior:
         with open(path) as f:
-            for r in json.load(f):
-                r.setdefault("measured", path)
-                out.setdefault((r["mesh"], r["cell"], r["run"], r["seed"]), []).append(r)
+            rows = json.load(f)
+        fresh = {}
+        for r in rows:
+            key = (r["mesh"], r["cell"], r["run"], r["seed"])
+            if key in seen:
+                continue
+            r.setdefault("measured", path)
+            fresh.setdefault(key, []).append(r)
+        seen.update(fresh)
+        for key, rs in fresh.items():
+            out[key] = rs
     return out
 
 
