@@ -1,7 +1,8 @@
 //! Auto-decoding, the generator's step 3 (docs/generator.md): one triplane code per scene and
-//! the shared decoder, fitted together to baked scenes without the diffusion prior. It checks
-//! that the shards stream scene by scene, that the codes converge, and what a rendering pass
-//! costs; the prior goes in on top of it (its gradient is added to the codes' own).
+//! the shared decoder, fitted together to baked scenes, and optionally (`prior`) SSDNeRF's
+//! single stage on top: the diffusion loss of the iteration's codes trains the U-Net, and its
+//! gradient on the codes is their prior gradient, added to the rendering loss's (one backward
+//! pass of the summed losses). The U-Net's moving average follows every step.
 //!
 //! - A code is SSDNeRF's: raw values uniform in ±1e-4, the planes 2·tanh(raw). Each code has
 //!   its own Adam state on the host (the per-scene cache: one file per scene on disk
@@ -23,6 +24,9 @@ use burn::module::{Module, Param};
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::tensor::{Device, Tensor, TensorData};
 
+use super::diffusion::{q_sample, v_target, DiffusionLoss, Schedule as NoiseSchedule};
+use super::ema::{ema_beta, Ema};
+use super::unet::{Unet, UnetConfig};
 use crate::dataset::shard::ShardReader;
 use crate::dataset::{Scene, SceneRecord};
 use crate::eval::view::{evaluate, EvalResult};
@@ -55,6 +59,40 @@ pub struct AutoDecodeConfig {
     pub seed: u64,
     /// The supervision, its samples and losses, and the view split, as `train-scene` takes them.
     pub train: TrainConfig,
+    /// The diffusion prior trained beside the codes (SSDNeRF's single stage), or none.
+    pub prior: Option<PriorConfig>,
+}
+
+/// The diffusion prior of an auto-decoding run: the U-Net, its rate, and the weight of its
+/// loss against the rendering loss.
+#[derive(Clone, Debug)]
+pub struct PriorConfig {
+    pub unet: UnetConfig,
+    /// SSDNeRF's 1e-4.
+    pub lr: f64,
+    /// The diffusion loss's weight in the codes' total (SSDNeRF weighs its rendering loss 20·3
+    /// against the diffusion loss's 4; this loss is the mesh or image one of `train-scene`).
+    pub weight: f32,
+}
+
+impl PriorConfig {
+    /// The 2-core plan's U-Net at SSDNeRF's rate.
+    pub fn plan() -> PriorConfig {
+        PriorConfig {
+            unet: UnetConfig::plan(),
+            lr: 1e-4,
+            weight: 1.0,
+        }
+    }
+}
+
+/// The prior's state: the U-Net, its optimiser, its moving average and the loss's normaliser.
+struct Prior {
+    unet: Option<Unet>,
+    optim: ModuleOptimizer,
+    ema: Ema<Unet>,
+    loss: DiffusionLoss,
+    schedule: NoiseSchedule,
 }
 
 impl AutoDecodeConfig {
@@ -73,6 +111,7 @@ impl AutoDecodeConfig {
             code_l2: 3e-3,
             seed: 0,
             train: TrainConfig::default(),
+            prior: None,
         }
     }
 }
@@ -293,6 +332,7 @@ pub struct AutoDecoder {
     /// `None` only inside [`AutoDecoder::step`], while the optimiser owns it.
     decoder: Option<TriplaneDecoder>,
     optim: ModuleOptimizer,
+    prior: Option<Prior>,
     pub iteration: u64,
     device: Device,
 }
@@ -316,9 +356,32 @@ impl AutoDecoder {
         let len = config.triplane.scene_len();
         let codes = sources.iter().map(|s| Code::new(len, config.seed, s.key)).collect();
         let device = DeviceChoice::Cpu.training();
+        let prior = match &config.prior {
+            Some(p) => {
+                let model = crate::generator::GeneratorModel {
+                    description: String::new(),
+                    triplane: config.triplane,
+                    unet: p.unet.clone(),
+                };
+                model.validate().map_err(|message| TrainError::Input {
+                    path: PathBuf::from("."),
+                    message,
+                })?;
+                let unet = Unet::new(p.unet.clone(), config.seed, &device);
+                Some(Prior {
+                    ema: Ema::new(unet.clone()),
+                    unet: Some(unet),
+                    optim: AdamConfig::new().with_epsilon(1e-8).init(),
+                    loss: DiffusionLoss::default(),
+                    schedule: NoiseSchedule::ssdnerf(),
+                })
+            }
+            None => None,
+        };
         Ok(AutoDecoder {
             decoder: Some(TriplaneDecoder::new(config.triplane, config.seed, &device)),
             optim: AdamConfig::new().with_epsilon(1e-8).init(),
+            prior,
             sources,
             codes,
             iteration: 0,
@@ -418,10 +481,44 @@ impl AutoDecoder {
                 None => loss,
             });
         }
-        let total = total.expect("at least one scene") / scenes.len() as f32;
+        let mut total = total.expect("at least one scene") / scenes.len() as f32;
+        // The prior: the diffusion loss of the iteration's codes at seeded timesteps and noise.
+        // Its gradient trains the U-Net and is the codes' prior gradient (one backward pass
+        // gives both, as the losses add).
+        let unet = self
+            .prior
+            .as_mut()
+            .map(|p| p.unet.take().expect("the U-Net is back after every step"));
+        if let (Some(prior), Some(unet), Some(pc)) = (self.prior.as_mut(), unet.as_ref(), self.config.prior.as_ref()) {
+            let tri = self.config.triplane;
+            let shape = [scenes.len(), tri.n_features(), tri.resolution, tri.resolution];
+            let x0 = planes.clone().reshape(shape);
+            let noise = Stream::new(self.config.seed, 0x6e6f_6973_65, it, 0);
+            let steps = prior.schedule.steps() as f64;
+            let t: Vec<usize> = (0..scenes.len())
+                .map(|j| ((noise.uniform_f64(j as u64) * steps) as usize).min(prior.schedule.steps() - 1))
+                .collect();
+            let n: usize = shape.iter().product();
+            let eps = Tensor::<4>::from_data(
+                TensorData::new(
+                    (0..n).map(|i| noise.normal(1 << 32 | i as u64)).collect::<Vec<f32>>(),
+                    shape,
+                ),
+                &self.device,
+            );
+            let x0_sq = x0.clone().detach().powi_scalar(2).mean().into_scalar::<f32>() as f64;
+            prior.loss.update_norm(x0_sq);
+            let xt = q_sample(&prior.schedule, x0.clone(), eps.clone(), &t);
+            let v = v_target(&prior.schedule, x0, eps, &t);
+            let l = prior.loss.loss(&prior.schedule, unet.forward(xt, &t), v, &t);
+            total = total + l * pc.weight;
+        }
         let value = total.clone().into_scalar::<f32>();
         if !value.is_finite() {
             self.decoder = Some(decoder);
+            if let (Some(p), Some(u)) = (self.prior.as_mut(), unet) {
+                p.unet = Some(u);
+            }
             return Err(TrainError::Diverged {
                 step: it,
                 loss: value,
@@ -429,7 +526,7 @@ impl AutoDecoder {
                 checkpoint: None,
             });
         }
-        let grads = total.backward();
+        let mut grads = total.backward();
         let g_raw: Vec<f32> = raw
             .grad(&grads)
             .expect("the codes are differentiated")
@@ -437,6 +534,12 @@ impl AutoDecoder {
             .convert::<f32>()
             .try_into_vec()
             .expect("f32");
+        if let (Some(prior), Some(unet), Some(pc)) = (self.prior.as_mut(), unet, self.config.prior.as_ref()) {
+            let g = GradientsParams::from_module(&mut grads, &unet);
+            let unet = prior.optim.step(pc.lr, unet, g);
+            prior.ema.update(&unet, ema_beta(it, self.config.scenes_per_iteration));
+            prior.unet = Some(unet);
+        }
         let grads = GradientsParams::from_grads(grads, &decoder);
         self.decoder = Some(self.optim.step(self.config.decoder_lr, decoder, grads));
         for (j, &si) in scenes.iter().enumerate() {
@@ -497,6 +600,24 @@ impl AutoDecoder {
             views,
             self.config.train.eval_samples,
         )?)
+    }
+
+    /// The prior U-Net's parameters and its moving average's (for checks); none without a prior.
+    pub fn unet_params(&self) -> Option<(Vec<f32>, Vec<f32>)> {
+        let p = self.prior.as_ref()?;
+        let w = |u: &Unet| -> Vec<f32> {
+            u.conv_out
+                .weight
+                .val()
+                .into_data()
+                .convert::<f32>()
+                .try_into_vec()
+                .expect("f32")
+        };
+        Some((
+            w(p.unet.as_ref().expect("the U-Net is back after every step")),
+            w(&p.ema.model),
+        ))
     }
 
     /// The decoder's parameters (for checks).

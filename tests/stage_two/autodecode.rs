@@ -141,3 +141,32 @@ fn an_iterations_scenes_differ_and_its_rays_come_from_training_views() {
         assert_ne!(rays.pixel, run.rays_of(i, 8).unwrap().pixel);
     }
 }
+
+#[test]
+fn the_prior_trains_beside_the_codes_and_pulls_on_them() {
+    use mesh2nerf::generator::autodecode::PriorConfig;
+    let tmp = tempfile::tempdir().unwrap();
+    let scenes = baked_scenes(tmp.path());
+    let with = |prior: Option<PriorConfig>| {
+        let mut c = config();
+        c.prior = prior;
+        let mut run = AutoDecoder::new(&scenes, c).unwrap();
+        let losses: Vec<f32> = (0..4).map(|_| run.step().unwrap()).collect();
+        (losses, run.codes[0].raw.clone(), run.unet_params())
+    };
+    let (plain_losses, plain_code, none) = with(None);
+    assert!(none.is_none());
+    let (losses, code, unet) = with(Some(PriorConfig::plan()));
+    let (unet_now, ema) = unet.expect("a prior");
+    assert!(losses.iter().all(|l| l.is_finite()));
+    // The diffusion loss adds to the rendering loss, and its gradient moves the codes.
+    assert!(losses[0] > plain_losses[0], "{} vs {}", losses[0], plain_losses[0]);
+    assert_ne!(code, plain_code, "the prior's gradient reaches the codes");
+    // The U-Net's output layer leaves its zero start; the average trails it.
+    assert!(unet_now.iter().any(|w| *w != 0.0));
+    assert_ne!(unet_now, ema);
+    assert!(ema.iter().any(|w| *w != 0.0));
+    // And the run repeats bit for bit.
+    let again = with(Some(PriorConfig::plan()));
+    assert_eq!((losses, code), (again.0, again.1));
+}
