@@ -5,14 +5,14 @@
 //! it unwraps instead of reporting errors.
 //!
 //!     make bake-cars
-//!     cargo run --release --example autodecode_cars -- out/generator-cars/train 600 150 4 256
+//!     cargo run --release --example autodecode_cars -- out/generator-cars/train 600 150 4 256 [prior]
 //!
 //! Arguments: the training split's folder, iterations, evaluation interval, scenes and rays an
-//! iteration.
+//! iteration, and `prior` to train the plan's U-Net beside the codes.
 use std::path::PathBuf;
 use std::time::Instant;
 
-use mesh2nerf::generator::autodecode::{AutoDecodeConfig, AutoDecoder};
+use mesh2nerf::generator::autodecode::{AutoDecodeConfig, AutoDecoder, PriorConfig};
 use mesh2nerf::train::config::TrainConfig;
 
 #[global_allocator]
@@ -31,6 +31,7 @@ fn main() {
     let mut c = AutoDecodeConfig::plan();
     c.scenes_per_iteration = args[4].parse().unwrap();
     c.rays_per_scene = args[5].parse().unwrap();
+    c.prior = (args.get(6).map(String::as_str) == Some("prior")).then(PriorConfig::plan);
     c.train = TrainConfig {
         test_every: 10,
         eval_samples: 128,
