@@ -36,7 +36,8 @@ pub trait HashGridBackend: Backend {
     ) -> FloatTensor<Self>;
 }
 
-fn flex_f32(t: &burn::backend::flex::FlexTensor) -> std::borrow::Cow<'_, [f32]> {
+/// A flex tensor's f32 values, borrowed where they are contiguous (the fused kernels' input).
+pub(super) fn flex_f32(t: &burn::backend::flex::FlexTensor) -> std::borrow::Cow<'_, [f32]> {
     assert_eq!(t.dtype(), DType::F32, "the hash-grid kernel works in f32");
     match t.as_slice::<f32>() {
         Some(s) => std::borrow::Cow::Borrowed(s),
@@ -44,7 +45,8 @@ fn flex_f32(t: &burn::backend::flex::FlexTensor) -> std::borrow::Cow<'_, [f32]> 
     }
 }
 
-fn as_points(flat: &[f32]) -> &[[f32; 3]] {
+/// Flat [N·3] values as N points.
+pub(super) fn as_points(flat: &[f32]) -> &[[f32; 3]] {
     assert_eq!(flat.len() % 3, 0, "points must be [N, 3]");
     bytemuck::cast_slice(flat)
 }

@@ -17,9 +17,10 @@ use burn::backend::autodiff::ops::{unary, Backward, Ops, OpsKind};
 use burn::backend::autodiff::Autodiff;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{backend_extension, Backend, Flex};
-use burn::tensor::{DType, Int, Tensor, TensorData};
+use burn::tensor::{Int, Tensor, TensorData};
 
 use super::decoder_kernel::FieldKernel;
+use super::encoding::{as_points, flex_f32};
 use super::triplane::{Triplane, PLANE_AXES};
 
 /// Backends that run the fused triplane kernels: the lookup alone, and the whole field
@@ -60,19 +61,6 @@ pub trait TriplaneBackend: Backend {
         kernel: FieldKernel,
         scenes: usize,
     ) -> (FloatTensor<Self>, FloatTensor<Self>);
-}
-
-fn flex_f32(t: &burn::backend::flex::FlexTensor) -> std::borrow::Cow<'_, [f32]> {
-    assert_eq!(t.dtype(), DType::F32, "the triplane kernel works in f32");
-    match t.as_slice::<f32>() {
-        Some(s) => std::borrow::Cow::Borrowed(s),
-        None => std::borrow::Cow::Owned(t.to_contiguous().as_slice::<f32>().expect("contiguous").to_vec()),
-    }
-}
-
-fn as_points(flat: &[f32]) -> &[[f32; 3]] {
-    assert_eq!(flat.len() % 3, 0, "points must be [N, 3]");
-    bytemuck::cast_slice(flat)
 }
 
 impl TriplaneBackend for Flex {

@@ -42,7 +42,7 @@ use crate::train::fit::TrainError;
 use crate::train::losses::step_loss;
 use crate::train::samples::{crosses_occupied, image_inputs, mesh_inputs, FrontBand, MeshSampling};
 use crate::train::sizing::mesh_occupancy;
-use crate::train::stream::{RayBatch, StreamError};
+use crate::train::stream::{permute, RayBatch, StreamError};
 use crate::train::surface::{Cameras, SurfacePool};
 
 /// What an auto-decoding run does.
@@ -400,10 +400,7 @@ impl AutoDecoder {
         let (epoch, j) = (it / per_epoch, (it % per_epoch) as usize);
         let mut order: Vec<usize> = (0..n).collect();
         let s = Stream::new(self.config.seed, 0x6570_6f63, epoch, 0);
-        for a in (1..n).rev() {
-            let b = ((s.uniform_f64(a as u64) * (a + 1) as f64) as usize).min(a);
-            order.swap(a, b);
-        }
+        permute(&mut order, &s);
         let mut out: Vec<usize> = order[j * per..((j + 1) * per).min(n)].to_vec();
         // Disjoint from the tail above, since per ≤ n.
         out.extend_from_slice(&order[..per - out.len()]);

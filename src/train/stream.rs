@@ -37,7 +37,7 @@ pub struct RayStream {
 pub type RayFilter = Box<dyn Fn(&[f32; 3], &[f32; 3], &[f32]) -> bool + Send + Sync>;
 
 /// Seeded Fisher–Yates.
-fn permute<T>(v: &mut [T], s: &Stream) {
+pub(crate) fn permute<T>(v: &mut [T], s: &Stream) {
     for i in (1..v.len()).rev() {
         let j = (s.uniform_f64(i as u64) * (i + 1) as f64) as usize;
         v.swap(i, j.min(i));
