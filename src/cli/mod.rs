@@ -1,12 +1,14 @@
 //! The `mesh2nerf` command line: argument parsing, progress bars and exit codes, one file per
 //! command group ([`bake`]: bake, inspect, lock, generate, chart; [`raycast`]; [`train`]:
-//! train-scene, render, eval). Everything else lives in the library; this module only decides
+//! train-scene, render, eval; [`generator`]: train-cars). Everything else lives in the library; this module only decides
 //! what to print and how to exit.
 //!
 //! Exit codes: 0 all scenes baked or up to date (or the check passed), 1 some scenes failed
 //! (or the lock check found differences), 2 usage or manifest error.
 
 mod bake;
+#[cfg(feature = "learn")]
+mod generator;
 mod raycast;
 #[cfg(feature = "learn")]
 mod train;
@@ -51,6 +53,9 @@ enum Command {
     /// PSNR and SSIM of a checkpoint on a baked scene's held-out views (JSON on stdout).
     #[cfg(feature = "learn")]
     Eval(train::EvalArgs),
+    /// Train the car generator of a generator manifest, with mesh or image supervision.
+    #[cfg(feature = "learn")]
+    TrainCars(generator::TrainCarsArgs),
     /// Write the embedded procedural dataset.
     Generate {
         /// The dataset's folder (cars/ and primitives/ are written under it).
@@ -100,6 +105,8 @@ pub fn run() -> ExitCode {
         Command::Render(a) => train::cmd_render(a).map(|_| ExitCode::SUCCESS),
         #[cfg(feature = "learn")]
         Command::Eval(a) => train::cmd_eval(a).map(|_| ExitCode::SUCCESS),
+        #[cfg(feature = "learn")]
+        Command::TrainCars(a) => generator::cmd_train_cars(a).map(|_| ExitCode::SUCCESS),
         Command::Generate {
             out,
             seed,

@@ -22,8 +22,10 @@ use std::path::{Path, PathBuf};
 
 use burn::module::{Module, Param};
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::store::ModuleRecord;
 use burn::tensor::{Device, Tensor, TensorData};
 
+use super::codes::{Code, CodeCache, CodeStorage};
 use super::diffusion::{q_sample, v_target, DiffusionLoss, Schedule as NoiseSchedule};
 use super::ema::{ema_beta, Ema};
 use super::unet::{Unet, UnetConfig};
@@ -39,6 +41,7 @@ use crate::rng::{mix64, name_hash, Stream};
 use crate::supervision::Schedule;
 use crate::train::config::{AlphaInterval, MissSamples, SampleSpace, Supervision, SurfaceViews, TrainConfig};
 use crate::train::fit::TrainError;
+use crate::train::fit::{input, io};
 use crate::train::losses::step_loss;
 use crate::train::samples::{crosses_occupied, image_inputs, mesh_inputs, FrontBand, MeshSampling};
 use crate::train::sizing::mesh_occupancy;
@@ -61,6 +64,11 @@ pub struct AutoDecodeConfig {
     pub train: TrainConfig,
     /// The diffusion prior trained beside the codes (SSDNeRF's single stage), or none.
     pub prior: Option<PriorConfig>,
+    /// SSDNeRF's inner loop: `[from, n]` pairs, sorted by `from`; from iteration `from` on,
+    /// each iteration first gives its codes `n` passes of their own (fresh rays each, the
+    /// prior's gradient held), then the pass that also steps the decoder. SSDNeRF's cars: 15
+    /// extra passes, 3 from iteration 2000. Empty: none.
+    pub inner_passes: Vec<[u64; 2]>,
 }
 
 /// The diffusion prior of an auto-decoding run: the U-Net, its rate, and the weight of its
@@ -112,51 +120,17 @@ impl AutoDecodeConfig {
             seed: 0,
             train: TrainConfig::default(),
             prior: None,
-        }
-    }
-}
-
-/// One scene's code and its Adam moments.
-#[derive(Clone, Debug)]
-pub struct Code {
-    pub raw: Vec<f32>,
-    m: Vec<f32>,
-    v: Vec<f32>,
-    steps: i32,
-}
-
-impl Code {
-    /// Uniform in ±1e-4, drawn from (seed, scene).
-    pub fn new(len: usize, seed: u64, scene: u64) -> Code {
-        let s = Stream::new(seed, scene, 0x636f_6465, 0);
-        Code {
-            raw: (0..len).map(|i| (2.0 * s.uniform(i as u64) - 1.0) * 1e-4).collect(),
-            m: vec![0.0; len],
-            v: vec![0.0; len],
-            steps: 0,
+            inner_passes: Vec::new(),
         }
     }
 
-    /// The planes: 2·tanh(raw).
-    pub fn planes(&self) -> Vec<f32> {
-        self.raw.iter().map(|r| 2.0 * r.tanh()).collect()
-    }
-
-    /// One Adam step (β 0.9, 0.999, ε 1e-8, bias-corrected) with gradient `grad` at rate `lr`.
-    pub fn adam(&mut self, grad: &[f32], lr: f64) {
-        assert_eq!(grad.len(), self.raw.len(), "one gradient per code value");
-        self.steps += 1;
-        let (b1, b2, eps) = (0.9f64, 0.999f64, 1e-8f64);
-        let c1 = 1.0 - b1.powi(self.steps);
-        let c2 = 1.0 - b2.powi(self.steps);
-        for i in 0..grad.len() {
-            let g = grad[i] as f64;
-            let m = b1 * self.m[i] as f64 + (1.0 - b1) * g;
-            let v = b2 * self.v[i] as f64 + (1.0 - b2) * g * g;
-            self.m[i] = m as f32;
-            self.v[i] = v as f32;
-            self.raw[i] -= (lr * (m / c1) / ((v / c2).sqrt() + eps)) as f32;
-        }
+    /// The extra code passes of iteration `it` (see [`AutoDecodeConfig::inner_passes`]).
+    pub fn extra_passes(&self, it: u64) -> u64 {
+        self.inner_passes
+            .iter()
+            .take_while(|p| p[0] <= it)
+            .last()
+            .map_or(0, |p| p[1])
     }
 }
 
@@ -328,13 +302,28 @@ impl Source {
 pub struct AutoDecoder {
     pub config: AutoDecodeConfig,
     sources: Vec<Source>,
-    pub codes: Vec<Code>,
+    codes: CodeCache,
     /// `None` only inside [`AutoDecoder::step`], while the optimiser owns it.
     decoder: Option<TriplaneDecoder>,
     optim: ModuleOptimizer,
     prior: Option<Prior>,
     pub iteration: u64,
     device: Device,
+}
+
+/// What a checkpoint of an auto-decoding run records besides its tensor files.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AutoDecodeState {
+    /// Iterations done.
+    pub iteration: u64,
+    /// The diffusion loss's running normaliser (with a prior).
+    pub diffusion_norm: Option<f64>,
+    pub codes: CodeStorage,
+}
+
+fn adam() -> ModuleOptimizer {
+    AdamConfig::new().with_epsilon(1e-8).init()
 }
 
 impl AutoDecoder {
@@ -345,6 +334,12 @@ impl AutoDecoder {
                 message: "auto-decoding needs scenes, and scenes and rays per iteration".into(),
             });
         }
+        if config.inner_passes.windows(2).any(|w| w[0][0] >= w[1][0]) {
+            return Err(input(
+                Path::new("."),
+                "inner_passes: the iterations they start from must increase",
+            ));
+        }
         config.train.validate().map_err(|source| TrainError::Config {
             path: PathBuf::from("."),
             source,
@@ -354,7 +349,8 @@ impl AutoDecoder {
             .map(|d| Source::open(d, &config.train, config.rays_per_scene))
             .collect::<Result<Vec<_>, _>>()?;
         let len = config.triplane.scene_len();
-        let codes = sources.iter().map(|s| Code::new(len, config.seed, s.key)).collect();
+        let keys: Vec<u64> = sources.iter().map(|s| s.key).collect();
+        let codes = CodeCache::new(CodeStorage::Memory, Path::new("."), &keys, len, config.seed)?;
         let device = DeviceChoice::Cpu.training();
         let prior = match &config.prior {
             Some(p) => {
@@ -371,7 +367,7 @@ impl AutoDecoder {
                 Some(Prior {
                     ema: Ema::new(unet.clone()),
                     unet: Some(unet),
-                    optim: AdamConfig::new().with_epsilon(1e-8).init(),
+                    optim: adam(),
                     loss: DiffusionLoss::default(),
                     schedule: NoiseSchedule::ssdnerf(),
                 })
@@ -380,7 +376,7 @@ impl AutoDecoder {
         };
         Ok(AutoDecoder {
             decoder: Some(TriplaneDecoder::new(config.triplane, config.seed, &device)),
-            optim: AdamConfig::new().with_epsilon(1e-8).init(),
+            optim: adam(),
             prior,
             sources,
             codes,
@@ -388,6 +384,32 @@ impl AutoDecoder {
             device,
             config,
         })
+    }
+
+    /// Keeps the codes on disk under `dir` (one file per scene and version) instead of in
+    /// memory; before the first iteration only. Versions already in `dir` are read (a resumed
+    /// run's: [`AutoDecoder::restore`] goes back to its checkpoint's).
+    pub fn store_codes_on_disk(&mut self, dir: &Path) -> Result<(), TrainError> {
+        assert_eq!(self.iteration, 0, "the codes move to disk before training");
+        let keys: Vec<u64> = self.sources.iter().map(|s| s.key).collect();
+        self.codes = CodeCache::new(
+            CodeStorage::Disk,
+            dir,
+            &keys,
+            self.config.triplane.scene_len(),
+            self.config.seed,
+        )?;
+        Ok(())
+    }
+
+    /// Scene `i`'s code.
+    pub fn code(&self, i: usize) -> Result<Code, TrainError> {
+        self.codes.get(i)
+    }
+
+    /// The names of the run's scenes, in order.
+    pub fn scene_names(&self) -> Vec<String> {
+        self.sources.iter().map(|s| s.scene.record.scene.clone()).collect()
     }
 
     /// The scenes of iteration `it`, all different: an epoch is ⌈N/S⌉ iterations over a seeded
@@ -407,28 +429,25 @@ impl AutoDecoder {
         out
     }
 
-    /// One iteration; returns the mean loss of its scenes.
-    pub fn step(&mut self) -> Result<f32, TrainError> {
+    /// The mean rendering loss (with the code penalty) of `scenes` under `planes` (one row per
+    /// scene), on the rays of (iteration `it`, pass `pass`); pass 0 is the one that steps the
+    /// decoder, and its draws are those of [`AutoDecoder::rays_of`].
+    fn render_loss(
+        &self,
+        decoder: &TriplaneDecoder,
+        planes: &Tensor<2>,
+        scenes: &[usize],
+        it: u64,
+        pass: u64,
+    ) -> Result<Tensor<1>, TrainError> {
         let cfg = &self.config.train;
-        let it = self.iteration;
-        let scenes = self.scenes_of(it);
-        let len = self.config.triplane.scene_len();
-        let raw: Vec<f32> = scenes.iter().flat_map(|&s| self.codes[s].raw.iter().copied()).collect();
-        let raw = Tensor::<2>::from_data(TensorData::new(raw, [scenes.len(), len]), &self.device).require_grad();
-        let planes = raw.clone().tanh() * 2.0;
-        let decoder = self.decoder.take().expect("the decoder is back after every step");
         let mut total: Option<Tensor<1>> = None;
+        let visit = it + (pass << 48);
+        let seed = mix64(self.config.seed ^ mix64(it + 1) ^ (pass << 48));
         for (j, &si) in scenes.iter().enumerate() {
             let src = &self.sources[si];
-            let seed = mix64(self.config.seed ^ mix64(it + 1));
             let occupied_only = cfg.supervision == Supervision::Mesh && cfg.sample_space == SampleSpace::Occupied;
-            let batch = match src.draw(self.config.rays_per_scene, self.config.seed, it, occupied_only) {
-                Ok(b) => b,
-                Err(e) => {
-                    self.decoder = Some(decoder);
-                    return Err(e);
-                }
-            };
+            let batch = src.draw(self.config.rays_per_scene, self.config.seed, visit, occupied_only)?;
             let thickness = cfg.thickness.unwrap_or(src.scene.record.config.schedule.thickness);
             let sched = Schedule {
                 n_strat: cfg.n_strat,
@@ -462,7 +481,7 @@ impl AutoDecoder {
             };
             let code = planes.clone().narrow(0, j, 1);
             let field = TriplaneField {
-                decoder: &decoder,
+                decoder,
                 planes: code.clone(),
                 bound: src.scene.bound,
                 lookup: LookupImpl::Fused,
@@ -478,52 +497,131 @@ impl AutoDecoder {
                 None => loss,
             });
         }
-        let mut total = total.expect("at least one scene") / scenes.len() as f32;
-        // The prior: the diffusion loss of the iteration's codes at seeded timesteps and noise.
-        // Its gradient trains the U-Net and is the codes' prior gradient (one backward pass
-        // gives both, as the losses add).
-        let unet = self
-            .prior
-            .as_mut()
-            .map(|p| p.unet.take().expect("the U-Net is back after every step"));
-        if let (Some(prior), Some(unet), Some(pc)) = (self.prior.as_mut(), unet.as_ref(), self.config.prior.as_ref()) {
-            let tri = self.config.triplane;
-            let shape = [scenes.len(), tri.n_features(), tri.resolution, tri.resolution];
-            let x0 = planes.clone().reshape(shape);
-            let noise = Stream::new(self.config.seed, 0x6e6f_6973_65, it, 0);
-            let steps = prior.schedule.steps() as f64;
-            let t: Vec<usize> = (0..scenes.len())
-                .map(|j| ((noise.uniform_f64(j as u64) * steps) as usize).min(prior.schedule.steps() - 1))
-                .collect();
-            let n: usize = shape.iter().product();
-            let eps = Tensor::<4>::from_data(
-                TensorData::new(
-                    (0..n).map(|i| noise.normal(1 << 32 | i as u64)).collect::<Vec<f32>>(),
-                    shape,
-                ),
-                &self.device,
-            );
-            let x0_sq = x0.clone().detach().powi_scalar(2).mean().into_scalar::<f32>() as f64;
-            prior.loss.update_norm(x0_sq);
-            let xt = q_sample(&prior.schedule, x0.clone(), eps.clone(), &t);
-            let v = v_target(&prior.schedule, x0, eps, &t);
-            let l = prior.loss.loss(&prior.schedule, unet.forward(xt, &t), v, &t);
-            total = total + l * pc.weight;
-        }
-        let value = total.clone().into_scalar::<f32>();
-        if !value.is_finite() {
-            self.decoder = Some(decoder);
-            if let (Some(p), Some(u)) = (self.prior.as_mut(), unet) {
-                p.unet = Some(u);
+        Ok(total.expect("at least one scene") / scenes.len() as f32)
+    }
+
+    /// The codes' raw values as a tensor to differentiate, and their planes.
+    fn code_tensor(&self, codes: &[Code]) -> (Tensor<2>, Tensor<2>) {
+        let len = self.config.triplane.scene_len();
+        let raw: Vec<f32> = codes.iter().flat_map(|c| c.raw.iter().copied()).collect();
+        let raw = Tensor::<2>::from_data(TensorData::new(raw, [codes.len(), len]), &self.device).require_grad();
+        let planes = raw.clone().tanh() * 2.0;
+        (raw, planes)
+    }
+
+    /// One iteration; returns its mean rendering loss plus the weighted diffusion loss.
+    ///
+    /// As SSDNeRF's `train_step`: with a prior, the diffusion loss of the iteration's codes
+    /// first steps the U-Net and gives the codes their prior gradient, which is then held; the
+    /// codes take the iteration's extra passes alone (rendering loss on fresh rays, plus the
+    /// prior gradient); the last pass steps the decoder and the codes together.
+    pub fn step(&mut self) -> Result<f32, TrainError> {
+        let it = self.iteration;
+        let scenes = self.scenes_of(it);
+        let len = self.config.triplane.scene_len();
+        let mut codes: Vec<Code> = scenes.iter().map(|&s| self.codes.get(s)).collect::<Result<_, _>>()?;
+        let (prior_grad, prior_loss) = self.prior_step(it, &codes)?;
+        let add_prior = |g: &mut [f32]| {
+            if let Some(p) = &prior_grad {
+                for (a, b) in g.iter_mut().zip(p) {
+                    *a += b;
+                }
             }
+        };
+        let code_lr = self.config.code_lr;
+        let decoder = self.decoder.take().expect("the decoder is back after every step");
+        let extra = self.config.extra_passes(it);
+        for pass in (0..=extra).rev() {
+            let (raw, planes) = self.code_tensor(&codes);
+            let loss = match self.render_loss(&decoder, &planes, &scenes, it, pass) {
+                Ok(l) => l,
+                Err(e) => {
+                    self.decoder = Some(decoder);
+                    return Err(e);
+                }
+            };
+            let value = loss.clone().into_scalar::<f32>();
+            if !value.is_finite() {
+                self.decoder = Some(decoder);
+                return Err(TrainError::Diverged {
+                    step: it,
+                    loss: value,
+                    why: format!("the rendering loss is not finite (pass {pass})"),
+                    checkpoint: None,
+                });
+            }
+            let grads = loss.backward();
+            let mut g_raw: Vec<f32> = raw
+                .grad(&grads)
+                .expect("the codes are differentiated")
+                .into_data()
+                .convert::<f32>()
+                .try_into_vec()
+                .expect("f32");
+            add_prior(&mut g_raw);
+            for (j, code) in codes.iter_mut().enumerate() {
+                code.adam(&g_raw[j * len..(j + 1) * len], code_lr);
+            }
+            if pass == 0 {
+                let grads = GradientsParams::from_grads(grads, &decoder);
+                self.decoder = Some(self.optim.step(self.config.decoder_lr, decoder, grads));
+                for (code, &si) in codes.into_iter().zip(&scenes) {
+                    self.codes.put(si, code, it + 1)?;
+                }
+                self.iteration += 1;
+                return Ok(value + prior_loss);
+            }
+        }
+        unreachable!("pass 0 returns")
+    }
+
+    /// The prior's part of iteration `it`: the weighted diffusion loss of `codes` at seeded
+    /// timesteps and noise steps the U-Net (and its average); returns the loss's gradient on
+    /// the codes' raw values and the loss (none and 0 without a prior).
+    fn prior_step(&mut self, it: u64, codes: &[Code]) -> Result<(Option<Vec<f32>>, f32), TrainError> {
+        let Some(pc) = self.config.prior.clone() else {
+            return Ok((None, 0.0));
+        };
+        let (raw, planes) = self.code_tensor(codes);
+        let tri = self.config.triplane;
+        let seed = self.config.seed;
+        let batch = self.config.scenes_per_iteration;
+        let device = self.device.clone();
+        let prior = self.prior.as_mut().expect("a prior with a prior configuration");
+        let unet = prior.unet.take().expect("the U-Net is back after every step");
+        let shape = [codes.len(), tri.n_features(), tri.resolution, tri.resolution];
+        let x0 = planes.reshape(shape);
+        let noise = Stream::new(seed, 0x6e6f_6973_65, it, 0);
+        let steps = prior.schedule.steps();
+        let t: Vec<usize> = (0..codes.len())
+            .map(|j| ((noise.uniform_f64(j as u64) * steps as f64) as usize).min(steps - 1))
+            .collect();
+        let n: usize = shape.iter().product();
+        let eps = Tensor::<4>::from_data(
+            TensorData::new(
+                (0..n).map(|i| noise.normal(1 << 32 | i as u64)).collect::<Vec<f32>>(),
+                shape,
+            ),
+            &device,
+        );
+        let x0_sq = x0.clone().detach().powi_scalar(2).mean().into_scalar::<f32>() as f64;
+        let norm_before = prior.loss.norm;
+        prior.loss.update_norm(x0_sq);
+        let xt = q_sample(&prior.schedule, x0.clone(), eps.clone(), &t);
+        let v = v_target(&prior.schedule, x0, eps, &t);
+        let loss = prior.loss.loss(&prior.schedule, unet.forward(xt, &t), v, &t) * pc.weight;
+        let value = loss.clone().into_scalar::<f32>();
+        if !value.is_finite() {
+            prior.loss.norm = norm_before;
+            prior.unet = Some(unet);
             return Err(TrainError::Diverged {
                 step: it,
                 loss: value,
-                why: "not finite".into(),
+                why: "the diffusion loss is not finite".into(),
                 checkpoint: None,
             });
         }
-        let mut grads = total.backward();
+        let mut grads = loss.backward();
         let g_raw: Vec<f32> = raw
             .grad(&grads)
             .expect("the codes are differentiated")
@@ -531,19 +629,96 @@ impl AutoDecoder {
             .convert::<f32>()
             .try_into_vec()
             .expect("f32");
-        if let (Some(prior), Some(unet), Some(pc)) = (self.prior.as_mut(), unet, self.config.prior.as_ref()) {
-            let g = GradientsParams::from_module(&mut grads, &unet);
-            let unet = prior.optim.step(pc.lr, unet, g);
-            prior.ema.update(&unet, ema_beta(it, self.config.scenes_per_iteration));
-            prior.unet = Some(unet);
+        let g = GradientsParams::from_module(&mut grads, &unet);
+        let unet = prior.optim.step(pc.lr, unet, g);
+        prior.ema.update(&unet, ema_beta(it, batch));
+        prior.unet = Some(unet);
+        Ok((Some(g_raw), value))
+    }
+
+    /// Writes the run's tensors into the checkpoint folder `dir` (the decoder, the U-Net and
+    /// its average, their optimisers, and the codes as [`CodeCache::checkpoint`] keeps them);
+    /// returns what the checkpoint's state records besides.
+    pub fn save(&self, dir: &Path) -> Result<AutoDecodeState, TrainError> {
+        let record = |path: PathBuf, r: ModuleRecord| -> Result<(), TrainError> {
+            r.save(&path).map_err(|source| TrainError::Record {
+                path: path.clone(),
+                what: "write a model record",
+                source,
+            })
+        };
+        let optim = |path: PathBuf, o: &ModuleOptimizer| -> Result<(), TrainError> {
+            o.save(&path).map_err(|source| TrainError::Record {
+                path: path.clone(),
+                what: "write an optimiser state",
+                source,
+            })
+        };
+        let decoder = self.decoder.as_ref().expect("the decoder is back after every step");
+        record(dir.join("decoder.bpk"), decoder.clone().into_record())?;
+        optim(dir.join("decoder_optim.bpk"), &self.optim)?;
+        if let Some(p) = &self.prior {
+            let unet = p.unet.as_ref().expect("the U-Net is back after every step");
+            record(dir.join("unet.bpk"), unet.clone().into_record())?;
+            record(dir.join("unet_ema.bpk"), p.ema.model.clone().into_record())?;
+            optim(dir.join("unet_optim.bpk"), &p.optim)?;
         }
-        let grads = GradientsParams::from_grads(grads, &decoder);
-        self.decoder = Some(self.optim.step(self.config.decoder_lr, decoder, grads));
-        for (j, &si) in scenes.iter().enumerate() {
-            self.codes[si].adam(&g_raw[j * len..(j + 1) * len], self.config.code_lr);
+        self.codes.checkpoint(dir)?;
+        Ok(AutoDecodeState {
+            iteration: self.iteration,
+            diffusion_norm: self.prior.as_ref().map(|p| p.loss.norm),
+            codes: self.codes.storage(),
+        })
+    }
+
+    /// Once the checkpoint of [`AutoDecoder::save`] is the run's latest: drops the code
+    /// versions that no checkpoint needs any more (codes on disk).
+    pub fn committed(&self, state: &AutoDecodeState) -> Result<(), TrainError> {
+        self.codes.prune(state.iteration)
+    }
+
+    /// Back to the checkpoint in `dir` whose state is `state`, written by a run of the same
+    /// configuration and scenes.
+    pub fn restore(&mut self, dir: &Path, state: &AutoDecodeState) -> Result<(), TrainError> {
+        if state.codes != self.codes.storage() {
+            return Err(input(
+                dir,
+                "the checkpoint keeps its codes elsewhere (memory against disk)",
+            ));
         }
-        self.iteration += 1;
-        Ok(value)
+        let load = |name: &str| -> Result<ModuleRecord, TrainError> {
+            let path = dir.join(name);
+            crate::fsio::open_regular(&path).map_err(io(&path))?;
+            ModuleRecord::load(&path).map_err(|source| TrainError::Record {
+                path: path.clone(),
+                what: "read a model record",
+                source,
+            })
+        };
+        let load_optim = |name: &str| -> Result<ModuleOptimizer, TrainError> {
+            let path = dir.join(name);
+            crate::fsio::open_regular(&path).map_err(io(&path))?;
+            adam().load(&path).map_err(|source| TrainError::Record {
+                path: path.clone(),
+                what: "read an optimiser state",
+                source,
+            })
+        };
+        let decoder = self.decoder.take().expect("the decoder is back after every step");
+        self.decoder = Some(decoder.load_record(load("decoder.bpk")?));
+        self.optim = load_optim("decoder_optim.bpk")?;
+        if let Some(p) = self.prior.as_mut() {
+            let unet = p.unet.take().expect("the U-Net is back after every step");
+            p.unet = Some(unet.load_record(load("unet.bpk")?));
+            p.ema.model = p.ema.model.clone().load_record(load("unet_ema.bpk")?);
+            p.optim = load_optim("unet_optim.bpk")?;
+            p.loss.norm = state
+                .diffusion_norm
+                .ok_or_else(|| input(dir, "the checkpoint has no diffusion normaliser, and this run a prior"))?;
+        }
+        self.codes.restore(dir, state.iteration)?;
+        self.iteration = state.iteration;
+        Ok(())
     }
 
     /// The number of scenes.
@@ -561,6 +736,11 @@ impl AutoDecoder {
         let cfg = &self.config.train;
         let occupied_only = cfg.supervision == Supervision::Mesh && cfg.sample_space == SampleSpace::Occupied;
         self.sources[i].draw(self.config.rays_per_scene, self.config.seed, it, occupied_only)
+    }
+
+    /// Scene `i`'s held-out views.
+    pub fn test_views(&self, i: usize) -> Vec<usize> {
+        self.sources[i].test_views.clone()
     }
 
     /// Scene `i`'s training views.
@@ -581,7 +761,7 @@ impl AutoDecoder {
         let len = self.config.triplane.scene_len();
         let field = TriplaneField {
             decoder: &decoder,
-            planes: Tensor::from_data(TensorData::new(self.codes[i].planes(), [1, len]), &infer),
+            planes: Tensor::from_data(TensorData::new(self.codes.get(i)?.planes(), [1, len]), &infer),
             bound: src.scene.bound,
             lookup: LookupImpl::Fused,
         };

@@ -6,9 +6,12 @@
 //! ([`guidance`]). [`autodecode`] fits codes and decoder to baked scenes without the prior. Built in the order docs/generator.md gives.
 
 pub mod autodecode;
+pub mod codes;
 pub mod diffusion;
 pub mod ema;
 pub mod guidance;
+pub mod manifest;
+pub mod run;
 pub mod unet;
 
 use serde::{Deserialize, Serialize};
@@ -83,6 +86,38 @@ mod tests {
         assert_eq!(family(&train).family, crate::datagen::Family::Varied);
         assert!(train.scenes.iter().all(|s| s.poses.len() == 50));
         assert!(val.scenes.iter().chain(&test.scenes).all(|s| s.poses.len() == 251));
+    }
+
+    #[test]
+    fn the_car_generators_manifest_loads_and_its_splits_are_disjoint() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("manifests/generator/cars.json");
+        let m = manifest::GeneratorManifest::load(&path).unwrap();
+        assert_eq!(m.model.unet, unet::UnetConfig::plan());
+        let splits = m.resolve(&path).unwrap();
+        assert_eq!(
+            (splits.train.1.len(), splits.val.1.len(), splits.test.1.len()),
+            (74, 8, 10)
+        );
+        // 74 codes of (3, 6, 32, 32) with their Adam moments fit in memory.
+        assert_eq!(m.code_storage(74), codes::CodeStorage::Memory);
+        assert_eq!(m.code_storage(100_000), codes::CodeStorage::Disk);
+        // A manifest that shares a scene between splits is refused.
+        let dir = tempfile::tempdir().unwrap();
+        let mut v: serde_json::Value = serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+        let bake = path.parent().unwrap().join("bake");
+        v["splits"]["train"] = bake.join("train.json").display().to_string().into();
+        v["splits"]["val"] = bake.join("val.json").display().to_string().into();
+        v["splits"]["test"] = bake.join("train.json").display().to_string().into();
+        let p = dir.path().join("bad.json");
+        std::fs::write(&p, v.to_string()).unwrap();
+        let bad = manifest::GeneratorManifest::load(&p).unwrap();
+        let e = bad.resolve(&p).err().unwrap().to_string();
+        assert!(e.contains("training and test splits share scene"), "{e}");
+        // Shapes that do not fit are refused at load, naming the file.
+        v["model"]["triplane"]["resolution"] = 16.into();
+        std::fs::write(&p, v.to_string()).unwrap();
+        let e = manifest::GeneratorManifest::load(&p).err().unwrap().to_string();
+        assert!(e.contains("bad.json") && e.contains("side 32"), "{e}");
     }
 
     #[test]

@@ -20,7 +20,7 @@ fn baked_scenes(dir: &Path) -> Vec<PathBuf> {
 }
 
 /// Bakes the named primitives of the generated dataset (cube, sphere, torus).
-fn baked(dir: &Path, names: &[&str]) -> Vec<PathBuf> {
+pub(crate) fn baked(dir: &Path, names: &[&str]) -> Vec<PathBuf> {
     let data = dir.join("data");
     let o = run(&["generate", "--out", data.to_str().unwrap()]);
     assert!(o.status.success(), "{}", stderr(&o));
@@ -80,10 +80,12 @@ fn codes_and_decoder_fit_two_scenes_from_their_shards() {
     eprintln!("loss, mean of the first and the last 10 iterations: {first} → {last}");
     assert!(last < 0.67 * first, "the loss falls by a third: {first} → {last}");
     // The two scenes' codes differ by far more than their ±1e-4 starts.
-    let d: f32 = run.codes[0]
+    let d: f32 = run
+        .code(0)
+        .unwrap()
         .raw
         .iter()
-        .zip(&run.codes[1].raw)
+        .zip(&run.code(1).unwrap().raw)
         .map(|(a, b)| (a - b).abs())
         .fold(0.0, f32::max);
     assert!(d > 0.05, "the codes part ways: {d}");
@@ -98,7 +100,7 @@ fn a_run_repeats_bit_for_bit_and_its_scenes_take_turns() {
     let go = || {
         let mut run = AutoDecoder::new(&scenes, c.clone()).unwrap();
         let losses: Vec<f32> = (0..6).map(|_| run.step().unwrap()).collect();
-        (losses, run.decoder_params(), run.codes[1].raw.clone())
+        (losses, run.decoder_params(), run.code(1).unwrap().raw.clone())
     };
     let (a, b) = (go(), go());
     assert_eq!(a, b, "the same seed, the same run");
@@ -152,7 +154,7 @@ fn the_prior_trains_beside_the_codes_and_pulls_on_them() {
         c.prior = prior;
         let mut run = AutoDecoder::new(&scenes, c).unwrap();
         let losses: Vec<f32> = (0..4).map(|_| run.step().unwrap()).collect();
-        (losses, run.codes[0].raw.clone(), run.unet_params())
+        (losses, run.code(0).unwrap().raw.clone(), run.unet_params())
     };
     let (plain_losses, plain_code, none) = with(None);
     assert!(none.is_none());

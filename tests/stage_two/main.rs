@@ -8,4 +8,5 @@ mod common;
 mod autodecode;
 mod ray_stream;
 mod sparse_rays;
+mod train_cars;
 mod train_scene;

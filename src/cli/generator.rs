@@ -1,0 +1,147 @@
+//! `train-cars`: the generator's command, with its progress bar (training time against the cap,
+//! and the ETA).
+
+use std::path::PathBuf;
+
+use anyhow::{bail, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use mesh2nerf::generator::run::{train_cars, CarsOptions, CarsProgress, GeneratorHistory, GeneratorReport};
+use mesh2nerf::train::config::Supervision;
+use mesh2nerf::train::fit::ExistingRun;
+
+use super::train::SupervisionArg;
+
+#[derive(clap::Args)]
+pub struct TrainCarsArgs {
+    /// A generator manifest (see manifests/generator/cars.json).
+    #[arg(long)]
+    pub manifest: PathBuf,
+    /// One supervision (its run goes to OUT/SUPERVISION); both, one after the other, without it.
+    #[arg(long, value_enum)]
+    pub supervision: Option<SupervisionArg>,
+    /// The training-time cap of each supervision, in seconds (the manifest's `training.seconds`
+    /// otherwise).
+    #[arg(long)]
+    pub seconds: Option<f64>,
+    /// An iteration cap besides (the manifest's `training.iterations` otherwise).
+    #[arg(long)]
+    pub iterations: Option<u64>,
+    /// The runs' folder.
+    #[arg(long, default_value = "runs/train-cars")]
+    pub out: PathBuf,
+    /// Continue each run from its latest checkpoint.
+    #[arg(long)]
+    pub resume: bool,
+    /// Replace runs already in the output folder.
+    #[arg(long, conflicts_with = "resume")]
+    pub force: bool,
+    /// No progress bar; the evaluation lines and errors are still printed.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+struct Bar {
+    bar: Option<ProgressBar>,
+    name: String,
+    by_iterations: std::cell::Cell<bool>,
+}
+
+impl CarsProgress for Bar {
+    fn start(&self, first: u64, train_seconds: f64, iterations: Option<u64>, seconds: f64) {
+        let Some(b) = &self.bar else { return };
+        // By iterations where a count is asked for, by training time otherwise.
+        match iterations {
+            Some(n) => {
+                self.by_iterations.set(true);
+                b.set_length(n);
+                b.set_position(first);
+            }
+            _ => {
+                b.set_length(seconds.ceil() as u64);
+                b.set_position(train_seconds as u64);
+            }
+        }
+    }
+    fn step(&self, iteration: u64, train_seconds: f64, loss: f32) {
+        if let Some(b) = &self.bar {
+            b.set_position(if self.by_iterations.get() {
+                iteration
+            } else {
+                train_seconds as u64
+            });
+            b.set_message(format!("{} iteration {iteration} loss {loss:.4e}", self.name));
+        }
+    }
+    fn eval(&self, p: &GeneratorHistory) {
+        let line = format!(
+            "{}: iteration {} ({:.0} s): held-out PSNR {:.2} dB, SSIM {:.4} ({} scenes, {} views), loss {:.4e}",
+            self.name, p.iteration, p.train_seconds, p.psnr, p.ssim, p.scenes, p.views, p.loss
+        );
+        match &self.bar {
+            Some(b) if !b.is_hidden() => b.println(line),
+            _ => eprintln!("{line}"),
+        }
+    }
+}
+
+fn bar(quiet: bool, name: &str) -> Bar {
+    let bar = (!quiet).then(|| {
+        let b = ProgressBar::new(0);
+        b.set_style(
+            ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} ({eta}) {msg}")
+                .expect("template")
+                .progress_chars("=> "),
+        );
+        b
+    });
+    Bar {
+        bar,
+        name: name.to_string(),
+        by_iterations: std::cell::Cell::new(false),
+    }
+}
+
+pub fn cmd_train_cars(a: TrainCarsArgs) -> Result<()> {
+    let supervisions = match a.supervision {
+        Some(SupervisionArg::Mesh) => vec![Supervision::Mesh],
+        Some(SupervisionArg::Image) => vec![Supervision::Image],
+        None => vec![Supervision::Mesh, Supervision::Image],
+    };
+    let existing = match (a.resume, a.force) {
+        (true, _) => ExistingRun::Resume,
+        (false, true) => ExistingRun::Replace,
+        (false, false) => ExistingRun::Refuse,
+    };
+    let mut reports: Vec<GeneratorReport> = Vec::new();
+    for s in supervisions {
+        let out = a.out.join(s.name());
+        let progress = bar(a.quiet, s.name());
+        let options = CarsOptions {
+            supervision: s,
+            existing,
+            seconds: a.seconds,
+            iterations: a.iterations,
+        };
+        let r = train_cars(&a.manifest, &out, &options, &progress);
+        if let Some(b) = &progress.bar {
+            b.finish_and_clear();
+        }
+        match r {
+            Ok(report) => {
+                println!(
+                    "{}: {} iterations in {:.0} s ({:.3} s each), held-out PSNR {:.2} dB; {}",
+                    s.name(),
+                    report.iterations,
+                    report.train_seconds,
+                    report.seconds_per_iteration,
+                    report.final_eval.as_ref().map_or(f64::NAN, |e| e.psnr),
+                    report.checkpoint.display()
+                );
+                reports.push(report);
+            }
+            Err(e) => bail!("{}: {}", s.name(), mesh2nerf::error::chain(&e)),
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,391 @@
+//! The per-scene codes of a generator run and where they are kept: in memory (the default, and
+//! written whole into each checkpoint), or on disk, one file per scene and version, for sets
+//! whose codes do not fit in memory.
+//!
+//! A code file is `M2NCODE1`, the value count (u32), the code's Adam step count (i32), then the
+//! raw values, the first and the second Adam moments (f32 each, little-endian), and the blake3
+//! of everything before it. It is written atomically; a file that is short, of another length
+//! or whose checksum differs is refused with its path.
+//!
+//! On disk a scene's versions are `codes/<scene key>/<iterations>.code`, named by the number
+//! of iterations done when it was written. Once a checkpoint after N iterations is the run's
+//! latest, each scene's versions before its newest at or before N are removed; resuming from N
+//! removes the versions after N. So a run killed at any moment resumes from its latest
+//! checkpoint with exactly the codes it had there.
+
+use std::path::{Path, PathBuf};
+
+use crate::dataset::files::write_atomic;
+use crate::rng::Stream;
+use crate::train::fit::{input, io, TrainError};
+
+const MAGIC: &[u8; 8] = b"M2NCODE1";
+
+/// One scene's code and its Adam moments.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Code {
+    pub raw: Vec<f32>,
+    m: Vec<f32>,
+    v: Vec<f32>,
+    steps: i32,
+}
+
+impl Code {
+    /// Uniform in ±1e-4, drawn from (seed, scene).
+    pub fn new(len: usize, seed: u64, scene: u64) -> Code {
+        let s = Stream::new(seed, scene, 0x636f_6465, 0);
+        Code {
+            raw: (0..len).map(|i| (2.0 * s.uniform(i as u64) - 1.0) * 1e-4).collect(),
+            m: vec![0.0; len],
+            v: vec![0.0; len],
+            steps: 0,
+        }
+    }
+
+    /// A code with the given values and fresh Adam moments (reconstruction starts one so).
+    pub fn from_raw(raw: Vec<f32>) -> Code {
+        let n = raw.len();
+        Code {
+            raw,
+            m: vec![0.0; n],
+            v: vec![0.0; n],
+            steps: 0,
+        }
+    }
+
+    /// The planes: 2·tanh(raw).
+    pub fn planes(&self) -> Vec<f32> {
+        self.raw.iter().map(|r| 2.0 * r.tanh()).collect()
+    }
+
+    /// One Adam step (β 0.9, 0.999, ε 1e-8, bias-corrected) with gradient `grad` at rate `lr`.
+    pub fn adam(&mut self, grad: &[f32], lr: f64) {
+        assert_eq!(grad.len(), self.raw.len(), "one gradient per code value");
+        self.steps += 1;
+        let (b1, b2, eps) = (0.9f64, 0.999f64, 1e-8f64);
+        let c1 = 1.0 - b1.powi(self.steps);
+        let c2 = 1.0 - b2.powi(self.steps);
+        for i in 0..grad.len() {
+            let g = grad[i] as f64;
+            let m = b1 * self.m[i] as f64 + (1.0 - b1) * g;
+            let v = b2 * self.v[i] as f64 + (1.0 - b2) * g * g;
+            self.m[i] = m as f32;
+            self.v[i] = v as f32;
+            self.raw[i] -= (lr * (m / c1) / ((v / c2).sqrt() + eps)) as f32;
+        }
+    }
+
+    /// The file's bytes.
+    pub fn encode(&self) -> Vec<u8> {
+        let mut out = Vec::with_capacity(16 + 12 * self.raw.len() + 32);
+        out.extend_from_slice(MAGIC);
+        out.extend_from_slice(&(self.raw.len() as u32).to_le_bytes());
+        out.extend_from_slice(&self.steps.to_le_bytes());
+        for part in [&self.raw, &self.m, &self.v] {
+            for x in part.iter() {
+                out.extend_from_slice(&x.to_le_bytes());
+            }
+        }
+        let sum = blake3::hash(&out);
+        out.extend_from_slice(sum.as_bytes());
+        out
+    }
+
+    /// Reads a code of `len` values back from `bytes` (the contents of `path`).
+    pub fn decode(bytes: &[u8], len: usize, path: &Path) -> Result<Code, TrainError> {
+        let want = 16 + 12 * len + 32;
+        if bytes.len() < 16 || &bytes[..8] != MAGIC {
+            return Err(input(path, "not a code file (no M2NCODE1 header)"));
+        }
+        let n = u32::from_le_bytes(bytes[8..12].try_into().expect("4 bytes")) as usize;
+        if n != len || bytes.len() != want {
+            return Err(input(
+                path,
+                format!(
+                    "the code file holds {n} values in {} bytes; this run's codes have {len} values ({want} bytes)",
+                    bytes.len()
+                ),
+            ));
+        }
+        let (body, sum) = bytes.split_at(want - 32);
+        if blake3::hash(body).as_bytes() != sum {
+            return Err(input(path, "the code file's checksum does not match its contents"));
+        }
+        let steps = i32::from_le_bytes(body[12..16].try_into().expect("4 bytes"));
+        let floats = |k: usize| -> Vec<f32> {
+            body[16 + 4 * k * len..16 + 4 * (k + 1) * len]
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().expect("4 bytes")))
+                .collect()
+        };
+        Ok(Code {
+            raw: floats(0),
+            m: floats(1),
+            v: floats(2),
+            steps,
+        })
+    }
+
+    fn read(path: &Path, len: usize) -> Result<Code, TrainError> {
+        let bytes = crate::fsio::read_regular(path, (16 + 12 * len + 32) as u64 + 1).map_err(io(path))?;
+        Code::decode(&bytes, len, path)
+    }
+}
+
+/// Where a run keeps its codes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CodeStorage {
+    Memory,
+    Disk,
+}
+
+/// The codes of a run's scenes, by scene index: scene i is `keys[i]` (its name's hash).
+pub struct CodeCache {
+    keys: Vec<u64>,
+    len: usize,
+    seed: u64,
+    store: Store,
+}
+
+enum Store {
+    Memory(Vec<Code>),
+    /// Scene i's versions under `dir/<key>/`; `latest[i]` is its newest one's iteration.
+    Disk {
+        dir: PathBuf,
+        latest: Vec<Option<u64>>,
+    },
+}
+
+fn version_name(iteration: u64) -> String {
+    format!("{iteration:012}.code")
+}
+
+fn key_name(key: u64) -> String {
+    format!("{key:016x}")
+}
+
+impl CodeCache {
+    /// Fresh codes for scenes `keys` (each from (seed, key)) in memory, or under `dir`, where
+    /// the versions already there are read (a run resuming; [`CodeCache::restore`] then drops
+    /// those after its checkpoint).
+    pub fn new(storage: CodeStorage, dir: &Path, keys: &[u64], len: usize, seed: u64) -> Result<CodeCache, TrainError> {
+        let store = match storage {
+            CodeStorage::Memory => Store::Memory(keys.iter().map(|&k| Code::new(len, seed, k)).collect()),
+            CodeStorage::Disk => {
+                std::fs::create_dir_all(dir).map_err(io(dir))?;
+                let latest = keys
+                    .iter()
+                    .map(|&k| Ok(versions(&dir.join(key_name(k)))?.last().copied()))
+                    .collect::<Result<Vec<_>, TrainError>>()?;
+                Store::Disk {
+                    dir: dir.to_path_buf(),
+                    latest,
+                }
+            }
+        };
+        Ok(CodeCache {
+            keys: keys.to_vec(),
+            len,
+            seed,
+            store,
+        })
+    }
+
+    pub fn storage(&self) -> CodeStorage {
+        match self.store {
+            Store::Memory(_) => CodeStorage::Memory,
+            Store::Disk { .. } => CodeStorage::Disk,
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.keys.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.keys.is_empty()
+    }
+
+    /// Scene `i`'s code.
+    pub fn get(&self, i: usize) -> Result<Code, TrainError> {
+        match &self.store {
+            Store::Memory(c) => Ok(c[i].clone()),
+            Store::Disk { dir, latest } => match latest[i] {
+                None => Ok(Code::new(self.len, self.seed, self.keys[i])),
+                Some(it) => Code::read(&dir.join(key_name(self.keys[i])).join(version_name(it)), self.len),
+            },
+        }
+    }
+
+    /// Stores scene `i`'s code as it is after `iteration`.
+    pub fn put(&mut self, i: usize, code: Code, iteration: u64) -> Result<(), TrainError> {
+        assert_eq!(code.raw.len(), self.len, "a code of this run's length");
+        match &mut self.store {
+            Store::Memory(c) => c[i] = code,
+            Store::Disk { dir, latest } => {
+                let d = dir.join(key_name(self.keys[i]));
+                std::fs::create_dir_all(&d).map_err(io(&d))?;
+                let p = d.join(version_name(iteration));
+                write_atomic(&p, &code.encode()).map_err(io(&p))?;
+                latest[i] = Some(iteration);
+            }
+        }
+        Ok(())
+    }
+
+    /// What a checkpoint records of the codes, into its folder `ck`: in memory, every code
+    /// (`ck/codes/<key>.code`); on disk nothing (the versions are already there).
+    pub fn checkpoint(&self, ck: &Path) -> Result<(), TrainError> {
+        if let Store::Memory(c) = &self.store {
+            let d = ck.join("codes");
+            std::fs::create_dir_all(&d).map_err(io(&d))?;
+            for (code, &key) in c.iter().zip(&self.keys) {
+                let p = d.join(format!("{}.code", key_name(key)));
+                write_atomic(&p, &code.encode()).map_err(io(&p))?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Once the checkpoint after `iteration` is the run's latest: on disk, removes each scene's
+    /// versions that it no longer needs (all before the newest at or before `iteration`).
+    pub fn prune(&self, iteration: u64) -> Result<(), TrainError> {
+        if let Store::Disk { dir, .. } = &self.store {
+            for &key in &self.keys {
+                let d = dir.join(key_name(key));
+                let mut older = versions(&d)?;
+                older.retain(|&v| v <= iteration);
+                older.pop();
+                for v in older {
+                    let p = d.join(version_name(v));
+                    std::fs::remove_file(&p).map_err(io(&p))?;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Back to the codes of checkpoint `ck`, written after `iteration`: in memory, read from
+    /// it; on disk, each scene's newest version at or before `iteration`, later ones removed.
+    pub fn restore(&mut self, ck: &Path, iteration: u64) -> Result<(), TrainError> {
+        match &mut self.store {
+            Store::Memory(c) => {
+                let d = ck.join("codes");
+                for (code, &key) in c.iter_mut().zip(&self.keys) {
+                    *code = Code::read(&d.join(format!("{}.code", key_name(key))), self.len)?;
+                }
+            }
+            Store::Disk { dir, latest } => {
+                for (i, &key) in self.keys.iter().enumerate() {
+                    let d = dir.join(key_name(key));
+                    let mut kept = None;
+                    for v in versions(&d)? {
+                        if v > iteration {
+                            let p = d.join(version_name(v));
+                            std::fs::remove_file(&p).map_err(io(&p))?;
+                        } else {
+                            kept = Some(v);
+                        }
+                    }
+                    latest[i] = kept;
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The iterations of the versions in a scene's folder (none when it does not exist yet).
+fn versions(d: &Path) -> Result<Vec<u64>, TrainError> {
+    let rd = match std::fs::read_dir(d) {
+        Ok(rd) => rd,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(io(d)(e)),
+    };
+    let mut out: Vec<u64> = rd
+        .filter_map(|e| {
+            let name = e.ok()?.file_name().into_string().ok()?;
+            name.strip_suffix(".code")?.parse().ok()
+        })
+        .collect();
+    out.sort_unstable();
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_code_file_reads_back_exactly_and_a_damaged_one_is_refused() {
+        let mut c = Code::new(5, 3, 7);
+        c.adam(&[0.5, -1.0, 0.0, 2.0, 1e-3], 1e-2);
+        let p = Path::new("x.code");
+        let bytes = c.encode();
+        assert_eq!(Code::decode(&bytes, 5, p).unwrap(), c);
+        let mut bad = bytes.clone();
+        bad[20] ^= 1;
+        assert!(Code::decode(&bad, 5, p).unwrap_err().to_string().contains("checksum"));
+        assert!(Code::decode(&bytes[..40], 5, p)
+            .unwrap_err()
+            .to_string()
+            .contains("5 values"));
+        assert!(Code::decode(&bytes, 6, p).is_err());
+        assert!(Code::decode(b"garbage!", 5, p)
+            .unwrap_err()
+            .to_string()
+            .contains("x.code"));
+    }
+
+    #[test]
+    fn the_disk_cache_keeps_what_its_checkpoint_needs_and_resumes_there() {
+        let tmp = tempfile::tempdir().unwrap();
+        let dir = tmp.path().join("codes");
+        let mut cache = CodeCache::new(CodeStorage::Disk, &dir, &[10, 20], 4, 0).unwrap();
+        let fresh = cache.get(1).unwrap();
+        let step = |cache: &mut CodeCache, i: usize, it: u64| {
+            let mut c = cache.get(i).unwrap();
+            c.adam(&[1.0, 2.0, 3.0, 4.0], 0.1);
+            cache.put(i, c, it).unwrap();
+        };
+        step(&mut cache, 0, 0);
+        step(&mut cache, 0, 1);
+        step(&mut cache, 1, 1);
+        let at_1 = (cache.get(0).unwrap(), cache.get(1).unwrap());
+        cache.checkpoint(tmp.path()).unwrap();
+        cache.prune(1).unwrap();
+        // Only iteration 1's versions are left.
+        assert_eq!(versions(&dir.join(key_name(10))).unwrap(), vec![1]);
+        step(&mut cache, 0, 2);
+        step(&mut cache, 1, 3);
+        assert_ne!(cache.get(0).unwrap(), at_1.0);
+        // Killed after iteration 3: back to iteration 1's codes.
+        cache.restore(tmp.path(), 1).unwrap();
+        assert_eq!((cache.get(0).unwrap(), cache.get(1).unwrap()), at_1);
+        assert_eq!(versions(&dir.join(key_name(20))).unwrap(), vec![1]);
+        // Reopened (a resumed run), the cache reads the versions there.
+        let reopened = CodeCache::new(CodeStorage::Disk, &dir, &[10, 20], 4, 0).unwrap();
+        assert_eq!(reopened.get(0).unwrap(), at_1.0);
+        // A scene never visited before the checkpoint starts fresh again.
+        std::fs::remove_dir_all(&dir).unwrap();
+        let mut cache = CodeCache::new(CodeStorage::Disk, &dir, &[10, 20], 4, 0).unwrap();
+        step(&mut cache, 1, 5);
+        cache.restore(tmp.path(), 2).unwrap();
+        assert_eq!(cache.get(1).unwrap(), fresh);
+    }
+
+    #[test]
+    fn the_memory_cache_round_trips_through_a_checkpoint() {
+        let tmp = tempfile::tempdir().unwrap();
+        let mut cache = CodeCache::new(CodeStorage::Memory, tmp.path(), &[1, 2, 3], 3, 9).unwrap();
+        let mut c = cache.get(2).unwrap();
+        c.adam(&[1.0, 0.0, -1.0], 0.5);
+        cache.put(2, c.clone(), 0).unwrap();
+        cache.checkpoint(tmp.path()).unwrap();
+        let mut other = CodeCache::new(CodeStorage::Memory, tmp.path(), &[1, 2, 3], 3, 4).unwrap();
+        other.restore(tmp.path(), 0).unwrap();
+        assert_eq!(other.get(2).unwrap(), c);
+        assert_eq!(other.get(0).unwrap(), cache.get(0).unwrap());
+    }
+}

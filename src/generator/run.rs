@@ -1,0 +1,417 @@
+//! `train-cars`: one supervision's generator trained as its manifest says, into a run folder
+//! that survives being killed.
+//!
+//! - `checkpoints/step_N/` holds the decoder, the U-Net and its average, both optimisers (burn
+//!   records), the codes when they live in memory, and `state.json` (the run's own manifest,
+//!   its scenes, iterations, training seconds, history). It is written into a temporary folder,
+//!   renamed, and only then named in `checkpoints/latest`; the newest two are kept.
+//! - Codes on disk live in `codes/` (see [`super::codes`]).
+//! - Every draw of an iteration is a pure function of (seed, iteration), so a resumed run
+//!   repeats, bit for bit, what the killed one would have done after its last checkpoint.
+//! - The time cap counts training iterations only; evaluation and checkpoints are excluded, as
+//!   in `train-scene`, so both supervisions get the same training time.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use serde::{Deserialize, Serialize};
+
+use super::autodecode::{AutoDecodeState, AutoDecoder};
+use super::codes::CodeStorage;
+use super::manifest::GeneratorManifest;
+use crate::dataset::files::write_atomic;
+use crate::eval::view::EvalResult;
+use crate::train::config::Supervision;
+use crate::train::fit::{input, io, ExistingRun, TrainError};
+
+pub const GENERATOR_CHECKPOINT_FORMAT: &str = "mesh2nerf-generator-checkpoint/1";
+
+/// One point of a run's curve.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GeneratorHistory {
+    pub iteration: u64,
+    pub train_seconds: f64,
+    /// Mean iteration loss since the previous point.
+    pub loss: f64,
+    /// Held-out PSNR and SSIM of the evaluated training scenes (mean over scenes).
+    pub psnr: f64,
+    pub ssim: f64,
+    pub scenes: usize,
+    pub views: usize,
+}
+
+/// What a generator checkpoint records besides its tensors.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GeneratorState {
+    pub format: String,
+    /// The manifest the run was started with (its caps as last asked).
+    pub manifest: GeneratorManifest,
+    pub supervision: Supervision,
+    /// The training scenes' names and folders, in code order.
+    pub scenes: Vec<String>,
+    pub scene_dirs: Vec<PathBuf>,
+    pub autodecode: AutoDecodeState,
+    pub train_seconds: f64,
+    pub history: Vec<GeneratorHistory>,
+}
+
+/// What a finished run reports (`report.json` in its folder).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct GeneratorReport {
+    pub supervision: Supervision,
+    pub iterations: u64,
+    pub train_seconds: f64,
+    pub seconds_per_iteration: f64,
+    pub scenes: usize,
+    pub codes: CodeStorage,
+    pub final_eval: Option<GeneratorHistory>,
+    pub history: Vec<GeneratorHistory>,
+    /// The latest checkpoint: what `reconstruct` and `sample` take.
+    pub checkpoint: PathBuf,
+}
+
+/// Progress reports; the CLI draws them.
+pub trait CarsProgress {
+    /// `first`: iterations already done; the caps in iterations (if any) and seconds.
+    fn start(&self, _first: u64, _train_seconds: f64, _iterations: Option<u64>, _seconds: f64) {}
+    fn step(&self, _iteration: u64, _train_seconds: f64, _loss: f32) {}
+    fn eval(&self, _point: &GeneratorHistory) {}
+}
+
+pub struct NoCarsProgress;
+impl CarsProgress for NoCarsProgress {}
+
+/// What the command line changes.
+#[derive(Clone, Debug)]
+pub struct CarsOptions {
+    pub supervision: Supervision,
+    pub existing: ExistingRun,
+    /// Caps instead of the manifest's (a resumed run may be given longer ones).
+    pub seconds: Option<f64>,
+    pub iterations: Option<u64>,
+}
+
+fn checkpoints(out: &Path) -> PathBuf {
+    out.join("checkpoints")
+}
+
+/// The latest checkpoint of a generator run folder (or the folder itself when it is one).
+pub fn latest_generator_checkpoint(out: &Path) -> Option<PathBuf> {
+    if out.join("state.json").is_file() && out.join("decoder.bpk").is_file() {
+        return Some(out.to_path_buf());
+    }
+    let name = crate::fsio::read_text(&checkpoints(out).join("latest"), 4096).ok()?;
+    let p = checkpoints(out).join(name.trim());
+    p.join("state.json").is_file().then_some(p)
+}
+
+/// Reads a generator checkpoint's state.
+pub fn read_generator_state(dir: &Path) -> Result<GeneratorState, TrainError> {
+    let sp = dir.join("state.json");
+    let text = crate::fsio::read_text(&sp, crate::fsio::MAX_JSON_BYTES).map_err(io(&sp))?;
+    let state: GeneratorState = serde_json::from_str(&text).map_err(|source| TrainError::State {
+        path: sp.clone(),
+        source,
+    })?;
+    if state.format != GENERATOR_CHECKPOINT_FORMAT {
+        return Err(input(
+            &sp,
+            format!("format {} is not {GENERATOR_CHECKPOINT_FORMAT}", state.format),
+        ));
+    }
+    Ok(state)
+}
+
+/// The fields of two manifests that differ, but for the caps (`training.seconds` and
+/// `training.iterations`, which a resumed run may extend).
+fn manifest_differences(a: &GeneratorManifest, b: &GeneratorManifest) -> Vec<String> {
+    let strip = |m: &GeneratorManifest| {
+        let mut m = m.clone();
+        m.training.seconds = 0.0;
+        m.training.iterations = None;
+        m.description.clear();
+        serde_json::to_value(&m).expect("a manifest serialises")
+    };
+    let (x, y) = (strip(a), strip(b));
+    let mut out = Vec::new();
+    diff("", &x, &y, &mut out);
+    out
+}
+
+fn diff(path: &str, a: &serde_json::Value, b: &serde_json::Value, out: &mut Vec<String>) {
+    match (a, b) {
+        (serde_json::Value::Object(x), serde_json::Value::Object(y)) => {
+            let keys: std::collections::BTreeSet<&String> = x.keys().chain(y.keys()).collect();
+            let null = serde_json::Value::Null;
+            for k in keys {
+                let p = if path.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{path}.{k}")
+                };
+                diff(&p, x.get(k).unwrap_or(&null), y.get(k).unwrap_or(&null), out);
+            }
+        }
+        _ if a != b => out.push(format!("{path}: {a} in the run, {b} asked")),
+        _ => {}
+    }
+}
+
+/// Trains one supervision's generator of `manifest_path` into `out`.
+pub fn train_cars(
+    manifest_path: &Path,
+    out: &Path,
+    options: &CarsOptions,
+    progress: &dyn CarsProgress,
+) -> Result<GeneratorReport, TrainError> {
+    let mut manifest = GeneratorManifest::load(manifest_path)?;
+    let latest = latest_generator_checkpoint(out);
+    let resumed = match (options.existing, latest) {
+        (ExistingRun::Refuse, Some(_)) => {
+            return Err(input(
+                out,
+                "holds a generator run already: --resume it, or --force to replace it",
+            ))
+        }
+        (ExistingRun::Resume, Some(ck)) => Some((read_generator_state(&ck)?, ck)),
+        (ExistingRun::Resume, None) | (ExistingRun::Replace, _) | (ExistingRun::Refuse, None) => None,
+    };
+    if let Some(s) = options.seconds {
+        manifest.training.seconds = s;
+    }
+    if options.iterations.is_some() {
+        manifest.training.iterations = options.iterations;
+    }
+    manifest.validate(manifest_path)?;
+    if resumed.is_none() {
+        // A new run: nothing of an older one is left to be mistaken for its own.
+        for sub in ["checkpoints", "codes"] {
+            let p = out.join(sub);
+            match std::fs::remove_dir_all(&p) {
+                Err(e) if e.kind() != std::io::ErrorKind::NotFound => return Err(io(&p)(e)),
+                _ => {}
+            }
+        }
+    }
+    std::fs::create_dir_all(out).map_err(io(out))?;
+    let (scene_dirs, mut history, mut train_seconds) = match &resumed {
+        Some((state, ck)) => {
+            let d = manifest_differences(&state.manifest, &manifest);
+            if !d.is_empty() || state.supervision != options.supervision {
+                let mut d = d;
+                if state.supervision != options.supervision {
+                    d.push(format!(
+                        "supervision: {} in the run, {} asked",
+                        state.supervision.name(),
+                        options.supervision.name()
+                    ));
+                }
+                return Err(input(
+                    ck,
+                    format!(
+                        "this run was trained with other options ({}); resume it with the manifest it was \
+                         started with, or train into a new --out",
+                        d.join("; ")
+                    ),
+                ));
+            }
+            (state.scene_dirs.clone(), state.history.clone(), state.train_seconds)
+        }
+        None => (manifest.resolve(manifest_path)?.train.1, Vec::new(), 0.0),
+    };
+    for d in &scene_dirs {
+        if !d.join("scene.json").is_file() {
+            return Err(input(
+                d,
+                format!(
+                    "the training scene is not baked: run mesh2nerf bake --manifest {} first",
+                    manifest_path
+                        .parent()
+                        .unwrap_or(Path::new("."))
+                        .join(&manifest.splits.train)
+                        .display()
+                ),
+            ));
+        }
+    }
+    let config = manifest.autodecode(options.supervision);
+    let mut run = AutoDecoder::new(&scene_dirs, config)?;
+    let storage = manifest.code_storage(scene_dirs.len());
+    if storage == CodeStorage::Disk {
+        run.store_codes_on_disk(&out.join("codes"))?;
+    }
+    if let Some((state, ck)) = &resumed {
+        if state.scenes != run.scene_names() {
+            return Err(input(ck, "the run's scenes are not the ones its folders hold now"));
+        }
+        run.restore(ck, &state.autodecode)?;
+    }
+    let t = manifest.training.clone();
+    progress.start(run.iteration, train_seconds, t.iterations, t.seconds);
+    let eval_scenes = spread(run.n_scenes(), t.eval_scenes);
+    let (mut loss_sum, mut loss_n) = (0.0f64, 0usize);
+    let mut last_saved = resumed.as_ref().map(|(s, _)| s.autodecode.iteration);
+    let mut last_eval = history.last().map(|h| h.iteration);
+    let mut latest_ck = resumed.as_ref().map(|(_, ck)| ck.clone());
+    let done = |run: &AutoDecoder, secs: f64| secs >= t.seconds || t.iterations.is_some_and(|n| run.iteration >= n);
+    while !done(&run, train_seconds) {
+        let start = Instant::now();
+        let loss = run.step().map_err(|e| match e {
+            TrainError::Diverged { step, loss, why, .. } => TrainError::Diverged {
+                step,
+                loss,
+                why,
+                checkpoint: latest_ck.clone(),
+            },
+            e => e,
+        })?;
+        train_seconds += start.elapsed().as_secs_f64();
+        loss_sum += loss as f64;
+        loss_n += 1;
+        progress.step(run.iteration, train_seconds, loss);
+        let finished = done(&run, train_seconds);
+        if run.iteration % t.eval_every == 0 || finished {
+            let point = evaluate(
+                &run,
+                &eval_scenes,
+                t.eval_views,
+                train_seconds,
+                loss_sum / loss_n.max(1) as f64,
+            )?;
+            progress.eval(&point);
+            history.push(point);
+            last_eval = Some(run.iteration);
+            (loss_sum, loss_n) = (0.0, 0);
+        }
+        if run.iteration % t.checkpoint_every == 0 || finished {
+            latest_ck = Some(save(
+                out,
+                &manifest,
+                options.supervision,
+                &run,
+                &scene_dirs,
+                train_seconds,
+                &history,
+            )?);
+            last_saved = Some(run.iteration);
+        }
+    }
+    // Nothing to train (a resumed run already at its caps): still a report.
+    if last_eval != Some(run.iteration) && history.is_empty() {
+        history.push(evaluate(&run, &eval_scenes, t.eval_views, train_seconds, f64::NAN)?);
+    }
+    if last_saved != Some(run.iteration) || latest_ck.is_none() {
+        latest_ck = Some(save(
+            out,
+            &manifest,
+            options.supervision,
+            &run,
+            &scene_dirs,
+            train_seconds,
+            &history,
+        )?);
+    }
+    let report = GeneratorReport {
+        supervision: options.supervision,
+        iterations: run.iteration,
+        train_seconds,
+        seconds_per_iteration: train_seconds / run.iteration.max(1) as f64,
+        scenes: run.n_scenes(),
+        codes: storage,
+        final_eval: history.last().cloned(),
+        history,
+        checkpoint: latest_ck.expect("saved above"),
+    };
+    let rp = out.join("report.json");
+    write_atomic(&rp, &serde_json::to_vec_pretty(&report).expect("a report serialises")).map_err(io(&rp))?;
+    Ok(report)
+}
+
+/// `k` of `n` indices, evenly spread (all when k ≥ n).
+fn spread(n: usize, k: usize) -> Vec<usize> {
+    let k = k.min(n);
+    (0..k).map(|i| i * n / k.max(1)).collect()
+}
+
+fn evaluate(
+    run: &AutoDecoder,
+    scenes: &[usize],
+    views: usize,
+    train_seconds: f64,
+    loss: f64,
+) -> Result<GeneratorHistory, TrainError> {
+    let mut results: Vec<EvalResult> = Vec::new();
+    for &i in scenes {
+        let held = run.test_views(i);
+        let pick: Vec<usize> = spread(held.len(), views).into_iter().map(|j| held[j]).collect();
+        results.push(run.evaluate_views(i, &pick)?);
+    }
+    let n = results.len().max(1) as f64;
+    Ok(GeneratorHistory {
+        iteration: run.iteration,
+        train_seconds,
+        loss,
+        psnr: results.iter().map(|r| r.psnr).sum::<f64>() / n,
+        ssim: results.iter().map(|r| r.ssim).sum::<f64>() / n,
+        scenes: results.len(),
+        views: results.iter().map(|r| r.views).sum(),
+    })
+}
+
+/// Writes a checkpoint after the run's latest iteration and makes it the latest; the newest
+/// two are kept.
+fn save(
+    out: &Path,
+    manifest: &GeneratorManifest,
+    supervision: Supervision,
+    run: &AutoDecoder,
+    scene_dirs: &[PathBuf],
+    train_seconds: f64,
+    history: &[GeneratorHistory],
+) -> Result<PathBuf, TrainError> {
+    let root = checkpoints(out);
+    std::fs::create_dir_all(&root).map_err(io(&root))?;
+    let name = format!("step_{:08}", run.iteration);
+    let tmp = root.join(format!(".{name}.tmp-{}", std::process::id()));
+    match std::fs::remove_dir_all(&tmp) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => return Err(io(&tmp)(e)),
+        _ => {}
+    }
+    std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
+    let autodecode = run.save(&tmp)?;
+    let state = GeneratorState {
+        format: GENERATOR_CHECKPOINT_FORMAT.into(),
+        manifest: manifest.clone(),
+        supervision,
+        scenes: run.scene_names(),
+        scene_dirs: scene_dirs.to_vec(),
+        autodecode,
+        train_seconds,
+        history: history.to_vec(),
+    };
+    let sp = tmp.join("state.json");
+    write_atomic(&sp, &serde_json::to_vec_pretty(&state).expect("a state serialises")).map_err(io(&sp))?;
+    let dest = root.join(&name);
+    if dest.exists() {
+        std::fs::remove_dir_all(&dest).map_err(io(&dest))?;
+    }
+    std::fs::rename(&tmp, &dest).map_err(io(&dest))?;
+    let lp = root.join("latest");
+    write_atomic(&lp, name.as_bytes()).map_err(io(&lp))?;
+    run.committed(&state.autodecode)?;
+    // Keep the newest two complete checkpoints (and no one's temporaries but running ones').
+    let mut all: Vec<String> = std::fs::read_dir(&root)
+        .map_err(io(&root))?
+        .filter_map(|e| e.ok()?.file_name().into_string().ok())
+        .filter(|n| n.starts_with("step_"))
+        .collect();
+    all.sort();
+    let keep = all.len().saturating_sub(2);
+    for old in &all[..keep] {
+        let p = root.join(old);
+        std::fs::remove_dir_all(&p).map_err(io(&p))?;
+    }
+    Ok(dest)
+}

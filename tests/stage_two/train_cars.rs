@@ -1,0 +1,181 @@
+//! `train-cars` (issue 24) on three small baked scenes with a tiny generator: a run killed with
+//! SIGKILL part-way resumes from its latest checkpoint to the same decoder, U-Net, moving
+//! average and codes, bit for bit, as a run that was never stopped (codes in memory, with mesh
+//! supervision; codes on disk, with image supervision); a resumed run refuses another
+//! manifest; a folder holding a run is refused without --resume or --force.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use crate::autodecode::baked;
+use crate::common::*;
+use mesh2nerf::generator::autodecode::AutoDecoder;
+use mesh2nerf::generator::run::{latest_generator_checkpoint, read_generator_state};
+
+/// A generator manifest over the three primitives (trained) and two others (named only).
+fn manifest(dir: &Path, codes: &str, prior_weight: f32) -> PathBuf {
+    let data = dir.join("data/primitives");
+    let defaults = r#"{"cameras": {"rig": "sphere", "n_views": 8, "radius": 2.7},
+        "intrinsics": {"width": 16, "height": 16, "fov_deg": 50}, "background": [1, 1, 1]}"#;
+    let val = write_manifest(dir, "val", &[("val-cube", &data.join("checker_cube.obj"))], defaults);
+    let test = write_manifest(dir, "test", &[("test-sphere", &data.join("uv_sphere.glb"))], defaults);
+    let m = serde_json::json!({
+        "format": "mesh2nerf-generator/1",
+        "splits": {"train": "pair.json", "val": val.file_name().unwrap().to_str().unwrap(),
+                   "test": test.file_name().unwrap().to_str().unwrap()},
+        "model": {
+            "triplane": {"channels": 2, "resolution": 8},
+            "unet": {"side": 8, "in_channels": 6, "base": 8, "widths": [1, 2], "res_blocks": 1,
+                     "attention_sides": [4], "heads": 2, "groups": 4, "dropout": 0.0, "timesteps": 1000}
+        },
+        "training": {
+            "scenes_per_iteration": 2, "rays_per_scene": 64, "code_lr": 1e-2, "decoder_lr": 1e-3,
+            "unet_lr": 1e-4, "code_l2": 3e-3, "prior_weight": prior_weight, "inner_passes": [[0, 1], [6, 0]],
+            "seconds": 1e9, "checkpoint_every": 3, "eval_every": 1000, "eval_scenes": 1, "eval_views": 1,
+            "seed": 5, "codes": codes
+        },
+        "train": {"test_every": 4, "eval_samples": 32, "surface_points": 0}
+    });
+    let p = dir.join(format!("gen-{codes}.json"));
+    std::fs::write(&p, serde_json::to_string_pretty(&m).unwrap()).unwrap();
+    p
+}
+
+fn train_cars(manifest: &Path, out: &Path, supervision: &str, extra: &[&str]) -> std::process::Output {
+    let mut args = vec![
+        "train-cars",
+        "--manifest",
+        manifest.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--supervision",
+        supervision,
+        "--quiet",
+    ];
+    args.extend_from_slice(extra);
+    run(&args)
+}
+
+/// The run's decoder, U-Net and average (its last layer), and every code, from its latest
+/// checkpoint.
+fn final_state(run_dir: &Path) -> (u64, Vec<f32>, Option<(Vec<f32>, Vec<f32>)>, Vec<Vec<f32>>) {
+    let ck = latest_generator_checkpoint(run_dir).expect("a checkpoint");
+    let state = read_generator_state(&ck).unwrap();
+    let config = state.manifest.autodecode(state.supervision);
+    let mut ad = AutoDecoder::new(&state.scene_dirs, config).unwrap();
+    if state.autodecode.codes == mesh2nerf::generator::codes::CodeStorage::Disk {
+        ad.store_codes_on_disk(&run_dir.join("codes")).unwrap();
+    }
+    ad.restore(&ck, &state.autodecode).unwrap();
+    let codes = (0..ad.n_scenes()).map(|i| ad.code(i).unwrap().raw).collect();
+    (ad.iteration, ad.decoder_params(), ad.unet_params(), codes)
+}
+
+/// Runs `supervision` to `iterations` twice, once straight and once killed with SIGKILL after
+/// its second checkpoint and resumed, and compares the two.
+fn killed_and_resumed(dir: &Path, manifest: &Path, supervision: &str, iterations: u64) {
+    let n = iterations.to_string();
+    let straight = dir.join(format!("straight-{supervision}"));
+    let o = train_cars(manifest, &straight, supervision, &["--iterations", &n]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let killed = dir.join(format!("killed-{supervision}"));
+    let mut child = Command::new(bin())
+        .args([
+            "train-cars",
+            "--manifest",
+            manifest.to_str().unwrap(),
+            "--out",
+            killed.to_str().unwrap(),
+            "--supervision",
+            supervision,
+            "--quiet",
+            "--iterations",
+            &n,
+        ])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let latest = killed.join(supervision).join("checkpoints/latest");
+    let start = Instant::now();
+    loop {
+        let step = std::fs::read_to_string(&latest)
+            .ok()
+            .and_then(|s| s.trim().strip_prefix("step_")?.parse::<u64>().ok());
+        if step.is_some_and(|s| s >= 6) {
+            break;
+        }
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the run ended before it was killed"
+        );
+        assert!(
+            start.elapsed() < Duration::from_secs(300),
+            "no second checkpoint in 300 s"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    assert!(
+        child.try_wait().unwrap().is_none(),
+        "the run finished before it could be killed: give it more iterations"
+    );
+    child.kill().unwrap(); // SIGKILL
+    child.wait().unwrap();
+    let o = train_cars(manifest, &killed, supervision, &["--iterations", &n, "--resume"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let (a, b) = (
+        final_state(&straight.join(supervision)),
+        final_state(&killed.join(supervision)),
+    );
+    assert_eq!(a.0, iterations);
+    assert_eq!(a.0, b.0, "iterations");
+    let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+    assert_eq!(bits(&a.1), bits(&b.1), "the decoder");
+    match (&a.2, &b.2) {
+        (Some(x), Some(y)) => {
+            assert_eq!(bits(&x.0), bits(&y.0), "the U-Net");
+            assert_eq!(bits(&x.1), bits(&y.1), "the U-Net's moving average");
+        }
+        (None, None) => {}
+        _ => panic!("one run has a prior and the other none"),
+    }
+    for (i, (x, y)) in a.3.iter().zip(&b.3).enumerate() {
+        assert_eq!(bits(x), bits(y), "scene {i}'s code");
+    }
+}
+
+#[test]
+fn a_killed_generator_run_resumes_bit_exact() {
+    let tmp = tempfile::tempdir().unwrap();
+    baked(tmp.path(), &["cube", "sphere", "torus"]);
+    let m = manifest(tmp.path(), "memory", 1.0);
+    killed_and_resumed(tmp.path(), &m, "mesh", 60);
+    let m = manifest(tmp.path(), "disk", 1.0);
+    killed_and_resumed(tmp.path(), &m, "image", 60);
+    // The disk cache keeps, per scene, the latest checkpoint's version and nothing older.
+    let codes = tmp.path().join("killed-image/image/codes");
+    for scene in std::fs::read_dir(&codes).unwrap() {
+        let files: Vec<_> = std::fs::read_dir(scene.unwrap().path()).unwrap().collect();
+        assert_eq!(files.len(), 1, "one version per scene after the final checkpoint");
+    }
+    // Resuming with another manifest is refused, and names what differs.
+    let other = manifest(tmp.path(), "memory", 2.0);
+    let o = train_cars(&other, &tmp.path().join("killed-mesh"), "mesh", &["--resume"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("training.prior_weight"), "{}", stderr(&o));
+    // A folder with a run is refused without --resume or --force; --force replaces it.
+    let o = train_cars(&m, &tmp.path().join("killed-image"), "image", &["--iterations", "2"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("--resume it, or --force"), "{}", stderr(&o));
+    let o = train_cars(
+        &m,
+        &tmp.path().join("killed-image"),
+        "image",
+        &["--iterations", "2", "--force"],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(tmp.path().join("killed-image/image/report.json")).unwrap()).unwrap();
+    assert_eq!(report["iterations"], 2);
+}
