@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 
+use mesh2nerf::generator::reconstruct::{reconstruct, Generator, Method, ReconstructConfig};
 use mesh2nerf::generator::run::{train_cars, CarsOptions, CarsProgress, GeneratorHistory, GeneratorReport};
 use mesh2nerf::train::config::Supervision;
 use mesh2nerf::train::fit::ExistingRun;
@@ -143,5 +144,82 @@ pub fn cmd_train_cars(a: TrainCarsArgs) -> Result<()> {
             Err(e) => bail!("{}: {}", s.name(), mesh2nerf::error::chain(&e)),
         }
     }
+    Ok(())
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+pub enum MethodArg {
+    Guided,
+    Fit,
+    Mean,
+    Nearest,
+}
+
+#[derive(clap::Args)]
+pub struct ReconstructArgs {
+    /// A train-cars run folder (its latest checkpoint) or one checkpoint folder.
+    #[arg(long)]
+    pub generator: PathBuf,
+    /// An SRN-layout folder (intrinsics.txt, rgb/, pose/); only the listed views are read.
+    #[arg(long)]
+    pub srn: PathBuf,
+    /// The conditioning views, e.g. 64 or 64,104.
+    #[arg(long, value_delimiter = ',', required = true)]
+    pub views: Vec<usize>,
+    /// The reconstruction's folder (reconstruction.json, code.code, decoder.bpk).
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, value_enum, default_value = "guided")]
+    pub method: MethodArg,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// DDIM steps of `guided` (SSDNeRF's 75 by default).
+    #[arg(long)]
+    pub ddim_steps: Option<usize>,
+    /// Rays per guided or fine-tuning step (SSDNeRF's 16,384 by default).
+    #[arg(long)]
+    pub rays: Option<usize>,
+    /// Samples per ray across the cube (64 by default).
+    #[arg(long)]
+    pub samples: Option<usize>,
+    /// Fine-tuning steps: outer prior gradients (SSDNeRF's 25, 50 or 100 by the number of views).
+    #[arg(long)]
+    pub finetune_outer: Option<usize>,
+}
+
+pub fn cmd_reconstruct(a: ReconstructArgs) -> Result<()> {
+    let method = match a.method {
+        MethodArg::Guided => Method::Guided,
+        MethodArg::Fit => Method::Fit,
+        MethodArg::Mean => Method::Mean,
+        MethodArg::Nearest => Method::Nearest,
+    };
+    let mut config = ReconstructConfig::ssdnerf(method, a.views.len());
+    config.seed = a.seed;
+    if let Some(n) = a.ddim_steps {
+        config.ddim_steps = n;
+    }
+    if let Some(n) = a.rays {
+        config.rays = n;
+    }
+    if let Some(n) = a.samples {
+        config.samples = n;
+    }
+    if let Some(n) = a.finetune_outer {
+        config.finetune.outer = n;
+    }
+    let g = Generator::load(&a.generator)?;
+    let state = reconstruct(&g, &a.srn, &a.views, &config, &a.out)?;
+    println!(
+        "{}",
+        serde_json::json!({
+            "method": method.name(),
+            "views": state.views,
+            "nearest": state.nearest,
+            "mse": state.mse,
+            "seconds": state.seconds,
+            "out": a.out,
+        })
+    );
     Ok(())
 }

@@ -298,8 +298,18 @@ pub struct EvalArgs {
     #[arg(long)]
     pub checkpoint: PathBuf,
     /// The baked scene folder whose held-out views are rendered and compared.
-    #[arg(long)]
-    pub scene: PathBuf,
+    #[arg(long, required_unless_present = "srn")]
+    pub scene: Option<PathBuf>,
+    /// For a reconstruction (`reconstruct`'s folder): the SRN-layout folder whose views it is
+    /// scored on, all but `--exclude` (8-bit quantised, SSDNeRF's protocol).
+    #[arg(long, conflicts_with_all = ["scene", "all_views", "other_rig"])]
+    pub srn: Option<PathBuf>,
+    /// The conditioning views, left out of the score.
+    #[arg(long, value_delimiter = ',', requires = "srn")]
+    pub exclude: Vec<usize>,
+    /// Score every N-th of the other views only (1: all).
+    #[arg(long, default_value_t = 1, requires = "srn")]
+    pub every: usize,
     /// Evaluate every view of the folder instead of the run's held-out views.
     #[arg(long)]
     pub all_views: bool,
@@ -319,8 +329,32 @@ pub fn cmd_eval(a: EvalArgs) -> Result<()> {
     if let Some(n) = a.samples {
         check_samples(n)?;
     }
+    if let Some(srn) = &a.srn {
+        let r = mesh2nerf::generator::reconstruct::Reconstruction::load(&a.checkpoint)?;
+        let views = mesh2nerf::generator::reconstruct::other_views(srn, &a.exclude, a.every)?;
+        let field = r.field();
+        let e = mesh2nerf::generator::reconstruct::score_srn_views(
+            &field,
+            r.state.background,
+            srn,
+            &views,
+            a.samples.unwrap_or(r.state.config.samples),
+        )?;
+        println!(
+            "{}",
+            serde_json::json!({
+                "psnr": e.psnr,
+                "ssim": e.ssim,
+                "ssim_setting": "skimage default: 7x7 uniform window, sample covariance; 8-bit quantised",
+                "views": e.views,
+                "seconds": e.seconds,
+            })
+        );
+        return Ok(());
+    }
+    let scene_dir = a.scene.clone().expect("clap requires --scene without --srn");
     let ck = load_checkpoint(&a.checkpoint, &a.device.choice().inference())?;
-    let scene = Scene::open(&a.scene)?;
+    let scene = Scene::open(&scene_dir)?;
     if a.other_rig {
         ck.check_object(&scene)?;
     } else {
@@ -334,7 +368,7 @@ pub fn cmd_eval(a: EvalArgs) -> Result<()> {
     if let Some(v) = views.iter().find(|v| **v >= scene.n_views()) {
         bail!(
             "{}: view {v} is not in this scene ({} views)",
-            a.scene.display(),
+            scene_dir.display(),
             scene.n_views()
         );
     }

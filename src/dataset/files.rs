@@ -204,9 +204,11 @@ pub fn cam_k_text(k: &Intrinsics) -> String {
     rows_text(&k.k_rows())
 }
 
-/// SRN `pose/NNNNNN.txt`: the 4x4 cam2world matrix, row-major on one line.
+/// SRN `pose/NNNNNN.txt`: the 4x4 cam2world matrix, row-major on one line, in SRN's world (Z
+/// up, half the project's scale: [`super::srn::srn_rows_of`]), as SRN's ShapeNet renders have
+/// it.
 pub fn srn_pose_text(pose: &Pose) -> String {
-    let r = pose.rows();
+    let r = super::srn::srn_rows_of(pose);
     r.iter()
         .flatten()
         .map(|v| format!("{v:.9}"))

@@ -14,6 +14,7 @@
 pub mod files;
 pub mod record;
 pub mod shard;
+pub mod srn;
 pub mod store;
 pub mod surface;
 

@@ -348,6 +348,21 @@ impl AutoDecoder {
             .iter()
             .map(|d| Source::open(d, &config.train, config.rays_per_scene))
             .collect::<Result<Vec<_>, _>>()?;
+        // One frame for all: a code means the same place in every scene.
+        let first = &sources[0].scene;
+        if let Some(other) = sources
+            .iter()
+            .find(|s| s.scene.bound != first.bound || s.scene.background != first.background)
+        {
+            return Err(input(
+                &other.scene.dir,
+                format!(
+                    "its cube (half-extent {}) or background {:?} is not {}'s ({}, {:?}): a generator's \
+                     scenes share one frame",
+                    other.scene.bound, other.scene.background, first.record.scene, first.bound, first.background
+                ),
+            ));
+        }
         let len = config.triplane.scene_len();
         let keys: Vec<u64> = sources.iter().map(|s| s.key).collect();
         let codes = CodeCache::new(CodeStorage::Memory, Path::new("."), &keys, len, config.seed)?;
@@ -405,6 +420,11 @@ impl AutoDecoder {
     /// Scene `i`'s code.
     pub fn code(&self, i: usize) -> Result<Code, TrainError> {
         self.codes.get(i)
+    }
+
+    /// The scenes' cube half-extent and background (one for all, checked at the start).
+    pub fn frame(&self) -> (f32, [f32; 3]) {
+        (self.sources[0].scene.bound, self.sources[0].scene.background)
     }
 
     /// The names of the run's scenes, in order.

@@ -11,6 +11,7 @@ pub mod diffusion;
 pub mod ema;
 pub mod guidance;
 pub mod manifest;
+pub mod reconstruct;
 pub mod run;
 pub mod unet;
 

@@ -53,6 +53,9 @@ pub struct GeneratorState {
     pub scenes: Vec<String>,
     pub scene_dirs: Vec<PathBuf>,
     pub autodecode: AutoDecodeState,
+    /// The scenes' frame: the cube's half-extent and the background, the same for all.
+    pub bound: f32,
+    pub background: [f32; 3],
     pub train_seconds: f64,
     pub history: Vec<GeneratorHistory>,
 }
@@ -388,6 +391,8 @@ fn save(
         scenes: run.scene_names(),
         scene_dirs: scene_dirs.to_vec(),
         autodecode,
+        bound: run.frame().0,
+        background: run.frame().1,
         train_seconds,
         history: history.to_vec(),
     };

@@ -471,6 +471,24 @@ fn srn_spiral_reproduces_ssdnerfs_shipped_poses() {
         let mut worst = (0.0f64, 0.0f64);
         for (i, pose) in poses.iter().enumerate() {
             let file = read_pose(&srn_dir.join(category).join(format!("pose/{i:06}.txt")));
+            // The bake's SRN layout writes the shipped file's numbers.
+            let written: Vec<f64> = mesh2nerf::dataset::files::srn_pose_text(pose)
+                .split_whitespace()
+                .map(|w| w.parse().unwrap())
+                .collect();
+            for (j, w) in written.iter().enumerate() {
+                assert!(
+                    (w - file[j / 4][j % 4]).abs() < 1e-5,
+                    "{category} view {i}: pose file value {j}"
+                );
+            }
+            // And the reader maps the shipped file back to the rig's pose.
+            let back = mesh2nerf::dataset::srn::pose_of_srn_rows(file, Path::new("pose.txt")).unwrap();
+            let d = (back.world_from_camera - pose.world_from_camera)
+                .to_cols_array()
+                .iter()
+                .fold(0.0f64, |m, x| m.max(x.abs()));
+            assert!(d < 2e-5, "{category} view {i}: read back {d:.2e} off");
             let m = pose.world_from_camera;
             let r = srn_from_project * DMat3::from_mat4(m);
             let t = srn_from_project * pose.eye() * 0.5;

@@ -2,7 +2,9 @@
 //! SIGKILL part-way resumes from its latest checkpoint to the same decoder, U-Net, moving
 //! average and codes, bit for bit, as a run that was never stopped (codes in memory, with mesh
 //! supervision; codes on disk, with image supervision); a resumed run refuses another
-//! manifest; a folder holding a run is refused without --resume or --force.
+//! manifest; a folder holding a run is refused without --resume or --force. `reconstruct`
+//! works by every method from an SRN folder that holds only the conditioning view, and `eval
+//! --srn` scores it on the other views.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -17,7 +19,8 @@ use mesh2nerf::generator::run::{latest_generator_checkpoint, read_generator_stat
 fn manifest(dir: &Path, codes: &str, prior_weight: f32) -> PathBuf {
     let data = dir.join("data/primitives");
     let defaults = r#"{"cameras": {"rig": "sphere", "n_views": 8, "radius": 2.7},
-        "intrinsics": {"width": 16, "height": 16, "fov_deg": 50}, "background": [1, 1, 1]}"#;
+        "intrinsics": {"width": 16, "height": 16, "fov_deg": 50}, "background": [1, 1, 1],
+        "layouts": ["srn"]}"#;
     let val = write_manifest(dir, "val", &[("val-cube", &data.join("checker_cube.obj"))], defaults);
     let test = write_manifest(dir, "test", &[("test-sphere", &data.join("uv_sphere.glb"))], defaults);
     let m = serde_json::json!({
@@ -178,4 +181,101 @@ fn a_killed_generator_run_resumes_bit_exact() {
     let report: serde_json::Value =
         serde_json::from_slice(&std::fs::read(tmp.path().join("killed-image/image/report.json")).unwrap()).unwrap();
     assert_eq!(report["iterations"], 2);
+}
+
+/// Runs `reconstruct` with small settings.
+fn reconstruct(generator: &Path, srn: &Path, out: &Path, method: &str) -> std::process::Output {
+    run(&[
+        "reconstruct",
+        "--generator",
+        generator.to_str().unwrap(),
+        "--srn",
+        srn.to_str().unwrap(),
+        "--views",
+        "2",
+        "--out",
+        out.to_str().unwrap(),
+        "--method",
+        method,
+        "--ddim-steps",
+        "4",
+        "--rays",
+        "128",
+        "--samples",
+        "16",
+        "--finetune-outer",
+        "3",
+    ])
+}
+
+#[test]
+fn reconstruct_from_one_view_of_an_srn_folder_and_score_the_others() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    baked(dir, &["cube", "sphere", "torus"]);
+    let m = manifest(dir, "memory", 1.0);
+    let o = train_cars(&m, &dir.join("gen"), "mesh", &["--iterations", "20"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    // The validation cube, baked in the SRN layout; a folder with only view 2's files.
+    bake_ok(&dir.join("val.json"), None, &[]);
+    let full = dir.join("out/val-cube");
+    let only = dir.join("only-view-2");
+    for f in ["intrinsics.txt", "rgb/000002.png", "pose/000002.txt"] {
+        std::fs::create_dir_all(only.join(f).parent().unwrap()).unwrap();
+        std::fs::copy(full.join(f), only.join(f)).unwrap();
+    }
+    let generator = dir.join("gen/mesh");
+    for method in ["guided", "fit", "mean", "nearest"] {
+        let out = dir.join(format!("recon-{method}"));
+        let o = reconstruct(&generator, &only, &out, method);
+        assert!(o.status.success(), "{method}: {}", stderr(&o));
+        let r: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
+        let mse = r["mse"].as_array().unwrap();
+        assert!(mse.iter().all(|v| v.as_f64().unwrap().is_finite()), "{method}: {r}");
+        if method == "nearest" {
+            assert!(r["nearest"].as_str().is_some(), "{r}");
+        }
+        if method == "fit" {
+            // Fine-tuning from SSDNeRF's start lowers the rendering loss.
+            assert!(mse[1].as_f64() < mse[0].as_f64(), "{r}");
+        }
+        let o = run(&[
+            "eval",
+            "--checkpoint",
+            out.to_str().unwrap(),
+            "--srn",
+            full.to_str().unwrap(),
+            "--exclude",
+            "2",
+            "--samples",
+            "16",
+        ]);
+        assert!(o.status.success(), "{method}: {}", stderr(&o));
+        let e: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
+        assert_eq!(e["views"], 7, "{e}");
+        assert!(e["psnr"].as_f64().unwrap() > 5.0, "{method}: {e}");
+    }
+    // A view the folder does not have, and a broken intrinsics file, are named.
+    let o = run(&[
+        "reconstruct",
+        "--generator",
+        generator.to_str().unwrap(),
+        "--srn",
+        only.to_str().unwrap(),
+        "--views",
+        "3",
+        "--out",
+        dir.join("r3").to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("view 3 has no rgb/000003.png"), "{}", stderr(&o));
+    std::fs::write(only.join("intrinsics.txt"), "131.25 64 64\n").unwrap();
+    let o = reconstruct(&generator, &only, &dir.join("r4"), "fit");
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("intrinsics.txt") && stderr(&o).contains("3 numbers"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!dir.join("r4").exists(), "no partial output");
 }
