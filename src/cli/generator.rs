@@ -223,3 +223,47 @@ pub fn cmd_reconstruct(a: ReconstructArgs) -> Result<()> {
     );
     Ok(())
 }
+
+#[derive(clap::Args)]
+pub struct SampleArgs {
+    /// A train-cars run folder (its latest checkpoint) or one checkpoint folder.
+    #[arg(long)]
+    pub generator: PathBuf,
+    /// How many samples (seeds SEED, SEED+1, ...).
+    #[arg(long, default_value_t = 8)]
+    pub n: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Where sample_II/frame_FF.png and samples.json go.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Turntable frames per sample.
+    #[arg(long, default_value_t = 8)]
+    pub frames: usize,
+    /// Frame size in pixels (square, SRN's field of view).
+    #[arg(long, default_value_t = 128)]
+    pub size: u32,
+    /// DDIM steps (SSDNeRF's unconditional 50).
+    #[arg(long, default_value_t = 50)]
+    pub ddim_steps: usize,
+}
+
+pub fn cmd_sample(a: SampleArgs) -> Result<()> {
+    let g = Generator::load(&a.generator)?;
+    let config = mesh2nerf::generator::sample::SampleConfig {
+        n: a.n,
+        seed: a.seed,
+        ddim_steps: a.ddim_steps,
+        frames: a.frames,
+        size: a.size,
+        ..Default::default()
+    };
+    let records = mesh2nerf::generator::sample::sample(&g, &config, &a.out)?;
+    for r in &records {
+        println!(
+            "sample {} (seed {}): nearest training car {} at silhouette IoU {:.3}",
+            r.index, r.seed, r.nearest, r.nearest_iou
+        );
+    }
+    Ok(())
+}

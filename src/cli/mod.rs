@@ -1,6 +1,6 @@
 //! The `mesh2nerf` command line: argument parsing, progress bars and exit codes, one file per
 //! command group ([`bake`]: bake, inspect, lock, generate, chart; [`raycast`]; [`train`]:
-//! train-scene, render, eval; [`generator`]: train-cars, reconstruct). Everything else lives in the library; this module only decides
+//! train-scene, render, eval; [`generator`]: train-cars, reconstruct, sample). Everything else lives in the library; this module only decides
 //! what to print and how to exit.
 //!
 //! Exit codes: 0 all scenes baked or up to date (or the check passed), 1 some scenes failed
@@ -59,6 +59,9 @@ enum Command {
     /// Reconstruct a car from a few views of an SRN-layout folder with a trained generator.
     #[cfg(feature = "learn")]
     Reconstruct(generator::ReconstructArgs),
+    /// Draw new cars from a trained generator, rendered as turntables.
+    #[cfg(feature = "learn")]
+    Sample(generator::SampleArgs),
     /// Write the embedded procedural dataset.
     Generate {
         /// The dataset's folder (cars/ and primitives/ are written under it).
@@ -112,6 +115,8 @@ pub fn run() -> ExitCode {
         Command::TrainCars(a) => generator::cmd_train_cars(a).map(|_| ExitCode::SUCCESS),
         #[cfg(feature = "learn")]
         Command::Reconstruct(a) => generator::cmd_reconstruct(a).map(|_| ExitCode::SUCCESS),
+        #[cfg(feature = "learn")]
+        Command::Sample(a) => generator::cmd_sample(a).map(|_| ExitCode::SUCCESS),
         Command::Generate {
             out,
             seed,

@@ -13,6 +13,7 @@ pub mod guidance;
 pub mod manifest;
 pub mod reconstruct;
 pub mod run;
+pub mod sample;
 pub mod unet;
 
 use serde::{Deserialize, Serialize};

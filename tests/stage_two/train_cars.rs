@@ -4,7 +4,7 @@
 //! supervision; codes on disk, with image supervision); a resumed run refuses another
 //! manifest; a folder holding a run is refused without --resume or --force. `reconstruct`
 //! works by every method from an SRN folder that holds only the conditioning view, and `eval
-//! --srn` scores it on the other views.
+//! --srn` scores it on the other views; `sample` draws turntables of new ones.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -255,6 +255,36 @@ fn reconstruct_from_one_view_of_an_srn_folder_and_score_the_others() {
         assert_eq!(e["views"], 7, "{e}");
         assert!(e["psnr"].as_f64().unwrap() > 5.0, "{method}: {e}");
     }
+    // Unconditional samples: turntable frames and each one's nearest training scene.
+    let samples = dir.join("samples");
+    let o = run(&[
+        "sample",
+        "--generator",
+        generator.to_str().unwrap(),
+        "--n",
+        "2",
+        "--frames",
+        "2",
+        "--size",
+        "16",
+        "--ddim-steps",
+        "5",
+        "--out",
+        samples.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s: serde_json::Value = serde_json::from_slice(&std::fs::read(samples.join("samples.json")).unwrap()).unwrap();
+    let records = s["samples"].as_array().unwrap();
+    assert_eq!(records.len(), 2);
+    for r in records {
+        let iou = r["nearest_iou"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&iou), "{r}");
+        assert!(
+            ["cube", "sphere", "torus"].contains(&r["nearest"].as_str().unwrap()),
+            "{r}"
+        );
+    }
+    assert!(samples.join("sample_01/frame_01.png").is_file());
     // A view the folder does not have, and a broken intrinsics file, are named.
     let o = run(&[
         "reconstruct",
