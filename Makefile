@@ -16,7 +16,7 @@ BPY            := $(BLENDER_VENV)/bin/python
 apt_need = if [ ! -e $(1) ]; then echo "installing $(2)"; \
   apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(2); fi
 
-.PHONY: bake-cars bench-generator sparse-rays sweep-sparse-rays ablation-halo train-shared train-sizes train-sizes-defaults ablation train bench-deps build-bake-only eval-samples bench-train train-scene ssim-fixtures bench-hashgrid all build bake bake-shared test venv lock-check lock-update bench bench-instructions bench-bake bench-chart bench-blender clean fixtures bench-raycast
+.PHONY: train-cars bake-cars bench-generator sparse-rays sweep-sparse-rays ablation-halo train-shared train-sizes train-sizes-defaults ablation train bench-deps build-bake-only eval-samples bench-train train-scene ssim-fixtures bench-hashgrid all build bake bake-shared test venv lock-check lock-update bench bench-instructions bench-bake bench-chart bench-blender clean fixtures bench-raycast
 
 all: build
 
@@ -84,6 +84,11 @@ SWEEP_MESHES = --mesh sedan=$(KENNEY)/sedan.obj:abo:2.7 --mesh suv=$(KENNEY)/suv
   --mesh van=$(KENNEY)/van.obj:abo:2.7
 ## SWEEP_ARGS narrows a pass (say "--views 12,24 --sizes 32"); "--cached-only" redraws from the
 ## finished runs without training; "--prior FILE" counts the runs of an earlier DATA file as finished.
+## The car generator (issue 24): bake the car set, train both supervisions at equal time, reconstruct
+## and score the test cars by every method, the table, charts and samples (runs/train-cars/report.json).
+train-cars: build
+	$(PYTHON) benches/train_cars.py --bin $(BIN) --manifest manifests/generator/cars.json --out runs/train-cars $(CARS_ARGS)
+
 sweep-sparse-rays: build
 	$(PYTHON) benches/sparse_rays.py --bin $(BIN) --seconds 60 --rays-only sedan,suv,cat-statue $(SWEEP_MESHES) \
 	  --data docs/bench/data/sparse_rays.json --chart docs/sparse-rays $(SWEEP_ARGS)

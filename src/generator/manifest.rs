@@ -29,6 +29,53 @@ pub struct GeneratorManifest {
     /// The losses, samples and view split of each scene, as `train-scene` takes them.
     #[serde(default)]
     pub train: TrainConfig,
+    /// How `make train-cars` scores the generators (benches/train_cars.py reads it).
+    #[serde(default)]
+    pub evaluation: Evaluation,
+}
+
+/// The test protocol of `make train-cars`: reconstructions of each test (or validation) car
+/// from SSDNeRF's conditioning views, scored on the other views.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Evaluation {
+    /// Numbers of conditioning views for `guided`.
+    pub views: Vec<usize>,
+    /// The baselines, at `baseline_views` views.
+    pub baselines: Vec<super::reconstruct::Method>,
+    pub baseline_views: Vec<usize>,
+    /// Reconstruction settings (SSDNeRF's: 75, 16,384, 64, 1).
+    pub ddim_steps: usize,
+    pub rays: usize,
+    pub samples: usize,
+    /// The fine-tuning's outer steps, as a fraction of SSDNeRF's 25 / 50 / 100.
+    pub finetune_scale: f64,
+    /// Every N-th of the other views is scored (SSDNeRF: all, 1).
+    pub score_every: usize,
+    /// Unconditional samples drawn (turntables).
+    pub unconditional: usize,
+    pub seed: u64,
+}
+
+impl Default for Evaluation {
+    fn default() -> Evaluation {
+        Evaluation {
+            views: vec![1, 2, 3, 4],
+            baselines: vec![
+                super::reconstruct::Method::Fit,
+                super::reconstruct::Method::Mean,
+                super::reconstruct::Method::Nearest,
+            ],
+            baseline_views: vec![1],
+            ddim_steps: 75,
+            rays: 16_384,
+            samples: 64,
+            finetune_scale: 1.0,
+            score_every: 1,
+            unconditional: 8,
+            seed: 0,
+        }
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

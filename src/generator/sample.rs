@@ -27,7 +27,8 @@ use crate::train::fit::{input, io, TrainError};
 pub struct SampleRecord {
     pub index: usize,
     pub seed: u64,
-    /// The training car whose silhouettes overlap this sample's most, and by how much.
+    /// The training car whose silhouettes overlap this sample's most (at 32² on the turntable's
+    /// cameras), and by how much.
     pub nearest: String,
     pub nearest_iou: f64,
     /// The frames, `sample_II/frame_FF.png`.
@@ -75,7 +76,8 @@ pub fn turntable(frames: usize, radius: f64, elevation_deg: f64) -> Vec<Pose> {
         .collect()
 }
 
-/// Draws `config.n` samples into `out` (`sample_II/frame_FF.png`, `samples.json`).
+/// Draws `config.n` samples into `out` (`sample_II/frame_FF.png`, all of them in one
+/// `turntables.png`, `samples.json`).
 pub fn sample(g: &Generator, config: &SampleConfig, out: &Path) -> Result<Vec<SampleRecord>, TrainError> {
     let unet = g.unet.as_ref().ok_or_else(|| {
         input(
@@ -109,29 +111,35 @@ pub fn sample(g: &Generator, config: &SampleConfig, out: &Path) -> Result<Vec<Sa
         background,
         chunk_samples: 1 << 18,
     };
-    let render = |planes: &[f32], pose: &Pose| {
+    // Silhouettes for the nearest training car at 32², enough for the IoU and 16× cheaper
+    // than the frames (every training code is rendered on every frame's camera).
+    let k_sil = Intrinsics::from_fov(32, 32, 2.0 * (64.0f64 / 131.25).atan().to_degrees());
+    let render_at = |planes: &[f32], pose: &Pose, k: &Intrinsics| {
         let field = TriplaneField {
             decoder: &decoder,
             planes: Tensor::from_data(TensorData::new(planes.to_vec(), [1, len]), &infer),
             bound,
             lookup: LookupImpl::Fused,
         };
-        render_view_composites(&TensorField { field: &field }, Some(&grid), &k, pose, &sampling).0
+        render_view_composites(&TensorField { field: &field }, Some(&grid), k, pose, &sampling).0
+    };
+    let render = |planes: &[f32], pose: &Pose| render_at(planes, pose, &k);
+    let silhouette = |planes: &[f32]| -> Vec<bool> {
+        poses
+            .iter()
+            .flat_map(|p| render_at(planes, p, &k_sil))
+            .map(|c| c.opacity > 0.5)
+            .collect()
     };
     // The training cars' silhouettes on the same views, once.
     let mut train_sil: Vec<Vec<bool>> = Vec::new();
     for i in 0..g.codes.len() {
         let planes = g.codes.get(i)?.planes();
-        train_sil.push(
-            poses
-                .iter()
-                .flat_map(|p| render(&planes, p))
-                .map(|c| c.opacity > 0.5)
-                .collect(),
-        );
+        train_sil.push(silhouette(&planes));
     }
     std::fs::create_dir_all(out).map_err(io(out))?;
     let mut records = Vec::new();
+    let mut sheets: Vec<Vec<Vec<f32>>> = Vec::new();
     for s in 0..config.n {
         let seed = config.seed.wrapping_add(s as u64);
         let noise = Stream::new(seed, 0x7361_6d70, 0, 0);
@@ -152,15 +160,17 @@ pub fn sample(g: &Generator, config: &SampleConfig, out: &Path) -> Result<Vec<Sa
             .expect("f32");
         let dir = out.join(format!("sample_{s:02}"));
         std::fs::create_dir_all(&dir).map_err(io(&dir))?;
-        let mut sil = Vec::new();
+        let sil = silhouette(&planes);
+        let mut row = Vec::new();
         for (f, pose) in poses.iter().enumerate() {
             let comps = render(&planes, pose);
-            sil.extend(comps.iter().map(|c| c.opacity > 0.5));
             let rgb: Vec<f32> = comps.iter().flat_map(|c| c.color).collect();
             let p = dir.join(format!("frame_{f:02}.png"));
             let bytes = png16(k.width, k.height, &rgb).map_err(|e| input(&p, format!("cannot encode: {e}")))?;
             write_atomic(&p, &bytes).map_err(io(&p))?;
+            row.push(rgb);
         }
+        sheets.push(row);
         let (mut best, mut best_i) = (-1.0f64, 0usize);
         for (i, t) in train_sil.iter().enumerate() {
             let inter = sil.iter().zip(t).filter(|(a, b)| **a && **b).count();
@@ -178,6 +188,28 @@ pub fn sample(g: &Generator, config: &SampleConfig, out: &Path) -> Result<Vec<Sa
             frames: config.frames,
         });
     }
+    // One sheet of every sample's frames: a row per sample, 8-bit.
+    let (w, h) = (k.width as usize, k.height as usize);
+    let (cols, rows) = (config.frames, config.n);
+    let mut sheet = vec![0u8; 3 * cols * w * rows * h];
+    for (s, row) in sheets.iter().enumerate() {
+        for (f, rgb) in row.iter().enumerate() {
+            for y in 0..h {
+                for x in 0..w {
+                    let o = 3 * ((s * h + y) * cols * w + f * w + x);
+                    for c in 0..3 {
+                        sheet[o + c] = (rgb[3 * (y * w + x) + c].clamp(0.0, 1.0) * 255.0).round() as u8;
+                    }
+                }
+            }
+        }
+    }
+    let tp = out.join("turntables.png");
+    let img = image::RgbImage::from_raw((cols * w) as u32, (rows * h) as u32, sheet).expect("sized");
+    let mut png = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut png, image::ImageFormat::Png)
+        .map_err(|e| input(&tp, format!("cannot encode: {e}")))?;
+    write_atomic(&tp, &png.into_inner()).map_err(io(&tp))?;
     let summary = serde_json::json!({
         "generator": g.checkpoint,
         "ddim_steps": config.ddim_steps,

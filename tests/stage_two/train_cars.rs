@@ -284,7 +284,7 @@ fn reconstruct_from_one_view_of_an_srn_folder_and_score_the_others() {
             "{r}"
         );
     }
-    assert!(samples.join("sample_01/frame_01.png").is_file());
+    assert!(samples.join("sample_01/frame_01.png").is_file() && samples.join("turntables.png").is_file());
     // A view the folder does not have, and a broken intrinsics file, are named.
     let o = run(&[
         "reconstruct",
