@@ -100,6 +100,10 @@ mod tests {
             (splits.train.1.len(), splits.val.1.len(), splits.test.1.len()),
             (74, 8, 10)
         );
+        // The long configuration loads and its shapes fit.
+        let large = manifest::GeneratorManifest::load(&path.with_file_name("cars-large.json")).unwrap();
+        assert_eq!(large.splits, m.splits);
+        assert_eq!(large.training.inner_passes, vec![[0, 15], [2000, 3]]);
         // 74 codes of (3, 6, 32, 32) with their Adam moments fit in memory.
         assert_eq!(m.code_storage(74), codes::CodeStorage::Memory);
         assert_eq!(m.code_storage(100_000), codes::CodeStorage::Disk);
