@@ -97,12 +97,15 @@ settings = [("guided", k) for k in ev["views"]] + [(m, k) for m in ev["baselines
 rows = []
 for sup in sups:
     gen = os.path.join(a.out, sup)
+    trained = json.load(open(os.path.join(gen, "report.json")))
+    # A cached score counts only for this generator and these settings.
+    stamp = {"checkpoint": trained["checkpoint"], "iterations": trained["iterations"], "evaluation": ev}
     for car in cars:
         srn = os.path.join(split_out, car)
         for method, k in settings:
             rdir = os.path.join(a.out, "recon", a.split, sup, car, f"{method}_{k}")
             score = os.path.join(rdir, "score.json")
-            if not os.path.exists(score):
+            if not os.path.exists(score) or json.load(open(score)).get("stamp") != stamp:
                 views = conditioning(k)
                 out, rsecs = sh([a.bin, "reconstruct", "--generator", gen, "--srn", srn,
                                  "--views", ",".join(map(str, views)), "--out", rdir, "--method", method,
@@ -112,7 +115,7 @@ for sup in sups:
                                  "--exclude", ",".join(map(str, views)), "--every", ev["score_every"],
                                  "--samples", ev["samples"]])
                 s = json.loads(out)
-                s.update({"reconstruct_seconds": rsecs, "eval_seconds": esecs})
+                s.update({"reconstruct_seconds": rsecs, "eval_seconds": esecs, "stamp": stamp})
                 tmp = score + ".tmp"
                 with open(tmp, "w") as f:
                     json.dump(s, f)
@@ -211,7 +214,9 @@ draw("views", {"title": f"Reconstruction PSNR against conditioning views ({a.spl
                            "series": series}]})
 for sup in sups:
     sdir = os.path.join(a.out, "samples", sup)
-    if ev["unconditional"] > 0 and not os.path.exists(os.path.join(sdir, "samples.json")):
+    done = os.path.join(sdir, "samples.json")
+    gen_ck = json.load(open(os.path.join(a.out, sup, "report.json")))["checkpoint"]
+    if ev["unconditional"] > 0 and (not os.path.exists(done) or json.load(open(done))["generator"] != gen_ck):
         out, _ = sh([a.bin, "sample", "--generator", os.path.join(a.out, sup), "--n", ev["unconditional"],
                      "--out", sdir])
         print(out.strip())

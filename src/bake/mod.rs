@@ -209,13 +209,18 @@ pub fn bake_plan_on(
 /// resolved configuration (input file contents are compared separately).
 pub fn config_hash(scene: &ScenePlan) -> String {
     use sha2::Digest;
-    let key = serde_json::json!({
+    let mut key = serde_json::json!({
         "bake_version": BAKE_VERSION,
         "shard_format": shard::FORMAT_VERSION,
         "scene": scene.name,
         "mesh": scene.mesh.display().to_string(),
         "config": scene.config,
     });
+    // SRN-layout poses are written in SRN's own world since 2026-12-22 (they were in the
+    // project's): such scenes rebake, the others keep their hash.
+    if scene.config.layouts.contains(&crate::manifest::Layout::Srn) {
+        key["srn_pose_world"] = "srn".into();
+    }
     crate::fsio::hex(&sha2::Sha256::digest(key.to_string().as_bytes()))
 }
 

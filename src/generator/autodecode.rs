@@ -1,8 +1,9 @@
 //! Auto-decoding, the generator's step 3 (docs/generator.md): one triplane code per scene and
 //! the shared decoder, fitted together to baked scenes, and optionally (`prior`) SSDNeRF's
-//! single stage on top: the diffusion loss of the iteration's codes trains the U-Net, and its
-//! gradient on the codes is their prior gradient, added to the rendering loss's (one backward
-//! pass of the summed losses). The U-Net's moving average follows every step.
+//! single stage on top: the diffusion loss of the iteration's codes steps the U-Net first, and
+//! its gradient on the codes is their prior gradient, held and added to the rendering loss's in
+//! each of the iteration's passes ([`AutoDecoder::step`]). The U-Net's moving average follows
+//! every step.
 //!
 //! - A code is SSDNeRF's: raw values uniform in ±1e-4, the planes 2·tanh(raw). Each code has
 //!   its own Adam state on the host (the per-scene cache: one file per scene on disk
@@ -629,6 +630,11 @@ impl AutoDecoder {
         prior.loss.update_norm(x0_sq);
         let xt = q_sample(&prior.schedule, x0.clone(), eps.clone(), &t);
         let v = v_target(&prior.schedule, x0, eps, &t);
+        // Dropout draws from the device's generator: seeded from (seed, iteration), so that the
+        // iteration stays a pure function of them (and a resumed run repeats it).
+        if pc.unet.dropout > 0.0 {
+            device.seed(mix64(seed ^ mix64(it ^ 0x6472_6f70)));
+        }
         let loss = prior.loss.loss(&prior.schedule, unet.forward(xt, &t), v, &t) * pc.weight;
         let value = loss.clone().into_scalar::<f32>();
         if !value.is_finite() {
@@ -692,9 +698,10 @@ impl AutoDecoder {
     }
 
     /// Once the checkpoint of [`AutoDecoder::save`] is the run's latest: drops the code
-    /// versions that no checkpoint needs any more (codes on disk).
-    pub fn committed(&self, state: &AutoDecodeState) -> Result<(), TrainError> {
-        self.codes.prune(state.iteration)
+    /// versions that no kept checkpoint needs (codes on disk); `oldest_kept` is the iterations
+    /// of the oldest checkpoint kept.
+    pub fn committed(&self, oldest_kept: u64) -> Result<(), TrainError> {
+        self.codes.prune(oldest_kept)
     }
 
     /// Back to the checkpoint in `dir` whose state is `state`, written by a run of the same
@@ -706,15 +713,7 @@ impl AutoDecoder {
                 "the checkpoint keeps its codes elsewhere (memory against disk)",
             ));
         }
-        let load = |name: &str| -> Result<ModuleRecord, TrainError> {
-            let path = dir.join(name);
-            crate::fsio::open_regular(&path).map_err(io(&path))?;
-            ModuleRecord::load(&path).map_err(|source| TrainError::Record {
-                path: path.clone(),
-                what: "read a model record",
-                source,
-            })
-        };
+        let load = |name: &str| crate::train::checkpoint::read_record(&dir.join(name));
         let load_optim = |name: &str| -> Result<ModuleOptimizer, TrainError> {
             let path = dir.join(name);
             crate::fsio::open_regular(&path).map_err(io(&path))?;
@@ -724,19 +723,30 @@ impl AutoDecoder {
                 source,
             })
         };
-        let decoder = self.decoder.take().expect("the decoder is back after every step");
-        self.decoder = Some(decoder.load_record(load("decoder.bpk")?));
-        self.optim = load_optim("decoder_optim.bpk")?;
-        if let Some(p) = self.prior.as_mut() {
-            let unet = p.unet.take().expect("the U-Net is back after every step");
-            p.unet = Some(unet.load_record(load("unet.bpk")?));
-            p.ema.model = p.ema.model.clone().load_record(load("unet_ema.bpk")?);
-            p.optim = load_optim("unet_optim.bpk")?;
-            p.loss.norm = state
-                .diffusion_norm
-                .ok_or_else(|| input(dir, "the checkpoint has no diffusion normaliser, and this run a prior"))?;
-        }
+        // Everything is read before anything changes: a failed restore leaves the run as it was.
+        let decoder = (load("decoder.bpk")?, load_optim("decoder_optim.bpk")?);
+        let prior = match &self.prior {
+            Some(_) => Some((
+                load("unet.bpk")?,
+                load("unet_ema.bpk")?,
+                load_optim("unet_optim.bpk")?,
+                state
+                    .diffusion_norm
+                    .ok_or_else(|| input(dir, "the checkpoint has no diffusion normaliser, and this run a prior"))?,
+            )),
+            None => None,
+        };
         self.codes.restore(dir, state.iteration)?;
+        let d = self.decoder.take().expect("the decoder is back after every step");
+        self.decoder = Some(d.load_record(decoder.0));
+        self.optim = decoder.1;
+        if let (Some(p), Some((unet, ema, optim, norm))) = (self.prior.as_mut(), prior) {
+            let u = p.unet.take().expect("the U-Net is back after every step");
+            p.unet = Some(u.load_record(unet));
+            p.ema.model = p.ema.model.clone().load_record(ema);
+            p.optim = optim;
+            p.loss.norm = norm;
+        }
         self.iteration = state.iteration;
         Ok(())
     }

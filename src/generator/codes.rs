@@ -192,6 +192,58 @@ impl CodeCache {
         })
     }
 
+    /// The codes of the checkpoint `ck` after `iteration`, for reading only (nothing is
+    /// removed or created): in memory, its `codes/`; on disk, each scene's newest version at or
+    /// before `iteration` under `dir`, which must exist.
+    pub fn at(
+        storage: CodeStorage,
+        dir: &Path,
+        keys: &[u64],
+        len: usize,
+        seed: u64,
+        ck: &Path,
+        iteration: u64,
+    ) -> Result<CodeCache, TrainError> {
+        let store = match storage {
+            CodeStorage::Memory => {
+                let d = ck.join("codes");
+                Store::Memory(
+                    keys.iter()
+                        .map(|&k| Code::read(&d.join(format!("{}.code", key_name(k))), len))
+                        .collect::<Result<_, _>>()?,
+                )
+            }
+            CodeStorage::Disk => {
+                if !dir.is_dir() {
+                    return Err(input(
+                        dir,
+                        "the run keeps its codes on disk here, and there is no such folder (a checkpoint \
+                         read away from its run folder?)",
+                    ));
+                }
+                let latest = keys
+                    .iter()
+                    .map(|&k| {
+                        Ok(versions(&dir.join(key_name(k)))?
+                            .into_iter()
+                            .filter(|&v| v <= iteration)
+                            .last())
+                    })
+                    .collect::<Result<Vec<_>, TrainError>>()?;
+                Store::Disk {
+                    dir: dir.to_path_buf(),
+                    latest,
+                }
+            }
+        };
+        Ok(CodeCache {
+            keys: keys.to_vec(),
+            len,
+            seed,
+            store,
+        })
+    }
+
     pub fn storage(&self) -> CodeStorage {
         match self.store {
             Store::Memory(_) => CodeStorage::Memory,
@@ -279,6 +331,7 @@ impl CodeCache {
             Store::Disk { dir, latest } => {
                 for (i, &key) in self.keys.iter().enumerate() {
                     let d = dir.join(key_name(key));
+                    remove_temporaries(&d)?;
                     let mut kept = None;
                     for v in versions(&d)? {
                         if v > iteration {
@@ -296,6 +349,23 @@ impl CodeCache {
     }
 }
 
+/// Removes the temporaries of writes that a killed run left in `d` (`.NAME.tmpPID`); one run
+/// writes a run folder at a time.
+fn remove_temporaries(d: &Path) -> Result<(), TrainError> {
+    let rd = match std::fs::read_dir(d) {
+        Ok(rd) => rd,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(io(d)(e)),
+    };
+    for e in rd.flatten() {
+        if e.file_name().to_string_lossy().starts_with('.') {
+            let p = e.path();
+            std::fs::remove_file(&p).map_err(io(&p))?;
+        }
+    }
+    Ok(())
+}
+
 /// The iterations of the versions in a scene's folder (none when it does not exist yet).
 fn versions(d: &Path) -> Result<Vec<u64>, TrainError> {
     let rd = match std::fs::read_dir(d) {
@@ -303,10 +373,13 @@ fn versions(d: &Path) -> Result<Vec<u64>, TrainError> {
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
         Err(e) => return Err(io(d)(e)),
     };
+    // Only names this module writes (a temporary of a killed write, `.NAME.tmpPID`, is not a
+    // version).
     let mut out: Vec<u64> = rd
         .filter_map(|e| {
             let name = e.ok()?.file_name().into_string().ok()?;
-            name.strip_suffix(".code")?.parse().ok()
+            let v: u64 = name.strip_suffix(".code")?.parse().ok()?;
+            (name == version_name(v)).then_some(v)
         })
         .collect();
     out.sort_unstable();
@@ -359,10 +432,28 @@ mod tests {
         assert_eq!(versions(&dir.join(key_name(10))).unwrap(), vec![1]);
         step(&mut cache, 0, 2);
         step(&mut cache, 1, 3);
+        // A write killed part-way leaves a temporary: not a version, and removed on restore.
+        let tmp_file = dir.join(key_name(20)).join(".000000000004.code.tmp77");
+        std::fs::write(&tmp_file, b"half").unwrap();
+        assert_eq!(versions(&dir.join(key_name(20))).unwrap(), vec![1, 3]);
         assert_ne!(cache.get(0).unwrap(), at_1.0);
         // Killed after iteration 3: back to iteration 1's codes.
         cache.restore(tmp.path(), 1).unwrap();
+        assert!(!tmp_file.exists());
         assert_eq!((cache.get(0).unwrap(), cache.get(1).unwrap()), at_1);
+        // A read-only view of the same checkpoint sees the same codes and removes nothing.
+        let view = CodeCache::at(CodeStorage::Disk, &dir, &[10, 20], 4, 0, tmp.path(), 1).unwrap();
+        assert_eq!(view.get(0).unwrap(), at_1.0);
+        assert!(CodeCache::at(
+            CodeStorage::Disk,
+            &tmp.path().join("nowhere"),
+            &[10],
+            4,
+            0,
+            tmp.path(),
+            1
+        )
+        .is_err());
         assert_eq!(versions(&dir.join(key_name(20))).unwrap(), vec![1]);
         // Reopened (a resumed run), the cache reads the versions there.
         let reopened = CodeCache::new(CodeStorage::Disk, &dir, &[10, 20], 4, 0).unwrap();

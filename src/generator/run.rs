@@ -58,11 +58,16 @@ pub struct GeneratorState {
     pub background: [f32; 3],
     pub train_seconds: f64,
     pub history: Vec<GeneratorHistory>,
+    /// The iteration losses since the history's last point (sum, count), so that a resumed
+    /// run's next point averages the same iterations.
+    pub pending_loss: (f64, usize),
 }
 
 /// What a finished run reports (`report.json` in its folder).
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct GeneratorReport {
+    /// The iteration a resumed run went on from (none: a new run).
+    pub resumed_from: Option<u64>,
     pub supervision: Supervision,
     pub iterations: u64,
     pub train_seconds: f64,
@@ -102,12 +107,7 @@ fn checkpoints(out: &Path) -> PathBuf {
 
 /// The latest checkpoint of a generator run folder (or the folder itself when it is one).
 pub fn latest_generator_checkpoint(out: &Path) -> Option<PathBuf> {
-    if out.join("state.json").is_file() && out.join("decoder.bpk").is_file() {
-        return Some(out.to_path_buf());
-    }
-    let name = crate::fsio::read_text(&checkpoints(out).join("latest"), 4096).ok()?;
-    let p = checkpoints(out).join(name.trim());
-    p.join("state.json").is_file().then_some(p)
+    crate::train::checkpoint::latest_checkpoint(out)
 }
 
 /// Reads a generator checkpoint's state.
@@ -128,38 +128,29 @@ pub fn read_generator_state(dir: &Path) -> Result<GeneratorState, TrainError> {
 }
 
 /// The fields of two manifests that differ, but for the caps (`training.seconds` and
-/// `training.iterations`, which a resumed run may extend).
+/// `training.iterations`, which a resumed run may extend) and `evaluation` (what scores the run
+/// afterwards, not how it trains).
 fn manifest_differences(a: &GeneratorManifest, b: &GeneratorManifest) -> Vec<String> {
     let strip = |m: &GeneratorManifest| {
         let mut m = m.clone();
         m.training.seconds = 0.0;
         m.training.iterations = None;
         m.description.clear();
+        m.evaluation = Default::default();
         serde_json::to_value(&m).expect("a manifest serialises")
     };
-    let (x, y) = (strip(a), strip(b));
-    let mut out = Vec::new();
-    diff("", &x, &y, &mut out);
-    out
+    crate::train::config::json_differences(&strip(a), &strip(b))
 }
 
-fn diff(path: &str, a: &serde_json::Value, b: &serde_json::Value, out: &mut Vec<String>) {
-    match (a, b) {
-        (serde_json::Value::Object(x), serde_json::Value::Object(y)) => {
-            let keys: std::collections::BTreeSet<&String> = x.keys().chain(y.keys()).collect();
-            let null = serde_json::Value::Null;
-            for k in keys {
-                let p = if path.is_empty() {
-                    k.clone()
-                } else {
-                    format!("{path}.{k}")
-                };
-                diff(&p, x.get(k).unwrap_or(&null), y.get(k).unwrap_or(&null), out);
-            }
-        }
-        _ if a != b => out.push(format!("{path}: {a} in the run, {b} asked")),
-        _ => {}
-    }
+/// Whether `out` holds anything of a generator run (a checkpoint folder or `latest`).
+fn holds_a_run(out: &Path) -> bool {
+    std::fs::read_dir(checkpoints(out)).is_ok_and(|rd| {
+        rd.flatten().any(|e| {
+            e.file_name()
+                .to_str()
+                .is_some_and(|n| n.starts_with("step_") || n == "latest")
+        })
+    })
 }
 
 /// Trains one supervision's generator of `manifest_path` into `out`.
@@ -172,14 +163,23 @@ pub fn train_cars(
     let mut manifest = GeneratorManifest::load(manifest_path)?;
     let latest = latest_generator_checkpoint(out);
     let resumed = match (options.existing, latest) {
-        (ExistingRun::Refuse, Some(_)) => {
+        (ExistingRun::Replace, _) => None,
+        (ExistingRun::Refuse, _) if holds_a_run(out) => {
             return Err(input(
                 out,
                 "holds a generator run already: --resume it, or --force to replace it",
             ))
         }
         (ExistingRun::Resume, Some(ck)) => Some((read_generator_state(&ck)?, ck)),
-        (ExistingRun::Resume, None) | (ExistingRun::Replace, _) | (ExistingRun::Refuse, None) => None,
+        // Checkpoints without a usable `latest`: never started over silently.
+        (ExistingRun::Resume, None) if holds_a_run(out) => {
+            return Err(input(
+                &checkpoints(out),
+                "has checkpoints but no readable `latest` naming a complete one: fix `latest` by hand, \
+                 or --force to replace the run",
+            ))
+        }
+        (ExistingRun::Resume | ExistingRun::Refuse, _) => None,
     };
     if let Some(s) = options.seconds {
         manifest.training.seconds = s;
@@ -188,29 +188,17 @@ pub fn train_cars(
         manifest.training.iterations = options.iterations;
     }
     manifest.validate(manifest_path)?;
-    if resumed.is_none() {
-        // A new run: nothing of an older one is left to be mistaken for its own.
-        for sub in ["checkpoints", "codes"] {
-            let p = out.join(sub);
-            match std::fs::remove_dir_all(&p) {
-                Err(e) if e.kind() != std::io::ErrorKind::NotFound => return Err(io(&p)(e)),
-                _ => {}
-            }
-        }
-    }
-    std::fs::create_dir_all(out).map_err(io(out))?;
-    let (scene_dirs, mut history, mut train_seconds) = match &resumed {
+    let (scene_dirs, mut history, mut train_seconds, mut pending) = match &resumed {
         Some((state, ck)) => {
-            let d = manifest_differences(&state.manifest, &manifest);
-            if !d.is_empty() || state.supervision != options.supervision {
-                let mut d = d;
-                if state.supervision != options.supervision {
-                    d.push(format!(
-                        "supervision: {} in the run, {} asked",
-                        state.supervision.name(),
-                        options.supervision.name()
-                    ));
-                }
+            let mut d = manifest_differences(&state.manifest, &manifest);
+            if state.supervision != options.supervision {
+                d.push(format!(
+                    "supervision: {}, asked {}",
+                    state.supervision.name(),
+                    options.supervision.name()
+                ));
+            }
+            if !d.is_empty() {
                 return Err(input(
                     ck,
                     format!(
@@ -220,9 +208,21 @@ pub fn train_cars(
                     ),
                 ));
             }
-            (state.scene_dirs.clone(), state.history.clone(), state.train_seconds)
+            (
+                state.scene_dirs.clone(),
+                state.history.clone(),
+                state.train_seconds,
+                state.pending_loss,
+            )
         }
-        None => (manifest.resolve(manifest_path)?.train.1, Vec::new(), 0.0),
+        None => {
+            let dirs = manifest.resolve(manifest_path)?.train.1;
+            let dirs = dirs
+                .iter()
+                .map(|d| std::path::absolute(d).map_err(io(d)))
+                .collect::<Result<Vec<_>, _>>()?;
+            (dirs, Vec::new(), 0.0, (0.0, 0))
+        }
     };
     for d in &scene_dirs {
         if !d.join("scene.json").is_file() {
@@ -240,21 +240,40 @@ pub fn train_cars(
         }
     }
     let config = manifest.autodecode(options.supervision);
+    // Every input is checked (the scenes open, the shapes fit) before anything is removed.
     let mut run = AutoDecoder::new(&scene_dirs, config)?;
+    if let Some((state, ck)) = &resumed {
+        if state.scenes != run.scene_names() {
+            return Err(input(ck, "the run's scenes are not the ones its folders hold now"));
+        }
+    } else {
+        // A new run: nothing of an older one is left to be mistaken for its own.
+        for sub in ["checkpoints", "codes", "report.json"] {
+            let p = out.join(sub);
+            let r = if p.is_dir() {
+                std::fs::remove_dir_all(&p)
+            } else {
+                std::fs::remove_file(&p)
+            };
+            match r {
+                Err(e) if e.kind() != std::io::ErrorKind::NotFound => return Err(io(&p)(e)),
+                _ => {}
+            }
+        }
+    }
+    std::fs::create_dir_all(out).map_err(io(out))?;
+    remove_temporaries(&checkpoints(out))?;
     let storage = manifest.code_storage(scene_dirs.len());
     if storage == CodeStorage::Disk {
         run.store_codes_on_disk(&out.join("codes"))?;
     }
     if let Some((state, ck)) = &resumed {
-        if state.scenes != run.scene_names() {
-            return Err(input(ck, "the run's scenes are not the ones its folders hold now"));
-        }
         run.restore(ck, &state.autodecode)?;
     }
+    let resumed_from = resumed.as_ref().map(|(s, _)| s.autodecode.iteration);
     let t = manifest.training.clone();
     progress.start(run.iteration, train_seconds, t.iterations, t.seconds);
     let eval_scenes = spread(run.n_scenes(), t.eval_scenes);
-    let (mut loss_sum, mut loss_n) = (0.0f64, 0usize);
     let mut last_saved = resumed.as_ref().map(|(s, _)| s.autodecode.iteration);
     let mut last_eval = history.last().map(|h| h.iteration);
     let mut latest_ck = resumed.as_ref().map(|(_, ck)| ck.clone());
@@ -271,8 +290,8 @@ pub fn train_cars(
             e => e,
         })?;
         train_seconds += start.elapsed().as_secs_f64();
-        loss_sum += loss as f64;
-        loss_n += 1;
+        pending.0 += loss as f64;
+        pending.1 += 1;
         progress.step(run.iteration, train_seconds, loss);
         let finished = done(&run, train_seconds);
         if run.iteration % t.eval_every == 0 || finished {
@@ -281,12 +300,12 @@ pub fn train_cars(
                 &eval_scenes,
                 t.eval_views,
                 train_seconds,
-                loss_sum / loss_n.max(1) as f64,
+                pending.0 / pending.1.max(1) as f64,
             )?;
             progress.eval(&point);
             history.push(point);
             last_eval = Some(run.iteration);
-            (loss_sum, loss_n) = (0.0, 0);
+            pending = (0.0, 0);
         }
         if run.iteration % t.checkpoint_every == 0 || finished {
             latest_ck = Some(save(
@@ -297,6 +316,7 @@ pub fn train_cars(
                 &scene_dirs,
                 train_seconds,
                 &history,
+                pending,
             )?);
             last_saved = Some(run.iteration);
         }
@@ -314,9 +334,11 @@ pub fn train_cars(
             &scene_dirs,
             train_seconds,
             &history,
+            pending,
         )?);
     }
     let report = GeneratorReport {
+        resumed_from,
         supervision: options.supervision,
         iterations: run.iteration,
         train_seconds,
@@ -363,8 +385,27 @@ fn evaluate(
     })
 }
 
-/// Writes a checkpoint after the run's latest iteration and makes it the latest; the newest
-/// two are kept.
+/// Removes the temporaries that a killed run left in `dir` (names starting with a dot); one
+/// run writes a run folder at a time.
+fn remove_temporaries(dir: &Path) -> Result<(), TrainError> {
+    let Ok(rd) = std::fs::read_dir(dir) else { return Ok(()) };
+    for e in rd.flatten() {
+        if e.file_name().to_string_lossy().starts_with('.') {
+            let p = e.path();
+            let r = if p.is_dir() {
+                std::fs::remove_dir_all(&p)
+            } else {
+                std::fs::remove_file(&p)
+            };
+            r.map_err(io(&p))?;
+        }
+    }
+    Ok(())
+}
+
+/// Writes a checkpoint after the run's latest iteration and makes it the latest; it and the
+/// previous latest are kept (and, codes on disk, the code versions both need).
+#[allow(clippy::too_many_arguments)]
 fn save(
     out: &Path,
     manifest: &GeneratorManifest,
@@ -373,6 +414,7 @@ fn save(
     scene_dirs: &[PathBuf],
     train_seconds: f64,
     history: &[GeneratorHistory],
+    pending_loss: (f64, usize),
 ) -> Result<PathBuf, TrainError> {
     let root = checkpoints(out);
     std::fs::create_dir_all(&root).map_err(io(&root))?;
@@ -395,28 +437,16 @@ fn save(
         background: run.frame().1,
         train_seconds,
         history: history.to_vec(),
+        pending_loss,
     };
     let sp = tmp.join("state.json");
     write_atomic(&sp, &serde_json::to_vec_pretty(&state).expect("a state serialises")).map_err(io(&sp))?;
-    let dest = root.join(&name);
-    if dest.exists() {
-        std::fs::remove_dir_all(&dest).map_err(io(&dest))?;
-    }
-    std::fs::rename(&tmp, &dest).map_err(io(&dest))?;
-    let lp = root.join("latest");
-    write_atomic(&lp, name.as_bytes()).map_err(io(&lp))?;
-    run.committed(&state.autodecode)?;
-    // Keep the newest two complete checkpoints (and no one's temporaries but running ones').
-    let mut all: Vec<String> = std::fs::read_dir(&root)
-        .map_err(io(&root))?
-        .filter_map(|e| e.ok()?.file_name().into_string().ok())
-        .filter(|n| n.starts_with("step_"))
-        .collect();
-    all.sort();
-    let keep = all.len().saturating_sub(2);
-    for old in &all[..keep] {
-        let p = root.join(old);
-        std::fs::remove_dir_all(&p).map_err(io(&p))?;
-    }
+    let (dest, previous) = crate::train::checkpoint::commit_checkpoint(&root, &tmp, &name)?;
+    // The code versions that the older kept checkpoint needs stay.
+    let oldest_kept = previous
+        .as_deref()
+        .and_then(|p| p.strip_prefix("step_")?.parse::<u64>().ok())
+        .map_or(run.iteration, |p| p.min(run.iteration));
+    run.committed(oldest_kept)?;
     Ok(dest)
 }

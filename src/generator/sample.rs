@@ -91,6 +91,9 @@ pub fn sample(g: &Generator, config: &SampleConfig, out: &Path) -> Result<Vec<Sa
             "samples, frames, an image size and samples per ray must be positive",
         ));
     }
+    if !(1..=1000).contains(&config.ddim_steps) {
+        return Err(input(out, format!("{} DDIM steps: 1 to 1000", config.ddim_steps)));
+    }
     let start = Instant::now();
     let tri = g.state.manifest.model.triplane;
     let (bound, background) = (g.state.bound, g.state.background);

@@ -332,6 +332,21 @@ pub fn timestep_embedding(t: &[f32], dim: usize, device: &Device) -> Tensor<2> {
 }
 
 impl Unet {
+    /// The same U-Net with its dropout layers removed, for sampling and reconstruction (SSDNeRF
+    /// runs them in eval mode; on the training device a dropout layer would draw masks).
+    pub fn without_dropout(mut self) -> Unet {
+        let off = |r: &mut ResBlock| r.dropout = None;
+        off(&mut self.mid_1);
+        off(&mut self.mid_2);
+        for level in self.down.iter_mut().chain(self.up.iter_mut()) {
+            for b in &mut level.blocks {
+                off(&mut b.res);
+            }
+        }
+        self.config.dropout = 0.0;
+        self
+    }
+
     /// The U-Net of `config` with its initial weights drawn from `seed`.
     pub fn new(config: UnetConfig, seed: u64, device: &Device) -> Unet {
         let c = &config;

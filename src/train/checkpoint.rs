@@ -123,14 +123,7 @@ pub fn load_checkpoint(path: &Path, device: &Device) -> Result<Checkpoint, Train
             format!("format {} is not {CHECKPOINT_FORMAT}", state.format),
         ));
     }
-    let mp = dir.join("model.bpk");
-    // burn opens the file itself: make sure it is a regular file first (a FIFO blocks forever).
-    crate::fsio::open_regular(&mp).map_err(io(&mp))?;
-    let record = ModuleRecord::load(&mp).map_err(|source| TrainError::Record {
-        path: mp.clone(),
-        what: "read the model record",
-        source,
-    })?;
+    let record = read_record(&dir.join("model.bpk"))?;
     let model = Ngp::new(state.model.clone(), 0, device).load_record(record);
     let op = dir.join("occupancy.bin");
     let bytes = crate::fsio::read_regular(&op, crate::fsio::MAX_MESH_BYTES).map_err(io(&op))?;
@@ -176,6 +169,44 @@ pub(crate) fn parse_checkpoint_state(text: &str) -> Result<CheckpointState, serd
     serde_json::from_value(v)
 }
 
+/// Reads a burn record, refusing anything but a regular file first (burn opens the file itself,
+/// and a FIFO would block forever).
+pub(crate) fn read_record(path: &Path) -> Result<ModuleRecord, TrainError> {
+    crate::fsio::open_regular(path).map_err(io(path))?;
+    ModuleRecord::load(path).map_err(|source| TrainError::Record {
+        path: path.to_path_buf(),
+        what: "read a model record",
+        source,
+    })
+}
+
+/// Makes the complete checkpoint folder `tmp` the run's checkpoint `name` under `root`: renamed
+/// into place, then named in `root/latest`; of the other checkpoints only the previous latest
+/// is kept. Returns the checkpoint's folder and the previous latest's name.
+pub(crate) fn commit_checkpoint(root: &Path, tmp: &Path, name: &str) -> Result<(PathBuf, Option<String>), TrainError> {
+    let dest = root.join(name);
+    let _ = std::fs::remove_dir_all(&dest);
+    std::fs::rename(tmp, &dest).map_err(io(&dest))?;
+    let lp = root.join("latest");
+    let previous = crate::fsio::read_text(&lp, 4096).ok().map(|p| p.trim().to_string());
+    write_atomic(&lp, name.as_bytes()).map_err(io(&lp))?;
+    // Keep the newest two.
+    if let Some(prev) = &previous {
+        if prev != name {
+            let mut all: Vec<String> = std::fs::read_dir(root)
+                .map_err(io(root))?
+                .filter_map(|e| e.ok()?.file_name().into_string().ok())
+                .filter(|n| n.starts_with("step_") && n != name && n != prev)
+                .collect();
+            all.sort();
+            for old in all {
+                let _ = std::fs::remove_dir_all(root.join(old));
+            }
+        }
+    }
+    Ok((dest, previous))
+}
+
 pub(crate) fn save_checkpoint(
     out: &Path,
     state: &CheckpointState,
@@ -211,27 +242,7 @@ pub(crate) fn save_checkpoint(
     let sp = tmp.join("state.json");
     let json = serde_json::to_vec_pretty(state).expect("state serialises");
     write_atomic(&sp, &json).map_err(io(&sp))?;
-    let dest = root.join(&name);
-    let _ = std::fs::remove_dir_all(&dest);
-    std::fs::rename(&tmp, &dest).map_err(io(&dest))?;
-    let lp = root.join("latest");
-    let previous = crate::fsio::read_text(&lp, 4096).ok();
-    write_atomic(&lp, name.as_bytes()).map_err(io(&lp))?;
-    // Keep the newest two.
-    if let Some(prev) = previous {
-        let prev = prev.trim().to_string();
-        if prev != name {
-            let mut all: Vec<String> = std::fs::read_dir(&root)
-                .map_err(io(&root))?
-                .filter_map(|e| e.ok()?.file_name().into_string().ok())
-                .filter(|n| n.starts_with("step_") && *n != name && *n != prev)
-                .collect();
-            all.sort();
-            for old in all {
-                let _ = std::fs::remove_dir_all(root.join(old));
-            }
-        }
-    }
+    let (dest, _) = commit_checkpoint(&root, &tmp, &name)?;
     Ok(dest)
 }
 

@@ -280,32 +280,38 @@ impl Default for TrainConfig {
     }
 }
 
+/// The fields in which JSON value `asked` differs from `ours`, as "field: ours, asked theirs"
+/// with nested fields dotted (`occupancy.resolution`); empty when they are equal.
+pub fn json_differences(ours: &serde_json::Value, asked: &serde_json::Value) -> Vec<String> {
+    fn walk(path: &str, a: &serde_json::Value, b: &serde_json::Value, out: &mut Vec<String>) {
+        match (a, b) {
+            (serde_json::Value::Object(x), serde_json::Value::Object(y)) => {
+                let keys: std::collections::BTreeSet<&String> = x.keys().chain(y.keys()).collect();
+                let null = serde_json::Value::Null;
+                for k in keys {
+                    let sub = if path.is_empty() {
+                        k.clone()
+                    } else {
+                        format!("{path}.{k}")
+                    };
+                    walk(&sub, x.get(k).unwrap_or(&null), y.get(k).unwrap_or(&null), out);
+                }
+            }
+            _ if a != b => out.push(format!("{path}: {a}, asked {b}")),
+            _ => {}
+        }
+    }
+    let mut out = Vec::new();
+    walk("", ours, asked, &mut out);
+    out
+}
+
 impl TrainConfig {
     /// The options in which `asked` differs from `self`, as "field: ours, asked theirs" with
     /// nested fields dotted (`occupancy.resolution`); empty when the two are the same run's.
     pub fn differences(&self, asked: &TrainConfig) -> Vec<String> {
-        fn walk(path: &str, a: &serde_json::Value, b: &serde_json::Value, out: &mut Vec<String>) {
-            match (a, b) {
-                (serde_json::Value::Object(x), serde_json::Value::Object(y)) => {
-                    let keys: std::collections::BTreeSet<&String> = x.keys().chain(y.keys()).collect();
-                    let null = serde_json::Value::Null;
-                    for k in keys {
-                        let sub = if path.is_empty() {
-                            k.clone()
-                        } else {
-                            format!("{path}.{k}")
-                        };
-                        walk(&sub, x.get(k).unwrap_or(&null), y.get(k).unwrap_or(&null), out);
-                    }
-                }
-                _ if a != b => out.push(format!("{path}: {a}, asked {b}")),
-                _ => {}
-            }
-        }
         let value = |c: &TrainConfig| serde_json::to_value(c).expect("a training configuration serialises");
-        let mut out = Vec::new();
-        walk("", &value(self), &value(asked), &mut out);
-        out
+        json_differences(&value(self), &value(asked))
     }
 
     /// The surface points a step draws when the training views hit the mesh with `train_hits`

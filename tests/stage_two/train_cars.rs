@@ -34,7 +34,7 @@ fn manifest(dir: &Path, codes: &str, prior_weight: f32) -> PathBuf {
         },
         "training": {
             "scenes_per_iteration": 2, "rays_per_scene": 64, "code_lr": 1e-2, "decoder_lr": 1e-3,
-            "unet_lr": 1e-4, "code_l2": 3e-3, "prior_weight": prior_weight, "inner_passes": [[0, 1], [6, 0]],
+            "unet_lr": 1e-4, "code_l2": 3e-3, "prior_weight": prior_weight, "inner_passes": [[0, 1], [30, 0]],
             "seconds": 1e9, "checkpoint_every": 3, "eval_every": 1000, "eval_scenes": 1, "eval_views": 1,
             "seed": 5, "codes": codes
         },
@@ -127,6 +127,11 @@ fn killed_and_resumed(dir: &Path, manifest: &Path, supervision: &str, iterations
     child.wait().unwrap();
     let o = train_cars(manifest, &killed, supervision, &["--iterations", &n, "--resume"]);
     assert!(o.status.success(), "{}", stderr(&o));
+    // It went on from the killed run's checkpoint, not from the start.
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(killed.join(supervision).join("report.json")).unwrap()).unwrap();
+    let from = report["resumed_from"].as_u64().expect("a resumed run");
+    assert!((6..iterations).contains(&from), "resumed from {from}");
     let (a, b) = (
         final_state(&straight.join(supervision)),
         final_state(&killed.join(supervision)),
@@ -156,11 +161,22 @@ fn a_killed_generator_run_resumes_bit_exact() {
     killed_and_resumed(tmp.path(), &m, "mesh", 60);
     let m = manifest(tmp.path(), "disk", 1.0);
     killed_and_resumed(tmp.path(), &m, "image", 60);
-    // The disk cache keeps, per scene, the latest checkpoint's version and nothing older.
     let codes = tmp.path().join("killed-image/image/codes");
+    // The disk cache keeps, per scene, what its two kept checkpoints need: the newest version
+    // at or before the older one, and the later ones.
+    let kept: Vec<u64> = std::fs::read_dir(tmp.path().join("killed-image/image/checkpoints"))
+        .unwrap()
+        .filter_map(|e| e.unwrap().file_name().to_str()?.strip_prefix("step_")?.parse().ok())
+        .collect();
+    assert_eq!(kept.len(), 2, "{kept:?}");
+    let older = *kept.iter().min().unwrap();
     for scene in std::fs::read_dir(&codes).unwrap() {
-        let files: Vec<_> = std::fs::read_dir(scene.unwrap().path()).unwrap().collect();
-        assert_eq!(files.len(), 1, "one version per scene after the final checkpoint");
+        let versions: Vec<u64> = std::fs::read_dir(scene.unwrap().path())
+            .unwrap()
+            .filter_map(|e| e.unwrap().file_name().to_str()?.strip_suffix(".code")?.parse().ok())
+            .collect();
+        let before = versions.iter().filter(|&&v| v <= older).count();
+        assert_eq!(before, 1, "versions {versions:?}, older checkpoint {older}");
     }
     // Resuming with another manifest is refused, and names what differs.
     let other = manifest(tmp.path(), "memory", 2.0);
@@ -214,7 +230,7 @@ fn reconstruct_from_one_view_of_an_srn_folder_and_score_the_others() {
     let dir = tmp.path();
     baked(dir, &["cube", "sphere", "torus"]);
     let m = manifest(dir, "memory", 1.0);
-    let o = train_cars(&m, &dir.join("gen"), "mesh", &["--iterations", "20"]);
+    let o = train_cars(&m, &dir.join("gen"), "mesh", &["--iterations", "150"]);
     assert!(o.status.success(), "{}", stderr(&o));
     // The validation cube, baked in the SRN layout; a folder with only view 2's files.
     bake_ok(&dir.join("val.json"), None, &[]);
@@ -233,7 +249,8 @@ fn reconstruct_from_one_view_of_an_srn_folder_and_score_the_others() {
         let mse = r["mse"].as_array().unwrap();
         assert!(mse.iter().all(|v| v.as_f64().unwrap().is_finite()), "{method}: {r}");
         if method == "nearest" {
-            assert!(r["nearest"].as_str().is_some(), "{r}");
+            // The validation cube is the training cube's mesh on other cameras.
+            assert_eq!(r["nearest"], "cube", "{r}");
         }
         if method == "fit" {
             // Fine-tuning from SSDNeRF's start lowers the rendering loss.
@@ -279,10 +296,6 @@ fn reconstruct_from_one_view_of_an_srn_folder_and_score_the_others() {
     for r in records {
         let iou = r["nearest_iou"].as_f64().unwrap();
         assert!((0.0..=1.0).contains(&iou), "{r}");
-        assert!(
-            ["cube", "sphere", "torus"].contains(&r["nearest"].as_str().unwrap()),
-            "{r}"
-        );
     }
     assert!(samples.join("sample_01/frame_01.png").is_file() && samples.join("turntables.png").is_file());
     // A view the folder does not have, and a broken intrinsics file, are named.
