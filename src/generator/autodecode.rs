@@ -95,6 +95,14 @@ impl PriorConfig {
     }
 }
 
+/// An iteration's prior part, computed and not yet applied ([`AutoDecoder::prior_step`]).
+struct PriorUpdate {
+    code_grad: Vec<f32>,
+    loss: f32,
+    unet_grads: GradientsParams,
+    norm: DiffusionLoss,
+}
+
 /// The prior's state: the U-Net, its optimiser, its moving average and the loss's normaliser.
 struct Prior {
     unet: Option<Unet>,
@@ -530,7 +538,9 @@ impl AutoDecoder {
         (raw, planes)
     }
 
-    /// One iteration; returns its mean rendering loss plus the weighted diffusion loss.
+    /// One iteration; returns its mean rendering loss plus the weighted diffusion loss. An
+    /// iteration whose losses fail (a loss not finite, a shard that cannot be read) changes
+    /// nothing: its updates land together after its last pass.
     ///
     /// As SSDNeRF's `train_step`: with a prior, the diffusion loss of the iteration's codes
     /// first steps the U-Net and gives the codes their prior gradient, which is then held; the
@@ -541,7 +551,9 @@ impl AutoDecoder {
         let scenes = self.scenes_of(it);
         let len = self.config.triplane.scene_len();
         let mut codes: Vec<Code> = scenes.iter().map(|&s| self.codes.get(s)).collect::<Result<_, _>>()?;
-        let (prior_grad, prior_loss) = self.prior_step(it, &codes)?;
+        let mut prior = self.prior_step(it, &codes)?;
+        let prior_loss = prior.as_ref().map_or(0.0, |p| p.loss);
+        let prior_grad = prior.as_ref().map(|p| p.code_grad.clone());
         let add_prior = |g: &mut [f32]| {
             if let Some(p) = &prior_grad {
                 for (a, b) in g.iter_mut().zip(p) {
@@ -584,6 +596,11 @@ impl AutoDecoder {
                 code.adam(&g_raw[j * len..(j + 1) * len], code_lr);
             }
             if pass == 0 {
+                // Every pass went through: the iteration's updates land together. The U-Net
+                // takes no part in the passes, so stepping it here is stepping it first.
+                if let Some(u) = prior.take() {
+                    self.apply_prior(it, u);
+                }
                 let grads = GradientsParams::from_grads(grads, &decoder);
                 self.decoder = Some(self.optim.step(self.config.decoder_lr, decoder, grads));
                 for (code, &si) in codes.into_iter().zip(&scenes) {
@@ -597,19 +614,19 @@ impl AutoDecoder {
     }
 
     /// The prior's part of iteration `it`: the weighted diffusion loss of `codes` at seeded
-    /// timesteps and noise steps the U-Net (and its average); returns the loss's gradient on
-    /// the codes' raw values and the loss (none and 0 without a prior).
-    fn prior_step(&mut self, it: u64, codes: &[Code]) -> Result<(Option<Vec<f32>>, f32), TrainError> {
+    /// timesteps and noise, its gradient on the codes' raw values and on the U-Net, and the
+    /// normaliser it was divided by; none without a prior. Nothing changes until
+    /// [`PriorUpdate`] is applied, so that an iteration that fails leaves the run as it was.
+    fn prior_step(&mut self, it: u64, codes: &[Code]) -> Result<Option<PriorUpdate>, TrainError> {
         let Some(pc) = self.config.prior.clone() else {
-            return Ok((None, 0.0));
+            return Ok(None);
         };
         let (raw, planes) = self.code_tensor(codes);
         let tri = self.config.triplane;
         let seed = self.config.seed;
-        let batch = self.config.scenes_per_iteration;
         let device = self.device.clone();
-        let prior = self.prior.as_mut().expect("a prior with a prior configuration");
-        let unet = prior.unet.take().expect("the U-Net is back after every step");
+        let prior = self.prior.as_ref().expect("a prior with a prior configuration");
+        let unet = prior.unet.as_ref().expect("the U-Net is back after every step");
         let shape = [codes.len(), tri.n_features(), tri.resolution, tri.resolution];
         let x0 = planes.reshape(shape);
         let noise = Stream::new(seed, 0x6e6f_6973_65, it, 0);
@@ -626,8 +643,8 @@ impl AutoDecoder {
             &device,
         );
         let x0_sq = x0.clone().detach().powi_scalar(2).mean().into_scalar::<f32>() as f64;
-        let norm_before = prior.loss.norm;
-        prior.loss.update_norm(x0_sq);
+        let mut norm = prior.loss.clone();
+        norm.update_norm(x0_sq);
         let xt = q_sample(&prior.schedule, x0.clone(), eps.clone(), &t);
         let v = v_target(&prior.schedule, x0, eps, &t);
         // Dropout draws from the device's generator: seeded from (seed, iteration), so that the
@@ -635,11 +652,9 @@ impl AutoDecoder {
         if pc.unet.dropout > 0.0 {
             device.seed(mix64(seed ^ mix64(it ^ 0x6472_6f70)));
         }
-        let loss = prior.loss.loss(&prior.schedule, unet.forward(xt, &t), v, &t) * pc.weight;
+        let loss = norm.loss(&prior.schedule, unet.forward(xt, &t), v, &t) * pc.weight;
         let value = loss.clone().into_scalar::<f32>();
         if !value.is_finite() {
-            prior.loss.norm = norm_before;
-            prior.unet = Some(unet);
             return Err(TrainError::Diverged {
                 step: it,
                 loss: value,
@@ -655,11 +670,25 @@ impl AutoDecoder {
             .convert::<f32>()
             .try_into_vec()
             .expect("f32");
-        let g = GradientsParams::from_module(&mut grads, &unet);
-        let unet = prior.optim.step(pc.lr, unet, g);
+        let unet_grads = GradientsParams::from_module(&mut grads, unet);
+        Ok(Some(PriorUpdate {
+            code_grad: g_raw,
+            loss: value,
+            unet_grads,
+            norm,
+        }))
+    }
+
+    /// Steps the U-Net by `u`'s gradient, its average after it, and keeps the new normaliser.
+    fn apply_prior(&mut self, it: u64, u: PriorUpdate) {
+        let pc = self.config.prior.as_ref().expect("a prior update comes from a prior");
+        let batch = self.config.scenes_per_iteration;
+        let prior = self.prior.as_mut().expect("a prior");
+        let unet = prior.unet.take().expect("the U-Net is back after every step");
+        let unet = prior.optim.step(pc.lr, unet, u.unet_grads);
         prior.ema.update(&unet, ema_beta(it, batch));
         prior.unet = Some(unet);
-        Ok((Some(g_raw), value))
+        prior.loss = u.norm;
     }
 
     /// Writes the run's tensors into the checkpoint folder `dir` (the decoder, the U-Net and
