@@ -100,7 +100,7 @@ pub fn tensor2(v: Vec<f32>, shape: [usize; 2], device: &Device) -> Tensor<2> {
     Tensor::from_data(TensorData::new(v, shape), device)
 }
 
-/// A tensor's f32 values on the host.
-pub fn to_vec(t: Tensor<2>) -> Vec<f32> {
+/// A tensor's f32 values on the host, in row-major order.
+pub fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
     t.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32 data")
 }

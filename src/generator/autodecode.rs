@@ -2,8 +2,10 @@
 //! the shared decoder, fitted together to baked scenes, and optionally (`prior`) SSDNeRF's
 //! single stage on top: the diffusion loss of the iteration's codes steps the U-Net first, and
 //! its gradient on the codes is their prior gradient, held and added to the rendering loss's in
-//! each of the iteration's passes ([`AutoDecoder::step`]). The U-Net's moving average follows
-//! every step.
+//! each of the iteration's passes ([`AutoDecoder::step`]). The moving averages of the decoder
+//! and the U-Net follow every iteration (SSDNeRF's `decoder_ema` and `diffusion_ema`); the
+//! averages are what `reconstruct` and `sample` use, the live decoder what the codes of the
+//! training scenes are evaluated with during training (they were fitted against it).
 //!
 //! - A code is SSDNeRF's: raw values uniform in ±1e-4, the planes 2·tanh(raw). Each code has
 //!   its own Adam state on the host (the per-scene cache: one file per scene on disk
@@ -21,7 +23,7 @@
 
 use std::path::{Path, PathBuf};
 
-use burn::module::{Module, Param};
+use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::store::ModuleRecord;
 use burn::tensor::{Device, Tensor, TensorData};
@@ -35,7 +37,7 @@ use crate::dataset::{Scene, SceneRecord};
 use crate::eval::view::{evaluate, EvalResult};
 use crate::field::triplane::Triplane;
 use crate::field::triplane_field::{LookupImpl, TriplaneDecoder, TriplaneField};
-use crate::field::{DeviceChoice, TensorField};
+use crate::field::{to_vec, DeviceChoice, TensorField};
 use crate::geom::Aabb;
 use crate::render::OccupancyGrid;
 use crate::rng::{mix64, name_hash, Stream};
@@ -314,6 +316,8 @@ pub struct AutoDecoder {
     codes: CodeCache,
     /// `None` only inside [`AutoDecoder::step`], while the optimiser owns it.
     decoder: Option<TriplaneDecoder>,
+    /// The decoder's moving average.
+    decoder_ema: Ema<TriplaneDecoder>,
     optim: ModuleOptimizer,
     prior: Option<Prior>,
     pub iteration: u64,
@@ -398,8 +402,10 @@ impl AutoDecoder {
             }
             None => None,
         };
+        let decoder = TriplaneDecoder::new(config.triplane, config.seed, &device);
         Ok(AutoDecoder {
-            decoder: Some(TriplaneDecoder::new(config.triplane, config.seed, &device)),
+            decoder_ema: Ema::new(decoder.clone()),
+            decoder: Some(decoder),
             optim: adam(),
             prior,
             sources,
@@ -584,13 +590,7 @@ impl AutoDecoder {
                 });
             }
             let grads = loss.backward();
-            let mut g_raw: Vec<f32> = raw
-                .grad(&grads)
-                .expect("the codes are differentiated")
-                .into_data()
-                .convert::<f32>()
-                .try_into_vec()
-                .expect("f32");
+            let mut g_raw: Vec<f32> = to_vec(raw.grad(&grads).expect("the codes are differentiated"));
             add_prior(&mut g_raw);
             for (j, code) in codes.iter_mut().enumerate() {
                 code.adam(&g_raw[j * len..(j + 1) * len], code_lr);
@@ -602,7 +602,10 @@ impl AutoDecoder {
                     self.apply_prior(it, u);
                 }
                 let grads = GradientsParams::from_grads(grads, &decoder);
-                self.decoder = Some(self.optim.step(self.config.decoder_lr, decoder, grads));
+                let decoder = self.optim.step(self.config.decoder_lr, decoder, grads);
+                self.decoder_ema
+                    .update(&decoder, ema_beta(it, self.config.scenes_per_iteration));
+                self.decoder = Some(decoder);
                 for (code, &si) in codes.into_iter().zip(&scenes) {
                     self.codes.put(si, code, it + 1)?;
                 }
@@ -663,13 +666,7 @@ impl AutoDecoder {
             });
         }
         let mut grads = loss.backward();
-        let g_raw: Vec<f32> = raw
-            .grad(&grads)
-            .expect("the codes are differentiated")
-            .into_data()
-            .convert::<f32>()
-            .try_into_vec()
-            .expect("f32");
+        let g_raw: Vec<f32> = to_vec(raw.grad(&grads).expect("the codes are differentiated"));
         let unet_grads = GradientsParams::from_module(&mut grads, unet);
         Ok(Some(PriorUpdate {
             code_grad: g_raw,
@@ -691,8 +688,8 @@ impl AutoDecoder {
         prior.loss = u.norm;
     }
 
-    /// Writes the run's tensors into the checkpoint folder `dir` (the decoder, the U-Net and
-    /// its average, their optimisers, and the codes as [`CodeCache::checkpoint`] keeps them);
+    /// Writes the run's tensors into the checkpoint folder `dir` (the decoder, the U-Net, their
+    /// averages and optimisers, and the codes as [`CodeCache::checkpoint`] keeps them);
     /// returns what the checkpoint's state records besides.
     pub fn save(&self, dir: &Path) -> Result<AutoDecodeState, TrainError> {
         let record = |path: PathBuf, r: ModuleRecord| -> Result<(), TrainError> {
@@ -711,6 +708,10 @@ impl AutoDecoder {
         };
         let decoder = self.decoder.as_ref().expect("the decoder is back after every step");
         record(dir.join("decoder.bpk"), decoder.clone().into_record())?;
+        record(
+            dir.join("decoder_ema.bpk"),
+            self.decoder_ema.model.clone().into_record(),
+        )?;
         optim(dir.join("decoder_optim.bpk"), &self.optim)?;
         if let Some(p) = &self.prior {
             let unet = p.unet.as_ref().expect("the U-Net is back after every step");
@@ -753,7 +754,11 @@ impl AutoDecoder {
             })
         };
         // Everything is read before anything changes: a failed restore leaves the run as it was.
-        let decoder = (load("decoder.bpk")?, load_optim("decoder_optim.bpk")?);
+        let decoder = (
+            load("decoder.bpk")?,
+            load("decoder_ema.bpk")?,
+            load_optim("decoder_optim.bpk")?,
+        );
         let prior = match &self.prior {
             Some(_) => Some((
                 load("unet.bpk")?,
@@ -768,7 +773,8 @@ impl AutoDecoder {
         self.codes.restore(dir, state.iteration)?;
         let d = self.decoder.take().expect("the decoder is back after every step");
         self.decoder = Some(d.load_record(decoder.0));
-        self.optim = decoder.1;
+        self.decoder_ema.model = self.decoder_ema.model.clone().load_record(decoder.1);
+        self.optim = decoder.2;
         if let (Some(p), Some((unet, ema, optim, norm))) = (self.prior.as_mut(), prior) {
             let u = p.unet.take().expect("the U-Net is back after every step");
             p.unet = Some(u.load_record(unet));
@@ -841,25 +847,19 @@ impl AutoDecoder {
     /// The prior U-Net's parameters and its moving average's (for checks); none without a prior.
     pub fn unet_params(&self) -> Option<(Vec<f32>, Vec<f32>)> {
         let p = self.prior.as_ref()?;
-        let w = |u: &Unet| -> Vec<f32> {
-            u.conv_out
-                .weight
-                .val()
-                .into_data()
-                .convert::<f32>()
-                .try_into_vec()
-                .expect("f32")
-        };
+        let w = |u: &Unet| -> Vec<f32> { to_vec(u.conv_out.weight.val()) };
         Some((
             w(p.unet.as_ref().expect("the U-Net is back after every step")),
             w(&p.ema.model),
         ))
     }
 
-    /// The decoder's parameters (for checks).
-    pub fn decoder_params(&self) -> Vec<f32> {
-        let d = self.decoder.as_ref().expect("the decoder is back after every step");
-        let p: &Param<Tensor<1>> = &d.params;
-        p.val().into_data().convert::<f32>().try_into_vec().expect("f32")
+    /// The decoder's parameters and its moving average's (for checks).
+    pub fn decoder_params(&self) -> (Vec<f32>, Vec<f32>) {
+        let w = |d: &TriplaneDecoder| to_vec(d.params.val());
+        (
+            w(self.decoder.as_ref().expect("the decoder is back after every step")),
+            w(&self.decoder_ema.model),
+        )
     }
 }

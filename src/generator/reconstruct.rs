@@ -19,7 +19,6 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use burn::module::Module;
-use burn::store::ModuleRecord;
 use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
@@ -33,13 +32,17 @@ use crate::dataset::files::write_atomic;
 use crate::dataset::srn::{SrnError, SrnFolder};
 use crate::eval::metrics::{psnr, ssim, Image, SsimSettings};
 use crate::field::triplane_field::{LookupImpl, TriplaneDecoder, TriplaneField};
-use crate::field::{sh4, DeviceChoice, TensorField};
+use crate::field::{sh4, to_vec, DeviceChoice, TensorField};
 use crate::geom::{Aabb, Pose, Ray, Vec3};
 use crate::render::{render_view_composites, OccupancyGrid, UniformSampling};
 use crate::rng::{name_hash, Stream};
+use crate::train::checkpoint::read_record as load_record;
 use crate::train::fit::{input, io, TrainError};
 
 pub const RECONSTRUCTION_FORMAT: &str = "mesh2nerf-reconstruction/1";
+
+/// The decoder a generator checkpoint is used with: its moving average.
+const DECODER: &str = "decoder_ema.bpk";
 
 /// How a code is found.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -130,8 +133,9 @@ pub fn conditioning_views(k: usize) -> Vec<usize> {
     }
 }
 
-/// A trained generator loaded for reconstruction: its decoder, the U-Net's moving average (on
-/// a device that differentiates, for guidance), the training codes, its frame.
+/// A trained generator loaded for reconstruction: the moving averages of its decoder and U-Net
+/// (SSDNeRF's test-time models; on a device that differentiates, for guidance; the U-Net
+/// without dropout), the training codes (read only), its frame.
 pub struct Generator {
     pub checkpoint: PathBuf,
     pub state: GeneratorState,
@@ -139,15 +143,6 @@ pub struct Generator {
     pub unet: Option<Unet>,
     pub codes: CodeCache,
     pub device: Device,
-}
-
-fn load_record(path: &Path) -> Result<ModuleRecord, TrainError> {
-    crate::fsio::open_regular(path).map_err(io(path))?;
-    ModuleRecord::load(path).map_err(|source| TrainError::Record {
-        path: path.to_path_buf(),
-        what: "read a model record",
-        source,
-    })
 }
 
 impl Generator {
@@ -162,24 +157,27 @@ impl Generator {
         let state = read_generator_state(&ck)?;
         let device = DeviceChoice::Cpu.training();
         let tri = state.manifest.model.triplane;
-        let decoder = TriplaneDecoder::new(tri, 0, &device).load_record(load_record(&ck.join("decoder.bpk"))?);
+        let decoder = TriplaneDecoder::new(tri, 0, &device).load_record(load_record(&ck.join(DECODER))?);
         let unet = if state.manifest.training.prior_weight > 0.0 {
             let u = Unet::new(state.manifest.model.unet.clone(), 0, &device);
-            Some(u.load_record(load_record(&ck.join("unet_ema.bpk"))?))
+            Some(u.load_record(load_record(&ck.join("unet_ema.bpk"))?).without_dropout())
         } else {
             None
         };
         let keys: Vec<u64> = state.scenes.iter().map(|s| name_hash(s)).collect();
-        // Codes on disk live beside the checkpoints: RUN/codes for RUN/checkpoints/step_N.
+        // Codes on disk live beside the checkpoints: RUN/codes for RUN/checkpoints/step_N. They
+        // are read as the checkpoint left them and never touched: the run may be going on, or
+        // be resumed later, and needs every version it keeps.
         let run_dir = ck.parent().and_then(Path::parent).unwrap_or(Path::new("."));
-        let mut codes = CodeCache::new(
+        let codes = CodeCache::at(
             state.autodecode.codes,
             &run_dir.join("codes"),
             &keys,
             tri.scene_len(),
             state.manifest.training.seed,
+            &ck,
+            state.autodecode.iteration,
         )?;
-        codes.restore(&ck, state.autodecode.iteration)?;
         Ok(Generator {
             checkpoint: ck,
             state,
@@ -281,7 +279,7 @@ fn srn_error(e: SrnError) -> TrainError {
 }
 
 /// What a reconstruction folder records (`reconstruction.json`); its code is `code.code` and
-/// the generator's decoder `decoder.bpk` beside it.
+/// the generator's decoder (its moving average) `decoder.bpk` beside it.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ReconstructionState {
@@ -318,8 +316,13 @@ pub fn reconstruct(
     let tri = g.state.manifest.model.triplane;
     let (bound, background) = (g.state.bound, g.state.background);
     let device = &g.device;
-    let pixels = cond.k.n_pixels() as f64;
-    let render_weight = 60.0 * (1.0 - (-0.1 * pixels / 16384.0).exp());
+    // SSDNeRF's rendering-loss weight 20·3·(1 − exp(−0.1·N/16384)): N is every conditioning
+    // pixel in the fine-tuning (`inverse_code`), and the rays of a guidance step, all those
+    // pixels up to 16,384 (`grad_guide_fn`), in both whatever number of rays is drawn here.
+    let pixels = (cond.k.n_pixels() * views.len()) as f64;
+    let weight = |n: f64| 60.0 * (1.0 - (-0.1 * n / 16384.0).exp());
+    let render_weight = weight(pixels);
+    let guide_weight = weight(pixels.min(16384.0));
     let shape = [1, tri.n_features(), tri.resolution, tri.resolution];
     let len = tri.scene_len();
     let mut nearest = None;
@@ -370,17 +373,13 @@ pub fn reconstruct(
                 device,
             );
             let ts = ddim_timesteps(schedule.steps(), config.ddim_steps);
-            let gain = 3.2 * 16384.0 * render_weight;
+            let gain = 3.2 * 16384.0 * guide_weight;
             for (j, &t) in ts.iter().enumerate() {
                 let rays = cond.rays(config.rays, config.samples, bound, background, config.seed, j as u64);
                 let x0 = guided_x0(unet, &g.decoder, &schedule, xt.clone(), t, &rays, gain, 0.5, 2.0);
                 xt = ddim_step(&schedule, xt, x0, t, ts.get(j + 1).copied()).detach();
             }
-            xt.clamp(-2.0, 2.0)
-                .into_data()
-                .convert::<f32>()
-                .try_into_vec()
-                .expect("f32")
+            to_vec(xt.clamp(-2.0, 2.0))
         }
     };
     // The raw code whose planes these are (2·tanh(raw) = planes, inside the open range).
@@ -424,15 +423,7 @@ pub fn reconstruct(
             let v = v_target(&schedule, x0, eps, &t);
             let loss = diffusion.loss(&schedule, unet.forward(xt, &t), v, &t);
             let grads = loss.backward();
-            Some(
-                raw_t
-                    .grad(&grads)
-                    .expect("the code is differentiated")
-                    .into_data()
-                    .convert::<f32>()
-                    .try_into_vec()
-                    .expect("f32"),
-            )
+            Some(to_vec(raw_t.grad(&grads).expect("the code is differentiated")))
         } else {
             None
         };
@@ -450,13 +441,7 @@ pub fn reconstruct(
             let l = render_loss(&g.decoder, planes.clone(), &rays, device);
             let loss = l * render_weight as f32 + planes.powi_scalar(2).mean() * code_l2;
             let grads = loss.backward();
-            let mut grad: Vec<f32> = raw_t
-                .grad(&grads)
-                .expect("the code is differentiated")
-                .into_data()
-                .convert::<f32>()
-                .try_into_vec()
-                .expect("f32");
+            let mut grad: Vec<f32> = to_vec(raw_t.grad(&grads).expect("the code is differentiated"));
             if let Some(p) = &prior {
                 for (a, b) in grad.iter_mut().zip(p) {
                     *a += b;
@@ -475,11 +460,26 @@ pub fn reconstruct(
             checkpoint: None,
         });
     }
-    std::fs::create_dir_all(out).map_err(io(out))?;
-    let cp = out.join("code.code");
+    // The folder is written beside its place and renamed into it: a reconstruction is there
+    // whole or not at all (a killed one leaves a dot-temporary, which the next one replaces).
+    let name = out
+        .file_name()
+        .ok_or_else(|| input(out, "the output must name a folder"))?
+        .to_string_lossy()
+        .into_owned();
+    let parent = match out.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    std::fs::create_dir_all(&parent).map_err(io(&parent))?;
+    let tmp = parent.join(format!(".{name}.tmp-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir(&tmp).map_err(io(&tmp))?;
+    let cp = tmp.join("code.code");
     write_atomic(&cp, &Code::from_raw(code.raw.clone()).encode()).map_err(io(&cp))?;
-    let dp = out.join("decoder.bpk");
-    let bytes = crate::fsio::read_regular(&g.checkpoint.join("decoder.bpk"), 1 << 30).map_err(io(&dp))?;
+    let src = g.checkpoint.join(DECODER);
+    let bytes = crate::fsio::read_regular(&src, 1 << 30).map_err(io(&src))?;
+    let dp = tmp.join("decoder.bpk");
     write_atomic(&dp, &bytes).map_err(io(&dp))?;
     let state = ReconstructionState {
         format: RECONSTRUCTION_FORMAT.into(),
@@ -494,9 +494,29 @@ pub fn reconstruct(
         mse,
         seconds: start.elapsed().as_secs_f64(),
     };
-    let sp = out.join("reconstruction.json");
+    let sp = tmp.join("reconstruction.json");
     write_atomic(&sp, &serde_json::to_vec_pretty(&state).expect("serialises")).map_err(io(&sp))?;
+    replace_dir(&tmp, out)?;
     Ok(state)
+}
+
+/// Puts the complete folder `tmp` at `out`, replacing what was there (moved aside first, then
+/// removed, so that `out` is always either the old folder or the new one).
+fn replace_dir(tmp: &Path, out: &Path) -> Result<(), TrainError> {
+    if out.exists() {
+        if !out.join("reconstruction.json").is_file() {
+            let _ = std::fs::remove_dir_all(tmp);
+            return Err(input(out, "exists and is not a reconstruction folder: not replaced"));
+        }
+        let old = tmp.with_extension("old");
+        let _ = std::fs::remove_dir_all(&old);
+        std::fs::rename(out, &old).map_err(io(out))?;
+        std::fs::rename(tmp, out).map_err(io(out))?;
+        let _ = std::fs::remove_dir_all(&old);
+    } else {
+        std::fs::rename(tmp, out).map_err(io(out))?;
+    }
+    Ok(())
 }
 
 fn t2(v: Vec<f32>, shape: [usize; 2], device: &Device) -> Tensor<2> {

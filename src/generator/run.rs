@@ -1,8 +1,8 @@
 //! `train-cars`: one supervision's generator trained as its manifest says, into a run folder
 //! that survives being killed.
 //!
-//! - `checkpoints/step_N/` holds the decoder, the U-Net and its average, both optimisers (burn
-//!   records), the codes when they live in memory, and `state.json` (the run's own manifest,
+//! - `checkpoints/step_N/` holds the decoder and the U-Net, their moving averages and their
+//!   optimisers (burn records; format 2 added the decoder's average), the codes when they live in memory, and `state.json` (the run's own manifest,
 //!   its scenes, iterations, training seconds, history). It is written into a temporary folder,
 //!   renamed, and only then named in `checkpoints/latest`; the newest two are kept.
 //! - Codes on disk live in `codes/` (see [`super::codes`]).
@@ -24,7 +24,7 @@ use crate::eval::view::EvalResult;
 use crate::train::config::Supervision;
 use crate::train::fit::{input, io, ExistingRun, TrainError};
 
-pub const GENERATOR_CHECKPOINT_FORMAT: &str = "mesh2nerf-generator-checkpoint/1";
+pub const GENERATOR_CHECKPOINT_FORMAT: &str = "mesh2nerf-generator-checkpoint/2";
 
 /// One point of a run's curve.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -16,7 +16,7 @@ use super::reconstruct::Generator;
 use crate::camera::Intrinsics;
 use crate::dataset::files::{png16, write_atomic};
 use crate::field::triplane_field::{LookupImpl, TriplaneField};
-use crate::field::{DeviceChoice, TensorField};
+use crate::field::{to_vec, DeviceChoice, TensorField};
 use crate::geom::Pose;
 use crate::render::{render_view_composites, OccupancyGrid, UniformSampling};
 use crate::rng::Stream;
@@ -155,12 +155,7 @@ pub fn sample(g: &Generator, config: &SampleConfig, out: &Path) -> Result<Vec<Sa
             let x0 = x0_from_v(&schedule, xt.clone(), unet.forward(xt.clone(), &[t]), &[t]).clamp(-2.0, 2.0);
             xt = ddim_step(&schedule, xt, x0, t, ts.get(j + 1).copied()).detach();
         }
-        let planes: Vec<f32> = xt
-            .clamp(-2.0, 2.0)
-            .into_data()
-            .convert::<f32>()
-            .try_into_vec()
-            .expect("f32");
+        let planes: Vec<f32> = to_vec(xt.clamp(-2.0, 2.0));
         let dir = out.join(format!("sample_{s:02}"));
         std::fs::create_dir_all(&dir).map_err(io(&dir))?;
         let sil = silhouette(&planes);

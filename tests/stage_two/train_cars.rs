@@ -4,7 +4,8 @@
 //! supervision; codes on disk, with image supervision); a resumed run refuses another
 //! manifest; a folder holding a run is refused without --resume or --force. `reconstruct`
 //! works by every method from an SRN folder that holds only the conditioning view, and `eval
-//! --srn` scores it on the other views; `sample` draws turntables of new ones.
+//! --srn` scores it on the other views; `sample` draws turntables of new ones; neither touches
+//! the run's codes on disk, and a reconstruction replaces an earlier one whole.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -60,9 +61,11 @@ fn train_cars(manifest: &Path, out: &Path, supervision: &str, extra: &[&str]) ->
     run(&args)
 }
 
-/// The run's decoder, U-Net and average (its last layer), and every code, from its latest
-/// checkpoint.
-fn final_state(run_dir: &Path) -> (u64, Vec<f32>, Option<(Vec<f32>, Vec<f32>)>, Vec<Vec<f32>>) {
+/// The run's decoder and its average, U-Net and average (its last layer), and every code, from
+/// its latest checkpoint.
+type Pair = (Vec<f32>, Vec<f32>);
+
+fn final_state(run_dir: &Path) -> (u64, Pair, Option<Pair>, Vec<Vec<f32>>) {
     let ck = latest_generator_checkpoint(run_dir).expect("a checkpoint");
     let state = read_generator_state(&ck).unwrap();
     let config = state.manifest.autodecode(state.supervision);
@@ -139,7 +142,9 @@ fn killed_and_resumed(dir: &Path, manifest: &Path, supervision: &str, iterations
     assert_eq!(a.0, iterations);
     assert_eq!(a.0, b.0, "iterations");
     let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-    assert_eq!(bits(&a.1), bits(&b.1), "the decoder");
+    assert_eq!(bits(&a.1 .0), bits(&b.1 .0), "the decoder");
+    assert_eq!(bits(&a.1 .1), bits(&b.1 .1), "the decoder's moving average");
+    assert_ne!(bits(&a.1 .0), bits(&a.1 .1), "the average lags the decoder");
     match (&a.2, &b.2) {
         (Some(x), Some(y)) => {
             assert_eq!(bits(&x.0), bits(&y.0), "the U-Net");
@@ -199,6 +204,23 @@ fn a_killed_generator_run_resumes_bit_exact() {
     assert_eq!(report["iterations"], 2);
 }
 
+/// Every file under `root`, as paths relative to it.
+fn walkdir(root: &Path) -> Vec<String> {
+    let mut out = Vec::new();
+    let mut stack = vec![root.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.push(p.strip_prefix(root).unwrap().display().to_string());
+            }
+        }
+    }
+    out
+}
+
 /// Runs `reconstruct` with small settings.
 fn reconstruct(generator: &Path, srn: &Path, out: &Path, method: &str) -> std::process::Output {
     run(&[
@@ -229,9 +251,16 @@ fn reconstruct_from_one_view_of_an_srn_folder_and_score_the_others() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path();
     baked(dir, &["cube", "sphere", "torus"]);
-    let m = manifest(dir, "memory", 1.0);
+    // Codes on disk: reconstruct and sample must read them without touching any version.
+    let m = manifest(dir, "disk", 1.0);
     let o = train_cars(&m, &dir.join("gen"), "mesh", &["--iterations", "150"]);
     assert!(o.status.success(), "{}", stderr(&o));
+    let listing = || -> Vec<String> {
+        let mut v: Vec<String> = walkdir(&dir.join("gen/mesh/codes"));
+        v.sort();
+        v
+    };
+    let before = listing();
     // The validation cube, baked in the SRN layout; a folder with only view 2's files.
     bake_ok(&dir.join("val.json"), None, &[]);
     let full = dir.join("out/val-cube");
@@ -241,6 +270,18 @@ fn reconstruct_from_one_view_of_an_srn_folder_and_score_the_others() {
         std::fs::copy(full.join(f), only.join(f)).unwrap();
     }
     let generator = dir.join("gen/mesh");
+    // From the older of the two kept checkpoints, whose codes are not the newest versions (a
+    // read that rolled the cache back to it would delete what the run needs to go on).
+    let mut kept: Vec<PathBuf> = std::fs::read_dir(generator.join("checkpoints"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.file_name().unwrap().to_str().unwrap().starts_with("step_"))
+        .collect();
+    kept.sort();
+    assert_eq!(kept.len(), 2, "{kept:?}");
+    let o = reconstruct(&kept[0], &only, &dir.join("recon-older"), "mean");
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(listing(), before, "reconstruct changed the run's codes");
     for method in ["guided", "fit", "mean", "nearest"] {
         let out = dir.join(format!("recon-{method}"));
         let o = reconstruct(&generator, &only, &out, method);
@@ -298,6 +339,23 @@ fn reconstruct_from_one_view_of_an_srn_folder_and_score_the_others() {
         assert!((0.0..=1.0).contains(&iou), "{r}");
     }
     assert!(samples.join("sample_01/frame_01.png").is_file() && samples.join("turntables.png").is_file());
+    assert_eq!(listing(), before, "reconstruct or sample changed the run's codes");
+    // A reconstruction replaces an earlier one whole, and leaves no temporary behind; a folder
+    // that is not a reconstruction is not replaced.
+    let o = reconstruct(&generator, &only, &dir.join("recon-fit"), "fit");
+    assert!(o.status.success(), "{}", stderr(&o));
+    let stray: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with('.'))
+        .collect();
+    assert!(stray.is_empty(), "{stray:?}");
+    std::fs::create_dir_all(dir.join("notes")).unwrap();
+    std::fs::write(dir.join("notes/todo.txt"), "mine").unwrap();
+    let o = reconstruct(&generator, &only, &dir.join("notes"), "fit");
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("not a reconstruction folder"), "{}", stderr(&o));
+    assert_eq!(std::fs::read_to_string(dir.join("notes/todo.txt")).unwrap(), "mine");
     // A view the folder does not have, and a broken intrinsics file, are named.
     let o = run(&[
         "reconstruct",
