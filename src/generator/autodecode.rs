@@ -393,7 +393,7 @@ impl AutoDecoder {
                 })?;
                 let unet = Unet::new(p.unet.clone(), config.seed, &device);
                 Some(Prior {
-                    ema: Ema::new(unet.clone()),
+                    ema: Ema::new(unet.valid()),
                     unet: Some(unet),
                     optim: adam(),
                     loss: DiffusionLoss::default(),
@@ -404,7 +404,7 @@ impl AutoDecoder {
         };
         let decoder = TriplaneDecoder::new(config.triplane, config.seed, &device);
         Ok(AutoDecoder {
-            decoder_ema: Ema::new(decoder.clone()),
+            decoder_ema: Ema::new(decoder.valid()),
             decoder: Some(decoder),
             optim: adam(),
             prior,

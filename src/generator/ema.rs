@@ -3,9 +3,10 @@
 //! `ExponentialMovingAverageHook` in its ramp-up form: half-life h = min(4000, 0.05·B·(i + 1))
 //! images at iteration i with B scenes a batch, β = 0.5^(B/h).
 //!
-//! The average lives in its own copy of the module, on any device; parameters are matched by
-//! their ids and pass through the host, so the training model may sit on an autodiff device and
-//! the average on the plain one.
+//! The average lives in its own copy of the module; parameters are matched by their ids and
+//! pass through the host, so the training model sits on an autodiff device and the average on
+//! the plain one (start it from `model.valid()`). An average on the autodiff device would chain
+//! every update into a graph that no backward pass ever frees.
 
 use std::collections::HashMap;
 
@@ -24,6 +25,15 @@ struct Collect(HashMap<ParamId, TensorData>);
 impl ModuleVisitor for Collect {
     fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
         self.0.insert(param.id, param.val().into_data());
+    }
+}
+
+/// Whether any parameter is on an autodiff device.
+struct OnAutodiff(bool);
+
+impl ModuleVisitor for OnAutodiff {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        self.0 |= param.val().device().is_autodiff();
     }
 }
 
@@ -60,7 +70,12 @@ pub struct Ema<M: Module> {
 
 impl<M: Module> Ema<M> {
     /// Starts at `model`'s parameters (the average's copy keeps their ids).
+    /// # Panics
+    /// When `model`'s parameters are on an autodiff device (pass `model.valid()`).
     pub fn new(model: M) -> Ema<M> {
+        let mut check = OnAutodiff(false);
+        model.visit(&mut check);
+        assert!(!check.0, "a moving average lives on a plain device: pass model.valid()");
         Ema { model }
     }
 
@@ -116,6 +131,24 @@ mod tests {
         // β = 0 copies the model.
         ema.update(&model, 0.0);
         assert_eq!(weights(&ema.model), now);
+    }
+
+    #[test]
+    fn the_average_of_a_model_in_training_stays_off_the_graph() {
+        let device = Device::flex().autodiff();
+        let model = LinearConfig::new(3, 2).init(&device);
+        let mut ema = Ema::new(model.valid());
+        for _ in 0..3 {
+            ema.update(&model, 0.5);
+        }
+        let w = ema.model.weight.val();
+        assert!(!w.device().is_autodiff());
+    }
+
+    #[test]
+    #[should_panic(expected = "plain device")]
+    fn an_average_on_the_autodiff_device_is_refused() {
+        Ema::new(LinearConfig::new(3, 2).init(&Device::flex().autodiff()));
     }
 
     #[test]
