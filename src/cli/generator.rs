@@ -261,8 +261,14 @@ pub fn cmd_sample(a: SampleArgs) -> Result<()> {
     let records = mesh2nerf::generator::sample::sample(&g, &config, &a.out)?;
     for r in &records {
         println!(
-            "sample {} (seed {}): nearest training car {} at silhouette IoU {:.3}",
-            r.index, r.seed, r.nearest, r.nearest_iou
+            "sample {} (seed {}): nearest training car {} at silhouette IoU {:.3} (the sample covers {:.0}% \
+             of the frame, that car {:.0}%)",
+            r.index,
+            r.seed,
+            r.nearest,
+            r.nearest_iou,
+            100.0 * r.coverage,
+            100.0 * r.nearest_coverage
         );
     }
     Ok(())

@@ -31,6 +31,10 @@ pub struct SampleRecord {
     /// cameras), and by how much.
     pub nearest: String,
     pub nearest_iou: f64,
+    /// The fraction of the silhouettes' pixels that this sample and that car cover: an IoU
+    /// near 1 between two renders that fill the frame says nothing about copying.
+    pub coverage: f64,
+    pub nearest_coverage: f64,
     /// The frames, `sample_II/frame_FF.png`.
     pub frames: usize,
 }
@@ -178,11 +182,14 @@ pub fn sample(g: &Generator, config: &SampleConfig, out: &Path) -> Result<Vec<Sa
                 (best, best_i) = (iou, i);
             }
         }
+        let covered = |m: &[bool]| m.iter().filter(|&&x| x).count() as f64 / m.len().max(1) as f64;
         records.push(SampleRecord {
             index: s,
             seed,
             nearest: g.state.scenes[best_i].clone(),
             nearest_iou: best,
+            coverage: covered(&sil),
+            nearest_coverage: covered(&train_sil[best_i]),
             frames: config.frames,
         });
     }

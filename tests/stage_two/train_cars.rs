@@ -336,6 +336,10 @@ fn reconstruct_from_one_view_of_an_srn_folder_and_score_the_others() {
     assert_eq!(records.len(), 2);
     for r in records {
         let iou = r["nearest_iou"].as_f64().unwrap();
+        let (a, b) = (r["coverage"].as_f64().unwrap(), r["nearest_coverage"].as_f64().unwrap());
+        assert!((0.0..=1.0).contains(&a) && (0.0..=1.0).contains(&b), "{r}");
+        // The overlap of two silhouettes is at most the smaller over the larger.
+        assert!(iou <= a.min(b) / a.max(b).max(1e-12) + 1e-9, "{r}");
         assert!((0.0..=1.0).contains(&iou), "{r}");
     }
     assert!(samples.join("sample_01/frame_01.png").is_file() && samples.join("turntables.png").is_file());
