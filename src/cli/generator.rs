@@ -4,14 +4,14 @@
 use std::path::PathBuf;
 
 use anyhow::{bail, Result};
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressBar;
 
 use mesh2nerf::generator::reconstruct::{reconstruct, Generator, Method, ReconstructConfig};
 use mesh2nerf::generator::run::{train_cars, CarsOptions, CarsProgress, GeneratorHistory, GeneratorReport};
 use mesh2nerf::train::config::Supervision;
 use mesh2nerf::train::fit::ExistingRun;
 
-use super::train::SupervisionArg;
+use super::train::{print_line, progress_bar, SupervisionArg};
 
 #[derive(clap::Args)]
 pub struct TrainCarsArgs {
@@ -79,25 +79,13 @@ impl CarsProgress for Bar {
             "{}: iteration {} ({:.0} s): held-out PSNR {:.2} dB, SSIM {:.4} ({} scenes, {} views), loss {:.4e}",
             self.name, p.iteration, p.train_seconds, p.psnr, p.ssim, p.scenes, p.views, p.loss
         );
-        match &self.bar {
-            Some(b) if !b.is_hidden() => b.println(line),
-            _ => eprintln!("{line}"),
-        }
+        print_line(&self.bar, line);
     }
 }
 
 fn bar(quiet: bool, name: &str) -> Bar {
-    let bar = (!quiet).then(|| {
-        let b = ProgressBar::new(0);
-        b.set_style(
-            ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} ({eta}) {msg}")
-                .expect("template")
-                .progress_chars("=> "),
-        );
-        b
-    });
     Bar {
-        bar,
+        bar: progress_bar(quiet, ""),
         name: name.to_string(),
         by_iterations: std::cell::Cell::new(false),
     }

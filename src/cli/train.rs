@@ -101,25 +101,37 @@ impl TrainProgress for Bar {
             "{}: step {step}: test PSNR {:.2} dB, SSIM {:.4} ({} views)",
             self.name, e.psnr, e.ssim, e.views
         );
-        match &self.bar {
-            Some(b) if !b.is_hidden() => b.println(line),
-            _ => eprintln!("{line}"),
-        }
+        print_line(&self.bar, line);
+    }
+}
+
+/// A training progress bar whose position counts `unit` (a word after the count, or ""), or
+/// none with `quiet`.
+pub(super) fn progress_bar(quiet: bool, unit: &str) -> Option<ProgressBar> {
+    (!quiet).then(|| {
+        let b = ProgressBar::new(0);
+        b.set_style(
+            ProgressStyle::with_template(&format!(
+                "{{elapsed_precise}} [{{bar:30}}] {{pos}}/{{len}}{unit} ({{eta}}) {{msg}}"
+            ))
+            .expect("template")
+            .progress_chars("=> "),
+        );
+        b
+    })
+}
+
+/// A line above the progress bar, or on stderr where there is none to show.
+pub(super) fn print_line(bar: &Option<ProgressBar>, line: String) {
+    match bar {
+        Some(b) if !b.is_hidden() => b.println(line),
+        _ => eprintln!("{line}"),
     }
 }
 
 fn bar(quiet: bool, name: &str) -> Bar {
-    let bar = (!quiet).then(|| {
-        let b = ProgressBar::new(0);
-        b.set_style(
-            ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} steps ({eta}) {msg}")
-                .expect("template")
-                .progress_chars("=> "),
-        );
-        b
-    });
     Bar {
-        bar,
+        bar: progress_bar(quiet, " steps"),
         name: name.to_string(),
     }
 }

@@ -165,6 +165,18 @@ fn key_name(key: u64) -> String {
     format!("{key:016x}")
 }
 
+/// Each scene's newest version under `dir` at or before `iteration`, if any.
+fn newest_versions(dir: &Path, keys: &[u64], iteration: u64) -> Result<Vec<Option<u64>>, TrainError> {
+    keys.iter()
+        .map(|&k| {
+            Ok(versions(&dir.join(key_name(k)))?
+                .into_iter()
+                .filter(|&v| v <= iteration)
+                .last())
+        })
+        .collect()
+}
+
 impl CodeCache {
     /// Fresh codes for scenes `keys` (each from (seed, key)) in memory, or under `dir`, where
     /// the versions already there are read (a run resuming; [`CodeCache::restore`] then drops
@@ -174,13 +186,9 @@ impl CodeCache {
             CodeStorage::Memory => Store::Memory(keys.iter().map(|&k| Code::new(len, seed, k)).collect()),
             CodeStorage::Disk => {
                 std::fs::create_dir_all(dir).map_err(io(dir))?;
-                let latest = keys
-                    .iter()
-                    .map(|&k| Ok(versions(&dir.join(key_name(k)))?.last().copied()))
-                    .collect::<Result<Vec<_>, TrainError>>()?;
                 Store::Disk {
                     dir: dir.to_path_buf(),
-                    latest,
+                    latest: newest_versions(dir, keys, u64::MAX)?,
                 }
             }
         };
@@ -221,18 +229,9 @@ impl CodeCache {
                          read away from its run folder?)",
                     ));
                 }
-                let latest = keys
-                    .iter()
-                    .map(|&k| {
-                        Ok(versions(&dir.join(key_name(k)))?
-                            .into_iter()
-                            .filter(|&v| v <= iteration)
-                            .last())
-                    })
-                    .collect::<Result<Vec<_>, TrainError>>()?;
                 Store::Disk {
                     dir: dir.to_path_buf(),
-                    latest,
+                    latest: newest_versions(dir, keys, iteration)?,
                 }
             }
         };

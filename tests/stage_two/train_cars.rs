@@ -204,23 +204,6 @@ fn a_killed_generator_run_resumes_bit_exact() {
     assert_eq!(report["iterations"], 2);
 }
 
-/// Every file under `root`, as paths relative to it.
-fn walkdir(root: &Path) -> Vec<String> {
-    let mut out = Vec::new();
-    let mut stack = vec![root.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap() {
-            let p = e.unwrap().path();
-            if p.is_dir() {
-                stack.push(p);
-            } else {
-                out.push(p.strip_prefix(root).unwrap().display().to_string());
-            }
-        }
-    }
-    out
-}
-
 /// Runs `reconstruct` with small settings.
 fn reconstruct(generator: &Path, srn: &Path, out: &Path, method: &str) -> std::process::Output {
     run(&[
@@ -255,11 +238,8 @@ fn reconstruct_from_one_view_of_an_srn_folder_and_score_the_others() {
     let m = manifest(dir, "disk", 1.0);
     let o = train_cars(&m, &dir.join("gen"), "mesh", &["--iterations", "150"]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let listing = || -> Vec<String> {
-        let mut v: Vec<String> = walkdir(&dir.join("gen/mesh/codes"));
-        v.sort();
-        v
-    };
+    // Every code file, names and bytes.
+    let listing = || tree(&dir.join("gen/mesh/codes"));
     let before = listing();
     // The validation cube, baked in the SRN layout; a folder with only view 2's files.
     bake_ok(&dir.join("val.json"), None, &[]);
