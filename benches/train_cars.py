@@ -44,7 +44,7 @@ a = ap.parse_args()
 manifest = json.load(open(a.manifest))
 ev = {"views": [1, 2, 3, 4], "baselines": ["fit", "mean", "nearest"], "baseline_views": [1],
       "ddim_steps": 75, "rays": 16384, "samples": 64, "finetune_scale": 1.0, "score_every": 1,
-      "unconditional": 8, "seed": 0}
+      "unconditional": 8, "guidance_scale": None, "seed": 0}
 ev.update(manifest.get("evaluation", {}))
 sups = a.supervisions.split(",")
 here = os.path.dirname(os.path.abspath(a.manifest))
@@ -110,7 +110,9 @@ for sup in sups:
                 out, rsecs = sh([a.bin, "reconstruct", "--generator", gen, "--srn", srn,
                                  "--views", ",".join(map(str, views)), "--out", rdir, "--method", method,
                                  "--seed", ev["seed"], "--ddim-steps", ev["ddim_steps"], "--rays", ev["rays"],
-                                 "--samples", ev["samples"], "--finetune-outer", finetune_outer(k)])
+                                 "--samples", ev["samples"], "--finetune-outer", finetune_outer(k)]
+                                + (["--guidance-scale", ev["guidance_scale"]]
+                                   if method == "guided" and ev["guidance_scale"] is not None else []))
                 out, esecs = sh([a.bin, "eval", "--checkpoint", rdir, "--srn", srn,
                                  "--exclude", ",".join(map(str, views)), "--every", ev["score_every"],
                                  "--samples", ev["samples"]])

@@ -173,6 +173,10 @@ pub struct ReconstructArgs {
     /// Fine-tuning steps: outer prior gradients (SSDNeRF's 25, 50 or 100 by the number of views).
     #[arg(long)]
     pub finetune_outer: Option<usize>,
+    /// The guidance gain as a multiple of SSDNeRF's (by default (R/128)² for R² planes, the
+    /// gain per unit of plane area that SSDNeRF's is at 128²).
+    #[arg(long)]
+    pub guidance_scale: Option<f64>,
 }
 
 pub fn cmd_reconstruct(a: ReconstructArgs) -> Result<()> {
@@ -196,6 +200,7 @@ pub fn cmd_reconstruct(a: ReconstructArgs) -> Result<()> {
     if let Some(n) = a.finetune_outer {
         config.finetune.outer = n;
     }
+    config.guidance_scale = a.guidance_scale;
     let g = Generator::load(&a.generator)?;
     let state = reconstruct(&g, &a.srn, &a.views, &config, &a.out)?;
     println!(
@@ -259,5 +264,30 @@ pub fn cmd_sample(a: SampleArgs) -> Result<()> {
             100.0 * r.nearest_coverage
         );
     }
+    Ok(())
+}
+
+#[derive(clap::Args)]
+pub struct PriorCheckArgs {
+    /// A train-cars run folder (its latest checkpoint) or one checkpoint folder.
+    #[arg(long)]
+    pub generator: PathBuf,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Codes drawn by DDIM (no rendering), set against the training codes.
+    #[arg(long, default_value_t = 4)]
+    pub draws: usize,
+    #[arg(long, default_value_t = 50)]
+    pub ddim_steps: usize,
+}
+
+/// Prints one JSON object: per timestep the U-Net's one-step x̂₀ error on the training codes,
+/// the mean code's, and their ratio; and DDIM draws' scale and distance to the training codes.
+pub fn cmd_prior_check(a: PriorCheckArgs) -> Result<()> {
+    let g = Generator::load(&a.generator)?;
+    let rows = mesh2nerf::generator::sample::denoising_check(&g, a.seed)?;
+    let draws = mesh2nerf::generator::sample::draw_check(&g, a.draws, a.ddim_steps, a.seed)?;
+    let out = serde_json::json!({"generator": g.checkpoint, "codes": g.codes.len(), "denoising": rows, "draws": draws});
+    println!("{out}");
     Ok(())
 }

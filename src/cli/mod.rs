@@ -62,6 +62,9 @@ enum Command {
     /// Draw new cars from a trained generator, rendered as turntables.
     #[cfg(feature = "learn")]
     Sample(generator::SampleArgs),
+    /// Whether a trained generator's prior denoises its training codes better than their mean.
+    #[cfg(feature = "learn")]
+    PriorCheck(generator::PriorCheckArgs),
     /// Write the embedded procedural dataset.
     Generate {
         /// The dataset's folder (cars/ and primitives/ are written under it).
@@ -117,6 +120,8 @@ pub fn run() -> ExitCode {
         Command::Reconstruct(a) => generator::cmd_reconstruct(a).map(|_| ExitCode::SUCCESS),
         #[cfg(feature = "learn")]
         Command::Sample(a) => generator::cmd_sample(a).map(|_| ExitCode::SUCCESS),
+        #[cfg(feature = "learn")]
+        Command::PriorCheck(a) => generator::cmd_prior_check(a).map(|_| ExitCode::SUCCESS),
         Command::Generate {
             out,
             seed,

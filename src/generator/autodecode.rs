@@ -29,7 +29,7 @@ use burn::store::ModuleRecord;
 use burn::tensor::{Device, Tensor, TensorData};
 
 use super::codes::{Code, CodeCache, CodeStorage};
-use super::diffusion::{q_sample, v_target, DiffusionLoss, Schedule as NoiseSchedule};
+use super::diffusion::{q_sample, v_target, CodeNorm, DiffusionLoss, PriorSpace, Schedule as NoiseSchedule};
 use super::ema::{ema_beta, Ema};
 use super::unet::{Unet, UnetConfig};
 use crate::dataset::shard::ShardReader;
@@ -72,6 +72,10 @@ pub struct AutoDecodeConfig {
     /// prior's gradient held), then the pass that also steps the decoder. SSDNeRF's cars: 15
     /// extra passes, 3 from iteration 2000. Empty: none.
     pub inner_passes: Vec<[u64; 2]>,
+    /// `[from, n]` pairs, sorted by `from`: from iteration `from` on, each iteration ends with
+    /// `n` steps of the U-Net alone on `scenes_per_iteration` codes drawn from the cache
+    /// (detached: the codes are the prior's data here). Empty: none (SSDNeRF's schedule).
+    pub prior_passes: Vec<[u64; 2]>,
 }
 
 /// The diffusion prior of an auto-decoding run: the U-Net, its rate, and the weight of its
@@ -79,6 +83,8 @@ pub struct AutoDecodeConfig {
 #[derive(Clone, Debug)]
 pub struct PriorConfig {
     pub unet: UnetConfig,
+    /// Where it diffuses.
+    pub space: PriorSpace,
     /// SSDNeRF's 1e-4.
     pub lr: f64,
     /// The diffusion loss's weight in the codes' total (SSDNeRF weighs its rendering loss 20·3
@@ -91,6 +97,7 @@ impl PriorConfig {
     pub fn plan() -> PriorConfig {
         PriorConfig {
             unet: UnetConfig::plan(),
+            space: PriorSpace::default(),
             lr: 1e-4,
             weight: 1.0,
         }
@@ -132,17 +139,39 @@ impl AutoDecodeConfig {
             train: TrainConfig::default(),
             prior: None,
             inner_passes: Vec::new(),
+            prior_passes: Vec::new(),
         }
     }
 
     /// The extra code passes of iteration `it` (see [`AutoDecodeConfig::inner_passes`]).
     pub fn extra_passes(&self, it: u64) -> u64 {
-        self.inner_passes
-            .iter()
-            .take_while(|p| p[0] <= it)
-            .last()
-            .map_or(0, |p| p[1])
+        at(&self.inner_passes, it)
     }
+
+    /// The U-Net's own steps at the end of iteration `it` (see [`AutoDecodeConfig::prior_passes`]).
+    pub fn prior_passes_at(&self, it: u64) -> u64 {
+        at(&self.prior_passes, it)
+    }
+
+    /// How many steps the U-Net took before iteration `it`: one per iteration and its prior
+    /// passes. The moving average's ramp counts these (it is `it` without prior passes).
+    pub fn unet_steps_before(&self, it: u64) -> u64 {
+        let p = &self.prior_passes;
+        let extra: u64 = p
+            .iter()
+            .enumerate()
+            .map(|(j, &[from, n])| {
+                let end = p.get(j + 1).map_or(it, |q| q[0].min(it));
+                end.saturating_sub(from) * n
+            })
+            .sum();
+        it + extra
+    }
+}
+
+/// The value of a `[from, n]` schedule at iteration `it` (0 before its first entry).
+fn at(schedule: &[[u64; 2]], it: u64) -> u64 {
+    schedule.iter().take_while(|p| p[0] <= it).last().map_or(0, |p| p[1])
 }
 
 /// A scene the run reads: its record, split, mesh occupancy and shards.
@@ -321,6 +350,9 @@ pub struct AutoDecoder {
     optim: ModuleOptimizer,
     prior: Option<Prior>,
     pub iteration: u64,
+    /// The mean unweighted diffusion loss of the last iteration's U-Net steps (its own pass
+    /// and its prior passes); none without a prior.
+    pub last_diffusion: Option<f32>,
     device: Device,
 }
 
@@ -347,11 +379,19 @@ impl AutoDecoder {
                 message: "auto-decoding needs scenes, and scenes and rays per iteration".into(),
             });
         }
-        if config.inner_passes.windows(2).any(|w| w[0][0] >= w[1][0]) {
-            return Err(input(
-                Path::new("."),
-                "inner_passes: the iterations they start from must increase",
-            ));
+        for (name, passes) in [
+            ("inner_passes", &config.inner_passes),
+            ("prior_passes", &config.prior_passes),
+        ] {
+            if passes.windows(2).any(|w| w[0][0] >= w[1][0]) {
+                return Err(input(
+                    Path::new("."),
+                    format!("{name}: the iterations they start from must increase"),
+                ));
+            }
+        }
+        if config.prior.is_none() && config.prior_passes.iter().any(|p| p[1] > 0) {
+            return Err(input(Path::new("."), "prior_passes: there is no prior to train"));
         }
         config.train.validate().map_err(|source| TrainError::Config {
             path: PathBuf::from("."),
@@ -386,6 +426,7 @@ impl AutoDecoder {
                     description: String::new(),
                     triplane: config.triplane,
                     unet: p.unet.clone(),
+                    prior_space: p.space,
                 };
                 model.validate().map_err(|message| TrainError::Input {
                     path: PathBuf::from("."),
@@ -411,6 +452,7 @@ impl AutoDecoder {
             sources,
             codes,
             iteration: 0,
+            last_diffusion: None,
             device,
             config,
         })
@@ -599,7 +641,8 @@ impl AutoDecoder {
                 // Every pass went through: the iteration's updates land together. The U-Net
                 // takes no part in the passes, so stepping it here is stepping it first.
                 if let Some(u) = prior.take() {
-                    self.apply_prior(it, u);
+                    let step = self.config.unet_steps_before(it);
+                    self.step_unet(step, u.unet_grads, u.norm);
                 }
                 let grads = GradientsParams::from_grads(grads, &decoder);
                 let decoder = self.optim.step(self.config.decoder_lr, decoder, grads);
@@ -610,6 +653,17 @@ impl AutoDecoder {
                     self.codes.put(si, code, it + 1)?;
                 }
                 self.iteration += 1;
+                // The U-Net's own steps come last: they read the codes just written. A pass
+                // that fails stops the run after this iteration's updates (resume goes on from
+                // the latest checkpoint).
+                let main = self.config.prior.as_ref().map(|p| prior_loss / p.weight);
+                self.last_diffusion = match (main, self.prior_passes(it)?) {
+                    (Some(m), Some(p)) => {
+                        let n = self.config.prior_passes_at(it) as f32;
+                        Some((m + p * n) / (n + 1.0))
+                    }
+                    (m, _) => m,
+                };
                 return Ok(value + prior_loss);
             }
         }
@@ -625,48 +679,13 @@ impl AutoDecoder {
             return Ok(None);
         };
         let (raw, planes) = self.code_tensor(codes);
-        let tri = self.config.triplane;
-        let seed = self.config.seed;
-        let device = self.device.clone();
-        let prior = self.prior.as_ref().expect("a prior with a prior configuration");
-        let unet = prior.unet.as_ref().expect("the U-Net is back after every step");
-        let shape = [codes.len(), tri.n_features(), tri.resolution, tri.resolution];
-        let x0 = planes.reshape(shape);
-        let noise = Stream::new(seed, 0x6e6f_6973_65, it, 0);
-        let steps = prior.schedule.steps();
-        let t: Vec<usize> = (0..codes.len())
-            .map(|j| ((noise.uniform_f64(j as u64) * steps as f64) as usize).min(steps - 1))
-            .collect();
-        let n: usize = shape.iter().product();
-        let eps = Tensor::<4>::from_data(
-            TensorData::new(
-                (0..n).map(|i| noise.normal(1 << 32 | i as u64)).collect::<Vec<f32>>(),
-                shape,
-            ),
-            &device,
-        );
-        let x0_sq = x0.clone().detach().powi_scalar(2).mean().into_scalar::<f32>() as f64;
-        let mut norm = prior.loss.clone();
-        norm.update_norm(x0_sq);
-        let xt = q_sample(&prior.schedule, x0.clone(), eps.clone(), &t);
-        let v = v_target(&prior.schedule, x0, eps, &t);
-        // Dropout draws from the device's generator: seeded from (seed, iteration), so that the
-        // iteration stays a pure function of them (and a resumed run repeats it).
-        if pc.unet.dropout > 0.0 {
-            device.seed(mix64(seed ^ mix64(it ^ 0x6472_6f70)));
-        }
-        let loss = norm.loss(&prior.schedule, unet.forward(xt, &t), v, &t) * pc.weight;
+        let (loss, norm) = self.diffusion_loss(planes, it, 0)?;
+        let loss = loss * pc.weight;
         let value = loss.clone().into_scalar::<f32>();
-        if !value.is_finite() {
-            return Err(TrainError::Diverged {
-                step: it,
-                loss: value,
-                why: "the diffusion loss is not finite".into(),
-                checkpoint: None,
-            });
-        }
         let mut grads = loss.backward();
         let g_raw: Vec<f32> = to_vec(raw.grad(&grads).expect("the codes are differentiated"));
+        let prior = self.prior.as_ref().expect("a prior with a prior configuration");
+        let unet = prior.unet.as_ref().expect("the U-Net is back after every step");
         let unet_grads = GradientsParams::from_module(&mut grads, unet);
         Ok(Some(PriorUpdate {
             code_grad: g_raw,
@@ -676,16 +695,109 @@ impl AutoDecoder {
         }))
     }
 
-    /// Steps the U-Net by `u`'s gradient, its average after it, and keeps the new normaliser.
-    fn apply_prior(&mut self, it: u64, u: PriorUpdate) {
-        let pc = self.config.prior.as_ref().expect("a prior update comes from a prior");
+    /// The normalised diffusion loss (unweighted) of the codes' `planes` [n, len] at the
+    /// timesteps and noise of (iteration `it`, U-Net step `k` of it), and the normaliser it was
+    /// divided by (updated by these codes, not yet kept). Refuses a loss that is not finite.
+    fn diffusion_loss(&self, planes: Tensor<2>, it: u64, k: u64) -> Result<(Tensor<1>, DiffusionLoss), TrainError> {
+        let pc = self.config.prior.as_ref().expect("a diffusion loss needs a prior");
+        let prior = self.prior.as_ref().expect("a prior with a prior configuration");
+        let unet = prior.unet.as_ref().expect("the U-Net is back after every step");
+        let tri = self.config.triplane;
+        let seed = self.config.seed;
+        let device = &self.device;
+        let n_codes = planes.dims()[0];
+        let shape = [n_codes, tri.n_features(), tri.resolution, tri.resolution];
+        let norm = CodeNorm::new(
+            pc.space,
+            &self.codes.mean_planes(),
+            [shape[1], shape[2], shape[3]],
+            device,
+        );
+        let x0 = norm.to_prior(planes.reshape(shape));
+        let noise = Stream::new(seed, 0x6e6f_6973_65, it, k);
+        let steps = prior.schedule.steps();
+        let t: Vec<usize> = (0..n_codes)
+            .map(|j| ((noise.uniform_f64(j as u64) * steps as f64) as usize).min(steps - 1))
+            .collect();
+        let n: usize = shape.iter().product();
+        let eps = Tensor::<4>::from_data(
+            TensorData::new(
+                (0..n).map(|i| noise.normal(1 << 32 | i as u64)).collect::<Vec<f32>>(),
+                shape,
+            ),
+            device,
+        );
+        let x0_sq = x0.clone().detach().powi_scalar(2).mean().into_scalar::<f32>() as f64;
+        let mut loss_norm = prior.loss.clone();
+        loss_norm.update_norm(x0_sq);
+        let xt = q_sample(&prior.schedule, x0.clone(), eps.clone(), &t);
+        let v = v_target(&prior.schedule, x0, eps, &t);
+        // Dropout draws from the device's generator: seeded from (seed, iteration, step), so
+        // that the iteration stays a pure function of them (and a resumed run repeats it).
+        if pc.unet.dropout > 0.0 {
+            device.seed(mix64(seed ^ mix64(it ^ 0x6472_6f70) ^ k));
+        }
+        let loss = loss_norm.loss(&prior.schedule, unet.forward(xt, &t), v, &t);
+        let value = loss.clone().into_scalar::<f32>();
+        if !value.is_finite() {
+            return Err(TrainError::Diverged {
+                step: it,
+                loss: value,
+                why: format!("the diffusion loss is not finite (U-Net step {k} of the iteration)"),
+                checkpoint: None,
+            });
+        }
+        Ok((loss, loss_norm))
+    }
+
+    /// The U-Net's own steps at the end of iteration `it` ([`AutoDecodeConfig::prior_passes`]):
+    /// each on `scenes_per_iteration` different codes drawn from the cache by (seed, it, step),
+    /// detached. Returns the mean unweighted diffusion loss (none without passes).
+    fn prior_passes(&mut self, it: u64) -> Result<Option<f32>, TrainError> {
+        let n = self.config.prior_passes_at(it);
+        if n == 0 {
+            return Ok(None);
+        }
+        let len = self.config.triplane.scene_len();
+        let first = self.config.unet_steps_before(it) + 1;
+        let mut sum = 0.0;
+        for k in 1..=n {
+            let draw = Stream::new(self.config.seed, 0x7072_696f_72, it, k);
+            let mut order: Vec<usize> = (0..self.n_scenes()).collect();
+            let take = self.config.scenes_per_iteration.min(order.len());
+            for j in 0..take {
+                let r = j + ((draw.uniform_f64(j as u64) * (order.len() - j) as f64) as usize).min(order.len() - j - 1);
+                order.swap(j, r);
+            }
+            let mut raw = Vec::with_capacity(take * len);
+            for &s in &order[..take] {
+                raw.extend(self.codes.get(s)?.raw);
+            }
+            let planes = Tensor::<2>::from_data(TensorData::new(raw, [take, len]), &self.device).tanh() * 2.0;
+            let (loss, norm) = self.diffusion_loss(planes, it, k)?;
+            sum += loss.clone().into_scalar::<f32>();
+            let prior = self.prior.as_ref().expect("a prior");
+            let mut grads = loss.backward();
+            let unet_grads = GradientsParams::from_module(
+                &mut grads,
+                prior.unet.as_ref().expect("the U-Net is back after every step"),
+            );
+            self.step_unet(first + k - 1, unet_grads, norm);
+        }
+        Ok(Some(sum / n as f32))
+    }
+
+    /// Steps the U-Net by `grads` as its `step`-th step (counted over the run; its moving
+    /// average's ramp follows it), its average after it, and keeps the normaliser `norm`.
+    fn step_unet(&mut self, step: u64, grads: GradientsParams, norm: DiffusionLoss) {
+        let pc = self.config.prior.as_ref().expect("a U-Net step comes from a prior");
         let batch = self.config.scenes_per_iteration;
         let prior = self.prior.as_mut().expect("a prior");
         let unet = prior.unet.take().expect("the U-Net is back after every step");
-        let unet = prior.optim.step(pc.lr, unet, u.unet_grads);
-        prior.ema.update(&unet, ema_beta(it, batch));
+        let unet = prior.optim.step(pc.lr, unet, grads);
+        prior.ema.update(&unet, ema_beta(step, batch));
         prior.unet = Some(unet);
-        prior.loss = u.norm;
+        prior.loss = norm;
     }
 
     /// Writes the run's tensors into the checkpoint folder `dir` (the decoder, the U-Net, their
@@ -830,10 +942,12 @@ impl AutoDecoder {
             bound: src.scene.bound,
             lookup: LookupImpl::Fused,
         };
-        // As train-scene: image supervision has no mesh grid to skip empty space with.
-        let grid = match self.config.train.supervision {
-            Supervision::Mesh => &src.occupancy,
-            Supervision::Image => &src.everywhere,
+        // The mesh's grid is part of the model only where training sampled inside it alone (as
+        // train-scene's default does); image supervision has none, and whole-chord sampling
+        // (`cube`) supervises every cell, so those render every cell, as reconstructions do.
+        let grid = match (self.config.train.supervision, self.config.train.sample_space) {
+            (Supervision::Mesh, SampleSpace::Occupied) => &src.occupancy,
+            _ => &src.everywhere,
         };
         Ok(evaluate(
             &TensorField { field: &field },
@@ -861,5 +975,32 @@ impl AutoDecoder {
             w(self.decoder.as_ref().expect("the decoder is back after every step")),
             w(&self.decoder_ema.model),
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_schedules_step_at_their_iterations_and_the_unet_steps_add_up() {
+        let mut c = AutoDecodeConfig::plan();
+        c.inner_passes = vec![[0, 15], [2000, 3]];
+        assert_eq!(
+            (c.extra_passes(0), c.extra_passes(1999), c.extra_passes(2000)),
+            (15, 15, 3)
+        );
+        assert_eq!(c.prior_passes_at(7), 0);
+        assert_eq!(
+            c.unet_steps_before(7),
+            7,
+            "without prior passes, one U-Net step an iteration"
+        );
+        c.prior_passes = vec![[10, 2], [20, 0], [30, 5]];
+        let counted = |it: u64| (0..it).map(|i| 1 + c.prior_passes_at(i)).sum::<u64>();
+        for it in [0, 1, 9, 10, 11, 19, 20, 25, 30, 31, 100] {
+            assert_eq!(c.unet_steps_before(it), counted(it), "iteration {it}");
+        }
+        assert_eq!(c.unet_steps_before(35), 35 + 10 * 2 + 5 * 5);
     }
 }

@@ -146,6 +146,16 @@ pub struct CodeCache {
     len: usize,
     seed: u64,
     store: Store,
+    /// Per value, the sum over scenes of the planes in fixed point ([`fixed`]): exact, so the
+    /// running sum that `put` keeps equals a fresh count in any order, and a resumed run's
+    /// mean is the killed run's to the bit.
+    sums: Vec<i64>,
+}
+
+/// A plane value (|p| < 2) in fixed point with 40 fraction bits; 2²² scenes of them sum
+/// without overflow.
+fn fixed(p: f32) -> i64 {
+    (p as f64 * (1u64 << 40) as f64).round() as i64
 }
 
 enum Store {
@@ -192,12 +202,15 @@ impl CodeCache {
                 }
             }
         };
-        Ok(CodeCache {
+        let mut cache = CodeCache {
             keys: keys.to_vec(),
             len,
             seed,
             store,
-        })
+            sums: Vec::new(),
+        };
+        cache.recount()?;
+        Ok(cache)
     }
 
     /// The codes of the checkpoint `ck` after `iteration`, for reading only (nothing is
@@ -235,12 +248,15 @@ impl CodeCache {
                 }
             }
         };
-        Ok(CodeCache {
+        let mut cache = CodeCache {
             keys: keys.to_vec(),
             len,
             seed,
             store,
-        })
+            sums: Vec::new(),
+        };
+        cache.recount()?;
+        Ok(cache)
     }
 
     pub fn storage(&self) -> CodeStorage {
@@ -269,9 +285,31 @@ impl CodeCache {
         }
     }
 
+    /// Sums every scene's planes afresh.
+    fn recount(&mut self) -> Result<(), TrainError> {
+        let mut sums = vec![0i64; self.len];
+        for i in 0..self.len() {
+            for (s, p) in sums.iter_mut().zip(self.get(i)?.planes()) {
+                *s += fixed(p);
+            }
+        }
+        self.sums = sums;
+        Ok(())
+    }
+
+    /// The mean of every scene's planes (the codes as they are now).
+    pub fn mean_planes(&self) -> Vec<f32> {
+        let n = self.len().max(1) as f64 * (1u64 << 40) as f64;
+        self.sums.iter().map(|&s| (s as f64 / n) as f32).collect()
+    }
+
     /// Stores scene `i`'s code as it is after `iteration`.
     pub fn put(&mut self, i: usize, code: Code, iteration: u64) -> Result<(), TrainError> {
         assert_eq!(code.raw.len(), self.len, "a code of this run's length");
+        let old = self.get(i)?.planes();
+        for ((s, o), n) in self.sums.iter_mut().zip(old).zip(code.planes()) {
+            *s += fixed(n) - fixed(o);
+        }
         match &mut self.store {
             Store::Memory(c) => c[i] = code,
             Store::Disk { dir, latest } => {
@@ -344,7 +382,7 @@ impl CodeCache {
                 }
             }
         }
-        Ok(())
+        self.recount()
     }
 }
 
@@ -477,5 +515,15 @@ mod tests {
         other.restore(tmp.path(), 0).unwrap();
         assert_eq!(other.get(2).unwrap(), c);
         assert_eq!(other.get(0).unwrap(), cache.get(0).unwrap());
+        // The running mean is every code's mean, and a restored cache's is the same bits.
+        let fresh: Vec<f32> = (0..3)
+            .map(|j| ((0..3).map(|i| cache.get(i).unwrap().planes()[j] as f64).sum::<f64>() / 3.0) as f32)
+            .collect();
+        for (a, b) in cache.mean_planes().iter().zip(&fresh) {
+            assert!((a - b).abs() < 1e-9, "{a} {b}");
+        }
+        let bits = |v: Vec<f32>| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(other.mean_planes()), bits(cache.mean_planes()));
+        assert!(cache.mean_planes()[0].abs() > 0.01, "the stepped code moved the mean");
     }
 }

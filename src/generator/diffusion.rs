@@ -7,6 +7,89 @@
 //! [S, 1, 1, 1] factors. A code batch is [S, C, H, W] (a triplane seen as 18 channels).
 
 use burn::tensor::{Device, Tensor, TensorData};
+use serde::{Deserialize, Serialize};
+
+/// Where the prior's diffusion runs. SSDNeRF diffuses the planes themselves (`centre`
+/// false, `scale` 1). `centre` subtracts the training codes' exact running mean first, and
+/// `scale` divides what is left (LDM's fixed latent scale): the prior then works on unit-sized
+/// residuals, and a U-Net that has learned nothing yet returns the mean code rather than
+/// noise.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PriorSpace {
+    pub centre: bool,
+    pub scale: f32,
+}
+
+impl Default for PriorSpace {
+    fn default() -> PriorSpace {
+        PriorSpace {
+            centre: false,
+            scale: 1.0,
+        }
+    }
+}
+
+impl PriorSpace {
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.scale.is_finite() && self.scale > 0.0) {
+            return Err(format!("prior_space.scale must be positive, not {}", self.scale));
+        }
+        Ok(())
+    }
+}
+
+/// A [`PriorSpace`] with the mean it centres on: maps planes [S, C, R, R] to the prior's
+/// space and back.
+#[derive(Clone, Debug)]
+pub struct CodeNorm {
+    /// [1, C, R, R], or none when the space is not centred.
+    mean: Option<Tensor<4>>,
+    scale: f32,
+}
+
+impl CodeNorm {
+    /// `mean`: the training codes' mean planes, flat (used when `space.centre`).
+    pub fn new(space: PriorSpace, mean: &[f32], shape: [usize; 3], device: &Device) -> CodeNorm {
+        let [c, h, w] = shape;
+        CodeNorm {
+            mean: space
+                .centre
+                .then(|| Tensor::<4>::from_data(TensorData::new(mean.to_vec(), [1, c, h, w]), device)),
+            scale: space.scale,
+        }
+    }
+
+    /// (planes − mean) / scale.
+    pub fn to_prior(&self, planes: Tensor<4>) -> Tensor<4> {
+        let centred = match &self.mean {
+            Some(m) => planes - m.clone(),
+            None => planes,
+        };
+        if self.scale == 1.0 {
+            centred
+        } else {
+            centred / self.scale
+        }
+    }
+
+    /// mean + scale · x.
+    pub fn to_planes(&self, x: Tensor<4>) -> Tensor<4> {
+        let scaled = if self.scale == 1.0 { x } else { x * self.scale };
+        match &self.mean {
+            Some(m) => scaled + m.clone(),
+            None => scaled,
+        }
+    }
+
+    /// x whose planes are clamped to ±`clip` (the code range): SSDNeRF's clamp of x̂₀.
+    pub fn clamp(&self, x: Tensor<4>, clip: f32) -> Tensor<4> {
+        if self.mean.is_none() && self.scale == 1.0 {
+            return x.clamp(-clip, clip);
+        }
+        self.to_prior(self.to_planes(x).clamp(-clip, clip))
+    }
+}
 
 /// β_t and ᾱ_t = Π_{s ≤ t} (1 − β_s) for t = 0..T−1.
 #[derive(Clone, Debug)]

@@ -9,7 +9,7 @@
 
 use burn::tensor::{Device, Tensor, TensorData};
 
-use super::diffusion::{guide_x0, x0_from_v, Schedule};
+use super::diffusion::{guide_x0, x0_from_v, CodeNorm, Schedule};
 use super::unet::Unet;
 use crate::field::triplane_field::{LookupImpl, TriplaneDecoder};
 use crate::render::tensor::weights;
@@ -48,12 +48,15 @@ pub fn render_loss(decoder: &TriplaneDecoder, planes: Tensor<2>, rays: &GuideRay
     (pred - t2(rays.rgb.clone(), [b, 3])).powi_scalar(2).mean()
 }
 
-/// The rendering loss of the clamped x̂₀ of `xt` [1, C, R, R] at `t`, as a function of x_t,
-/// and its gradient with respect to x_t (through the U-Net): (loss, x̂₀, ∂loss/∂x_t).
+/// The rendering loss of the clamped x̂₀ of `xt` [1, C, R, R] at `t` (both in the prior's
+/// space, `norm`; the planes clamped to ±`clip`), as a function of x_t, and its gradient with
+/// respect to x_t (through the U-Net): (loss, x̂₀, ∂loss/∂x_t).
+#[allow(clippy::too_many_arguments)]
 pub fn guidance_gradient(
     unet: &Unet,
     decoder: &TriplaneDecoder,
     schedule: &Schedule,
+    norm: &CodeNorm,
     xt: Tensor<4>,
     t: usize,
     rays: &GuideRays,
@@ -63,20 +66,25 @@ pub fn guidance_gradient(
     let xt = xt.detach().require_grad();
     let [n, c, h, w] = xt.dims();
     assert_eq!(n, 1, "guidance steps one code at a time");
-    let x0 = x0_from_v(schedule, xt.clone(), unet.forward(xt.clone(), &[t]), &[t]).clamp(-clip, clip);
-    let loss = render_loss(decoder, x0.clone().reshape([1, c * h * w]), rays, &device);
+    let x0 = norm.clamp(
+        x0_from_v(schedule, xt.clone(), unet.forward(xt.clone(), &[t]), &[t]),
+        clip,
+    );
+    let planes = norm.to_planes(x0.clone()).reshape([1, c * h * w]);
+    let loss = render_loss(decoder, planes, rays, &device);
     let value = loss.clone().into_scalar::<f32>();
     let grad = xt.grad(&loss.backward()).expect("x_t is differentiated");
     (value, x0.detach(), Tensor::from_inner(grad))
 }
 
 /// One guided x̂₀ (SSDNeRF's `pred_x_0` with guidance): x̂₀ − g·σ_t^(2 − 2p)·√ᾱ_t^(2p − 1)·gain,
-/// clamped. `gain` is SSDNeRF's 3.2·2¹⁴ for cars scaled by its loss factor.
+/// clamped, in the prior's space. `gain` is SSDNeRF's 3.2·2¹⁴ for cars scaled by its loss factor.
 #[allow(clippy::too_many_arguments)]
 pub fn guided_x0(
     unet: &Unet,
     decoder: &TriplaneDecoder,
     schedule: &Schedule,
+    norm: &CodeNorm,
     xt: Tensor<4>,
     t: usize,
     rays: &GuideRays,
@@ -84,8 +92,8 @@ pub fn guided_x0(
     power: f64,
     clip: f32,
 ) -> Tensor<4> {
-    let (_, x0, grad) = guidance_gradient(unet, decoder, schedule, xt, t, rays, clip);
-    guide_x0(schedule, x0, grad, t, gain, power, clip)
+    let (_, x0, grad) = guidance_gradient(unet, decoder, schedule, norm, xt, t, rays, clip);
+    norm.clamp(guide_x0(schedule, x0, grad, t, gain, power, f32::INFINITY), clip)
 }
 
 #[cfg(test)]
@@ -152,11 +160,21 @@ mod tests {
         let xt_v: Vec<f32> = (0..384).map(|i| 0.8 * st.normal(i)).collect();
         let xt = Tensor::<4>::from_data(TensorData::new(xt_v.clone(), shape), &device);
         let t = 400;
-        let (_, _, grad) = guidance_gradient(&unet, &decoder, &schedule, xt, t, &rays, 2.0);
+        // In a centred, scaled prior space, so that the map back to planes is differentiated too.
+        let space = CodeNorm::new(
+            crate::generator::diffusion::PriorSpace {
+                centre: true,
+                scale: 0.5,
+            },
+            &random(384, 6, -0.2, 0.2),
+            [6, 8, 8],
+            &device,
+        );
+        let (_, _, grad) = guidance_gradient(&unet, &decoder, &schedule, &space, xt, t, &rays, 2.0);
         let g: Vec<f32> = grad.into_data().convert::<f32>().try_into_vec().unwrap();
         let loss_at = |x: &[f32]| {
             let xt = Tensor::<4>::from_data(TensorData::new(x.to_vec(), shape), &device);
-            guidance_gradient(&unet, &decoder, &schedule, xt, t, &rays, 2.0).0 as f64
+            guidance_gradient(&unet, &decoder, &schedule, &space, xt, t, &rays, 2.0).0 as f64
         };
         // Directional derivatives, central differences. A random direction in 384 dimensions
         // sees about 1/20 of the gradient, too little for f32 differences of the loss; each

@@ -54,6 +54,9 @@ pub struct Evaluation {
     pub score_every: usize,
     /// Unconditional samples drawn (turntables).
     pub unconditional: usize,
+    /// The guidance gain as a multiple of SSDNeRF's (none: `reconstruct`'s default, the gain
+    /// per unit of plane area).
+    pub guidance_scale: Option<f64>,
     pub seed: u64,
 }
 
@@ -73,6 +76,7 @@ impl Default for Evaluation {
             finetune_scale: 1.0,
             score_every: 1,
             unconditional: 8,
+            guidance_scale: None,
             seed: 0,
         }
     }
@@ -102,6 +106,12 @@ pub struct Training {
     /// `[from iteration, extra code passes]` (SSDNeRF's inner loop).
     #[serde(default)]
     pub inner_passes: Vec<[u64; 2]>,
+    /// `[from iteration, U-Net steps]`: from iteration `from` on, each iteration also gives
+    /// the U-Net this many steps of its own on codes drawn from the cache (no rendering; the
+    /// codes are its data and do not move). Not in SSDNeRF: the 2-core plan's way to give
+    /// the prior more steps than the rendering iterations the time cap allows.
+    #[serde(default)]
+    pub prior_passes: Vec<[u64; 2]>,
     /// The wall-clock cap of one supervision's training, in seconds (evaluation and
     /// checkpoints excluded); the same for both.
     pub seconds: f64,
@@ -183,10 +193,18 @@ impl GeneratorManifest {
                 "training.prior_weight and unet_lr must be finite and not negative",
             ));
         }
-        if t.inner_passes.windows(2).any(|w| w[0][0] >= w[1][0]) {
+        for (name, passes) in [("inner_passes", &t.inner_passes), ("prior_passes", &t.prior_passes)] {
+            if passes.windows(2).any(|w| w[0][0] >= w[1][0]) {
+                return Err(input(
+                    path,
+                    format!("training.{name}: the iterations they start from must increase"),
+                ));
+            }
+        }
+        if t.prior_weight == 0.0 && t.prior_passes.iter().any(|p| p[1] > 0) {
             return Err(input(
                 path,
-                "training.inner_passes: the iterations they start from must increase",
+                "training.prior_passes: no U-Net trains when prior_weight is 0",
             ));
         }
         self.train.validate().map_err(|source| TrainError::Config {
@@ -246,10 +264,12 @@ impl GeneratorManifest {
             },
             prior: (t.prior_weight > 0.0).then(|| PriorConfig {
                 unet: self.model.unet.clone(),
+                space: self.model.prior_space,
                 lr: t.unet_lr,
                 weight: t.prior_weight,
             }),
             inner_passes: t.inner_passes.clone(),
+            prior_passes: t.prior_passes.clone(),
         }
     }
 

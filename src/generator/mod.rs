@@ -29,6 +29,9 @@ pub struct GeneratorModel {
     pub description: String,
     pub triplane: Triplane,
     pub unet: unet::UnetConfig,
+    /// Where the prior diffuses (SSDNeRF's planes by default).
+    #[serde(default)]
+    pub prior_space: diffusion::PriorSpace,
 }
 
 impl GeneratorModel {
@@ -36,6 +39,7 @@ impl GeneratorModel {
     /// its side.
     pub fn validate(&self) -> Result<(), String> {
         self.unet.validate()?;
+        self.prior_space.validate()?;
         if self.triplane.channels == 0 || self.triplane.resolution == 0 {
             return Err("the triplane needs channels and a resolution".into());
         }
@@ -124,6 +128,24 @@ mod tests {
         std::fs::write(&p, v.to_string()).unwrap();
         let e = manifest::GeneratorManifest::load(&p).err().unwrap().to_string();
         assert!(e.contains("bad.json") && e.contains("side 32"), "{e}");
+        // U-Net steps of their own without a U-Net, or out of order, are refused.
+        v["model"]["triplane"]["resolution"] = 32.into();
+        v["training"]["prior_weight"] = 0.0.into();
+        v["training"]["prior_passes"] = serde_json::json!([[0, 2]]);
+        std::fs::write(&p, v.to_string()).unwrap();
+        let e = manifest::GeneratorManifest::load(&p).err().unwrap().to_string();
+        assert!(
+            e.contains("bad.json") && e.contains("prior_passes") && e.contains("prior_weight is 0"),
+            "{e}"
+        );
+        v["training"]["prior_weight"] = 1.0.into();
+        v["training"]["prior_passes"] = serde_json::json!([[5, 2], [5, 1]]);
+        std::fs::write(&p, v.to_string()).unwrap();
+        let e = manifest::GeneratorManifest::load(&p).err().unwrap().to_string();
+        assert!(
+            e.contains("prior_passes: the iterations they start from must increase"),
+            "{e}"
+        );
     }
 
     #[test]

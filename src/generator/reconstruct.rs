@@ -23,7 +23,7 @@ use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
 use super::codes::{Code, CodeCache};
-use super::diffusion::{ddim_step, ddim_timesteps, q_sample, v_target, DiffusionLoss, Schedule};
+use super::diffusion::{ddim_step, ddim_timesteps, q_sample, v_target, CodeNorm, DiffusionLoss, Schedule};
 use super::guidance::{guided_x0, render_loss, GuideRays};
 use super::run::{latest_generator_checkpoint, read_generator_state, GeneratorState};
 use super::unet::Unet;
@@ -90,7 +90,19 @@ pub struct ReconstructConfig {
     pub finetune: Finetune,
     /// The diffusion loss's c'_diff in fine-tuning (SSDNeRF: 1).
     pub prior_scale: f64,
+    /// The guidance gain as a multiple of SSDNeRF's 3.2·2¹⁴ (none: [`area_scale`] of the
+    /// generator's triplane).
+    #[serde(default)]
+    pub guidance_scale: Option<f64>,
     pub seed: u64,
+}
+
+/// SSDNeRF's guidance gain is set for 128² planes. The rendering loss's gradient on one plane
+/// element gathers the samples that fall on its cell, so it grows with the cell's area: at
+/// R² it is (128/R)² times SSDNeRF's per element, and the gain that moves x̂₀ as far is
+/// SSDNeRF's times (R/128)² (1/16 at the plan's 32²).
+pub fn area_scale(resolution: usize) -> f64 {
+    (resolution as f64 / 128.0).powi(2)
 }
 
 impl ReconstructConfig {
@@ -115,6 +127,7 @@ impl ReconstructConfig {
                 decay: 0.998,
             },
             prior_scale: 1.0,
+            guidance_scale: None,
             seed: 0,
         }
     }
@@ -142,6 +155,8 @@ pub struct Generator {
     pub decoder: TriplaneDecoder,
     pub unet: Option<Unet>,
     pub codes: CodeCache,
+    /// The prior's space, centred on the training codes' mean.
+    pub norm: CodeNorm,
     pub device: Device,
 }
 
@@ -178,12 +193,15 @@ impl Generator {
             &ck,
             state.autodecode.iteration,
         )?;
+        let shape = [tri.n_features(), tri.resolution, tri.resolution];
+        let norm = CodeNorm::new(state.manifest.model.prior_space, &codes.mean_planes(), shape, &device);
         Ok(Generator {
             checkpoint: ck,
             state,
             decoder,
             unet,
             codes,
+            norm,
             device,
         })
     }
@@ -373,13 +391,25 @@ pub fn reconstruct(
                 device,
             );
             let ts = ddim_timesteps(schedule.steps(), config.ddim_steps);
-            let gain = 3.2 * 16384.0 * guide_weight;
+            let scale = config.guidance_scale.unwrap_or_else(|| area_scale(tri.resolution));
+            let gain = 3.2 * 16384.0 * guide_weight * scale;
             for (j, &t) in ts.iter().enumerate() {
                 let rays = cond.rays(config.rays, config.samples, bound, background, config.seed, j as u64);
-                let x0 = guided_x0(unet, &g.decoder, &schedule, xt.clone(), t, &rays, gain, 0.5, 2.0);
+                let x0 = guided_x0(
+                    unet,
+                    &g.decoder,
+                    &schedule,
+                    &g.norm,
+                    xt.clone(),
+                    t,
+                    &rays,
+                    gain,
+                    0.5,
+                    2.0,
+                );
                 xt = ddim_step(&schedule, xt, x0, t, ts.get(j + 1).copied()).detach();
             }
-            to_vec(xt.clamp(-2.0, 2.0))
+            to_vec(g.norm.to_planes(g.norm.clamp(xt, 2.0)))
         }
     };
     // The raw code whose planes these are (2·tanh(raw) = planes, inside the open range).
@@ -411,7 +441,7 @@ pub fn reconstruct(
         let prior: Option<Vec<f32>> = if use_prior {
             let unet = g.unet.as_ref().expect("a prior");
             let raw_t = t2(code.raw.clone(), [1, len], device).require_grad();
-            let x0 = (raw_t.clone().tanh() * 2.0).reshape(shape);
+            let x0 = g.norm.to_prior((raw_t.clone().tanh() * 2.0).reshape(shape));
             let s = Stream::new(config.seed, 0x6674_7072, outer as u64, 0);
             let t = [((s.uniform_f64(0) * schedule.steps() as f64) as usize).min(schedule.steps() - 1)];
             let n: usize = shape.iter().product();

@@ -39,6 +39,10 @@ pub struct GeneratorHistory {
     pub ssim: f64,
     pub scenes: usize,
     pub views: usize,
+    /// The mean unweighted diffusion loss of the U-Net's steps since the previous point (none
+    /// without a prior, or in a checkpoint older than this field).
+    #[serde(default)]
+    pub diffusion: Option<f64>,
 }
 
 /// What a generator checkpoint records besides its tensors.
@@ -61,6 +65,9 @@ pub struct GeneratorState {
     /// The iteration losses since the history's last point (sum, count), so that a resumed
     /// run's next point averages the same iterations.
     pub pending_loss: (f64, usize),
+    /// The same for the diffusion loss ([`GeneratorHistory::diffusion`]).
+    #[serde(default)]
+    pub pending_diffusion: (f64, usize),
 }
 
 /// What a finished run reports (`report.json` in its folder).
@@ -188,7 +195,7 @@ pub fn train_cars(
         manifest.training.iterations = options.iterations;
     }
     manifest.validate(manifest_path)?;
-    let (scene_dirs, mut history, mut train_seconds, mut pending) = match &resumed {
+    let (scene_dirs, mut ledger) = match &resumed {
         Some((state, ck)) => {
             let mut d = manifest_differences(&state.manifest, &manifest);
             if state.supervision != options.supervision {
@@ -210,9 +217,12 @@ pub fn train_cars(
             }
             (
                 state.scene_dirs.clone(),
-                state.history.clone(),
-                state.train_seconds,
-                state.pending_loss,
+                Ledger {
+                    train_seconds: state.train_seconds,
+                    history: state.history.clone(),
+                    pending: state.pending_loss,
+                    pending_diffusion: state.pending_diffusion,
+                },
             )
         }
         None => {
@@ -221,7 +231,7 @@ pub fn train_cars(
                 .iter()
                 .map(|d| std::path::absolute(d).map_err(io(d)))
                 .collect::<Result<Vec<_>, _>>()?;
-            (dirs, Vec::new(), 0.0, (0.0, 0))
+            (dirs, Ledger::default())
         }
     };
     for d in &scene_dirs {
@@ -272,13 +282,15 @@ pub fn train_cars(
     }
     let resumed_from = resumed.as_ref().map(|(s, _)| s.autodecode.iteration);
     let t = manifest.training.clone();
-    progress.start(run.iteration, train_seconds, t.iterations, t.seconds);
+    progress.start(run.iteration, ledger.train_seconds, t.iterations, t.seconds);
     let eval_scenes = spread(run.n_scenes(), t.eval_scenes);
     let mut last_saved = resumed.as_ref().map(|(s, _)| s.autodecode.iteration);
-    let mut last_eval = history.last().map(|h| h.iteration);
+    let mut last_eval = ledger.history.last().map(|h| h.iteration);
     let mut latest_ck = resumed.as_ref().map(|(_, ck)| ck.clone());
     let done = |run: &AutoDecoder, secs: f64| secs >= t.seconds || t.iterations.is_some_and(|n| run.iteration >= n);
-    while !done(&run, train_seconds) {
+    let save_now =
+        |run: &AutoDecoder, ledger: &Ledger| save(out, &manifest, options.supervision, run, &scene_dirs, ledger);
+    while !done(&run, ledger.train_seconds) {
         let start = Instant::now();
         let loss = run.step().map_err(|e| match e {
             TrainError::Diverged { step, loss, why, .. } => TrainError::Diverged {
@@ -289,54 +301,47 @@ pub fn train_cars(
             },
             e => e,
         })?;
-        train_seconds += start.elapsed().as_secs_f64();
-        pending.0 += loss as f64;
-        pending.1 += 1;
-        progress.step(run.iteration, train_seconds, loss);
-        let finished = done(&run, train_seconds);
+        ledger.train_seconds += start.elapsed().as_secs_f64();
+        ledger.pending.0 += loss as f64;
+        ledger.pending.1 += 1;
+        if let Some(d) = run.last_diffusion {
+            ledger.pending_diffusion.0 += d as f64;
+            ledger.pending_diffusion.1 += 1;
+        }
+        progress.step(run.iteration, ledger.train_seconds, loss);
+        let finished = done(&run, ledger.train_seconds);
         if run.iteration % t.eval_every == 0 || finished {
-            let point = evaluate(
-                &run,
-                &eval_scenes,
-                t.eval_views,
-                train_seconds,
-                pending.0 / pending.1.max(1) as f64,
-            )?;
+            let point = evaluate(&run, &eval_scenes, t.eval_views, &ledger)?;
             progress.eval(&point);
-            history.push(point);
+            ledger.history.push(point);
             last_eval = Some(run.iteration);
-            pending = (0.0, 0);
+            ledger.pending = (0.0, 0);
+            ledger.pending_diffusion = (0.0, 0);
         }
         if run.iteration % t.checkpoint_every == 0 || finished {
-            latest_ck = Some(save(
-                out,
-                &manifest,
-                options.supervision,
-                &run,
-                &scene_dirs,
-                train_seconds,
-                &history,
-                pending,
-            )?);
+            latest_ck = Some(save_now(&run, &ledger)?);
             last_saved = Some(run.iteration);
         }
     }
     // Nothing to train (a resumed run already at its caps): still a report.
-    if last_eval != Some(run.iteration) && history.is_empty() {
-        history.push(evaluate(&run, &eval_scenes, t.eval_views, train_seconds, f64::NAN)?);
+    if last_eval != Some(run.iteration) && ledger.history.is_empty() {
+        let point = evaluate(
+            &run,
+            &eval_scenes,
+            t.eval_views,
+            &Ledger {
+                pending: (f64::NAN, 1),
+                ..ledger.clone()
+            },
+        )?;
+        ledger.history.push(point);
     }
     if last_saved != Some(run.iteration) || latest_ck.is_none() {
-        latest_ck = Some(save(
-            out,
-            &manifest,
-            options.supervision,
-            &run,
-            &scene_dirs,
-            train_seconds,
-            &history,
-            pending,
-        )?);
+        latest_ck = Some(save_now(&run, &ledger)?);
     }
+    let Ledger {
+        train_seconds, history, ..
+    } = ledger;
     let report = GeneratorReport {
         resumed_from,
         supervision: options.supervision,
@@ -360,12 +365,25 @@ fn spread(n: usize, k: usize) -> Vec<usize> {
     (0..k).map(|i| i * n / k.max(1)).collect()
 }
 
+/// What a run has measured so far besides its tensors: its training time, its curve, and the
+/// losses since the curve's last point (sum, count).
+#[derive(Clone, Debug, Default)]
+struct Ledger {
+    train_seconds: f64,
+    history: Vec<GeneratorHistory>,
+    pending: (f64, usize),
+    pending_diffusion: (f64, usize),
+}
+
+fn mean((sum, n): (f64, usize)) -> Option<f64> {
+    (n > 0).then(|| sum / n as f64)
+}
+
 fn evaluate(
     run: &AutoDecoder,
     scenes: &[usize],
     views: usize,
-    train_seconds: f64,
-    loss: f64,
+    ledger: &Ledger,
 ) -> Result<GeneratorHistory, TrainError> {
     let mut results: Vec<EvalResult> = Vec::new();
     for &i in scenes {
@@ -376,12 +394,13 @@ fn evaluate(
     let n = results.len().max(1) as f64;
     Ok(GeneratorHistory {
         iteration: run.iteration,
-        train_seconds,
-        loss,
+        train_seconds: ledger.train_seconds,
+        loss: mean(ledger.pending).unwrap_or(f64::NAN),
         psnr: results.iter().map(|r| r.psnr).sum::<f64>() / n,
         ssim: results.iter().map(|r| r.ssim).sum::<f64>() / n,
         scenes: results.len(),
         views: results.iter().map(|r| r.views).sum(),
+        diffusion: mean(ledger.pending_diffusion),
     })
 }
 
@@ -405,16 +424,13 @@ fn remove_temporaries(dir: &Path) -> Result<(), TrainError> {
 
 /// Writes a checkpoint after the run's latest iteration and makes it the latest; it and the
 /// previous latest are kept (and, codes on disk, the code versions both need).
-#[allow(clippy::too_many_arguments)]
 fn save(
     out: &Path,
     manifest: &GeneratorManifest,
     supervision: Supervision,
     run: &AutoDecoder,
     scene_dirs: &[PathBuf],
-    train_seconds: f64,
-    history: &[GeneratorHistory],
-    pending_loss: (f64, usize),
+    ledger: &Ledger,
 ) -> Result<PathBuf, TrainError> {
     let root = checkpoints(out);
     std::fs::create_dir_all(&root).map_err(io(&root))?;
@@ -435,9 +451,10 @@ fn save(
         autodecode,
         bound: run.frame().0,
         background: run.frame().1,
-        train_seconds,
-        history: history.to_vec(),
-        pending_loss,
+        train_seconds: ledger.train_seconds,
+        history: ledger.history.clone(),
+        pending_loss: ledger.pending,
+        pending_diffusion: ledger.pending_diffusion,
     };
     let sp = tmp.join("state.json");
     write_atomic(&sp, &serde_json::to_vec_pretty(&state).expect("a state serialises")).map_err(io(&sp))?;

@@ -11,7 +11,7 @@ use burn::tensor::{Tensor, TensorData};
 use glam::DVec3;
 use serde::{Deserialize, Serialize};
 
-use super::diffusion::{ddim_step, ddim_timesteps, x0_from_v, Schedule};
+use super::diffusion::{ddim_step, ddim_timesteps, x0_from_v, CodeNorm, Schedule};
 use super::reconstruct::Generator;
 use crate::camera::Intrinsics;
 use crate::dataset::files::{png16, write_atomic};
@@ -106,6 +106,7 @@ pub fn sample(g: &Generator, config: &SampleConfig, out: &Path) -> Result<Vec<Sa
     let unet = unet.valid();
     let shape = [1, tri.n_features(), tri.resolution, tri.resolution];
     let len = tri.scene_len();
+    let norm = prior_norm(g, &infer);
     let schedule = Schedule::ssdnerf();
     let ts = ddim_timesteps(schedule.steps(), config.ddim_steps);
     let k = Intrinsics::from_fov(config.size, config.size, 2.0 * (64.0f64 / 131.25).atan().to_degrees());
@@ -156,10 +157,13 @@ pub fn sample(g: &Generator, config: &SampleConfig, out: &Path) -> Result<Vec<Sa
             &infer,
         );
         for (j, &t) in ts.iter().enumerate() {
-            let x0 = x0_from_v(&schedule, xt.clone(), unet.forward(xt.clone(), &[t]), &[t]).clamp(-2.0, 2.0);
+            let x0 = norm.clamp(
+                x0_from_v(&schedule, xt.clone(), unet.forward(xt.clone(), &[t]), &[t]),
+                2.0,
+            );
             xt = ddim_step(&schedule, xt, x0, t, ts.get(j + 1).copied()).detach();
         }
-        let planes: Vec<f32> = to_vec(xt.clamp(-2.0, 2.0));
+        let planes: Vec<f32> = to_vec(norm.to_planes(norm.clamp(xt, 2.0)));
         let dir = out.join(format!("sample_{s:02}"));
         std::fs::create_dir_all(&dir).map_err(io(&dir))?;
         let sil = silhouette(&planes);
@@ -225,4 +229,159 @@ pub fn sample(g: &Generator, config: &SampleConfig, out: &Path) -> Result<Vec<Sa
     let sp = out.join("samples.json");
     write_atomic(&sp, &serde_json::to_vec_pretty(&summary).expect("serialises")).map_err(io(&sp))?;
     Ok(records)
+}
+
+/// How well a prior denoises its own training codes at one timestep.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct DenoiseRow {
+    pub t: usize,
+    /// mean((x̂₀ − x₀)²) of the U-Net's average, over the training codes and seeded noise.
+    pub unet_mse: f64,
+    /// The same with x̂₀ = the mean training code, whatever x_t is: what a prior that learned
+    /// nothing but the mean would score (at t = 999, where x_t says almost nothing about x₀,
+    /// no prior can do much better).
+    pub mean_mse: f64,
+    /// unet_mse / mean_mse: above 1, the prior is worse than the mean code.
+    pub ratio: f64,
+}
+
+/// The timesteps [`denoising_check`] looks at.
+pub const CHECK_TIMESTEPS: [usize; 6] = [50, 200, 400, 600, 800, 999];
+
+/// Whether a generator's prior has learned its training codes: at each of [`CHECK_TIMESTEPS`],
+/// every training code is noised (seeded by `seed`, the code and t) and denoised in one step
+/// by the U-Net's average, and x̂₀'s error is set against the mean code's. No rendering.
+pub fn denoising_check(g: &Generator, seed: u64) -> Result<Vec<DenoiseRow>, TrainError> {
+    let unet = g.unet.as_ref().ok_or_else(|| {
+        input(
+            &g.checkpoint,
+            "the generator was trained without a prior: nothing to check",
+        )
+    })?;
+    let unet = unet.valid();
+    let infer = DeviceChoice::Cpu.inference();
+    let tri = g.state.manifest.model.triplane;
+    let len = tri.scene_len();
+    let n = g.codes.len();
+    let codes: Vec<Vec<f32>> = (0..n)
+        .map(|i| Ok(g.codes.get(i)?.planes()))
+        .collect::<Result<_, TrainError>>()?;
+    let mut mean = vec![0.0f64; len];
+    for c in &codes {
+        for (m, &x) in mean.iter_mut().zip(c) {
+            *m += x as f64 / n as f64;
+        }
+    }
+    let norm = prior_norm(g, &infer);
+    let schedule = Schedule::ssdnerf();
+    let batch = 8;
+    let mut rows = Vec::new();
+    for &t in &CHECK_TIMESTEPS {
+        let (mut unet_se, mut mean_se) = (0.0f64, 0.0f64);
+        for (b, chunk) in codes.chunks(batch).enumerate() {
+            let m = chunk.len();
+            let x0: Vec<f32> = chunk.concat();
+            let noise = Stream::new(seed, 0x6368_6563_6b, t as u64, b as u64);
+            let eps: Vec<f32> = (0..m * len).map(|i| noise.normal(i as u64)).collect();
+            let shape = [m, tri.n_features(), tri.resolution, tri.resolution];
+            let x0_t = norm.to_prior(Tensor::<4>::from_data(TensorData::new(x0.clone(), shape), &infer));
+            let eps_t = Tensor::<4>::from_data(TensorData::new(eps, shape), &infer);
+            let ts = vec![t; m];
+            let xt = super::diffusion::q_sample(&schedule, x0_t, eps_t, &ts);
+            let x0_hat = x0_from_v(&schedule, xt.clone(), unet.forward(xt, &ts), &ts);
+            let pred: Vec<f32> = to_vec(norm.to_planes(norm.clamp(x0_hat, 2.0)));
+            for (i, (&p, &x)) in pred.iter().zip(&x0).enumerate() {
+                unet_se += ((p - x) as f64).powi(2);
+                mean_se += (mean[i % len] - x as f64).powi(2);
+            }
+        }
+        let count = (n * len) as f64;
+        let (unet_mse, mean_mse) = (unet_se / count, mean_se / count);
+        rows.push(DenoiseRow {
+            t,
+            unet_mse,
+            mean_mse,
+            ratio: unet_mse / mean_mse.max(f64::MIN_POSITIVE),
+        });
+    }
+    Ok(rows)
+}
+
+/// Codes drawn by DDIM from seeded noise, set against the training codes: their root mean
+/// square (the training codes': `train_rms`) and the mean squared distance to the nearest
+/// training code (the training codes' own spread about their mean: `train_spread`).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct DrawCheck {
+    pub ddim_steps: usize,
+    pub train_rms: f64,
+    pub train_spread: f64,
+    /// Per draw: its root mean square and its distance to the nearest training code.
+    pub rms: Vec<f64>,
+    pub nearest_mse: Vec<f64>,
+}
+
+/// `n` DDIM draws (η = 0, `ddim_steps`, x̂₀ clamped to ±2, seeds `seed`…) of the U-Net's
+/// average, without rendering.
+pub fn draw_check(g: &Generator, n: usize, ddim_steps: usize, seed: u64) -> Result<DrawCheck, TrainError> {
+    let unet = g
+        .unet
+        .as_ref()
+        .ok_or_else(|| {
+            input(
+                &g.checkpoint,
+                "the generator was trained without a prior: nothing to draw",
+            )
+        })?
+        .valid();
+    let infer = DeviceChoice::Cpu.inference();
+    let tri = g.state.manifest.model.triplane;
+    let len = tri.scene_len();
+    let codes: Vec<Vec<f32>> = (0..g.codes.len())
+        .map(|i| Ok(g.codes.get(i)?.planes()))
+        .collect::<Result<_, TrainError>>()?;
+    let mse = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>() / len as f64;
+    let rms = |a: &[f32]| (a.iter().map(|&x| (x as f64).powi(2)).sum::<f64>() / len as f64).sqrt();
+    let mean: Vec<f32> = (0..len)
+        .map(|i| (codes.iter().map(|c| c[i] as f64).sum::<f64>() / codes.len().max(1) as f64) as f32)
+        .collect();
+    let norm = prior_norm(g, &infer);
+    let schedule = Schedule::ssdnerf();
+    let ts = ddim_timesteps(schedule.steps(), ddim_steps);
+    let shape = [1, tri.n_features(), tri.resolution, tri.resolution];
+    let (mut out_rms, mut nearest) = (Vec::new(), Vec::new());
+    for s in 0..n {
+        let noise = Stream::new(seed.wrapping_add(s as u64), 0x7361_6d70, 0, 0);
+        let mut xt = Tensor::<4>::from_data(
+            TensorData::new((0..len).map(|i| noise.normal(i as u64)).collect::<Vec<f32>>(), shape),
+            &infer,
+        );
+        for (j, &t) in ts.iter().enumerate() {
+            let x0 = norm.clamp(
+                x0_from_v(&schedule, xt.clone(), unet.forward(xt.clone(), &[t]), &[t]),
+                2.0,
+            );
+            xt = ddim_step(&schedule, xt, x0, t, ts.get(j + 1).copied()).detach();
+        }
+        let planes: Vec<f32> = to_vec(norm.to_planes(norm.clamp(xt, 2.0)));
+        out_rms.push(rms(&planes));
+        nearest.push(codes.iter().map(|c| mse(&planes, c)).fold(f64::INFINITY, f64::min));
+    }
+    Ok(DrawCheck {
+        ddim_steps,
+        train_rms: (codes.iter().map(|c| rms(c).powi(2)).sum::<f64>() / codes.len().max(1) as f64).sqrt(),
+        train_spread: codes.iter().map(|c| mse(c, &mean)).sum::<f64>() / codes.len().max(1) as f64,
+        rms: out_rms,
+        nearest_mse: nearest,
+    })
+}
+
+/// The generator's prior space on the inference device.
+fn prior_norm(g: &Generator, device: &burn::tensor::Device) -> CodeNorm {
+    let tri = g.state.manifest.model.triplane;
+    CodeNorm::new(
+        g.state.manifest.model.prior_space,
+        &g.codes.mean_planes(),
+        [tri.n_features(), tri.resolution, tri.resolution],
+        device,
+    )
 }

@@ -1,6 +1,7 @@
-//! `train-cars` (issue 24) on three small baked scenes with a tiny generator: a run killed with
-//! SIGKILL part-way resumes from its latest checkpoint to the same decoder, U-Net, moving
-//! average and codes, bit for bit, as a run that was never stopped (codes in memory, with mesh
+//! `train-cars` (issue 24) on three small baked scenes with a tiny generator (its prior on
+//! centred codes, with U-Net steps of its own): a run killed with SIGKILL part-way resumes from
+//! its latest checkpoint to the same decoder, U-Net, moving average and codes, bit for bit, as
+//! a run that was never stopped (codes in memory, with mesh
 //! supervision; codes on disk, with image supervision); a resumed run refuses another
 //! manifest; a folder holding a run is refused without --resume or --force. `reconstruct`
 //! works by every method from an SRN folder that holds only the conditioning view, and `eval
@@ -31,11 +32,13 @@ fn manifest(dir: &Path, codes: &str, prior_weight: f32) -> PathBuf {
         "model": {
             "triplane": {"channels": 2, "resolution": 8},
             "unet": {"side": 8, "in_channels": 6, "base": 8, "widths": [1, 2], "res_blocks": 1,
-                     "attention_sides": [4], "heads": 2, "groups": 4, "dropout": 0.0, "timesteps": 1000}
+                     "attention_sides": [4], "heads": 2, "groups": 4, "dropout": 0.0, "timesteps": 1000},
+            "prior_space": {"centre": true, "scale": 0.5}
         },
         "training": {
             "scenes_per_iteration": 2, "rays_per_scene": 64, "code_lr": 1e-2, "decoder_lr": 1e-3,
             "unet_lr": 1e-4, "code_l2": 3e-3, "prior_weight": prior_weight, "inner_passes": [[0, 1], [30, 0]],
+            "prior_passes": [[0, 1], [20, 2]],
             "seconds": 1e9, "checkpoint_every": 3, "eval_every": 1000, "eval_scenes": 1, "eval_views": 1,
             "seed": 5, "codes": codes
         },
@@ -135,6 +138,12 @@ fn killed_and_resumed(dir: &Path, manifest: &Path, supervision: &str, iterations
         serde_json::from_slice(&std::fs::read(killed.join(supervision).join("report.json")).unwrap()).unwrap();
     let from = report["resumed_from"].as_u64().expect("a resumed run");
     assert!((6..iterations).contains(&from), "resumed from {from}");
+    // The curve's last point averages the same U-Net steps' diffusion losses either way.
+    let straight_report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(straight.join(supervision).join("report.json")).unwrap()).unwrap();
+    let d = &report["final_eval"]["diffusion"];
+    assert!(d.as_f64().is_some_and(f64::is_finite), "{d}");
+    assert_eq!(d, &straight_report["final_eval"]["diffusion"]);
     let (a, b) = (
         final_state(&straight.join(supervision)),
         final_state(&killed.join(supervision)),
@@ -323,7 +332,47 @@ fn reconstruct_from_one_view_of_an_srn_folder_and_score_the_others() {
         assert!((0.0..=1.0).contains(&iou), "{r}");
     }
     assert!(samples.join("sample_01/frame_01.png").is_file() && samples.join("turntables.png").is_file());
-    assert_eq!(listing(), before, "reconstruct or sample changed the run's codes");
+    // The prior's check: one-step denoising of the training codes against their mean, and draws
+    // against the training codes.
+    let o = run(&[
+        "prior-check",
+        "--generator",
+        generator.to_str().unwrap(),
+        "--draws",
+        "2",
+        "--ddim-steps",
+        "5",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let c: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
+    let rows = c["denoising"].as_array().unwrap();
+    let ts: Vec<u64> = rows.iter().map(|r| r["t"].as_u64().unwrap()).collect();
+    assert_eq!(ts, [50, 200, 400, 600, 800, 999]);
+    let spread = c["draws"]["train_spread"].as_f64().unwrap();
+    for r in rows {
+        let (u, m) = (r["unet_mse"].as_f64().unwrap(), r["mean_mse"].as_f64().unwrap());
+        // The mean code's error is the codes' spread about their mean, whatever t is.
+        assert!(m > 0.0 && (m - spread).abs() <= 1e-6 * spread, "{r} against {spread}");
+        assert!(
+            u.is_finite() && (r["ratio"].as_f64().unwrap() - u / m).abs() <= 1e-9 * (u / m),
+            "{r}"
+        );
+    }
+    let draws = &c["draws"];
+    assert_eq!(draws["rms"].as_array().unwrap().len(), 2, "{draws}");
+    assert!(
+        draws["nearest_mse"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|v| v.as_f64().unwrap() >= 0.0),
+        "{draws}"
+    );
+    assert_eq!(
+        listing(),
+        before,
+        "reconstruct, sample or prior-check changed the run's codes"
+    );
     // A reconstruction replaces an earlier one whole, and leaves no temporary behind; a folder
     // that is not a reconstruction is not replaced.
     let o = reconstruct(&generator, &only, &dir.join("recon-fit"), "fit");
