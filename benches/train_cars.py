@@ -12,6 +12,7 @@ again; `train-cars --resume` continues a killed run bit for bit):
 4. OUT/report.json: per supervision, method and number of views the mean PSNR and SSIM, per car;
    mesh minus image per car with a bootstrap 95% interval of the mean; the done-when margins
    (guided against mean, fit and nearest at 1 view; 4 views against 1) as measured;
+   and each generator's `prior-check`;
 5. the charts (CHART-curve: held-out PSNR of training cars against training time;
    CHART-views: PSNR against conditioning views), and `sample` turntables of each generator.
 
@@ -179,8 +180,14 @@ for sup in sups:
     p = os.path.join(a.out, sup, "report.json")
     if os.path.exists(p):
         reports[sup] = json.load(open(p))
+# Whether each prior learned: one-step denoising of the training codes against their mean,
+# and DDIM draws against the training codes (`prior-check`, no rendering).
+checks = {}
+for sup in reports:
+    out, _ = sh([a.bin, "prior-check", "--generator", os.path.join(a.out, sup)])
+    checks[sup] = json.loads(out)
 report = {"split": a.split, "cars": cars, "evaluation": ev, "table": table, "paired": paired,
-          "margins": margins, "rows": rows,
+          "margins": margins, "rows": rows, "prior_check": checks,
           "training": {s: {k: r[k] for k in ("iterations", "train_seconds", "seconds_per_iteration", "final_eval")}
                        for s, r in reports.items()}}
 tmp = os.path.join(a.out, "report.json.tmp")
@@ -232,3 +239,8 @@ for p in paired:
 for sup, mg in margins.items():
     for name, m in mg.items():
         print(f"{sup}: {name} {m['measured']:+.2f} dB (goal {m['goal']:+.1f})")
+for sup, c in checks.items():
+    ratios = ", ".join(f"t={r['t']}: {r['ratio']:.2f}" for r in c["denoising"])
+    d = c["draws"]
+    print(f"{sup} prior: one-step error / mean code's {ratios}; draws {statistics.fmean(d['nearest_mse']):.4f} "
+          f"from the nearest training code (spread {d['train_spread']:.4f})")

@@ -160,6 +160,25 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     })
 }
 
+/// Moves the complete folder `tmp` to `dest`, replacing what is there (the caller has checked
+/// that it may) by renaming it to `aside` first and removing it last. If `tmp` cannot be moved
+/// in, the old folder is moved back. On error, the path that failed and why.
+pub fn swap_folder(tmp: &Path, dest: &Path, aside: &Path) -> Result<(), (PathBuf, std::io::Error)> {
+    let at = |p: &Path| {
+        let p = p.to_path_buf();
+        move |e| (p, e)
+    };
+    if std::fs::symlink_metadata(dest).is_err() {
+        return std::fs::rename(tmp, dest).map_err(at(dest));
+    }
+    std::fs::rename(dest, aside).map_err(at(dest))?;
+    if let Err(e) = std::fs::rename(tmp, dest) {
+        let _ = std::fs::rename(aside, dest);
+        return Err((dest.to_path_buf(), e));
+    }
+    std::fs::remove_dir_all(aside).map_err(at(aside))
+}
+
 /// Every channel of a (multi-part) EXR by its full name, e.g. `ViewLayer.Depth.Z` in Blender's
 /// multilayer files; returns (width, height, channels).
 pub fn read_exr_channels(
@@ -265,5 +284,39 @@ mod tests {
             n += 1;
         }
         assert!(n > 1_000_000, "{n} values");
+    }
+
+    #[test]
+    fn a_folder_swap_replaces_whole_and_puts_the_old_back_when_it_cannot() {
+        let dir = tempfile::tempdir().unwrap();
+        let (tmp, dest, aside) = (
+            dir.path().join("tmp"),
+            dir.path().join("dest"),
+            dir.path().join("aside"),
+        );
+        let fill = |d: &Path, name: &str| {
+            std::fs::create_dir_all(d).unwrap();
+            std::fs::write(d.join(name), name).unwrap();
+        };
+        let names = |d: &Path| {
+            let mut v: Vec<String> = std::fs::read_dir(d)
+                .unwrap()
+                .map(|e| e.unwrap().file_name().into_string().unwrap())
+                .collect();
+            v.sort();
+            v
+        };
+        // Into an empty place, then over it.
+        fill(&tmp, "first");
+        swap_folder(&tmp, &dest, &aside).unwrap();
+        fill(&tmp, "second");
+        swap_folder(&tmp, &dest, &aside).unwrap();
+        assert_eq!(names(&dest), ["second"]);
+        assert_eq!(names(dir.path()), ["dest"], "nothing beside it");
+        // A temporary that cannot be moved in (here: none): the old folder is back, named.
+        let (path, _) = swap_folder(&tmp, &dest, &aside).unwrap_err();
+        assert_eq!(path, dest);
+        assert_eq!(names(&dest), ["second"]);
+        assert_eq!(names(dir.path()), ["dest"]);
     }
 }

@@ -495,13 +495,7 @@ fn absolute(p: &Path) -> Option<PathBuf> {
 fn publish(tmp: &Path, final_dir: &Path, old: &Path, out: &Path) -> Result<(), StoreError> {
     sync_file_system(tmp).map_err(io(tmp))?;
     check_replaceable(final_dir)?;
-    if std::fs::symlink_metadata(final_dir).is_ok() {
-        std::fs::rename(final_dir, old).map_err(io(final_dir))?;
-        std::fs::rename(tmp, final_dir).map_err(io(final_dir))?;
-        std::fs::remove_dir_all(old).map_err(io(old))?;
-    } else {
-        std::fs::rename(tmp, final_dir).map_err(io(final_dir))?;
-    }
+    super::files::swap_folder(tmp, final_dir, old).map_err(|(p, e)| io(&p)(e))?;
     std::fs::File::open(out).and_then(|f| f.sync_all()).map_err(io(out))
 }
 

@@ -533,20 +533,16 @@ pub fn reconstruct(
 /// Puts the complete folder `tmp` at `out`, replacing what was there (moved aside first, then
 /// removed, so that `out` is always either the old folder or the new one).
 fn replace_dir(tmp: &Path, out: &Path) -> Result<(), TrainError> {
-    if out.exists() {
-        if !out.join("reconstruction.json").is_file() {
-            let _ = std::fs::remove_dir_all(tmp);
-            return Err(input(out, "exists and is not a reconstruction folder: not replaced"));
-        }
-        let old = tmp.with_extension("old");
-        let _ = std::fs::remove_dir_all(&old);
-        std::fs::rename(out, &old).map_err(io(out))?;
-        std::fs::rename(tmp, out).map_err(io(out))?;
-        let _ = std::fs::remove_dir_all(&old);
-    } else {
-        std::fs::rename(tmp, out).map_err(io(out))?;
+    if out.exists() && !out.join("reconstruction.json").is_file() {
+        let _ = std::fs::remove_dir_all(tmp);
+        return Err(input(out, "exists and is not a reconstruction folder: not replaced"));
     }
-    Ok(())
+    let old = tmp.with_extension("old");
+    let _ = std::fs::remove_dir_all(&old);
+    crate::dataset::files::swap_folder(tmp, out, &old).map_err(|(p, e)| {
+        let _ = std::fs::remove_dir_all(tmp);
+        io(&p)(e)
+    })
 }
 
 fn t2(v: Vec<f32>, shape: [usize; 2], device: &Device) -> Tensor<2> {

@@ -150,20 +150,7 @@ pub fn sample(g: &Generator, config: &SampleConfig, out: &Path) -> Result<Vec<Sa
     let mut sheets: Vec<Vec<Vec<f32>>> = Vec::new();
     for s in 0..config.n {
         let seed = config.seed.wrapping_add(s as u64);
-        let noise = Stream::new(seed, 0x7361_6d70, 0, 0);
-        let n: usize = shape.iter().product();
-        let mut xt = Tensor::<4>::from_data(
-            TensorData::new((0..n).map(|i| noise.normal(i as u64)).collect::<Vec<f32>>(), shape),
-            &infer,
-        );
-        for (j, &t) in ts.iter().enumerate() {
-            let x0 = norm.clamp(
-                x0_from_v(&schedule, xt.clone(), unet.forward(xt.clone(), &[t]), &[t]),
-                2.0,
-            );
-            xt = ddim_step(&schedule, xt, x0, t, ts.get(j + 1).copied()).detach();
-        }
-        let planes: Vec<f32> = to_vec(norm.to_planes(norm.clamp(xt, 2.0)));
+        let planes = ddim_draw(&unet, &norm, &ts, seed, shape);
         let dir = out.join(format!("sample_{s:02}"));
         std::fs::create_dir_all(&dir).map_err(io(&dir))?;
         let sil = silhouette(&planes);
@@ -266,12 +253,7 @@ pub fn denoising_check(g: &Generator, seed: u64) -> Result<Vec<DenoiseRow>, Trai
     let codes: Vec<Vec<f32>> = (0..n)
         .map(|i| Ok(g.codes.get(i)?.planes()))
         .collect::<Result<_, TrainError>>()?;
-    let mut mean = vec![0.0f64; len];
-    for c in &codes {
-        for (m, &x) in mean.iter_mut().zip(c) {
-            *m += x as f64 / n as f64;
-        }
-    }
+    let mean = g.codes.mean_planes();
     let norm = prior_norm(g, &infer);
     let schedule = Schedule::ssdnerf();
     let batch = 8;
@@ -292,7 +274,7 @@ pub fn denoising_check(g: &Generator, seed: u64) -> Result<Vec<DenoiseRow>, Trai
             let pred: Vec<f32> = to_vec(norm.to_planes(norm.clamp(x0_hat, 2.0)));
             for (i, (&p, &x)) in pred.iter().zip(&x0).enumerate() {
                 unet_se += ((p - x) as f64).powi(2);
-                mean_se += (mean[i % len] - x as f64).powi(2);
+                mean_se += ((mean[i % len] - x) as f64).powi(2);
             }
         }
         let count = (n * len) as f64;
@@ -341,28 +323,14 @@ pub fn draw_check(g: &Generator, n: usize, ddim_steps: usize, seed: u64) -> Resu
         .collect::<Result<_, TrainError>>()?;
     let mse = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>() / len as f64;
     let rms = |a: &[f32]| (a.iter().map(|&x| (x as f64).powi(2)).sum::<f64>() / len as f64).sqrt();
-    let mean: Vec<f32> = (0..len)
-        .map(|i| (codes.iter().map(|c| c[i] as f64).sum::<f64>() / codes.len().max(1) as f64) as f32)
-        .collect();
+    let mean = g.codes.mean_planes();
     let norm = prior_norm(g, &infer);
     let schedule = Schedule::ssdnerf();
     let ts = ddim_timesteps(schedule.steps(), ddim_steps);
     let shape = [1, tri.n_features(), tri.resolution, tri.resolution];
     let (mut out_rms, mut nearest) = (Vec::new(), Vec::new());
     for s in 0..n {
-        let noise = Stream::new(seed.wrapping_add(s as u64), 0x7361_6d70, 0, 0);
-        let mut xt = Tensor::<4>::from_data(
-            TensorData::new((0..len).map(|i| noise.normal(i as u64)).collect::<Vec<f32>>(), shape),
-            &infer,
-        );
-        for (j, &t) in ts.iter().enumerate() {
-            let x0 = norm.clamp(
-                x0_from_v(&schedule, xt.clone(), unet.forward(xt.clone(), &[t]), &[t]),
-                2.0,
-            );
-            xt = ddim_step(&schedule, xt, x0, t, ts.get(j + 1).copied()).detach();
-        }
-        let planes: Vec<f32> = to_vec(norm.to_planes(norm.clamp(xt, 2.0)));
+        let planes = ddim_draw(&unet, &norm, &ts, seed.wrapping_add(s as u64), shape);
         out_rms.push(rms(&planes));
         nearest.push(codes.iter().map(|c| mse(&planes, c)).fold(f64::INFINITY, f64::min));
     }
@@ -384,4 +352,25 @@ fn prior_norm(g: &Generator, device: &burn::tensor::Device) -> CodeNorm {
         [tri.n_features(), tri.resolution, tri.resolution],
         device,
     )
+}
+
+/// One unconditional DDIM draw (η = 0, at timesteps `ts`) from the noise of `seed`: the
+/// planes, flat. x̂₀ is clamped where its planes leave ±2, as SSDNeRF clamps it.
+fn ddim_draw(unet: &super::unet::Unet, norm: &CodeNorm, ts: &[usize], seed: u64, shape: [usize; 4]) -> Vec<f32> {
+    let schedule = Schedule::ssdnerf();
+    let noise = Stream::new(seed, 0x7361_6d70, 0, 0);
+    let n: usize = shape.iter().product();
+    let device = DeviceChoice::Cpu.inference();
+    let mut xt = Tensor::<4>::from_data(
+        TensorData::new((0..n).map(|i| noise.normal(i as u64)).collect::<Vec<f32>>(), shape),
+        &device,
+    );
+    for (j, &t) in ts.iter().enumerate() {
+        let x0 = norm.clamp(
+            x0_from_v(&schedule, xt.clone(), unet.forward(xt.clone(), &[t]), &[t]),
+            2.0,
+        );
+        xt = ddim_step(&schedule, xt, x0, t, ts.get(j + 1).copied()).detach();
+    }
+    to_vec(norm.to_planes(norm.clamp(xt, 2.0)))
 }
