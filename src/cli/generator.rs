@@ -174,7 +174,8 @@ pub struct ReconstructArgs {
     #[arg(long)]
     pub finetune_outer: Option<usize>,
     /// The guidance gain as a multiple of SSDNeRF's (by default (R/128)² for R² planes, the
-    /// gain per unit of plane area that SSDNeRF's is at 128²).
+    /// gain per unit of plane area that SSDNeRF's is at 128²). The step is taken in the prior's
+    /// space: with a prior_space scale s, the planes move s² times as far.
     #[arg(long)]
     pub guidance_scale: Option<f64>,
 }

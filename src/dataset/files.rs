@@ -173,7 +173,10 @@ pub fn swap_folder(tmp: &Path, dest: &Path, aside: &Path) -> Result<(), (PathBuf
     }
     std::fs::rename(dest, aside).map_err(at(dest))?;
     if let Err(e) = std::fs::rename(tmp, dest) {
-        let _ = std::fs::rename(aside, dest);
+        if let Err(back) = std::fs::rename(aside, dest) {
+            let why = format!("could not move the new folder in ({e}) nor the old one back ({back}): it is left here");
+            return Err((aside.to_path_buf(), std::io::Error::other(why)));
+        }
         return Err((dest.to_path_buf(), e));
     }
     std::fs::remove_dir_all(aside).map_err(at(aside))

@@ -393,6 +393,13 @@ impl AutoDecoder {
         if config.prior.is_none() && config.prior_passes.iter().any(|p| p[1] > 0) {
             return Err(input(Path::new("."), "prior_passes: there is no prior to train"));
         }
+        if config
+            .prior
+            .as_ref()
+            .is_some_and(|p| !(p.weight.is_finite() && p.weight > 0.0))
+        {
+            return Err(input(Path::new("."), "a prior's weight must be positive"));
+        }
         config.train.validate().map_err(|source| TrainError::Config {
             path: PathBuf::from("."),
             source,
@@ -587,8 +594,11 @@ impl AutoDecoder {
     }
 
     /// One iteration; returns its mean rendering loss plus the weighted diffusion loss. An
-    /// iteration whose losses fail (a loss not finite, a shard that cannot be read) changes
-    /// nothing: its updates land together after its last pass.
+    /// iteration whose rendering passes fail (a loss not finite, a shard that cannot be read)
+    /// changes nothing: its updates land together after its last pass. Its prior passes
+    /// ([`AutoDecodeConfig::prior_passes`]) come after those updates, and one that fails leaves
+    /// the U-Net steps before it applied: the run stops, and resuming starts from its latest
+    /// checkpoint.
     ///
     /// As SSDNeRF's `train_step`: with a prior, the diffusion loss of the iteration's codes
     /// first steps the U-Net and gives the codes their prior gradient, which is then held; the
@@ -707,12 +717,7 @@ impl AutoDecoder {
         let device = &self.device;
         let n_codes = planes.dims()[0];
         let shape = [n_codes, tri.n_features(), tri.resolution, tri.resolution];
-        let norm = CodeNorm::new(
-            pc.space,
-            &self.codes.mean_planes(),
-            [shape[1], shape[2], shape[3]],
-            device,
-        );
+        let norm = CodeNorm::new(pc.space, &self.codes.mean_planes(), [shape[1], shape[2], shape[3]]);
         let x0 = norm.to_prior(planes.reshape(shape));
         let noise = Stream::new(seed, 0x6e6f_6973_65, it, k);
         let steps = prior.schedule.steps();

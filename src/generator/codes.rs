@@ -152,8 +152,8 @@ pub struct CodeCache {
     sums: Vec<i64>,
 }
 
-/// A plane value (|p| < 2) in fixed point with 40 fraction bits; 2²² scenes of them sum
-/// without overflow.
+/// A plane value (|p| ≤ 2) in fixed point with 40 fraction bits; fewer than 2²² scenes of
+/// them sum without overflow.
 fn fixed(p: f32) -> i64 {
     (p as f64 * (1u64 << 40) as f64).round() as i64
 }
@@ -463,6 +463,7 @@ mod tests {
         step(&mut cache, 0, 1);
         step(&mut cache, 1, 1);
         let at_1 = (cache.get(0).unwrap(), cache.get(1).unwrap());
+        let mean_at_1 = cache.mean_planes();
         cache.checkpoint(tmp.path()).unwrap();
         cache.prune(1).unwrap();
         // Only iteration 1's versions are left.
@@ -478,9 +479,13 @@ mod tests {
         cache.restore(tmp.path(), 1).unwrap();
         assert!(!tmp_file.exists());
         assert_eq!((cache.get(0).unwrap(), cache.get(1).unwrap()), at_1);
+        // The running mean went back with them, to the bit (it moved in between).
+        let bits = |v: Vec<f32>| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(cache.mean_planes()), bits(mean_at_1.clone()));
         // A read-only view of the same checkpoint sees the same codes and removes nothing.
         let view = CodeCache::at(CodeStorage::Disk, &dir, &[10, 20], 4, 0, tmp.path(), 1).unwrap();
         assert_eq!(view.get(0).unwrap(), at_1.0);
+        assert_eq!(bits(view.mean_planes()), bits(mean_at_1));
         assert!(CodeCache::at(
             CodeStorage::Disk,
             &tmp.path().join("nowhere"),

@@ -43,27 +43,34 @@ impl PriorSpace {
 /// space and back.
 #[derive(Clone, Debug)]
 pub struct CodeNorm {
-    /// [1, C, R, R], or none when the space is not centred.
-    mean: Option<Tensor<4>>,
+    /// The mean planes, flat, or none when the space is not centred.
+    mean: Option<Vec<f32>>,
+    shape: [usize; 3],
     scale: f32,
 }
 
 impl CodeNorm {
-    /// `mean`: the training codes' mean planes, flat (used when `space.centre`).
-    pub fn new(space: PriorSpace, mean: &[f32], shape: [usize; 3], device: &Device) -> CodeNorm {
-        let [c, h, w] = shape;
+    /// `mean`: the training codes' mean planes, flat, of a code's `shape` [C, R, R] (used when
+    /// `space.centre`). The map works on any device.
+    pub fn new(space: PriorSpace, mean: &[f32], shape: [usize; 3]) -> CodeNorm {
         CodeNorm {
-            mean: space
-                .centre
-                .then(|| Tensor::<4>::from_data(TensorData::new(mean.to_vec(), [1, c, h, w]), device)),
+            mean: space.centre.then(|| mean.to_vec()),
+            shape,
             scale: space.scale,
         }
     }
 
+    fn mean_on(&self, device: &Device) -> Option<Tensor<4>> {
+        let [c, h, w] = self.shape;
+        self.mean
+            .as_ref()
+            .map(|m| Tensor::<4>::from_data(TensorData::new(m.clone(), [1, c, h, w]), device))
+    }
+
     /// (planes − mean) / scale.
     pub fn to_prior(&self, planes: Tensor<4>) -> Tensor<4> {
-        let centred = match &self.mean {
-            Some(m) => planes - m.clone(),
+        let centred = match self.mean_on(&planes.device()) {
+            Some(m) => planes - m,
             None => planes,
         };
         if self.scale == 1.0 {
@@ -76,10 +83,15 @@ impl CodeNorm {
     /// mean + scale · x.
     pub fn to_planes(&self, x: Tensor<4>) -> Tensor<4> {
         let scaled = if self.scale == 1.0 { x } else { x * self.scale };
-        match &self.mean {
-            Some(m) => scaled + m.clone(),
+        match self.mean_on(&scaled.device()) {
+            Some(m) => scaled + m,
             None => scaled,
         }
+    }
+
+    /// The planes of x, clamped to ±`clip` (the code range).
+    pub fn planes_of(&self, x: Tensor<4>, clip: f32) -> Tensor<4> {
+        self.to_planes(x).clamp(-clip, clip)
     }
 
     /// x whose planes are clamped to ±`clip` (the code range): SSDNeRF's clamp of x̂₀.
@@ -382,5 +394,37 @@ mod tests {
         let want = -1e-6 * s.sigma(499) * 3.2 * 16384.0;
         assert!((out[0] as f64 - want).abs() < 1e-6, "{} vs {want}", out[0]);
         assert_eq!(out[1], -2.0, "clamped to the code range");
+    }
+
+    #[test]
+    fn the_prior_space_maps_planes_there_and_back_and_clamps_in_planes() {
+        let device = Device::flex();
+        let shape = [2, 1, 2];
+        let mean = [0.5f32, -0.25, 1.5, 0.0];
+        let space = PriorSpace {
+            centre: true,
+            scale: 0.25,
+        };
+        let norm = CodeNorm::new(space, &mean, shape);
+        let t = |v: Vec<f32>| Tensor::<4>::from_data(TensorData::new(v, [1, 2, 1, 2]), &device);
+        let v = |x: Tensor<4>| x.into_data().convert::<f32>().to_vec::<f32>().unwrap();
+        let planes = [0.75f32, -0.25, 1.0, 1.0];
+        // (p − mean) / scale, and back.
+        assert_eq!(v(norm.to_prior(t(planes.to_vec()))), [1.0, 0.0, -2.0, 4.0]);
+        assert_eq!(v(norm.to_planes(norm.to_prior(t(planes.to_vec())))), planes);
+        // x = 4 is planes 1.5 + 1 = 2.5 for the third value: clamped to 2, x = 2; the others stay.
+        let x = t(vec![4.0, -4.0, 4.0, -12.0]);
+        assert_eq!(v(norm.planes_of(x.clone(), 2.0)), [1.5, -1.25, 2.0, -2.0]);
+        assert_eq!(v(norm.clamp(x, 2.0)), [4.0, -4.0, 2.0, -8.0]);
+        // SSDNeRF's space is the identity.
+        let plain = CodeNorm::new(PriorSpace::default(), &[], shape);
+        assert_eq!(v(plain.to_prior(t(planes.to_vec()))), planes);
+        assert_eq!(v(plain.clamp(t(vec![3.0, -3.0, 1.0, 0.0]), 2.0)), [2.0, -2.0, 1.0, 0.0]);
+        assert!(PriorSpace {
+            centre: false,
+            scale: 0.0
+        }
+        .validate()
+        .is_err());
     }
 }

@@ -168,7 +168,6 @@ mod tests {
             },
             &random(384, 6, -0.2, 0.2),
             [6, 8, 8],
-            &device,
         );
         let (_, _, grad) = guidance_gradient(&unet, &decoder, &schedule, &space, xt, t, &rays, 2.0);
         let g: Vec<f32> = grad.into_data().convert::<f32>().try_into_vec().unwrap();

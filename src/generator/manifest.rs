@@ -193,6 +193,12 @@ impl GeneratorManifest {
                 "training.prior_weight and unet_lr must be finite and not negative",
             ));
         }
+        if let Some(s) = self.evaluation.guidance_scale.filter(|s| !(s.is_finite() && *s >= 0.0)) {
+            return Err(input(
+                path,
+                format!("evaluation.guidance_scale must be finite and not negative, not {s}"),
+            ));
+        }
         for (name, passes) in [("inner_passes", &t.inner_passes), ("prior_passes", &t.prior_passes)] {
             if passes.windows(2).any(|w| w[0][0] >= w[1][0]) {
                 return Err(input(

@@ -146,6 +146,14 @@ mod tests {
             e.contains("prior_passes: the iterations they start from must increase"),
             "{e}"
         );
+        v["training"]["prior_passes"] = serde_json::json!([[0, 2]]);
+        v["evaluation"]["guidance_scale"] = (-1.0).into();
+        std::fs::write(&p, v.to_string()).unwrap();
+        let e = manifest::GeneratorManifest::load(&p).err().unwrap().to_string();
+        assert!(
+            e.contains("evaluation.guidance_scale must be finite and not negative"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -100,7 +100,9 @@ pub struct ReconstructConfig {
 /// SSDNeRF's guidance gain is set for 128² planes. The rendering loss's gradient on one plane
 /// element gathers the samples that fall on its cell, so it grows with the cell's area: at
 /// R² it is (128/R)² times SSDNeRF's per element, and the gain that moves x̂₀ as far is
-/// SSDNeRF's times (R/128)² (1/16 at the plan's 32²).
+/// SSDNeRF's times (R/128)² (1/16 at the plan's 32²). That holds in SSDNeRF's space (the
+/// planes); the step is taken in the prior's space, so with a `prior_space.scale` s the planes
+/// move s² times as far (0.0064 times at `cars.json`'s 0.08), whatever the scale asked for.
 pub fn area_scale(resolution: usize) -> f64 {
     (resolution as f64 / 128.0).powi(2)
 }
@@ -194,7 +196,7 @@ impl Generator {
             state.autodecode.iteration,
         )?;
         let shape = [tri.n_features(), tri.resolution, tri.resolution];
-        let norm = CodeNorm::new(state.manifest.model.prior_space, &codes.mean_planes(), shape, &device);
+        let norm = CodeNorm::new(state.manifest.model.prior_space, &codes.mean_planes(), shape);
         Ok(Generator {
             checkpoint: ck,
             state,
@@ -329,6 +331,9 @@ pub fn reconstruct(
     if views.is_empty() || config.rays == 0 || config.samples == 0 {
         return Err(input(out, "a reconstruction needs views, rays and samples"));
     }
+    if let Some(s) = config.guidance_scale.filter(|s| !(s.is_finite() && *s >= 0.0)) {
+        return Err(input(out, format!("a guidance scale of {s}: finite and not negative")));
+    }
     let cond = Views::read(srn, views)?;
     let g = generator;
     let tri = g.state.manifest.model.triplane;
@@ -347,15 +352,7 @@ pub fn reconstruct(
     let use_prior = config.method != Method::Fit && g.unet.is_some();
     let planes: Vec<f32> = match config.method {
         Method::Fit => Code::new(len, config.seed, 0).planes(),
-        Method::Mean => {
-            let mut sum = vec![0.0f64; len];
-            for i in 0..g.codes.len() {
-                for (s, p) in sum.iter_mut().zip(g.codes.get(i)?.planes()) {
-                    *s += p as f64;
-                }
-            }
-            sum.iter().map(|s| (s / g.codes.len() as f64) as f32).collect()
-        }
+        Method::Mean => g.codes.mean_planes(),
         Method::Nearest => {
             let rays = cond.rays(
                 config.rays.min(4096),
@@ -409,7 +406,7 @@ pub fn reconstruct(
                 );
                 xt = ddim_step(&schedule, xt, x0, t, ts.get(j + 1).copied()).detach();
             }
-            to_vec(g.norm.to_planes(g.norm.clamp(xt, 2.0)))
+            to_vec(g.norm.planes_of(xt, 2.0))
         }
     };
     // The raw code whose planes these are (2·tanh(raw) = planes, inside the open range).
@@ -539,10 +536,15 @@ fn replace_dir(tmp: &Path, out: &Path) -> Result<(), TrainError> {
     }
     let old = tmp.with_extension("old");
     let _ = std::fs::remove_dir_all(&old);
-    crate::dataset::files::swap_folder(tmp, out, &old).map_err(|(p, e)| {
-        let _ = std::fs::remove_dir_all(tmp);
-        io(&p)(e)
-    })
+    match crate::dataset::files::swap_folder(tmp, out, &old) {
+        // The new reconstruction is in place; only the old one's removal failed.
+        Err((p, _)) if p == old => Ok(()),
+        Err((p, e)) => {
+            let _ = std::fs::remove_dir_all(tmp);
+            Err(io(&p)(e))
+        }
+        Ok(()) => Ok(()),
+    }
 }
 
 fn t2(v: Vec<f32>, shape: [usize; 2], device: &Device) -> Tensor<2> {

@@ -39,8 +39,9 @@ pub struct GeneratorHistory {
     pub ssim: f64,
     pub scenes: usize,
     pub views: usize,
-    /// The mean unweighted diffusion loss of the U-Net's steps since the previous point (none
-    /// without a prior, or in a checkpoint older than this field).
+    /// The mean over the iterations since the previous point of each iteration's mean
+    /// unweighted diffusion loss over its U-Net steps (none without a prior, or in a
+    /// checkpoint older than this field).
     #[serde(default)]
     pub diffusion: Option<f64>,
 }

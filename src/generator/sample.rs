@@ -106,7 +106,7 @@ pub fn sample(g: &Generator, config: &SampleConfig, out: &Path) -> Result<Vec<Sa
     let unet = unet.valid();
     let shape = [1, tri.n_features(), tri.resolution, tri.resolution];
     let len = tri.scene_len();
-    let norm = prior_norm(g, &infer);
+    let norm = &g.norm;
     let schedule = Schedule::ssdnerf();
     let ts = ddim_timesteps(schedule.steps(), config.ddim_steps);
     let k = Intrinsics::from_fov(config.size, config.size, 2.0 * (64.0f64 / 131.25).atan().to_degrees());
@@ -150,7 +150,7 @@ pub fn sample(g: &Generator, config: &SampleConfig, out: &Path) -> Result<Vec<Sa
     let mut sheets: Vec<Vec<Vec<f32>>> = Vec::new();
     for s in 0..config.n {
         let seed = config.seed.wrapping_add(s as u64);
-        let planes = ddim_draw(&unet, &norm, &ts, seed, shape);
+        let planes = ddim_draw(&unet, norm, &ts, seed, shape);
         let dir = out.join(format!("sample_{s:02}"));
         std::fs::create_dir_all(&dir).map_err(io(&dir))?;
         let sil = silhouette(&planes);
@@ -254,7 +254,7 @@ pub fn denoising_check(g: &Generator, seed: u64) -> Result<Vec<DenoiseRow>, Trai
         .map(|i| Ok(g.codes.get(i)?.planes()))
         .collect::<Result<_, TrainError>>()?;
     let mean = g.codes.mean_planes();
-    let norm = prior_norm(g, &infer);
+    let norm = &g.norm;
     let schedule = Schedule::ssdnerf();
     let batch = 8;
     let mut rows = Vec::new();
@@ -271,7 +271,7 @@ pub fn denoising_check(g: &Generator, seed: u64) -> Result<Vec<DenoiseRow>, Trai
             let ts = vec![t; m];
             let xt = super::diffusion::q_sample(&schedule, x0_t, eps_t, &ts);
             let x0_hat = x0_from_v(&schedule, xt.clone(), unet.forward(xt, &ts), &ts);
-            let pred: Vec<f32> = to_vec(norm.to_planes(norm.clamp(x0_hat, 2.0)));
+            let pred: Vec<f32> = to_vec(norm.planes_of(x0_hat, 2.0));
             for (i, (&p, &x)) in pred.iter().zip(&x0).enumerate() {
                 unet_se += ((p - x) as f64).powi(2);
                 mean_se += ((mean[i % len] - x) as f64).powi(2);
@@ -305,6 +305,9 @@ pub struct DrawCheck {
 /// `n` DDIM draws (η = 0, `ddim_steps`, x̂₀ clamped to ±2, seeds `seed`…) of the U-Net's
 /// average, without rendering.
 pub fn draw_check(g: &Generator, n: usize, ddim_steps: usize, seed: u64) -> Result<DrawCheck, TrainError> {
+    if !(1..=1000).contains(&ddim_steps) {
+        return Err(input(&g.checkpoint, format!("{ddim_steps} DDIM steps: 1 to 1000")));
+    }
     let unet = g
         .unet
         .as_ref()
@@ -324,13 +327,13 @@ pub fn draw_check(g: &Generator, n: usize, ddim_steps: usize, seed: u64) -> Resu
     let mse = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>() / len as f64;
     let rms = |a: &[f32]| (a.iter().map(|&x| (x as f64).powi(2)).sum::<f64>() / len as f64).sqrt();
     let mean = g.codes.mean_planes();
-    let norm = prior_norm(g, &infer);
+    let norm = &g.norm;
     let schedule = Schedule::ssdnerf();
     let ts = ddim_timesteps(schedule.steps(), ddim_steps);
     let shape = [1, tri.n_features(), tri.resolution, tri.resolution];
     let (mut out_rms, mut nearest) = (Vec::new(), Vec::new());
     for s in 0..n {
-        let planes = ddim_draw(&unet, &norm, &ts, seed.wrapping_add(s as u64), shape);
+        let planes = ddim_draw(&unet, norm, &ts, seed.wrapping_add(s as u64), shape);
         out_rms.push(rms(&planes));
         nearest.push(codes.iter().map(|c| mse(&planes, c)).fold(f64::INFINITY, f64::min));
     }
@@ -341,17 +344,6 @@ pub fn draw_check(g: &Generator, n: usize, ddim_steps: usize, seed: u64) -> Resu
         rms: out_rms,
         nearest_mse: nearest,
     })
-}
-
-/// The generator's prior space on the inference device.
-fn prior_norm(g: &Generator, device: &burn::tensor::Device) -> CodeNorm {
-    let tri = g.state.manifest.model.triplane;
-    CodeNorm::new(
-        g.state.manifest.model.prior_space,
-        &g.codes.mean_planes(),
-        [tri.n_features(), tri.resolution, tri.resolution],
-        device,
-    )
 }
 
 /// One unconditional DDIM draw (η = 0, at timesteps `ts`) from the noise of `seed`: the
@@ -372,5 +364,5 @@ fn ddim_draw(unet: &super::unet::Unet, norm: &CodeNorm, ts: &[usize], seed: u64,
         );
         xt = ddim_step(&schedule, xt, x0, t, ts.get(j + 1).copied()).detach();
     }
-    to_vec(norm.to_planes(norm.clamp(xt, 2.0)))
+    to_vec(norm.planes_of(xt, 2.0))
 }
