@@ -286,9 +286,9 @@ pub struct PriorCheckArgs {
 /// the mean code's, and their ratio; and DDIM draws' scale and distance to the training codes.
 pub fn cmd_prior_check(a: PriorCheckArgs) -> Result<()> {
     let g = Generator::load(&a.generator)?;
-    let rows = mesh2nerf::generator::sample::denoising_check(&g, a.seed)?;
-    let draws = mesh2nerf::generator::sample::draw_check(&g, a.draws, a.ddim_steps, a.seed)?;
-    let out = serde_json::json!({"generator": g.checkpoint, "codes": g.codes.len(), "denoising": rows, "draws": draws});
+    let check = mesh2nerf::generator::sample::prior_check(&g, a.seed, a.draws, a.ddim_steps)?;
+    let out = serde_json::json!({"generator": g.checkpoint, "codes": g.codes.len(),
+                                 "denoising": check.denoising, "draws": check.draws});
     println!("{out}");
     Ok(())
 }

@@ -232,28 +232,50 @@ pub struct DenoiseRow {
     pub ratio: f64,
 }
 
-/// The timesteps [`denoising_check`] looks at.
+/// The timesteps [`prior_check`] denoises at.
 pub const CHECK_TIMESTEPS: [usize; 6] = [50, 200, 400, 600, 800, 999];
 
-/// Whether a generator's prior has learned its training codes: at each of [`CHECK_TIMESTEPS`],
-/// every training code is noised (seeded by `seed`, the code and t) and denoised in one step
-/// by the U-Net's average, and x̂₀'s error is set against the mean code's. No rendering.
-pub fn denoising_check(g: &Generator, seed: u64) -> Result<Vec<DenoiseRow>, TrainError> {
-    let unet = g.unet.as_ref().ok_or_else(|| {
-        input(
-            &g.checkpoint,
-            "the generator was trained without a prior: nothing to check",
-        )
-    })?;
-    let unet = unet.valid();
-    let infer = DeviceChoice::Cpu.inference();
-    let tri = g.state.manifest.model.triplane;
-    let len = tri.scene_len();
-    let n = g.codes.len();
-    let codes: Vec<Vec<f32>> = (0..n)
+/// What `prior-check` reports.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct PriorCheck {
+    pub denoising: Vec<DenoiseRow>,
+    pub draws: DrawCheck,
+}
+
+/// Whether a generator's prior has learned its training codes, without rendering: at each of
+/// [`CHECK_TIMESTEPS`], every training code is noised (seeded by `seed`, the code and t) and
+/// denoised in one step by the U-Net's average, and x̂₀'s error is set against the mean code's;
+/// then `draws` codes drawn by DDIM (η = 0, `ddim_steps`, x̂₀ clamped to ±2, seeds `seed`…)
+/// are set against the training codes.
+pub fn prior_check(g: &Generator, seed: u64, draws: usize, ddim_steps: usize) -> Result<PriorCheck, TrainError> {
+    if !(1..=1000).contains(&ddim_steps) {
+        return Err(input(&g.checkpoint, format!("{ddim_steps} DDIM steps: 1 to 1000")));
+    }
+    let unet = g
+        .unet
+        .as_ref()
+        .ok_or_else(|| {
+            input(
+                &g.checkpoint,
+                "the generator was trained without a prior: nothing to check",
+            )
+        })?
+        .valid();
+    let codes: Vec<Vec<f32>> = (0..g.codes.len())
         .map(|i| Ok(g.codes.get(i)?.planes()))
         .collect::<Result<_, TrainError>>()?;
     let mean = g.codes.mean_planes();
+    Ok(PriorCheck {
+        denoising: denoising(g, &unet, &codes, &mean, seed),
+        draws: draw_check(g, &unet, &codes, &mean, draws, ddim_steps, seed),
+    })
+}
+
+fn denoising(g: &Generator, unet: &super::unet::Unet, codes: &[Vec<f32>], mean: &[f32], seed: u64) -> Vec<DenoiseRow> {
+    let infer = DeviceChoice::Cpu.inference();
+    let tri = g.state.manifest.model.triplane;
+    let len = tri.scene_len();
+    let n = codes.len();
     let norm = &g.norm;
     let schedule = Schedule::ssdnerf();
     let batch = 8;
@@ -286,7 +308,7 @@ pub fn denoising_check(g: &Generator, seed: u64) -> Result<Vec<DenoiseRow>, Trai
             ratio: unet_mse / mean_mse.max(f64::MIN_POSITIVE),
         });
     }
-    Ok(rows)
+    rows
 }
 
 /// Codes drawn by DDIM from seeded noise, set against the training codes: their root mean
@@ -302,48 +324,36 @@ pub struct DrawCheck {
     pub nearest_mse: Vec<f64>,
 }
 
-/// `n` DDIM draws (η = 0, `ddim_steps`, x̂₀ clamped to ±2, seeds `seed`…) of the U-Net's
-/// average, without rendering.
-pub fn draw_check(g: &Generator, n: usize, ddim_steps: usize, seed: u64) -> Result<DrawCheck, TrainError> {
-    if !(1..=1000).contains(&ddim_steps) {
-        return Err(input(&g.checkpoint, format!("{ddim_steps} DDIM steps: 1 to 1000")));
-    }
-    let unet = g
-        .unet
-        .as_ref()
-        .ok_or_else(|| {
-            input(
-                &g.checkpoint,
-                "the generator was trained without a prior: nothing to draw",
-            )
-        })?
-        .valid();
-    let infer = DeviceChoice::Cpu.inference();
+fn draw_check(
+    g: &Generator,
+    unet: &super::unet::Unet,
+    codes: &[Vec<f32>],
+    mean: &[f32],
+    n: usize,
+    ddim_steps: usize,
+    seed: u64,
+) -> DrawCheck {
     let tri = g.state.manifest.model.triplane;
     let len = tri.scene_len();
-    let codes: Vec<Vec<f32>> = (0..g.codes.len())
-        .map(|i| Ok(g.codes.get(i)?.planes()))
-        .collect::<Result<_, TrainError>>()?;
     let mse = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum::<f64>() / len as f64;
     let rms = |a: &[f32]| (a.iter().map(|&x| (x as f64).powi(2)).sum::<f64>() / len as f64).sqrt();
-    let mean = g.codes.mean_planes();
     let norm = &g.norm;
     let schedule = Schedule::ssdnerf();
     let ts = ddim_timesteps(schedule.steps(), ddim_steps);
     let shape = [1, tri.n_features(), tri.resolution, tri.resolution];
     let (mut out_rms, mut nearest) = (Vec::new(), Vec::new());
     for s in 0..n {
-        let planes = ddim_draw(&unet, norm, &ts, seed.wrapping_add(s as u64), shape);
+        let planes = ddim_draw(unet, norm, &ts, seed.wrapping_add(s as u64), shape);
         out_rms.push(rms(&planes));
         nearest.push(codes.iter().map(|c| mse(&planes, c)).fold(f64::INFINITY, f64::min));
     }
-    Ok(DrawCheck {
+    DrawCheck {
         ddim_steps,
         train_rms: (codes.iter().map(|c| rms(c).powi(2)).sum::<f64>() / codes.len().max(1) as f64).sqrt(),
-        train_spread: codes.iter().map(|c| mse(c, &mean)).sum::<f64>() / codes.len().max(1) as f64,
+        train_spread: codes.iter().map(|c| mse(c, mean)).sum::<f64>() / codes.len().max(1) as f64,
         rms: out_rms,
         nearest_mse: nearest,
-    })
+    }
 }
 
 /// One unconditional DDIM draw (η = 0, at timesteps `ts`) from the noise of `seed`: the
