@@ -112,6 +112,7 @@ fn bake_once(manifest: &Manifest, repo: &std::path::Path, threads: usize) -> Run
             force: true,
             lock: None,
             hits: Default::default(),
+            partition: mesh2nerf::bake::partition::Partition::ALL,
         },
         &NoProgress,
     )

@@ -160,6 +160,7 @@ fn samples_run(repo: &Path, fixtures: &[Fixture], s: u32) -> (f64, f64, f64, f64
                     force: true,
                     lock: None,
                     hits: Default::default(),
+                    partition: mesh2nerf::bake::partition::Partition::ALL,
                 },
                 &NoProgress,
             )

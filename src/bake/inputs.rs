@@ -68,7 +68,7 @@ pub(super) fn is_up_to_date(
     let Some(rec) = store.record(&scene.name) else {
         return Ok(false);
     };
-    if rec.config_sha256 != config_hash(scene) {
+    if rec.config_sha256 != config_hash(scene, &base.key(&scene.mesh)) {
         return Ok(false);
     }
     let mut sizes: Vec<(String, u64)> = rec.files.iter().map(|(f, &n)| (f.clone(), n)).collect();

@@ -9,6 +9,7 @@
 //! stored scene is up to date.
 
 mod inputs;
+pub mod partition;
 pub mod surface;
 mod trace;
 mod write;
@@ -127,6 +128,8 @@ pub struct BakeOptions {
     /// (for K ≥ 2; a closest hit, K = 1, may name the other triangle of an exact tie), so the
     /// choice is not part of a scene's configuration.
     pub hits: HitKernel,
+    /// The scenes this worker bakes (`--partition I/N`; [`Partition::ALL`]: every scene).
+    pub partition: partition::Partition,
 }
 
 /// The two ways the bake finds each pixel's hits.
@@ -166,8 +169,40 @@ pub fn bake_plan(plan: &Plan, opts: &BakeOptions, progress: &dyn Progress) -> Re
             source,
         })?;
     }
+    let mine;
+    let plan = if opts.partition == partition::Partition::ALL {
+        plan
+    } else {
+        mine = Plan {
+            scenes: plan
+                .scenes
+                .iter()
+                .filter(|s| opts.partition.holds(&s.name))
+                .cloned()
+                .collect(),
+            ..plan.clone()
+        };
+        &mine
+    };
     let store = LocalDir::open(&plan.out, plan.scenes.iter().map(|s| s.name.as_str()))?;
-    bake_plan_into(plan, &store, opts, progress)
+    let report = bake_plan_into(plan, &store, opts, progress)?;
+    // What the index step reports: each failed scene's reason, kept beside the scenes until the
+    // scene bakes.
+    let (host, job) = (crate::dataset::store::this_host(), crate::dataset::store::this_job());
+    for (name, outcome) in &report.scenes {
+        let r = match outcome {
+            SceneOutcome::Failed(why) => crate::dataset::index::record_failure(&plan.out, name, why, &host, &job),
+            _ => crate::dataset::index::clear_failure(&plan.out, name),
+        };
+        r.map_err(|source| StoreError::Io {
+            path: plan
+                .out
+                .join(crate::dataset::index::FAILED_DIR)
+                .join(format!("{name}.json")),
+            source,
+        })?;
+    }
+    Ok(report)
 }
 
 /// [`bake_plan`] into any store (the embedded dataset, if the plan has one, already generated).
@@ -205,15 +240,23 @@ pub fn bake_plan_on(
     pool.install(|| bake_plan(plan, opts, progress))
 }
 
-/// The hash that decides whether a baked scene is up to date: baker version, mesh path and the
-/// resolved configuration (input file contents are compared separately).
-pub fn config_hash(scene: &ScenePlan) -> String {
+/// A scene's mesh as its record and shards name it: its key (relative to the lock's folder, or
+/// `$DATA_ROOT/...`, as the input hashes are keyed; never an absolute path, so a node that
+/// mounts the data elsewhere finds its scenes up to date) and its SHA-256.
+pub(crate) struct MeshId<'a> {
+    pub key: &'a str,
+    pub sha256: &'a str,
+}
+
+/// The hash that decides whether a baked scene is up to date: baker version, the mesh's key
+/// ([`MeshId`]) and the resolved configuration (input file contents are compared separately).
+pub fn config_hash(scene: &ScenePlan, mesh_key: &str) -> String {
     use sha2::Digest;
     let mut key = serde_json::json!({
         "bake_version": BAKE_VERSION,
         "shard_format": shard::FORMAT_VERSION,
         "scene": scene.name,
-        "mesh": scene.mesh.display().to_string(),
+        "mesh": mesh_key,
         "config": scene.config,
     });
     // SRN-layout poses are written in SRN's own world since 2026-12-22 (they were in the
@@ -322,7 +365,12 @@ fn bake_scene(
         .and_then(|p| inputs.get(&base.key(p)))
         .cloned()
         .unwrap_or_default();
-    let w = write::write_scene(&ctx, scene, &mesh_sha, &stage, progress)?;
+    let mesh_key = base.key(&scene.mesh);
+    let mesh_id = MeshId {
+        key: &mesh_key,
+        sha256: &mesh_sha,
+    };
+    let w = write::write_scene(&ctx, scene, &mesh_id, &stage, progress)?;
     // The surface samples, for supervision between the rays.
     let t_surface = Instant::now();
     let surface_record = if config.surface_samples > 0 {
@@ -346,9 +394,9 @@ fn bake_scene(
     let mut record = SceneRecord {
         format: SCENE_FORMAT.into(),
         scene: scene.name.clone(),
-        mesh: scene.mesh.display().to_string(),
+        mesh: mesh_key.clone(),
         config: config.clone(),
-        config_sha256: config_hash(scene),
+        config_sha256: config_hash(scene, &mesh_key),
         inputs,
         normalisation,
         mesh_stats: MeshStats {
@@ -376,6 +424,7 @@ fn bake_scene(
             rays_per_s: 0.0,
         },
         tool: format!("mesh2nerf {}", env!("CARGO_PKG_VERSION")),
+        bake_version: BAKE_VERSION,
     };
     record.timings.total_s = t_start.elapsed().as_secs_f64();
     record.timings.rays_per_s = record.counts.rays as f64 / w.trace_s.max(1e-9);

@@ -29,7 +29,7 @@ pub(super) struct Written {
 pub(super) fn write_scene(
     ctx: &SceneCtx,
     scene: &ScenePlan,
-    mesh_sha: &str,
+    mesh: &super::MeshId,
     stage: &impl Stage,
     progress: &dyn Progress,
 ) -> Result<Written, SceneError> {
@@ -189,7 +189,7 @@ pub(super) fn write_scene(
                 &t.sample_t
             }));
         }
-        let meta = shard_metadata(ctx, scene, mesh_sha, views.start, views.len());
+        let meta = shard_metadata(ctx, scene, mesh, views.start, views.len());
         let file = format!("shards/shard_{shard_index:04}.safetensors");
         let written = stage.put_shard(&file, &tensors, meta)?;
         write_s += t1.elapsed().as_secs_f64();
@@ -236,7 +236,7 @@ pub(super) fn tile_bytes(values: &[f32], dtype: shard::Dtype, emit: &mut dyn FnM
 fn shard_metadata(
     ctx: &SceneCtx,
     scene: &ScenePlan,
-    mesh_sha: &str,
+    mesh: &super::MeshId,
     first_view: usize,
     n_views: usize,
 ) -> BTreeMap<String, String> {
@@ -244,8 +244,8 @@ fn shard_metadata(
     let json = |v: serde_json::Value| v.to_string();
     let mut m = BTreeMap::new();
     m.insert("scene".into(), scene.name.clone());
-    m.insert("mesh".into(), scene.mesh.display().to_string());
-    m.insert("mesh_sha256".into(), mesh_sha.to_string());
+    m.insert("mesh".into(), mesh.key.to_string());
+    m.insert("mesh_sha256".into(), mesh.sha256.to_string());
     m.insert(
         "config".into(),
         json(serde_json::to_value(c).expect("config serialises")),

@@ -79,6 +79,11 @@ pub struct BakeArgs {
     /// the mesh's folder (or the data root, where a manifest says `"references": "data_root"`).
     #[arg(long)]
     trust_references: bool,
+    /// Bake only partition I of N (`I/N`; scenes are split by a stable hash of their names), or
+    /// `auto`: the partition a Slurm job array's or a Kubernetes Indexed Job's variables give
+    /// (with `MESH2NERF_PARTITIONS`). Without it, every scene, inside an array job too.
+    #[arg(long, requires = "manifest")]
+    partition: Option<String>,
 }
 
 #[derive(Clone, Copy, clap::ValueEnum)]
@@ -258,9 +263,25 @@ pub fn cmd_bake(a: BakeArgs) -> Result<ExitCode> {
         }
         _ => return Err(UsageError("give either --manifest FILE or --mesh FILE --cameras FILE").into()),
     };
+    let env = |k: &str| std::env::var(k).ok();
+    let partition = match &a.partition {
+        Some(text) => bake::partition::Partition::from_arg(text, &env)?,
+        None => {
+            if let Some(task) = bake::partition::unpartitioned_array_task(&env) {
+                if !a.quiet {
+                    eprintln!(
+                        "note: {task} without --partition: baking every scene of the manifest \
+                         (give --partition auto to bake this task's share)"
+                    );
+                }
+            }
+            bake::partition::Partition::ALL
+        }
+    };
     let pool = thread_pool(a.threads)?;
     let progress = CliProgress::new(a.quiet);
     let opts = BakeOptions {
+        partition,
         force: a.force,
         lock,
         hits: match a.hits {
@@ -277,8 +298,17 @@ pub fn cmd_bake(a: BakeArgs) -> Result<ExitCode> {
         .count();
     let baked = report.scenes.len() - failed - up_to_date;
     if !a.quiet {
+        let share = if partition == bake::partition::Partition::ALL {
+            String::new()
+        } else {
+            format!(
+                " (partition {partition}: {} of the manifest's {} scenes)",
+                report.scenes.len(),
+                plan.scenes.len()
+            )
+        };
         eprintln!(
-            "{baked} baked, {up_to_date} up to date, {failed} failed; output in {}",
+            "{baked} baked, {up_to_date} up to date, {failed} failed{share}; output in {}",
             plan.out.display()
         );
     }
@@ -453,4 +483,71 @@ pub fn cmd_generate(out: &Path, seed: u64, n_cars: usize, family: datagen::Famil
     let files = datagen::generate(out, &spec)?;
     eprintln!("wrote {} files under {}", files.len(), out.display());
     Ok(ExitCode::SUCCESS)
+}
+
+#[derive(clap::Args)]
+pub struct IndexArgs {
+    /// The output folder the bake workers wrote (a manifest's `out` by default).
+    #[arg(long, required_unless_present = "manifest")]
+    out: Option<PathBuf>,
+    /// The bake manifest: its scenes are the ones indexed, and those neither baked nor failed
+    /// are reported missing.
+    #[arg(long)]
+    manifest: Option<PathBuf>,
+    /// Root of external datasets (`$DATA_ROOT` in the manifest).
+    #[arg(long)]
+    data_root: Option<PathBuf>,
+}
+
+/// `mesh2nerf index`: exit 1 when a scene failed or is missing, so that a nightly job's last
+/// step fails where a worker did.
+pub fn cmd_index(a: IndexArgs) -> Result<ExitCode> {
+    let (out, expected) = match &a.manifest {
+        Some(m) => {
+            let cli = CliOverrides {
+                out: a.out.clone(),
+                data_root: a.data_root.clone(),
+                trust_references: false,
+            };
+            let plan = manifest::resolve_file(m, &cli)?;
+            let names: Vec<String> = plan.scenes.iter().map(|s| s.name.clone()).collect();
+            (plan.out, Some(names))
+        }
+        None => (a.out.clone().expect("clap requires --out without --manifest"), None),
+    };
+    let built = mesh2nerf::dataset::index::build(&out, expected.as_deref())?;
+    let r = &built.report;
+    let t = &built.index.totals;
+    eprintln!(
+        "{}: {} scenes, {} shards, {} rays, {:.1} MB{}",
+        out.join(mesh2nerf::dataset::index::INDEX_FILE).display(),
+        t.scenes,
+        t.shards,
+        t.rays,
+        t.bytes as f64 / 1e6,
+        if built.changed { "" } else { " (unchanged)" }
+    );
+    eprintln!(
+        "  {} added, {} rebaked, {} unchanged, {} removed, {} failed, {} missing",
+        r.added.len(),
+        r.rebaked.len(),
+        r.unchanged.len(),
+        r.removed.len(),
+        r.failed.len(),
+        r.missing.len()
+    );
+    for (name, why) in &r.rebaked {
+        eprintln!("  rebaked {name}: {why}");
+    }
+    for (name, why) in &r.failed {
+        eprintln!("  failed {name}: {why}");
+    }
+    for name in &r.missing {
+        eprintln!("  missing {name}: neither baked nor failed (did a worker stop early?)");
+    }
+    Ok(if r.has_failures() {
+        ExitCode::from(1)
+    } else {
+        ExitCode::SUCCESS
+    })
 }

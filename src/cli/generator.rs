@@ -173,6 +173,13 @@ pub struct ReconstructArgs {
     /// Fine-tuning steps: outer prior gradients (SSDNeRF's 25, 50 or 100 by the number of views).
     #[arg(long)]
     pub finetune_outer: Option<usize>,
+    /// The fine-tuning's learning rate as a multiple of SSDNeRF's (0.005, 0.01 or 0.02 by the
+    /// number of views).
+    #[arg(long, default_value_t = 1.0)]
+    pub finetune_lr_scale: f64,
+    /// The diffusion loss's weight in fine-tuning (SSDNeRF's c'_diff, 1).
+    #[arg(long)]
+    pub finetune_prior: Option<f64>,
     /// The guidance gain as a multiple of SSDNeRF's (by default (R/128)² for R² planes, the
     /// gain per unit of plane area that SSDNeRF's is at 128²). The step is taken in the prior's
     /// space: with a prior_space scale s, the planes move s² times as far.
@@ -200,6 +207,19 @@ pub fn cmd_reconstruct(a: ReconstructArgs) -> Result<()> {
     }
     if let Some(n) = a.finetune_outer {
         config.finetune.outer = n;
+    }
+    if !(a.finetune_lr_scale.is_finite() && a.finetune_lr_scale > 0.0) {
+        bail!(
+            "--finetune-lr-scale must be a positive number (got {})",
+            a.finetune_lr_scale
+        );
+    }
+    config.finetune.lr *= a.finetune_lr_scale;
+    if let Some(w) = a.finetune_prior {
+        if !(w.is_finite() && w >= 0.0) {
+            bail!("--finetune-prior must be a number ≥ 0 (got {w})");
+        }
+        config.prior_scale = w;
     }
     config.guidance_scale = a.guidance_scale;
     let g = Generator::load(&a.generator)?;

@@ -35,6 +35,8 @@ enum Command {
     Inspect { path: std::path::PathBuf },
     /// Check or update datasets.lock against the inputs of every manifest.
     Lock(bake::LockArgs),
+    /// After the workers of a partitioned bake: write OUT/index.json and the change report.
+    Index(bake::IndexArgs),
     /// Draw a figure (a JSON `Figure` of measured series) as STEM.png and STEM.svg.
     Chart {
         /// The figure's JSON (`eval::chart::Figure`: a title, panels of measured series, a caption).
@@ -107,6 +109,7 @@ pub fn run() -> ExitCode {
         Command::Raycast(a) => raycast::cmd_raycast(a).map(|_| ExitCode::SUCCESS),
         Command::Inspect { path } => bake::cmd_inspect(&path).map(|_| ExitCode::SUCCESS),
         Command::Lock(a) => bake::cmd_lock(a),
+        Command::Index(a) => bake::cmd_index(a),
         Command::Chart { figure, out } => bake::cmd_chart(&figure, &out).map(|_| ExitCode::SUCCESS),
         #[cfg(feature = "learn")]
         Command::TrainScene(a) => train::cmd_train_scene(a).map(|_| ExitCode::SUCCESS),

@@ -101,7 +101,7 @@ pub fn generate(out_dir: &Path, spec: &DatasetSpec) -> Result<Vec<GeneratedFile>
     files.sort_by(|a, b| a.0.cmp(&b.0));
     let mut written = Vec::with_capacity(files.len());
     for (rel_path, bytes) in files {
-        write_atomic(out_dir, &rel_path, &bytes)?;
+        write_if_changed(out_dir, &rel_path, &bytes)?;
         written.push(GeneratedFile { rel_path });
     }
     Ok(written)
@@ -241,13 +241,45 @@ pub fn dataset_files(out_dir: &Path, spec: &DatasetSpec) -> Result<Vec<(String, 
     Ok(files)
 }
 
-fn write_atomic(out_dir: &Path, rel_path: &str, bytes: &[u8]) -> Result<(), DatagenError> {
+/// Writes one generated file unless it already holds these bytes: idempotent, so several bake
+/// workers sharing one folder may all generate the dataset, and a file that is there is never
+/// rewritten under a reader. A changed or missing file is written beside its place under a name
+/// of this host and process, then renamed into it (readers see the old file or the new one).
+fn write_if_changed(out_dir: &Path, rel_path: &str, bytes: &[u8]) -> Result<(), DatagenError> {
     let mut path = out_dir.to_path_buf();
     path.extend(rel_path.split('/'));
+    let err = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| DatagenError::Io { path, source }
+    };
+    match std::fs::symlink_metadata(&path) {
+        Ok(m) if m.is_file() && m.len() == bytes.len() as u64 => {
+            if crate::fsio::read_regular(&path, bytes.len() as u64 + 1).is_ok_and(|on_disk| on_disk == bytes) {
+                return Ok(());
+            }
+        }
+        _ => {}
+    }
     let dir = path.parent().expect("a joined relative path has a parent folder");
-    std::fs::create_dir_all(dir).map_err(|source| DatagenError::Io {
-        path: dir.to_path_buf(),
-        source,
-    })?;
-    crate::dataset::files::write_atomic(&path, bytes).map_err(|source| DatagenError::Io { path, source })
+    std::fs::create_dir_all(dir).map_err(err(dir))?;
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let tmp = dir.join(format!(
+        ".{name}.tmp-{}-{}",
+        crate::dataset::store::this_host(),
+        std::process::id()
+    ));
+    let write = || -> std::io::Result<()> {
+        use std::io::Write;
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+        std::fs::rename(&tmp, &path)
+    };
+    write().map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        err(&path)(e)
+    })
 }

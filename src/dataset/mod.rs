@@ -8,10 +8,13 @@
 //!   camera files) and the SRN layout;
 //! - [`surface`]: the surface samples (`surface.safetensors`), points on the mesh with their
 //!   normals and albedo, for supervision away from the rays;
+//! - [`index`]: one `index.json` over a folder that several workers baked into, with the
+//!   report of what changed since the last one;
 //! - [`store`]: where a scene's files go (a `Store` stages a scene, takes its files and commits
 //!   them whole), with the local folder's atomic publish, per-scene locks and temporaries.
 
 pub mod files;
+pub mod index;
 pub mod record;
 pub mod shard;
 pub mod srn;

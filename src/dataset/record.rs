@@ -25,10 +25,13 @@ pub const SCENE_FORMAT: &str = "mesh2nerf-scene/1";
 pub struct SceneRecord {
     pub format: String,
     pub scene: String,
+    /// The mesh by its input key: relative to the lock's folder (the manifest's parent folder
+    /// without a lock) or `$DATA_ROOT/...` (records baked before 2026-12-22 name an absolute
+    /// path; they rebake once).
     pub mesh: String,
     pub config: SceneConfig,
     pub config_sha256: String,
-    /// Every input file and its sha256.
+    /// Every input file and its sha256, by the same keys.
     pub inputs: BTreeMap<String, String>,
     pub normalisation: NormalisationTransform,
     pub mesh_stats: MeshStats,
@@ -45,6 +48,11 @@ pub struct SceneRecord {
     pub files: BTreeMap<String, u64>,
     pub timings: Timings,
     pub tool: String,
+    /// The baker's output version (`bake::BAKE_VERSION`) that wrote the scene; 0 in records
+    /// written before it was kept. The index's change report tells a rebake for new code from
+    /// one for a new configuration by it.
+    #[serde(default)]
+    pub bake_version: u32,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]

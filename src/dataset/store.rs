@@ -301,16 +301,25 @@ struct Owner {
     pid: u32,
 }
 
+/// This machine's host name (the kernel's; empty where it cannot be read).
+pub fn this_host() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .map(|h| h.trim().to_string())
+        .unwrap_or_default()
+}
+
+/// The batch job this process runs in: Slurm's array job or job ID, a Kubernetes job index, or
+/// `0` outside one.
+pub fn this_job() -> String {
+    ["SLURM_ARRAY_JOB_ID", "SLURM_JOB_ID", "JOB_COMPLETION_INDEX"]
+        .iter()
+        .find_map(|v| std::env::var(v).ok())
+        .unwrap_or_else(|| "0".into())
+}
+
 impl Owner {
     fn this_process() -> Owner {
-        let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
-            .map(|h| h.trim().to_string())
-            .unwrap_or_default();
-        let job = ["SLURM_ARRAY_JOB_ID", "SLURM_JOB_ID", "JOB_COMPLETION_INDEX"]
-            .iter()
-            .find_map(|v| std::env::var(v).ok())
-            .unwrap_or_else(|| "0".into());
-        Owner::new(&host, &job, std::process::id())
+        Owner::new(&this_host(), &this_job(), std::process::id())
     }
 
     /// Host and job reduced to the characters a name of ours allows (letters, digits, `.`,

@@ -7,6 +7,7 @@ mod common;
 
 mod bake_cli;
 mod blender_fixtures;
+mod cluster;
 mod hostile;
 mod metrics;
 mod phong;
