@@ -16,7 +16,7 @@ BPY            := $(BLENDER_VENV)/bin/python
 apt_need = if [ ! -e $(1) ]; then echo "installing $(2)"; \
   apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(2); fi
 
-.PHONY: train-cars bake-cars bench-generator sparse-rays sweep-sparse-rays ablation-halo train-shared train-sizes train-sizes-defaults ablation train bench-deps build-bake-only eval-samples bench-train train-scene ssim-fixtures bench-hashgrid all build bake bake-shared test venv lock-check lock-update bench bench-instructions bench-bake bench-chart bench-blender clean fixtures bench-raycast
+.PHONY: nightly train-cars bake-cars bench-generator sparse-rays sweep-sparse-rays ablation-halo train-shared train-sizes train-sizes-defaults ablation train bench-deps build-bake-only eval-samples bench-train train-scene ssim-fixtures bench-hashgrid all build bake bake-shared test venv lock-check lock-update bench bench-instructions bench-bake bench-chart bench-blender clean fixtures bench-raycast
 
 all: build
 
@@ -123,6 +123,19 @@ test: venv
 	  { echo "the bake-only build (--no-default-features) depends on burn"; exit 1; }
 	$(BIN) lock --check
 	$(BIN) lock --check --lock manifests/generator/bake/datasets.lock --manifests manifests/generator/bake
+	bash tests/cluster/slurm.sh
+
+## The nightly regeneration on a one-node Slurm cluster on this machine (started, then stopped):
+## lock check, a 4-task array of partitioned bakes of the shared real meshes into out/nightly,
+## and the index step after them (out/nightly/index.json, index-report.json). On a real cluster:
+## MANIFEST=... OUT=... PARTITIONS=... SBATCH_ARGS=... deploy/slurm/nightly.sh
+NIGHTLY_OUT ?= out/nightly
+NIGHTLY_PARTITIONS ?= 4
+nightly: build
+	deploy/slurm/start-localhost.sh
+	SLURM_CONF=$${SLURM_LOCAL_DIR:-/tmp/mesh2nerf-slurm}/slurm.conf MANIFEST=manifests/shared-real.json \
+	  OUT=$(NIGHTLY_OUT) PARTITIONS=$(NIGHTLY_PARTITIONS) WAIT=1 deploy/slurm/nightly.sh; \
+	  rc=$$?; deploy/slurm/stop-localhost.sh; exit $$rc
 
 ## Issue 24's car set (the varied family and 12 shared Kenney cars) as SRN cars: training split
 ## on 50 random views, validation and test on the 251-view spiral (out/generator-cars/).
