@@ -158,6 +158,27 @@ impl BakeReport {
 /// Bakes every scene of a plan into its output folder; one scene's failure never stops the
 /// others.
 pub fn bake_plan(plan: &Plan, opts: &BakeOptions, progress: &dyn Progress) -> Result<BakeReport, BakeError> {
+    let plan = prepare(plan, opts)?;
+    let store = LocalDir::open(&plan.out, plan.scenes.iter().map(|s| s.name.as_str()))?;
+    bake_plan_into(&plan, &store, opts, progress)
+}
+
+/// [`bake_plan`] into an object store (`s3://bucket/prefix`).
+#[cfg(feature = "s3")]
+pub fn bake_plan_to_s3(
+    plan: &Plan,
+    url: &str,
+    opts: &BakeOptions,
+    progress: &dyn Progress,
+) -> Result<BakeReport, BakeError> {
+    let plan = prepare(plan, opts)?;
+    let store = crate::dataset::s3::S3Store::open(url)?;
+    bake_plan_into(&plan, &store, opts, progress)
+}
+
+/// The embedded dataset generated (if the plan has one; idempotent, so every worker may), and
+/// the plan cut to this worker's partition.
+fn prepare<'a>(plan: &'a Plan, opts: &BakeOptions) -> Result<std::borrow::Cow<'a, Plan>, BakeError> {
     if let Some((dir, spec)) = &plan.generate {
         let spec = datagen::DatasetSpec {
             seed: spec.seed,
@@ -169,40 +190,18 @@ pub fn bake_plan(plan: &Plan, opts: &BakeOptions, progress: &dyn Progress) -> Re
             source,
         })?;
     }
-    let mine;
-    let plan = if opts.partition == partition::Partition::ALL {
-        plan
-    } else {
-        mine = Plan {
-            scenes: plan
-                .scenes
-                .iter()
-                .filter(|s| opts.partition.holds(&s.name))
-                .cloned()
-                .collect(),
-            ..plan.clone()
-        };
-        &mine
-    };
-    let store = LocalDir::open(&plan.out, plan.scenes.iter().map(|s| s.name.as_str()))?;
-    let report = bake_plan_into(plan, &store, opts, progress)?;
-    // What the index step reports: each failed scene's reason, kept beside the scenes until the
-    // scene bakes.
-    let (host, job) = (crate::dataset::store::this_host(), crate::dataset::store::this_job());
-    for (name, outcome) in &report.scenes {
-        let r = match outcome {
-            SceneOutcome::Failed(why) => crate::dataset::index::record_failure(&plan.out, name, why, &host, &job),
-            _ => crate::dataset::index::clear_failure(&plan.out, name),
-        };
-        r.map_err(|source| StoreError::Io {
-            path: plan
-                .out
-                .join(crate::dataset::index::FAILED_DIR)
-                .join(format!("{name}.json")),
-            source,
-        })?;
+    if opts.partition == partition::Partition::ALL {
+        return Ok(std::borrow::Cow::Borrowed(plan));
     }
-    Ok(report)
+    Ok(std::borrow::Cow::Owned(Plan {
+        scenes: plan
+            .scenes
+            .iter()
+            .filter(|s| opts.partition.holds(&s.name))
+            .cloned()
+            .collect(),
+        ..plan.clone()
+    }))
 }
 
 /// [`bake_plan`] into any store (the embedded dataset, if the plan has one, already generated).
@@ -220,6 +219,12 @@ pub fn bake_plan_into(
             Ok(o) => o,
             Err(e) => SceneOutcome::Failed(crate::error::chain(&e)),
         };
+        // What the index step reports: a failed scene's reason stays beside the scenes until
+        // the scene bakes.
+        match &outcome {
+            SceneOutcome::Failed(why) => store.record_failure(&scene.name, why)?,
+            _ => store.clear_failure(&scene.name)?,
+        }
         progress.scene_end(&scene.name, &outcome);
         scenes.push((scene.name.clone(), outcome));
     }
@@ -357,7 +362,10 @@ fn bake_scene(
 
     // 4. Trace and write every view and shard into the stage, then the record that lists them;
     // the stage is removed if anything fails, and committed whole otherwise.
-    let stage = store.stage(&scene.name)?;
+    let mesh_key = base.key(&scene.mesh);
+    let config_sha256 = config_hash(scene, &mesh_key);
+    let generation = crate::dataset::index::generation_of(&config_sha256, &inputs);
+    let stage = store.stage(&scene.name, &generation)?;
     // The mesh file's hash, from the input hashes already taken (the mesh is read first).
     let mesh_sha = mesh
         .inputs
@@ -365,7 +373,6 @@ fn bake_scene(
         .and_then(|p| inputs.get(&base.key(p)))
         .cloned()
         .unwrap_or_default();
-    let mesh_key = base.key(&scene.mesh);
     let mesh_id = MeshId {
         key: &mesh_key,
         sha256: &mesh_sha,
@@ -396,7 +403,8 @@ fn bake_scene(
         scene: scene.name.clone(),
         mesh: mesh_key.clone(),
         config: config.clone(),
-        config_sha256: config_hash(scene, &mesh_key),
+        config_sha256,
+        generation,
         inputs,
         normalisation,
         mesh_stats: MeshStats {

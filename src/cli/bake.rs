@@ -45,7 +45,8 @@ pub struct BakeArgs {
     /// A camera-list JSON: {"width", "height", "fx", "fy", "cx", "cy", "cam2world_opencv": [...]}.
     #[arg(long, requires = "mesh")]
     cameras: Option<PathBuf>,
-    /// Output folder: each scene goes to OUT/<scene>/ (a manifest's own `out` otherwise).
+    /// Output folder: each scene goes to OUT/<scene>/ (a manifest's own `out` otherwise); or
+    /// an object store, s3://bucket/prefix (endpoint and credentials from the AWS_* variables).
     #[arg(long)]
     out: Option<PathBuf>,
     /// Worker threads (default: every core).
@@ -209,11 +210,23 @@ impl Progress for CliProgress {
     }
 }
 
+/// `--out` as an object store's address, where it is one.
+fn s3_out(out: &Option<PathBuf>) -> Option<String> {
+    out.as_ref()
+        .and_then(|o| o.to_str())
+        .filter(|o| o.starts_with("s3://"))
+        .map(str::to_string)
+}
+
 pub fn cmd_bake(a: BakeArgs) -> Result<ExitCode> {
+    let s3 = s3_out(&a.out);
+    if s3.is_some() && a.manifest.is_none() {
+        bail!("--out s3://... bakes a manifest's scenes; bake a single mesh into a folder");
+    }
     let (plan, lock) = match (&a.manifest, &a.mesh, &a.cameras) {
         (Some(m), None, None) => {
             let cli = CliOverrides {
-                out: a.out.clone(),
+                out: if s3.is_some() { None } else { a.out.clone() },
                 data_root: a.data_root.clone(),
                 trust_references: a.trust_references,
             };
@@ -289,7 +302,14 @@ pub fn cmd_bake(a: BakeArgs) -> Result<ExitCode> {
             HitsArg::Bvh => bake::HitKernel::Bvh,
         },
     };
-    let report = pool.install(|| bake::bake_plan(&plan, &opts, &progress))?;
+    let report = match &s3 {
+        #[cfg(feature = "s3")]
+        Some(url) => pool.install(|| bake::bake_plan_to_s3(&plan, url, &opts, &progress))?,
+        #[cfg(not(feature = "s3"))]
+        Some(_) => bail!("this mesh2nerf was built without object storage (cargo feature `s3`)"),
+        None => pool.install(|| bake::bake_plan(&plan, &opts, &progress))?,
+    };
+    let out_name = s3.clone().unwrap_or_else(|| plan.out.display().to_string());
     let failed = report.n_failed();
     let up_to_date = report
         .scenes
@@ -307,10 +327,7 @@ pub fn cmd_bake(a: BakeArgs) -> Result<ExitCode> {
                 plan.scenes.len()
             )
         };
-        eprintln!(
-            "{baked} baked, {up_to_date} up to date, {failed} failed{share}; output in {}",
-            plan.out.display()
-        );
+        eprintln!("{baked} baked, {up_to_date} up to date, {failed} failed{share}; output in {out_name}");
     }
     // A failure is an error, not progress: a quiet nightly job still says which scene failed
     // and why.
@@ -487,9 +504,18 @@ pub fn cmd_generate(out: &Path, seed: u64, n_cars: usize, family: datagen::Famil
 
 #[derive(clap::Args)]
 pub struct IndexArgs {
-    /// The output folder the bake workers wrote (a manifest's `out` by default).
+    /// The output folder the bake workers wrote (a manifest's `out` by default), or
+    /// s3://bucket/prefix.
     #[arg(long, required_unless_present = "manifest")]
     out: Option<PathBuf>,
+    /// Also delete what no committed record names (in an object store: replaced generations,
+    /// killed uploads) once older than --gc-min-age.
+    #[arg(long)]
+    gc: bool,
+    /// Seconds an unreferenced object must have existed before --gc deletes it (a younger one
+    /// may belong to a bake still uploading).
+    #[arg(long, default_value_t = 3600)]
+    gc_min_age: i64,
     /// The bake manifest: its scenes are the ones indexed, and those neither baked nor failed
     /// are reported missing.
     #[arg(long)]
@@ -502,10 +528,11 @@ pub struct IndexArgs {
 /// `mesh2nerf index`: exit 1 when a scene failed or is missing, so that a nightly job's last
 /// step fails where a worker did.
 pub fn cmd_index(a: IndexArgs) -> Result<ExitCode> {
+    let s3 = s3_out(&a.out);
     let (out, expected) = match &a.manifest {
         Some(m) => {
             let cli = CliOverrides {
-                out: a.out.clone(),
+                out: if s3.is_some() { None } else { a.out.clone() },
                 data_root: a.data_root.clone(),
                 trust_references: false,
             };
@@ -515,12 +542,41 @@ pub fn cmd_index(a: IndexArgs) -> Result<ExitCode> {
         }
         None => (a.out.clone().expect("clap requires --out without --manifest"), None),
     };
-    let built = mesh2nerf::dataset::index::build(&out, expected.as_deref())?;
+    use mesh2nerf::dataset::index::{self, Catalog};
+    let built = match &s3 {
+        #[cfg(feature = "s3")]
+        Some(url) => {
+            let store = mesh2nerf::dataset::s3::S3Store::open(url)?;
+            let built = index::build(&store, expected.as_deref())?;
+            if a.gc {
+                let (n, bytes) = store.gc(a.gc_min_age, false)?;
+                eprintln!(
+                    "gc: deleted {n} objects ({:.1} MB) that no record names",
+                    bytes as f64 / 1e6
+                );
+            }
+            (built, store.location(index::INDEX_FILE))
+        }
+        #[cfg(not(feature = "s3"))]
+        Some(_) => bail!("this mesh2nerf was built without object storage (cargo feature `s3`)"),
+        None => {
+            let folder = index::Folder(&out);
+            let built = index::build(&folder, expected.as_deref())?;
+            if a.gc {
+                // A folder's leftovers are the temporaries of killed bakes: this host's are
+                // swept by its next bake of the scene, under the scene's lock; another host's
+                // are that host's to remove.
+                eprintln!("gc: nothing to delete in a folder (each host's bakes sweep their own temporaries)");
+            }
+            (built, folder.location(index::INDEX_FILE))
+        }
+    };
+    let (built, where_) = built;
     let r = &built.report;
     let t = &built.index.totals;
     eprintln!(
         "{}: {} scenes, {} shards, {} rays, {:.1} MB{}",
-        out.join(mesh2nerf::dataset::index::INDEX_FILE).display(),
+        where_,
         t.scenes,
         t.shards,
         t.rays,
@@ -550,4 +606,25 @@ pub fn cmd_index(a: IndexArgs) -> Result<ExitCode> {
     } else {
         ExitCode::SUCCESS
     })
+}
+
+/// `mesh2nerf pull s3://bucket/prefix/SCENE DIR`.
+#[cfg(feature = "s3")]
+pub fn cmd_pull(from: &str, dir: &Path) -> Result<ExitCode> {
+    let rest = from
+        .strip_prefix("s3://")
+        .with_context(|| format!("{from}: expected s3://bucket/prefix/scene"))?
+        .trim_end_matches('/');
+    let (store_url, scene) = rest
+        .rsplit_once('/')
+        .with_context(|| format!("{from}: expected s3://bucket/prefix/scene"))?;
+    let store = mesh2nerf::dataset::s3::S3Store::open(&format!("s3://{store_url}"))?;
+    let rec = store.pull(scene, dir)?;
+    eprintln!(
+        "pulled {scene} into {}: {} files, {} shards, checksums ok",
+        dir.display(),
+        rec.files.len() + 1,
+        rec.shards.len()
+    );
+    Ok(ExitCode::SUCCESS)
 }

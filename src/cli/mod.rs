@@ -37,6 +37,14 @@ enum Command {
     Lock(bake::LockArgs),
     /// After the workers of a partitioned bake: write OUT/index.json and the change report.
     Index(bake::IndexArgs),
+    /// Download a baked scene from an object store into a folder, verifying every checksum.
+    #[cfg(feature = "s3")]
+    Pull {
+        /// s3://bucket/prefix/scene
+        from: String,
+        /// The folder to write (replaced whole if it holds a scene baked by mesh2nerf).
+        dir: std::path::PathBuf,
+    },
     /// Draw a figure (a JSON `Figure` of measured series) as STEM.png and STEM.svg.
     Chart {
         /// The figure's JSON (`eval::chart::Figure`: a title, panels of measured series, a caption).
@@ -110,6 +118,8 @@ pub fn run() -> ExitCode {
         Command::Inspect { path } => bake::cmd_inspect(&path).map(|_| ExitCode::SUCCESS),
         Command::Lock(a) => bake::cmd_lock(a),
         Command::Index(a) => bake::cmd_index(a),
+        #[cfg(feature = "s3")]
+        Command::Pull { from, dir } => bake::cmd_pull(&from, &dir),
         Command::Chart { figure, out } => bake::cmd_chart(&figure, &out).map(|_| ExitCode::SUCCESS),
         #[cfg(feature = "learn")]
         Command::TrainScene(a) => train::cmd_train_scene(a).map(|_| ExitCode::SUCCESS),

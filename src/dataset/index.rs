@@ -19,7 +19,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use super::files::write_atomic;
-use super::{DatasetError, SceneRecord, SCENE_FORMAT};
+use super::{DatasetError, SceneRecord};
 
 pub const INDEX_FORMAT: &str = "mesh2nerf-index/1";
 pub const INDEX_FILE: &str = "index.json";
@@ -140,18 +140,29 @@ pub fn record_failure(out: &Path, name: &str, reason: &str, host: &str, job: &st
     )
 }
 
+/// Where scene `name`'s failure record lies in the folder `out`.
+pub fn failure_path(out: &Path, name: &str) -> PathBuf {
+    out.join(FAILED_DIR).join(format!("{name}.json"))
+}
+
 /// Removes the failure record of scene `name` (it baked, or was up to date).
 pub fn clear_failure(out: &Path, name: &str) -> std::io::Result<()> {
-    match std::fs::remove_file(out.join(FAILED_DIR).join(format!("{name}.json"))) {
+    match std::fs::remove_file(failure_path(out, name)) {
         Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(e),
         _ => Ok(()),
     }
 }
 
-/// The generation of a record: SHA-256 of its configuration hash and its inputs' hashes.
+/// The generation of a record: [`generation_of`] its configuration hash and input hashes.
 pub fn generation(rec: &SceneRecord) -> String {
+    generation_of(&rec.config_sha256, &rec.inputs)
+}
+
+/// A scene's generation: the SHA-256 of its configuration hash and its inputs' hashes, the
+/// whole of what decides its output (two bakes of one generation write the same files).
+pub fn generation_of(config_sha256: &str, inputs: &BTreeMap<String, String>) -> String {
     use sha2::Digest;
-    let key = serde_json::json!({"config": rec.config_sha256, "inputs": rec.inputs});
+    let key = serde_json::json!({"config": config_sha256, "inputs": inputs});
     crate::fsio::hex(&sha2::Sha256::digest(key.to_string().as_bytes()))
 }
 
@@ -189,33 +200,81 @@ pub struct Built {
     pub changed: bool,
 }
 
+/// Where an index is built: a folder of scenes, or an object store's prefix.
+pub trait Catalog {
+    /// The names of the committed scenes (with a record of ours), sorted.
+    fn scene_names(&self) -> Result<Vec<String>, DatasetError>;
+    fn read_record(&self, name: &str) -> Result<SceneRecord, DatasetError>;
+    fn failures(&self) -> Result<BTreeMap<String, Failure>, DatasetError>;
+    /// A file beside the scenes (`index.json`), `None` when absent.
+    fn read_file(&self, file: &str) -> Result<Option<Vec<u8>>, DatasetError>;
+    /// Writes a file beside the scenes whole (readers see the old one or the new one).
+    fn write_file(&self, file: &str, bytes: &[u8]) -> Result<(), DatasetError>;
+    /// The address of such a file, for messages.
+    fn location(&self, file: &str) -> String;
+}
+
+/// A folder of scenes.
+pub struct Folder<'a>(pub &'a Path);
+
+impl Catalog for Folder<'_> {
+    fn scene_names(&self) -> Result<Vec<String>, DatasetError> {
+        let out = self.0;
+        let mut names: Vec<String> = Vec::new();
+        for entry in std::fs::read_dir(out).map_err(io(out))? {
+            let entry = entry.map_err(io(out))?;
+            let Some(name) = entry.file_name().to_str().map(str::to_string) else {
+                continue;
+            };
+            if name.starts_with('.') || !super::store::is_our_scene_folder(&entry.path()) {
+                continue;
+            }
+            names.push(name);
+        }
+        names.sort();
+        Ok(names)
+    }
+
+    fn read_record(&self, name: &str) -> Result<SceneRecord, DatasetError> {
+        SceneRecord::read(&self.0.join(name))
+    }
+
+    fn failures(&self) -> Result<BTreeMap<String, Failure>, DatasetError> {
+        read_failures(self.0)
+    }
+
+    fn read_file(&self, file: &str) -> Result<Option<Vec<u8>>, DatasetError> {
+        let path = self.0.join(file);
+        match crate::fsio::read_regular(&path, crate::fsio::MAX_JSON_BYTES) {
+            Ok(b) => Ok(Some(b)),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(io(&path)(e)),
+        }
+    }
+
+    fn write_file(&self, file: &str, bytes: &[u8]) -> Result<(), DatasetError> {
+        let path = self.0.join(file);
+        write_atomic(&path, bytes).map_err(io(&path))
+    }
+
+    fn location(&self, file: &str) -> String {
+        self.0.join(file).display().to_string()
+    }
+}
+
 /// Indexes the committed scenes of `out` (only `expected`'s, and those missing named, when a
 /// manifest's scene names are given), compares with the previous `index.json`, and writes both
 /// files. A record that cannot be read is an error that names it: the index never leaves a
 /// scene out silently.
-pub fn build(out: &Path, expected: Option<&[String]>) -> Result<Built, DatasetError> {
-    let mut names: Vec<String> = Vec::new();
-    for entry in std::fs::read_dir(out).map_err(io(out))? {
-        let entry = entry.map_err(io(out))?;
-        let Some(name) = entry.file_name().to_str().map(str::to_string) else {
-            continue;
-        };
-        if name.starts_with('.') || !entry.path().join("scene.json").is_file() {
-            continue;
-        }
-        if SceneRecord::format_of(&entry.path()).as_deref() != Some(SCENE_FORMAT) {
-            continue;
-        }
-        names.push(name);
-    }
-    names.sort();
+pub fn build(out: &dyn Catalog, expected: Option<&[String]>) -> Result<Built, DatasetError> {
+    let mut names = out.scene_names()?;
     let wanted: Option<BTreeSet<&str>> = expected.map(|e| e.iter().map(String::as_str).collect());
     if let Some(w) = &wanted {
         names.retain(|n| w.contains(n.as_str()));
     }
     let mut scenes = Vec::with_capacity(names.len());
     for name in &names {
-        let rec = SceneRecord::read(&out.join(name))?;
+        let rec = out.read_record(name)?;
         scenes.push(indexed(name, &rec));
     }
     let totals = Totals {
@@ -229,16 +288,14 @@ pub fn build(out: &Path, expected: Option<&[String]>) -> Result<Built, DatasetEr
         scenes,
         totals,
     };
-    let failures = read_failures(out)?;
+    let failures = out.failures()?;
 
-    let index_path = out.join(INDEX_FILE);
-    let previous: Option<Index> = match crate::fsio::read_regular(&index_path, crate::fsio::MAX_JSON_BYTES) {
-        Ok(bytes) => Some(serde_json::from_slice(&bytes).map_err(|e| DatasetError::Invalid {
-            path: index_path.clone(),
+    let previous: Option<Index> = match out.read_file(INDEX_FILE)? {
+        Some(bytes) => Some(serde_json::from_slice(&bytes).map_err(|e| DatasetError::Invalid {
+            path: PathBuf::from(out.location(INDEX_FILE)),
             message: format!("not an index of ours ({e}); move it away to start a new one"),
         })?),
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
-        Err(e) => return Err(io(&index_path)(e)),
+        None => None,
     };
     let mut report = compare(previous.as_ref(), &index);
     for (name, f) in &failures {
@@ -258,10 +315,11 @@ pub fn build(out: &Path, expected: Option<&[String]>) -> Result<Built, DatasetEr
         report.missing.sort();
     }
     let changed = previous.as_ref() != Some(&index);
-    let report_path = out.join(REPORT_FILE);
     // Unchanged: the report of the run that saw the changes stays, unless failures changed.
-    let old_report: Option<Report> = crate::fsio::read_regular(&report_path, crate::fsio::MAX_JSON_BYTES)
+    let old_report: Option<Report> = out
+        .read_file(REPORT_FILE)
         .ok()
+        .flatten()
         .and_then(|b| serde_json::from_slice(&b).ok());
     let keep_old = !changed
         && old_report
@@ -270,18 +328,16 @@ pub fn build(out: &Path, expected: Option<&[String]>) -> Result<Built, DatasetEr
     if keep_old {
         report = old_report.expect("checked");
     } else {
-        write_atomic(
-            &report_path,
+        out.write_file(
+            REPORT_FILE,
             &serde_json::to_vec_pretty(&report).expect("a report serialises"),
-        )
-        .map_err(io(&report_path))?;
+        )?;
     }
     if changed {
-        write_atomic(
-            &index_path,
+        out.write_file(
+            INDEX_FILE,
             &serde_json::to_vec_pretty(&index).expect("an index serialises"),
-        )
-        .map_err(io(&index_path))?;
+        )?;
     }
     Ok(Built { index, report, changed })
 }

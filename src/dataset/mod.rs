@@ -16,6 +16,8 @@
 pub mod files;
 pub mod index;
 pub mod record;
+#[cfg(feature = "s3")]
+pub mod s3;
 pub mod shard;
 pub mod srn;
 pub mod store;

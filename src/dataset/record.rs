@@ -31,6 +31,10 @@ pub struct SceneRecord {
     pub mesh: String,
     pub config: SceneConfig,
     pub config_sha256: String,
+    /// [`super::index::generation_of`] the configuration hash and the inputs: an object store
+    /// keeps the scene's files under this prefix (empty in records written before it was kept).
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub generation: String,
     /// Every input file and its sha256, by the same keys.
     pub inputs: BTreeMap<String, String>,
     pub normalisation: NormalisationTransform,

@@ -50,6 +50,13 @@ pub enum StoreError {
          bake into another --out"
     )]
     InputInside { input: PathBuf, folder: PathBuf },
+    #[error("{url}: {message}")]
+    Remote { url: String, message: String },
+    #[error(
+        "{url} changed between this bake's check and its commit (another worker committed the scene): \
+         nothing of this bake was kept; rerun it to check the scene again"
+    )]
+    Raced { url: String },
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> StoreError + '_ {
@@ -76,8 +83,14 @@ pub trait Store: Sync {
     fn record(&self, name: &str) -> Option<SceneRecord>;
     /// The size of file `rel` of the stored scene `name`, if it is there as a file.
     fn file_size(&self, name: &str, rel: &str) -> Option<u64>;
-    /// Starts writing scene `name` (hold its lock).
-    fn stage(&self, name: &str) -> Result<Self::Stage<'_>, StoreError>;
+    /// Starts writing scene `name`'s `generation` (the hash of its configuration and inputs,
+    /// [`super::index::generation_of`]; an object store keeps each generation under its own
+    /// prefix). Hold the scene's lock.
+    fn stage(&self, name: &str, generation: &str) -> Result<Self::Stage<'_>, StoreError>;
+    /// Records why scene `name` failed, for the index step ([`super::index`]).
+    fn record_failure(&self, name: &str, reason: &str) -> Result<(), StoreError>;
+    /// Removes scene `name`'s failure record (it baked, or is up to date).
+    fn clear_failure(&self, name: &str) -> Result<(), StoreError>;
 }
 
 /// A scene being written: files go in one by one (from several threads at once) and become
@@ -182,32 +195,46 @@ impl Store for LocalDir {
             .map(|m| m.len())
     }
 
-    fn stage(&self, name: &str) -> Result<LocalStage<'_>, StoreError> {
+    fn stage(&self, name: &str, _generation: &str) -> Result<LocalStage<'_>, StoreError> {
         // Any folder of this name is a stale temporary of this process's host, swept by `lock`.
         let tmp = self.root.join(self.owner.temporary_name(".tmp-", name));
-        std::fs::create_dir_all(&tmp).map_err(io(&tmp))?;
         Ok(LocalStage {
             store: self,
             name: name.to_string(),
-            tmp,
-            files: Mutex::new(BTreeMap::new()),
+            folder: FolderWriter::create(tmp)?,
             committed: false,
         })
     }
+
+    fn record_failure(&self, name: &str, reason: &str) -> Result<(), StoreError> {
+        let path = super::index::failure_path(&self.root, name);
+        super::index::record_failure(&self.root, name, reason, &self.owner.host, &self.owner.job).map_err(io(&path))
+    }
+
+    fn clear_failure(&self, name: &str) -> Result<(), StoreError> {
+        let path = super::index::failure_path(&self.root, name);
+        super::index::clear_failure(&self.root, name).map_err(io(&path))
+    }
 }
 
-/// A scene being written into its temporary folder.
-pub struct LocalStage<'a> {
-    store: &'a LocalDir,
-    name: String,
-    tmp: PathBuf,
+/// Files written into a temporary folder from several threads at once, with their sizes: what
+/// a stage holds until its commit.
+pub struct FolderWriter {
+    pub dir: PathBuf,
     files: Mutex<BTreeMap<String, u64>>,
-    committed: bool,
 }
 
-impl LocalStage<'_> {
+impl FolderWriter {
+    pub fn create(dir: PathBuf) -> Result<FolderWriter, StoreError> {
+        std::fs::create_dir_all(&dir).map_err(io(&dir))?;
+        Ok(FolderWriter {
+            dir,
+            files: Mutex::new(BTreeMap::new()),
+        })
+    }
+
     fn path(&self, rel: &str) -> Result<PathBuf, StoreError> {
-        let path = self.tmp.join(rel);
+        let path = self.dir.join(rel);
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir).map_err(io(dir))?;
         }
@@ -220,19 +247,16 @@ impl LocalStage<'_> {
             .unwrap_or_else(|e| e.into_inner())
             .insert(rel.to_string(), size);
     }
-}
 
-impl Stage for LocalStage<'_> {
-    /// Not synced one by one: [`Stage::commit`] flushes the whole file system once (`syncfs`)
-    /// before the folder is renamed into place, one flush per scene instead of one per file.
-    fn put(&self, rel: &str, bytes: &[u8]) -> Result<(), StoreError> {
+    /// Not synced one by one (a local stage flushes the file system once before its rename).
+    pub fn put(&self, rel: &str, bytes: &[u8]) -> Result<(), StoreError> {
         let path = self.path(rel)?;
         std::fs::write(&path, bytes).map_err(io(&path))?;
         self.record_file(rel, bytes.len() as u64);
         Ok(())
     }
 
-    fn put_shard(
+    pub fn put_shard(
         &self,
         rel: &str,
         tensors: &[TensorSource],
@@ -245,8 +269,37 @@ impl Stage for LocalStage<'_> {
         Ok(written)
     }
 
-    fn files(&self) -> BTreeMap<String, u64> {
+    pub fn files(&self) -> BTreeMap<String, u64> {
         self.files.lock().unwrap_or_else(|e| e.into_inner()).clone()
+    }
+}
+
+/// A scene being written into its temporary folder.
+pub struct LocalStage<'a> {
+    store: &'a LocalDir,
+    name: String,
+    folder: FolderWriter,
+    committed: bool,
+}
+
+impl Stage for LocalStage<'_> {
+    /// Not synced one by one: [`Stage::commit`] flushes the whole file system once (`syncfs`)
+    /// before the folder is renamed into place, one flush per scene instead of one per file.
+    fn put(&self, rel: &str, bytes: &[u8]) -> Result<(), StoreError> {
+        self.folder.put(rel, bytes)
+    }
+
+    fn put_shard(
+        &self,
+        rel: &str,
+        tensors: &[TensorSource],
+        metadata: BTreeMap<String, String>,
+    ) -> Result<Written, StoreError> {
+        self.folder.put_shard(rel, tensors, metadata)
+    }
+
+    fn files(&self) -> BTreeMap<String, u64> {
+        self.folder.files()
     }
 
     fn commit(mut self) -> Result<(), StoreError> {
@@ -255,7 +308,7 @@ impl Stage for LocalStage<'_> {
             .store
             .root
             .join(self.store.owner.temporary_name(".old-", &self.name));
-        publish(&self.tmp, &final_dir, &old, &self.store.root)?;
+        publish(&self.folder.dir, &final_dir, &old, &self.store.root)?;
         self.committed = true;
         Ok(())
     }
@@ -264,7 +317,7 @@ impl Stage for LocalStage<'_> {
 impl Drop for LocalStage<'_> {
     fn drop(&mut self) {
         if !self.committed {
-            let _ = std::fs::remove_dir_all(&self.tmp);
+            let _ = std::fs::remove_dir_all(&self.folder.dir);
         }
     }
 }
@@ -295,10 +348,10 @@ fn sync_file_system(dir: &Path) -> std::io::Result<()> {
 /// and this process. Temporaries carry all three, so that on a shared folder each host knows its
 /// own.
 #[derive(Clone, Debug, PartialEq, Eq)]
-struct Owner {
-    host: String,
-    job: String,
-    pid: u32,
+pub(crate) struct Owner {
+    pub(crate) host: String,
+    pub(crate) job: String,
+    pub(crate) pid: u32,
 }
 
 /// This machine's host name (the kernel's; empty where it cannot be read).
@@ -318,7 +371,7 @@ pub fn this_job() -> String {
 }
 
 impl Owner {
-    fn this_process() -> Owner {
+    pub(crate) fn this_process() -> Owner {
         Owner::new(&this_host(), &this_job(), std::process::id())
     }
 
@@ -344,7 +397,7 @@ impl Owner {
     }
 
     /// `<prefix><scene>@<host>-<job>-<pid>`.
-    fn temporary_name(&self, prefix: &str, scene: &str) -> String {
+    pub(crate) fn temporary_name(&self, prefix: &str, scene: &str) -> String {
         format!("{prefix}{scene}@{}-{}-{}", self.host, self.job, self.pid)
     }
 
@@ -373,7 +426,15 @@ pub const LOCK_DIR: &str = ".mesh2nerf-locks";
 /// An exclusive lock on one scene of one output folder, released when dropped (or when the
 /// process dies).
 pub struct SceneLock {
-    _file: std::fs::File,
+    _file: Option<std::fs::File>,
+}
+
+impl SceneLock {
+    /// No lock: for a store whose commit is itself the guard (an object store's conditional
+    /// write), and whose partitions keep workers apart.
+    pub fn none() -> SceneLock {
+        SceneLock { _file: None }
+    }
 }
 
 /// What [`SceneLock::acquire`] found: the lock at once, or after waiting for another process.
@@ -395,7 +456,7 @@ impl Waiter {
     pub fn wait(self) -> std::io::Result<SceneLock> {
         loop {
             match set_lock(&self.file, libc::F_SETLKW) {
-                Ok(()) => return Ok(SceneLock { _file: self.file }),
+                Ok(()) => return Ok(SceneLock { _file: Some(self.file) }),
                 Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
                 Err(e) => return Err(e),
             }
@@ -440,7 +501,7 @@ impl SceneLock {
             .truncate(false)
             .open(dir.join(format!("{name}.lock")))?;
         match set_lock(&file, libc::F_SETLK) {
-            Ok(()) => Ok(Acquired::Free(SceneLock { _file: file })),
+            Ok(()) => Ok(Acquired::Free(SceneLock { _file: Some(file) })),
             Err(e) if matches!(e.raw_os_error(), Some(libc::EACCES) | Some(libc::EAGAIN)) => Ok(Acquired::Busy {
                 holder: holder(&file),
                 waiter: Waiter { file },

@@ -10,12 +10,13 @@ use std::process::Command;
 use crate::common::*;
 use mesh2nerf::bake::partition::partition_of;
 
-const CUBE_OBJ: &str = "v -1 -1 -1\nv 1 -1 -1\nv 1 1 -1\nv -1 1 -1\nv -1 -1 1\nv 1 -1 1\nv 1 1 1\nv -1 1 1\n\
+pub(crate) const CUBE_OBJ: &str =
+    "v -1 -1 -1\nv 1 -1 -1\nv 1 1 -1\nv -1 1 -1\nv -1 -1 1\nv 1 -1 1\nv 1 1 1\nv -1 1 1\n\
 f 1 4 3 2\nf 5 6 7 8\nf 1 2 6 5\nf 2 3 7 6\nf 3 4 8 7\nf 4 1 5 8\n";
 
 /// A project folder as users lay one out: `meshes/` (the embedded dataset's seven meshes and a
 /// cube, as eight scenes), `manifests/m.json` naming them by relative paths, output `out/`.
-fn project(root: &Path, extra: &[(&str, &str)]) -> PathBuf {
+pub(crate) fn project(root: &Path, extra: &[(&str, &str)]) -> PathBuf {
     let data = root.join("meshes");
     let o = run(&["generate", "--out", data.to_str().unwrap()]);
     assert!(o.status.success(), "{}", stderr(&o));
@@ -50,7 +51,7 @@ fn project(root: &Path, extra: &[(&str, &str)]) -> PathBuf {
     p
 }
 
-fn bake(manifest: &Path, out: &Path, extra: &[&str]) -> String {
+pub(crate) fn bake(manifest: &Path, out: &Path, extra: &[&str]) -> String {
     let mut args = vec![
         "bake",
         "--manifest",
@@ -77,7 +78,7 @@ fn index(manifest: &Path, out: &Path) -> (bool, String, serde_json::Value) {
     (o.status.success(), stderr(&o), report)
 }
 
-fn baked_names(log: &str) -> Vec<String> {
+pub(crate) fn baked_names(log: &str) -> Vec<String> {
     let mut v: Vec<String> = log
         .lines()
         .filter_map(|l| l.strip_prefix("baked "))

@@ -12,4 +12,5 @@ mod hostile;
 mod metrics;
 mod phong;
 mod render_gt;
+mod s3;
 mod shared_meshes;
