@@ -16,7 +16,7 @@ BPY            := $(BLENDER_VENV)/bin/python
 apt_need = if [ ! -e $(1) ]; then echo "installing $(2)"; \
   apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(2); fi
 
-.PHONY: nightly train-cars bake-cars bench-generator sparse-rays sweep-sparse-rays ablation-halo train-shared train-sizes train-sizes-defaults ablation train bench-deps build-bake-only eval-samples bench-train train-scene ssim-fixtures bench-hashgrid all build bake bake-shared test venv lock-check lock-update bench bench-instructions bench-bake bench-chart bench-blender clean fixtures bench-raycast
+.PHONY: nightly bench-cluster train-cars bake-cars bench-generator sparse-rays sweep-sparse-rays ablation-halo train-shared train-sizes train-sizes-defaults ablation train bench-deps build-bake-only eval-samples bench-train train-scene ssim-fixtures bench-hashgrid all build bake bake-shared test venv lock-check lock-update bench bench-instructions bench-bake bench-chart bench-blender clean fixtures bench-raycast
 
 all: build
 
@@ -129,6 +129,12 @@ test: venv
 ## lock check, a 4-task array of partitioned bakes of the shared real meshes into out/nightly,
 ## and the index step after them (out/nightly/index.json, index-report.json). On a real cluster:
 ## MANIFEST=... OUT=... PARTITIONS=... SBATCH_ARGS=... deploy/slurm/nightly.sh
+## Scenes per hour: one process against 1, 2 and 4 array tasks on the local Slurm (the shared
+## real meshes, 2 cores in all), and a local folder against S3 on loopback (moto; the embedded
+## default set, since moto keeps objects in memory). Needs root (Slurm) and the tests' venv.
+bench-cluster: build venv
+	$(PY) benches/cluster_bake.py --bin $(BIN) --python $(PY) --repeats 3 \
+	  --json docs/bench/data/cluster_bake.json
 NIGHTLY_OUT ?= out/nightly
 NIGHTLY_PARTITIONS ?= 4
 nightly: build
@@ -144,10 +150,11 @@ bake-cars: build
 	$(BIN) bake --manifest manifests/generator/bake/val.json
 	$(BIN) bake --manifest manifests/generator/bake/test.json
 
-## The bake-only binary (no burn: bake, raycast, inspect, lock, generate, chart), for workers
-## that only bake; target/bake-only/release/mesh2nerf.
+## The bake-only binary (no burn: bake, raycast, inspect, lock, generate, index, chart, and
+## object storage: pull, --out s3://), for workers that only bake;
+## target/bake-only/release/mesh2nerf.
 build-bake-only:
-	$(CARGO) build --release --locked --no-default-features --target-dir target/bake-only
+	$(CARGO) build --release --locked --no-default-features --features s3 --target-dir target/bake-only
 
 ## Benchmarks (numbers go to BENCHMARKS.md with the command that produced them).
 bench: bench-deps bench-bake bench-chart bench-blender bench-raycast bench-instructions bench-hashgrid bench-train bench-generator

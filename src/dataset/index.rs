@@ -68,6 +68,8 @@ pub struct IndexedScene {
     pub inputs: BTreeMap<String, String>,
     pub rays: u64,
     pub views: usize,
+    /// Files of the scene, scene.json included (an object store's PUTs for one bake).
+    pub files: usize,
     /// Every file of the scene (scene.json excluded), with its size.
     pub bytes: u64,
     pub shards: Vec<IndexedShard>,
@@ -177,6 +179,7 @@ fn indexed(name: &str, rec: &SceneRecord) -> IndexedScene {
         inputs: rec.inputs.clone(),
         rays: rec.counts.rays,
         views: rec.counts.views,
+        files: rec.files.len() + 1,
         bytes: rec.files.values().sum(),
         shards: rec
             .shards
@@ -435,6 +438,7 @@ mod tests {
             inputs: [(format!("{name}.obj"), input.to_string())].into(),
             rays: 10,
             views: 1,
+            files: 2,
             bytes: 100,
             shards: vec![],
         }
