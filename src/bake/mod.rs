@@ -221,10 +221,24 @@ pub fn bake_plan_into(
         };
         // What the index step reports: a failed scene's reason stays beside the scenes until
         // the scene bakes.
-        match &outcome {
-            SceneOutcome::Failed(why) => store.record_failure(&scene.name, why)?,
-            _ => store.clear_failure(&scene.name)?,
-        }
+        // Neither stops the plan: a scene whose record cannot be kept says so in its outcome.
+        let outcome = match outcome {
+            SceneOutcome::Failed(why) => match store.record_failure(&scene.name, &why) {
+                Ok(()) => SceneOutcome::Failed(why),
+                Err(e) => SceneOutcome::Failed(format!(
+                    "{why} (and its failure record for the index could not be written: {})",
+                    crate::error::chain(&e)
+                )),
+            },
+            ok => match store.clear_failure(&scene.name) {
+                Ok(()) => ok,
+                Err(e) => SceneOutcome::Failed(format!(
+                    "baked, but its earlier failure record could not be removed, so the index would \
+                     report it failed: {}",
+                    crate::error::chain(&e)
+                )),
+            },
+        };
         progress.scene_end(&scene.name, &outcome);
         scenes.push((scene.name.clone(), outcome));
     }
@@ -405,6 +419,7 @@ fn bake_scene(
         config: config.clone(),
         config_sha256,
         generation,
+        objects: String::new(),
         inputs,
         normalisation,
         mesh_stats: MeshStats {

@@ -345,12 +345,49 @@ pub fn build(out: &dyn Catalog, expected: Option<&[String]>) -> Result<Built, Da
     Ok(Built { index, report, changed })
 }
 
+/// The scene folders an `index.json` lists (beside it), each checked to hold the generation
+/// the index recorded: a trainer reads the scenes the index step saw, or is told which one
+/// changed since.
+pub fn scene_dirs(index_path: &Path) -> Result<Vec<PathBuf>, DatasetError> {
+    let bytes = crate::fsio::read_regular(index_path, crate::fsio::MAX_JSON_BYTES).map_err(io(index_path))?;
+    let index: Index = serde_json::from_slice(&bytes).map_err(|e| DatasetError::Invalid {
+        path: index_path.to_path_buf(),
+        message: format!("not a mesh2nerf index ({e})"),
+    })?;
+    if index.format != INDEX_FORMAT {
+        return Err(DatasetError::Invalid {
+            path: index_path.to_path_buf(),
+            message: format!("index format {:?}, expected {INDEX_FORMAT:?}", index.format),
+        });
+    }
+    let base = index_path.parent().unwrap_or(Path::new("."));
+    let mut dirs = Vec::with_capacity(index.scenes.len());
+    for s in &index.scenes {
+        let dir = SceneRecord::file_in(base, &s.dir)?;
+        let rec = SceneRecord::read(&dir)?;
+        if generation(&rec) != s.generation {
+            return Err(DatasetError::Invalid {
+                path: dir.join("scene.json"),
+                message: format!(
+                    "scene {} was rebaked since {} was written (another generation): run mesh2nerf index again",
+                    s.name,
+                    index_path.display()
+                ),
+            });
+        }
+        dirs.push(dir);
+    }
+    Ok(dirs)
+}
+
 /// The failure records of `out`, by scene.
 fn read_failures(out: &Path) -> Result<BTreeMap<String, Failure>, DatasetError> {
     let dir = out.join(FAILED_DIR);
     let mut failures = BTreeMap::new();
-    let Ok(rd) = std::fs::read_dir(&dir) else {
-        return Ok(failures);
+    let rd = match std::fs::read_dir(&dir) {
+        Ok(rd) => rd,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(failures),
+        Err(e) => return Err(io(&dir)(e)),
     };
     for entry in rd {
         let entry = entry.map_err(io(&dir))?;

@@ -35,6 +35,11 @@ pub struct SceneRecord {
     /// keeps the scene's files under this prefix (empty in records written before it was kept).
     #[serde(default, skip_serializing_if = "String::is_empty")]
     pub generation: String,
+    /// In an object store, the prefix under the scene that holds its files:
+    /// `<generation>.<host>-<job>-<pid>-<time>`, one per upload, so that no upload ever writes
+    /// where a committed record points (empty in a folder).
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub objects: String,
     /// Every input file and its sha256, by the same keys.
     pub inputs: BTreeMap<String, String>,
     pub normalisation: NormalisationTransform,

@@ -3,16 +3,17 @@
 //! (`AWS_ENDPOINT` and `AWS_ALLOW_HTTP=true` for a local server).
 //!
 //! The same atomicity as a folder, without renames:
-//! - a scene's files go under `PREFIX/<scene>/<generation>/`, the generation being the hash of
-//!   the scene's configuration and inputs ([`super::index::generation_of`]): two bakes of one
-//!   generation write the same bytes, so a retried upload overwrites only itself;
-//! - the commit is one conditional PUT of `PREFIX/<scene>/scene.json`: create-only when the
-//!   scene was new at its check, ETag-conditional when it replaces a record. A record that
-//!   changed between the check and the commit (another worker won) fails this scene and
-//!   overwrites nothing;
-//! - the replaced generation is removed after the commit; until the commit, readers see the old
-//!   record and its files whole. A bake killed mid-upload leaves files under a generation no
-//!   record names (the rerun reuses them; `index --gc` removes those no record will).
+//! - a scene's files go under `PREFIX/<scene>/<generation>.<attempt>/`: the generation is the
+//!   hash of the scene's configuration and inputs ([`super::index::generation_of`]), the
+//!   attempt this upload's host, job, process and time. No upload writes where another one
+//!   does, or where a committed record points;
+//! - the commit is one conditional PUT of `PREFIX/<scene>/scene.json`, which names the prefix
+//!   (`objects`): create-only when the scene was new at its check, ETag-conditional when it
+//!   replaces a record. A record that changed between the check and the commit (another worker
+//!   won) fails this scene, overwrites nothing, and this upload's files are deleted;
+//! - the replaced prefix is removed after the commit; until the commit, readers see the old
+//!   record and its files whole. A bake killed mid-upload leaves a prefix no record names
+//!   (`index --gc` removes it once it is old enough not to be an upload in flight).
 //!
 //! Files are staged in a local temporary folder named by host, job and process (the baker's
 //! writers are the folder store's), then uploaded at the commit, several at a time.
@@ -41,9 +42,18 @@ enum Seen {
     Record {
         e_tag: Option<String>,
         version: Option<String>,
-        generation: String,
+        record: Box<SceneRecord>,
     },
 }
+
+/// Whether `dir` is a prefix an upload of ours writes: 64 hex digits of a generation, a dot,
+/// an attempt.
+fn is_objects_prefix(dir: &str) -> bool {
+    dir.len() > 65 && dir.as_bytes()[64] == b'.' && dir[..64].bytes().all(|b| b.is_ascii_hexdigit())
+}
+
+/// Stores opened by this process (their staging folders must differ).
+static OPENED: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
 
 /// An object store's bucket and prefix, holding scenes as `PREFIX/<scene>/...`.
 pub struct S3Store {
@@ -58,6 +68,9 @@ pub struct S3Store {
     listed: Mutex<HashMap<String, BTreeMap<String, u64>>>,
     staging: PathBuf,
     owner: Owner,
+    /// The scenes with a failure record, listed at the first clear (one LIST, not one DELETE
+    /// per scene baked or found up to date).
+    failed: std::sync::OnceLock<Mutex<std::collections::HashSet<String>>>,
 }
 
 fn err(url: &str, what: &str, e: impl std::fmt::Display) -> StoreError {
@@ -105,7 +118,8 @@ impl S3Store {
             .build()
             .map_err(|e| err(url, "cannot start the I/O runtime", e))?;
         let owner = Owner::this_process();
-        let staging = std::env::temp_dir().join(format!("mesh2nerf-s3@{}-{}-{}", owner.host, owner.job, owner.pid));
+        let n = OPENED.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let staging = std::env::temp_dir().join(format!("mesh2nerf-s3@{}-{}-{}-{n}", owner.host, owner.job, owner.pid));
         Ok(S3Store {
             store: Arc::new(store),
             url: format!("s3://{bucket}/{prefix}"),
@@ -116,6 +130,7 @@ impl S3Store {
             listed: Mutex::new(HashMap::new()),
             staging,
             owner,
+            failed: std::sync::OnceLock::new(),
         })
     }
 
@@ -244,12 +259,11 @@ impl S3Store {
                         what: "another format's record",
                     });
                 }
-                let generation = rec.generation.clone();
                 (
                     Seen::Record {
                         e_tag,
                         version,
-                        generation,
+                        record: Box::new(rec.clone()),
                     },
                     Some(rec),
                 )
@@ -288,10 +302,10 @@ impl S3Store {
             path: PathBuf::from(self.at(&rel)),
             source,
         })?;
-        if rec.generation.is_empty() {
+        if !is_objects_prefix(&rec.objects) {
             return Err(super::DatasetError::Invalid {
                 path: PathBuf::from(self.at(&rel)),
-                message: "the record names no generation".into(),
+                message: format!("the record names no prefix of its files (objects {:?})", rec.objects),
             });
         }
         let parent = match dest.parent() {
@@ -309,12 +323,16 @@ impl S3Store {
         let tmp = parent.join(self.owner.temporary_name(".pull-", &leaf));
         let _ = std::fs::remove_dir_all(&tmp);
         let result = (|| {
-            let files: Vec<(String, u64)> = rec.files.iter().map(|(f, &n)| (f.clone(), n)).collect();
+            // Every path checked to stay inside the folder before anything is fetched.
+            let files: Vec<(String, u64, PathBuf)> = rec
+                .files
+                .iter()
+                .map(|(f, &n)| Ok((f.clone(), n, SceneRecord::file_in(&tmp, f)?)))
+                .collect::<Result<_, super::DatasetError>>()?;
             self.rt.block_on(async {
                 futures::stream::iter(files.iter())
-                    .map(|(f, n)| {
-                        let key = self.key(&format!("{name}/{}/{f}", rec.generation));
-                        let path = tmp.join(f);
+                    .map(|(f, n, path)| {
+                        let key = self.key(&format!("{name}/{}/{f}", rec.objects));
                         async move {
                             let at = self.at_key(&key);
                             let b = self
@@ -332,10 +350,11 @@ impl S3Store {
                                     format!("{} bytes, the record says {n}", b.len()),
                                 ));
                             }
+                            let local = |e| err(&path.display().to_string(), "cannot write", e);
                             if let Some(d) = path.parent() {
-                                std::fs::create_dir_all(d).map_err(|e| err(&at, "cannot write", e))?;
+                                std::fs::create_dir_all(d).map_err(local)?;
                             }
-                            std::fs::write(&path, &b).map_err(|e| err(&at, "cannot write", e))
+                            std::fs::write(path, &b).map_err(local)
                         }
                     })
                     .buffer_unordered(CONCURRENCY)
@@ -349,9 +368,15 @@ impl S3Store {
             if let Some(r) = &rec.surface {
                 super::surface::SurfaceSamples::read(&SceneRecord::file_in(&tmp, &r.file)?, r)?;
             }
-            super::files::write_atomic(&tmp.join("scene.json"), &bytes).map_err(|source| super::DatasetError::Io {
-                path: tmp.join("scene.json"),
-                source,
+            // The folder's record is the bake's own: the store's prefix is not part of it.
+            let mut local = rec.clone();
+            local.objects.clear();
+            let json = serde_json::to_string_pretty(&local).expect("a record serialises") + "\n";
+            super::files::write_atomic(&tmp.join("scene.json"), json.as_bytes()).map_err(|source| {
+                super::DatasetError::Io {
+                    path: tmp.join("scene.json"),
+                    source,
+                }
             })?;
             if std::fs::symlink_metadata(dest).is_ok() && !super::store::is_our_scene_folder(dest) {
                 return Err(super::DatasetError::Store(StoreError::NotOurs {
@@ -384,44 +409,35 @@ impl S3Store {
         Ok(out)
     }
 
-    /// Objects under each scene that no committed record names, written at least `min_age_s`
-    /// ago (younger ones may belong to a bake still uploading): a generation replaced but not
-    /// removed, an upload that was killed. Deleted unless `dry_run`; returns (objects, bytes).
+    /// Prefixes of our uploads (`<generation>.<attempt>/`, [`is_objects_prefix`]) that no
+    /// committed record names, written at least `min_age_s` ago (a younger one may be an upload
+    /// in flight): a replaced prefix not removed, a killed upload, a lost race's leftovers.
+    /// Nothing else is touched: objects of other shapes, folders starting with a dot. Each
+    /// scene's record is read again just before its objects are deleted. Deleted unless
+    /// `dry_run`; returns (objects, bytes).
     pub fn gc(&self, min_age_s: i64, dry_run: bool) -> Result<(usize, u64), StoreError> {
-        let key = if self.prefix.is_empty() {
-            None
-        } else {
-            Some(Key::from(self.prefix.as_str()))
-        };
-        let top = self
-            .rt
-            .block_on(self.store.list_with_delimiter(key.as_ref()))
-            .map_err(|e| err(&self.url, "cannot list", e))?;
-        let mut doomed = Vec::new();
-        let mut bytes = 0u64;
-        for p in &top.common_prefixes {
-            let Some(name) = p.filename().map(str::to_string) else {
-                continue;
-            };
-            if name.starts_with('.') {
-                continue;
-            }
-            let keep = self.committed(&name)?.map(|r| r.generation);
+        let (mut count, mut bytes) = (0usize, 0u64);
+        for name in S3Store::scene_names(self)? {
+            let mut doomed: Vec<(String, String, u64)> = Vec::new();
             for (rel, size, age) in self.list(&name)? {
-                if rel == "scene.json" || age < min_age_s {
-                    continue;
-                }
-                let generation = rel.split('/').next().unwrap_or("");
-                if keep.as_deref() != Some(generation) {
-                    doomed.push(format!("{name}/{rel}"));
-                    bytes += size;
+                let Some((dir, _)) = rel.split_once('/') else { continue };
+                if is_objects_prefix(dir) && age >= min_age_s {
+                    doomed.push((dir.to_string(), format!("{name}/{rel}"), size));
                 }
             }
+            if doomed.is_empty() {
+                continue;
+            }
+            let keep = self.committed(&name)?.map(|r| r.objects).unwrap_or_default();
+            doomed.retain(|(dir, ..)| *dir != keep);
+            count += doomed.len();
+            bytes += doomed.iter().map(|(.., n)| n).sum::<u64>();
+            if !dry_run {
+                let rels: Vec<String> = doomed.into_iter().map(|(_, rel, _)| rel).collect();
+                self.delete_all(&rels)?;
+            }
         }
-        if !dry_run {
-            self.delete_all(&doomed)?;
-        }
-        Ok((doomed.len(), bytes))
+        Ok((count, bytes))
     }
 }
 
@@ -447,20 +463,26 @@ impl Store for S3Store {
         Ok(())
     }
 
+    /// The record the check read (one GET per scene).
     fn record(&self, name: &str) -> Option<SceneRecord> {
+        match self.seen.lock().unwrap_or_else(|e| e.into_inner()).get(name) {
+            Some(Seen::Record { record, .. }) => return Some((**record).clone()),
+            Some(Seen::Absent) => return None,
+            None => {}
+        }
         self.read_record(name).ok().flatten()
     }
 
-    /// From one listing of the committed generation's prefix per scene.
+    /// From one listing of the committed prefix per scene.
     fn file_size(&self, name: &str, rel: &str) -> Option<u64> {
-        let generation = match self.seen.lock().unwrap_or_else(|e| e.into_inner()).get(name) {
-            Some(Seen::Record { generation, .. }) if !generation.is_empty() => generation.clone(),
+        let objects = match self.seen.lock().unwrap_or_else(|e| e.into_inner()).get(name) {
+            Some(Seen::Record { record, .. }) if is_objects_prefix(&record.objects) => record.objects.clone(),
             _ => return None,
         };
         let mut listed = self.listed.lock().unwrap_or_else(|e| e.into_inner());
         if !listed.contains_key(name) {
             let files: BTreeMap<String, u64> = self
-                .list(&format!("{name}/{generation}"))
+                .list(&format!("{name}/{objects}"))
                 .ok()?
                 .into_iter()
                 .map(|(r, n, _)| (r, n))
@@ -473,10 +495,16 @@ impl Store for S3Store {
     fn stage(&self, name: &str, generation: &str) -> Result<S3Stage<'_>, StoreError> {
         let dir = self.staging.join(name);
         let _ = std::fs::remove_dir_all(&dir);
+        let t = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos());
         Ok(S3Stage {
             store: self,
             name: name.to_string(),
-            generation: generation.to_string(),
+            objects: format!(
+                "{generation}.{}-{}-{}-{t}",
+                self.owner.host, self.owner.job, self.owner.pid
+            ),
             folder: FolderWriter::create(dir)?,
         })
     }
@@ -497,7 +525,25 @@ impl Store for S3Store {
     }
 
     fn clear_failure(&self, name: &str) -> Result<(), StoreError> {
-        self.delete_all(&[format!("{}/{name}.json", super::index::FAILED_DIR)])
+        if self.failed.get().is_none() {
+            let names = self
+                .list(super::index::FAILED_DIR)?
+                .into_iter()
+                .filter_map(|(rel, ..)| rel.strip_suffix(".json").map(str::to_string))
+                .collect();
+            let _ = self.failed.set(Mutex::new(names));
+        }
+        let present = self
+            .failed
+            .get()
+            .expect("set above")
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .remove(name);
+        if present {
+            self.delete_all(&[format!("{}/{name}.json", super::index::FAILED_DIR)])?;
+        }
+        Ok(())
     }
 }
 
@@ -511,7 +557,8 @@ impl Drop for S3Store {
 pub struct S3Stage<'a> {
     store: &'a S3Store,
     name: String,
-    generation: String,
+    /// `<generation>.<attempt>`: this upload's own prefix under the scene.
+    objects: String,
     folder: FolderWriter,
 }
 
@@ -537,14 +584,19 @@ impl Stage for S3Stage<'_> {
         let s = self.store;
         let name = &self.name;
         let record_rel = format!("{name}/scene.json");
-        let record = std::fs::read(self.folder.dir.join("scene.json"))
+        let staged = std::fs::read(self.folder.dir.join("scene.json"))
             .map_err(|e| err(&s.at(&record_rel), "no record staged", e))?;
+        let mut record: SceneRecord =
+            serde_json::from_slice(&staged).map_err(|e| err(&s.at(&record_rel), "the staged record", e))?;
+        record.objects = self.objects.clone();
+        let record = serde_json::to_string_pretty(&record).expect("a record serialises") + "\n";
         let files: Vec<String> = self.folder.files().into_keys().filter(|f| f != "scene.json").collect();
-        // 1. Every file under the generation's prefix.
-        s.rt.block_on(async {
-            futures::stream::iter(files.iter())
-                .map(|f| {
-                    let key = s.key(&format!("{name}/{}/{f}", self.generation));
+        let ours: Vec<String> = files.iter().map(|f| format!("{name}/{}/{f}", self.objects)).collect();
+        // 1. Every file under this upload's prefix.
+        let uploaded = s.rt.block_on(async {
+            futures::stream::iter(files.iter().zip(&ours))
+                .map(|(f, rel)| {
+                    let key = s.key(rel);
                     let path = self.folder.dir.join(f);
                     async move {
                         let at = s.at_key(&key);
@@ -562,10 +614,15 @@ impl Stage for S3Stage<'_> {
                 .buffer_unordered(CONCURRENCY)
                 .try_collect::<Vec<()>>()
                 .await
-        })?;
+        });
+        if let Err(e) = uploaded {
+            // Nothing names this prefix: remove what arrived (or leave it to `index --gc`).
+            let _ = s.delete_all(&ours);
+            return Err(e);
+        }
         // 2. The record, on the condition its check saw.
         let seen = s.seen.lock().unwrap_or_else(|e| e.into_inner()).get(name).cloned();
-        let (mode, old_generation) = match &seen {
+        let (mode, old_objects) = match &seen {
             None => {
                 return Err(err(
                     &s.at(&record_rel),
@@ -574,49 +631,42 @@ impl Stage for S3Stage<'_> {
                 ))
             }
             Some(Seen::Absent) => (PutMode::Create, None),
-            Some(Seen::Record {
-                e_tag,
-                version,
-                generation,
-            }) => (
+            Some(Seen::Record { e_tag, version, record }) => (
                 PutMode::Update(UpdateVersion {
                     e_tag: e_tag.clone(),
                     version: version.clone(),
                 }),
-                Some(generation.clone()),
+                Some(record.objects.clone()),
             ),
         };
         let put = s.rt.block_on(s.store.put_opts(
             &s.key(&record_rel),
-            PutPayload::from(record),
+            PutPayload::from(record.into_bytes()),
             PutOptions::from(mode),
         ));
         match put {
             Ok(_) => {}
             Err(object_store::Error::Precondition { .. } | object_store::Error::AlreadyExists { .. }) => {
-                // Lost to another writer: what it committed stays. Our files go, unless they are
-                // the generation it committed (the same bytes).
-                let theirs = s.committed(name).ok().flatten().map(|r| r.generation);
-                if theirs.as_deref() != Some(self.generation.as_str()) {
-                    let ours: Vec<String> = files
-                        .iter()
-                        .map(|f| format!("{name}/{}/{f}", self.generation))
-                        .collect();
-                    let _ = s.delete_all(&ours);
-                }
+                // Lost to another writer: what it committed stays; this upload's prefix is ours
+                // alone and goes.
+                let _ = s.delete_all(&ours);
                 return Err(StoreError::Raced { url: s.at(&record_rel) });
             }
-            Err(e) => return Err(err(&s.at(&record_rel), "cannot commit", e)),
+            Err(e) => {
+                let _ = s.delete_all(&ours);
+                return Err(err(&s.at(&record_rel), "cannot commit", e));
+            }
         }
-        // 3. The replaced generation, now that no record names it (a failure here leaves
-        // garbage for `index --gc`, never a broken scene).
-        if let Some(old) = old_generation.filter(|g| !g.is_empty() && *g != self.generation) {
+        // 3. The replaced prefix, now that no record names it (a failure here leaves garbage
+        // for `index --gc`, never a broken scene).
+        if let Some(old) = old_objects.filter(|o| is_objects_prefix(o) && *o != self.objects) {
             if let Ok(objects) = s.list(&format!("{name}/{old}")) {
                 let rels: Vec<String> = objects.into_iter().map(|(r, ..)| format!("{name}/{old}/{r}")).collect();
                 let _ = s.delete_all(&rels);
             }
         }
         s.listed.lock().unwrap_or_else(|e| e.into_inner()).remove(name);
+        s.seen.lock().unwrap_or_else(|e| e.into_inner()).remove(name);
         Ok(())
     }
 }

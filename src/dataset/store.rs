@@ -663,7 +663,7 @@ mod tests {
         let store = LocalDir::open(dir.path(), ["s"]).unwrap();
         let _lock = store.lock("s", &|_| {}).unwrap();
         {
-            let stage = store.stage("s").unwrap();
+            let stage = store.stage("s", "g").unwrap();
             stage.put("a/b.txt", b"abc").unwrap();
             assert!(!store.scene_dir("s").exists());
         }
@@ -676,7 +676,7 @@ mod tests {
             vec![std::ffi::OsString::from(LOCK_DIR)],
             "a dropped stage leaves nothing"
         );
-        let stage = store.stage("s").unwrap();
+        let stage = store.stage("s", "g").unwrap();
         stage.put("a/b.txt", b"abc").unwrap();
         stage
             .put("scene.json", format!(r#"{{"format": "{SCENE_FORMAT}"}}"#).as_bytes())
@@ -686,7 +686,7 @@ mod tests {
         assert_eq!(std::fs::read(store.scene_dir("s").join("a/b.txt")).unwrap(), b"abc");
         assert_eq!(store.file_size("s", "a/b.txt"), Some(3));
         // A second commit replaces the first, which is ours.
-        let stage = store.stage("s").unwrap();
+        let stage = store.stage("s", "g").unwrap();
         stage
             .put("scene.json", format!(r#"{{"format": "{SCENE_FORMAT}"}}"#).as_bytes())
             .unwrap();

@@ -16,7 +16,8 @@ pub struct TrainManifest {
     pub name: String,
     #[serde(default)]
     pub description: String,
-    /// Baked scene folders, relative to the manifest.
+    /// Baked scene folders, relative to the manifest; an `index.json` (`mesh2nerf index`)
+    /// stands for every scene it lists.
     pub scenes: Vec<PathBuf>,
     /// Output root, relative to the manifest; run r of scene s goes to OUT/<scene>/<r>.
     pub out: PathBuf,
@@ -110,14 +111,29 @@ impl TrainManifest {
                 ));
             }
         }
+        // An index stands for its scenes, each checked to be the generation it indexed.
+        let mut scenes: Vec<PathBuf> = Vec::new();
+        for (i, s) in self.scenes.iter().enumerate() {
+            let full = base.join(s);
+            if full.is_file() && s.extension().is_some_and(|e| e == "json") {
+                let dirs = crate::dataset::index::scene_dirs(&full)
+                    .map_err(|e| invalid(format!("scenes[{i}]"), crate::error::chain(&e)))?;
+                scenes.extend(
+                    dirs.into_iter()
+                        .map(|d| d.strip_prefix(base).map(Path::to_path_buf).unwrap_or(d)),
+                );
+            } else {
+                scenes.push(s.clone());
+            }
+        }
         let name_of = |s: &Path| {
             s.file_name()
                 .map(|n| n.to_string_lossy().into_owned())
                 .unwrap_or_default()
         };
-        for (i, s) in self.scenes.iter().enumerate() {
+        for (i, s) in scenes.iter().enumerate() {
             let name = name_of(s);
-            if let Some(j) = self.scenes[..i].iter().position(|o| name_of(o) == name) {
+            if let Some(j) = scenes[..i].iter().position(|o| name_of(o) == name) {
                 return Err(invalid(
                     format!("scenes[{i}]"),
                     format!(
@@ -129,7 +145,7 @@ impl TrainManifest {
             }
         }
         let mut jobs = Vec::new();
-        for s in &self.scenes {
+        for s in &scenes {
             let scene_name = name_of(s);
             let scene_out = out.join(&scene_name);
             for r in &self.runs {

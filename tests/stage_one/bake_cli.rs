@@ -468,14 +468,19 @@ fn every_kind_of_bad_input_gets_a_clear_error_and_the_rest_bakes() {
         }
         assert!(!d.join("out").join(name).exists(), "{name} left output behind");
     }
-    // The scenes' lock files (OUT/.mesh2nerf-locks/) are the only other entry.
+    // The scenes' lock files (OUT/.mesh2nerf-locks/) and the failed scenes' reasons for the
+    // index (OUT/.mesh2nerf-failed/, one per failed scene) are the only other entries.
     let leftovers: Vec<_> = std::fs::read_dir(d.join("out"))
         .unwrap()
         .flatten()
         .map(|e| e.file_name())
-        .filter(|n| n != mesh2nerf::dataset::store::LOCK_DIR)
+        .filter(|n| n != mesh2nerf::dataset::store::LOCK_DIR && n != mesh2nerf::dataset::index::FAILED_DIR)
         .collect();
     assert_eq!(leftovers.len(), 1, "only the good scene's folder: {leftovers:?}");
+    for (name, _, _) in &cases {
+        let f = mesh2nerf::dataset::index::failure_path(&d.join("out"), name);
+        assert!(f.is_file(), "no failure record for {name}");
+    }
 
     // --quiet drops the progress and per-scene lines, not the failures: each still gets its line.
     let o = run(&["bake", "--manifest", m.to_str().unwrap(), "--quiet"]);

@@ -264,6 +264,24 @@ fn the_index_reports_what_changed_and_why() {
     );
     assert!(before == after, "a second index changed the files");
 
+    // A training manifest may name the index: its scenes, each the generation indexed.
+    let tm_path = dir.path().join("manifests/train.json");
+    std::fs::write(
+        &tm_path,
+        r#"{"name": "t", "scenes": ["../out/index.json"], "out": "../runs", "runs": [{"name": "a", "config": {}}]}"#,
+    )
+    .unwrap();
+    let tm = mesh2nerf::manifest::train::TrainManifest::load(&tm_path).unwrap();
+    let jobs = tm.jobs(&tm_path, &Default::default()).unwrap();
+    let mut names: Vec<&str> = jobs.iter().map(|j| j.scene_name.as_str()).collect();
+    names.sort();
+    assert_eq!(names.len(), 9);
+    assert!(
+        jobs.iter().all(|j| j.scene.join("scene.json").is_file()),
+        "{:?}",
+        jobs[0].scene
+    );
+
     // A changed input and a changed configuration, each named.
     let mut cube = CUBE_OBJ.to_string();
     cube.push_str("# edited\n");
@@ -274,8 +292,12 @@ fn the_index_reports_what_changed_and_why() {
     let m2 = dir.path().join("manifests/m4.json");
     std::fs::write(&m2, text).unwrap();
     bake(&m, &out, &[]);
+    // Rebaked after the index: a trainer reading the old index is told which scene changed.
+    let err = tm.jobs(&tm_path, &Default::default()).unwrap_err().to_string();
+    assert!(err.contains("scene cube was rebaked since"), "{err}");
     let (ok, _, r) = index(&m, &out);
     assert!(ok);
+    assert!(tm.jobs(&tm_path, &Default::default()).is_ok());
     assert_eq!(r["rebaked"]["cube"], "input changed: meshes/cube.obj", "{r}");
     assert_eq!(r["unchanged"].as_array().unwrap().len(), 8, "{r}");
     bake(&m2, &out, &[]);

@@ -158,29 +158,26 @@ fn an_s3_bake_equals_a_local_one_and_reruns_only_what_changed() {
         let dest = dir.path().join("pulled").join(scene);
         pull(&moto, &format!("{url}/{scene}"), &dest);
         assert_same_output(&whole.join(scene), &dest);
-        let rec: serde_json::Value = serde_json::from_slice(&std::fs::read(dest.join("scene.json")).unwrap()).unwrap();
-        let generation = rec["generation"].as_str().unwrap();
+        let rec = moto.store(&url).committed(scene).unwrap().unwrap();
+        assert!(
+            rec.objects.starts_with(&format!("{}.", rec.generation)),
+            "{}",
+            rec.objects
+        );
         let mine: Vec<&String> = keys
             .keys()
             .filter(|k| k.starts_with(&format!("nightly/{scene}/")))
             .collect();
-        assert_eq!(
-            mine.len(),
-            rec["files"].as_object().unwrap().len() + 1,
-            "{scene}: {mine:?}"
-        );
-        for (f, n) in rec["files"].as_object().unwrap() {
-            assert_eq!(keys[&format!("nightly/{scene}/{generation}/{f}")], n.as_u64().unwrap());
+        assert_eq!(mine.len(), rec.files.len() + 1, "{scene}: {mine:?}");
+        for (f, n) in &rec.files {
+            assert_eq!(keys[&format!("nightly/{scene}/{}/{f}", rec.objects)], *n);
         }
     }
     // A rerun is all up to date.
     let again = s3_bake(&moto, &m, &url, &[]);
     assert_eq!(again.matches("up to date ").count(), 8, "{again}");
     // A changed texture rebakes only its scene, and its old generation is removed.
-    let old_gen = {
-        let r = moto.store(&url).committed("car_000").unwrap().unwrap();
-        r.generation
-    };
+    let old_objects = moto.store(&url).committed("car_000").unwrap().unwrap().objects;
     let png = dir.path().join("meshes/cars/car_000_palette.png");
     let mut img = image::open(&png).unwrap().to_rgb8();
     img.pixels_mut().for_each(|p| p.0 = [255 - p.0[0], p.0[1], p.0[2]]);
@@ -190,28 +187,43 @@ fn an_s3_bake_equals_a_local_one_and_reruns_only_what_changed() {
     assert_eq!(third.matches("up to date ").count(), 7, "{third}");
     let keys = moto.ls("bake", "nightly/car_000/");
     assert!(
-        !keys.keys().any(|k| k.contains(&old_gen)),
-        "the old generation stays: {keys:?}"
+        !keys.keys().any(|k| k.contains(&old_objects)),
+        "the old prefix stays: {keys:?}"
     );
     // The index on the bucket: every scene, then a no-op.
     let o = moto.run(&["index", "--manifest", m.to_str().unwrap(), "--out", &url]);
     assert!(o.status.success(), "{}", stderr(&o));
-    let o = moto.run(&[
-        "index",
-        "--manifest",
-        m.to_str().unwrap(),
-        "--out",
-        &url,
-        "--gc",
-        "--gc-min-age",
-        "0",
-    ]);
+    // --gc removes an upload's prefix that no record names, and nothing that is not ours.
+    let junk = dir.path().join("junk");
+    std::fs::write(&junk, b"x").unwrap();
+    let orphan = format!(
+        "nightly/cube/{}.a-killed-upload/shards/shard_0000.safetensors",
+        "0".repeat(64)
+    );
+    let foreign = [
+        "nightly/cube/notes/readme.txt",
+        "nightly/unrelated/data.bin",
+        "elsewhere/x",
+    ];
+    for key in std::iter::once(orphan.as_str()).chain(foreign) {
+        moto.tool(&["put", "bake", key, junk.to_str().unwrap()]);
+    }
+    let (m_s, url_s) = (m.to_str().unwrap(), url.as_str());
+    let o = moto.run(&["index", "--manifest", m_s, "--out", url_s, "--gc", "--gc-min-age", "0"]);
     assert!(
         o.status.success() && stderr(&o).contains("(unchanged)"),
         "{}",
         stderr(&o)
     );
-    assert!(stderr(&o).contains("deleted 0 objects"), "{}", stderr(&o));
+    assert!(stderr(&o).contains("deleted 1 objects"), "{}", stderr(&o));
+    let left = moto.ls("bake", "");
+    assert!(!left.contains_key(&orphan));
+    for key in foreign {
+        assert!(left.contains_key(key), "gc deleted {key}");
+    }
+    let again = dir.path().join("pulled-again");
+    pull(&moto, &format!("{url}/cube"), &again);
+    assert_same_output(&whole.join("cube"), &again);
     let idx = moto.tool(&[
         "get",
         "bake",
@@ -262,6 +274,7 @@ fn a_record_changed_between_check_and_commit_fails_the_scene_and_overwrites_noth
     stage.put("scene.json", &serde_json::to_vec(&rec).unwrap()).unwrap();
     moto.tool(&["put", "race", "p/newcomer/scene.json", theirs.to_str().unwrap()]);
     assert!(matches!(stage.commit(), Err(StoreError::Raced { .. })));
+    assert_eq!(moto.ls("race", "p/newcomer/").len(), 1, "only their record");
 }
 
 #[test]
@@ -349,7 +362,7 @@ fn pull_refuses_a_corrupt_shard_and_leaves_the_folder_alone() {
     let url = format!("{}/c", moto.bucket("corrupt"));
     s3_bake(&moto, &m, &url, &[]);
     let rec = moto.store(&url).committed("cube").unwrap().unwrap();
-    let key = format!("c/cube/{}/{}", rec.generation, rec.shards[0].file);
+    let key = format!("c/cube/{}/{}", rec.objects, rec.shards[0].file);
     let local = dir.path().join("shard");
     moto.tool(&["get", "corrupt", &key, local.to_str().unwrap()]);
     let mut bytes = std::fs::read(&local).unwrap();
@@ -362,4 +375,23 @@ fn pull_refuses_a_corrupt_shard_and_leaves_the_folder_alone() {
     assert!(!o.status.success());
     assert!(stderr(&o).contains("shard_0000"), "{}", stderr(&o));
     assert!(!dest.exists(), "a failed pull left {}", dest.display());
+    // Over a scene folder of ours, a failed pull leaves it as it was.
+    let ours = dir.path().join("ours");
+    pull(&moto, &format!("{url}/uv_sphere"), &ours);
+    let before = tree(&ours);
+    let o = moto.run(&["pull", &format!("{url}/cube"), ours.to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(tree(&ours) == before, "a failed pull changed {}", ours.display());
+    // A folder that is not a scene of ours is refused, untouched.
+    let theirs = dir.path().join("theirs");
+    std::fs::create_dir(&theirs).unwrap();
+    std::fs::write(theirs.join("thesis.tex"), b"keep me").unwrap();
+    let o = moto.run(&["pull", &format!("{url}/uv_sphere"), theirs.to_str().unwrap()]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("not a scene baked by mesh2nerf"),
+        "{}",
+        stderr(&o)
+    );
+    assert_eq!(std::fs::read(theirs.join("thesis.tex")).unwrap(), b"keep me");
+    assert_eq!(std::fs::read_dir(&theirs).unwrap().count(), 1);
 }
