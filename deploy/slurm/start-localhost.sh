@@ -43,7 +43,11 @@ install -d -o munge -g munge -m 0700 /var/log/munge
 install -d -o munge -g munge -m 0711 /var/lib/munge
 mkdir -p "$DIR"/{state,spool,log,run}
 alive() { [ -s "$DIR/run/$1.pid" ] && kill -0 "$(cat "$DIR/run/$1.pid")" 2>/dev/null; }
-if ! alive munged; then
+# A munged that answers already (this machine's own, on a real cluster node) is used as it is:
+# never started over with --force, and never stopped by stop-localhost.sh.
+if ! alive munged && munge -n 2>/dev/null | unmunge >/dev/null 2>&1; then
+    echo "using the munged already running on this machine"
+elif ! alive munged; then
     setpriv --reuid=munge --regid=munge --init-groups /usr/sbin/munged -F --force \
         >"$DIR/log/munged.out" 2>&1 &
     echo $! >"$DIR/run/munged.pid"

@@ -75,4 +75,31 @@ idx = json.load(open(os.path.join(t, "out", "index.json")))
 assert [s["name"] for s in idx["scenes"]] == scenes, idx["scenes"]
 print(f"slurm: {len(scenes)} scenes, {len(a)} files equal a single-process bake; each scene baked once")
 PY
+# A failing scene: its task FAILED, the others COMPLETED, the index job runs after all
+# (afterany), reports the scene with its reason and ends FAILED; nightly.sh exits 1.
+printf 'v 0 0 0\nf 1 2 3\n' >"$T/meshes/broken.obj"
+python3 - "$T/manifests/m.json" "$T/manifests/broken.json" <<'PY'
+import json, sys
+m = json.load(open(sys.argv[1]))
+m["scenes"].append({"name": "broken", "mesh": "../meshes/broken.obj"})
+json.dump(m, open(sys.argv[2], "w"))
+PY
+bad=$(python3 -c 'import hashlib; print(int.from_bytes(hashlib.sha256(b"broken").digest()[:8], "big") % 4)')
+if MANIFEST=$T/manifests/broken.json OUT=$T/out2 PARTITIONS=4 LOCK=none WAIT=1 LOGS=$T/logs2 BIN=$BIN \
+    deploy/slurm/nightly.sh >"$T/nightly2.log" 2>&1; then
+    cat "$T/nightly2.log"; echo "nightly.sh passed with a broken scene" >&2; exit 1
+fi
+cat "$T/nightly2.log"
+for i in 0 1 2 3; do
+    want=COMPLETED; [ "$i" = "$bad" ] && want=FAILED
+    grep -qx "bake task $i: $want" "$T/nightly2.log" || { echo "task $i is not $want" >&2; exit 1; }
+done
+grep -q '^index job .*: FAILED$' "$T/nightly2.log" || { echo "the index job did not end FAILED" >&2; exit 1; }
+python3 - "$T/out2/index-report.json" <<'PY'
+import json, sys
+r = json.load(open(sys.argv[1]))
+assert list(r["failed"]) == ["broken"] and "broken.obj" in r["failed"]["broken"], r
+assert len(r["added"]) == 7 and r["missing"] == [], r
+print("slurm: the broken scene's task FAILED, the index ran after it and names it")
+PY
 echo "tests/cluster/slurm.sh passed in $(( $(date +%s) - t0 )) s"
