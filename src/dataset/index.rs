@@ -345,6 +345,19 @@ pub fn build(out: &dyn Catalog, expected: Option<&[String]>) -> Result<Built, Da
     Ok(Built { index, report, changed })
 }
 
+/// Whether `path` is an index of ours (a JSON file whose `format` is [`INDEX_FORMAT`]).
+pub fn is_index_file(path: &Path) -> bool {
+    #[derive(Deserialize)]
+    struct Format {
+        format: String,
+    }
+    path.is_file()
+        && crate::fsio::read_regular(path, crate::fsio::MAX_JSON_BYTES)
+            .ok()
+            .and_then(|b| serde_json::from_slice::<Format>(&b).ok())
+            .is_some_and(|f| f.format == INDEX_FORMAT)
+}
+
 /// The scene folders an `index.json` lists (beside it), each checked to hold the generation
 /// the index recorded: a trainer reads the scenes the index step saw, or is told which one
 /// changed since.

@@ -147,11 +147,11 @@ pub enum CodeStorageChoice {
     Disk,
 }
 
-/// A manifest's splits resolved: each one's bake plan and scene folders.
+/// A manifest's splits resolved: each one's scene names and scene folders.
 pub struct ResolvedSplits {
-    pub train: (Plan, Vec<PathBuf>),
-    pub val: (Plan, Vec<PathBuf>),
-    pub test: (Plan, Vec<PathBuf>),
+    pub train: (Vec<String>, Vec<PathBuf>),
+    pub val: (Vec<String>, Vec<PathBuf>),
+    pub test: (Vec<String>, Vec<PathBuf>),
 }
 
 impl GeneratorManifest {
@@ -219,27 +219,37 @@ impl GeneratorManifest {
         })
     }
 
-    /// The bake plans of the three splits and their scene folders.
+    /// The three splits' scene names and folders. A split names a bake manifest (its scenes,
+    /// in its output folder) or an `index.json` written by `mesh2nerf index` (the scenes it
+    /// indexed, each checked to be the generation it indexed).
     pub fn resolve(&self, path: &Path) -> Result<ResolvedSplits, TrainError> {
         let dir = path.parent().unwrap_or(Path::new("."));
-        let plan = |p: &Path| -> Result<(Plan, Vec<PathBuf>), TrainError> {
+        let plan = |p: &Path| -> Result<(Vec<String>, Vec<PathBuf>), TrainError> {
             let file = dir.join(p);
-            let plan = resolve_file(&file, &CliOverrides::default())
+            if crate::dataset::index::is_index_file(&file) {
+                let dirs =
+                    crate::dataset::index::scene_dirs(&file).map_err(|e| input(&file, crate::error::chain(&e)))?;
+                let names = dirs
+                    .iter()
+                    .map(|d| {
+                        d.file_name()
+                            .map(|n| n.to_string_lossy().into_owned())
+                            .unwrap_or_default()
+                    })
+                    .collect();
+                return Ok((names, dirs));
+            }
+            let plan: Plan = resolve_file(&file, &CliOverrides::default())
                 .map_err(|e| input(&file, format!("not a bake manifest: {}", crate::error::chain(&e))))?;
             let scenes = plan.scenes.iter().map(|s| plan.out.join(&s.name)).collect();
-            Ok((plan, scenes))
+            Ok((plan.scenes.iter().map(|s| s.name.clone()).collect(), scenes))
         };
         let r = ResolvedSplits {
             train: plan(&self.splits.train)?,
             val: plan(&self.splits.val)?,
             test: plan(&self.splits.test)?,
         };
-        let names = |p: &Plan| {
-            p.scenes
-                .iter()
-                .map(|s| s.name.clone())
-                .collect::<std::collections::BTreeSet<_>>()
-        };
+        let names = |p: &Vec<String>| p.iter().cloned().collect::<std::collections::BTreeSet<_>>();
         let (a, b, c) = (names(&r.train.0), names(&r.val.0), names(&r.test.0));
         for (x, y, what) in [
             (&a, &b, "training and validation"),

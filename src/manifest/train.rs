@@ -115,7 +115,7 @@ impl TrainManifest {
         let mut scenes: Vec<PathBuf> = Vec::new();
         for (i, s) in self.scenes.iter().enumerate() {
             let full = base.join(s);
-            if full.is_file() && s.extension().is_some_and(|e| e == "json") {
+            if crate::dataset::index::is_index_file(&full) {
                 let dirs = crate::dataset::index::scene_dirs(&full)
                     .map_err(|e| invalid(format!("scenes[{i}]"), crate::error::chain(&e)))?;
                 scenes.extend(

@@ -282,6 +282,23 @@ fn the_index_reports_what_changed_and_why() {
         jobs[0].scene
     );
 
+    // So may a generator manifest's split.
+    let cars = repo().join("manifests/generator/cars.json");
+    let mut g: serde_json::Value = serde_json::from_slice(&std::fs::read(&cars).unwrap()).unwrap();
+    g["splits"]["train"] = out.join("index.json").display().to_string().into();
+    for split in ["val", "test"] {
+        let bake = repo().join(format!("manifests/generator/bake/{split}.json"));
+        g["splits"][split] = bake.display().to_string().into();
+    }
+    let gp = dir.path().join("manifests/cars.json");
+    std::fs::write(&gp, g.to_string()).unwrap();
+    let splits = mesh2nerf::generator::manifest::GeneratorManifest::load(&gp)
+        .unwrap()
+        .resolve(&gp)
+        .unwrap();
+    assert_eq!(splits.train.0.len(), 9);
+    assert!(splits.train.1.iter().all(|d| d.join("scene.json").is_file()));
+
     // A changed input and a changed configuration, each named.
     let mut cube = CUBE_OBJ.to_string();
     cube.push_str("# edited\n");
