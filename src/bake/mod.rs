@@ -215,14 +215,21 @@ pub fn bake_plan_into(
     for (i, scene) in plan.scenes.iter().enumerate() {
         let n_rays = scene.poses.len() as u64 * scene.config.intrinsics.n_pixels() as u64;
         progress.scene_start(i, plan.scenes.len(), &scene.name, scene.poses.len(), n_rays);
+        // A lost race is no failure of the scene (another worker committed it), so it leaves
+        // no failure record behind for the index.
+        let mut raced = false;
         let outcome = match bake_scene(scene, store, plan, opts, progress) {
             Ok(o) => o,
-            Err(e) => SceneOutcome::Failed(crate::error::chain(&e)),
+            Err(e) => {
+                raced = matches!(e, SceneError::Store(StoreError::Raced { .. }));
+                SceneOutcome::Failed(crate::error::chain(&e))
+            }
         };
         // What the index step reports: a failed scene's reason stays beside the scenes until
         // the scene bakes.
         // Neither stops the plan: a scene whose record cannot be kept says so in its outcome.
         let outcome = match outcome {
+            SceneOutcome::Failed(why) if raced => SceneOutcome::Failed(why),
             SceneOutcome::Failed(why) => match store.record_failure(&scene.name, &why) {
                 Ok(()) => SceneOutcome::Failed(why),
                 Err(e) => SceneOutcome::Failed(format!(

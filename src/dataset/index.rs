@@ -68,7 +68,9 @@ pub struct IndexedScene {
     pub inputs: BTreeMap<String, String>,
     pub rays: u64,
     pub views: usize,
-    /// Files of the scene, scene.json included (an object store's PUTs for one bake).
+    /// Files of the scene, scene.json included (an object store's PUTs for one bake; 0 in
+    /// indexes written before it was kept).
+    #[serde(default)]
     pub files: usize,
     /// Every file of the scene (scene.json excluded), with its size.
     pub bytes: u64,

@@ -418,18 +418,27 @@ impl S3Store {
     pub fn gc(&self, min_age_s: i64, dry_run: bool) -> Result<(usize, u64), StoreError> {
         let (mut count, mut bytes) = (0usize, 0u64);
         for name in S3Store::scene_names(self)? {
-            let mut doomed: Vec<(String, String, u64)> = Vec::new();
+            // A prefix goes whole or not at all, and only when its newest object is old enough
+            // (an upload in flight has young objects, whatever its first ones' age).
+            let mut prefixes: BTreeMap<String, (i64, Vec<(String, u64)>)> = BTreeMap::new();
             for (rel, size, age) in self.list(&name)? {
                 let Some((dir, _)) = rel.split_once('/') else { continue };
-                if is_objects_prefix(dir) && age >= min_age_s {
-                    doomed.push((dir.to_string(), format!("{name}/{rel}"), size));
+                if is_objects_prefix(dir) {
+                    let e = prefixes.entry(dir.to_string()).or_insert((i64::MAX, Vec::new()));
+                    e.0 = e.0.min(age);
+                    e.1.push((format!("{name}/{rel}"), size));
                 }
             }
-            if doomed.is_empty() {
+            prefixes.retain(|_, (youngest, _)| *youngest >= min_age_s);
+            if prefixes.is_empty() {
                 continue;
             }
             let keep = self.committed(&name)?.map(|r| r.objects).unwrap_or_default();
-            doomed.retain(|(dir, ..)| *dir != keep);
+            prefixes.remove(&keep);
+            let mut doomed: Vec<(String, String, u64)> = Vec::new();
+            for (dir, (_, objects)) in prefixes {
+                doomed.extend(objects.into_iter().map(|(rel, n)| (dir.clone(), rel, n)));
+            }
             count += doomed.len();
             bytes += doomed.iter().map(|(.., n)| n).sum::<u64>();
             if !dry_run {
@@ -644,17 +653,26 @@ impl Stage for S3Stage<'_> {
             PutPayload::from(record.into_bytes()),
             PutOptions::from(mode),
         ));
-        match put {
-            Ok(_) => {}
-            Err(object_store::Error::Precondition { .. } | object_store::Error::AlreadyExists { .. }) => {
-                // Lost to another writer: what it committed stays; this upload's prefix is ours
-                // alone and goes.
-                let _ = s.delete_all(&ours);
-                return Err(StoreError::Raced { url: s.at(&record_rel) });
-            }
-            Err(e) => {
-                let _ = s.delete_all(&ours);
-                return Err(err(&s.at(&record_rel), "cannot commit", e));
+        if let Err(e) = put {
+            // The PUT may have landed all the same (a retried request whose first try was
+            // applied answers 412; a lost response is an error): what is committed decides.
+            // Our prefix goes only when a record is read that names another one; when nothing
+            // can be read it stays, for `index --gc`.
+            let raced = matches!(
+                e,
+                object_store::Error::Precondition { .. } | object_store::Error::AlreadyExists { .. }
+            );
+            match s.committed(name) {
+                Ok(Some(r)) if r.objects == self.objects => {}
+                Ok(_) => {
+                    let _ = s.delete_all(&ours);
+                    return Err(if raced {
+                        StoreError::Raced { url: s.at(&record_rel) }
+                    } else {
+                        err(&s.at(&record_rel), "cannot commit", e)
+                    });
+                }
+                Err(_) => return Err(err(&s.at(&record_rel), "cannot commit", e)),
             }
         }
         // 3. The replaced prefix, now that no record names it (a failure here leaves garbage

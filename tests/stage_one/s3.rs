@@ -266,11 +266,15 @@ fn a_record_changed_between_check_and_commit_fails_the_scene_and_overwrites_noth
     let got = dir.path().join("got.json");
     moto.tool(&["get", "race", "p/cube/scene.json", got.to_str().unwrap()]);
     assert_eq!(std::fs::read(&got).unwrap(), std::fs::read(&theirs).unwrap());
-    assert!(moto.ls("race", "p/cube/g-race/").is_empty());
+    assert!(
+        !moto.ls("race", "p/cube/").keys().any(|k| k.contains("/g-race.")),
+        "the losing upload's files stay"
+    );
     // A new scene's create-only commit loses the same way.
     let s2 = moto.store(&url);
     s2.check_replaceable("newcomer").unwrap();
     let stage = s2.stage("newcomer", "g1").unwrap();
+    stage.put("extra.txt", b"mine").unwrap();
     stage.put("scene.json", &serde_json::to_vec(&rec).unwrap()).unwrap();
     moto.tool(&["put", "race", "p/newcomer/scene.json", theirs.to_str().unwrap()]);
     assert!(matches!(stage.commit(), Err(StoreError::Raced { .. })));
