@@ -100,6 +100,27 @@ pub struct Failure {
     pub at: u64,
 }
 
+impl Failure {
+    /// Scene `scene`'s failure, by this process of `host` and `job`, now.
+    pub fn now(scene: &str, reason: &str, host: &str, job: &str) -> Failure {
+        Failure {
+            scene: scene.to_string(),
+            reason: reason.to_string(),
+            host: host.to_string(),
+            job: job.to_string(),
+            pid: std::process::id(),
+            at: std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_secs()),
+        }
+    }
+
+    /// The record's file contents.
+    pub fn to_json(&self) -> Vec<u8> {
+        serde_json::to_vec_pretty(self).expect("a failure serialises")
+    }
+}
+
 /// `index-report.json`: the changes since the previous index.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 pub struct Report {
@@ -128,19 +149,9 @@ impl Report {
 pub fn record_failure(out: &Path, name: &str, reason: &str, host: &str, job: &str) -> std::io::Result<()> {
     let dir = out.join(FAILED_DIR);
     std::fs::create_dir_all(&dir)?;
-    let f = Failure {
-        scene: name.to_string(),
-        reason: reason.to_string(),
-        host: host.to_string(),
-        job: job.to_string(),
-        pid: std::process::id(),
-        at: std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.as_secs()),
-    };
     write_atomic(
         &dir.join(format!("{name}.json")),
-        &serde_json::to_vec_pretty(&f).expect("a failure serialises"),
+        &Failure::now(name, reason, host, job).to_json(),
     )
 }
 
@@ -207,9 +218,9 @@ pub struct Built {
 
 /// Where an index is built: a folder of scenes, or an object store's prefix.
 pub trait Catalog {
-    /// The names of the committed scenes (with a record of ours), sorted.
-    fn scene_names(&self) -> Result<Vec<String>, DatasetError>;
-    fn read_record(&self, name: &str) -> Result<SceneRecord, DatasetError>;
+    /// The committed scenes that `wanted` takes, with their records, sorted by name: each
+    /// record read once. A record that cannot be read is an error that names it.
+    fn records(&self, wanted: &dyn Fn(&str) -> bool) -> Result<Vec<(String, SceneRecord)>, DatasetError>;
     fn failures(&self) -> Result<BTreeMap<String, Failure>, DatasetError>;
     /// A file beside the scenes (`index.json`), `None` when absent.
     fn read_file(&self, file: &str) -> Result<Option<Vec<u8>>, DatasetError>;
@@ -223,7 +234,7 @@ pub trait Catalog {
 pub struct Folder<'a>(pub &'a Path);
 
 impl Catalog for Folder<'_> {
-    fn scene_names(&self) -> Result<Vec<String>, DatasetError> {
+    fn records(&self, wanted: &dyn Fn(&str) -> bool) -> Result<Vec<(String, SceneRecord)>, DatasetError> {
         let out = self.0;
         let mut names: Vec<String> = Vec::new();
         for entry in std::fs::read_dir(out).map_err(io(out))? {
@@ -231,17 +242,16 @@ impl Catalog for Folder<'_> {
             let Some(name) = entry.file_name().to_str().map(str::to_string) else {
                 continue;
             };
-            if name.starts_with('.') || !super::store::is_our_scene_folder(&entry.path()) {
+            if name.starts_with('.') || !wanted(&name) || !super::store::is_our_scene_folder(&entry.path()) {
                 continue;
             }
             names.push(name);
         }
         names.sort();
-        Ok(names)
-    }
-
-    fn read_record(&self, name: &str) -> Result<SceneRecord, DatasetError> {
-        SceneRecord::read(&self.0.join(name))
+        names
+            .into_iter()
+            .map(|n| SceneRecord::read(&out.join(&n)).map(|r| (n, r)))
+            .collect()
     }
 
     fn failures(&self) -> Result<BTreeMap<String, Failure>, DatasetError> {
@@ -272,16 +282,12 @@ impl Catalog for Folder<'_> {
 /// files. A record that cannot be read is an error that names it: the index never leaves a
 /// scene out silently.
 pub fn build(out: &dyn Catalog, expected: Option<&[String]>) -> Result<Built, DatasetError> {
-    let mut names = out.scene_names()?;
     let wanted: Option<BTreeSet<&str>> = expected.map(|e| e.iter().map(String::as_str).collect());
-    if let Some(w) = &wanted {
-        names.retain(|n| w.contains(n.as_str()));
-    }
-    let mut scenes = Vec::with_capacity(names.len());
-    for name in &names {
-        let rec = out.read_record(name)?;
-        scenes.push(indexed(name, &rec));
-    }
+    let scenes: Vec<IndexedScene> = out
+        .records(&|n| wanted.as_ref().is_none_or(|w| w.contains(n)))?
+        .iter()
+        .map(|(name, rec)| indexed(name, rec))
+        .collect();
     let totals = Totals {
         scenes: scenes.len(),
         shards: scenes.iter().map(|s| s.shards.len()).sum(),

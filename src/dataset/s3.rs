@@ -55,6 +55,13 @@ fn is_objects_prefix(dir: &str) -> bool {
 /// Stores opened by this process (their staging folders must differ).
 static OPENED: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
 
+/// A committed record as one GET read it.
+struct Fetched {
+    record: SceneRecord,
+    e_tag: Option<String>,
+    version: Option<String>,
+}
+
 /// An object store's bucket and prefix, holding scenes as `PREFIX/<scene>/...`.
 pub struct S3Store {
     store: Arc<dyn ObjectStore>,
@@ -238,55 +245,51 @@ impl S3Store {
         })
     }
 
+    /// Scene `name`'s committed record with the ETag and version it was read at (one GET);
+    /// `None` when there is none, an error naming the object when it is not a record of ours.
+    fn fetch(&self, name: &str) -> Result<Option<Fetched>, StoreError> {
+        let rel = format!("{name}/scene.json");
+        let Some((bytes, e_tag, version)) = self.get(&rel)? else {
+            return Ok(None);
+        };
+        let record: SceneRecord = serde_json::from_slice(&bytes).map_err(|e| StoreError::NotOurs {
+            path: PathBuf::from(self.at(&rel)),
+            what: if e.is_syntax() {
+                "an object that is not JSON"
+            } else {
+                "a JSON object"
+            },
+        })?;
+        if record.format != SCENE_FORMAT {
+            return Err(StoreError::NotOurs {
+                path: PathBuf::from(self.at(&rel)),
+                what: "another format's record",
+            });
+        }
+        Ok(Some(Fetched { record, e_tag, version }))
+    }
+
     /// The committed record of scene `name` (one GET), remembered for the commit's condition.
     fn read_record(&self, name: &str) -> Result<Option<SceneRecord>, StoreError> {
-        let rel = format!("{name}/scene.json");
-        let got = self.get(&rel)?;
-        let (seen, rec) = match got {
-            None => (Seen::Absent, None),
-            Some((bytes, e_tag, version)) => {
-                let rec: SceneRecord = serde_json::from_slice(&bytes).map_err(|e| StoreError::NotOurs {
-                    path: PathBuf::from(self.at(&rel)),
-                    what: if e.is_syntax() {
-                        "an object that is not JSON"
-                    } else {
-                        "a JSON object"
-                    },
-                })?;
-                if rec.format != SCENE_FORMAT {
-                    return Err(StoreError::NotOurs {
-                        path: PathBuf::from(self.at(&rel)),
-                        what: "another format's record",
-                    });
-                }
-                (
-                    Seen::Record {
-                        e_tag,
-                        version,
-                        record: Box::new(rec.clone()),
-                    },
-                    Some(rec),
-                )
-            }
+        let fetched = self.fetch(name)?;
+        let seen = match &fetched {
+            None => Seen::Absent,
+            Some(f) => Seen::Record {
+                e_tag: f.e_tag.clone(),
+                version: f.version.clone(),
+                record: Box::new(f.record.clone()),
+            },
         };
         self.seen
             .lock()
             .unwrap_or_else(|e| e.into_inner())
             .insert(name.to_string(), seen);
-        Ok(rec)
+        Ok(fetched.map(|f| f.record))
     }
 
     /// The committed record of scene `name`, read now (no condition is remembered).
     pub fn committed(&self, name: &str) -> Result<Option<SceneRecord>, StoreError> {
-        match self.get(&format!("{name}/scene.json"))? {
-            None => Ok(None),
-            Some((bytes, ..)) => serde_json::from_slice(&bytes)
-                .map(Some)
-                .map_err(|_| StoreError::NotOurs {
-                    path: PathBuf::from(self.at(&format!("{name}/scene.json"))),
-                    what: "an object",
-                }),
-        }
+        Ok(self.fetch(name)?.map(|f| f.record))
     }
 
     /// Downloads scene `name` into the folder `dest` (replaced whole if it holds a scene of
@@ -294,13 +297,9 @@ impl S3Store {
     /// before it is published.
     pub fn pull(&self, name: &str, dest: &Path) -> Result<SceneRecord, super::DatasetError> {
         let rel = format!("{name}/scene.json");
-        let (bytes, ..) = self.get(&rel)?.ok_or_else(|| super::DatasetError::Invalid {
+        let rec = self.committed(name)?.ok_or_else(|| super::DatasetError::Invalid {
             path: PathBuf::from(self.at(&rel)),
             message: "no committed scene here".into(),
-        })?;
-        let rec: SceneRecord = serde_json::from_slice(&bytes).map_err(|source| super::DatasetError::Record {
-            path: PathBuf::from(self.at(&rel)),
-            source,
         })?;
         if !is_objects_prefix(&rec.objects) {
             return Err(super::DatasetError::Invalid {
@@ -519,17 +518,9 @@ impl Store for S3Store {
     }
 
     fn record_failure(&self, name: &str, reason: &str) -> Result<(), StoreError> {
-        let f = Failure {
-            scene: name.to_string(),
-            reason: reason.to_string(),
-            host: self.owner.host.clone(),
-            job: self.owner.job.clone(),
-            pid: self.owner.pid,
-            at: chrono_now().max(0) as u64,
-        };
         self.put(
             &format!("{}/{name}.json", super::index::FAILED_DIR),
-            serde_json::to_vec_pretty(&f).expect("a failure serialises"),
+            Failure::now(name, reason, &self.owner.host, &self.owner.job).to_json(),
         )
     }
 
@@ -696,26 +687,15 @@ impl Drop for S3Stage<'_> {
 }
 
 impl super::index::Catalog for S3Store {
-    fn scene_names(&self) -> Result<Vec<String>, super::DatasetError> {
-        let mut names = Vec::new();
-        for name in S3Store::scene_names(self)? {
-            if self.get(&format!("{name}/scene.json"))?.is_some() {
-                names.push(name);
+    /// One GET per scene folder under the prefix; folders without a record are not scenes.
+    fn records(&self, wanted: &dyn Fn(&str) -> bool) -> Result<Vec<(String, SceneRecord)>, super::DatasetError> {
+        let mut out = Vec::new();
+        for name in S3Store::scene_names(self)?.into_iter().filter(|n| wanted(n)) {
+            if let Some(f) = self.fetch(&name)? {
+                out.push((name, f.record));
             }
         }
-        Ok(names)
-    }
-
-    fn read_record(&self, name: &str) -> Result<SceneRecord, super::DatasetError> {
-        let rel = format!("{name}/scene.json");
-        let (bytes, ..) = self.get(&rel)?.ok_or_else(|| super::DatasetError::Invalid {
-            path: PathBuf::from(self.at(&rel)),
-            message: "no record".into(),
-        })?;
-        serde_json::from_slice(&bytes).map_err(|source| super::DatasetError::Record {
-            path: PathBuf::from(self.at(&rel)),
-            source,
-        })
+        Ok(out)
     }
 
     fn failures(&self) -> Result<BTreeMap<String, Failure>, super::DatasetError> {
