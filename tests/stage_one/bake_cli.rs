@@ -9,9 +9,6 @@ use crate::common::*;
 use mesh2nerf::dataset::files::read_depth_exr;
 use mesh2nerf::dataset::shard::ShardReader;
 
-const CUBE_OBJ: &str = "v -1 -1 -1\nv 1 -1 -1\nv 1 1 -1\nv -1 1 -1\nv -1 -1 1\nv 1 -1 1\nv 1 1 1\nv -1 1 1\n\
-f 1 4 3 2\nf 5 6 7 8\nf 1 2 6 5\nf 2 3 7 6\nf 3 4 8 7\nf 4 1 5 8\n";
-
 fn generated(dir: &Path) -> std::path::PathBuf {
     let data = dir.join("data");
     let o = run(&["generate", "--out", data.to_str().unwrap()]);

@@ -10,10 +10,6 @@ use std::process::Command;
 use crate::common::*;
 use mesh2nerf::bake::partition::partition_of;
 
-pub(crate) const CUBE_OBJ: &str =
-    "v -1 -1 -1\nv 1 -1 -1\nv 1 1 -1\nv -1 1 -1\nv -1 -1 1\nv 1 -1 1\nv 1 1 1\nv -1 1 1\n\
-f 1 4 3 2\nf 5 6 7 8\nf 1 2 6 5\nf 2 3 7 6\nf 3 4 8 7\nf 4 1 5 8\n";
-
 /// A project folder as users lay one out: `meshes/` (the embedded dataset's seven meshes and a
 /// cube, as eight scenes), `manifests/m.json` naming them by relative paths, output `out/`.
 pub(crate) fn project(root: &Path, extra: &[(&str, &str)]) -> PathBuf {
@@ -51,18 +47,38 @@ pub(crate) fn project(root: &Path, extra: &[(&str, &str)]) -> PathBuf {
     p
 }
 
+/// `mesh2nerf bake --manifest M --out OUT EXTRA...` with the variables `env` set, not asserted.
+fn bake_in(manifest: &Path, out: &Path, extra: &[&str], env: &[(&str, &str)]) -> std::process::Output {
+    Command::new(bin())
+        .args([
+            "bake",
+            "--manifest",
+            manifest.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .args(extra)
+        .envs(env.iter().copied())
+        .output()
+        .unwrap()
+}
+
+/// A successful bake's log (not `--quiet`: the per-scene lines are what the tests read).
 pub(crate) fn bake(manifest: &Path, out: &Path, extra: &[&str]) -> String {
-    let mut args = vec![
-        "bake",
-        "--manifest",
-        manifest.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ];
-    args.extend_from_slice(extra);
-    let o = run(&args);
+    let o = bake_in(manifest, out, extra, &[]);
     assert!(o.status.success(), "{}", stderr(&o));
     stderr(&o)
+}
+
+/// A Slurm array task's variables: ID, COUNT, MIN, MAX, STEP.
+fn array_task(v: [&'static str; 5]) -> [(&'static str, &'static str); 5] {
+    [
+        ("SLURM_ARRAY_TASK_ID", v[0]),
+        ("SLURM_ARRAY_TASK_COUNT", v[1]),
+        ("SLURM_ARRAY_TASK_MIN", v[2]),
+        ("SLURM_ARRAY_TASK_MAX", v[3]),
+        ("SLURM_ARRAY_TASK_STEP", v[4]),
+    ]
 }
 
 fn index(manifest: &Path, out: &Path) -> (bool, String, serde_json::Value) {
@@ -135,60 +151,28 @@ fn four_partitions_bake_what_one_process_bakes_each_scene_once() {
 
     // Inside an array job, `auto` takes the task's share; without --partition, everything.
     let auto = dir.path().join("auto");
-    let o = Command::new(bin())
-        .args([
-            "bake",
-            "--manifest",
-            m.to_str().unwrap(),
-            "--out",
-            auto.to_str().unwrap(),
-        ])
-        .args(["--partition", "auto"])
-        .envs([
-            ("SLURM_ARRAY_TASK_ID", "6"),
-            ("SLURM_ARRAY_TASK_COUNT", "4"),
-            ("SLURM_ARRAY_TASK_MIN", "0"),
-            ("SLURM_ARRAY_TASK_MAX", "6"),
-            ("SLURM_ARRAY_TASK_STEP", "2"),
-        ])
-        .output()
-        .unwrap();
+    // --array=0-6:2, task 6: partition 3 of 4.
+    let o = bake_in(
+        &m,
+        &auto,
+        &["--partition", "auto"],
+        &array_task(["6", "4", "0", "6", "2"]),
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let names = baked_names(&stderr(&o));
     assert!(
         !names.is_empty() && names.iter().all(|n| partition_of(n, 4) == 3),
         "{names:?}"
     );
-    let o = Command::new(bin())
-        .args([
-            "bake",
-            "--manifest",
-            m.to_str().unwrap(),
-            "--out",
-            auto.to_str().unwrap(),
-        ])
-        .args(["--partition", "auto"])
-        .envs([
-            ("SLURM_ARRAY_TASK_ID", "9"),
-            ("SLURM_ARRAY_TASK_COUNT", "5"),
-            ("SLURM_ARRAY_TASK_MIN", "1"),
-            ("SLURM_ARRAY_TASK_MAX", "9"),
-            ("SLURM_ARRAY_TASK_STEP", "1"),
-        ])
-        .output()
-        .unwrap();
+    // --array=1-4,9 cannot number 0..4.
+    let o = bake_in(
+        &m,
+        &auto,
+        &["--partition", "auto"],
+        &array_task(["9", "5", "1", "9", "1"]),
+    );
     assert!(!o.status.success() && stderr(&o).contains("1-4,9"), "{}", stderr(&o));
-    let o = Command::new(bin())
-        .args([
-            "bake",
-            "--manifest",
-            m.to_str().unwrap(),
-            "--out",
-            auto.to_str().unwrap(),
-        ])
-        .env("SLURM_ARRAY_TASK_ID", "1")
-        .output()
-        .unwrap();
+    let o = bake_in(&m, &auto, &[], &[("SLURM_ARRAY_TASK_ID", "1")]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(
         stderr(&o).contains("without --partition: baking every scene"),

@@ -13,7 +13,7 @@ use crate::common::*;
 /// One triangle, the issue's `tri.obj`.
 const TRI_OBJ: &str = "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n";
 /// A cube: eight vertices, twelve triangles.
-const CUBE_OBJ: &str = "v -1 -1 -1\nv 1 -1 -1\nv 1 1 -1\nv -1 1 -1\nv -1 -1 1\nv 1 -1 1\nv 1 1 1\nv -1 1 1\n\
+const CUBE_TRIANGLES_OBJ: &str = "v -1 -1 -1\nv 1 -1 -1\nv 1 1 -1\nv -1 1 -1\nv -1 -1 1\nv 1 -1 1\nv 1 1 1\nv -1 1 1\n\
 f 1 3 2\nf 1 4 3\nf 5 6 7\nf 5 7 8\nf 1 2 6\nf 1 6 5\nf 4 8 7\nf 4 7 3\nf 1 5 8\nf 1 8 4\nf 2 3 7\nf 2 7 6\n";
 /// The issue's `cams.json`: one 8×8 camera.
 const CAMS: &str = r#"{"width":8,"height":8,"fx":8,"fy":8,"cx":4,"cy":4,
@@ -401,15 +401,23 @@ fn hostile_gltf_files_are_each_a_clear_error_and_the_rest_bakes() {
 fn fifos_and_devices_are_refused_at_once_wherever_an_input_is_read() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    let good = write(d, "good.obj", CUBE_OBJ);
+    let good = write(d, "good.obj", CUBE_TRIANGLES_OBJ);
     mkfifo(&d.join("fifo.mtl"));
-    let fifo_mtl = write(d, "fifo_mtl.obj", format!("mtllib fifo.mtl\n{CUBE_OBJ}"));
+    let fifo_mtl = write(d, "fifo_mtl.obj", format!("mtllib fifo.mtl\n{CUBE_TRIANGLES_OBJ}"));
     mkfifo(&d.join("fifo.png"));
     write(d, "fifo_tex.mtl", "newmtl m\nmap_Kd fifo.png\n");
-    let fifo_tex = write(d, "fifo_tex.obj", format!("mtllib fifo_tex.mtl\nusemtl m\n{CUBE_OBJ}"));
+    let fifo_tex = write(
+        d,
+        "fifo_tex.obj",
+        format!("mtllib fifo_tex.mtl\nusemtl m\n{CUBE_TRIANGLES_OBJ}"),
+    );
     std::os::unix::fs::symlink("/dev/zero", d.join("zero.png")).unwrap();
     write(d, "zero_tex.mtl", "newmtl m\nmap_Kd zero.png\n");
-    let zero_tex = write(d, "zero_tex.obj", format!("mtllib zero_tex.mtl\nusemtl m\n{CUBE_OBJ}"));
+    let zero_tex = write(
+        d,
+        "zero_tex.obj",
+        format!("mtllib zero_tex.mtl\nusemtl m\n{CUBE_TRIANGLES_OBJ}"),
+    );
     mkfifo(&d.join("fifo.bin"));
     let fifo_buffer = write(
         d,
@@ -514,7 +522,7 @@ fn jpeg_textures_have_the_size_limit_and_the_truncation_check_png_has() {
         write(
             d,
             &format!("{name}.obj"),
-            format!("mtllib {name}.mtl\nusemtl m\n{CUBE_OBJ}"),
+            format!("mtllib {name}.mtl\nusemtl m\n{CUBE_TRIANGLES_OBJ}"),
         )
     };
     let good = textured("good", "good.jpg", &jpeg);
@@ -552,7 +560,7 @@ fn jpeg_textures_have_the_size_limit_and_the_truncation_check_png_has() {
 fn the_up_to_date_shortcut_checks_the_lock_and_the_recorded_files() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    let mesh = write(d, "cube.obj", CUBE_OBJ);
+    let mesh = write(d, "cube.obj", CUBE_TRIANGLES_OBJ);
     let m = write_manifest(d, "m", &[("cube", &mesh)], "");
     let lock = d.join("datasets.lock");
     let o = run(&[
@@ -626,7 +634,7 @@ fn the_up_to_date_shortcut_checks_the_lock_and_the_recorded_files() {
 fn an_edited_shard_header_is_refused_by_inspect_and_training() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    let mesh = write(d, "cube.obj", CUBE_OBJ);
+    let mesh = write(d, "cube.obj", CUBE_TRIANGLES_OBJ);
     let m = write_manifest(d, "m", &[("cube", &mesh)], "");
     bake_ok(&m, None, &[]);
     let scene = d.join("out/cube");
@@ -709,7 +717,9 @@ fn an_edited_shard_header_is_refused_by_inspect_and_training() {
 fn two_forced_bakes_into_one_folder_take_turns_and_both_succeed() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    let meshes: Vec<PathBuf> = (0..4).map(|i| write(d, &format!("m{i}.obj"), CUBE_OBJ)).collect();
+    let meshes: Vec<PathBuf> = (0..4)
+        .map(|i| write(d, &format!("m{i}.obj"), CUBE_TRIANGLES_OBJ))
+        .collect();
     let names: Vec<String> = (0..4).map(|i| format!("s{i}")).collect();
     let scenes: Vec<(&str, &Path)> = names
         .iter()
@@ -768,7 +778,7 @@ fn references_outside_the_mesh_folder_are_refused_unless_trusted() {
         img.write_to(&mut b, image::ImageFormat::Png).unwrap();
         b.into_inner()
     });
-    let good = write(d, "m/good.obj", CUBE_OBJ);
+    let good = write(d, "m/good.obj", CUBE_TRIANGLES_OBJ);
     // An in-folder link to a file outside, as a glTF buffer and as a texture.
     std::os::unix::fs::symlink("/etc/passwd", d.join("m/passwd.bin")).unwrap();
     let link_buffer = write(
@@ -781,17 +791,21 @@ fn references_outside_the_mesh_folder_are_refused_unless_trusted() {
     let link_tex = write(
         d,
         "m/link_tex.obj",
-        format!("mtllib link_tex.mtl\nusemtl m\n{CUBE_OBJ}"),
+        format!("mtllib link_tex.mtl\nusemtl m\n{CUBE_TRIANGLES_OBJ}"),
     );
     // `../` and absolute paths in mtllib and map_Kd.
     write(d, "secret/lib.mtl", "newmtl m\nKd 1 0 0\n");
     let up_mtl = write(
         d,
         "m/up_mtl.obj",
-        format!("mtllib ../secret/lib.mtl\nusemtl m\n{CUBE_OBJ}"),
+        format!("mtllib ../secret/lib.mtl\nusemtl m\n{CUBE_TRIANGLES_OBJ}"),
     );
     write(d, "m/abs_tex.mtl", format!("newmtl m\nmap_Kd {}\n", secret.display()));
-    let abs_tex = write(d, "m/abs_tex.obj", format!("mtllib abs_tex.mtl\nusemtl m\n{CUBE_OBJ}"));
+    let abs_tex = write(
+        d,
+        "m/abs_tex.obj",
+        format!("mtllib abs_tex.mtl\nusemtl m\n{CUBE_TRIANGLES_OBJ}"),
+    );
     let cases: Vec<(&str, &Path, Vec<&str>)> = vec![
         (
             "link_buffer",
@@ -851,7 +865,7 @@ fn camera_list(dir: &Path, name: &str, w: u32, h: u32, fx: f64) -> PathBuf {
 fn sizes_that_imply_more_memory_than_a_machine_has_are_refused_before_allocating() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    let mesh = write(d, "cube.obj", CUBE_OBJ);
+    let mesh = write(d, "cube.obj", CUBE_TRIANGLES_OBJ);
     let limit = Duration::from_secs(30);
     let expect = |o: Output, code: i32, needles: &[&str]| {
         let err = stderr(&o);
@@ -1009,8 +1023,8 @@ fn scene_globs_survive_link_loops_and_apply_their_limit_while_walking() {
     for i in 0..10 {
         std::os::unix::fs::symlink(".", d.join(format!("data/l{i:02}"))).unwrap();
     }
-    write(d, "data/a/m.obj", CUBE_OBJ);
-    write(d, "data/b/m.obj", CUBE_OBJ);
+    write(d, "data/a/m.obj", CUBE_TRIANGLES_OBJ);
+    write(d, "data/b/m.obj", CUBE_TRIANGLES_OBJ);
     let stars = "*/".repeat(8);
     let m = write(
         d,
@@ -1048,7 +1062,7 @@ fn scene_globs_survive_link_loops_and_apply_their_limit_while_walking() {
 fn settings_that_make_supervision_non_finite_are_refused() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    let mesh = write(d, "cube.obj", CUBE_OBJ);
+    let mesh = write(d, "cube.obj", CUBE_TRIANGLES_OBJ);
     let bake = |defaults: &str| {
         let m = write_manifest(d, "m", &[("cube", &mesh)], defaults);
         run_limited(
@@ -1097,7 +1111,7 @@ fn settings_that_make_supervision_non_finite_are_refused() {
         stderr(&o)
     );
     // A material colour that no f16 holds: the scene fails, naming the pixel, nothing written.
-    let hot = write(d, "hot.obj", format!("mtllib hot.mtl\nusemtl m\n{CUBE_OBJ}"));
+    let hot = write(d, "hot.obj", format!("mtllib hot.mtl\nusemtl m\n{CUBE_TRIANGLES_OBJ}"));
     write(d, "hot.mtl", "newmtl m\nKd 1e30 1e30 1e30\n");
     let m = write_manifest(d, "hot", &[("cube", &mesh), ("hot", &hot)], "");
     assert_each_fails(
@@ -1193,7 +1207,7 @@ fn out_dot_non_utf8_folders_and_texture_names_with_spaces() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
     // `--out .` bakes into the current folder (it failed with "error: : No such file").
-    let mesh = write(d, "cube.obj", CUBE_OBJ);
+    let mesh = write(d, "cube.obj", CUBE_TRIANGLES_OBJ);
     let m = write_manifest(d, "m", &[("cube", &mesh)], "");
     let o = run_in(d, &["bake", "--manifest", m.to_str().unwrap(), "--out", "."]);
     assert!(o.status.success(), "{}", stderr(&o));
@@ -1202,7 +1216,7 @@ fn out_dot_non_utf8_folders_and_texture_names_with_spaces() {
     // on the second run (it rebaked every time).
     let odd = d.join(std::ffi::OsStr::from_bytes(b"caf\xe9"));
     std::fs::create_dir_all(&odd).unwrap();
-    std::fs::write(odd.join("m.obj"), CUBE_OBJ).unwrap();
+    std::fs::write(odd.join("m.obj"), CUBE_TRIANGLES_OBJ).unwrap();
     let g = write(
         d,
         "g.json",
