@@ -178,7 +178,9 @@ fn samples_run(repo: &Path, fixtures: &[Fixture], s: u32) -> (f64, f64, f64, f64
                 let mut r = ShardReader::open(&dir.join(&shard.file)).unwrap();
                 let t = r.read_f32("sample_t").unwrap();
                 let alpha = r.read_raw("sample_alpha").unwrap();
-                let pixel = r.read_u32("pixel").unwrap();
+                let mut rays = mesh2nerf::dataset::shard::RayBatch::default();
+                r.read_geometry(0, r.n_rows(), &mut rays).unwrap();
+                let pixel: Vec<u32> = rays.pixel.concat();
                 let (n, bytes) = (s as usize, (s as usize).div_ceil(8));
                 for ray in 0..pixel.len() / 3 {
                     let (v, x, y) = (pixel[3 * ray] as usize, pixel[3 * ray + 1], pixel[3 * ray + 2]);

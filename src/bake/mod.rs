@@ -24,7 +24,7 @@ use trace::{HitFinder, SceneCtx};
 
 use crate::datagen;
 use crate::dataset::store::{LocalDir, Stage, Store, StoreError};
-use crate::dataset::{shard, Bytes, MeshStats, SceneRecord, Timings, SCENE_FORMAT};
+use crate::dataset::{Bytes, MeshStats, SceneRecord, Timings, SCENE_FORMAT};
 use crate::geom::Aabb;
 use crate::manifest::{FloatDtype, Lock, Plan, ScenePlan};
 use crate::mesh::{Mesh, MeshError};
@@ -280,7 +280,7 @@ pub fn config_hash(scene: &ScenePlan, mesh_key: &str) -> String {
     use sha2::Digest;
     let mut key = serde_json::json!({
         "bake_version": BAKE_VERSION,
-        "shard_format": shard::FORMAT_VERSION,
+        "shard_format": format!("mesh2nerf-shard/{}", scene.config.shard_format),
         "scene": scene.name,
         "mesh": mesh_key,
         "config": scene.config,
@@ -452,6 +452,7 @@ fn bake_scene(
             surface_s,
             total_s: 0.0,
             rays_per_s: 0.0,
+            parts: w.parts,
         },
         tool: format!("mesh2nerf {}", env!("CARGO_PKG_VERSION")),
         bake_version: BAKE_VERSION,

@@ -35,7 +35,8 @@ pub(super) enum HitFinder {
     Bvh(RayCaster),
 }
 
-/// What one tile of rows of one view produced, struct-of-arrays in ray order.
+/// What one tile of rows of one view produced, struct-of-arrays in ray order. `origins`,
+/// `dirs` and `pixel` are filled for format-2 shards only (format 3 recomputes them).
 #[derive(Default)]
 pub(super) struct TileOut {
     pub origins: Vec<f32>,
@@ -47,6 +48,9 @@ pub(super) struct TileOut {
     pub alpha: Vec<u8>,
     pub sample_t: Vec<f32>,
     pub n_hit: u64,
+    /// CPU seconds this tile took, and of them finding its hits with the camera kernel.
+    pub tile_s: f64,
+    pub hits_s: f64,
     /// The first pixel (x, y) whose colour or normal is not finite in the shard's dtype, with them.
     pub non_finite: Option<(u32, u32, Vec3, Vec3)>,
 }
@@ -56,10 +60,11 @@ impl TileOut {
     /// sample distances only when `sample_t`), so that filling it never reallocates: growing
     /// from empty copied every buffer several times over (3.4M of a bunny view's 43M instructions
     /// in the first shard, whose buffers are fresh) and touched twice the memory.
-    fn clear_for(&mut self, n: usize, k: usize, samples: usize, sample_t: bool) {
+    fn clear_for(&mut self, n: usize, k: usize, samples: usize, sample_t: bool, geometry: bool) {
+        let g = if geometry { 3 } else { 0 };
         for (v, per_ray) in [
-            (&mut self.origins, 3),
-            (&mut self.dirs, 3),
+            (&mut self.origins, g),
+            (&mut self.dirs, g),
             (&mut self.hit_t, k),
             (&mut self.rgb, 3),
             (&mut self.normal, 3),
@@ -69,11 +74,13 @@ impl TileOut {
             v.reserve_exact(n * per_ray);
         }
         self.pixel.clear();
-        self.pixel.reserve_exact(3 * n);
+        self.pixel.reserve_exact(g * n);
         self.alpha.clear();
         self.alpha.reserve_exact(n * samples.div_ceil(8));
         self.n_hit = 0;
         self.non_finite = None;
+        self.tile_s = 0.0;
+        self.hits_s = 0.0;
     }
 }
 
@@ -92,10 +99,18 @@ impl SceneCtx<'_> {
         band: &mut pinhole::BandHits,
         out: &mut TileOut,
     ) {
+        let t_tile = std::time::Instant::now();
         let c = self.config;
         let kmax = c.max_hits as usize;
         let n_samples = c.schedule.n_samples();
-        out.clear_for(((y1 - y0) * self.k.width) as usize, kmax, n_samples, c.store_sample_t);
+        let geometry = c.shard_format == 2;
+        out.clear_for(
+            ((y1 - y0) * self.k.width) as usize,
+            kmax,
+            n_samples,
+            c.store_sample_t,
+            geometry,
+        );
         let pose = &self.poses[view];
         let eye = pose.eye().as_vec3();
         let rays = PixelRays::new(&self.k, pose);
@@ -114,6 +129,7 @@ impl SceneCtx<'_> {
             debug_assert_eq!(y0 % TILE_ROWS, 0, "tiles are the binning's bands");
             // K = 1 asks for the closest hit, which the camera kernel finds as a list of one.
             band.trace(bins, (y0 / TILE_ROWS) as usize, scene, &rays, kmax);
+            out.hits_s = t_tile.elapsed().as_secs_f64();
         }
         for y in y0..y1 {
             for x in 0..self.k.width {
@@ -186,13 +202,16 @@ impl SceneCtx<'_> {
                     // A miss is transparent everywhere, whatever its samples.
                     None => pack_run(0, 0, &mut out.alpha, n_samples),
                 }
-                out.origins.extend_from_slice(&ray.origin.to_array());
-                out.dirs.extend_from_slice(&ray.dir.to_array());
-                out.pixel.extend_from_slice(&[view as u32, x, y]);
+                if geometry {
+                    out.origins.extend_from_slice(&ray.origin.to_array());
+                    out.dirs.extend_from_slice(&ray.dir.to_array());
+                    out.pixel.extend_from_slice(&[view as u32, x, y]);
+                }
                 out.hit_t.extend_from_slice(&t_hits);
                 out.rgb.extend_from_slice(&rgb.to_array());
                 out.normal.extend_from_slice(&normal.to_array());
             }
         }
+        out.tile_s = t_tile.elapsed().as_secs_f64();
     }
 }

@@ -12,7 +12,7 @@ use super::{Progress, SceneError};
 use crate::camera::CameraList;
 use crate::dataset::shard;
 use crate::dataset::store::Stage;
-use crate::dataset::{files, Counts, ShardRecord};
+use crate::dataset::{files, Counts, ShardRecord, TimeParts};
 use crate::manifest::{FloatDtype, Layout, ScenePlan};
 use crate::raycast::pinhole;
 use crate::rng::RNG_NAME;
@@ -23,6 +23,7 @@ pub(super) struct Written {
     pub counts: Counts,
     pub trace_s: f64,
     pub write_s: f64,
+    pub parts: TimeParts,
 }
 
 /// Traces all views shard by shard and puts every file of the scene into `stage`.
@@ -50,6 +51,7 @@ pub(super) fn write_scene(
 
     let views_per_shard = (c.shard_max_rays / k.n_pixels().max(1)).max(1);
     let (mut trace_s, mut write_s) = (0.0, 0.0);
+    let mut parts = TimeParts::default();
     let mut shards = Vec::new();
     let mut counts = Counts {
         views: n_views,
@@ -95,6 +97,10 @@ pub(super) fn write_scene(
                 }
             });
         trace_s += t0.elapsed().as_secs_f64();
+        for t in &outs {
+            parts.hits_cpu_s += t.hits_s;
+            parts.shade_samples_cpu_s += t.tile_s - t.hits_s;
+        }
         // Supervision must be finite as stored: a shininess or light that gives an infinite
         // colour fails the scene here, naming the first pixel, instead of writing inf.
         for (i, t) in outs.iter().enumerate() {
@@ -143,10 +149,12 @@ pub(super) fn write_scene(
                 Ok(())
             })
             .collect::<Result<Vec<()>, SceneError>>()?;
+        let t2 = Instant::now();
+        parts.view_files_s += (t2 - t1).as_secs_f64();
 
         // 3. The shard, streamed from the tiles in ray order: no shard-sized buffer is built.
-        let n_rays: usize = outs.iter().map(|t| t.pixel.len() / 3).sum();
         let kmax = c.max_hits as usize;
+        let n_rays: usize = outs.iter().map(|t| t.hit_t.len() / kmax).sum();
         let color = match c.color_dtype {
             FloatDtype::F16 => shard::Dtype::F16,
             FloatDtype::F32 => shard::Dtype::F32,
@@ -163,17 +171,33 @@ pub(super) fn write_scene(
                     }
                 }),
             };
-        let mut tensors = vec![
-            source("origins", 3, shard::Dtype::F32, |t| &t.origins),
-            source("dirs", 3, shard::Dtype::F32, |t| &t.dirs),
-            shard::TensorSource {
-                name: "pixel".into(),
-                dtype: shard::Dtype::U32,
-                shape: vec![n_rays, 3],
-                chunks: Box::new(move |emit: &mut dyn FnMut(&[u8])| {
-                    outs.iter().for_each(|t| emit(bytemuck::cast_slice(&t.pixel)))
-                }),
-            },
+        // Format 3: the views' cameras, once per view; every ray's pixel, origin and direction
+        // follow from them (ShardReader::read_geometry). Format 2: those three per ray.
+        let cam2world: Vec<f64> = scene.poses[views.clone()]
+            .iter()
+            .flat_map(|p| p.rows().into_iter().flatten())
+            .collect();
+        let mut tensors = match c.shard_format {
+            2 => vec![
+                source("origins", 3, shard::Dtype::F32, |t| &t.origins),
+                source("dirs", 3, shard::Dtype::F32, |t| &t.dirs),
+                shard::TensorSource {
+                    name: "pixel".into(),
+                    dtype: shard::Dtype::U32,
+                    shape: vec![n_rays, 3],
+                    chunks: Box::new(move |emit: &mut dyn FnMut(&[u8])| {
+                        outs.iter().for_each(|t| emit(bytemuck::cast_slice(&t.pixel)))
+                    }),
+                },
+            ],
+            _ => vec![shard::TensorSource {
+                name: shard::VIEW_CAM2WORLD.into(),
+                dtype: shard::Dtype::F64,
+                shape: vec![views.len(), 4, 4],
+                chunks: Box::new(|emit: &mut dyn FnMut(&[u8])| emit(bytemuck::cast_slice(&cam2world))),
+            }],
+        };
+        tensors.extend([
             source("hit_t", kmax, shard::Dtype::F32, |t| &t.hit_t),
             source("hit_rgb", 3, color, |t| &t.rgb),
             source("hit_normal", 3, color, |t| &t.normal),
@@ -183,7 +207,7 @@ pub(super) fn write_scene(
                 shape: vec![n_rays, c.schedule.n_samples().div_ceil(8)],
                 chunks: Box::new(move |emit: &mut dyn FnMut(&[u8])| outs.iter().for_each(|t| emit(&t.alpha))),
             },
-        ];
+        ]);
         if c.store_sample_t {
             tensors.push(source("sample_t", c.schedule.n_samples(), shard::Dtype::F32, |t| {
                 &t.sample_t
@@ -193,6 +217,7 @@ pub(super) fn write_scene(
         let file = format!("shards/shard_{shard_index:04}.safetensors");
         let written = stage.put_shard(&file, &tensors, meta)?;
         write_s += t1.elapsed().as_secs_f64();
+        parts.shards_s += t2.elapsed().as_secs_f64();
         shards.push(ShardRecord {
             file,
             first_view: views.start,
@@ -211,6 +236,7 @@ pub(super) fn write_scene(
         counts,
         trace_s,
         write_s,
+        parts,
     })
 }
 
@@ -243,6 +269,14 @@ fn shard_metadata(
     let c = ctx.config;
     let json = |v: serde_json::Value| v.to_string();
     let mut m = BTreeMap::new();
+    m.insert("format".into(), format!("mesh2nerf-shard/{}", c.shard_format));
+    if c.shard_format >= 3 {
+        m.insert(
+            "ray_order".into(),
+            "every pixel of each view in turn, y * width + x; origin and direction from view_cam2world and intrinsics"
+                .into(),
+        );
+    }
     m.insert("scene".into(), scene.name.clone());
     m.insert("mesh".into(), mesh.key.to_string());
     m.insert("mesh_sha256".into(), mesh.sha256.to_string());

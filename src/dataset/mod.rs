@@ -25,7 +25,9 @@ pub mod surface;
 
 use std::path::PathBuf;
 
-pub use record::{Bytes, Counts, MeshStats, Scene, SceneRecord, ShardRecord, Timings, ViewImage, SCENE_FORMAT};
+pub use record::{
+    Bytes, Counts, MeshStats, Scene, SceneRecord, ShardRecord, TimeParts, Timings, ViewImage, SCENE_FORMAT,
+};
 
 /// What can go wrong reading or writing a scene's files; every variant names the file.
 #[derive(Debug, thiserror::Error)]

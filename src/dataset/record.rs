@@ -129,6 +129,25 @@ pub struct Timings {
     pub surface_s: f64,
     pub total_s: f64,
     pub rays_per_s: f64,
+    /// Where `trace_s` and `write_s` went (absent in older records): see [`TimeParts`].
+    #[serde(default)]
+    pub parts: TimeParts,
+}
+
+/// The parts of a bake's tracing and writing. The tracing parts are CPU seconds summed over
+/// the worker threads (they overlap in wall time); the writing parts are wall seconds.
+#[derive(Clone, Copy, Debug, Default, Serialize, Deserialize, PartialEq)]
+pub struct TimeParts {
+    /// Finding every pixel's first K hits with the camera kernel (0 with the BVH kernel,
+    /// whose hits are found pixel by pixel among the shading).
+    pub hits_cpu_s: f64,
+    /// Shading the first hits, drawing the samples and their alphas (and, with the BVH kernel,
+    /// finding the hits).
+    pub shade_samples_cpu_s: f64,
+    /// The per-view files: encoding the PNGs and EXRs and writing them with the camera files.
+    pub view_files_s: f64,
+    /// The shards: their bytes made from the tiles, hashed (BLAKE3) and written.
+    pub shards_s: f64,
 }
 
 impl SceneRecord {

@@ -14,10 +14,16 @@ use std::path::{Path, PathBuf};
 
 use sha2::{Digest, Sha256};
 
-pub const FORMAT_VERSION: &str = "mesh2nerf-shard/2";
+use crate::camera::{Intrinsics, PixelRays};
+use crate::geom::{Pose, Ray};
+
+pub const FORMAT_VERSION: &str = "mesh2nerf-shard/3";
+/// Format 2: per-ray `origins`, `dirs` and `pixel` tensors, no per-view tensors. Still written
+/// on request (`shard_format: 2`) for tools that read those tensors.
+pub const FORMAT_V2: &str = "mesh2nerf-shard/2";
 /// The metadata key of the data section's checksum in the current format.
 pub const CHECKSUM_KEY: &str = "data_blake3";
-/// Format 1: the same layout, with the data section's sha256 under `data_sha256`.
+/// Format 1: format 2's layout, with the data section's sha256 under `data_sha256`.
 const FORMAT_V1: &str = "mesh2nerf-shard/1";
 /// Largest header a reader accepts (safetensors' own limit is 100 MB).
 const MAX_HEADER: u64 = 100 << 20;
@@ -39,6 +45,7 @@ pub enum ShardError {
 /// Element types the project writes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Dtype {
+    F64,
     F32,
     F16,
     U32,
@@ -48,6 +55,7 @@ pub enum Dtype {
 impl Dtype {
     pub fn name(self) -> &'static str {
         match self {
+            Dtype::F64 => "F64",
             Dtype::F32 => "F32",
             Dtype::F16 => "F16",
             Dtype::U32 => "U32",
@@ -57,6 +65,7 @@ impl Dtype {
 
     pub fn size(self) -> usize {
         match self {
+            Dtype::F64 => 8,
             Dtype::F32 | Dtype::U32 => 4,
             Dtype::F16 => 2,
             Dtype::U8 => 1,
@@ -65,6 +74,7 @@ impl Dtype {
 
     fn parse(s: &str) -> Option<Dtype> {
         Some(match s {
+            "F64" => Dtype::F64,
             "F32" => Dtype::F32,
             "F16" => Dtype::F16,
             "U32" => Dtype::U32,
@@ -87,6 +97,15 @@ impl Tensor {
         Tensor {
             name: name.into(),
             dtype: Dtype::F32,
+            shape: shape.to_vec(),
+            data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        }
+    }
+
+    pub fn f64(name: &str, shape: &[usize], values: &[f64]) -> Tensor {
+        Tensor {
+            name: name.into(),
+            dtype: Dtype::F64,
             shape: shape.to_vec(),
             data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
         }
@@ -151,7 +170,8 @@ fn header_bytes(
     checksum: &str,
 ) -> Vec<u8> {
     metadata.insert(CHECKSUM_KEY.into(), checksum.to_string());
-    metadata.insert("format".into(), FORMAT_VERSION.into());
+    // The format is the current one unless the caller names another (format 2 on request).
+    metadata.entry("format".into()).or_insert_with(|| FORMAT_VERSION.into());
     let mut header = serde_json::Map::new();
     header.insert(
         "__metadata__".into(),
@@ -324,6 +344,116 @@ pub struct ShardReader {
     pub header_blake3: String,
     pub metadata: BTreeMap<String, String>,
     pub tensors: BTreeMap<String, TensorInfo>,
+    /// Format 3's per-view cameras, from which every ray's pixel, origin and direction are
+    /// recomputed (`None` in formats 1 and 2, which store them per ray, and in files without
+    /// rays, such as the surface samples).
+    pub cameras: Option<ViewCameras>,
+}
+
+/// The prefix of a format-3 shard's per-view tensors (one row per view, not per ray).
+pub const VIEW_PREFIX: &str = "view_";
+/// Format 3's per-view camera tensor: F64 [V, 4, 4], the rows of each view's world-from-camera
+/// matrix (OpenCV axes), exactly as the bake made its rays from.
+pub const VIEW_CAM2WORLD: &str = "view_cam2world";
+
+/// A format-3 shard's cameras: the views' poses and the intrinsics. Its rays are every pixel of
+/// each view in turn, row-major (`y * width + x`), and ray `i`'s origin and direction are what
+/// [`PixelRays::ray`] gives for its pixel: the function the bake made them with, so the same
+/// bits as format 2 stored.
+#[derive(Clone, Debug)]
+pub struct ViewCameras {
+    pub intrinsics: Intrinsics,
+    /// The scene's index of the shard's first view.
+    pub first_view: usize,
+    pub poses: Vec<Pose>,
+    rays: Vec<PixelRays>,
+}
+
+impl ViewCameras {
+    pub fn new(intrinsics: Intrinsics, first_view: usize, poses: Vec<Pose>) -> ViewCameras {
+        let rays = poses.iter().map(|p| PixelRays::new(&intrinsics, p)).collect();
+        ViewCameras {
+            intrinsics,
+            first_view,
+            poses,
+            rays,
+        }
+    }
+
+    /// The rays the shard holds: every pixel of every view.
+    pub fn n_rays(&self) -> u64 {
+        self.poses.len() as u64 * self.intrinsics.n_pixels() as u64
+    }
+
+    /// Ray `i` of the shard: its pixel (scene view index, x, y) and its ray.
+    #[inline]
+    pub fn ray(&self, i: usize) -> ([u32; 3], Ray) {
+        let n = self.intrinsics.n_pixels();
+        let (view, p) = (i / n, i % n);
+        let w = self.intrinsics.width as usize;
+        let (x, y) = ((p % w) as u32, (p / w) as u32);
+        ([(self.first_view + view) as u32, x, y], self.rays[view].ray(x, y))
+    }
+
+    /// Reads the cameras of the format-3 shard `r` (metadata `intrinsics` and `views`, tensor
+    /// [`VIEW_CAM2WORLD`]) and checks them against its rows.
+    fn read(r: &mut ShardReader) -> Result<ViewCameras, ShardError> {
+        let path = r.path.clone();
+        let corrupt = |message: String| ShardError::Corrupt {
+            path: path.clone(),
+            message,
+        };
+        let meta = |key: &str| {
+            r.metadata
+                .get(key)
+                .ok_or_else(|| corrupt(format!("format 3 needs metadata {key}")))
+        };
+        let intrinsics: Intrinsics =
+            serde_json::from_str(meta("intrinsics")?).map_err(|e| corrupt(format!("metadata intrinsics: {e}")))?;
+        intrinsics
+            .validate()
+            .map_err(|e| corrupt(format!("metadata intrinsics: {e}")))?;
+        #[derive(serde::Deserialize)]
+        struct Views {
+            first: usize,
+            count: usize,
+        }
+        let views: Views = serde_json::from_str(meta("views")?).map_err(|e| corrupt(format!("metadata views: {e}")))?;
+        let info = r.info(VIEW_CAM2WORLD)?;
+        if info.dtype != Dtype::F64 || info.shape != [views.count, 4, 4] {
+            return Err(corrupt(format!(
+                "tensor {VIEW_CAM2WORLD} is {} {:?}; the format has F64 [{}, 4, 4] for its {} views",
+                info.dtype.name(),
+                info.shape,
+                views.count,
+                views.count
+            )));
+        }
+        let rays = (views.count as u64).checked_mul(intrinsics.n_pixels() as u64);
+        if rays != Some(r.n_rows() as u64) {
+            return Err(corrupt(format!(
+                "{} rays, but {} views of {}x{} pixels",
+                r.n_rows(),
+                views.count,
+                intrinsics.width,
+                intrinsics.height
+            )));
+        }
+        let values: Vec<f64> = r
+            .read_raw(VIEW_CAM2WORLD)?
+            .chunks_exact(8)
+            .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")))
+            .collect();
+        let poses = values
+            .chunks_exact(16)
+            .enumerate()
+            .map(|(v, m)| {
+                let rows = [0, 1, 2, 3].map(|i| [m[4 * i], m[4 * i + 1], m[4 * i + 2], m[4 * i + 3]]);
+                Pose::from_rows(rows).map_err(|e| corrupt(format!("view {v}'s camera: {e}")))
+            })
+            .collect::<Result<Vec<Pose>, ShardError>>()?;
+        Ok(ViewCameras::new(intrinsics, views.first, poses))
+    }
 }
 
 impl ShardReader {
@@ -391,12 +521,16 @@ impl ShardReader {
                 },
             );
         }
-        // Rows run along the first axis, and every tensor of a shard has one row per ray.
+        // Rows run along the first axis, and every tensor of a shard but the per-view ones has
+        // one row per ray.
         let mut rows: Option<(&str, usize)> = None;
         for (name, t) in &tensors {
             let Some(&r) = t.shape.first() else {
                 return Err(corrupt(format!("tensor {name} has no dimensions")));
             };
+            if name.starts_with(VIEW_PREFIX) {
+                continue;
+            }
             match rows {
                 Some((first, n)) if n != r => {
                     return Err(corrupt(format!(
@@ -406,22 +540,39 @@ impl ShardReader {
                 _ => rows = Some((name, r)),
             }
         }
-        match metadata.get("format") {
-            Some(f) if f == FORMAT_VERSION || f == FORMAT_V1 => {}
+        let format = metadata.get("format").map(String::as_str);
+        match format {
+            Some(FORMAT_VERSION | FORMAT_V2 | FORMAT_V1) => {}
             other => {
                 return Err(corrupt(format!(
-                    "format is {other:?}, this reader understands {FORMAT_VERSION} and {FORMAT_V1}"
+                    "format is {other:?}, this reader understands {FORMAT_VERSION}, {FORMAT_V2} and {FORMAT_V1}"
                 )))
             }
         }
-        Ok(ShardReader {
+        if format != Some(FORMAT_VERSION) {
+            if let Some(name) = tensors.keys().find(|n| n.starts_with(VIEW_PREFIX)) {
+                return Err(corrupt(format!("tensor {name}: per-view tensors are format 3's")));
+            }
+        }
+        let has_cameras = tensors.contains_key(VIEW_CAM2WORLD);
+        let mut reader = ShardReader {
             path: path.to_path_buf(),
             file,
             data_start: 8 + n,
             header_blake3,
             metadata,
             tensors,
-        })
+            cameras: None,
+        };
+        if has_cameras {
+            reader.cameras = Some(ViewCameras::read(&mut reader)?);
+        }
+        Ok(reader)
+    }
+
+    /// The format version the shard's metadata records (`mesh2nerf-shard/N`).
+    pub fn format(&self) -> &str {
+        self.metadata.get("format").map_or("", String::as_str)
     }
 
     pub fn info(&self, name: &str) -> Result<&TensorInfo, ShardError> {
@@ -431,22 +582,38 @@ impl ShardReader {
         })
     }
 
-    /// The rays of the shard: the rows every tensor has (0 for a shard without tensors).
+    /// The rays of the shard: the rows every per-ray tensor has (0 for a shard without tensors).
     pub fn n_rows(&self) -> usize {
-        self.tensors.values().next().map_or(0, |t| t.shape[0])
+        self.tensors
+            .iter()
+            .find(|(name, _)| !name.starts_with(VIEW_PREFIX))
+            .map_or(0, |(_, t)| t.shape[0])
     }
 
     /// Checks that the ray tensors a trainer reads are there with the dtypes and columns the
-    /// format gives them: `origins`, `dirs` F32 [R, 3], `pixel` U32 [R, 3], `hit_t` F32
-    /// [R, `max_hits`], `hit_rgb` F16 or F32 [R, 3].
+    /// format gives them: `hit_t` F32 [R, `max_hits`], `hit_rgb` F16 or F32 [R, 3], and in
+    /// format 3 the per-view cameras (checked against the rows when the shard was opened), in
+    /// formats 1 and 2 `origins`, `dirs` F32 [R, 3] and `pixel` U32 [R, 3].
     pub fn check_ray_layout(&self, max_hits: usize) -> Result<(), ShardError> {
-        let want: [(&str, &[Dtype], usize); 5] = [
+        let per_ray: &[(&str, &[Dtype], usize)] = &[
             ("origins", &[Dtype::F32], 3),
             ("dirs", &[Dtype::F32], 3),
             ("pixel", &[Dtype::U32], 3),
+        ];
+        let mut want: Vec<(&str, &[Dtype], usize)> = vec![
             ("hit_t", &[Dtype::F32], max_hits),
             ("hit_rgb", &[Dtype::F16, Dtype::F32], 3),
         ];
+        if self.format() == FORMAT_VERSION {
+            if self.cameras.is_none() {
+                return Err(ShardError::Missing {
+                    path: self.path.clone(),
+                    name: VIEW_CAM2WORLD.into(),
+                });
+            }
+        } else {
+            want.extend_from_slice(per_ray);
+        }
         for (name, dtypes, cols) in want {
             let info = self.info(name)?;
             if !dtypes.contains(&info.dtype) || info.shape.len() != 2 || info.shape[1] != cols {
@@ -626,8 +793,6 @@ impl ShardReader {
                 .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
                 .collect::<Vec<f32>>()
         };
-        let origins = f32s(self.read_rows_raw("origins", start, n)?);
-        let dirs = f32s(self.read_rows_raw("dirs", start, n)?);
         let hit_t = f32s(self.read_rows_raw("hit_t", start, n)?);
         let rgb_raw = self.read_rows_raw("hit_rgb", start, n)?;
         let rgb: Vec<f32> = match self.info("hit_rgb")?.dtype {
@@ -637,19 +802,41 @@ impl ShardReader {
                 .collect(),
             _ => f32s(rgb_raw),
         };
-        let pixel: Vec<u32> = self
-            .read_rows_raw("pixel", start, n)?
-            .chunks_exact(4)
-            .map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect();
-        for i in 0..n {
-            out.origins
-                .push([origins[3 * i], origins[3 * i + 1], origins[3 * i + 2]]);
-            out.dirs.push([dirs[3 * i], dirs[3 * i + 1], dirs[3 * i + 2]]);
-            out.hit_rgb.push([rgb[3 * i], rgb[3 * i + 1], rgb[3 * i + 2]]);
-            out.pixel.push([pixel[3 * i], pixel[3 * i + 1], pixel[3 * i + 2]]);
-        }
+        out.hit_rgb.extend(rgb.chunks_exact(3).map(|c| [c[0], c[1], c[2]]));
         out.hit_t.extend_from_slice(&hit_t[..n * k]);
+        self.read_geometry(start, n, out)
+    }
+
+    /// The pixel, origin and direction of rows `[start, start + n)`, appended to `out`:
+    /// recomputed from the cameras in format 3, read from the per-ray tensors before it.
+    pub fn read_geometry(&mut self, start: usize, n: usize, out: &mut RayBatch) -> Result<(), ShardError> {
+        if let Some(cams) = &self.cameras {
+            if start.checked_add(n).is_none_or(|end| end > self.n_rows()) {
+                return Err(ShardError::Corrupt {
+                    path: self.path.clone(),
+                    message: format!("rays {start}..{} of {}", start.saturating_add(n), self.n_rows()),
+                });
+            }
+            for i in start..start + n {
+                let (pixel, ray) = cams.ray(i);
+                out.pixel.push(pixel);
+                out.origins.push(ray.origin.to_array());
+                out.dirs.push(ray.dir.to_array());
+            }
+            return Ok(());
+        }
+        let triples = |b: Vec<u8>| -> Vec<[u32; 3]> {
+            let word = |c: &[u8]| u32::from_le_bytes([c[0], c[1], c[2], c[3]]);
+            b.chunks_exact(12)
+                .map(|c| [word(&c[..4]), word(&c[4..8]), word(&c[8..])])
+                .collect()
+        };
+        let floats = |t: Vec<[u32; 3]>| t.into_iter().map(|c| c.map(f32::from_bits));
+        let origins = triples(self.read_rows_raw("origins", start, n)?);
+        let dirs = triples(self.read_rows_raw("dirs", start, n)?);
+        out.pixel.extend(triples(self.read_rows_raw("pixel", start, n)?));
+        out.origins.extend(floats(origins));
+        out.dirs.extend(floats(dirs));
         Ok(())
     }
 }

@@ -2,7 +2,12 @@
 
 use super::*;
 
-/// The ray tensors of a shard of `n` rays with K = 2, in the format's layout.
+/// Metadata naming format 2, whose rays carry their own origins, directions and pixels.
+fn format_2() -> BTreeMap<String, String> {
+    BTreeMap::from([("format".to_string(), FORMAT_V2.to_string())])
+}
+
+/// The ray tensors of a shard of `n` rays with K = 2, in format 2's layout.
 fn ray_tensors(n: usize) -> Vec<Tensor> {
     let f = |k: usize| (0..n * k).map(|i| i as f32 * 0.5).collect::<Vec<f32>>();
     vec![
@@ -134,7 +139,7 @@ fn edited(bytes: &[u8], edit: impl FnOnce(&mut serde_json::Map<String, serde_jso
 fn verify_file_checks_the_header_rows_layout_and_data_against_the_record() {
     let dir = tempfile::tempdir().unwrap();
     let p = dir.path().join("s.safetensors");
-    let (bytes, data) = encode(&ray_tensors(4), BTreeMap::new());
+    let (bytes, data) = encode(&ray_tensors(4), format_2());
     std::fs::write(&p, &bytes).unwrap();
     let header = ShardReader::open(&p).unwrap().header_blake3;
     let good = Expected {
@@ -215,4 +220,116 @@ fn verify_file_checks_the_header_rows_layout_and_data_against_the_record() {
         },
     )
     .unwrap();
+}
+
+/// A format-3 shard of 2 views of 3x2 pixels: cameras, metadata and K = 1 hits.
+fn view_shard(edit: impl FnOnce(&mut Vec<Tensor>, &mut BTreeMap<String, String>)) -> Vec<u8> {
+    use crate::geom::DVec3;
+    let k = Intrinsics {
+        width: 3,
+        height: 2,
+        fx: 2.5,
+        fy: 2.0,
+        cx: 1.5,
+        cy: 1.25,
+    };
+    let poses = [
+        Pose::look_at(DVec3::new(0.0, 0.3, 2.0), DVec3::ZERO, DVec3::Y),
+        Pose::look_at(DVec3::new(1.7, -0.4, 0.2), DVec3::ZERO, DVec3::Y),
+    ];
+    let cams: Vec<f64> = poses.iter().flat_map(|p| p.rows().into_iter().flatten()).collect();
+    let mut t = vec![
+        Tensor::f64(VIEW_CAM2WORLD, &[2, 4, 4], &cams),
+        Tensor::f32("hit_t", &[12, 1], &[1.5; 12]),
+        Tensor::f16("hit_rgb", &[12, 3], &[0.25; 36]),
+    ];
+    let mut meta = BTreeMap::from([
+        ("intrinsics".to_string(), serde_json::to_string(&k).unwrap()),
+        ("views".to_string(), r#"{"first": 4, "count": 2}"#.to_string()),
+    ]);
+    edit(&mut t, &mut meta);
+    encode(&t, meta).0
+}
+
+#[test]
+fn format_3_recomputes_each_rays_pixel_origin_and_direction_from_its_views_camera() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("v3.safetensors");
+    std::fs::write(&p, view_shard(|_, _| {})).unwrap();
+    let mut r = ShardReader::open(&p).unwrap();
+    assert_eq!((r.format(), r.n_rows()), (FORMAT_VERSION, 12));
+    r.check_ray_layout(1).unwrap();
+    let cams = r.cameras.clone().unwrap();
+    let mut rays = RayBatch::default();
+    r.read_rays(0, 12, 1, &mut rays).unwrap();
+    for (i, px) in rays.pixel.iter().enumerate() {
+        // View by view (numbered as in the scene), each row-major.
+        assert_eq!(*px, [4 + (i / 6) as u32, (i % 3) as u32, (i % 6 / 3) as u32]);
+        let ray = PixelRays::new(&cams.intrinsics, &cams.poses[i / 6]).ray(px[1], px[2]);
+        assert_eq!(
+            (rays.origins[i], rays.dirs[i]),
+            (ray.origin.to_array(), ray.dir.to_array())
+        );
+    }
+    assert_eq!(rays.hit_rgb, vec![[0.25; 3]; 12]);
+    let e = r.read_rays(10, 3, 1, &mut rays).unwrap_err().to_string();
+    assert!(e.contains("10..13 of 12"), "{e}");
+
+    // Cameras that do not fit the rays or the metadata, or cannot be cameras, are refused on
+    // open, naming the file and what is wrong.
+    let refused = |bytes: Vec<u8>, needle: &str| {
+        std::fs::write(&p, bytes).unwrap();
+        let e = ShardReader::open(&p).err().expect(needle).to_string();
+        assert!(e.contains("v3.safetensors") && e.contains(needle), "{needle}: {e}");
+    };
+    refused(
+        view_shard(|_, m| {
+            m.insert("views".into(), r#"{"first": 4, "count": 3}"#.into());
+        }),
+        "F64 [3, 4, 4] for its 3 views",
+    );
+    refused(
+        view_shard(|t, _| {
+            t[1] = Tensor::f32("hit_t", &[10, 1], &[1.5; 10]);
+            t[2] = Tensor::f16("hit_rgb", &[10, 3], &[0.25; 30]);
+        }),
+        "10 rays, but 2 views of 3x2 pixels",
+    );
+    refused(
+        view_shard(|t, _| {
+            let mut m = vec![0.0; 32];
+            m[0] = f64::NAN;
+            t[0] = Tensor::f64(VIEW_CAM2WORLD, &[2, 4, 4], &m);
+        }),
+        "view 0's camera: matrix has non-finite entries",
+    );
+    refused(
+        view_shard(|_, m| {
+            m.insert(
+                "intrinsics".into(),
+                r#"{"width": 0, "height": 2, "fx": 1, "fy": 1, "cx": 0, "cy": 0}"#.into(),
+            );
+        }),
+        "metadata intrinsics",
+    );
+    refused(
+        view_shard(|_, m| {
+            m.remove("views");
+        }),
+        "format 3 needs metadata views",
+    );
+    refused(
+        view_shard(|_, m| {
+            m.insert("format".into(), FORMAT_V2.into());
+        }),
+        "per-view tensors are format 3's",
+    );
+    // A format-3 file without cameras opens (the surface samples are one) but holds no rays.
+    std::fs::write(&p, view_shard(|t, _| drop(t.remove(0)))).unwrap();
+    let e = ShardReader::open(&p)
+        .unwrap()
+        .check_ray_layout(1)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("no tensor named view_cam2world"), "{e}");
 }

@@ -164,6 +164,9 @@ pub struct SceneOverrides {
     pub shard_max_rays: Option<usize>,
     pub color_dtype: Option<FloatDtype>,
     pub bvh: Option<BvhPreset>,
+    /// The shard format written: 3 (the default; per-view cameras, per-ray geometry recomputed)
+    /// or 2 (per-ray `origins`, `dirs` and `pixel`, for tools that read those tensors).
+    pub shard_format: Option<u32>,
 }
 
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
@@ -291,6 +294,7 @@ impl SceneOverrides {
             shard_max_rays: top.shard_max_rays.or(self.shard_max_rays),
             color_dtype: top.color_dtype.or(self.color_dtype),
             bvh: top.bvh.or(self.bvh),
+            shard_format: top.shard_format.or(self.shard_format),
         }
     }
 }
@@ -321,6 +325,13 @@ pub struct SceneConfig {
     pub shard_max_rays: usize,
     pub color_dtype: FloatDtype,
     pub bvh: BvhPreset,
+    /// The shard format's version number (2 in records written before format 3 existed).
+    #[serde(default = "shard_format_2")]
+    pub shard_format: u32,
+}
+
+fn shard_format_2() -> u32 {
+    2
 }
 
 #[derive(Clone, Debug)]

@@ -111,6 +111,7 @@ pub fn builtin_defaults() -> SceneOverrides {
         shard_max_rays: Some(1 << 18),
         color_dtype: Some(FloatDtype::F16),
         bvh: Some(BvhPreset::MediumBuild),
+        shard_format: Some(3),
     }
 }
 
@@ -236,6 +237,14 @@ pub fn resolve_config(
             format!("{surface_samples} is more than the {MAX_SURFACE_SAMPLES} allowed"),
         ));
     }
+    let shard_format = full.shard_format.expect("default");
+    if !(shard_format == 2 || shard_format == 3) {
+        return Err(invalid(
+            manifest,
+            f("shard_format"),
+            format!("must be 2 or 3, got {shard_format}"),
+        ));
+    }
     let shard_max_rays = full.shard_max_rays.expect("default");
     if shard_max_rays == 0 {
         return Err(invalid(manifest, f("shard_max_rays"), "must be positive"));
@@ -267,6 +276,7 @@ pub fn resolve_config(
         shard_max_rays,
         color_dtype,
         bvh: full.bvh.expect("default"),
+        shard_format,
     };
     Ok((config, poses, extra_inputs))
 }

@@ -15,8 +15,9 @@ import numpy as np
 from embreex import rtcore_scene as rtcs
 from embreex.mesh_construction import TriangleMesh
 from PIL import Image
-from safetensors import safe_open
-from safetensors.numpy import load_file
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "python"))
+from mesh2nerf_shard import load as load_shard  # noqa: E402
 
 
 def load_obj(path: Path):
@@ -65,9 +66,7 @@ def main() -> None:
     vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-6)
     tex = np.asarray(Image.open(tex_path).convert("RGB"), np.float64) / 255.0
 
-    t = load_file(shard_path)
-    with safe_open(shard_path, framework="np") as fh:
-        meta = fh.metadata()
+    t, meta = load_shard(shard_path)
     light = json.loads(meta["shading"])
     assert light["model"] == "phong", light
     o, d = t["origins"].astype(np.float32), t["dirs"].astype(np.float32)

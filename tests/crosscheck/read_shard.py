@@ -1,19 +1,25 @@
-"""Reads a mesh2nerf shard with `safetensors.numpy` alone (no project code) and checks it is
-self-consistent: shapes, dtypes, metadata, the data section's BLAKE3 checksum (the `blake3`
-package, independent of the Rust crate), unit directions, and that the bit-packed
-`sample_alpha` equals |sample_t - hit_t[:, 0]| < thickness / 2 recomputed here.
+"""Reads a mesh2nerf shard with `safetensors.numpy` and the numpy reader users get
+(python/mesh2nerf_shard.py; no Rust code) and checks it is self-consistent: shapes, dtypes,
+metadata, the data section's BLAKE3 checksum (the `blake3` package, independent of the Rust
+crate), unit directions, and that the bit-packed `sample_alpha` equals
+|sample_t - hit_t[:, 0]| < thickness / 2 recomputed here. With a second shard of format 2 (the
+same scene baked with `shard_format: 2`), also that the format-3 rays the reader recomputes are
+those tensors to the bit, and every other tensor is the same.
 Prints one JSON line with what it found; exits non-zero on any inconsistency.
 
-Usage: read_shard.py SHARD.safetensors
+Usage: read_shard.py SHARD.safetensors [FORMAT2_SHARD.safetensors]
 """
 import json
 import struct
 import sys
 
+from pathlib import Path
+
 import blake3
 import numpy as np
-from safetensors import safe_open
-from safetensors.numpy import load_file
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "python"))
+from mesh2nerf_shard import load as load_shard  # noqa: E402
 
 
 def ascending_then_inf(hit_t: np.ndarray) -> bool:
@@ -33,12 +39,16 @@ def data_blake3(path: str) -> str:
         return blake3.blake3(f.read()).hexdigest()
 
 
+def same_bits(a: np.ndarray, b: np.ndarray) -> bool:
+    """Same shape, dtype and bytes (so -0.0 against 0.0, or a NaN, would show)."""
+    raw = lambda x: np.ascontiguousarray(x).view(np.uint8)  # noqa: E731
+    return a.shape == b.shape and a.dtype == b.dtype and bool(np.array_equal(raw(a), raw(b)))
+
+
 def main() -> None:
     path = sys.argv[1]
-    tensors = load_file(path)
-    with safe_open(path, framework="np") as f:
-        meta = f.metadata()
-    r = tensors["origins"].shape[0]
+    tensors, meta = load_shard(path)
+    r = tensors["hit_t"].shape[0]
     schedule = json.loads(meta["schedule"])
     s = schedule["n_strat"] + schedule["n_shell"]
     k = tensors["hit_t"].shape[1]
@@ -50,9 +60,19 @@ def main() -> None:
         "sample_alpha": (tensors["sample_alpha"].shape == (r, (s + 7) // 8), tensors["sample_alpha"].dtype == np.uint8),
         "unit_dirs": (bool(np.allclose(np.linalg.norm(tensors["dirs"], axis=1), 1.0, atol=1e-5)),),
         "ascending_hits": (ascending_then_inf(tensors["hit_t"]),),
-        "format": (meta["format"] == "mesh2nerf-shard/2",),
+        "format": (meta["format"] in ("mesh2nerf-shard/2", "mesh2nerf-shard/3"),),
         "checksum": (data_blake3(path) == meta.get("data_blake3"),),
     }
+    if meta["format"] == "mesh2nerf-shard/3":
+        views = json.loads(meta["views"])
+        cams = tensors["view_cam2world"]
+        checks["cameras"] = (cams.shape == (views["count"], 4, 4), cams.dtype == np.float64)
+    if len(sys.argv) > 2:
+        old, old_meta = load_shard(sys.argv[2])
+        checks["format2_reference"] = (old_meta["format"] == "mesh2nerf-shard/2",)
+        for name in sorted(set(old) | set(tensors)):
+            if name != "view_cam2world":
+                checks[f"same_{name}"] = (name in old and name in tensors and same_bits(old[name], tensors[name]),)
     alpha = np.unpackbits(tensors["sample_alpha"], axis=1, bitorder="little")[:, :s].astype(bool)
     result = {"rays": int(r), "samples": int(s), "max_hits": int(k), "alpha_fraction": float(alpha.mean())}
     if "sample_t" in tensors:

@@ -12,11 +12,15 @@ Usage: read_surface.py SCENE_DIR
 import json
 import struct
 import sys
+from pathlib import Path
 
 import blake3
 import numpy as np
 from safetensors import safe_open
 from safetensors.numpy import load_file
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "python"))
+from mesh2nerf_shard import load as load_shard  # noqa: E402
 
 
 def main() -> None:
@@ -36,14 +40,14 @@ def main() -> None:
     checks = {
         "tensors": (sorted(t) == ["albedo", "face_normal", "normal", "point"],),
         "shapes": tuple(v.shape == (m, 3) and v.dtype == np.float32 for v in t.values()),
-        "format": (meta["format"] == "mesh2nerf-shard/2", meta["content"] == "mesh2nerf-surface-samples/1"),
+        "format": (meta["format"] in ("mesh2nerf-shard/2", "mesh2nerf-shard/3"), meta["content"] == "mesh2nerf-surface-samples/1"),
         "checksum": (checksum == meta["data_blake3"] == record["surface"]["data_blake3"],),
         "unit_normals": tuple(bool(np.allclose(np.linalg.norm(t[k], axis=1), 1.0, atol=1e-5))
                               for k in ["face_normal", "normal"]),
         "inside_cube": (bool(np.all(np.abs(t["point"]) <= bound * (1 + 1e-6))),),
         "finite": tuple(bool(np.all(np.isfinite(v))) for v in t.values()),
     }
-    shard = load_file(f"{scene}/{record['shards'][0]['file']}")
+    shard, _ = load_shard(f"{scene}/{record['shards'][0]['file']}")
     hit = np.isfinite(shard["hit_t"][:, 0])
     hits = shard["origins"][hit] + shard["dirs"][hit] * shard["hit_t"][hit, :1]
     rng = np.random.default_rng(0)

@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use crate::common::*;
 use mesh2nerf::dataset::files::read_depth_exr;
-use mesh2nerf::dataset::shard::ShardReader;
+use mesh2nerf::dataset::shard::{RayBatch, ShardReader};
 
 fn generated(dir: &Path) -> std::path::PathBuf {
     let data = dir.join("data");
@@ -67,7 +67,9 @@ fn default_manifest_bakes_every_scene_with_consistent_files() {
     );
     let hit_t = shard.read_f32("hit_t").unwrap();
     let rgb = shard.read_f32("hit_rgb").unwrap();
-    let pixel = shard.read_u32("pixel").unwrap();
+    let mut rays = RayBatch::default();
+    shard.read_geometry(0, 128 * 128, &mut rays).unwrap();
+    let pixel: Vec<u32> = rays.pixel.iter().flatten().copied().collect();
     let k = shard.info("hit_t").unwrap().shape[1];
     let (w, h, depth) = read_depth_exr(&s.join("depth_000.exr")).unwrap();
     assert_eq!((w, h), (128, 128));
@@ -111,6 +113,84 @@ fn default_manifest_bakes_every_scene_with_consistent_files() {
     let r = python_json("read_surface.py", &[s.to_str().unwrap()]);
     assert_eq!(r["points"], 65536);
     assert_eq!(r["failed"], serde_json::json!([]));
+}
+
+/// Format 3 drops the per-ray origins, directions and pixels of format 2 and recomputes them
+/// from each view's camera: the Rust reader and the numpy reader users get must give format 2's
+/// stored values to the bit (both hit kernels made them), every other tensor is unchanged, and
+/// the shard is 36 bytes a ray at K = 4, S = 64 against 72.
+#[test]
+fn format_3_recomputes_the_rays_format_2_stored_to_the_bit() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = generated(dir.path());
+    let mesh = data.join("cars/car_001.glb");
+    let shard_of = |format: u32, hits: &str| {
+        let name = format!("f{format}{hits}");
+        let defaults = format!(
+            r#"{{"shard_format": {format}, "cameras": {{"rig": "sphere", "n_views": 5, "radius": 2.7}},
+                "intrinsics": {{"width": 48, "height": 40, "fx": 61.5, "fy": 58.25, "cx": 23.0, "cy": 21.5}},
+                "shard_max_rays": 4000}}"#
+        );
+        let m = write_manifest(dir.path(), &name, &[("car", &mesh)], &defaults);
+        let out = dir.path().join(&name);
+        bake_ok(&m, Some(&out), &["--hits", hits]);
+        let rec: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(out.join("car/scene.json")).unwrap()).unwrap();
+        let o = run(&["inspect", out.join("car").to_str().unwrap()]);
+        assert!(
+            o.status.success() && stdout(&o).contains(&format!("shards of format mesh2nerf-shard/{format}")),
+            "{}",
+            stdout(&o)
+        );
+        (out.join("car/shards"), rec)
+    };
+    for hits in ["camera", "bvh"] {
+        let (f2, rec2) = shard_of(2, hits);
+        let (f3, rec3) = shard_of(3, hits);
+        // Two views of 48x40 a shard: the second shard starts at view 2, so the view index is
+        // the scene's, not the shard's.
+        assert_eq!(rec3["shards"].as_array().unwrap().len(), 3);
+        for i in 0..3 {
+            let file = format!("shard_{i:04}.safetensors");
+            let (mut a, mut b) = (
+                ShardReader::open(&f2.join(&file)).unwrap(),
+                ShardReader::open(&f3.join(&file)).unwrap(),
+            );
+            assert_eq!((a.format(), b.format()), ("mesh2nerf-shard/2", "mesh2nerf-shard/3"));
+            assert!(!b.tensors.contains_key("dirs") && !b.tensors.contains_key("pixel"));
+            b.check_ray_layout(4).unwrap();
+            let n = a.n_rows();
+            assert_eq!(n, b.n_rows());
+            let (mut ra, mut rb) = (RayBatch::default(), RayBatch::default());
+            a.read_rays(0, n, 4, &mut ra).unwrap();
+            b.read_rays(0, n, 4, &mut rb).unwrap();
+            let bits = |v: &[[f32; 3]]| v.iter().flatten().map(|x| x.to_bits()).collect::<Vec<u32>>();
+            assert_eq!(bits(&ra.dirs), bits(&rb.dirs), "{hits} shard {i}: directions");
+            assert_eq!(bits(&ra.origins), bits(&rb.origins), "{hits} shard {i}: origins");
+            assert_eq!(ra.pixel, rb.pixel, "{hits} shard {i}: pixels");
+            assert_eq!(ra.pixel[0][0], 2 * i as u32);
+            // A range that starts mid-view reads the same rays as the whole.
+            let mut part = RayBatch::default();
+            b.read_rays(1000, n - 1100, 4, &mut part).unwrap();
+            assert_eq!(part.dirs[..], rb.dirs[1000..n - 100]);
+            assert_eq!(part.pixel[..], rb.pixel[1000..n - 100]);
+            for t in ["hit_t", "hit_rgb", "hit_normal", "sample_alpha"] {
+                assert_eq!(a.read_raw(t).unwrap(), b.read_raw(t).unwrap(), "{hits} shard {i}: {t}");
+            }
+            let r = python_json(
+                "read_shard.py",
+                &[f3.join(&file).to_str().unwrap(), f2.join(&file).to_str().unwrap()],
+            );
+            assert_eq!(r["failed"], serde_json::json!([]), "{r}");
+            for same in ["same_origins", "same_dirs", "same_pixel", "same_hit_t", "cameras"] {
+                assert!(r["checked"].as_array().unwrap().contains(&same.into()), "{r}");
+            }
+        }
+        let per_ray = |rec: &serde_json::Value| rec["bytes"]["per_ray"].as_f64().unwrap();
+        // 36 bytes a ray plus each shard's header and its two views' cameras (256 bytes).
+        assert!(per_ray(&rec2) > 72.0 && per_ray(&rec2) < 74.5, "{}", per_ray(&rec2));
+        assert!(per_ray(&rec3) > 36.0 && per_ray(&rec3) < 38.5, "{}", per_ray(&rec3));
+    }
 }
 
 #[test]
@@ -710,4 +790,56 @@ fn both_hit_kernels_bake_identical_files() {
             .collect();
         assert_same_output(&outs[0], &outs[1]);
     }
+}
+
+/// A scene baked in format 2 (committed: `tests/fixtures/format2/`, written by the format-2
+/// writer with `"shard_format": 2`, its record without the `shard_format` field that records
+/// before format 3 lack) still reads: `inspect` verifies it and names its format, and its rays
+/// are those of a fresh format-3 bake of the same manifest, to the bit.
+#[test]
+fn a_committed_format_2_scene_still_reads_and_matches_a_format_3_bake() {
+    let fixture = repo().join("tests/fixtures/format2");
+    let o = run(&["inspect", fixture.join("cube").to_str().unwrap()]);
+    assert!(
+        o.status.success()
+            && stdout(&o).contains("shards of format mesh2nerf-shard/2")
+            && stdout(&o).contains("all shard checksums ok"),
+        "{}{}",
+        stdout(&o),
+        stderr(&o)
+    );
+    let old = mesh2nerf::dataset::SceneRecord::read(&fixture.join("cube")).unwrap();
+    assert_eq!(old.config.shard_format, 2, "a record without the field is format 2");
+    // The same manifest in format 3, baked outside the repository (no lock there).
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::copy(fixture.join("cube.obj"), dir.path().join("cube.obj")).unwrap();
+    let text = std::fs::read_to_string(fixture.join("manifest.json")).unwrap();
+    let mut manifest: serde_json::Value = serde_json::from_str(&text).unwrap();
+    manifest["defaults"]["shard_format"] = 3.into();
+    let m = dir.path().join("manifest.json");
+    std::fs::write(&m, manifest.to_string()).unwrap();
+    bake_ok(&m, None, &[]);
+    let new = mesh2nerf::dataset::SceneRecord::read(&dir.path().join("out/cube")).unwrap();
+    assert_eq!(new.config.shard_format, 3);
+    assert_eq!(old.shards.len(), new.shards.len());
+    for (a, b) in old.shards.iter().zip(&new.shards) {
+        let mut ra = ShardReader::open(&fixture.join("cube").join(&a.file)).unwrap();
+        let mut rb = ShardReader::open(&dir.path().join("out/cube").join(&b.file)).unwrap();
+        let n = ra.n_rows();
+        let (mut x, mut y) = (RayBatch::default(), RayBatch::default());
+        ra.read_rays(0, n, 4, &mut x).unwrap();
+        rb.read_rays(0, n, 4, &mut y).unwrap();
+        assert!(x.hit_t.iter().any(|t| t.is_infinite()), "the fixture has misses");
+        assert_eq!(x, y, "{}", a.file);
+        assert_eq!(
+            ra.read_raw("sample_alpha").unwrap(),
+            rb.read_raw("sample_alpha").unwrap()
+        );
+    }
+    assert!(
+        new.bytes.per_ray < 0.6 * old.bytes.per_ray,
+        "{} vs {}",
+        new.bytes.per_ray,
+        old.bytes.per_ray
+    );
 }

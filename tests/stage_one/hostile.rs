@@ -674,8 +674,8 @@ fn an_edited_shard_header_is_refused_by_inspect_and_training() {
     };
     // The edit: a shape of [2^32, 2^32, 3] with data_offsets [0, 0].
     let huge = |h: &mut serde_json::Map<String, serde_json::Value>| {
-        h["dirs"]["shape"] = serde_json::json!([1u64 << 32, 1u64 << 32, 3]);
-        h["dirs"]["data_offsets"] = serde_json::json!([0, 0]);
+        h["hit_rgb"]["shape"] = serde_json::json!([1u64 << 32, 1u64 << 32, 3]);
+        h["hit_rgb"]["data_offsets"] = serde_json::json!([0, 0]);
     };
     // A consistent-looking edit: hit_t read as [rays * 4, 1].
     let rows = |h: &mut serde_json::Map<String, serde_json::Value>| {

@@ -68,7 +68,9 @@ fn the_analytic_field_renders_the_baked_colours() {
     let m = write_manifest(dir.path(), "m", &[("car", &data.join("cars/car_000.obj"))], defaults);
     bake_ok(&m, None, &[]);
     let mut r = ShardReader::open(&dir.path().join("out/car/shards/shard_0000.safetensors")).unwrap();
-    let (o, d) = (r.read_f32("origins").unwrap(), r.read_f32("dirs").unwrap());
+    let mut rays = mesh2nerf::dataset::shard::RayBatch::default();
+    r.read_geometry(0, r.n_rows(), &mut rays).unwrap();
+    let (o, d): (Vec<f32>, Vec<f32>) = (rays.origins.concat(), rays.dirs.concat());
     let (hit_t, rgb) = (r.read_f32("hit_t").unwrap(), r.read_f32("hit_rgb").unwrap());
     let k = r.info("hit_t").unwrap().shape[1];
     let cube = Aabb::cube(1.0);

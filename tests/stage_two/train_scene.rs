@@ -11,19 +11,63 @@ use mesh2nerf::train::checkpoint::load_checkpoint;
 
 /// Bakes the generated checker cube: 20 views at 32×32 (the test scene of this file).
 fn baked_scene(dir: &Path) -> PathBuf {
+    baked_cube(dir, 3)
+}
+
+/// [`baked_scene`] in shard format `format`, into `out_f<format>/cube`.
+fn baked_cube(dir: &Path, format: u32) -> PathBuf {
     let data = dir.join("data");
-    let o = run(&["generate", "--out", data.to_str().unwrap()]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    if !data.exists() {
+        let o = run(&["generate", "--out", data.to_str().unwrap()]);
+        assert!(o.status.success(), "{}", stderr(&o));
+    }
     let manifest = write_manifest(
         dir,
-        "small",
+        &format!("small{format}"),
         &[("cube", &data.join("primitives/checker_cube.obj"))],
-        r#"{"cameras": {"rig": "sphere", "n_views": 20, "radius": 2.7},
-            "intrinsics": {"width": 32, "height": 32, "fov_deg": 50},
-            "background": [1, 1, 1]}"#,
+        &format!(
+            r#"{{"cameras": {{"rig": "sphere", "n_views": 20, "radius": 2.7}},
+                "intrinsics": {{"width": 32, "height": 32, "fov_deg": 50}},
+                "background": [1, 1, 1], "shard_format": {format}}}"#
+        ),
     );
-    bake_ok(&manifest, None, &[]);
-    dir.join("out/cube")
+    let out = dir.join(format!("out_f{format}"));
+    bake_ok(&manifest, Some(&out), &[]);
+    out.join("cube")
+}
+
+/// Format 3 recomputes the rays format 2 stored, to the bit: both supervisions trained on
+/// either bake give the same losses at every logged step and the same held-out PSNR and SSIM,
+/// digit for digit.
+#[test]
+fn format_2_and_format_3_bakes_train_to_the_same_digits() {
+    let tmp = tempfile::tempdir().unwrap();
+    let scenes = [baked_cube(tmp.path(), 2), baked_cube(tmp.path(), 3)];
+    for sup in ["mesh", "image"] {
+        let cfg = write_config(tmp.path(), sup, &format!("{{{SMALL}, \"steps\": 40}}"));
+        let [a, b] = [0, 1].map(|i| {
+            let out = tmp.path().join(format!("run_{sup}_{i}"));
+            let o = train(&scenes[i], &out, sup, &cfg, &[]);
+            assert!(o.status.success(), "{sup}: {}", stderr(&o));
+            let mut r = report(&out);
+            // Everything but the wall-clock times.
+            r["eval"].as_object_mut().unwrap().remove("seconds");
+            r
+        });
+        for key in ["eval", "final_loss"] {
+            assert_eq!(a[key].to_string(), b[key].to_string(), "{sup}: {key}");
+        }
+        let losses = |r: &serde_json::Value| -> Vec<String> {
+            r["history"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|h| h["loss"].to_string())
+                .collect()
+        };
+        assert_eq!(losses(&a), losses(&b), "{sup}: loss history");
+        assert!(a["eval"]["psnr"].as_f64().unwrap() > 10.0, "{sup}: {}", a["eval"]);
+    }
 }
 
 fn write_config(dir: &Path, name: &str, json: &str) -> PathBuf {
