@@ -16,7 +16,7 @@ BPY            := $(BLENDER_VENV)/bin/python
 apt_need = if [ ! -e $(1) ]; then echo "installing $(2)"; \
   apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(2); fi
 
-.PHONY: nightly bench-cluster train-cars bake-cars bench-generator sparse-rays sweep-sparse-rays ablation-halo train-shared train-sizes train-sizes-defaults ablation train bench-deps build-bake-only eval-samples bench-train train-scene ssim-fixtures bench-hashgrid all build bake bake-shared test venv lock-check lock-update bench bench-instructions bench-bake bench-chart bench-blender clean fixtures bench-raycast
+.PHONY: fuzz bench-floor bench-shard-precision nightly bench-cluster train-cars bake-cars bench-generator sparse-rays sweep-sparse-rays ablation-halo train-shared train-sizes train-sizes-defaults ablation train bench-deps build-bake-only eval-samples bench-train train-scene ssim-fixtures bench-hashgrid all build bake bake-shared test venv lock-check lock-update bench bench-instructions bench-bake bench-chart bench-blender clean fixtures bench-raycast
 
 all: build
 
@@ -157,7 +157,7 @@ build-bake-only:
 	$(CARGO) build --release --locked --no-default-features --features s3 --target-dir target/bake-only
 
 ## Benchmarks (numbers go to BENCHMARKS.md with the command that produced them).
-bench: bench-deps bench-bake bench-chart bench-blender bench-raycast bench-instructions bench-hashgrid bench-train bench-generator
+bench: bench-deps bench-bake bench-chart bench-blender bench-floor bench-shard-precision bench-raycast bench-instructions bench-hashgrid bench-train bench-generator
 
 ## Everything the benchmarks need beyond the tests' venv, installed once: native Embree 3
 ## (Debian's libembree-dev) for the Embree comparisons, valgrind for the instruction counts,
@@ -186,9 +186,36 @@ bench-hashgrid:
 bench-chart:
 	$(CARGO) bench --locked --bench speed_accuracy
 
-## Whole bake per view against Blender's render of the same views.
+## Whole bake per view against Blender's render of the same views (in one process), then objects
+## per hour as users make them: one Blender process per object (defaults, and the oracle's tuned
+## settings) with Mesh2NeRF's alphas from its depth maps, against mesh2nerf bake (issue 26).
 bench-blender: build bench-deps
 	$(BPY) benches/bake_vs_blender.py --bin $(BIN) --out docs/bench/data/bake_vs_blender.json
+	$(BPY) benches/blender_per_object.py --bin $(BIN) --json docs/bench/data/blender_per_object.json
+
+## The bake of a view against its floor: native Embree's closest hits + dd of the view's bytes
+## (12 Kenney cars and the bunny, 128² and 512², 1 and 2 threads; issue 26).
+bench-floor: build bench-deps
+	$(PY) benches/bake_floor.py --bin $(BIN) --json docs/bench/data/bake_floor.json
+
+## Coverage-guided fuzzing (AFL++ through afl.rs, on stable Rust) of every reader of a user's
+## files: OBJ/MTL/texture, glTF with buffer and image, GLB, bake manifest, camera list, training
+## manifest, shard. FUZZ_SECONDS per target (the full campaign is 3600), FUZZ_JOBS at a time,
+## seeded from the shared meshes; a rerun resumes. Findings land in
+## fuzz/out/<target>/default/{crashes,hangs}: each goes into tests/fuzz-regressions/<target>/,
+## which make test replays (fuzz/README.md).
+FUZZ_SECONDS ?= 600
+FUZZ_JOBS ?= 2
+FUZZ_TARGETS ?= obj gltf glb manifest cameras train_manifest shard
+fuzz: build
+	@command -v cargo-afl >/dev/null || $(CARGO) install cargo-afl --locked --version 0.18.2
+	cd fuzz && $(CARGO) afl build --release --locked
+	$(PYTHON) fuzz/seeds.py --meshes $(SHARED_MESHES) --out fuzz/out/seeds --bin $(BIN)
+	FUZZ_JOBS=$(FUZZ_JOBS) fuzz/run.sh $(FUZZ_SECONDS) $(FUZZ_TARGETS)
+
+## What smaller encodings of hit_t, normals and colours would cost (issue 26's format study).
+bench-shard-precision: build venv
+	$(PY) benches/shard_precision.py --bin $(BIN) --json docs/bench/data/shard_precision.json
 
 lock-check: build
 	$(BIN) lock --check

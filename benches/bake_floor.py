@@ -37,8 +37,8 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "benches"))
 import raycast_compare as rc  # noqa: E402
 
-KENNEY = ["ambulance", "delivery", "firetruck", "garbage-truck", "hatchback-sports", "police", "race-future",
-          "race", "sedan-sports", "sedan", "suv-luxury", "suv"]
+KENNEY = ["ambulance", "firetruck", "garbage-truck", "hatchback-sports", "race-future", "race", "sedan", "suv", "taxi",
+          "tractor", "truck", "van"]
 # (image size, views): about 0.5 M rays per bake at 128², 2 M at 512².
 SIZES = [(128, 32), (512, 8)]
 GOAL = 1.3
@@ -87,7 +87,7 @@ def main() -> None:
         meshes = {k: v for k, v in meshes.items() if k in ("kenney-sedan", "kenney-suv", "stanford-bunny")}
     rc.build_harness()
     rows = []
-    with tempfile.TemporaryDirectory(dir=REPO / "target") as tmp:
+    with tempfile.TemporaryDirectory() as tmp:  # outside the repository: no lock applies
         tmp = Path(tmp)
         for size, views in SIZES:
             cams = tmp / f"cams-{size}.json"

@@ -65,6 +65,8 @@ pub enum MtlError {
     Read(#[from] std::io::Error),
     #[error(transparent)]
     Parse(#[from] tobj::LoadError),
+    #[error("line {line}: {key} has {values} of its three numbers")]
+    ShortColour { line: usize, key: String, values: usize },
 }
 
 /// A glTF document that breaks a rule of the format, or a file it names that cannot be read.
@@ -72,6 +74,10 @@ pub enum MtlError {
 pub enum GltfError {
     #[error(transparent)]
     Parse(#[from] gltf::Error),
+    #[error("its GLB header gives a length of {length} bytes, shorter than the 12-byte header")]
+    GlbLength { length: u32 },
+    #[error("image {image} {problem}")]
+    Image { image: usize, problem: &'static str },
     #[error("buffer {buffer} refers to the GLB binary chunk, which is missing")]
     BinMissing { buffer: usize },
     #[error("buffer {buffer}")]
@@ -106,6 +112,12 @@ pub enum PrimitiveError {
     Accessor(#[from] AccessorError),
     #[error("has no POSITION attribute")]
     NoPosition,
+    #[error("its {attribute} attribute names accessor {index}, but the file has {accessors} accessors")]
+    MissingAccessor {
+        attribute: &'static str,
+        index: usize,
+        accessors: usize,
+    },
     #[error("{0} vertices are too many")]
     TooManyVertices(usize),
     #[error("index {index} is out of range for {n} vertices")]
@@ -232,6 +244,8 @@ pub enum TextureError {
     TooLarge { width: usize, height: usize, bytes: u64 },
     #[error("image is empty")]
     Empty,
+    #[error("cannot decode PNG: its palette (PLTE) has {len} bytes, not a whole number of RGB entries")]
+    Palette { len: u32 },
     #[error("its buffer view lies outside the buffer")]
     ViewOutside,
     #[error(transparent)]

@@ -17,6 +17,56 @@ use super::{
 use crate::fsio::{self, References};
 use crate::geom::{DMat3, DMat4, DVec3, Vec2, Vec3};
 
+/// The glTF or GLB in `bytes`, parsed and validated. gltf 1.4.1 panics on three kinds of file
+/// that its validation lets through or reaches too late (found by fuzzing,
+/// tests/fuzz-regressions/glb/), so they are refused here first: a GLB header whose length is
+/// shorter than the header (an underflow), a primitive whose POSITION names an accessor the file
+/// lacks (validation indexes it before checking), and an image with a buffer view but no MIME
+/// type, or with neither a buffer view nor a URI (`Image::source` unwraps them).
+fn parse(bytes: &[u8]) -> Result<gltf::Gltf, GltfError> {
+    if bytes.len() >= 12 && bytes.starts_with(b"glTF") {
+        let length = u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]);
+        if length < 12 {
+            return Err(GltfError::GlbLength { length });
+        }
+    }
+    let unchecked = gltf::Gltf::from_slice_without_validation(bytes)?;
+    let json = unchecked.document.as_json();
+    for (i, image) in json.images.iter().enumerate() {
+        let problem = match (&image.buffer_view, &image.uri, &image.mime_type) {
+            (Some(_), _, None) => Some("has a buffer view but no MIME type"),
+            (None, None, _) => Some("has neither a buffer view nor a URI"),
+            _ => None,
+        };
+        if let Some(problem) = problem {
+            return Err(GltfError::Image { image: i, problem });
+        }
+    }
+    for (m, mesh) in json.meshes.iter().enumerate() {
+        for (p, primitive) in mesh.primitives.iter().enumerate() {
+            let position = gltf::json::validation::Checked::Valid(gltf::json::mesh::Semantic::Positions);
+            if let Some(index) = primitive.attributes.get(&position) {
+                if index.value() >= json.accessors.len() {
+                    return Err(GltfError::Primitive {
+                        mesh: m,
+                        primitive: p,
+                        source: PrimitiveError::MissingAccessor {
+                            attribute: "POSITION",
+                            index: index.value(),
+                            accessors: json.accessors.len(),
+                        },
+                    });
+                }
+            }
+        }
+    }
+    let document = gltf::Document::from_json(unchecked.document.into_json())?;
+    Ok(gltf::Gltf {
+        document,
+        blob: unchecked.blob,
+    })
+}
+
 pub(super) fn load(path: &Path, refs: &References) -> Result<Mesh, MeshError> {
     let invalid = |source: GltfError| MeshError::Gltf {
         path: path.to_path_buf(),
@@ -26,7 +76,7 @@ pub(super) fn load(path: &Path, refs: &References) -> Result<Mesh, MeshError> {
         path: path.to_path_buf(),
         source,
     })?;
-    let gltf = gltf::Gltf::from_slice(&bytes).map_err(|e| invalid(e.into()))?;
+    let gltf = parse(&bytes).map_err(invalid)?;
     let dir = path.parent().unwrap_or(Path::new(""));
     let doc = &gltf.document;
 

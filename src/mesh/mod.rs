@@ -377,7 +377,33 @@ impl Mesh {
 /// JPEGs go through libjpeg-turbo (vendored by the `mozjpeg` crate, ISLOW DCT, fancy upsampling),
 /// which gives exactly the texels PIL (and so PyTorch3D and Blender) sees; the `image` crate's
 /// zune-jpeg differs in 12-30% of texels by up to 5/255. Everything else goes through `image`.
+/// The png crate (0.18.1) panics on a palette whose length is not a multiple of 3 (it checks
+/// only 3 to 768 bytes; found by fuzzing, tests/fuzz-regressions/gltf/): the PNG's chunks
+/// before its image data are walked and such a palette is refused first.
+fn check_png_palette(bytes: &[u8]) -> Result<(), TextureError> {
+    const SIGNATURE: &[u8] = b"\x89PNG\r\n\x1a\n";
+    if !bytes.starts_with(SIGNATURE) {
+        return Ok(());
+    }
+    let mut at = SIGNATURE.len();
+    while let Some(head) = bytes.get(at..at + 8) {
+        let len = u32::from_be_bytes([head[0], head[1], head[2], head[3]]);
+        match &head[4..8] {
+            b"PLTE" if len % 3 != 0 => return Err(TextureError::Palette { len }),
+            b"IDAT" | b"IEND" => break,
+            _ => {}
+        }
+        // Length, type, data, CRC; a chunk past the end is the decoder's to report.
+        at = match at.checked_add(12 + len as usize) {
+            Some(next) => next,
+            None => break,
+        };
+    }
+    Ok(())
+}
+
 pub(crate) fn decode_texture(bytes: &[u8], name: &str) -> Result<Texture, TextureError> {
+    check_png_palette(bytes)?;
     let (width, height, texels) = if bytes.starts_with(&[0xFF, 0xD8, 0xFF]) {
         decode_jpeg(bytes)?
     } else {

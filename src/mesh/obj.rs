@@ -12,11 +12,69 @@ use super::{
 use crate::fsio::{self, References};
 use crate::geom::{Vec2, Vec3};
 
+/// tobj 4.0.5 panics on a colour line (`Ka`, `Kd`, `Ks` or `Ke`) with fewer than three numbers,
+/// such as `Ks 0.5 0` (found by fuzzing, tests/fuzz-regressions/obj/): such a line is refused
+/// here first, by its number. Lines are split as tobj splits them.
+fn check_mtl_colours(bytes: &[u8]) -> Result<(), MtlError> {
+    for (i, line) in bytes.split(|&b| b == b'\n').enumerate() {
+        let text = String::from_utf8_lossy(line);
+        let mut words = text.split_whitespace();
+        if let Some(key @ ("Ka" | "Kd" | "Ks" | "Ke")) = words.next() {
+            let values = words.take(3).count();
+            if values < 3 {
+                return Err(MtlError::ShortColour {
+                    line: i + 1,
+                    key: key.to_string(),
+                    values,
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
+/// tobj 4.0.5 multiplies a face's texture-coordinate and normal indices unchecked (`vt * 2 + 1`),
+/// and a relative index (`-k`) reaching before the first element wraps to about 2^64: a release
+/// build then reads some other coordinate without a word, a checked build panics (found by
+/// fuzzing, tests/fuzz-regressions/obj/). Refused here, with the line: a relative index past the
+/// elements declared so far, or an index larger than the file's length in bytes (which can name
+/// nothing).
+fn check_face_indices(bytes: &[u8]) -> Result<(), (usize, i128)> {
+    let limit = bytes.len() as i128;
+    // Positions, texture coordinates and normals declared so far.
+    let mut counts = [0i128; 3];
+    for (i, line) in bytes.split(|&b| b == b'\n').enumerate() {
+        let text = String::from_utf8_lossy(line);
+        let mut words = text.split_whitespace();
+        match words.next() {
+            Some("v") => counts[0] += 1,
+            Some("vt") => counts[1] += 1,
+            Some("vn") => counts[2] += 1,
+            Some("f") => {
+                for word in words {
+                    for (kind, part) in word.split('/').take(3).enumerate() {
+                        let Ok(index) = part.parse::<i128>() else { continue };
+                        if index.abs() > limit || (index < 0 && -index > counts[kind]) {
+                            return Err((i + 1, index));
+                        }
+                    }
+                }
+            }
+            _ => {}
+        }
+    }
+    Ok(())
+}
+
 pub(super) fn load(path: &Path, refs: &References) -> Result<Mesh, MeshError> {
     let dir = path.parent().unwrap_or(Path::new("")).to_path_buf();
     let bytes = fsio::read_regular(path, fsio::MAX_MESH_BYTES).map_err(|source| MeshError::Io {
         path: path.to_path_buf(),
         source,
+    })?;
+    check_face_indices(&bytes).map_err(|(line, index)| MeshError::Invalid {
+        path: path.to_path_buf(),
+        message: format!("line {line}: face index {index} names no element declared before it"),
     })?;
     let options = tobj::LoadOptions {
         triangulate: true,
@@ -36,11 +94,14 @@ pub(super) fn load(path: &Path, refs: &References) -> Result<Mesh, MeshError> {
             Err(e) => (dir.join(mtl_path), Err(e.into())),
         };
         let (result, problem) = match read {
-            Ok(bytes) => {
-                let r = tobj::load_mtl_buf(&mut bytes.as_slice());
-                let problem = r.as_ref().err().map(|e| MtlError::Parse(e.clone()));
-                (r, problem)
-            }
+            Ok(bytes) => match check_mtl_colours(&bytes) {
+                Ok(()) => {
+                    let r = tobj::load_mtl_buf(&mut bytes.as_slice());
+                    let problem = r.as_ref().err().map(|e| MtlError::Parse(e.clone()));
+                    (r, problem)
+                }
+                Err(e) => (Err(tobj::LoadError::MaterialParseError), Some(e)),
+            },
             Err(e) => (Err(tobj::LoadError::OpenFileFailed), Some(e)),
         };
         mtl_files.borrow_mut().push((full, problem));

@@ -8,6 +8,7 @@ mod common;
 mod bake_cli;
 mod blender_fixtures;
 mod cluster;
+mod fuzz_regressions;
 mod hostile;
 mod metrics;
 mod phong;
