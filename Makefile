@@ -210,6 +210,7 @@ FUZZ_TARGETS ?= obj gltf glb manifest cameras train_manifest shard
 fuzz: build
 	@command -v cargo-afl >/dev/null || $(CARGO) install cargo-afl --locked --version 0.18.2
 	cd fuzz && $(CARGO) afl build --release --locked
+	$(if $(filter train_manifest,$(FUZZ_TARGETS)),cd fuzz && CARGO_TARGET_DIR=target-learn $(CARGO) afl build --release --locked --features learn)
 	$(PYTHON) fuzz/seeds.py --meshes $(SHARED_MESHES) --out fuzz/out/seeds --bin $(BIN)
 	FUZZ_JOBS=$(FUZZ_JOBS) fuzz/run.sh $(FUZZ_SECONDS) $(FUZZ_TARGETS)
 

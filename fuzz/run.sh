@@ -10,7 +10,8 @@ cd "$(dirname "$0")"
 seconds=$1
 shift
 jobs=${FUZZ_JOBS:-2}
-bin=target/release/fuzz
+# The training manifest's target lives in the `learn` build (burn), built into target-learn/.
+bin_for() { if [ "$1" = train_manifest ]; then echo target-learn/release/fuzz; else echo target/release/fuzz; fi; }
 export AFL_SKIP_CPUFREQ=1 AFL_NO_UI=1 AFL_I_DONT_CARE_ABOUT_MISSING_CRASHES=1 AFL_NO_AFFINITY=1
 run_one() {
   local t=$1
@@ -18,28 +19,12 @@ run_one() {
   # -V: stop after the time; an existing output folder resumes its queue (-i -).
   local input=out/seeds/"$t"
   [ -f out/"$t"/default/fuzzer_stats ] && input=-
-  cargo afl fuzz -V "$seconds" -m 1024 -t 2000 -i "$input" -o out/"$t" -- "$bin" "$t" > out/"$t"/afl.log 2>&1 ||
+  cargo afl fuzz -V "$seconds" -m 1024 -t 2000 -i "$input" -o out/"$t" -- "$(bin_for "$t")" "$t" > out/"$t"/afl.log 2>&1 ||
     { echo "afl-fuzz $t failed:"; tail -20 out/"$t"/afl.log; return 1; }
   echo "$t done"
 }
-export -f run_one
-export seconds bin
+export -f run_one bin_for
+export seconds
 printf '%s\n' "$@" | xargs -P "$jobs" -I{} bash -c 'run_one {}'
 rm -rf /dev/shm/mesh2nerf-fuzz-* 2>/dev/null || true
-python3 - "$@" <<'PY'
-import json, sys
-from pathlib import Path
-rows = []
-for t in sys.argv[1:]:
-    d = Path("out") / t / "default"
-    stats = dict(l.split(":", 1) for l in (d / "fuzzer_stats").read_text().splitlines() if ":" in l)
-    stats = {k.strip(): v.strip() for k, v in stats.items()}
-    found = {k: sorted(p.name for p in (d / k).iterdir() if p.name != "README.txt") for k in ("crashes", "hangs")}
-    rows.append({"target": t, "execs": int(stats["execs_done"]), "seconds": int(stats["run_time"]),
-                 "execs_per_s": float(stats["execs_per_sec"]), "corpus": int(stats["corpus_count"]),
-                 "edges_found": stats.get("edges_found"), "bitmap_cvg": stats.get("bitmap_cvg"),
-                 "crashes": found["crashes"], "hangs": found["hangs"]})
-    print(f"{t}: {rows[-1]['execs']} execs in {rows[-1]['seconds']} s, corpus {rows[-1]['corpus']}, "
-          f"{len(found['crashes'])} crashes, {len(found['hangs'])} hangs")
-Path("out/summary.json").write_text(json.dumps(rows, indent=1) + "\n")
-PY
+python3 summary.py "$@"

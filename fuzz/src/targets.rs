@@ -79,7 +79,8 @@ pub fn scratch() -> &'static Path {
 const CUBE: &str = "v -1 -1 -1\nv 1 -1 -1\nv 1 1 -1\nv -1 1 -1\nv -1 -1 1\nv 1 -1 1\nv 1 1 1\nv -1 1 1\n\
 f 1 4 3 2\nf 5 6 7 8\nf 1 2 6 5\nf 2 3 7 6\nf 3 4 8 7\nf 4 1 5 8\n";
 
-/// Removes the scratch folder (at the end of a replay).
+/// Removes the scratch folder (at the end of a replay; the AFL binary leaves it to fuzz/run.sh).
+#[allow(dead_code)]
 pub fn remove_scratch() {
     let _ = std::fs::remove_dir_all(scratch());
 }

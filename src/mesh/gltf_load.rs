@@ -527,6 +527,52 @@ fn base64_decode(s: &str) -> Option<Vec<u8>> {
 mod tests {
     use super::*;
 
+    /// The files gltf 1.4.1 panics on are refused by [`parse`] with what is wrong.
+    #[test]
+    fn files_the_gltf_crate_panics_on_are_refused_first() {
+        let doc = |extra: &str| {
+            format!(
+                r#"{{"asset": {{"version": "2.0"}}, "buffers": [{{"byteLength": 36, "uri": "data:application/octet-stream;base64,{}"}}],
+                    "bufferViews": [{{"buffer": 0, "byteLength": 36}}],
+                    "accessors": [{{"bufferView": 0, "componentType": 5126, "count": 3, "type": "VEC3", "min": [0, 0, 0], "max": [1, 1, 0]}}],
+                    "meshes": [{{"primitives": [{{"attributes": {{"POSITION": 0}}}}]}}] {extra}}}"#,
+                "A".repeat(48)
+            )
+        };
+        assert!(parse(doc("").as_bytes()).is_ok());
+        let e = |json: String| e_bytes(json.as_bytes());
+        let missing = doc("").replace(r#""POSITION": 0"#, r#""POSITION": 2"#);
+        assert_eq!(
+            e(missing),
+            "mesh 0 primitive 0: its POSITION attribute names accessor 2, but the file has 1 accessors"
+        );
+        assert_eq!(
+            e(doc(r#", "images": [{}]"#)),
+            "image 0 has neither a buffer view nor a URI"
+        );
+        assert_eq!(
+            e(doc(r#", "images": [{"bufferView": 0}]"#)),
+            "image 0 has a buffer view but no MIME type"
+        );
+        let mut glb = b"glTF".to_vec();
+        glb.extend_from_slice(&2u32.to_le_bytes());
+        glb.extend_from_slice(&4u32.to_le_bytes());
+        glb.extend_from_slice(&[0; 16]);
+        assert!(e_bytes(&glb).contains("length of 4 bytes"));
+    }
+
+    /// The error's message with its sources, as the command line prints it.
+    fn e_bytes(b: &[u8]) -> String {
+        let e = parse(b).unwrap_err();
+        let mut text = e.to_string();
+        let mut source = std::error::Error::source(&e);
+        while let Some(s) = source {
+            text += &format!(": {s}");
+            source = s.source();
+        }
+        text
+    }
+
     #[test]
     fn base64_round_trip() {
         assert_eq!(base64_decode("aGVsbG8gd29ybGQ=").unwrap(), b"hello world");

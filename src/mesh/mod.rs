@@ -557,6 +557,29 @@ mod tests {
         out.into_inner()
     }
 
+    /// png 0.18.1 panics on a palette that is not whole RGB entries: refused before decoding
+    /// (the chunks are walked without their CRCs, which the decoder checks).
+    #[test]
+    fn a_palette_of_partial_entries_is_refused_before_the_png_decoder() {
+        let chunk = |kind: &[u8], data: &[u8]| {
+            let mut c = (data.len() as u32).to_be_bytes().to_vec();
+            c.extend_from_slice(kind);
+            c.extend_from_slice(data);
+            c.extend_from_slice(&[0; 4]);
+            c
+        };
+        let mut bytes = b"\x89PNG\r\n\x1a\n".to_vec();
+        bytes.extend(chunk(b"IHDR", &[0, 0, 0, 2, 0, 0, 0, 2, 8, 3, 0, 0, 0]));
+        bytes.extend(chunk(b"PLTE", &[255, 0, 0, 16]));
+        bytes.extend(chunk(b"IDAT", &[0; 8]));
+        let e = decode_texture(&bytes, "t.png").unwrap_err().to_string();
+        assert_eq!(
+            e,
+            "cannot decode PNG: its palette (PLTE) has 4 bytes, not a whole number of RGB entries"
+        );
+        assert!(check_png_palette(&png(image::RgbImage::new(2, 2).into())).is_ok());
+    }
+
     #[test]
     fn textures_read_as_the_floats_image_gives() {
         // Every byte value in the 8-bit layouts PNGs have, and a 16-bit one: the texels must be

@@ -305,6 +305,28 @@ fn texture_file_name(spec: &str) -> Result<String, MapKdError> {
 mod tests {
     use super::*;
 
+    /// The two inputs tobj 4.0.5 panics on (or, in a release build, misreads) are refused by
+    /// line; valid files and relative indices within range pass.
+    #[test]
+    fn short_colours_and_out_of_range_relative_indices_are_refused_by_line() {
+        assert!(check_mtl_colours(b"newmtl m\nKd 1 1 1\nKs 0.5 0.5 0.5\nNs 10\n").is_ok());
+        let e = check_mtl_colours(b"newmtl m\n  Ks 0.5 0\r\n").unwrap_err().to_string();
+        assert_eq!(e, "line 2: Ks has 2 of its three numbers");
+        let e = check_mtl_colours(b"newmtl m\nKe\n").unwrap_err().to_string();
+        assert_eq!(e, "line 2: Ke has 0 of its three numbers");
+        let ok = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nf -3/-1 -2/-1 -1/-1\nf 1//1 2 3\n";
+        assert_eq!(check_face_indices(ok), Ok(()));
+        assert_eq!(
+            check_face_indices(b"v 0 0 0\nv 1 0 0\nvt 0 0\nf 1/-2 2/1 1/1\n"),
+            Err((4, -2))
+        );
+        assert_eq!(check_face_indices(b"v 0 0 0\nf 1 -2 1\n"), Err((2, -2)));
+        assert_eq!(
+            check_face_indices(b"v 0 0 0\nf 1 2 9223372036854775807\n"),
+            Err((2, 9223372036854775807))
+        );
+    }
+
     #[test]
     fn texture_options_are_stripped() {
         let name = |s: &str| texture_file_name(s).unwrap();
