@@ -4,7 +4,8 @@ Per mesh, image size and thread count, measured in one run, rounds interleaved, 
 
 - the floor of a view = native Embree's closest hit for every pixel of the view
   (benches/embree_native.c, rtcIntersect1, the harness of bench-raycast) + writing the view's
-  output bytes (every file the bake wrote, over the views) into the page cache with
+  output bytes (every file the steady work wrote, the surface samples excepted, over the
+  views) into the page cache with
   `dd if=/dev/zero bs=1M` (its own reported time);
 - ours = `mesh2nerf bake` of the same cameras (a manifest with a camera list: K = 4 hits, Phong,
   32 + 32 samples and alphas, format-3 shards, and the depth renderer's PNG, EXR and camera files
@@ -18,7 +19,8 @@ Per mesh, image size and thread count, measured in one run, rounds interleaved, 
   (wall seconds), each against the floor.
 
 Goal: steady work ≤ 1.3 × floor at 128² and 512², on the 12 Kenney cars and the Stanford bunny,
-1 and 2 threads. Prints Markdown tables and writes JSON.
+1 and 2 threads. The floor takes each of its two parts' best round; ours the round with the best
+steady time, every part from that round. Prints Markdown tables and writes JSON.
 
 Usage: .venv/bin/python benches/bake_floor.py --bin target/release/mesh2nerf \
            --json docs/bench/data/bake_floor.json [--meshes DIR] [--rounds 3] [--quick]
@@ -68,7 +70,8 @@ def bake(bin_path: str, mesh: Path, cams: Path, out: Path, threads: int, layouts
                    check=True)
     wall = time.perf_counter() - t0
     rec = json.loads((out / "m/scene.json").read_text())
-    written = sum(p.stat().st_size for p in (out / "m").rglob("*") if p.is_file())
+    # What the steady work writes: every file but the surface samples (written in `surface_s`).
+    written = sum(p.stat().st_size for p in (out / "m").rglob("*") if p.is_file() and p.name != "surface.safetensors")
     return {"rec": rec, "wall_s": wall, "bytes": written}
 
 
@@ -99,7 +102,9 @@ def main() -> None:
                 rc.run_json([args.bin, "raycast", "--mesh", mesh, "--cameras", cams, "--normalise", "unit-cube",
                              "--write-mesh", "--out", work, "--threads", 1, "--repeat", 1])
                 for threads in (1, 2):
-                    best = {}
+                    # The floor's parts: each one's best round. Ours: the round with the best steady
+                    # time, all of its parts from that round (and the same for the shards-only bake).
+                    best, ours, ours_shards = {}, None, None
                     for _ in range(args.rounds):
                         native = rc.run_native(work, work / "rays.npy", work / "native.npy", threads, 3, "single")
                         full = bake(args.bin, mesh, cams, tmp / "full", threads, None)
@@ -108,14 +113,20 @@ def main() -> None:
                         write_shards = dd_seconds(tmp / "dd.bin", shards["bytes"])
                         t = full["rec"]["timings"]
                         ts = shards["rec"]["timings"]
-                        sample = {
-                            "native_closest_s": native["trace_s"], "dd_write_s": write, "dd_write_shards_s": write_shards,
-                            "steady_s": t["trace_s"] + t["write_s"], "wall_s": full["wall_s"],
-                            "shards_only_steady_s": ts["trace_s"] + ts["write_s"], "shards_only_wall_s": shards["wall_s"],
-                            "trace_s": t["trace_s"], "write_s": t["write_s"], **{f"part_{k}": v for k, v in t["parts"].items()},
-                        }
-                        for k, v in sample.items():
+                        floor = {"native_closest_s": native["trace_s"], "dd_write_s": write,
+                                 "dd_write_shards_s": write_shards}
+                        for k, v in floor.items():
                             best[k] = min(best.get(k, float("inf")), v)
+                        mine = {"steady_s": t["trace_s"] + t["write_s"], "wall_s": full["wall_s"],
+                                "trace_s": t["trace_s"], "write_s": t["write_s"],
+                                **{f"part_{k}": v for k, v in t["parts"].items()}}
+                        if ours is None or mine["steady_s"] < ours["steady_s"]:
+                            ours = mine
+                        mine = {"shards_only_steady_s": ts["trace_s"] + ts["write_s"], "shards_only_wall_s": shards["wall_s"]}
+                        if ours_shards is None or mine["shards_only_steady_s"] < ours_shards["shards_only_steady_s"]:
+                            ours_shards = mine
+                    best.update(ours)
+                    best.update(ours_shards)
                     row = {"mesh": name, "size": size, "views": views, "threads": threads,
                            "triangles": full["rec"]["mesh_stats"]["triangles"], "bytes": full["bytes"],
                            "bytes_shards_only": shards["bytes"], "bytes_per_ray": full["rec"]["bytes"]["per_ray"],

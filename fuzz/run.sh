@@ -13,6 +13,12 @@ jobs=${FUZZ_JOBS:-2}
 # The training manifest's target lives in the `learn` build (burn), built into target-learn/.
 bin_for() { if [ "$1" = train_manifest ]; then echo target-learn/release/fuzz; else echo target/release/fuzz; fi; }
 export AFL_SKIP_CPUFREQ=1 AFL_NO_UI=1 AFL_I_DONT_CARE_ABOUT_MISSING_CRASHES=1 AFL_NO_AFFINITY=1
+# This campaign's scratch folders (the targets' files) under one base, removed however it ends.
+base=/tmp
+[ -d /dev/shm ] && base=/dev/shm
+MESH2NERF_FUZZ_SCRATCH=$(mktemp -d "$base/mesh2nerf-fuzz-run.XXXXXX")
+export MESH2NERF_FUZZ_SCRATCH
+trap 'rm -rf "$MESH2NERF_FUZZ_SCRATCH"' EXIT
 run_one() {
   local t=$1
   mkdir -p out/"$t"
@@ -26,5 +32,4 @@ run_one() {
 export -f run_one bin_for
 export seconds
 printf '%s\n' "$@" | xargs -P "$jobs" -I{} bash -c 'run_one {}'
-rm -rf /dev/shm/mesh2nerf-fuzz-* 2>/dev/null || true
 python3 summary.py "$@"

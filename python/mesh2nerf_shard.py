@@ -46,7 +46,7 @@ def load(path: str):
     tensors = load_file(path)
     with safe_open(path, framework="np") as f:
         meta = f.metadata()
-    if meta["format"] == "mesh2nerf-shard/3":
+    if "view_cam2world" in tensors:  # format 3's rays (a format-3 surface file has none)
         views = json.loads(meta["views"])
         pixel, origins, dirs = ray_geometry(tensors["view_cam2world"], json.loads(meta["intrinsics"]), views["first"])
         if pixel.shape[0] != tensors["hit_t"].shape[0]:

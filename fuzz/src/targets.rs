@@ -21,8 +21,12 @@ use mesh2nerf::mesh::Mesh;
 /// buffer, its image). Chosen so that no text file of the seeds contains it.
 pub const SEP: &[u8] = b"\n\x00--8<--\x00\n";
 
+/// What a target's readers answered, step by step (`obj: ok`, `shard: ...: corrupt shard: ...`):
+/// the regression test checks it against what each finding must now give.
+pub type Outcome = Vec<String>;
+
 /// Every target by name.
-pub const TARGETS: &[(&str, fn(&[u8]))] = &[
+pub const TARGETS: &[(&str, fn(&[u8]) -> Outcome)] = &[
     ("obj", obj),
     ("gltf", gltf),
     ("glb", glb),
@@ -34,27 +38,30 @@ pub const TARGETS: &[(&str, fn(&[u8]))] = &[
 ];
 
 /// The target called `name`.
-pub fn target(name: &str) -> Option<fn(&[u8])> {
+pub fn target(name: &str) -> Option<fn(&[u8]) -> Outcome> {
     TARGETS.iter().find(|(n, _)| *n == name).map(|(_, f)| *f)
 }
 
-/// With `MESH2NERF_FUZZ_VERBOSE` set, says what a reader answered (to check that the seeds
-/// load, and what a finding does once fixed).
-fn report<T, E: std::error::Error>(what: &str, r: Result<T, E>) -> Option<T> {
-    if std::env::var_os("MESH2NERF_FUZZ_VERBOSE").is_some() {
-        match &r {
-            Ok(_) => eprintln!("{what}: ok"),
-            Err(e) => {
-                let mut text = e.to_string();
-                let mut source = e.source();
-                while let Some(s) = source {
-                    text += &format!(": {s}");
-                    source = s.source();
-                }
-                eprintln!("{what}: {text}");
+/// Records what a reader answered, with the error's sources, in `out`; with
+/// `MESH2NERF_FUZZ_VERBOSE` set, also prints it (to check that the seeds load, and what a
+/// finding does once fixed).
+fn report<T, E: std::error::Error>(out: &mut Outcome, what: &str, r: Result<T, E>) -> Option<T> {
+    let line = match &r {
+        Ok(_) => format!("{what}: ok"),
+        Err(e) => {
+            let mut text = e.to_string();
+            let mut source = e.source();
+            while let Some(s) = source {
+                text += &format!(": {s}");
+                source = s.source();
             }
+            format!("{what}: {text}")
         }
+    };
+    if std::env::var_os("MESH2NERF_FUZZ_VERBOSE").is_some() {
+        eprintln!("{line}");
     }
+    out.push(line);
     r.ok()
 }
 
@@ -63,10 +70,11 @@ fn report<T, E: std::error::Error>(what: &str, r: Result<T, E>) -> Option<T> {
 pub fn scratch() -> &'static Path {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
-        let base = if Path::new("/dev/shm").is_dir() {
-            PathBuf::from("/dev/shm")
-        } else {
-            std::env::temp_dir()
+        // fuzz/run.sh gives each campaign its own base (and removes it); else memory or temp.
+        let base = match std::env::var_os("MESH2NERF_FUZZ_SCRATCH") {
+            Some(dir) => PathBuf::from(dir),
+            None if Path::new("/dev/shm").is_dir() => PathBuf::from("/dev/shm"),
+            None => std::env::temp_dir(),
         };
         let dir = base.join(format!("mesh2nerf-fuzz-{}", std::process::id()));
         std::fs::create_dir_all(&dir).expect("a scratch folder");
@@ -114,56 +122,78 @@ fn lay_out(data: &[u8], names: &[&str]) -> PathBuf {
 }
 
 /// An OBJ with its MTL (`mtllib m.mtl`) and texture (`map_Kd t.png`).
-pub fn obj(data: &[u8]) {
-    report("obj", Mesh::load(&lay_out(data, &["mesh.obj", "m.mtl", "t.png"])));
+pub fn obj(data: &[u8]) -> Outcome {
+    let mut out = Outcome::new();
+    report(
+        &mut out,
+        "obj",
+        Mesh::load(&lay_out(data, &["mesh.obj", "m.mtl", "t.png"])),
+    );
+    out
 }
 
 /// A glTF with its buffer (`b.bin`) and image (`t.png`).
-pub fn gltf(data: &[u8]) {
-    report("gltf", Mesh::load(&lay_out(data, &["mesh.gltf", "b.bin", "t.png"])));
+pub fn gltf(data: &[u8]) -> Outcome {
+    let mut out = Outcome::new();
+    report(
+        &mut out,
+        "gltf",
+        Mesh::load(&lay_out(data, &["mesh.gltf", "b.bin", "t.png"])),
+    );
+    out
 }
 
 /// A GLB, buffers and images inside.
-pub fn glb(data: &[u8]) {
-    report("glb", Mesh::load(&lay_out(data, &["mesh.glb"])));
+pub fn glb(data: &[u8]) -> Outcome {
+    let mut out = Outcome::new();
+    report(&mut out, "glb", Mesh::load(&lay_out(data, &["mesh.glb"])));
+    out
 }
 
 /// A bake manifest, resolved as `bake` does (its camera list in `cams.json`; `cube.obj` exists).
-pub fn manifest(data: &[u8]) {
+pub fn manifest(data: &[u8]) -> Outcome {
+    let mut out = Outcome::new();
     let path = lay_out(data, &["manifest.json", "cams.json"]);
-    report("manifest", resolve_file(&path, &CliOverrides::default()));
+    report(&mut out, "manifest", resolve_file(&path, &CliOverrides::default()));
+    out
 }
 
 /// A camera list, read and checked as `bake --cameras` does.
-pub fn cameras(data: &[u8]) {
+pub fn cameras(data: &[u8]) -> Outcome {
+    let mut out = Outcome::new();
     let path = lay_out(data, &["cameras.json"]);
-    if let Some(list) = report("camera list", CameraList::load(&path)) {
-        if let Some(poses) = report("poses", list.poses()) {
-            report("views", check_views(&list.intrinsics(), &poses));
+    if let Some(list) = report(&mut out, "camera list", CameraList::load(&path)) {
+        if let Some(poses) = report(&mut out, "poses", list.poses()) {
+            report(&mut out, "views", check_views(&list.intrinsics(), &poses));
         }
     }
+    out
 }
 
 /// A training manifest, its jobs expanded as `train-scene --manifest` does (the training
 /// manifest lives in the `learn` build: `cargo afl build --features learn`).
 #[cfg(feature = "learn")]
-pub fn train_manifest(data: &[u8]) {
+pub fn train_manifest(data: &[u8]) -> Outcome {
+    let mut out = Outcome::new();
     let path = lay_out(data, &["train.json"]);
-    if let Some(m) = report("training manifest", TrainManifest::load(&path)) {
-        report("jobs", m.jobs(&path, &JobOverrides::default()));
+    if let Some(m) = report(&mut out, "training manifest", TrainManifest::load(&path)) {
+        report(&mut out, "jobs", m.jobs(&path, &JobOverrides::default()));
     }
+    out
 }
 
 /// A shard, opened, checked and read as training reads it, then verified.
-pub fn shard(data: &[u8]) {
+pub fn shard(data: &[u8]) -> Outcome {
+    let mut out = Outcome::new();
     let path = lay_out(data, &["s.safetensors"]);
-    let Some(mut r) = report("shard", ShardReader::open(&path)) else {
-        return;
+    let Some(mut r) = report(&mut out, "shard", ShardReader::open(&path)) else {
+        return out;
     };
     let k = r.info("hit_t").ok().and_then(|t| t.shape.get(1).copied()).unwrap_or(4);
-    if report("layout", r.check_ray_layout(k)).is_some() {
+    if report(&mut out, "layout", r.check_ray_layout(k)).is_some() {
         let n = r.n_rows().min(4096);
-        report("rays", r.read_rays(0, n, k, &mut RayBatch::default()));
+        report(&mut out, "rays", r.read_rays(0, n, k, &mut RayBatch::default()));
     }
-    report("checksum", r.verify());
+    report(&mut out, "checksum", r.verify());
+    out
 }

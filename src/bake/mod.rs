@@ -25,7 +25,7 @@ use trace::{HitFinder, SceneCtx};
 use crate::datagen;
 use crate::dataset::store::{LocalDir, Stage, Store, StoreError};
 use crate::dataset::{Bytes, MeshStats, SceneRecord, Timings, SCENE_FORMAT};
-use crate::geom::Aabb;
+use crate::geom::{Aabb, Pose};
 use crate::manifest::{FloatDtype, Lock, Plan, ScenePlan};
 use crate::mesh::{Mesh, MeshError};
 use crate::raycast::{pinhole, RayCaster};
@@ -409,7 +409,7 @@ fn bake_scene(
             config.sample_seed,
             ctx.scene_key,
         );
-        let (bytes, record) = samples.encode();
+        let (bytes, record) = samples.encode(&format!("mesh2nerf-shard/{}", config.shard_format));
         stage.put(&record.file, &bytes)?;
         Some(record)
     } else {
@@ -442,6 +442,7 @@ fn bake_scene(
         },
         counts: w.counts,
         shards: w.shards,
+        cam2world: scene.poses.iter().map(Pose::rows).collect(),
         surface: surface_record,
         files,
         timings: Timings {

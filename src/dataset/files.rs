@@ -28,6 +28,12 @@ pub enum FileError {
         #[source]
         source: std::io::Error,
     },
+    #[error("{path}")]
+    Palette {
+        path: PathBuf,
+        #[source]
+        source: crate::mesh::TextureError,
+    },
     #[error("{path}: cannot read the image")]
     Image {
         path: PathBuf,
@@ -120,6 +126,11 @@ pub fn read_depth_exr(path: &Path) -> Result<(u32, u32, Vec<f32>), FileError> {
 /// A view's colour PNG (16-bit, as [`png16`] writes it) as linear floats in [0, 1].
 pub fn read_color_png(path: &Path) -> Result<ViewImage, FileError> {
     let bytes = crate::fsio::read_regular(path, crate::fsio::MAX_IMAGE_FILE_BYTES).map_err(|source| FileError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    // A palette the png crate would panic on is refused first (crate::mesh::check_png_palette).
+    crate::mesh::check_png_palette(&bytes).map_err(|source| FileError::Palette {
         path: path.to_path_buf(),
         source,
     })?;

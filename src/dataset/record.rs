@@ -47,6 +47,11 @@ pub struct SceneRecord {
     pub counts: Counts,
     pub bytes: Bytes,
     pub shards: Vec<ShardRecord>,
+    /// Each view's world-from-camera matrix (rows, OpenCV axes), as the format-3 shards'
+    /// `view_cam2world` holds it, so that a reader can place every view without opening a shard
+    /// (the intrinsics are `config.intrinsics`). Empty in records written before format 3.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub cam2world: Vec<[[f64; 4]; 4]>,
     /// The surface samples' file (absent in scenes baked before they were, or with
     /// `samples.surface` 0).
     #[serde(default, skip_serializing_if = "Option::is_none")]

@@ -419,6 +419,17 @@ impl ViewCameras {
             count: usize,
         }
         let views: Views = serde_json::from_str(meta("views")?).map_err(|e| corrupt(format!("metadata views: {e}")))?;
+        // View indices are stored as u32 in a ray's pixel: the last one must fit.
+        if views
+            .first
+            .checked_add(views.count)
+            .is_none_or(|end| end > u32::MAX as usize + 1)
+        {
+            return Err(corrupt(format!(
+                "metadata views: first {} and count {} pass the largest view index",
+                views.first, views.count
+            )));
+        }
         let info = r.info(VIEW_CAM2WORLD)?;
         if info.dtype != Dtype::F64 || info.shape != [views.count, 4, 4] {
             return Err(corrupt(format!(

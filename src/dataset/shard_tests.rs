@@ -320,6 +320,12 @@ fn format_3_recomputes_each_rays_pixel_origin_and_direction_from_its_views_camer
     );
     refused(
         view_shard(|_, m| {
+            m.insert("views".into(), format!(r#"{{"first": {}, "count": 2}}"#, u32::MAX));
+        }),
+        "pass the largest view index",
+    );
+    refused(
+        view_shard(|_, m| {
             m.insert("format".into(), FORMAT_V2.into());
         }),
         "per-view tensors are format 3's",

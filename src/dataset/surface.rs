@@ -54,8 +54,10 @@ impl SurfaceSamples {
         self.point.is_empty()
     }
 
-    /// The file's bytes and what its scene record says of it.
-    pub fn encode(&self) -> (Vec<u8>, SurfaceRecord) {
+    /// The file's bytes and what its scene record says of it; `format` is the container's
+    /// version, the scene's shard format (`shard::FORMAT_VERSION` or `shard::FORMAT_V2`), so that a
+    /// format-2 reader of a `shard_format: 2` bake accepts it.
+    pub fn encode(&self, format: &str) -> (Vec<u8>, SurfaceRecord) {
         let flat = |v: &[[f32; 3]]| -> Vec<f32> { v.iter().flatten().copied().collect() };
         let m = self.len();
         let tensors: Vec<Tensor> = TENSORS
@@ -63,7 +65,10 @@ impl SurfaceSamples {
             .zip([&self.point, &self.face_normal, &self.normal, &self.albedo])
             .map(|(name, v)| Tensor::f32(name, &[m, 3], &flat(v)))
             .collect();
-        let metadata = BTreeMap::from([("content".to_string(), CONTENT.to_string())]);
+        let metadata = BTreeMap::from([
+            ("content".to_string(), CONTENT.to_string()),
+            ("format".to_string(), format.to_string()),
+        ]);
         let (header, _) = shard::encode_header(&tensors, metadata.clone());
         let (bytes, data_blake3) = shard::encode(&tensors, metadata);
         let record = SurfaceRecord {
@@ -139,13 +144,13 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join(SURFACE_FILE);
         let s = samples();
-        let (bytes, record) = s.encode();
+        let (bytes, record) = s.encode(shard::FORMAT_VERSION);
         assert_eq!(record.points, 2);
         assert_eq!(record.bytes, bytes.len() as u64);
         std::fs::write(&path, &bytes).unwrap();
         assert_eq!(SurfaceSamples::read(&path, &record).unwrap(), s);
         // The same samples encode to the same bytes (a rebake is byte-identical).
-        assert_eq!(s.encode().0, bytes);
+        assert_eq!(s.encode(shard::FORMAT_VERSION).0, bytes);
 
         // A flipped bit in the data, then in the header, then a record of another size.
         let mut bad = bytes.clone();
@@ -174,7 +179,7 @@ mod tests {
         let path = dir.path().join(SURFACE_FILE);
         let mut s = samples();
         s.albedo[1][2] = f32::NAN;
-        let (bytes, record) = s.encode();
+        let (bytes, record) = s.encode(shard::FORMAT_VERSION);
         std::fs::write(&path, bytes).unwrap();
         let e = crate::error::chain(&SurfaceSamples::read(&path, &record).unwrap_err());
         assert!(e.contains("albedo") && e.contains("point 1"), "{e}");

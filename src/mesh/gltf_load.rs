@@ -20,9 +20,9 @@ use crate::geom::{DMat3, DMat4, DVec3, Vec2, Vec3};
 /// The glTF or GLB in `bytes`, parsed and validated. gltf 1.4.1 panics on three kinds of file
 /// that its validation lets through or reaches too late (found by fuzzing,
 /// tests/fuzz-regressions/glb/), so they are refused here first: a GLB header whose length is
-/// shorter than the header (an underflow), a primitive whose POSITION names an accessor the file
-/// lacks (validation indexes it before checking), and an image with a buffer view but no MIME
-/// type, or with neither a buffer view nor a URI (`Image::source` unwraps them).
+/// shorter than the header (an underflow) and a primitive whose POSITION names an accessor the
+/// file lacks (validation indexes it before checking) here; an image with a buffer view but no
+/// MIME type, or with neither, when a material uses it ([`image_source`]).
 fn parse(bytes: &[u8]) -> Result<gltf::Gltf, GltfError> {
     if bytes.len() >= 12 && bytes.starts_with(b"glTF") {
         let length = u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]);
@@ -32,16 +32,6 @@ fn parse(bytes: &[u8]) -> Result<gltf::Gltf, GltfError> {
     }
     let unchecked = gltf::Gltf::from_slice_without_validation(bytes)?;
     let json = unchecked.document.as_json();
-    for (i, image) in json.images.iter().enumerate() {
-        let problem = match (&image.buffer_view, &image.uri, &image.mime_type) {
-            (Some(_), _, None) => Some("has a buffer view but no MIME type"),
-            (None, None, _) => Some("has neither a buffer view nor a URI"),
-            _ => None,
-        };
-        if let Some(problem) = problem {
-            return Err(GltfError::Image { image: i, problem });
-        }
-    }
     for (m, mesh) in json.meshes.iter().enumerate() {
         for (p, primitive) in mesh.primitives.iter().enumerate() {
             let position = gltf::json::validation::Checked::Valid(gltf::json::mesh::Semantic::Positions);
@@ -65,6 +55,24 @@ fn parse(bytes: &[u8]) -> Result<gltf::Gltf, GltfError> {
         document,
         blob: unchecked.blob,
     })
+}
+
+/// `image.source()`, which unwraps a MIME type its buffer view needs and a URI it has without
+/// one (gltf 1.4.1; found by fuzzing): such an image is refused instead.
+fn image_source<'a>(image: &gltf::Image<'a>, json: &gltf::json::Root) -> Result<gltf::image::Source<'a>, GltfError> {
+    let raw = &json.images[image.index()];
+    let problem = match (&raw.buffer_view, &raw.uri, &raw.mime_type) {
+        (Some(_), _, None) => Some("has a buffer view but no MIME type"),
+        (None, None, _) => Some("has neither a buffer view nor a URI"),
+        _ => None,
+    };
+    match problem {
+        Some(problem) => Err(GltfError::Image {
+            image: image.index(),
+            problem,
+        }),
+        None => Ok(image.source()),
+    }
 }
 
 pub(super) fn load(path: &Path, refs: &References) -> Result<Mesh, MeshError> {
@@ -117,7 +125,7 @@ pub(super) fn load(path: &Path, refs: &References) -> Result<Mesh, MeshError> {
         if let Some(&t) = texture_of_image.get(&image.index()) {
             return Ok(t);
         }
-        let (name, encoded) = match image.source() {
+        let (name, encoded) = match image_source(&image, doc.as_json()).map_err(invalid)? {
             gltf::image::Source::View { view, .. } => {
                 let buf = &buffers[view.buffer().index()];
                 let name = format!("image {} (embedded)", image.index());
@@ -546,14 +554,16 @@ mod tests {
             e(missing),
             "mesh 0 primitive 0: its POSITION attribute names accessor 2, but the file has 1 accessors"
         );
-        assert_eq!(
-            e(doc(r#", "images": [{}]"#)),
-            "image 0 has neither a buffer view nor a URI"
-        );
-        assert_eq!(
-            e(doc(r#", "images": [{"bufferView": 0}]"#)),
-            "image 0 has a buffer view but no MIME type"
-        );
+        // Images are checked when a material uses one: a file whose unused image is broken loads.
+        for (image, problem) in [
+            (r#"{}"#, "image 0 has neither a buffer view nor a URI"),
+            (r#"{"bufferView": 0}"#, "image 0 has a buffer view but no MIME type"),
+        ] {
+            let g = parse(doc(&format!(r#", "images": [{image}]"#)).as_bytes()).unwrap();
+            let first = g.document.images().next().unwrap();
+            let e = image_source(&first, g.document.as_json()).map(|_| ()).unwrap_err();
+            assert_eq!(e.to_string(), problem);
+        }
         let mut glb = b"glTF".to_vec();
         glb.extend_from_slice(&2u32.to_le_bytes());
         glb.extend_from_slice(&4u32.to_le_bytes());

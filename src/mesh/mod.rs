@@ -380,7 +380,7 @@ impl Mesh {
 /// The png crate (0.18.1) panics on a palette whose length is not a multiple of 3 (it checks
 /// only 3 to 768 bytes; found by fuzzing, tests/fuzz-regressions/gltf/): the PNG's chunks
 /// before its image data are walked and such a palette is refused first.
-fn check_png_palette(bytes: &[u8]) -> Result<(), TextureError> {
+pub(crate) fn check_png_palette(bytes: &[u8]) -> Result<(), TextureError> {
     const SIGNATURE: &[u8] = b"\x89PNG\r\n\x1a\n";
     if !bytes.starts_with(SIGNATURE) {
         return Ok(());

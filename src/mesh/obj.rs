@@ -13,24 +13,56 @@ use crate::fsio::{self, References};
 use crate::geom::{Vec2, Vec3};
 
 /// tobj 4.0.5 panics on a colour line (`Ka`, `Kd`, `Ks` or `Ke`) with fewer than three numbers,
-/// such as `Ks 0.5 0` (found by fuzzing, tests/fuzz-regressions/obj/): such a line is refused
-/// here first, by its number. Lines are split as tobj splits them.
-fn check_mtl_colours(bytes: &[u8]) -> Result<(), MtlError> {
+/// such as `Ks 0.5 0` (found by fuzzing, tests/fuzz-regressions/obj/). The MTL format lets one
+/// number stand for all three (`Kd 0.8` is grey), so such a line is written out in full before
+/// tobj reads it; a line with none or two is refused, by its number. Lines are split as tobj
+/// splits them.
+fn complete_mtl_colours(bytes: &[u8]) -> Result<std::borrow::Cow<'_, [u8]>, MtlError> {
+    let mut out: Option<Vec<u8>> = None;
     for (i, line) in bytes.split(|&b| b == b'\n').enumerate() {
         let text = String::from_utf8_lossy(line);
         let mut words = text.split_whitespace();
+        let mut rewritten = None;
         if let Some(key @ ("Ka" | "Kd" | "Ks" | "Ke")) = words.next() {
-            let values = words.take(3).count();
-            if values < 3 {
-                return Err(MtlError::ShortColour {
-                    line: i + 1,
-                    key: key.to_string(),
-                    values,
-                });
+            let values: Vec<&str> = words.take(3).collect();
+            match values.len() {
+                3 => {}
+                1 => rewritten = Some(format!("{key} {0} {0} {0}", values[0])),
+                n => {
+                    return Err(MtlError::ShortColour {
+                        line: i + 1,
+                        key: key.to_string(),
+                        values: n,
+                    })
+                }
             }
         }
+        match (rewritten, &mut out) {
+            (Some(full), _) => {
+                // The lines before this one, copied once.
+                let buf = out.get_or_insert_with(|| {
+                    let start = line.as_ptr() as usize - bytes.as_ptr() as usize;
+                    bytes[..start].to_vec()
+                });
+                buf.extend_from_slice(full.as_bytes());
+                buf.push(b'\n');
+            }
+            (None, Some(buf)) => {
+                buf.extend_from_slice(line);
+                buf.push(b'\n');
+            }
+            (None, None) => {}
+        }
     }
-    Ok(())
+    Ok(match out {
+        Some(mut buf) => {
+            // split() saw a last, possibly empty, piece after the final newline: no newline of
+            // its own was in the input.
+            buf.pop();
+            std::borrow::Cow::Owned(buf)
+        }
+        None => std::borrow::Cow::Borrowed(bytes),
+    })
 }
 
 /// tobj 4.0.5 multiplies a face's texture-coordinate and normal indices unchecked (`vt * 2 + 1`),
@@ -40,9 +72,9 @@ fn check_mtl_colours(bytes: &[u8]) -> Result<(), MtlError> {
 /// elements declared so far, or an index larger than the file's length in bytes (which can name
 /// nothing).
 fn check_face_indices(bytes: &[u8]) -> Result<(), (usize, i128)> {
-    let limit = bytes.len() as i128;
+    let limit = bytes.len() as u128;
     // Positions, texture coordinates and normals declared so far.
-    let mut counts = [0i128; 3];
+    let mut counts = [0u128; 3];
     for (i, line) in bytes.split(|&b| b == b'\n').enumerate() {
         let text = String::from_utf8_lossy(line);
         let mut words = text.split_whitespace();
@@ -54,7 +86,7 @@ fn check_face_indices(bytes: &[u8]) -> Result<(), (usize, i128)> {
                 for word in words {
                     for (kind, part) in word.split('/').take(3).enumerate() {
                         let Ok(index) = part.parse::<i128>() else { continue };
-                        if index.abs() > limit || (index < 0 && -index > counts[kind]) {
+                        if index.unsigned_abs() > limit || (index < 0 && index.unsigned_abs() > counts[kind]) {
                             return Err((i + 1, index));
                         }
                     }
@@ -94,9 +126,9 @@ pub(super) fn load(path: &Path, refs: &References) -> Result<Mesh, MeshError> {
             Err(e) => (dir.join(mtl_path), Err(e.into())),
         };
         let (result, problem) = match read {
-            Ok(bytes) => match check_mtl_colours(&bytes) {
-                Ok(()) => {
-                    let r = tobj::load_mtl_buf(&mut bytes.as_slice());
+            Ok(bytes) => match complete_mtl_colours(&bytes) {
+                Ok(bytes) => {
+                    let r = tobj::load_mtl_buf(&mut bytes.as_ref());
                     let problem = r.as_ref().err().map(|e| MtlError::Parse(e.clone()));
                     (r, problem)
                 }
@@ -305,14 +337,25 @@ fn texture_file_name(spec: &str) -> Result<String, MapKdError> {
 mod tests {
     use super::*;
 
-    /// The two inputs tobj 4.0.5 panics on (or, in a release build, misreads) are refused by
-    /// line; valid files and relative indices within range pass.
+    /// The two inputs tobj 4.0.5 panics on (or, in a release build, misreads) are completed
+    /// where the format allows it, else refused by line; valid files pass unchanged.
     #[test]
     fn short_colours_and_out_of_range_relative_indices_are_refused_by_line() {
-        assert!(check_mtl_colours(b"newmtl m\nKd 1 1 1\nKs 0.5 0.5 0.5\nNs 10\n").is_ok());
-        let e = check_mtl_colours(b"newmtl m\n  Ks 0.5 0\r\n").unwrap_err().to_string();
+        let full = b"newmtl m\nKd 1 1 1\nKs 0.5 0.5 0.5\nNs 10\n";
+        assert!(matches!(
+            complete_mtl_colours(full).unwrap(),
+            std::borrow::Cow::Borrowed(_)
+        ));
+        // One number stands for all three, as the MTL format has it; the other lines are kept.
+        let grey = complete_mtl_colours(b"newmtl m\nKd 0.8\nNs 10\nKa 0.1").unwrap();
+        assert_eq!(&*grey, b"newmtl m\nKd 0.8 0.8 0.8\nNs 10\nKa 0.1 0.1 0.1");
+        let m = tobj::load_mtl_buf(&mut grey.as_ref()).unwrap().0;
+        assert_eq!(m[0].diffuse, Some([0.8; 3]));
+        let e = complete_mtl_colours(b"newmtl m\n  Ks 0.5 0\r\n")
+            .unwrap_err()
+            .to_string();
         assert_eq!(e, "line 2: Ks has 2 of its three numbers");
-        let e = check_mtl_colours(b"newmtl m\nKe\n").unwrap_err().to_string();
+        let e = complete_mtl_colours(b"newmtl m\nKe\n").unwrap_err().to_string();
         assert_eq!(e, "line 2: Ke has 0 of its three numbers");
         let ok = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nf -3/-1 -2/-1 -1/-1\nf 1//1 2 3\n";
         assert_eq!(check_face_indices(ok), Ok(()));

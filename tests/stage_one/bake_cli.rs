@@ -128,7 +128,7 @@ fn format_3_recomputes_the_rays_format_2_stored_to_the_bit() {
         let name = format!("f{format}{hits}");
         let defaults = format!(
             r#"{{"shard_format": {format}, "cameras": {{"rig": "sphere", "n_views": 5, "radius": 2.7}},
-                "intrinsics": {{"width": 48, "height": 40, "fx": 61.5, "fy": 58.25, "cx": 23.0, "cy": 21.5}},
+                "intrinsics": {{"width": 48, "height": 40, "fx": 61.37, "fy": 58.123, "cx": 23.1, "cy": 21.7}},
                 "shard_max_rays": 4000}}"#
         );
         let m = write_manifest(dir.path(), &name, &[("car", &mesh)], &defaults);
@@ -182,6 +182,13 @@ fn format_3_recomputes_the_rays_format_2_stored_to_the_bit() {
                 &[f3.join(&file).to_str().unwrap(), f2.join(&file).to_str().unwrap()],
             );
             assert_eq!(r["failed"], serde_json::json!([]), "{r}");
+            // The scene record holds the same cameras as the shard.
+            let cams = b.cameras.as_ref().unwrap();
+            for (v, pose) in cams.poses.iter().enumerate() {
+                let rows: [[f64; 4]; 4] =
+                    serde_json::from_value(rec3["cam2world"][cams.first_view + v].clone()).unwrap();
+                assert_eq!(rows, pose.rows(), "{hits} shard {i} view {v}");
+            }
             for same in ["same_origins", "same_dirs", "same_pixel", "same_hit_t", "cameras"] {
                 assert!(r["checked"].as_array().unwrap().contains(&same.into()), "{r}");
             }

@@ -1,7 +1,9 @@
 //! Every input that made a fuzz target panic, hang or allocate past its bound
 //! (`tests/fuzz-regressions/<target>/`, from `make fuzz`; see fuzz/README.md), replayed through
-//! the same target bodies the AFL binary runs: each must now end in an error or a result, in
-//! bounded time.
+//! the same target bodies the AFL binary runs: each must now end, in bounded time, with the
+//! answer `tests/fuzz-regressions/expected.json` gives for it (a text its readers' outcome
+//! contains, such as the error that now refuses it), so a check that stops guarding its input
+//! fails here even where a release build would not panic.
 
 use std::time::{Duration, Instant};
 
@@ -13,26 +15,44 @@ mod targets;
 #[test]
 fn every_fuzz_finding_stays_fixed() {
     let root = repo().join("tests/fuzz-regressions");
-    let mut replayed = 0;
+    let expected: std::collections::BTreeMap<String, String> =
+        serde_json::from_slice(&std::fs::read(root.join("expected.json")).unwrap()).unwrap();
+    let mut replayed = Vec::new();
     let mut dirs: Vec<_> = std::fs::read_dir(&root).unwrap().map(|e| e.unwrap().path()).collect();
     dirs.sort();
     for dir in dirs.into_iter().filter(|d| d.is_dir()) {
         let name = dir.file_name().unwrap().to_str().unwrap().to_string();
-        let f = targets::target(&name).unwrap_or_else(|| panic!("{}: no fuzz target {name}", dir.display()));
+        let Some(f) = targets::target(&name) else {
+            // The training manifest's target needs the library's `learn` build.
+            assert!(
+                name == "train_manifest" && !cfg!(feature = "learn"),
+                "{}: no fuzz target {name}",
+                dir.display()
+            );
+            replayed.extend(expected.keys().filter(|k| k.starts_with("train_manifest/")).cloned());
+            continue;
+        };
         let mut files: Vec<_> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().path()).collect();
         files.sort();
         for file in files {
+            let key = format!("{name}/{}", file.file_name().unwrap().to_str().unwrap());
+            let want = expected
+                .get(&key)
+                .unwrap_or_else(|| panic!("{key}: no expected answer in expected.json"));
             let t0 = Instant::now();
-            f(&std::fs::read(&file).unwrap());
+            let outcome = f(&std::fs::read(&file).unwrap()).join("\n");
+            assert!(t0.elapsed() < Duration::from_secs(10), "{key} took {:?}", t0.elapsed());
             assert!(
-                t0.elapsed() < Duration::from_secs(10),
-                "{} took {:?}",
-                file.display(),
-                t0.elapsed()
+                outcome.contains(want.as_str()),
+                "{key}: wanted {want:?}, got:\n{outcome}"
             );
-            replayed += 1;
+            replayed.push(key);
         }
     }
     targets::remove_scratch();
-    assert!(replayed > 0, "no regression inputs under {}", root.display());
+    let missing: Vec<&String> = expected.keys().filter(|k| !replayed.contains(k)).collect();
+    assert!(
+        missing.is_empty(),
+        "expected.json names inputs that are not there: {missing:?}"
+    );
 }

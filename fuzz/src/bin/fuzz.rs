@@ -12,5 +12,7 @@ fn main() {
     };
     // Before the fork server starts: one scratch folder for every run of this instance.
     targets::scratch();
-    afl::fuzz!(|data: &[u8]| f(data));
+    afl::fuzz!(|data: &[u8]| {
+        f(data);
+    });
 }
