@@ -45,18 +45,10 @@ pub fn target(name: &str) -> Option<fn(&[u8]) -> Outcome> {
 /// Records what a reader answered, with the error's sources, in `out`; with
 /// `MESH2NERF_FUZZ_VERBOSE` set, also prints it (to check that the seeds load, and what a
 /// finding does once fixed).
-fn report<T, E: std::error::Error>(out: &mut Outcome, what: &str, r: Result<T, E>) -> Option<T> {
+fn report<T, E: std::error::Error + 'static>(out: &mut Outcome, what: &str, r: Result<T, E>) -> Option<T> {
     let line = match &r {
         Ok(_) => format!("{what}: ok"),
-        Err(e) => {
-            let mut text = e.to_string();
-            let mut source = e.source();
-            while let Some(s) = source {
-                text += &format!(": {s}");
-                source = s.source();
-            }
-            format!("{what}: {text}")
-        }
+        Err(e) => format!("{what}: {}", mesh2nerf::error::chain(e)),
     };
     if std::env::var_os("MESH2NERF_FUZZ_VERBOSE").is_some() {
         eprintln!("{line}");

@@ -24,7 +24,7 @@ use trace::{HitFinder, SceneCtx};
 
 use crate::datagen;
 use crate::dataset::store::{LocalDir, Stage, Store, StoreError};
-use crate::dataset::{Bytes, MeshStats, SceneRecord, Timings, SCENE_FORMAT};
+use crate::dataset::{shard, Bytes, MeshStats, SceneRecord, Timings, SCENE_FORMAT};
 use crate::geom::{Aabb, Pose};
 use crate::manifest::{FloatDtype, Lock, Plan, ScenePlan};
 use crate::mesh::{Mesh, MeshError};
@@ -280,7 +280,7 @@ pub fn config_hash(scene: &ScenePlan, mesh_key: &str) -> String {
     use sha2::Digest;
     let mut key = serde_json::json!({
         "bake_version": BAKE_VERSION,
-        "shard_format": format!("mesh2nerf-shard/{}", scene.config.shard_format),
+        "shard_format": shard::format_name(scene.config.shard_format),
         "scene": scene.name,
         "mesh": mesh_key,
         "config": scene.config,
@@ -409,7 +409,7 @@ fn bake_scene(
             config.sample_seed,
             ctx.scene_key,
         );
-        let (bytes, record) = samples.encode(&format!("mesh2nerf-shard/{}", config.shard_format));
+        let (bytes, record) = samples.encode(shard::format_name(config.shard_format));
         stage.put(&record.file, &bytes)?;
         Some(record)
     } else {

@@ -269,7 +269,7 @@ fn shard_metadata(
     let c = ctx.config;
     let json = |v: serde_json::Value| v.to_string();
     let mut m = BTreeMap::new();
-    m.insert("format".into(), format!("mesh2nerf-shard/{}", c.shard_format));
+    m.insert("format".into(), shard::format_name(c.shard_format).into());
     if c.shard_format >= 3 {
         m.insert(
             "ray_order".into(),

@@ -384,9 +384,9 @@ pub fn cmd_inspect(path: &Path) -> Result<()> {
         rec.counts.max_hits
     );
     println!(
-        "  {} shards of format mesh2nerf-shard/{}, {} bytes ({:.1} bytes/ray), {} bytes in all",
+        "  {} shards of format {}, {} bytes ({:.1} bytes/ray), {} bytes in all",
         rec.shards.len(),
-        rec.config.shard_format,
+        shard::format_name(rec.config.shard_format),
         rec.bytes.shards,
         rec.bytes.per_ray,
         rec.bytes.scene_total

@@ -21,6 +21,16 @@ pub const FORMAT_VERSION: &str = "mesh2nerf-shard/3";
 /// Format 2: per-ray `origins`, `dirs` and `pixel` tensors, no per-view tensors. Still written
 /// on request (`shard_format: 2`) for tools that read those tensors.
 pub const FORMAT_V2: &str = "mesh2nerf-shard/2";
+/// The format string of shard format `n`, as a scene's `shard_format` names it (2 or 3, the
+/// values `resolve_config` accepts; records older than the field read as 2).
+pub fn format_name(n: u32) -> &'static str {
+    match n {
+        2 => FORMAT_V2,
+        3 => FORMAT_VERSION,
+        other => unreachable!("shard_format {other}: resolve_config accepts 2 or 3"),
+    }
+}
+
 /// The metadata key of the data section's checksum in the current format.
 pub const CHECKSUM_KEY: &str = "data_blake3";
 /// Format 1: format 2's layout, with the data section's sha256 under `data_sha256`.
@@ -378,11 +388,6 @@ impl ViewCameras {
             poses,
             rays,
         }
-    }
-
-    /// The rays the shard holds: every pixel of every view.
-    pub fn n_rays(&self) -> u64 {
-        self.poses.len() as u64 * self.intrinsics.n_pixels() as u64
     }
 
     /// Ray `i` of the shard: its pixel (scene view index, x, y) and its ray.

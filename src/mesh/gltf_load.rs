@@ -573,14 +573,7 @@ mod tests {
 
     /// The error's message with its sources, as the command line prints it.
     fn e_bytes(b: &[u8]) -> String {
-        let e = parse(b).unwrap_err();
-        let mut text = e.to_string();
-        let mut source = std::error::Error::source(&e);
-        while let Some(s) = source {
-            text += &format!(": {s}");
-            source = s.source();
-        }
-        text
+        crate::error::chain(&parse(b).unwrap_err())
     }
 
     #[test]
