@@ -16,7 +16,7 @@ BPY            := $(BLENDER_VENV)/bin/python
 apt_need = if [ ! -e $(1) ]; then echo "installing $(2)"; \
   apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(2); fi
 
-.PHONY: fuzz bench-floor bench-shard-precision nightly bench-cluster train-cars bake-cars bench-generator sparse-rays sweep-sparse-rays ablation-halo train-shared train-sizes train-sizes-defaults ablation train bench-deps build-bake-only eval-samples bench-train train-scene ssim-fixtures bench-hashgrid all build bake bake-shared test venv lock-check lock-update bench bench-instructions bench-bake bench-chart bench-blender clean fixtures bench-raycast
+.PHONY: fuzz bench-floor bench-shard-precision nightly bench-cluster train-cars bake-cars bench-generator sparse-rays sweep-sparse-rays ablation-halo train-shared train-sizes train-sizes-defaults ablation train bench-deps build-bake-only eval-samples bench-train train-scene ssim-fixtures bench-hashgrid all build bake bake-shared test venv lock-check lock-update bench bench-instructions bench-bake bench-chart bench-blender clean fixtures bench-raycast gpu-driver bench-gpu
 
 all: build
 
@@ -110,13 +110,13 @@ $(VENV)/.stamp: tests/requirements.txt
 	touch $@
 
 ## Unit and integration tests, including the Embree agreement on the shared meshes.
-test: venv
+test: venv gpu-driver
 	@test -d $(SHARED_MESHES)/kenney-car-kit || { \
 	  echo "make test needs the shared test meshes in $(SHARED_MESHES) (Kenney car kit, Khronos"; \
 	  echo "samples, Poly Haven, Stanford bunny...): put them there, or point at them with"; \
 	  echo "make test SHARED_MESHES=/path/to/meshes"; exit 2; }
 	MESH2NERF_SHARED_MESHES=$(abspath $(SHARED_MESHES)) MESH2NERF_PYTHON=$(abspath $(PY)) \
-	  $(CARGO) test --release --locked
+	  $(if $(VULKAN_DRIVER),MESH2NERF_REQUIRE_GPU=1) $(CARGO) test --release --locked
 	$(CARGO) build --release --locked --benches --examples
 	$(PY) tests/crosscheck/doc_links.py
 	@! $(CARGO) tree --locked --no-default-features -e normal | grep -q burn || \
@@ -124,6 +124,24 @@ test: venv
 	$(BIN) lock --check
 	$(BIN) lock --check --lock manifests/generator/bake/datasets.lock --manifests manifests/generator/bake
 	bash tests/cluster/slurm.sh
+
+## A Vulkan driver for the GPU tests (tests/stage_one/gpu.rs): where none is installed and this is
+## root on Debian, Mesa's lavapipe (a Vulkan driver on the CPU); then make test requires the tests
+## to find an adapter. Elsewhere they skip, saying why.
+VULKAN_DRIVER = $(shell ls /usr/share/vulkan/icd.d/*.json /etc/vulkan/icd.d/*.json 2>/dev/null | head -1)
+gpu-driver:
+	@if [ -z "$(VULKAN_DRIVER)" ] && [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	  echo "installing Mesa's Vulkan drivers (lavapipe) for the GPU tests"; \
+	  (apt-get install -y -qq mesa-vulkan-drivers libvulkan1 >/dev/null 2>&1 || \
+	   { apt-get update -qq && apt-get install -y -qq mesa-vulkan-drivers libvulkan1 >/dev/null; }) || \
+	  echo "could not install mesa-vulkan-drivers: the GPU tests will skip"; \
+	elif [ -z "$(VULKAN_DRIVER)" ]; then \
+	  echo "no Vulkan driver and no root to install mesa-vulkan-drivers: the GPU tests will skip"; fi
+
+## The GPU check on a machine with a GPU (issue 27): agreement with the CPU and rays/s against the
+## CPU and native Embree, in about ten minutes; see benches/gpu/run.sh.
+bench-gpu:
+	benches/gpu/run.sh
 
 ## The nightly regeneration on a one-node Slurm cluster on this machine (started, then stopped):
 ## lock check, a 4-task array of partitioned bakes of the shared real meshes into out/nightly,

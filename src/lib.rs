@@ -18,6 +18,7 @@ pub mod fsio;
 #[cfg(feature = "learn")]
 pub mod generator;
 pub mod geom;
+pub mod gpu;
 pub mod manifest;
 pub mod mesh;
 pub mod npy;

@@ -118,14 +118,17 @@ pub enum SceneError {
     },
     #[error("cannot start the BVH build's thread")]
     Pool(#[source] rayon::ThreadPoolBuildError),
+    #[error("finding the hits on the GPU")]
+    Gpu(#[source] crate::gpu::GpuError),
 }
 
 pub struct BakeOptions {
     pub force: bool,
     /// The lock file and its contents, when the plan's inputs must match it.
     pub lock: Option<(PathBuf, Lock)>,
-    /// How the first K hits of the pixel rays are found. Both give the same shards, to the bit
-    /// (for K ≥ 2; a closest hit, K = 1, may name the other triangle of an exact tie), so the
+    /// How the first K hits of the pixel rays are found. The two CPU kernels give the same
+    /// shards, to the bit (for K ≥ 2; a closest hit, K = 1, may name the other triangle of an
+    /// exact tie), and the GPU the same up to its float rules (`shaders/raycast.wgsl`), so the
     /// choice is not part of a scene's configuration.
     pub hits: HitKernel,
     /// The scenes this worker bakes (`--partition I/N`; [`Partition::ALL`]: every scene).
@@ -140,6 +143,9 @@ pub enum HitKernel {
     Camera,
     /// A K-hit BVH query per pixel ray ([`RayCaster::hits`]).
     Bvh,
+    /// The same BVH (built on the CPU) queried on the GPU, a shard's rays at a time
+    /// ([`crate::gpu`]; `bake --device wgpu`).
+    Gpu,
 }
 
 pub struct BakeReport {
@@ -366,6 +372,15 @@ fn bake_scene(
                 .build()
                 .map_err(SceneError::Pool)?;
             HitFinder::Bvh(pool.install(|| RayCaster::build(&mesh.positions, &mesh.triangles, scene.config.bvh)))
+        }
+        HitKernel::Gpu => {
+            let gpu = crate::gpu::context().map_err(SceneError::Gpu)?;
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(1)
+                .build()
+                .map_err(SceneError::Pool)?;
+            let caster = pool.install(|| RayCaster::build(&mesh.positions, &mesh.triangles, scene.config.bvh));
+            HitFinder::Gpu(gpu.upload(&caster).map_err(SceneError::Gpu)?)
         }
     };
     let bvh_s = t_bvh.elapsed().as_secs_f64();

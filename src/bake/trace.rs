@@ -3,6 +3,7 @@
 
 use crate::camera::{Intrinsics, PixelRays};
 use crate::geom::{Aabb, Pose, Ray, Vec3};
+use crate::gpu;
 use crate::manifest::{FloatDtype, SceneConfig};
 use crate::raycast::{pinhole, Hit, RayCaster};
 use crate::rng::Stream;
@@ -29,10 +30,23 @@ thread_local! {
     pub(super) static BAND_SCRATCH: std::cell::RefCell<pinhole::BandHits> = Default::default();
 }
 
-/// A scene's hit kernel with what it searches: the camera kernel's sorted triangles, or a BVH.
+/// A scene's hit kernel with what it searches: the camera kernel's sorted triangles, a BVH, or
+/// the same BVH on the GPU.
 pub(super) enum HitFinder {
     Camera(pinhole::Scene),
     Bvh(RayCaster),
+    Gpu(gpu::GpuScene),
+}
+
+/// What a view's tiles read that was made for the whole view before them.
+#[derive(Clone, Copy)]
+pub(super) enum ViewPrep<'a> {
+    /// Nothing: the BVH kernel queries ray by ray.
+    None,
+    /// The view binned for the camera kernel.
+    Bins(&'a pinhole::View),
+    /// The hits the GPU found for the shard's rays; pixel p of this view is ray `first + p`.
+    Gpu { hits: &'a gpu::Hits, first: usize },
 }
 
 /// What one tile of rows of one view produced, struct-of-arrays in ray order. `origins`,
@@ -87,15 +101,15 @@ impl TileOut {
 impl SceneCtx<'_> {
     /// Traces rows [y0, y1) of `view`: hits, shading, samples and alphas of every pixel.
     /// `out` is cleared first and keeps its capacity, so buffers recycled from the previous shard
-    /// are filled without fresh page faults. `bins` is the view binned for the camera kernel
-    /// (`None` for the BVH kernel); the rows are one of its bands, traced into `band` (a
-    /// worker's scratch, reused from tile to tile: one per tile was 32 MB touched per shard).
+    /// are filled without fresh page faults. `prep` is the view binned for the camera kernel
+    /// (whose rows are one of its bands, traced into `band`: a worker's scratch, reused from
+    /// tile to tile, since one per tile was 32 MB touched per shard) or the GPU's hits.
     pub(super) fn trace_tile(
         &self,
         view: usize,
         y0: u32,
         y1: u32,
-        bins: Option<&pinhole::View>,
+        prep: ViewPrep<'_>,
         band: &mut pinhole::BandHits,
         out: &mut TileOut,
     ) {
@@ -125,7 +139,9 @@ impl SceneCtx<'_> {
         let mut t_hits: Vec<f32> = Vec::with_capacity(kmax);
         let mut samples: Vec<f32> = Vec::with_capacity(n_samples);
         if let HitFinder::Camera(scene) = &self.hits {
-            let bins = bins.expect("the camera kernel bins every view first");
+            let ViewPrep::Bins(bins) = prep else {
+                panic!("the camera kernel bins every view first")
+            };
             debug_assert_eq!(y0 % TILE_ROWS, 0, "tiles are the binning's bands");
             // K = 1 asks for the closest hit, which the camera kernel finds as a list of one.
             band.trace(bins, (y0 / TILE_ROWS) as usize, scene, &rays, kmax);
@@ -162,6 +178,12 @@ impl SceneCtx<'_> {
                         let ray = rays.ray(x, y);
                         caster.hits(ray.origin, ray.dir, f32::INFINITY, kmax, &mut bvh_hits);
                         (ray, &bvh_hits)
+                    }
+                    HitFinder::Gpu(_) => {
+                        let ViewPrep::Gpu { hits, first } = prep else {
+                            panic!("the GPU finds each shard's hits first")
+                        };
+                        (rays.ray(x, y), hits.ray(first + (y * self.k.width + x) as usize))
                     }
                 };
                 t_hits.clear();

@@ -7,9 +7,9 @@ use std::time::Instant;
 
 use rayon::prelude::*;
 
-use super::trace::{HitFinder, SceneCtx, TileOut, BAND_SCRATCH, TILE_ROWS};
+use super::trace::{HitFinder, SceneCtx, TileOut, ViewPrep, BAND_SCRATCH, TILE_ROWS};
 use super::{Progress, SceneError};
-use crate::camera::CameraList;
+use crate::camera::{CameraList, PixelRays};
 use crate::dataset::shard;
 use crate::dataset::store::Stage;
 use crate::dataset::{files, Counts, ShardRecord, TimeParts};
@@ -74,6 +74,26 @@ pub(super) fn write_scene(
         // 1. Each view of the shard in parallel: for the camera kernel, its triangles sorted
         // into its tiles' bands; then its tiles, also in parallel, in row order.
         outs.resize_with(views.len() * tiles_per_view, TileOut::default);
+        // On the GPU, the hits of the whole shard's rays in one batch first.
+        let gpu_hits = match &ctx.hits {
+            HitFinder::Gpu(g) => {
+                let t = Instant::now();
+                let mut rays = Vec::with_capacity(views.len() * k.n_pixels());
+                for v in views.clone() {
+                    let pr = PixelRays::new(&k, &scene.poses[v]);
+                    for y in 0..k.height {
+                        for x in 0..k.width {
+                            let r = pr.ray(x, y);
+                            rays.push([r.origin.x, r.origin.y, r.origin.z, r.dir.x, r.dir.y, r.dir.z]);
+                        }
+                    }
+                }
+                let found = g.hits(&rays, c.max_hits as usize).map_err(SceneError::Gpu)?;
+                parts.hits_cpu_s += t.elapsed().as_secs_f64();
+                Some(found)
+            }
+            _ => None,
+        };
         outs.par_chunks_mut(tiles_per_view)
             .zip(views.clone().into_par_iter())
             .for_each(|(view_outs, v)| {
@@ -84,12 +104,20 @@ pub(super) fn write_scene(
                         b.bin(kernel_scene, &k, &scene.poses[v]);
                         Some(b)
                     }
-                    HitFinder::Bvh(_) => None,
+                    HitFinder::Bvh(_) | HitFinder::Gpu(_) => None,
+                };
+                let prep = match (&bins, &gpu_hits) {
+                    (Some(b), _) => ViewPrep::Bins(b),
+                    (None, Some(hits)) => ViewPrep::Gpu {
+                        hits,
+                        first: (v - first_view) * k.n_pixels(),
+                    },
+                    (None, None) => ViewPrep::None,
                 };
                 view_outs.par_iter_mut().enumerate().for_each(|(tile, o)| {
                     let y0 = tile as u32 * TILE_ROWS;
                     let y1 = (y0 + TILE_ROWS).min(k.height);
-                    BAND_SCRATCH.with_borrow_mut(|band| ctx.trace_tile(v, y0, y1, bins.as_ref(), band, o));
+                    BAND_SCRATCH.with_borrow_mut(|band| ctx.trace_tile(v, y0, y1, prep, band, o));
                     progress.rays_done(((y1 - y0) * k.width) as u64);
                 });
                 if let Some(b) = bins {

@@ -75,6 +75,11 @@ pub struct BakeArgs {
     /// benchmarks and cross-checks.
     #[arg(long, value_enum, default_value = "camera")]
     hits: HitsArg,
+    /// Where the hits are found: `cpu` (the default, by `--hits`), or `wgpu`: the BVH's queries
+    /// on a GPU through wgpu (Vulkan, Metal or DX12; `--hits` is then ignored). The shards agree
+    /// with the CPU's up to the shader's float rules.
+    #[arg(long, value_enum, default_value = "cpu")]
+    device: DeviceArg,
     /// Read the files a mesh names (MTL libraries, textures, glTF buffers) wherever they are,
     /// symbolic links and `../` included: for trusted data only. By default they must lie inside
     /// the mesh's folder (or the data root, where a manifest says `"references": "data_root"`).
@@ -91,6 +96,12 @@ pub struct BakeArgs {
 enum HitsArg {
     Camera,
     Bvh,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum DeviceArg {
+    Cpu,
+    Wgpu,
 }
 
 #[derive(clap::Args)]
@@ -292,14 +303,22 @@ pub fn cmd_bake(a: BakeArgs) -> Result<ExitCode> {
         }
     };
     let pool = thread_pool(a.threads)?;
+    if a.device == DeviceArg::Wgpu {
+        // Before any scene: without an adapter every scene would fail the same way.
+        let gpu = mesh2nerf::gpu::context().context("bake --device wgpu")?;
+        if !a.quiet {
+            eprintln!("GPU: {}", gpu.adapter());
+        }
+    }
     let progress = CliProgress::new(a.quiet);
     let opts = BakeOptions {
         partition,
         force: a.force,
         lock,
-        hits: match a.hits {
-            HitsArg::Camera => bake::HitKernel::Camera,
-            HitsArg::Bvh => bake::HitKernel::Bvh,
+        hits: match (a.device, a.hits) {
+            (DeviceArg::Wgpu, _) => bake::HitKernel::Gpu,
+            (DeviceArg::Cpu, HitsArg::Camera) => bake::HitKernel::Camera,
+            (DeviceArg::Cpu, HitsArg::Bvh) => bake::HitKernel::Bvh,
         },
     };
     let report = match &s3 {

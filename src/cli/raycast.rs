@@ -37,6 +37,11 @@ pub struct RaycastArgs {
     /// Both return the same hits, to the bit.
     #[arg(long, value_enum, default_value = "bvh")]
     kernel: KernelArg,
+    /// Where the BVH queries run: `cpu`, or `wgpu` (the same tree on a GPU through wgpu,
+    /// `shaders/raycast.wgsl`; BVH kernel only). Timed passes then include the rays' upload and
+    /// the hits' read-back.
+    #[arg(long, value_enum, default_value = "cpu")]
+    device: DeviceArg,
     /// Output folder for t.npy, tri.npy and bary.npy (and rays.npy with --cameras).
     #[arg(long)]
     out: PathBuf,
@@ -60,6 +65,12 @@ pub struct RaycastArgs {
     /// Read the files the mesh names wherever they are (trusted data only; see `bake`).
     #[arg(long)]
     trust_references: bool,
+}
+
+#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum DeviceArg {
+    Cpu,
+    Wgpu,
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -191,7 +202,16 @@ pub fn cmd_raycast(a: RaycastArgs) -> Result<()> {
         (Some(caster), _, _) => Tracer::Bvh(caster),
         _ => unreachable!("the camera kernel is refused without a camera list"),
     };
-    let (BatchHits { t, tri, bary }, best) = batch::trace(&pool, &tracer, &rays, a.repeat);
+    let mut gpu_fields = serde_json::Value::Null;
+    let (BatchHits { t, tri, bary }, best) = match (a.device, &caster) {
+        (DeviceArg::Wgpu, Some(caster)) => {
+            let (hits, best, fields) = trace_on_gpu(caster, &rays, a.repeat)?;
+            gpu_fields = fields;
+            (hits, best)
+        }
+        (DeviceArg::Wgpu, None) => bail!("--device wgpu runs the BVH kernel: leave out --kernel camera"),
+        (DeviceArg::Cpu, _) => batch::trace(&pool, &tracer, &rays, a.repeat),
+    };
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
     npy::write_f32(&a.out.join("t.npy"), &[n], &t)?;
     npy::write_i64(&a.out.join("tri.npy"), &[n], &tri)?;
@@ -224,6 +244,11 @@ pub fn cmd_raycast(a: RaycastArgs) -> Result<()> {
             summary[key] = value.clone();
         }
     }
+    if let Some(fields) = gpu_fields.as_object() {
+        for (key, value) in fields {
+            summary[key] = value.clone();
+        }
+    }
     println!("{summary}");
     eprintln!(
         "{:.3} Mrays/s ({n} rays, {} threads, best of {})",
@@ -232,4 +257,46 @@ pub fn cmd_raycast(a: RaycastArgs) -> Result<()> {
         a.repeat
     );
     Ok(())
+}
+
+/// The closest hits of `rays` on the process's GPU, best of `repeat` passes (each uploads the
+/// rays and reads the hits back), with the adapter and the tree's upload time.
+fn trace_on_gpu(caster: &RayCaster, rays: &[f32], repeat: usize) -> Result<(BatchHits, f64, serde_json::Value)> {
+    let gpu = mesh2nerf::gpu::context().context("raycast --device wgpu")?;
+    let t0 = Instant::now();
+    let scene = gpu.upload(caster).context("uploading the BVH to the GPU")?;
+    let upload_s = t0.elapsed().as_secs_f64();
+    let rays: Vec<[f32; 6]> = rays
+        .chunks_exact(6)
+        .map(|r| r.try_into().expect("six floats"))
+        .collect();
+    let mut best = f64::INFINITY;
+    let mut found = None;
+    // One untimed pass first: the driver compiles the shader on its first dispatch.
+    scene
+        .hits(&rays[..rays.len().min(64)], 1)
+        .context("tracing on the GPU")?;
+    for _ in 0..repeat.max(1) {
+        let start = Instant::now();
+        let h = scene.hits(&rays, 1).context("tracing on the GPU")?;
+        best = best.min(start.elapsed().as_secs_f64());
+        found = Some(h);
+    }
+    let h = found.expect("at least one pass");
+    let n = rays.len();
+    let mut out = BatchHits {
+        t: vec![f32::INFINITY; n],
+        tri: vec![-1; n],
+        bary: vec![0.0; 2 * n],
+    };
+    for i in 0..n {
+        if let Some(hit) = h.ray(i).first() {
+            out.t[i] = hit.t;
+            out.tri[i] = hit.tri as i64;
+            out.bary[2 * i] = hit.u;
+            out.bary[2 * i + 1] = hit.v;
+        }
+    }
+    let fields = serde_json::json!({"device": "wgpu", "adapter": gpu.adapter(), "upload_s": upload_s});
+    Ok((out, best, fields))
 }

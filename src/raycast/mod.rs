@@ -34,6 +34,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::geom::{Vec3, Vec3A, Vec4};
 
+pub use wide::WIDTH;
+
 /// One intersection: distance along the ray's direction (in units of `|dir|`), the triangle's
 /// index in the mesh, and Embree's barycentrics: hit = (1 − u − v)·v0 + u·v1 + v·v2.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -326,6 +328,17 @@ impl RayCaster {
 
     pub fn n_primitives(&self) -> usize {
         self.n_prims
+    }
+
+    /// The tree's node levels below the root.
+    pub fn depth(&self) -> usize {
+        self.bvh.depth
+    }
+
+    /// The tree as the GPU's shader reads it (`Wide::gpu_words`): nodes and packs as 32-bit
+    /// words, 56 a node and 40 a pack.
+    pub fn gpu_words(&self) -> (Vec<u32>, Vec<u32>) {
+        self.bvh.gpu_words()
     }
 
     /// The closest hit with t in (0, t_max), or `None`; of hits at the same distance, the one

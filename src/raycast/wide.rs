@@ -458,6 +458,39 @@ impl Wide {
     }
 }
 
+impl Wide {
+    /// The tree as `shaders/raycast.wgsl` reads it, as 32-bit words: per node its six rows of
+    /// eight planes and its eight children (56 words), per pack its corners v[corner][axis][lane]
+    /// and its four ids (40 words). The unused lanes' infinite planes and NaN corners become
+    /// zeros: WGSL lets a driver assume no value is infinite or NaN, and the shader skips those
+    /// lanes by their EMPTY child or id instead.
+    pub(super) fn gpu_words(&self) -> (Vec<u32>, Vec<u32>) {
+        let mut nodes = Vec::with_capacity(self.nodes.len() * 56);
+        for n in &self.nodes {
+            for row in &n.b {
+                for (lane, &x) in row.iter().enumerate() {
+                    let used = n.child[lane] != EMPTY;
+                    nodes.push(if used { x.to_bits() } else { 0 });
+                }
+            }
+            nodes.extend_from_slice(&n.child);
+        }
+        let mut packs = Vec::with_capacity(self.packs.len() * 40);
+        for p in &self.packs {
+            for corner in &p.v {
+                for axis in corner {
+                    for (lane, &x) in axis.iter().enumerate() {
+                        let used = p.prim[lane] != EMPTY;
+                        packs.push(if used { x.to_bits() } else { 0 });
+                    }
+                }
+            }
+            packs.extend_from_slice(&p.prim);
+        }
+        (nodes, packs)
+    }
+}
+
 fn empty_node() -> Node {
     let mut b = [[0f32; WIDTH]; 6];
     for row in &mut b[..3] {

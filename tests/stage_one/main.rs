@@ -9,6 +9,7 @@ mod bake_cli;
 mod blender_fixtures;
 mod cluster;
 mod fuzz_regressions;
+mod gpu;
 mod hostile;
 mod metrics;
 mod phong;

@@ -13,7 +13,7 @@ use mesh2nerf::mesh::Mesh;
 use mesh2nerf::rng::Stream;
 
 /// (path under ../shared/meshes, triangles, textures used by base colours)
-const MESHES: &[(&str, usize, usize)] = &[
+pub(crate) const MESHES: &[(&str, usize, usize)] = &[
     ("spot/spot_triangulated_mtl.obj", 5856, 1),
     ("spot/spot_quadrangulated.obj", 5856, 0),
     ("common-3d-test-models/teapot.obj", 6320, 0),
@@ -151,7 +151,7 @@ fn all_nodes(n: gltf::Node) -> Vec<gltf::Node> {
 
 /// Camera rays around the mesh's bounds plus incoherent rays from inside and around it, in the
 /// mesh's own coordinates (f32 [N, 6]).
-fn oracle_rays(mesh: &Mesh, seed: u64) -> Vec<f32> {
+pub(crate) fn oracle_rays(mesh: &Mesh, seed: u64) -> Vec<f32> {
     let b = mesh.bounds();
     let c = b.center();
     let r = 0.5 * b.extent().length();
