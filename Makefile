@@ -116,7 +116,8 @@ test: venv gpu-driver
 	  echo "samples, Poly Haven, Stanford bunny...): put them there, or point at them with"; \
 	  echo "make test SHARED_MESHES=/path/to/meshes"; exit 2; }
 	MESH2NERF_SHARED_MESHES=$(abspath $(SHARED_MESHES)) MESH2NERF_PYTHON=$(abspath $(PY)) \
-	  $(if $(VULKAN_DRIVER),MESH2NERF_REQUIRE_GPU=1) $(CARGO) test --release --locked
+	  $(if $(GPU_TESTABLE),MESH2NERF_REQUIRE_GPU=1) $(CARGO) test --release --locked
+	@$(if $(GPU_TESTABLE),true,echo "note: no lavapipe and Vulkan loader here: the GPU tests skipped (as root on Debian, make test installs them)")
 	$(CARGO) build --release --locked --benches --examples
 	$(PY) tests/crosscheck/doc_links.py
 	@! $(CARGO) tree --locked --no-default-features -e normal | grep -q burn || \
@@ -125,18 +126,18 @@ test: venv gpu-driver
 	$(BIN) lock --check --lock manifests/generator/bake/datasets.lock --manifests manifests/generator/bake
 	bash tests/cluster/slurm.sh
 
-## A Vulkan driver for the GPU tests (tests/stage_one/gpu.rs): where none is installed and this is
-## root on Debian, Mesa's lavapipe (a Vulkan driver on the CPU); then make test requires the tests
-## to find an adapter. Elsewhere they skip, saying why.
-VULKAN_DRIVER = $(shell ls /usr/share/vulkan/icd.d/*.json /etc/vulkan/icd.d/*.json 2>/dev/null | head -1)
+## A Vulkan driver for the GPU tests (tests/stage_one/gpu.rs): Mesa's lavapipe (a Vulkan driver on
+## the CPU), installed where missing when this is root on Debian. With it and the Vulkan loader
+## in place there is always an adapter, so make test then requires the GPU tests to find one;
+## elsewhere they skip, and make test says so.
+GPU_TESTABLE = $(shell ls /usr/share/vulkan/icd.d/lvp_icd*.json >/dev/null 2>&1 && ldconfig -p | grep -q libvulkan.so.1 && echo yes)
 gpu-driver:
-	@if [ -z "$(VULKAN_DRIVER)" ] && [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+	@if [ -z "$(GPU_TESTABLE)" ] && [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
 	  echo "installing Mesa's Vulkan drivers (lavapipe) for the GPU tests"; \
+	  export DEBIAN_FRONTEND=noninteractive; \
 	  (apt-get install -y -qq mesa-vulkan-drivers libvulkan1 >/dev/null 2>&1 || \
 	   { apt-get update -qq && apt-get install -y -qq mesa-vulkan-drivers libvulkan1 >/dev/null; }) || \
-	  echo "could not install mesa-vulkan-drivers: the GPU tests will skip"; \
-	elif [ -z "$(VULKAN_DRIVER)" ]; then \
-	  echo "no Vulkan driver and no root to install mesa-vulkan-drivers: the GPU tests will skip"; fi
+	  echo "could not install mesa-vulkan-drivers: the GPU tests will skip"; fi
 
 ## The GPU check on a machine with a GPU (issue 27): agreement with the CPU and rays/s against the
 ## CPU and native Embree, in about ten minutes; see benches/gpu/run.sh.

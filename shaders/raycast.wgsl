@@ -8,7 +8,9 @@
 // - WGSL has no f64, so an edge function that comes out exactly 0 in f32 is not refined in f64
 //   as the CPU does: such a ray counts as inside that edge (a hit the CPU may not report);
 // - WGSL lets a driver fuse a multiply and an add and round a division to 2.5 ulp, so distances
-//   may differ from the CPU's in their last bits.
+//   may differ from the CPU's in their last bits (the edge functions are written so that fusing
+//   cannot open a gap between two triangles: see `edge`).
+// The host hands over finite, non-zero directions only (a ray without one is a miss).
 // WGSL also lets a driver assume that no value is infinite or NaN, so nothing here relies on
 // them: unused lanes are recognised by their `child` or `prim` of EMPTY (the host writes zeros
 // into their boxes and corners), and "no bound yet" is the finite BIG.
@@ -94,6 +96,24 @@ struct PackHits {
     v: vec4<f32>,
 }
 
+// The edge function px·qy − py·qx of corners p and q, lane by lane. Two triangles that share an
+// edge see it with its corners swapped, and watertightness needs the two values to be exact
+// negatives. Without fused multiply-adds they are; but a driver may fuse px·qy − py·qx into
+// fma(px, qy, −py·qx), which rounds differently once the corners are swapped, and a ray along the
+// edge could then miss both triangles. So both compute it from the same corner first (the one with
+// the smaller x, then y) and negate: the same bits whatever the driver fuses, and without fusing
+// exactly the CPU's value.
+fn edge(px: vec4<f32>, py: vec4<f32>, qx: vec4<f32>, qy: vec4<f32>) -> vec4<f32> {
+    let swap = (px > qx) | ((px == qx) & (py > qy));
+    let ux = select(px, qx, swap);
+    let uy = select(py, qy, swap);
+    let wx = select(qx, px, swap);
+    let wy = select(qy, py, swap);
+    let e = ux * wy - uy * wx;
+    // 0 − e rather than −e: an e of +0 stays +0, as the CPU's a − b of equal products is.
+    return select(e, vec4<f32>(0.0) - e, swap);
+}
+
 // The watertight test on the four lanes of a pack at once, t in (t_min, t_max).
 fn intersect_pack(sh: Shear, p: Pack, t_min: f32, t_max: f32) -> PackHits {
     let ox = vec4<f32>(sh.o[sh.kx]);
@@ -111,9 +131,11 @@ fn intersect_pack(sh: Shear, p: Pack, t_min: f32, t_max: f32) -> PackHits {
     let by = (p.v[1][sh.ky] - oy) - sy * zb;
     let cx = (p.v[2][sh.kx] - ox) - sx * zc;
     let cy = (p.v[2][sh.ky] - oy) - sy * zc;
-    let eu = cx * by - cy * bx;
-    let ev = ax * cy - ay * cx;
-    let ew = bx * ay - by * ax;
+    // The CPU's edge functions, eu = cx·by − cy·bx, ev = ax·cy − ay·cx, ew = bx·ay − by·ax,
+    // each taken with its two corners in a canonical order (see `edge`).
+    let eu = edge(cx, cy, bx, by);
+    let ev = edge(ax, ay, cx, cy);
+    let ew = edge(bx, by, ax, ay);
     let zero = vec4<f32>(0.0);
     let negative = (eu < zero) | (ev < zero) | (ew < zero);
     let positive = (eu > zero) | (ev > zero) | (ew > zero);
@@ -124,7 +146,7 @@ fn intersect_pack(sh: Shear, p: Pack, t_min: f32, t_max: f32) -> PackHits {
     // A division by a zero det is masked out below; keep it away from the divider anyway.
     let inv = vec4<f32>(1.0) / select(vec4<f32>(1.0), det, ok);
     let t = t_scaled * inv;
-    let mask = ok & (t > vec4<f32>(t_min)) & (t < vec4<f32>(t_max));
+    let mask = ok & (abs(t) <= vec4<f32>(BIG)) & (t > vec4<f32>(t_min)) & (t < vec4<f32>(t_max));
     return PackHits(mask, t, ev * inv, ew * inv);
 }
 
@@ -290,7 +312,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         current_shear = make_shear(o, d);
         // The slab test's constants: a tiny component gets a finite huge inverse.
         let tiny = abs(d) < vec3<f32>(1e-30);
-        let inv = select(vec3<f32>(1.0) / d, select(vec3<f32>(1e30), vec3<f32>(-1e30), d < vec3<f32>(0.0)), tiny);
+        let inv = select(vec3<f32>(1.0) / select(d, vec3<f32>(1.0), tiny), select(vec3<f32>(1e30), vec3<f32>(-1e30), d < vec3<f32>(0.0)), tiny);
         let neg = inv < vec3<f32>(0.0);
         let near = vec3<u32>(0u, 1u, 2u) + select(vec3<u32>(0u), vec3<u32>(3u), neg);
         let far = vec3<u32>(3u, 4u, 5u) - select(vec3<u32>(0u), vec3<u32>(3u), neg);

@@ -120,6 +120,8 @@ pub enum SceneError {
     Pool(#[source] rayon::ThreadPoolBuildError),
     #[error("finding the hits on the GPU")]
     Gpu(#[source] crate::gpu::GpuError),
+    #[error("max_hits {k}: the GPU's query keeps at most {max} hits a ray (bake this scene with --device cpu)")]
+    GpuMaxHits { k: u32, max: usize },
 }
 
 pub struct BakeOptions {
@@ -335,6 +337,13 @@ fn bake_scene(
     };
     if !opts.force && inputs::is_up_to_date(store, scene, &base, check_lock)? {
         return Ok(SceneOutcome::UpToDate);
+    }
+
+    if opts.hits == HitKernel::Gpu && scene.config.max_hits as usize > crate::gpu::K_MAX {
+        return Err(SceneError::GpuMaxHits {
+            k: scene.config.max_hits,
+            max: crate::gpu::K_MAX,
+        });
     }
 
     // 2. Load (a loader panic on a hostile file must not take the other scenes down), and hash

@@ -62,17 +62,33 @@ pub struct TrainSceneArgs {
     pub inject_nan_at_step: Option<u64>,
 }
 
-/// `--device`: the backends built into this binary (burn's CPU backend, `flex`).
+/// `--device`: the backends built into this binary: burn's CPU backend (`flex`), and with the
+/// `gpu-train` feature burn's wgpu backend.
 #[derive(Clone, Copy, clap::ValueEnum)]
 pub enum DeviceArg {
     Cpu,
+    #[cfg(feature = "gpu-train")]
+    Wgpu,
 }
 
 impl DeviceArg {
     fn choice(self) -> DeviceChoice {
         match self {
             DeviceArg::Cpu => DeviceChoice::Cpu,
+            #[cfg(feature = "gpu-train")]
+            DeviceArg::Wgpu => DeviceChoice::Wgpu,
         }
+    }
+
+    /// The device, after checking that a GPU adapter exists where one is asked for: burn's wgpu
+    /// backend would panic on the first tensor instead.
+    pub fn checked(self) -> Result<DeviceChoice> {
+        #[cfg(feature = "gpu-train")]
+        if let DeviceArg::Wgpu = self {
+            let gpu = mesh2nerf::gpu::context().context("--device wgpu")?;
+            eprintln!("GPU: {}", gpu.adapter());
+        }
+        Ok(self.choice())
     }
 }
 
@@ -184,7 +200,7 @@ pub fn cmd_train_scene(a: TrainSceneArgs) -> Result<()> {
         bail!("nothing to train: the manifest lists no scenes or no runs");
     }
     let options = FitOptions {
-        device: a.device.choice(),
+        device: a.device.checked()?,
         inject_nan_at_step: a.inject_nan_at_step,
     };
     let mut failed = 0;
@@ -279,7 +295,7 @@ pub fn cmd_render(a: RenderArgs) -> Result<()> {
         k.validate().with_context(|| format!("--res {w}"))?;
         mesh2nerf::camera::check_views(&k, &poses).with_context(|| format!("--res {w}"))?;
     }
-    let ck = load_checkpoint(&a.checkpoint, &a.device.choice().inference())?;
+    let ck = load_checkpoint(&a.checkpoint, &a.device.checked()?.inference())?;
     std::fs::create_dir_all(&a.out).with_context(|| format!("{}: cannot create", a.out.display()))?;
     let field = TensorField { field: &ck.model };
     let sampling = mesh2nerf::render::UniformSampling {
@@ -365,7 +381,7 @@ pub fn cmd_eval(a: EvalArgs) -> Result<()> {
         return Ok(());
     }
     let scene_dir = a.scene.clone().expect("clap requires --scene without --srn");
-    let ck = load_checkpoint(&a.checkpoint, &a.device.choice().inference())?;
+    let ck = load_checkpoint(&a.checkpoint, &a.device.checked()?.inference())?;
     let scene = Scene::open(&scene_dir)?;
     if a.other_rig {
         ck.check_object(&scene)?;

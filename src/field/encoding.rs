@@ -167,8 +167,13 @@ pub fn encode_plain(points: Tensor<2>, table: Tensor<2>, config: HashGridConfig)
                 v.push(vd);
             }
             let index = if level.hashed {
+                // Instant-NGP's primes 1, 2,654,435,761 and 805,459,861 in u32 arithmetic. The
+                // second is above i32's range, which a GPU backend's 32-bit ints cannot take as
+                // a scalar; it is written as its 32-bit two's complement instead. Only the low
+                // bits survive the mask, and they are the same whether the product is taken in
+                // 64 bits (the CPU) or wraps in 32 (a GPU).
                 let h = (v[0].clone() * 1i64)
-                    .bitwise_xor(v[1].clone() * 2_654_435_761i64)
+                    .bitwise_xor(v[1].clone() * (2_654_435_761u32 as i32 as i64))
                     .bitwise_xor(v[2].clone() * 805_459_861i64);
                 h.bitwise_and_scalar((level.size - 1) as i64)
             } else {

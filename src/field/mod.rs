@@ -39,12 +39,15 @@ pub trait Field {
     fn device(&self) -> Device;
 }
 
-/// Where the program's tensors live. Only the CPU backend (burn's `flex`) is built today; the
-/// choice is made here and nowhere else.
+/// Where the program's tensors live: burn's CPU backend (`flex`), or with the `gpu-train`
+/// feature burn's wgpu backend (a GPU through Vulkan, Metal or DX12; the adapter wgpu prefers,
+/// or the one `CUBECL_WGPU_DEFAULT_DEVICE` names). The choice is made here and nowhere else.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum DeviceChoice {
     #[default]
     Cpu,
+    #[cfg(feature = "gpu-train")]
+    Wgpu,
 }
 
 impl DeviceChoice {
@@ -52,6 +55,8 @@ impl DeviceChoice {
     pub fn inference(self) -> Device {
         match self {
             DeviceChoice::Cpu => Device::flex(),
+            #[cfg(feature = "gpu-train")]
+            DeviceChoice::Wgpu => Device::wgpu(burn::tensor::DeviceKind::DefaultDevice),
         }
     }
 
@@ -59,6 +64,13 @@ impl DeviceChoice {
     pub fn training(self) -> Device {
         self.inference().autodiff()
     }
+}
+
+/// Whether tensors on `device` can take the fused CPU kernels (burn-flex extensions with their
+/// own backward passes: the hash grid, the triplane lookup and field). Elsewhere a field runs
+/// their plain burn twins, which compute the same function with burn's operations.
+pub fn runs_fused_kernels(device: &Device) -> bool {
+    *device == Device::flex()
 }
 
 /// Any tensor field as a [`BatchField`] for rendering (inference: no autodiff).

@@ -199,9 +199,11 @@ impl Ngp {
     pub fn encode(&self, points: Tensor<2>) -> Tensor<2> {
         let b = self.config.bound;
         let unit = (points + b) / (2.0 * b);
+        let table = self.table.val();
+        // The fused kernel runs on the CPU backend only; on a GPU the plain twin stands in.
         match self.config.encoding {
-            EncodingImpl::Fused => encode(unit, self.table.val(), self.config.grid),
-            EncodingImpl::Plain => encode_plain(unit, self.table.val(), self.config.grid),
+            EncodingImpl::Fused if super::runs_fused_kernels(&table.device()) => encode(unit, table, self.config.grid),
+            _ => encode_plain(unit, table, self.config.grid),
         }
     }
 

@@ -125,6 +125,11 @@ impl TriplaneDecoder {
     /// A batch of scenes: `points` [S·M, 3] (plane coordinates, [−1, 1] inside; M per scene,
     /// in order), `sh` [S·M, 16], `planes` [S, 3·C·R²].
     pub fn decode(&self, points: Tensor<2>, sh: Tensor<2>, planes: Tensor<2>, how: LookupImpl) -> FieldOut {
+        // The fused kernel runs on the CPU backend only; on a GPU the plain twin stands in.
+        let how = match how {
+            LookupImpl::Fused if !super::runs_fused_kernels(&planes.device()) => LookupImpl::Plain,
+            other => other,
+        };
         match how {
             LookupImpl::Fused => {
                 let out = field(points, sh, planes, self.params.val(), self.kernel());

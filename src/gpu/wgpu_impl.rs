@@ -16,6 +16,35 @@ const GROUP: u32 = 64;
 /// ray) whatever the batch.
 const CHUNK: usize = 1 << 19;
 
+/// The errors wgpu reports outside any error scope (a lost device, say): kept here instead of
+/// wgpu's default handler, which panics, and turned into the next call's error.
+static UNCAPTURED: Mutex<Option<String>> = Mutex::new(None);
+
+/// Runs `f` inside validation, out-of-memory and internal error scopes, and returns the first
+/// error any of them caught, or one reported outside them meanwhile.
+fn scoped<T>(device: &wgpu::Device, what: &str, f: impl FnOnce() -> T) -> Result<T, GpuError> {
+    let scopes = [
+        device.push_error_scope(wgpu::ErrorFilter::Validation),
+        device.push_error_scope(wgpu::ErrorFilter::OutOfMemory),
+        device.push_error_scope(wgpu::ErrorFilter::Internal),
+    ];
+    let out = f();
+    let mut first = None;
+    // Popped innermost first.
+    for scope in scopes.into_iter().rev() {
+        if let Some(e) = block_on(scope.pop()) {
+            first.get_or_insert(e.to_string());
+        }
+    }
+    if let Some(e) = UNCAPTURED.lock().unwrap_or_else(|e| e.into_inner()).take() {
+        first.get_or_insert(e);
+    }
+    match first {
+        Some(e) => Err(GpuError::Failed(format!("{what}: {e}"))),
+        None => Ok(out),
+    }
+}
+
 /// The process's GPU: its device, queue and the query's pipeline.
 pub struct Gpu {
     device: wgpu::Device,
@@ -63,25 +92,30 @@ fn open() -> Result<Gpu, GpuError> {
         adapter: name.clone(),
         message: e.to_string(),
     })?;
-    let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
-    let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
-        label: Some("shaders/raycast.wgsl"),
-        source: wgpu::ShaderSource::Wgsl(SHADER.into()),
-    });
-    let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-        label: Some("raycast"),
-        layout: None,
-        module: &module,
-        entry_point: Some("main"),
-        compilation_options: Default::default(),
-        cache: None,
-    });
-    if let Some(e) = block_on(scope.pop()) {
-        return Err(GpuError::Device {
-            adapter: name,
-            message: format!("shaders/raycast.wgsl: {e}"),
+    device.on_uncaptured_error(std::sync::Arc::new(|e: wgpu::Error| {
+        UNCAPTURED
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .get_or_insert(e.to_string());
+    }));
+    let pipeline = scoped(&device, "shaders/raycast.wgsl", || {
+        let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+            label: Some("shaders/raycast.wgsl"),
+            source: wgpu::ShaderSource::Wgsl(SHADER.into()),
         });
-    }
+        device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: Some("raycast"),
+            layout: None,
+            module: &module,
+            entry_point: Some("main"),
+            compilation_options: Default::default(),
+            cache: None,
+        })
+    })
+    .map_err(|e| GpuError::Device {
+        adapter: name.clone(),
+        message: e.to_string(),
+    })?;
     let layout = pipeline.get_bind_group_layout(0);
     Ok(Gpu {
         device,
@@ -122,10 +156,13 @@ impl Gpu {
                 usage: wgpu::BufferUsages::STORAGE,
             }))
         };
+        let (nodes, packs) = scoped(&self.device, "uploading the BVH", || {
+            (buffer("nodes", &nodes), buffer("packs", &packs))
+        })?;
         Ok(GpuScene {
             gpu: self,
-            nodes: buffer("nodes", &nodes)?,
-            packs: buffer("packs", &packs)?,
+            nodes: nodes?,
+            packs: packs?,
             n_nodes,
             scratch: Mutex::new(None),
         })
@@ -164,8 +201,9 @@ impl GpuScene {
             count: Vec::with_capacity(rays.len()),
         };
         let mut guard = self.scratch.lock().unwrap_or_else(|e| e.into_inner());
-        // The hit slots of one dispatch must fit one binding (16 bytes a slot).
-        let per_dispatch = CHUNK.min((self.gpu.max_binding / (16 * k as u64)).max(1) as usize);
+        // One dispatch's rays (32 bytes each) and hit slots (16 bytes each) must fit a binding.
+        let per_ray = (16 * k as u64).max(32);
+        let per_dispatch = CHUNK.min((self.gpu.max_binding / per_ray).max(1) as usize);
         for chunk in rays.chunks(per_dispatch) {
             let part = self.dispatch(&mut guard, chunk, k)?;
             out.hits.extend_from_slice(&part.hits);
@@ -182,54 +220,75 @@ impl GpuScene {
         }
         let slots = n * k;
         if scratch.as_ref().is_none_or(|s| s.rays_cap < n || s.slots_cap < slots) {
-            *scratch = Some(self.scratch_for(n.max(1024), slots.max(1024 * k)));
+            *scratch = None;
+            let made = scoped(&self.gpu.device, "making the ray buffers", || {
+                self.scratch_for(n.max(1024), slots.max(1024 * k))
+            })?;
+            *scratch = Some(made);
         }
         let s = scratch.as_ref().expect("made above");
+        // A ray without a finite, non-zero direction (or with a non-finite origin) meets nothing,
+        // as on the CPU; the shader gets a harmless stand-in and its answer is dropped.
+        let valid: Vec<bool> = rays
+            .iter()
+            .map(|r| r.iter().all(|x| x.is_finite()) && r[3..].iter().any(|&x| x != 0.0))
+            .collect();
         let mut words = Vec::with_capacity(8 * n);
-        for r in rays {
+        for (r, &ok) in rays.iter().zip(&valid) {
+            let r = if ok { *r } else { [0.0, 0.0, 0.0, 1.0, 0.0, 0.0] };
             words.extend_from_slice(&[r[0], r[1], r[2], 0.0, r[3], r[4], r[5], 0.0]);
         }
         let groups = (n as u32).div_ceil(GROUP);
         let gx = groups.min(65_535);
         let gy = groups.div_ceil(gx);
         let params = [n as u32, k as u32, gx * GROUP, self.n_nodes];
-        g.queue.write_buffer(&s.rays, 0, bytemuck::cast_slice(&words));
-        g.queue.write_buffer(&s.params, 0, bytemuck::cast_slice(&params));
-        let scope = g.device.push_error_scope(wgpu::ErrorFilter::Validation);
-        let mut encoder = g
-            .device
-            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("raycast") });
-        {
-            let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some("raycast"),
-                timestamp_writes: None,
-            });
-            pass.set_pipeline(&g.pipeline);
-            pass.set_bind_group(0, &s.bind, &[]);
-            pass.dispatch_workgroups(gx, gy, 1);
-        }
         let bytes = (slots * 16) as u64;
-        encoder.copy_buffer_to_buffer(&s.hits, 0, &s.read, 0, bytes);
-        g.queue.submit(Some(encoder.finish()));
-        if let Some(e) = block_on(scope.pop()) {
-            return Err(GpuError::Failed(e.to_string()));
-        }
+        scoped(&g.device, "tracing on the GPU", || {
+            g.queue.write_buffer(&s.rays, 0, bytemuck::cast_slice(&words));
+            g.queue.write_buffer(&s.params, 0, bytemuck::cast_slice(&params));
+            let mut encoder = g
+                .device
+                .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("raycast") });
+            {
+                let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: Some("raycast"),
+                    timestamp_writes: None,
+                });
+                pass.set_pipeline(&g.pipeline);
+                pass.set_bind_group(0, &s.bind, &[]);
+                pass.dispatch_workgroups(gx, gy, 1);
+            }
+            encoder.copy_buffer_to_buffer(&s.hits, 0, &s.read, 0, bytes);
+            g.queue.submit(Some(encoder.finish()));
+        })?;
         let slice = s.read.slice(..bytes);
         let (tx, rx) = std::sync::mpsc::channel();
         slice.map_async(wgpu::MapMode::Read, move |r| {
             let _ = tx.send(r);
         });
-        g.device
+        let waited = g
+            .device
             .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| GpuError::Failed(e.to_string()))?;
-        rx.recv()
-            .map_err(|e| GpuError::Failed(e.to_string()))?
-            .map_err(|e| GpuError::Failed(e.to_string()))?;
-        let hits = {
-            let view = slice.get_mapped_range().map_err(|e| GpuError::Failed(e.to_string()))?;
-            decode(bytemuck::cast_slice(&view), k, n)
-        };
-        s.read.unmap();
+            .map_err(|e| GpuError::Failed(e.to_string()))
+            .and_then(|_| rx.recv().map_err(|e| GpuError::Failed(e.to_string())))
+            .and_then(|r| r.map_err(|e| GpuError::Failed(format!("reading the hits back: {e}"))));
+        let mapped = waited.is_ok();
+        let decoded = waited.and_then(|()| {
+            let view = slice
+                .get_mapped_range()
+                .map_err(|e| GpuError::Failed(format!("reading the hits back: {e}")))?;
+            Ok(decode(bytemuck::cast_slice(&view), k, n))
+        });
+        // Unmapped on every path, or the next batch could not map it again.
+        if mapped {
+            s.read.unmap();
+        }
+        let mut hits = decoded?;
+        for (i, ok) in valid.iter().enumerate() {
+            if !ok {
+                hits.count[i] = 0;
+            }
+        }
         Ok(hits)
     }
 

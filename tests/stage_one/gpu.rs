@@ -278,7 +278,7 @@ fn bake_on_the_gpu_writes_the_cpus_shards_up_to_the_shaders_rounding() {
 #[test]
 fn bake_on_the_gpu_without_an_adapter_says_so_and_writes_nothing() {
     // A backend this build has no adapter for (Metal, on Linux) stands for a machine without a
-    // GPU driver. Elsewhere there is nothing to check this way.
+    // GPU driver, whatever this machine has. Elsewhere there is nothing to check this way.
     if !cfg!(target_os = "linux")
         || gpu_or_skip("bake_on_the_gpu_without_an_adapter_says_so_and_writes_nothing").is_none()
     {
@@ -308,4 +308,117 @@ fn bake_on_the_gpu_without_an_adapter_says_so_and_writes_nothing() {
         "{err}"
     );
     assert!(!out.join("sedan").exists(), "{err}");
+}
+
+/// A closed, watertight mesh (an octahedron subdivided four times, pushed onto the unit sphere)
+/// seen from its centre: every ray through a vertex or an edge's midpoint, where two or more
+/// triangles meet, must hit, on the GPU as on the CPU. A fused multiply-add in the driver's
+/// edge functions would open gaps exactly there (the shader's `edge`).
+#[test]
+fn gpu_rays_through_shared_edges_and_vertices_of_a_closed_mesh_all_hit() {
+    let Some(g) = gpu_or_skip("gpu_rays_through_shared_edges_and_vertices_of_a_closed_mesh_all_hit") else {
+        return;
+    };
+    use mesh2nerf::geom::Vec3;
+    let mut p = vec![Vec3::X, -Vec3::X, Vec3::Y, -Vec3::Y, Vec3::Z, -Vec3::Z];
+    let mut tris: Vec<[u32; 3]> = vec![
+        [0, 2, 4],
+        [2, 1, 4],
+        [1, 3, 4],
+        [3, 0, 4],
+        [2, 0, 5],
+        [1, 2, 5],
+        [3, 1, 5],
+        [0, 3, 5],
+    ];
+    for _ in 0..4 {
+        let mut mid = std::collections::HashMap::new();
+        let mut next = Vec::new();
+        for t in &tris {
+            let m = [0, 1, 2].map(|i| {
+                let (a, b) = (t[i].min(t[(i + 1) % 3]), t[i].max(t[(i + 1) % 3]));
+                *mid.entry((a, b)).or_insert_with(|| {
+                    p.push(((p[a as usize] + p[b as usize]) * 0.5).normalize());
+                    p.len() as u32 - 1
+                })
+            });
+            next.extend([
+                [t[0], m[0], m[2]],
+                [m[0], t[1], m[1]],
+                [m[2], m[1], t[2]],
+                [m[0], m[1], m[2]],
+            ]);
+        }
+        tris = next;
+    }
+    let caster = RayCaster::build(&p, &tris, BvhPreset::MediumBuild);
+    let mut targets: Vec<Vec3> = p.clone();
+    for t in &tris {
+        for i in 0..3 {
+            targets.push((p[t[i] as usize] + p[t[(i + 1) % 3] as usize]) * 0.5);
+        }
+    }
+    let origins = [Vec3::ZERO, Vec3::new(0.013, -0.021, 0.007)];
+    let rays: Vec<[f32; 6]> = origins
+        .iter()
+        .flat_map(|o| targets.iter().map(move |t| (*o, *t - *o)))
+        .map(|(o, d)| [o.x, o.y, o.z, d.x, d.y, d.z])
+        .collect();
+    let scene = g.upload(&caster).unwrap();
+    for k in [1, 4] {
+        let h = scene.hits(&rays, k).unwrap();
+        let gpu_misses = (0..rays.len()).filter(|&i| h.ray(i).is_empty()).count();
+        let cpu_misses = rays
+            .iter()
+            .filter(|r| {
+                let (o, d) = (Vec3::new(r[0], r[1], r[2]), Vec3::new(r[3], r[4], r[5]));
+                caster.closest(o, d, f32::INFINITY).is_none()
+            })
+            .count();
+        assert_eq!(
+            (gpu_misses, cpu_misses),
+            (0, 0),
+            "K = {k}: {} rays through edges and vertices",
+            rays.len()
+        );
+    }
+}
+
+/// A scene that asks for more hits than the shader keeps fails before anything is built, saying
+/// which setting and what to do; the other scenes still bake.
+#[test]
+fn bake_on_the_gpu_refuses_more_hits_than_the_shader_keeps() {
+    if gpu_or_skip("bake_on_the_gpu_refuses_more_hits_than_the_shader_keeps").is_none() {
+        return;
+    }
+    let root = shared_meshes();
+    let dir = tempfile::tempdir().unwrap();
+    let car = root.join("kenney-car-kit/obj/sedan.obj");
+    let m = serde_json::json!({"name": "k", "out": "out",
+        "defaults": {"cameras": {"rig": "sphere", "n_views": 2, "radius": 2.7},
+                     "intrinsics": {"width": 16, "height": 16, "fov_deg": 50}},
+        "scenes": [{"name": "many", "mesh": car, "config": {"max_hits": 17}},
+                   {"name": "few", "mesh": car}]});
+    let manifest = dir.path().join("k.json");
+    std::fs::write(&manifest, m.to_string()).unwrap();
+    let out = dir.path().join("out");
+    let o = run(&[
+        "bake",
+        "--manifest",
+        manifest.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--device",
+        "wgpu",
+    ]);
+    let text = format!("{}{}", stdout(&o), stderr(&o));
+    assert!(!o.status.success(), "{text}");
+    assert!(
+        text.contains("many") && text.contains("max_hits 17") && text.contains("--device cpu"),
+        "{text}"
+    );
+    assert!(
+        !out.join("many").exists() && out.join("few/scene.json").is_file(),
+        "{text}"
+    );
 }

@@ -6,6 +6,8 @@
 mod common;
 
 mod autodecode;
+#[cfg(feature = "gpu-train")]
+mod gpu_train;
 mod ray_stream;
 mod sparse_rays;
 mod train_cars;
