@@ -54,6 +54,44 @@ pub fn run_in(dir: &Path, args: &[&str]) -> Output {
         .expect("the binary runs")
 }
 
+/// `mesh2nerf bake --manifest M --out OUT EXTRA...` with the variables `env` set, not asserted.
+pub fn bake_in(manifest: &Path, out: &Path, extra: &[&str], env: &[(&str, &str)]) -> Output {
+    Command::new(bin())
+        .args([
+            "bake",
+            "--manifest",
+            manifest.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .args(extra)
+        .envs(env.iter().copied())
+        .output()
+        .unwrap()
+}
+
+/// The process's GPU (`mesh2nerf::gpu::context`), or `None`, said on stderr, where there is no
+/// adapter and none is required. An adapter that fails is a failure, and so is a missing one
+/// where MESH2NERF_REQUIRE_GPU is set (`make test` sets it where it installed lavapipe).
+pub fn gpu_or_skip(test: &str) -> Option<&'static mesh2nerf::gpu::Gpu> {
+    match mesh2nerf::gpu::context() {
+        Ok(g) => {
+            eprintln!("{test}: GPU {}", g.adapter());
+            Some(g)
+        }
+        Err(e) => {
+            let why = mesh2nerf::error::chain(&e);
+            assert!(e.no_adapter(), "{test}: {why}");
+            assert!(
+                std::env::var_os("MESH2NERF_REQUIRE_GPU").is_none(),
+                "{test}: MESH2NERF_REQUIRE_GPU is set, but {why}"
+            );
+            eprintln!("{test}: skipped: {why}");
+            None
+        }
+    }
+}
+
 /// `mesh2nerf bake --manifest M [--out DIR] --quiet EXTRA...`, asserting success.
 pub fn bake_ok(manifest: &Path, out: Option<&Path>, extra: &[&str]) -> Output {
     let mut args = vec!["bake", "--manifest", manifest.to_str().expect("utf-8 path")];

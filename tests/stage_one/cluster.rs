@@ -47,22 +47,6 @@ pub(crate) fn project(root: &Path, extra: &[(&str, &str)]) -> PathBuf {
     p
 }
 
-/// `mesh2nerf bake --manifest M --out OUT EXTRA...` with the variables `env` set, not asserted.
-fn bake_in(manifest: &Path, out: &Path, extra: &[&str], env: &[(&str, &str)]) -> std::process::Output {
-    Command::new(bin())
-        .args([
-            "bake",
-            "--manifest",
-            manifest.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ])
-        .args(extra)
-        .envs(env.iter().copied())
-        .output()
-        .unwrap()
-}
-
 /// A successful bake's log (not `--quiet`: the per-scene lines are what the tests read).
 pub(crate) fn bake(manifest: &Path, out: &Path, extra: &[&str]) -> String {
     let o = bake_in(manifest, out, extra, &[]);

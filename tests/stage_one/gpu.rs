@@ -13,27 +13,6 @@ use mesh2nerf::gpu;
 use mesh2nerf::mesh::Mesh;
 use mesh2nerf::raycast::{BvhPreset, Hit, RayCaster};
 
-/// The process's GPU, or `None` (said on stderr) where there is none and none is required.
-fn gpu_or_skip(test: &str) -> Option<&'static gpu::Gpu> {
-    match gpu::context() {
-        Ok(g) => {
-            eprintln!("{test}: GPU {}", g.adapter());
-            Some(g)
-        }
-        Err(e) => {
-            let why = mesh2nerf::error::chain(&e);
-            // An adapter that fails (a shader it rejects, a device it cannot open) is a failure.
-            assert!(e.no_adapter(), "{test}: {why}");
-            assert!(
-                std::env::var_os("MESH2NERF_REQUIRE_GPU").is_none(),
-                "{test}: MESH2NERF_REQUIRE_GPU is set, but {why}"
-            );
-            eprintln!("{test}: skipped: {why}");
-            None
-        }
-    }
-}
-
 /// Whether two hits are one surface to a float's precision (a tie the GPU may break the other
 /// way: a shared edge, coplanar duplicates).
 fn tied(a: &Hit, b: &Hit) -> bool {
@@ -279,9 +258,7 @@ fn bake_on_the_gpu_writes_the_cpus_shards_up_to_the_shaders_rounding() {
 fn bake_on_the_gpu_without_an_adapter_says_so_and_writes_nothing() {
     // A backend this build has no adapter for (Metal, on Linux) stands for a machine without a
     // GPU driver, whatever this machine has. Elsewhere there is nothing to check this way.
-    if !cfg!(target_os = "linux")
-        || gpu_or_skip("bake_on_the_gpu_without_an_adapter_says_so_and_writes_nothing").is_none()
-    {
+    if !cfg!(target_os = "linux") {
         return;
     }
     let root = shared_meshes();
@@ -289,18 +266,12 @@ fn bake_on_the_gpu_without_an_adapter_says_so_and_writes_nothing() {
     let car = root.join("kenney-car-kit/obj/sedan.obj");
     let manifest = write_manifest(dir.path(), "nogpu", &[("sedan", car.as_path())], "");
     let out = dir.path().join("out");
-    let o = std::process::Command::new(bin())
-        .args([
-            "bake",
-            "--manifest",
-            manifest.to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-        ])
-        .args(["--quiet", "--device", "wgpu"])
-        .env("WGPU_BACKEND", "metal")
-        .output()
-        .unwrap();
+    let o = bake_in(
+        &manifest,
+        &out,
+        &["--quiet", "--device", "wgpu"],
+        &[("WGPU_BACKEND", "metal")],
+    );
     let err = stderr(&o);
     assert!(!o.status.success(), "{err}");
     assert!(

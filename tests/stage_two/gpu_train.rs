@@ -8,33 +8,13 @@ use std::path::Path;
 
 use crate::common::*;
 
-/// The process's GPU, or `None` (said on stderr) where there is none and none is required.
-fn gpu_or_skip(test: &str) -> bool {
-    match mesh2nerf::gpu::context() {
-        Ok(g) => {
-            eprintln!("{test}: GPU {}", g.adapter());
-            true
-        }
-        Err(e) => {
-            let why = mesh2nerf::error::chain(&e);
-            assert!(e.no_adapter(), "{test}: {why}");
-            assert!(
-                std::env::var_os("MESH2NERF_REQUIRE_GPU").is_none(),
-                "{test}: MESH2NERF_REQUIRE_GPU is set, but {why}"
-            );
-            eprintln!("{test}: skipped: {why}");
-            false
-        }
-    }
-}
-
 fn report(out: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap()
 }
 
 #[test]
 fn train_scene_on_the_gpu_follows_the_cpus_plain_twin() {
-    if !gpu_or_skip("train_scene_on_the_gpu_follows_the_cpus_plain_twin") {
+    if gpu_or_skip("train_scene_on_the_gpu_follows_the_cpus_plain_twin").is_none() {
         return;
     }
     let tmp = tempfile::tempdir().unwrap();
