@@ -11,7 +11,7 @@ use mesh2nerf::generator::run::{train_cars, CarsOptions, CarsProgress, Generator
 use mesh2nerf::train::config::Supervision;
 use mesh2nerf::train::fit::ExistingRun;
 
-use super::train::{print_line, progress_bar, SupervisionArg};
+use super::train::{print_line, progress_bar, DeviceArg, SupervisionArg};
 
 #[derive(clap::Args)]
 pub struct TrainCarsArgs {
@@ -40,6 +40,9 @@ pub struct TrainCarsArgs {
     /// No progress bar; the evaluation lines and errors are still printed.
     #[arg(long)]
     pub quiet: bool,
+    /// Where the tensors live.
+    #[arg(long, value_enum, default_value = "cpu")]
+    pub device: DeviceArg,
 }
 
 struct Bar {
@@ -102,6 +105,7 @@ pub fn cmd_train_cars(a: TrainCarsArgs) -> Result<()> {
         (false, true) => ExistingRun::Replace,
         (false, false) => ExistingRun::Refuse,
     };
+    let device = a.device.checked()?;
     let mut reports: Vec<GeneratorReport> = Vec::new();
     for s in supervisions {
         let out = a.out.join(s.name());
@@ -111,6 +115,7 @@ pub fn cmd_train_cars(a: TrainCarsArgs) -> Result<()> {
             existing,
             seconds: a.seconds,
             iterations: a.iterations,
+            device,
         };
         let r = train_cars(&a.manifest, &out, &options, &progress);
         if let Some(b) = &progress.bar {
@@ -185,6 +190,9 @@ pub struct ReconstructArgs {
     /// space: with a prior_space scale s, the planes move s² times as far.
     #[arg(long)]
     pub guidance_scale: Option<f64>,
+    /// Where the tensors live.
+    #[arg(long, value_enum, default_value = "cpu")]
+    pub device: DeviceArg,
 }
 
 pub fn cmd_reconstruct(a: ReconstructArgs) -> Result<()> {
@@ -222,7 +230,7 @@ pub fn cmd_reconstruct(a: ReconstructArgs) -> Result<()> {
         config.prior_scale = w;
     }
     config.guidance_scale = a.guidance_scale;
-    let g = Generator::load(&a.generator)?;
+    let g = Generator::load(&a.generator, a.device.checked()?)?;
     let state = reconstruct(&g, &a.srn, &a.views, &config, &a.out)?;
     println!(
         "{}",
@@ -260,10 +268,13 @@ pub struct SampleArgs {
     /// DDIM steps (SSDNeRF's unconditional 50).
     #[arg(long, default_value_t = 50)]
     pub ddim_steps: usize,
+    /// Where the tensors live.
+    #[arg(long, value_enum, default_value = "cpu")]
+    pub device: DeviceArg,
 }
 
 pub fn cmd_sample(a: SampleArgs) -> Result<()> {
-    let g = Generator::load(&a.generator)?;
+    let g = Generator::load(&a.generator, a.device.checked()?)?;
     let config = mesh2nerf::generator::sample::SampleConfig {
         n: a.n,
         seed: a.seed,
@@ -300,12 +311,15 @@ pub struct PriorCheckArgs {
     pub draws: usize,
     #[arg(long, default_value_t = 50)]
     pub ddim_steps: usize,
+    /// Where the tensors live.
+    #[arg(long, value_enum, default_value = "cpu")]
+    pub device: DeviceArg,
 }
 
 /// Prints one JSON object: per timestep the U-Net's one-step x̂₀ error on the training codes,
 /// the mean code's, and their ratio; and DDIM draws' scale and distance to the training codes.
 pub fn cmd_prior_check(a: PriorCheckArgs) -> Result<()> {
-    let g = Generator::load(&a.generator)?;
+    let g = Generator::load(&a.generator, a.device.checked()?)?;
     let check = mesh2nerf::generator::sample::prior_check(&g, a.seed, a.draws, a.ddim_steps)?;
     let out = serde_json::json!({"generator": g.checkpoint, "codes": g.codes.len(),
                                  "denoising": check.denoising, "draws": check.draws});

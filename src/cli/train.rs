@@ -295,17 +295,40 @@ pub fn cmd_render(a: RenderArgs) -> Result<()> {
         k.validate().with_context(|| format!("--res {w}"))?;
         mesh2nerf::camera::check_views(&k, &poses).with_context(|| format!("--res {w}"))?;
     }
-    let ck = load_checkpoint(&a.checkpoint, &a.device.checked()?.inference())?;
+    let device = a.device.checked()?;
+    // A reconstruction (`reconstruct`'s folder) renders its triplane field over the whole cube,
+    // as `eval --srn` scores it; a train-scene run its model inside its occupancy grid.
+    if a.checkpoint.join("reconstruction.json").is_file() {
+        let r = mesh2nerf::generator::reconstruct::Reconstruction::load(&a.checkpoint, device)?;
+        let field = r.field();
+        let grid = mesh2nerf::render::OccupancyGrid::everywhere(32, field.bound);
+        let looks = (r.state.bound, r.state.background);
+        return render_views(&TensorField { field: &field }, &grid, looks, &k, &poses, &a);
+    }
+    let ck = load_checkpoint(&a.checkpoint, &device.inference())?;
+    let looks = (ck.state.model.bound, ck.state.background);
+    render_views(&TensorField { field: &ck.model }, &ck.occupancy, looks, &k, &poses, &a)
+}
+
+/// Renders `poses` through `field` inside `grid` into `a.out`; `looks` is the field's cube
+/// half-extent and background.
+fn render_views(
+    field: &dyn mesh2nerf::render::BatchField,
+    grid: &mesh2nerf::render::OccupancyGrid,
+    (bound, background): (f32, [f32; 3]),
+    k: &Intrinsics,
+    poses: &[mesh2nerf::geom::Pose],
+    a: &RenderArgs,
+) -> Result<()> {
     std::fs::create_dir_all(&a.out).with_context(|| format!("{}: cannot create", a.out.display()))?;
-    let field = TensorField { field: &ck.model };
     let sampling = mesh2nerf::render::UniformSampling {
         n_samples: a.samples,
-        bound: ck.state.model.bound,
-        background: ck.state.background,
+        bound,
+        background,
         chunk_samples: 1 << 18,
     };
     for (i, pose) in poses.iter().enumerate() {
-        let (rgb, _) = render_view(&field, Some(&ck.occupancy), &k, pose, &sampling);
+        let (rgb, _) = render_view(field, Some(grid), k, pose, &sampling);
         let png = mesh2nerf::dataset::files::png16(k.width, k.height, &rgb)?;
         let p = a.out.join(format!("render_{i:03}.png"));
         mesh2nerf::dataset::files::write_atomic(&p, &png).with_context(|| format!("{}: cannot write", p.display()))?;
@@ -358,7 +381,7 @@ pub fn cmd_eval(a: EvalArgs) -> Result<()> {
         check_samples(n)?;
     }
     if let Some(srn) = &a.srn {
-        let r = mesh2nerf::generator::reconstruct::Reconstruction::load(&a.checkpoint)?;
+        let r = mesh2nerf::generator::reconstruct::Reconstruction::load(&a.checkpoint, a.device.checked()?)?;
         let views = mesh2nerf::generator::reconstruct::other_views(srn, &a.exclude, a.every)?;
         let field = r.field();
         let e = mesh2nerf::generator::reconstruct::score_srn_views(

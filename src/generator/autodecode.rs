@@ -43,8 +43,8 @@ use crate::render::OccupancyGrid;
 use crate::rng::{mix64, name_hash, Stream};
 use crate::supervision::Schedule;
 use crate::train::config::{AlphaInterval, MissSamples, SampleSpace, Supervision, SurfaceViews, TrainConfig};
+use crate::train::fit::input;
 use crate::train::fit::TrainError;
-use crate::train::fit::{input, io};
 use crate::train::losses::step_loss;
 use crate::train::samples::{crosses_occupied, image_inputs, mesh_inputs, FrontBand, MeshSampling};
 use crate::train::sizing::mesh_occupancy;
@@ -76,6 +76,9 @@ pub struct AutoDecodeConfig {
     /// `n` steps of the U-Net alone on `scenes_per_iteration` codes drawn from the cache
     /// (detached: the codes are the prior's data here). Empty: none (SSDNeRF's schedule).
     pub prior_passes: Vec<[u64; 2]>,
+    /// Where the tensors live (how the run is carried out, not what it computes: a checkpoint
+    /// made on one device resumes on another).
+    pub device: DeviceChoice,
 }
 
 /// The diffusion prior of an auto-decoding run: the U-Net, its rate, and the weight of its
@@ -140,6 +143,7 @@ impl AutoDecodeConfig {
             prior: None,
             inner_passes: Vec::new(),
             prior_passes: Vec::new(),
+            device: DeviceChoice::Cpu,
         }
     }
 
@@ -215,7 +219,7 @@ impl Source {
             }
         }
         let r = config.occupancy.resolution;
-        let everywhere = OccupancyGrid::from_cells(r, scene.bound, vec![true; r * r * r]).expect("sized");
+        let everywhere = OccupancyGrid::everywhere(r, scene.bound);
         let shards = scene
             .record
             .shards
@@ -426,7 +430,7 @@ impl AutoDecoder {
         let len = config.triplane.scene_len();
         let keys: Vec<u64> = sources.iter().map(|s| s.key).collect();
         let codes = CodeCache::new(CodeStorage::Memory, Path::new("."), &keys, len, config.seed)?;
-        let device = DeviceChoice::Cpu.training();
+        let device = config.device.training();
         let prior = match &config.prior {
             Some(p) => {
                 let model = crate::generator::GeneratorModel {
@@ -861,15 +865,7 @@ impl AutoDecoder {
             ));
         }
         let load = |name: &str| crate::train::checkpoint::read_record(&dir.join(name));
-        let load_optim = |name: &str| -> Result<ModuleOptimizer, TrainError> {
-            let path = dir.join(name);
-            crate::fsio::open_regular(&path).map_err(io(&path))?;
-            adam().load(&path).map_err(|source| TrainError::Record {
-                path: path.clone(),
-                what: "read an optimiser state",
-                source,
-            })
-        };
+        let load_optim = |name: &str| crate::train::checkpoint::read_optimizer(adam(), &dir.join(name));
         // Everything is read before anything changes: a failed restore leaves the run as it was.
         let decoder = (
             load("decoder.bpk")?,
@@ -933,7 +929,7 @@ impl AutoDecoder {
 
     /// Scene `i` rendered with its current code on `views`, scored against its bake.
     pub fn evaluate_views(&self, i: usize, views: &[usize]) -> Result<EvalResult, TrainError> {
-        let infer = DeviceChoice::Cpu.inference();
+        let infer = self.config.device.inference();
         let decoder = self
             .decoder
             .as_ref()

@@ -407,7 +407,7 @@ mod tests {
         };
         let norm = CodeNorm::new(space, &mean, shape);
         let t = |v: Vec<f32>| Tensor::<4>::from_data(TensorData::new(v, [1, 2, 1, 2]), &device);
-        let v = |x: Tensor<4>| x.into_data().convert::<f32>().to_vec::<f32>().unwrap();
+        let v = |x: Tensor<4>| x.into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
         let planes = [0.75f32, -0.25, 1.0, 1.0];
         // (p − mean) / scale, and back.
         assert_eq!(v(norm.to_prior(t(planes.to_vec()))), [1.0, 0.0, -2.0, 4.0]);

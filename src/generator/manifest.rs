@@ -9,6 +9,7 @@ use serde::{Deserialize, Serialize};
 use super::autodecode::{AutoDecodeConfig, PriorConfig};
 use super::codes::CodeStorage;
 use super::GeneratorModel;
+use crate::field::DeviceChoice;
 use crate::manifest::{resolve_file, CliOverrides, Plan};
 use crate::train::config::{Supervision, TrainConfig};
 use crate::train::fit::{input, io, TrainError};
@@ -264,7 +265,7 @@ impl GeneratorManifest {
     }
 
     /// The auto-decoding configuration of one supervision.
-    pub fn autodecode(&self, supervision: Supervision) -> AutoDecodeConfig {
+    pub fn autodecode(&self, supervision: Supervision, device: DeviceChoice) -> AutoDecodeConfig {
         let t = &self.training;
         AutoDecodeConfig {
             triplane: self.model.triplane,
@@ -286,6 +287,7 @@ impl GeneratorManifest {
             }),
             inner_passes: t.inner_passes.clone(),
             prior_passes: t.prior_passes.clone(),
+            device,
         }
     }
 

@@ -159,12 +159,16 @@ pub struct Generator {
     pub codes: CodeCache,
     /// The prior's space, centred on the training codes' mean.
     pub norm: CodeNorm,
+    /// Where guidance and fine-tuning run (with autodiff).
     pub device: Device,
+    /// The same device without autodiff: sampling, rendering, the prior's checks.
+    pub infer: Device,
 }
 
 impl Generator {
-    /// The latest checkpoint of a `train-cars` run folder (or one checkpoint folder).
-    pub fn load(path: &Path) -> Result<Generator, TrainError> {
+    /// The latest checkpoint of a `train-cars` run folder (or one checkpoint folder), its
+    /// tensors on `device`.
+    pub fn load(path: &Path, device: DeviceChoice) -> Result<Generator, TrainError> {
         let ck = latest_generator_checkpoint(path).ok_or_else(|| {
             input(
                 path,
@@ -172,7 +176,7 @@ impl Generator {
             )
         })?;
         let state = read_generator_state(&ck)?;
-        let device = DeviceChoice::Cpu.training();
+        let (infer, device) = (device.inference(), device.training());
         let tri = state.manifest.model.triplane;
         let decoder = TriplaneDecoder::new(tri, 0, &device).load_record(load_record(&ck.join(DECODER))?);
         let unet = if state.manifest.training.prior_weight > 0.0 {
@@ -205,6 +209,7 @@ impl Generator {
             codes,
             norm,
             device,
+            infer,
         })
     }
 
@@ -561,7 +566,7 @@ pub struct Reconstruction {
 }
 
 impl Reconstruction {
-    pub fn load(dir: &Path) -> Result<Reconstruction, TrainError> {
+    pub fn load(dir: &Path, device: DeviceChoice) -> Result<Reconstruction, TrainError> {
         let sp = dir.join("reconstruction.json");
         let text = crate::fsio::read_text(&sp, crate::fsio::MAX_JSON_BYTES).map_err(io(&sp))?;
         let state: ReconstructionState = serde_json::from_str(&text).map_err(|source| TrainError::State {
@@ -574,7 +579,7 @@ impl Reconstruction {
                 format!("format {} is not {RECONSTRUCTION_FORMAT}", state.format),
             ));
         }
-        let device = DeviceChoice::Cpu.inference();
+        let device = device.inference();
         let decoder =
             TriplaneDecoder::new(state.triplane, 0, &device).load_record(load_record(&dir.join("decoder.bpk"))?);
         let len = state.triplane.scene_len();
@@ -623,7 +628,7 @@ pub fn score_srn_views(
     let folder = SrnFolder::open(srn).map_err(srn_error)?;
     let k = folder.intrinsics;
     let r = 32;
-    let grid = OccupancyGrid::from_cells(r, field.bound, vec![true; r * r * r]).expect("sized");
+    let grid = OccupancyGrid::everywhere(r, field.bound);
     let sampling = UniformSampling {
         n_samples: samples,
         bound: field.bound,

@@ -21,6 +21,7 @@ use super::codes::CodeStorage;
 use super::manifest::GeneratorManifest;
 use crate::dataset::files::write_atomic;
 use crate::eval::view::EvalResult;
+use crate::field::DeviceChoice;
 use crate::train::config::Supervision;
 use crate::train::fit::{input, io, ExistingRun, TrainError};
 
@@ -107,6 +108,8 @@ pub struct CarsOptions {
     /// Caps instead of the manifest's (a resumed run may be given longer ones).
     pub seconds: Option<f64>,
     pub iterations: Option<u64>,
+    /// Where the tensors live.
+    pub device: DeviceChoice,
 }
 
 fn checkpoints(out: &Path) -> PathBuf {
@@ -250,7 +253,7 @@ pub fn train_cars(
             ));
         }
     }
-    let config = manifest.autodecode(options.supervision);
+    let config = manifest.autodecode(options.supervision, options.device);
     // Every input is checked (the scenes open, the shapes fit) before anything is removed.
     let mut run = AutoDecoder::new(&scene_dirs, config)?;
     if let Some((state, ck)) = &resumed {

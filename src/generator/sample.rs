@@ -7,7 +7,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use burn::module::Module;
-use burn::tensor::{Tensor, TensorData};
+use burn::tensor::{Device, Tensor, TensorData};
 use glam::DVec3;
 use serde::{Deserialize, Serialize};
 
@@ -16,7 +16,7 @@ use super::reconstruct::Generator;
 use crate::camera::Intrinsics;
 use crate::dataset::files::{png16, write_atomic};
 use crate::field::triplane_field::{LookupImpl, TriplaneField};
-use crate::field::{to_vec, DeviceChoice, TensorField};
+use crate::field::{to_vec, TensorField};
 use crate::geom::Pose;
 use crate::render::{render_view_composites, OccupancyGrid, UniformSampling};
 use crate::rng::Stream;
@@ -101,7 +101,7 @@ pub fn sample(g: &Generator, config: &SampleConfig, out: &Path) -> Result<Vec<Sa
     let start = Instant::now();
     let tri = g.state.manifest.model.triplane;
     let (bound, background) = (g.state.bound, g.state.background);
-    let infer = DeviceChoice::Cpu.inference();
+    let infer = g.infer.clone();
     let decoder = g.decoder.valid();
     let unet = unet.valid();
     let shape = [1, tri.n_features(), tri.resolution, tri.resolution];
@@ -112,7 +112,7 @@ pub fn sample(g: &Generator, config: &SampleConfig, out: &Path) -> Result<Vec<Sa
     let k = Intrinsics::from_fov(config.size, config.size, 2.0 * (64.0f64 / 131.25).atan().to_degrees());
     let poses = turntable(config.frames, config.radius, config.elevation_deg);
     let r = 32;
-    let grid = OccupancyGrid::from_cells(r, bound, vec![true; r * r * r]).expect("sized");
+    let grid = OccupancyGrid::everywhere(r, bound);
     let sampling = UniformSampling {
         n_samples: config.samples,
         bound,
@@ -150,7 +150,7 @@ pub fn sample(g: &Generator, config: &SampleConfig, out: &Path) -> Result<Vec<Sa
     let mut sheets: Vec<Vec<Vec<f32>>> = Vec::new();
     for s in 0..config.n {
         let seed = config.seed.wrapping_add(s as u64);
-        let planes = ddim_draw(&unet, norm, &ts, seed, shape);
+        let planes = ddim_draw(&unet, norm, &ts, seed, shape, &infer);
         let dir = out.join(format!("sample_{s:02}"));
         std::fs::create_dir_all(&dir).map_err(io(&dir))?;
         let sil = silhouette(&planes);
@@ -272,7 +272,7 @@ pub fn prior_check(g: &Generator, seed: u64, draws: usize, ddim_steps: usize) ->
 }
 
 fn denoising(g: &Generator, unet: &super::unet::Unet, codes: &[Vec<f32>], mean: &[f32], seed: u64) -> Vec<DenoiseRow> {
-    let infer = DeviceChoice::Cpu.inference();
+    let infer = g.infer.clone();
     let tri = g.state.manifest.model.triplane;
     let len = tri.scene_len();
     let n = codes.len();
@@ -343,7 +343,7 @@ fn draw_check(
     let shape = [1, tri.n_features(), tri.resolution, tri.resolution];
     let (mut out_rms, mut nearest) = (Vec::new(), Vec::new());
     for s in 0..n {
-        let planes = ddim_draw(unet, norm, &ts, seed.wrapping_add(s as u64), shape);
+        let planes = ddim_draw(unet, norm, &ts, seed.wrapping_add(s as u64), shape, &g.infer);
         out_rms.push(rms(&planes));
         nearest.push(codes.iter().map(|c| mse(&planes, c)).fold(f64::INFINITY, f64::min));
     }
@@ -358,14 +358,20 @@ fn draw_check(
 
 /// One unconditional DDIM draw (η = 0, at timesteps `ts`) from the noise of `seed`: the
 /// planes, flat. x̂₀ is clamped where its planes leave ±2, as SSDNeRF clamps it.
-fn ddim_draw(unet: &super::unet::Unet, norm: &CodeNorm, ts: &[usize], seed: u64, shape: [usize; 4]) -> Vec<f32> {
+fn ddim_draw(
+    unet: &super::unet::Unet,
+    norm: &CodeNorm,
+    ts: &[usize],
+    seed: u64,
+    shape: [usize; 4],
+    device: &Device,
+) -> Vec<f32> {
     let schedule = Schedule::ssdnerf();
     let noise = Stream::new(seed, 0x7361_6d70, 0, 0);
     let n: usize = shape.iter().product();
-    let device = DeviceChoice::Cpu.inference();
     let mut xt = Tensor::<4>::from_data(
         TensorData::new((0..n).map(|i| noise.normal(i as u64)).collect::<Vec<f32>>(), shape),
-        &device,
+        device,
     );
     for (j, &t) in ts.iter().enumerate() {
         let x0 = norm.clamp(

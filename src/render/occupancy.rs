@@ -120,6 +120,11 @@ impl OccupancyGrid {
         })
     }
 
+    /// A `resolution`³ grid with every cell occupied: sampling across the whole cube.
+    pub fn everywhere(resolution: usize, bound: f32) -> OccupancyGrid {
+        OccupancyGrid::from_cells(resolution, bound, vec![true; resolution.pow(3)]).expect("a positive size and bound")
+    }
+
     /// Centre of cell (x, y, z) in world units.
     pub fn cell_center(&self, x: usize, y: usize, z: usize) -> [f32; 3] {
         let size = 2.0 * self.bound / self.resolution as f32;

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use burn::module::Module;
 use burn::optim::ModuleOptimizer;
 use burn::store::ModuleRecord;
-use burn::tensor::Device;
+use burn::tensor::{Bytes, Device};
 use serde::{Deserialize, Serialize};
 
 use crate::dataset::files::write_atomic;
@@ -169,15 +169,36 @@ pub(crate) fn parse_checkpoint_state(text: &str) -> Result<CheckpointState, serd
     serde_json::from_value(v)
 }
 
-/// Reads a burn record, refusing anything but a regular file first (burn opens the file itself,
-/// and a FIFO would block forever).
+/// The bytes of a record file, read whole now. burn's own file reader maps a record's tensors
+/// and reads them when a device first needs them, by which time a run still training may have
+/// pruned that checkpoint (a panic in the device's thread, and parameters that are not the
+/// file's). Refuses anything but a regular file, and a file above [`MAX_RECORD_BYTES`].
+fn record_bytes(path: &Path) -> Result<Bytes, TrainError> {
+    let bytes = crate::fsio::read_regular(path, MAX_RECORD_BYTES).map_err(io(path))?;
+    Ok(Bytes::from_bytes_vec(bytes))
+}
+
+/// The largest record file read: the paper's 122 M-parameter U-Net's Adam state is about 1 GB.
+pub const MAX_RECORD_BYTES: u64 = 4 << 30;
+
+/// Reads a burn model record (see [`record_bytes`]).
 pub(crate) fn read_record(path: &Path) -> Result<ModuleRecord, TrainError> {
-    crate::fsio::open_regular(path).map_err(io(path))?;
-    ModuleRecord::load(path).map_err(|source| TrainError::Record {
+    ModuleRecord::from_bytes(record_bytes(path)?).map_err(|source| TrainError::Record {
         path: path.to_path_buf(),
         what: "read a model record",
         source,
     })
+}
+
+/// Loads an optimiser's state into `optim` (see [`record_bytes`]).
+pub(crate) fn read_optimizer(optim: ModuleOptimizer, path: &Path) -> Result<ModuleOptimizer, TrainError> {
+    optim
+        .from_bytes(record_bytes(path)?)
+        .map_err(|source| TrainError::Record {
+            path: path.to_path_buf(),
+            what: "read an optimiser state",
+            source,
+        })
 }
 
 /// Makes the complete checkpoint folder `tmp` the run's checkpoint `name` under `root`: renamed
@@ -250,6 +271,23 @@ pub(crate) fn save_checkpoint(
 mod tests {
     use super::*;
     use crate::train::config::SampleSpace;
+
+    /// A record read is in memory: the checkpoint it came from may be pruned (a run still
+    /// training keeps only its newest two) before the parameters reach a device.
+    #[test]
+    fn a_record_read_outlives_its_file() {
+        use burn::nn::LinearConfig;
+        let device = Device::flex();
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("layer.bpk");
+        let layer = LinearConfig::new(300, 7).init(&device);
+        let want = crate::field::to_vec(layer.weight.val());
+        layer.clone().into_record().save(&p).unwrap();
+        let record = read_record(&p).unwrap();
+        std::fs::remove_file(&p).unwrap();
+        let fresh = LinearConfig::new(300, 7).init(&device).load_record(record);
+        assert_eq!(crate::field::to_vec(fresh.weight.val()), want);
+    }
 
     #[test]
     fn a_checkpoint_from_before_the_halo_options_resumes_in_the_paper_form() {

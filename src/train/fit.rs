@@ -281,12 +281,7 @@ impl SceneTrainer {
                     ));
                 }
                 let op = ck.dir.join("optim.bpk");
-                crate::fsio::open_regular(&op).map_err(io(&op))?;
-                let optim = adam(&ck.state.config).load(&op).map_err(|source| TrainError::Record {
-                    path: op.clone(),
-                    what: "read the optimiser state",
-                    source,
-                })?;
+                let optim = super::checkpoint::read_optimizer(adam(&ck.state.config), &op)?;
                 (ck.state.config.clone(), ck.model, optim, ck.state, ck.occupancy)
             }
             None => {
@@ -309,7 +304,7 @@ impl SceneTrainer {
                     Supervision::Mesh => mesh_grid,
                     Supervision::Image => {
                         let r = config.occupancy.resolution;
-                        OccupancyGrid::from_cells(r, scene.bound, vec![true; r * r * r]).expect("sized")
+                        OccupancyGrid::everywhere(r, scene.bound)
                     }
                 };
                 let model = Ngp::new(model_config.clone(), config.seed, &device);

@@ -99,3 +99,193 @@ fn train_scene_on_the_gpu_follows_the_cpus_plain_twin() {
         }
     }
 }
+
+/// Relative L2 distance of `b` from `a`.
+fn rel(a: &[f32], b: &[f32]) -> f64 {
+    let d: f64 = a.iter().zip(b).map(|(x, y)| ((x - y) as f64).powi(2)).sum();
+    let n: f64 = a.iter().map(|&x| (x as f64).powi(2)).sum();
+    (d / n.max(1e-30)).sqrt()
+}
+
+/// A command's stderr holds no panic (burn's device threads catch theirs, and the command may
+/// still succeed).
+fn no_panic(o: &std::process::Output, what: &str) {
+    assert!(!stderr(o).contains("panicked"), "{what}: {}", stderr(o));
+}
+
+/// The 16-bit RGB pixels of a PNG.
+fn png_pixels(p: &Path) -> Vec<u16> {
+    image::open(p)
+        .unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+        .into_rgb16()
+        .into_raw()
+}
+
+/// `train-cars`, `reconstruct`, `sample`, and `eval --srn` and `render` of a reconstruction,
+/// with `--device wgpu`: train_cars.rs's tiny generator (prior and U-Net steps of its own) is
+/// trained on each device and the GPU's follows the CPU's; a reconstruction on the GPU scores
+/// what the CPU's does; a GPU run resumes on the CPU (a checkpoint belongs to no device).
+#[test]
+fn the_generator_trains_reconstructs_and_samples_on_the_gpu() {
+    use crate::autodecode::baked;
+    use crate::train_cars::{final_state, manifest, reconstruct, train_cars};
+    if gpu_or_skip("the_generator_trains_reconstructs_and_samples_on_the_gpu").is_none() {
+        return;
+    }
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    baked(dir, &["cube", "sphere", "torus"]);
+    let m = manifest(dir, "memory", 1.0);
+    for device in ["cpu", "wgpu"] {
+        let o = train_cars(
+            &m,
+            &dir.join(device),
+            "mesh",
+            &["--iterations", "8", "--device", device],
+        );
+        assert!(o.status.success(), "train-cars on {device}: {}", stderr(&o));
+        no_panic(&o, &format!("train-cars on {device}"));
+    }
+    let (cpu, gpu) = (final_state(&dir.join("cpu/mesh")), final_state(&dir.join("wgpu/mesh")));
+    assert_eq!((cpu.0, gpu.0), (8, 8));
+    let (decoder, average) = (rel(&cpu.1 .0, &gpu.1 .0), rel(&cpu.1 .1, &gpu.1 .1));
+    let (cu, gu) = (cpu.2.unwrap(), gpu.2.unwrap());
+    let unet = rel(&cu.0, &gu.0);
+    let codes = rel(&cpu.3.concat(), &gpu.3.concat());
+    eprintln!("relative distance GPU to CPU after 8 iterations: decoder {decoder:.2e}, its average {average:.2e}, U-Net {unet:.2e}, codes {codes:.2e}");
+    // The GPU runs the plain twin of the CPU's fused triplane kernel and its own reductions:
+    // the same function, other roundings, which Adam's normalised steps carry along.
+    for (what, d) in [
+        ("decoder", decoder),
+        ("decoder average", average),
+        ("U-Net", unet),
+        ("codes", codes),
+    ] {
+        assert!(d < 0.05, "{what}: the GPU run is {d:.3e} (relative) from the CPU's");
+    }
+    // Reconstruction from view 2 of the validation cube's SRN folder, on each device, from
+    // the GPU-trained generator.
+    bake_ok(&dir.join("val.json"), None, &[]);
+    let srn = dir.join("out/val-cube");
+    let generator = dir.join("wgpu/mesh");
+    let mut mse = Vec::new();
+    for device in ["cpu", "wgpu"] {
+        let out = dir.join(format!("recon-{device}"));
+        let o = reconstruct(&generator, &srn, &out, "guided", &["--device", device]);
+        assert!(o.status.success(), "reconstruct on {device}: {}", stderr(&o));
+        no_panic(&o, &format!("reconstruct on {device}"));
+        let r: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
+        mse.push([0, 1].map(|i| r["mse"][i].as_f64().unwrap()));
+    }
+    eprintln!(
+        "reconstruction MSE before and after fine-tuning: CPU {:?}, GPU {:?}",
+        mse[0], mse[1]
+    );
+    for i in 0..2 {
+        assert!(
+            (mse[0][i] - mse[1][i]).abs() <= 0.01 * mse[0][i],
+            "reconstruction MSE {i}: {:?} on the CPU, {:?} on the GPU",
+            mse[0],
+            mse[1]
+        );
+    }
+    // The GPU's reconstruction scored and rendered on either device.
+    let mut psnr = Vec::new();
+    let mut renders = Vec::new();
+    for device in ["cpu", "wgpu"] {
+        let recon = dir.join("recon-wgpu");
+        let o = run(&[
+            "eval",
+            "--checkpoint",
+            recon.to_str().unwrap(),
+            "--srn",
+            srn.to_str().unwrap(),
+            "--exclude",
+            "2",
+            "--samples",
+            "16",
+            "--device",
+            device,
+        ]);
+        assert!(o.status.success(), "eval --srn on {device}: {}", stderr(&o));
+        no_panic(&o, &format!("eval --srn on {device}"));
+        let e: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
+        psnr.push(e["psnr"].as_f64().unwrap());
+        let out = dir.join(format!("render-{device}"));
+        let o = run(&[
+            "render",
+            "--checkpoint",
+            recon.to_str().unwrap(),
+            "--cameras",
+            srn.join("cameras.json").to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--samples",
+            "16",
+            "--device",
+            device,
+        ]);
+        assert!(o.status.success(), "render on {device}: {}", stderr(&o));
+        no_panic(&o, &format!("render on {device}"));
+        renders.push(png_pixels(&out.join("render_002.png")));
+    }
+    assert!(
+        (psnr[0] - psnr[1]).abs() <= 0.05,
+        "eval --srn: {psnr:?} on the CPU and the GPU"
+    );
+    let worst = renders[0]
+        .iter()
+        .zip(&renders[1])
+        .map(|(a, b)| a.abs_diff(*b))
+        .max()
+        .unwrap();
+    assert!(
+        worst <= 256,
+        "render: a pixel differs by {worst}/65535 between the CPU and the GPU"
+    );
+    // Unconditional samples on the GPU.
+    let samples = dir.join("samples");
+    let o = run(&[
+        "sample",
+        "--generator",
+        generator.to_str().unwrap(),
+        "--n",
+        "2",
+        "--frames",
+        "2",
+        "--size",
+        "16",
+        "--ddim-steps",
+        "5",
+        "--out",
+        samples.to_str().unwrap(),
+        "--device",
+        "wgpu",
+    ]);
+    assert!(o.status.success(), "sample on the GPU: {}", stderr(&o));
+    no_panic(&o, "sample on the GPU");
+    assert!(samples.join("sample_01/frame_01.png").is_file() && samples.join("turntables.png").is_file());
+    let o = run(&[
+        "prior-check",
+        "--generator",
+        generator.to_str().unwrap(),
+        "--draws",
+        "2",
+        "--ddim-steps",
+        "5",
+        "--device",
+        "wgpu",
+    ]);
+    assert!(o.status.success(), "prior-check on the GPU: {}", stderr(&o));
+    no_panic(&o, "prior-check on the GPU");
+    // The GPU's run goes on on the CPU.
+    let o = train_cars(
+        &m,
+        &dir.join("wgpu"),
+        "mesh",
+        &["--iterations", "10", "--resume", "--device", "cpu"],
+    );
+    assert!(o.status.success(), "resumed on the CPU: {}", stderr(&o));
+    no_panic(&o, "resumed on the CPU");
+    assert_eq!(final_state(&generator).0, 10);
+}

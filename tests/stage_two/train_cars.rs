@@ -5,7 +5,7 @@
 //! supervision; codes on disk, with image supervision); a resumed run refuses another
 //! manifest; a folder holding a run is refused without --resume or --force. `reconstruct`
 //! works by every method from an SRN folder that holds only the conditioning view, and `eval
-//! --srn` scores it on the other views; `sample` draws turntables of new ones; neither touches
+//! --srn` scores it on the other views, and `render` draws it; `sample` draws turntables of new ones; neither touches
 //! the run's codes on disk, and a reconstruction replaces an earlier one whole.
 
 use std::path::{Path, PathBuf};
@@ -18,7 +18,7 @@ use mesh2nerf::generator::autodecode::AutoDecoder;
 use mesh2nerf::generator::run::{latest_generator_checkpoint, read_generator_state};
 
 /// A generator manifest over the three primitives (trained) and two others (named only).
-fn manifest(dir: &Path, codes: &str, prior_weight: f32) -> PathBuf {
+pub fn manifest(dir: &Path, codes: &str, prior_weight: f32) -> PathBuf {
     let data = dir.join("data/primitives");
     let defaults = r#"{"cameras": {"rig": "sphere", "n_views": 8, "radius": 2.7},
         "intrinsics": {"width": 16, "height": 16, "fov_deg": 50}, "background": [1, 1, 1],
@@ -49,7 +49,7 @@ fn manifest(dir: &Path, codes: &str, prior_weight: f32) -> PathBuf {
     p
 }
 
-fn train_cars(manifest: &Path, out: &Path, supervision: &str, extra: &[&str]) -> std::process::Output {
+pub fn train_cars(manifest: &Path, out: &Path, supervision: &str, extra: &[&str]) -> std::process::Output {
     let mut args = vec![
         "train-cars",
         "--manifest",
@@ -66,12 +66,12 @@ fn train_cars(manifest: &Path, out: &Path, supervision: &str, extra: &[&str]) ->
 
 /// The run's decoder and its average, U-Net and average (its last layer), and every code, from
 /// its latest checkpoint.
-type Pair = (Vec<f32>, Vec<f32>);
+pub type Pair = (Vec<f32>, Vec<f32>);
 
-fn final_state(run_dir: &Path) -> (u64, Pair, Option<Pair>, Vec<Vec<f32>>) {
+pub fn final_state(run_dir: &Path) -> (u64, Pair, Option<Pair>, Vec<Vec<f32>>) {
     let ck = latest_generator_checkpoint(run_dir).expect("a checkpoint");
     let state = read_generator_state(&ck).unwrap();
-    let config = state.manifest.autodecode(state.supervision);
+    let config = state.manifest.autodecode(state.supervision, Default::default());
     let mut ad = AutoDecoder::new(&state.scene_dirs, config).unwrap();
     if state.autodecode.codes == mesh2nerf::generator::codes::CodeStorage::Disk {
         ad.store_codes_on_disk(&run_dir.join("codes")).unwrap();
@@ -214,8 +214,8 @@ fn a_killed_generator_run_resumes_bit_exact() {
 }
 
 /// Runs `reconstruct` with small settings.
-fn reconstruct(generator: &Path, srn: &Path, out: &Path, method: &str) -> std::process::Output {
-    run(&[
+pub fn reconstruct(generator: &Path, srn: &Path, out: &Path, method: &str, extra: &[&str]) -> std::process::Output {
+    let mut args = vec![
         "reconstruct",
         "--generator",
         generator.to_str().unwrap(),
@@ -235,7 +235,9 @@ fn reconstruct(generator: &Path, srn: &Path, out: &Path, method: &str) -> std::p
         "16",
         "--finetune-outer",
         "3",
-    ])
+    ];
+    args.extend_from_slice(extra);
+    run(&args)
 }
 
 #[test]
@@ -268,12 +270,12 @@ fn reconstruct_from_one_view_of_an_srn_folder_and_score_the_others() {
         .collect();
     kept.sort();
     assert_eq!(kept.len(), 2, "{kept:?}");
-    let o = reconstruct(&kept[0], &only, &dir.join("recon-older"), "mean");
+    let o = reconstruct(&kept[0], &only, &dir.join("recon-older"), "mean", &[]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert_eq!(listing(), before, "reconstruct changed the run's codes");
     for method in ["guided", "fit", "mean", "nearest"] {
         let out = dir.join(format!("recon-{method}"));
-        let o = reconstruct(&generator, &only, &out, method);
+        let o = reconstruct(&generator, &only, &out, method, &[]);
         assert!(o.status.success(), "{method}: {}", stderr(&o));
         let r: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
         let mse = r["mse"].as_array().unwrap();
@@ -302,6 +304,26 @@ fn reconstruct_from_one_view_of_an_srn_folder_and_score_the_others() {
         assert_eq!(e["views"], 7, "{e}");
         assert!(e["psnr"].as_f64().unwrap() > 5.0, "{method}: {e}");
     }
+    // `render` takes a reconstruction as it takes a train-scene run: every camera of the list.
+    let renders = dir.join("renders");
+    let o = run(&[
+        "render",
+        "--checkpoint",
+        dir.join("recon-guided").to_str().unwrap(),
+        "--cameras",
+        full.join("cameras.json").to_str().unwrap(),
+        "--out",
+        renders.to_str().unwrap(),
+        "--samples",
+        "16",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let frame = image::open(renders.join("render_007.png"))
+        .unwrap()
+        .into_rgb16()
+        .into_raw();
+    assert_eq!(frame.len(), 16 * 16 * 3);
+    assert!(frame.iter().any(|&v| v != frame[0]), "a render of one colour");
     // Unconditional samples: turntable frames and each one's nearest training scene.
     let samples = dir.join("samples");
     let o = run(&[
@@ -375,7 +397,7 @@ fn reconstruct_from_one_view_of_an_srn_folder_and_score_the_others() {
     );
     // A reconstruction replaces an earlier one whole, and leaves no temporary behind; a folder
     // that is not a reconstruction is not replaced.
-    let o = reconstruct(&generator, &only, &dir.join("recon-fit"), "fit");
+    let o = reconstruct(&generator, &only, &dir.join("recon-fit"), "fit", &[]);
     assert!(o.status.success(), "{}", stderr(&o));
     let stray: Vec<String> = std::fs::read_dir(dir)
         .unwrap()
@@ -385,7 +407,7 @@ fn reconstruct_from_one_view_of_an_srn_folder_and_score_the_others() {
     assert!(stray.is_empty(), "{stray:?}");
     std::fs::create_dir_all(dir.join("notes")).unwrap();
     std::fs::write(dir.join("notes/todo.txt"), "mine").unwrap();
-    let o = reconstruct(&generator, &only, &dir.join("notes"), "fit");
+    let o = reconstruct(&generator, &only, &dir.join("notes"), "fit", &[]);
     assert!(!o.status.success());
     assert!(stderr(&o).contains("not a reconstruction folder"), "{}", stderr(&o));
     assert_eq!(std::fs::read_to_string(dir.join("notes/todo.txt")).unwrap(), "mine");
@@ -404,7 +426,7 @@ fn reconstruct_from_one_view_of_an_srn_folder_and_score_the_others() {
     assert!(!o.status.success());
     assert!(stderr(&o).contains("view 3 has no rgb/000003.png"), "{}", stderr(&o));
     std::fs::write(only.join("intrinsics.txt"), "131.25 64 64\n").unwrap();
-    let o = reconstruct(&generator, &only, &dir.join("r4"), "fit");
+    let o = reconstruct(&generator, &only, &dir.join("r4"), "fit", &[]);
     assert!(!o.status.success());
     assert!(
         stderr(&o).contains("intrinsics.txt") && stderr(&o).contains("3 numbers"),
