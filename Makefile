@@ -16,7 +16,7 @@ BPY            := $(BLENDER_VENV)/bin/python
 apt_need = if [ ! -e $(1) ]; then echo "installing $(2)"; \
   apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(2); fi
 
-.PHONY: fuzz bench-floor bench-shard-precision nightly bench-cluster train-cars bake-cars bench-generator sparse-rays sweep-sparse-rays ablation-halo train-shared train-sizes train-sizes-defaults ablation train bench-deps build-bake-only eval-samples bench-train train-scene ssim-fixtures bench-hashgrid all build bake bake-shared test venv lock-check lock-update bench bench-instructions bench-bake bench-chart bench-blender clean fixtures bench-raycast gpu-driver bench-gpu
+.PHONY: fuzz bench-floor bench-shard-precision nightly bench-cluster train-cars bake-cars bench-generator sparse-rays sweep-sparse-rays ablation-halo train-shared train-sizes train-sizes-defaults ablation train bench-deps build-bake-only eval-samples bench-train train-scene ssim-fixtures bench-hashgrid all build bake bake-shared test venv lock-check lock-update bench bench-instructions bench-bake bench-chart bench-blender clean fixtures bench-raycast gpu-driver bench-gpu check-cuda
 
 all: build
 
@@ -143,6 +143,12 @@ gpu-driver:
 ## CPU and native Embree, in about ten minutes; see benches/gpu/run.sh.
 bench-gpu:
 	benches/gpu/run.sh
+
+## burn's CUDA backend (`--features gpu-cuda`, `--device cuda`) type-checked. A real build needs
+## GitHub: cubecl-cuda's build downloads an LLVM bundle (tracel-llvm-bundler), which DOCS_RS=1
+## skips here, so this checks types and never links. Its own target folder keeps the main build's.
+check-cuda:
+	DOCS_RS=1 $(CARGO) check --release --locked --features gpu-cuda --all-targets --target-dir target/check-cuda
 
 ## The nightly regeneration on a one-node Slurm cluster on this machine (started, then stopped):
 ## lock check, a 4-task array of partitioned bakes of the shared real meshes into out/nightly,

@@ -62,13 +62,15 @@ pub struct TrainSceneArgs {
     pub inject_nan_at_step: Option<u64>,
 }
 
-/// `--device`: the backends built into this binary: burn's CPU backend (`flex`), and with the
-/// `gpu-train` feature burn's wgpu backend.
+/// `--device`: the backends built into this binary: burn's CPU backend (`flex`), with the
+/// `gpu-train` feature burn's wgpu backend, with `gpu-cuda` its CUDA backend.
 #[derive(Clone, Copy, clap::ValueEnum)]
 pub enum DeviceArg {
     Cpu,
     #[cfg(feature = "gpu-train")]
     Wgpu,
+    #[cfg(feature = "gpu-cuda")]
+    Cuda,
 }
 
 impl DeviceArg {
@@ -77,16 +79,26 @@ impl DeviceArg {
             DeviceArg::Cpu => DeviceChoice::Cpu,
             #[cfg(feature = "gpu-train")]
             DeviceArg::Wgpu => DeviceChoice::Wgpu,
+            #[cfg(feature = "gpu-cuda")]
+            DeviceArg::Cuda => DeviceChoice::Cuda,
         }
     }
 
-    /// The device, after checking that a GPU adapter exists where one is asked for: burn's wgpu
-    /// backend would panic on the first tensor instead.
+    /// The device, after checking that it exists where a GPU is asked for: burn's GPU backends
+    /// would panic on the first tensor instead.
     pub fn checked(self) -> Result<DeviceChoice> {
-        #[cfg(feature = "gpu-train")]
-        if let DeviceArg::Wgpu = self {
-            let gpu = mesh2nerf::gpu::context().context("--device wgpu")?;
-            eprintln!("GPU: {}", gpu.adapter());
+        match self {
+            #[cfg(feature = "gpu-train")]
+            DeviceArg::Wgpu => {
+                let gpu = mesh2nerf::gpu::context().context("--device wgpu")?;
+                eprintln!("GPU: {}", gpu.adapter());
+            }
+            #[cfg(feature = "gpu-cuda")]
+            DeviceArg::Cuda => {
+                let name = mesh2nerf::field::cuda::probe().context("--device cuda")?;
+                eprintln!("GPU: {name} (CUDA)");
+            }
+            DeviceArg::Cpu => {}
         }
         Ok(self.choice())
     }

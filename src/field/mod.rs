@@ -5,6 +5,8 @@
 //! way ([`triplane`], [`triplane_ops`]), its decoder ([`triplane_field`]) and both fused in one
 //! kernel ([`decoder_kernel`]). The one device choice of the program is [`DeviceChoice`].
 
+#[cfg(feature = "gpu-cuda")]
+pub mod cuda;
 pub mod decoder_kernel;
 pub mod encoding;
 pub mod hashgrid;
@@ -39,15 +41,18 @@ pub trait Field {
     fn device(&self) -> Device;
 }
 
-/// Where the program's tensors live: burn's CPU backend (`flex`), or with the `gpu-train`
-/// feature burn's wgpu backend (a GPU through Vulkan, Metal or DX12; the adapter wgpu prefers,
-/// or the one `CUBECL_WGPU_DEFAULT_DEVICE` names). The choice is made here and nowhere else.
+/// Where the program's tensors live: burn's CPU backend (`flex`); with the `gpu-train` feature
+/// burn's wgpu backend (a GPU through Vulkan, Metal or DX12; the adapter wgpu prefers, or the
+/// one `CUBECL_WGPU_DEFAULT_DEVICE` names); with `gpu-cuda` burn's CUDA backend on device 0.
+/// The choice is made here and nowhere else.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum DeviceChoice {
     #[default]
     Cpu,
     #[cfg(feature = "gpu-train")]
     Wgpu,
+    #[cfg(feature = "gpu-cuda")]
+    Cuda,
 }
 
 impl DeviceChoice {
@@ -57,6 +62,8 @@ impl DeviceChoice {
             DeviceChoice::Cpu => Device::flex(),
             #[cfg(feature = "gpu-train")]
             DeviceChoice::Wgpu => Device::wgpu(burn::tensor::DeviceKind::DefaultDevice),
+            #[cfg(feature = "gpu-cuda")]
+            DeviceChoice::Cuda => Device::cuda(0),
         }
     }
 

@@ -17,6 +17,48 @@ fn train_scene_on_the_gpu_follows_the_cpus_plain_twin() {
     if gpu_or_skip("train_scene_on_the_gpu_follows_the_cpus_plain_twin").is_none() {
         return;
     }
+    follows_the_cpus_plain_twin("wgpu");
+}
+
+/// `--device cuda` (feature `gpu-cuda`): where the CUDA driver, NVRTC and a device are there,
+/// the run follows the CPU's as wgpu's does; where not, it fails before anything is written and
+/// says which part is missing.
+#[cfg(feature = "gpu-cuda")]
+#[test]
+fn train_scene_on_cuda_follows_the_cpus_plain_twin_or_says_why_not() {
+    match mesh2nerf::field::cuda::probe() {
+        Ok(name) => {
+            eprintln!("CUDA device: {name}");
+            follows_the_cpus_plain_twin("cuda");
+        }
+        Err(why) => {
+            // The device is asked for before the scene is read: no scene is needed to see it.
+            let tmp = tempfile::tempdir().unwrap();
+            let out = tmp.path().join("run");
+            let scene = tmp.path().join("no-scene");
+            let o = run(&[
+                "train-scene",
+                "--scene",
+                scene.to_str().unwrap(),
+                "--supervision",
+                "mesh",
+                "--steps",
+                "1",
+                "--out",
+                out.to_str().unwrap(),
+                "--device",
+                "cuda",
+            ]);
+            assert!(!o.status.success());
+            assert!(stderr(&o).contains(&why.to_string()), "{}", stderr(&o));
+            assert!(!stderr(&o).contains("panicked"), "{}", stderr(&o));
+            assert!(!out.exists(), "nothing written");
+        }
+    }
+}
+
+/// 10 steps of each supervision on `device` against the CPU's run of the plain twin.
+fn follows_the_cpus_plain_twin(device: &str) {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("data");
     assert!(run(&["generate", "--out", data.to_str().unwrap()]).status.success());
@@ -46,7 +88,7 @@ fn train_scene_on_the_gpu_follows_the_cpus_plain_twin() {
             (out, report(&tmp.path().join(format!("{sup}_{device}"))))
         };
         let (_, cpu) = run_on("cpu");
-        let (gpu_out, gpu) = run_on("wgpu");
+        let (gpu_out, gpu) = run_on(device);
         let loss = |r: &serde_json::Value| r["final_loss"]["total"].as_f64().unwrap();
         let psnr = |r: &serde_json::Value| r["eval"]["psnr"].as_f64().unwrap();
         let first = gpu["history"][0]["loss"]["total"].as_f64().unwrap();
@@ -78,7 +120,7 @@ fn train_scene_on_the_gpu_follows_the_cpus_plain_twin() {
         );
         // The checkpoint is backend-independent: `eval` on the CPU scores the GPU's model as the
         // run did on the GPU.
-        for device in ["cpu", "wgpu"] {
+        for device in ["cpu", device] {
             let e = run(&[
                 "eval",
                 "--checkpoint",
