@@ -141,8 +141,9 @@ gpu-driver:
 
 ## The GPU check on a machine with a GPU (issue 27): agreement with the CPU and rays/s against the
 ## CPU and native Embree, in about ten minutes; see benches/gpu/run.sh.
+BENCH_GPU_ARGS ?=
 bench-gpu:
-	benches/gpu/run.sh
+	benches/gpu/run.sh $(BENCH_GPU_ARGS)
 
 ## burn's CUDA backend (`--features gpu-cuda`, `--device cuda`) type-checked. A real build needs
 ## GitHub: cubecl-cuda's build downloads an LLVM bundle (tracel-llvm-bundler), which DOCS_RS=1

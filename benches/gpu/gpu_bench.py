@@ -15,8 +15,8 @@ triangles written here. For each mesh:
             wgpu` (wall time of the whole bake, process start included), then the share of the
             shards' per-ray rows that are byte-identical and the hit distances' agreement.
 
-Training on the GPU (the NGP step, the generator's iteration) is not implemented: the JSON says
-so instead of a number. Writes DIR/gpu.json and prints Markdown tables.
+Training on the GPU (the NGP step, the generator's iteration) is benches/gpu/train_bench.py's
+(run.sh --train). Writes DIR/gpu.json and prints Markdown tables.
 """
 import argparse
 import json
@@ -181,8 +181,7 @@ def main():
     report = {"machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
                           "threads": a.threads, "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())},
               "size": size, "raycast": [], "bake": [],
-              "training": {"ngp_step": None, "generator_iteration": None,
-                           "why": "training runs on burn's CPU backend only; --device for training is not implemented"}}
+              "training": "benches/gpu/train_bench.py (run.sh --train): train.json"}
     try:
         report["machine"]["gpu"] = subprocess.run(["nvidia-smi", "--query-gpu=name,driver_version,memory.total",
                                                    "--format=csv,noheader"], capture_output=True, text=True).stdout.strip()

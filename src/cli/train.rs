@@ -313,7 +313,7 @@ pub fn cmd_render(a: RenderArgs) -> Result<()> {
     if a.checkpoint.join("reconstruction.json").is_file() {
         let r = mesh2nerf::generator::reconstruct::Reconstruction::load(&a.checkpoint, device)?;
         let field = r.field();
-        let grid = mesh2nerf::render::OccupancyGrid::everywhere(32, field.bound);
+        let grid = mesh2nerf::generator::reconstruct::whole_cube(field.bound);
         let looks = (r.state.bound, r.state.background);
         return render_views(&TensorField { field: &field }, &grid, looks, &k, &poses, &a);
     }

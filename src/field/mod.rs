@@ -67,6 +67,17 @@ impl DeviceChoice {
         }
     }
 
+    /// Its `--device` name, as reports record it.
+    pub fn name(self) -> &'static str {
+        match self {
+            DeviceChoice::Cpu => "cpu",
+            #[cfg(feature = "gpu-train")]
+            DeviceChoice::Wgpu => "wgpu",
+            #[cfg(feature = "gpu-cuda")]
+            DeviceChoice::Cuda => "cuda",
+        }
+    }
+
     /// The device for training: the inference device with autodiff.
     pub fn training(self) -> Device {
         self.inference().autodiff()

@@ -36,7 +36,7 @@ use crate::field::{sh4, to_vec, DeviceChoice, TensorField};
 use crate::geom::{Aabb, Pose, Ray, Vec3};
 use crate::render::{render_view_composites, OccupancyGrid, UniformSampling};
 use crate::rng::{name_hash, Stream};
-use crate::train::checkpoint::read_record as load_record;
+use crate::train::checkpoint::{read_record as load_record, read_record_file, record_from};
 use crate::train::fit::{input, io, TrainError};
 
 pub const RECONSTRUCTION_FORMAT: &str = "mesh2nerf-reconstruction/1";
@@ -163,6 +163,9 @@ pub struct Generator {
     pub device: Device,
     /// The same device without autodiff: sampling, rendering, the prior's checks.
     pub infer: Device,
+    /// The decoder's record file as it was read: a reconstruction copies it, and the run the
+    /// checkpoint belongs to may have pruned the checkpoint by then.
+    decoder_file: Vec<u8>,
 }
 
 impl Generator {
@@ -178,7 +181,9 @@ impl Generator {
         let state = read_generator_state(&ck)?;
         let (infer, device) = (device.inference(), device.training());
         let tri = state.manifest.model.triplane;
-        let decoder = TriplaneDecoder::new(tri, 0, &device).load_record(load_record(&ck.join(DECODER))?);
+        let dp = ck.join(DECODER);
+        let decoder_file = read_record_file(&dp)?;
+        let decoder = TriplaneDecoder::new(tri, 0, &device).load_record(record_from(decoder_file.clone(), &dp)?);
         let unet = if state.manifest.training.prior_weight > 0.0 {
             let u = Unet::new(state.manifest.model.unet.clone(), 0, &device);
             Some(u.load_record(load_record(&ck.join("unet_ema.bpk"))?).without_dropout())
@@ -210,6 +215,7 @@ impl Generator {
             norm,
             device,
             infer,
+            decoder_file,
         })
     }
 
@@ -509,10 +515,8 @@ pub fn reconstruct(
     std::fs::create_dir(&tmp).map_err(io(&tmp))?;
     let cp = tmp.join("code.code");
     write_atomic(&cp, &Code::from_raw(code.raw.clone()).encode()).map_err(io(&cp))?;
-    let src = g.checkpoint.join(DECODER);
-    let bytes = crate::fsio::read_regular(&src, 1 << 30).map_err(io(&src))?;
     let dp = tmp.join("decoder.bpk");
-    write_atomic(&dp, &bytes).map_err(io(&dp))?;
+    write_atomic(&dp, &g.decoder_file).map_err(io(&dp))?;
     let state = ReconstructionState {
         format: RECONSTRUCTION_FORMAT.into(),
         generator: g.checkpoint.clone(),
@@ -579,6 +583,7 @@ impl Reconstruction {
                 format!("format {} is not {RECONSTRUCTION_FORMAT}", state.format),
             ));
         }
+        super::run::check_bound(state.bound, &sp)?;
         let device = device.inference();
         let decoder =
             TriplaneDecoder::new(state.triplane, 0, &device).load_record(load_record(&dir.join("decoder.bpk"))?);
@@ -605,6 +610,12 @@ impl Reconstruction {
     }
 }
 
+/// The grid a generator's fields render in (`eval --srn`, `render`, `sample`): every cell of
+/// the cube, since the generator's training samples whole chords, at 32³.
+pub fn whole_cube(bound: f32) -> OccupancyGrid {
+    OccupancyGrid::everywhere(32, bound)
+}
+
 /// The score of a reconstruction on SRN views.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SrnScore {
@@ -627,8 +638,7 @@ pub fn score_srn_views(
     let start = Instant::now();
     let folder = SrnFolder::open(srn).map_err(srn_error)?;
     let k = folder.intrinsics;
-    let r = 32;
-    let grid = OccupancyGrid::everywhere(r, field.bound);
+    let grid = whole_cube(field.bound);
     let sampling = UniformSampling {
         n_samples: samples,
         bound: field.bound,

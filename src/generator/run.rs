@@ -87,6 +87,10 @@ pub struct GeneratorReport {
     pub history: Vec<GeneratorHistory>,
     /// The latest checkpoint: what `reconstruct` and `sample` take.
     pub checkpoint: PathBuf,
+    /// Where this invocation trained (`--device`; a resumed run's earlier part may have run
+    /// elsewhere, and `train_seconds` counts both).
+    #[serde(default)]
+    pub device: String,
 }
 
 /// Progress reports; the CLI draws them.
@@ -135,7 +139,21 @@ pub fn read_generator_state(dir: &Path) -> Result<GeneratorState, TrainError> {
             format!("format {} is not {GENERATOR_CHECKPOINT_FORMAT}", state.format),
         ));
     }
+    check_bound(state.bound, &sp)?;
     Ok(state)
+}
+
+/// Refuses a cube half-extent that is not a positive number (a hand-edited or corrupt file):
+/// every render and sample is taken inside that cube.
+pub(crate) fn check_bound(bound: f32, path: &Path) -> Result<(), TrainError> {
+    if bound.is_finite() && bound > 0.0 {
+        Ok(())
+    } else {
+        Err(input(
+            path,
+            format!("bound {bound}: the cube's half-extent must be a positive number"),
+        ))
+    }
 }
 
 /// The fields of two manifests that differ, but for the caps (`training.seconds` and
@@ -357,6 +375,7 @@ pub fn train_cars(
         final_eval: history.last().cloned(),
         history,
         checkpoint: latest_ck.expect("saved above"),
+        device: options.device.name().into(),
     };
     let rp = out.join("report.json");
     write_atomic(&rp, &serde_json::to_vec_pretty(&report).expect("a report serialises")).map_err(io(&rp))?;

@@ -18,7 +18,7 @@ use crate::dataset::files::{png16, write_atomic};
 use crate::field::triplane_field::{LookupImpl, TriplaneField};
 use crate::field::{to_vec, TensorField};
 use crate::geom::Pose;
-use crate::render::{render_view_composites, OccupancyGrid, UniformSampling};
+use crate::render::{render_view_composites, UniformSampling};
 use crate::rng::Stream;
 use crate::train::fit::{input, io, TrainError};
 
@@ -111,8 +111,7 @@ pub fn sample(g: &Generator, config: &SampleConfig, out: &Path) -> Result<Vec<Sa
     let ts = ddim_timesteps(schedule.steps(), config.ddim_steps);
     let k = Intrinsics::from_fov(config.size, config.size, 2.0 * (64.0f64 / 131.25).atan().to_degrees());
     let poses = turntable(config.frames, config.radius, config.elevation_deg);
-    let r = 32;
-    let grid = OccupancyGrid::everywhere(r, bound);
+    let grid = super::reconstruct::whole_cube(bound);
     let sampling = UniformSampling {
         n_samples: config.samples,
         bound,

@@ -173,27 +173,31 @@ pub(crate) fn parse_checkpoint_state(text: &str) -> Result<CheckpointState, serd
 /// and reads them when a device first needs them, by which time a run still training may have
 /// pruned that checkpoint (a panic in the device's thread, and parameters that are not the
 /// file's). Refuses anything but a regular file, and a file above [`MAX_RECORD_BYTES`].
-fn record_bytes(path: &Path) -> Result<Bytes, TrainError> {
-    let bytes = crate::fsio::read_regular(path, MAX_RECORD_BYTES).map_err(io(path))?;
-    Ok(Bytes::from_bytes_vec(bytes))
+pub(crate) fn read_record_file(path: &Path) -> Result<Vec<u8>, TrainError> {
+    crate::fsio::read_regular(path, MAX_RECORD_BYTES).map_err(io(path))
 }
 
 /// The largest record file read: the paper's 122 M-parameter U-Net's Adam state is about 1 GB.
 pub const MAX_RECORD_BYTES: u64 = 4 << 30;
 
-/// Reads a burn model record (see [`record_bytes`]).
-pub(crate) fn read_record(path: &Path) -> Result<ModuleRecord, TrainError> {
-    ModuleRecord::from_bytes(record_bytes(path)?).map_err(|source| TrainError::Record {
+/// A burn model record from the bytes of the file at `path` (named in the error).
+pub(crate) fn record_from(bytes: Vec<u8>, path: &Path) -> Result<ModuleRecord, TrainError> {
+    ModuleRecord::from_bytes(Bytes::from_bytes_vec(bytes)).map_err(|source| TrainError::Record {
         path: path.to_path_buf(),
         what: "read a model record",
         source,
     })
 }
 
-/// Loads an optimiser's state into `optim` (see [`record_bytes`]).
+/// Reads a burn model record (see [`read_record_file`]).
+pub(crate) fn read_record(path: &Path) -> Result<ModuleRecord, TrainError> {
+    record_from(read_record_file(path)?, path)
+}
+
+/// Loads an optimiser's state into `optim` (see [`read_record_file`]).
 pub(crate) fn read_optimizer(optim: ModuleOptimizer, path: &Path) -> Result<ModuleOptimizer, TrainError> {
     optim
-        .from_bytes(record_bytes(path)?)
+        .from_bytes(Bytes::from_bytes_vec(read_record_file(path)?))
         .map_err(|source| TrainError::Record {
             path: path.to_path_buf(),
             what: "read an optimiser state",

@@ -161,6 +161,10 @@ pub struct FitReport {
     pub eval: EvalResult,
     pub checkpoint: PathBuf,
     pub history: Vec<HistoryPoint>,
+    /// Where this invocation trained (`--device`; a resumed run's earlier part may have run
+    /// elsewhere, and `train_seconds` counts both).
+    #[serde(default)]
+    pub device: String,
 }
 
 /// What [`fit`] does with a run already in its output folder (one with a checkpoint).
@@ -667,6 +671,7 @@ impl SceneTrainer {
             eval,
             checkpoint,
             history: self.state.history.clone(),
+            device: self.options.device.name().into(),
         };
         let rp = self.out.join("report.json");
         crate::dataset::files::write_atomic(&rp, &serde_json::to_vec_pretty(&report).expect("serialises"))

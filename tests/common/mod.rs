@@ -43,20 +43,23 @@ pub fn python() -> PathBuf {
 }
 
 pub fn run(args: &[&str]) -> Output {
-    Command::new(bin()).args(args).output().expect("the binary runs")
+    no_panic(args, Command::new(bin()).args(args).output().expect("the binary runs"))
 }
 
 pub fn run_in(dir: &Path, args: &[&str]) -> Output {
-    Command::new(bin())
-        .current_dir(dir)
-        .args(args)
-        .output()
-        .expect("the binary runs")
+    no_panic(
+        args,
+        Command::new(bin())
+            .current_dir(dir)
+            .args(args)
+            .output()
+            .expect("the binary runs"),
+    )
 }
 
 /// `mesh2nerf bake --manifest M --out OUT EXTRA...` with the variables `env` set, not asserted.
 pub fn bake_in(manifest: &Path, out: &Path, extra: &[&str], env: &[(&str, &str)]) -> Output {
-    Command::new(bin())
+    let o = Command::new(bin())
         .args([
             "bake",
             "--manifest",
@@ -67,7 +70,21 @@ pub fn bake_in(manifest: &Path, out: &Path, extra: &[&str], env: &[(&str, &str)]
         .args(extra)
         .envs(env.iter().copied())
         .output()
-        .unwrap()
+        .unwrap();
+    no_panic(&["bake", "--manifest", manifest.to_str().unwrap()], o)
+}
+
+/// A command's output, after checking that nothing in it panicked: bad input gets an error,
+/// never a panic, and a panic in a worker or device thread can hide behind a command that
+/// still succeeds.
+pub fn no_panic(args: &[&str], o: Output) -> Output {
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !err.contains("panicked at"),
+        "mesh2nerf {}: a panic\n{err}",
+        args.join(" ")
+    );
+    o
 }
 
 /// The process's GPU (`mesh2nerf::gpu::context`), or `None`, said on stderr, where there is no

@@ -86,7 +86,7 @@ impl Moto {
     }
 
     fn run(&self, args: &[&str]) -> std::process::Output {
-        Command::new(bin()).args(args).envs(self.env()).output().unwrap()
+        no_panic(args, Command::new(bin()).args(args).envs(self.env()).output().unwrap())
     }
 
     fn store(&self, url: &str) -> S3Store {

@@ -324,6 +324,31 @@ fn reconstruct_from_one_view_of_an_srn_folder_and_score_the_others() {
         .into_raw();
     assert_eq!(frame.len(), 16 * 16 * 3);
     assert!(frame.iter().any(|&v| v != frame[0]), "a render of one colour");
+    // A reconstruction whose cube is not a positive size is refused by name, not a panic.
+    let broken = dir.join("recon-broken");
+    std::fs::create_dir_all(&broken).unwrap();
+    for f in ["code.code", "decoder.bpk"] {
+        std::fs::copy(dir.join("recon-guided").join(f), broken.join(f)).unwrap();
+    }
+    let mut state: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("recon-guided/reconstruction.json")).unwrap()).unwrap();
+    state["bound"] = serde_json::json!(0.0);
+    std::fs::write(broken.join("reconstruction.json"), state.to_string()).unwrap();
+    let o = run(&[
+        "render",
+        "--checkpoint",
+        broken.to_str().unwrap(),
+        "--cameras",
+        full.join("cameras.json").to_str().unwrap(),
+        "--out",
+        dir.join("renders-broken").to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("reconstruction.json") && stderr(&o).contains("bound 0"),
+        "{}",
+        stderr(&o)
+    );
     // Unconditional samples: turntable frames and each one's nearest training scene.
     let samples = dir.join("samples");
     let o = run(&[

@@ -249,7 +249,7 @@ fn a_nan_stops_the_run_keeps_the_last_checkpoint_and_resume_matches_the_uninterr
         "--inject-nan-at-step",
         "25",
     ]);
-    let o = std::process::Command::new(bin()).args(&args).output().unwrap();
+    let o = no_panic(&args, std::process::Command::new(bin()).args(&args).output().unwrap());
     assert_eq!(o.status.code(), Some(1));
     let err = stderr(&o);
     assert!(
