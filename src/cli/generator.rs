@@ -11,7 +11,7 @@ use mesh2nerf::generator::run::{train_cars, CarsOptions, CarsProgress, Generator
 use mesh2nerf::train::config::Supervision;
 use mesh2nerf::train::fit::ExistingRun;
 
-use super::train::{print_line, progress_bar, DeviceArg, SupervisionArg};
+use super::train::{print_line, progress_bar, DeviceOpt, SupervisionArg};
 
 #[derive(clap::Args)]
 pub struct TrainCarsArgs {
@@ -40,9 +40,8 @@ pub struct TrainCarsArgs {
     /// No progress bar; the evaluation lines and errors are still printed.
     #[arg(long)]
     pub quiet: bool,
-    /// Where the tensors live.
-    #[arg(long, value_enum, default_value = "cpu")]
-    pub device: DeviceArg,
+    #[command(flatten)]
+    pub device: DeviceOpt,
 }
 
 struct Bar {
@@ -190,9 +189,8 @@ pub struct ReconstructArgs {
     /// space: with a prior_space scale s, the planes move s² times as far.
     #[arg(long)]
     pub guidance_scale: Option<f64>,
-    /// Where the tensors live.
-    #[arg(long, value_enum, default_value = "cpu")]
-    pub device: DeviceArg,
+    #[command(flatten)]
+    pub device: DeviceOpt,
 }
 
 pub fn cmd_reconstruct(a: ReconstructArgs) -> Result<()> {
@@ -268,9 +266,8 @@ pub struct SampleArgs {
     /// DDIM steps (SSDNeRF's unconditional 50).
     #[arg(long, default_value_t = 50)]
     pub ddim_steps: usize,
-    /// Where the tensors live.
-    #[arg(long, value_enum, default_value = "cpu")]
-    pub device: DeviceArg,
+    #[command(flatten)]
+    pub device: DeviceOpt,
 }
 
 pub fn cmd_sample(a: SampleArgs) -> Result<()> {
@@ -311,9 +308,8 @@ pub struct PriorCheckArgs {
     pub draws: usize,
     #[arg(long, default_value_t = 50)]
     pub ddim_steps: usize,
-    /// Where the tensors live.
-    #[arg(long, value_enum, default_value = "cpu")]
-    pub device: DeviceArg,
+    #[command(flatten)]
+    pub device: DeviceOpt,
 }
 
 /// Prints one JSON object: per timestep the U-Net's one-step x̂₀ error on the training codes,

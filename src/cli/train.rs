@@ -54,9 +54,8 @@ pub struct TrainSceneArgs {
     /// No progress lines; errors are still printed.
     #[arg(long)]
     pub quiet: bool,
-    /// Where the tensors live.
-    #[arg(long, value_enum, default_value = "cpu")]
-    pub device: DeviceArg,
+    #[command(flatten)]
+    pub device: DeviceOpt,
     /// Test hook: make this step's loss NaN, to exercise the divergence guard.
     #[arg(long, hide = true)]
     pub inject_nan_at_step: Option<u64>,
@@ -71,6 +70,22 @@ pub enum DeviceArg {
     Wgpu,
     #[cfg(feature = "gpu-cuda")]
     Cuda,
+}
+
+/// `--device` of the commands that hold tensors (training, rendering, evaluation, the
+/// generator's), checked before anything is read or written.
+#[derive(Clone, Copy, clap::Args)]
+pub struct DeviceOpt {
+    /// Where the tensors live.
+    #[arg(long, value_enum, default_value = "cpu")]
+    pub device: DeviceArg,
+}
+
+impl DeviceOpt {
+    /// See [`DeviceArg::checked`].
+    pub fn checked(self) -> Result<DeviceChoice> {
+        self.device.checked()
+    }
 }
 
 impl DeviceArg {
@@ -272,9 +287,8 @@ pub struct RenderArgs {
     /// Samples per ray inside the cube.
     #[arg(long, default_value_t = 800)]
     pub samples: usize,
-    /// Where the tensors live.
-    #[arg(long, value_enum, default_value = "cpu")]
-    pub device: DeviceArg,
+    #[command(flatten)]
+    pub device: DeviceOpt,
 }
 
 /// Refuses a per-ray sample count of 0 or above [`MAX_EVAL_SAMPLES`].
@@ -383,9 +397,8 @@ pub struct EvalArgs {
     /// Samples per ray inside the cube (default: the run's `eval_samples`).
     #[arg(long)]
     pub samples: Option<usize>,
-    /// Where the tensors live.
-    #[arg(long, value_enum, default_value = "cpu")]
-    pub device: DeviceArg,
+    #[command(flatten)]
+    pub device: DeviceOpt,
 }
 
 pub fn cmd_eval(a: EvalArgs) -> Result<()> {

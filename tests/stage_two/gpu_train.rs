@@ -167,7 +167,7 @@ fn png_pixels(p: &Path) -> Vec<u16> {
 #[test]
 fn the_generator_trains_reconstructs_and_samples_on_the_gpu() {
     use crate::autodecode::baked;
-    use crate::train_cars::{final_state, manifest, reconstruct, train_cars};
+    use crate::train_cars::{eval_srn, final_state, manifest, prior_check, reconstruct, render, sample, train_cars};
     if gpu_or_skip("the_generator_trains_reconstructs_and_samples_on_the_gpu").is_none() {
         return;
     }
@@ -231,36 +231,17 @@ fn the_generator_trains_reconstructs_and_samples_on_the_gpu() {
     let mut renders = Vec::new();
     for device in ["cpu", "wgpu"] {
         let recon = dir.join("recon-wgpu");
-        let o = run(&[
-            "eval",
-            "--checkpoint",
-            recon.to_str().unwrap(),
-            "--srn",
-            srn.to_str().unwrap(),
-            "--exclude",
-            "2",
-            "--samples",
-            "16",
-            "--device",
-            device,
-        ]);
+        let o = eval_srn(&recon, &srn, &["--device", device]);
         assert!(o.status.success(), "eval --srn on {device}: {}", stderr(&o));
         let e: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
         psnr.push(e["psnr"].as_f64().unwrap());
         let out = dir.join(format!("render-{device}"));
-        let o = run(&[
-            "render",
-            "--checkpoint",
-            recon.to_str().unwrap(),
-            "--cameras",
-            srn.join("cameras.json").to_str().unwrap(),
-            "--out",
-            out.to_str().unwrap(),
-            "--samples",
-            "16",
-            "--device",
-            device,
-        ]);
+        let o = render(
+            &recon,
+            &srn.join("cameras.json"),
+            &out,
+            &["--samples", "16", "--device", device],
+        );
         assert!(o.status.success(), "render on {device}: {}", stderr(&o));
         renders.push(png_pixels(&out.join("render_002.png")));
     }
@@ -280,36 +261,10 @@ fn the_generator_trains_reconstructs_and_samples_on_the_gpu() {
     );
     // Unconditional samples on the GPU.
     let samples = dir.join("samples");
-    let o = run(&[
-        "sample",
-        "--generator",
-        generator.to_str().unwrap(),
-        "--n",
-        "2",
-        "--frames",
-        "2",
-        "--size",
-        "16",
-        "--ddim-steps",
-        "5",
-        "--out",
-        samples.to_str().unwrap(),
-        "--device",
-        "wgpu",
-    ]);
+    let o = sample(&generator, &samples, &["--device", "wgpu"]);
     assert!(o.status.success(), "sample on the GPU: {}", stderr(&o));
     assert!(samples.join("sample_01/frame_01.png").is_file() && samples.join("turntables.png").is_file());
-    let o = run(&[
-        "prior-check",
-        "--generator",
-        generator.to_str().unwrap(),
-        "--draws",
-        "2",
-        "--ddim-steps",
-        "5",
-        "--device",
-        "wgpu",
-    ]);
+    let o = prior_check(&generator, &["--device", "wgpu"]);
     assert!(o.status.success(), "prior-check on the GPU: {}", stderr(&o));
     // The GPU's run goes on on the CPU.
     let o = train_cars(

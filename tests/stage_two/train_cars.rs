@@ -240,6 +240,75 @@ pub fn reconstruct(generator: &Path, srn: &Path, out: &Path, method: &str, extra
     run(&args)
 }
 
+/// `eval --srn` of reconstruction `recon` on the views of `srn` but the conditioning view 2, at
+/// 16 samples a ray.
+pub fn eval_srn(recon: &Path, srn: &Path, extra: &[&str]) -> std::process::Output {
+    let mut args = vec![
+        "eval",
+        "--checkpoint",
+        recon.to_str().unwrap(),
+        "--srn",
+        srn.to_str().unwrap(),
+        "--exclude",
+        "2",
+        "--samples",
+        "16",
+    ];
+    args.extend_from_slice(extra);
+    run(&args)
+}
+
+/// `render --checkpoint CHECKPOINT --cameras CAMERAS --out OUT EXTRA...`.
+pub fn render(checkpoint: &Path, cameras: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
+    let mut args = vec![
+        "render",
+        "--checkpoint",
+        checkpoint.to_str().unwrap(),
+        "--cameras",
+        cameras.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    run(&args)
+}
+
+/// `sample`: two turntables of two 16² frames, 5 DDIM steps, into `out`.
+pub fn sample(generator: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
+    let mut args = vec![
+        "sample",
+        "--generator",
+        generator.to_str().unwrap(),
+        "--n",
+        "2",
+        "--frames",
+        "2",
+        "--size",
+        "16",
+        "--ddim-steps",
+        "5",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    run(&args)
+}
+
+/// `prior-check` with 2 draws of 5 DDIM steps.
+pub fn prior_check(generator: &Path, extra: &[&str]) -> std::process::Output {
+    let mut args = vec![
+        "prior-check",
+        "--generator",
+        generator.to_str().unwrap(),
+        "--draws",
+        "2",
+        "--ddim-steps",
+        "5",
+    ];
+    args.extend_from_slice(extra);
+    run(&args)
+}
+
 #[test]
 fn reconstruct_from_one_view_of_an_srn_folder_and_score_the_others() {
     let tmp = tempfile::tempdir().unwrap();
@@ -288,17 +357,7 @@ fn reconstruct_from_one_view_of_an_srn_folder_and_score_the_others() {
             // Fine-tuning from SSDNeRF's start lowers the rendering loss.
             assert!(mse[1].as_f64() < mse[0].as_f64(), "{r}");
         }
-        let o = run(&[
-            "eval",
-            "--checkpoint",
-            out.to_str().unwrap(),
-            "--srn",
-            full.to_str().unwrap(),
-            "--exclude",
-            "2",
-            "--samples",
-            "16",
-        ]);
+        let o = eval_srn(&out, &full, &[]);
         assert!(o.status.success(), "{method}: {}", stderr(&o));
         let e: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
         assert_eq!(e["views"], 7, "{e}");
@@ -306,17 +365,12 @@ fn reconstruct_from_one_view_of_an_srn_folder_and_score_the_others() {
     }
     // `render` takes a reconstruction as it takes a train-scene run: every camera of the list.
     let renders = dir.join("renders");
-    let o = run(&[
-        "render",
-        "--checkpoint",
-        dir.join("recon-guided").to_str().unwrap(),
-        "--cameras",
-        full.join("cameras.json").to_str().unwrap(),
-        "--out",
-        renders.to_str().unwrap(),
-        "--samples",
-        "16",
-    ]);
+    let o = render(
+        &dir.join("recon-guided"),
+        &full.join("cameras.json"),
+        &renders,
+        &["--samples", "16"],
+    );
     assert!(o.status.success(), "{}", stderr(&o));
     let frame = image::open(renders.join("render_007.png"))
         .unwrap()
@@ -334,15 +388,7 @@ fn reconstruct_from_one_view_of_an_srn_folder_and_score_the_others() {
         serde_json::from_slice(&std::fs::read(dir.join("recon-guided/reconstruction.json")).unwrap()).unwrap();
     state["bound"] = serde_json::json!(0.0);
     std::fs::write(broken.join("reconstruction.json"), state.to_string()).unwrap();
-    let o = run(&[
-        "render",
-        "--checkpoint",
-        broken.to_str().unwrap(),
-        "--cameras",
-        full.join("cameras.json").to_str().unwrap(),
-        "--out",
-        dir.join("renders-broken").to_str().unwrap(),
-    ]);
+    let o = render(&broken, &full.join("cameras.json"), &dir.join("renders-broken"), &[]);
     assert!(!o.status.success());
     assert!(
         stderr(&o).contains("reconstruction.json") && stderr(&o).contains("bound 0"),
@@ -351,21 +397,7 @@ fn reconstruct_from_one_view_of_an_srn_folder_and_score_the_others() {
     );
     // Unconditional samples: turntable frames and each one's nearest training scene.
     let samples = dir.join("samples");
-    let o = run(&[
-        "sample",
-        "--generator",
-        generator.to_str().unwrap(),
-        "--n",
-        "2",
-        "--frames",
-        "2",
-        "--size",
-        "16",
-        "--ddim-steps",
-        "5",
-        "--out",
-        samples.to_str().unwrap(),
-    ]);
+    let o = sample(&generator, &samples, &[]);
     assert!(o.status.success(), "{}", stderr(&o));
     let s: serde_json::Value = serde_json::from_slice(&std::fs::read(samples.join("samples.json")).unwrap()).unwrap();
     let records = s["samples"].as_array().unwrap();
@@ -381,15 +413,7 @@ fn reconstruct_from_one_view_of_an_srn_folder_and_score_the_others() {
     assert!(samples.join("sample_01/frame_01.png").is_file() && samples.join("turntables.png").is_file());
     // The prior's check: one-step denoising of the training codes against their mean, and draws
     // against the training codes.
-    let o = run(&[
-        "prior-check",
-        "--generator",
-        generator.to_str().unwrap(),
-        "--draws",
-        "2",
-        "--ddim-steps",
-        "5",
-    ]);
+    let o = prior_check(&generator, &[]);
     assert!(o.status.success(), "{}", stderr(&o));
     let c: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
     let rows = c["denoising"].as_array().unwrap();
