@@ -19,8 +19,9 @@ use burn::tensor::{DType, Int, Tensor, TensorData};
 
 use super::hashgrid::{HashGrid, HashGridConfig};
 
-/// Backends that run the fused hash-grid kernel.
-#[backend_extension(Flex, Autodiff)]
+/// Backends that run the fused hash-grid kernel: the CPU's, and CubeCL's on a GPU
+/// ([`super::cube`]).
+#[backend_extension(Flex, Cube: cfg(any(feature = "gpu-train", feature = "gpu-cuda")), Autodiff)]
 pub trait HashGridBackend: Backend {
     /// Features of `points` [N, 3] (in [0, 1]) from `table` [n_entries, F]: [N, n_levels·F].
     fn hashgrid_forward(
@@ -80,6 +81,25 @@ impl HashGridBackend for Flex {
             grad,
             [grid.n_entries as usize, config.n_features_per_level as usize],
         ))
+    }
+}
+
+#[cfg(any(feature = "gpu-train", feature = "gpu-cuda"))]
+impl HashGridBackend for burn_cubecl::CubeBackend {
+    fn hashgrid_forward(
+        points: FloatTensor<Self>,
+        table: FloatTensor<Self>,
+        config: HashGridConfig,
+    ) -> FloatTensor<Self> {
+        super::cube::hashgrid_forward(points, table, config)
+    }
+
+    fn hashgrid_backward(
+        points: FloatTensor<Self>,
+        grad_out: FloatTensor<Self>,
+        config: HashGridConfig,
+    ) -> FloatTensor<Self> {
+        super::cube::hashgrid_backward(points, grad_out, config)
     }
 }
 

@@ -5,6 +5,8 @@
 //! way ([`triplane`], [`triplane_ops`]), its decoder ([`triplane_field`]) and both fused in one
 //! kernel ([`decoder_kernel`]). The one device choice of the program is [`DeviceChoice`].
 
+#[cfg(any(feature = "gpu-train", feature = "gpu-cuda"))]
+pub mod cube;
 #[cfg(feature = "gpu-cuda")]
 pub mod cuda;
 pub mod decoder_kernel;
@@ -84,10 +86,11 @@ impl DeviceChoice {
     }
 }
 
-/// Whether tensors on `device` can take the fused CPU kernels (burn-flex extensions with their
-/// own backward passes: the hash grid, the triplane lookup and field). Elsewhere a field runs
-/// their plain burn twins, which compute the same function with burn's operations.
-pub fn runs_fused_kernels(device: &Device) -> bool {
+/// Whether `device` runs the whole triplane field (lookup and decoder) as one fused kernel: the
+/// CPU backend does ([`decoder_kernel`]). The hash grid and the triplane lookup are fused on
+/// every device (CubeCL kernels on a GPU, [`cube`]); on a GPU the decoder's matrix products
+/// are burn's own.
+pub fn fuses_triplane_field(device: &Device) -> bool {
     *device == Device::flex()
 }
 

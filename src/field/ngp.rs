@@ -20,7 +20,7 @@ use super::{Field, FieldOut};
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum EncodingImpl {
-    /// The fused CPU kernel with its hand-written backward pass.
+    /// The fused kernel with its hand-written backward pass: the CPU's, or CubeCL's on a GPU.
     #[default]
     Fused,
     /// Stock burn tensor ops (gathers), autodiff-derived backward: the reference twin.
@@ -200,10 +200,9 @@ impl Ngp {
         let b = self.config.bound;
         let unit = (points + b) / (2.0 * b);
         let table = self.table.val();
-        // The fused kernel runs on the CPU backend only; on a GPU the plain twin stands in.
         match self.config.encoding {
-            EncodingImpl::Fused if super::runs_fused_kernels(&table.device()) => encode(unit, table, self.config.grid),
-            _ => encode_plain(unit, table, self.config.grid),
+            EncodingImpl::Fused => encode(unit, table, self.config.grid),
+            EncodingImpl::Plain => encode_plain(unit, table, self.config.grid),
         }
     }
 

@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 pub use super::decoder_kernel::SIGMOID_SATURATION;
 use super::decoder_kernel::{DecoderLayout, FieldKernel, HIDDEN};
 use super::triplane::Triplane;
-use super::triplane_ops::{field, lookup_plain};
+use super::triplane_ops::{field, lookup, lookup_plain};
 use super::{Field, FieldOut, SH_COEFFS};
 use crate::rng::Stream;
 
@@ -25,7 +25,8 @@ use crate::rng::Stream;
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum LookupImpl {
-    /// The fused CPU kernel of lookup and decoder with its hand-written backward pass.
+    /// Fused kernels with hand-written backward passes: on the CPU the lookup and decoder in one
+    /// kernel; on a GPU the lookup (CubeCL), then the decoder in burn ops.
     #[default]
     Fused,
     /// Stock burn tensor ops (gathers, matmuls), autodiff-derived backward: the reference twin.
@@ -125,12 +126,10 @@ impl TriplaneDecoder {
     /// A batch of scenes: `points` [S·M, 3] (plane coordinates, [−1, 1] inside; M per scene,
     /// in order), `sh` [S·M, 16], `planes` [S, 3·C·R²].
     pub fn decode(&self, points: Tensor<2>, sh: Tensor<2>, planes: Tensor<2>, how: LookupImpl) -> FieldOut {
-        // The fused kernel runs on the CPU backend only; on a GPU the plain twin stands in.
-        let how = match how {
-            LookupImpl::Fused if !super::runs_fused_kernels(&planes.device()) => LookupImpl::Plain,
-            other => other,
-        };
         match how {
+            LookupImpl::Fused if !super::fuses_triplane_field(&planes.device()) => {
+                self.decode_features(lookup(points, planes, self.tri), sh)
+            }
             LookupImpl::Fused => {
                 let out = field(points, sh, planes, self.params.val(), self.kernel());
                 FieldOut {

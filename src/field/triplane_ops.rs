@@ -23,9 +23,9 @@ use super::decoder_kernel::FieldKernel;
 use super::encoding::{as_points, flex_f32};
 use super::triplane::{Triplane, PLANE_AXES};
 
-/// Backends that run the fused triplane kernels: the lookup alone, and the whole field
-/// (lookup and decoder, [`super::decoder_kernel`]).
-#[backend_extension(Flex, Autodiff)]
+/// Backends that run the fused triplane lookup: the CPU's, and CubeCL's on a GPU
+/// ([`super::cube`]).
+#[backend_extension(Flex, Cube: cfg(any(feature = "gpu-train", feature = "gpu-cuda")), Autodiff)]
 pub trait TriplaneBackend: Backend {
     /// Features of `points` [S·M, 3] from `planes` [S, 3·C·R²] (S = `scenes`): [S·M, 3·C].
     fn triplane_forward(
@@ -41,6 +41,13 @@ pub trait TriplaneBackend: Backend {
         tri: Triplane,
         scenes: usize,
     ) -> FloatTensor<Self>;
+}
+
+/// Backends that run the whole triplane field fused (lookup and decoder,
+/// [`super::decoder_kernel`]): the CPU only. On a GPU the decoder's matrix products are
+/// burn's own, after the fused lookup.
+#[backend_extension(Flex, Autodiff)]
+pub trait TriplaneFieldBackend: Backend {
     /// (σ, r, g, b) [S·M, 4] of `points` [S·M, 3] seen through `sh` [S·M, 16], from `planes`
     /// [S, 3·C·R²] and the decoder's flat `params`.
     fn triplane_field_forward(
@@ -90,7 +97,30 @@ impl TriplaneBackend for Flex {
         tri.backward(as_points(&p), &g, &mut grad);
         burn::backend::flex::FlexTensor::from_data(TensorData::new(grad, [scenes, tri.scene_len()]))
     }
+}
 
+#[cfg(any(feature = "gpu-train", feature = "gpu-cuda"))]
+impl TriplaneBackend for burn_cubecl::CubeBackend {
+    fn triplane_forward(
+        points: FloatTensor<Self>,
+        planes: FloatTensor<Self>,
+        tri: Triplane,
+        scenes: usize,
+    ) -> FloatTensor<Self> {
+        super::cube::triplane_forward(points, planes, tri, scenes)
+    }
+
+    fn triplane_backward(
+        points: FloatTensor<Self>,
+        grad_out: FloatTensor<Self>,
+        tri: Triplane,
+        scenes: usize,
+    ) -> FloatTensor<Self> {
+        super::cube::triplane_backward(points, grad_out, tri, scenes)
+    }
+}
+
+impl TriplaneFieldBackend for Flex {
     fn triplane_field_forward(
         points: FloatTensor<Self>,
         sh: FloatTensor<Self>,
@@ -167,7 +197,9 @@ impl<B: Backend + TriplaneBackend, C: CheckpointStrategy> TriplaneBackend for Au
         let g = B::triplane_backward(points.into_primitive(), grad_out.into_primitive(), tri, scenes);
         <Self as burn::backend::AutodiffBackend>::from_inner(g)
     }
+}
 
+impl<B: Backend + TriplaneFieldBackend, C: CheckpointStrategy> TriplaneFieldBackend for Autodiff<B, C> {
     fn triplane_field_forward(
         points: FloatTensor<Self>,
         sh: FloatTensor<Self>,
@@ -179,7 +211,7 @@ impl<B: Backend + TriplaneBackend, C: CheckpointStrategy> TriplaneBackend for Au
         #[derive(Debug)]
         struct Decode;
 
-        impl<B: Backend + TriplaneBackend> Backward<B, 2> for Decode {
+        impl<B: Backend + TriplaneFieldBackend> Backward<B, 2> for Decode {
             // The points and SH (constants), the planes and parameters as they were.
             type State = (
                 B::FloatTensorPrimitive,
@@ -256,7 +288,7 @@ impl<B: Backend + TriplaneBackend, C: CheckpointStrategy> TriplaneBackend for Au
 pub fn field(points: Tensor<2>, sh: Tensor<2>, planes: Tensor<2>, params: Tensor<1>, kernel: FieldKernel) -> Tensor<2> {
     let [scenes, len] = planes.dims();
     assert_eq!(len, kernel.tri.scene_len(), "planes must be [S, 3·C·R²]");
-    let out = <burn::backend::Dispatch as TriplaneBackend>::triplane_field_forward(
+    let out = <burn::backend::Dispatch as TriplaneFieldBackend>::triplane_field_forward(
         points.into_dispatch(),
         sh.into_dispatch(),
         planes.into_dispatch(),
