@@ -16,7 +16,7 @@ BPY            := $(BLENDER_VENV)/bin/python
 apt_need = if [ ! -e $(1) ]; then echo "installing $(2)"; \
   apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(2); fi
 
-.PHONY: fuzz bench-floor bench-shard-precision nightly bench-cluster train-cars bake-cars bench-generator sparse-rays sweep-sparse-rays ablation-halo train-shared train-sizes train-sizes-defaults ablation train bench-deps build-bake-only eval-samples bench-train train-scene ssim-fixtures bench-hashgrid all build bake bake-shared test venv lock-check lock-update bench bench-instructions bench-bake bench-chart bench-blender clean fixtures bench-raycast gpu-driver bench-gpu check-cuda
+.PHONY: bench-gpu-kernels fuzz bench-floor bench-shard-precision nightly bench-cluster train-cars bake-cars bench-generator sparse-rays sweep-sparse-rays ablation-halo train-shared train-sizes train-sizes-defaults ablation train bench-deps build-bake-only eval-samples bench-train train-scene ssim-fixtures bench-hashgrid all build bake bake-shared test venv lock-check lock-update bench bench-instructions bench-bake bench-chart bench-blender clean fixtures bench-raycast gpu-driver bench-gpu check-cuda
 
 all: build
 
@@ -183,7 +183,7 @@ build-bake-only:
 	$(CARGO) build --release --locked --no-default-features --features s3 --target-dir target/bake-only
 
 ## Benchmarks (numbers go to BENCHMARKS.md with the command that produced them).
-bench: bench-deps bench-bake bench-chart bench-blender bench-floor bench-shard-precision bench-raycast bench-instructions bench-hashgrid bench-train bench-generator
+bench: bench-deps bench-bake bench-chart bench-blender bench-floor bench-shard-precision bench-raycast bench-instructions bench-hashgrid bench-train bench-generator bench-gpu-kernels
 
 ## Everything the benchmarks need beyond the tests' venv, installed once: native Embree 3
 ## (Debian's libembree-dev) for the Embree comparisons, valgrind for the instruction counts,
@@ -203,6 +203,11 @@ bench-train:
 ## fused and the plain triplane lookup, one guided DDIM step.
 bench-generator:
 	$(CARGO) bench --locked --bench generator
+
+## The fused hash-grid and triplane-lookup kernels against their plain twins, on the CPU and on
+## wgpu's adapter where there is one (issue 27; lavapipe counts, though it is a CPU).
+bench-gpu-kernels:
+	$(CARGO) bench --locked --bench gpu_kernels -- --json target/bench/gpu_kernels.json
 
 ## The hash-grid encoding kernel alone (forward and backward throughput).
 bench-hashgrid:

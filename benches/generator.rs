@@ -7,8 +7,6 @@
 //! Medians of a few repetitions after a warm-up. The U-Net's multiply-adds come from `benches/generator_sizing.py`.
 //! Run with `make bench-generator`; the numbers go to BENCHMARKS.md.
 
-use std::time::Instant;
-
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Device, Tensor, TensorData};
 use mesh2nerf::field::triplane::Triplane;
@@ -16,6 +14,9 @@ use mesh2nerf::field::triplane_field::{LookupImpl, TriplaneDecoder};
 use mesh2nerf::generator::diffusion::{q_sample, v_target, x0_from_v, DiffusionLoss, Schedule};
 use mesh2nerf::generator::unet::{Unet, UnetConfig};
 use mesh2nerf::rng::Stream;
+
+mod common;
+use common::median;
 
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
@@ -31,20 +32,6 @@ fn random(n: usize, seed: u64, lo: f32, hi: f32) -> Vec<f32> {
 fn normal(n: usize, seed: u64) -> Vec<f32> {
     let s = Stream::new(seed, 8, 8, 8);
     (0..n).map(|i| s.normal(i as u64)).collect()
-}
-
-/// Median seconds of `reps` calls of `f` after one warm-up.
-fn median(reps: usize, mut f: impl FnMut()) -> f64 {
-    f();
-    let mut t: Vec<f64> = (0..reps)
-        .map(|_| {
-            let s = Instant::now();
-            f();
-            s.elapsed().as_secs_f64()
-        })
-        .collect();
-    t.sort_by(f64::total_cmp);
-    t[t.len() / 2]
 }
 
 /// burn-flex's matmul rate on a 3×3 convolution's im2col shapes at the plan's widths

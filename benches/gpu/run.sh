@@ -5,7 +5,9 @@
 # rays/s of the GPU against the CPU and native Embree (where libembree3 is installed).
 # With --train, also benches/gpu/train_bench.py: the NGP step and the generator's iteration
 # (the paper's shapes on the GPU) on each device, with a full build (MESH2NERF_TRAIN_BIN, or
-# built here: burn's wgpu backend makes that build long, so bring one where time is short).
+# built here: burn's wgpu backend makes that build long, so bring one where time is short), and
+# benches/gpu_kernels.rs: the fused kernels against their plain twins (built here unless
+# MESH2NERF_KERNELS_BIN names that bench's binary).
 #   benches/gpu/run.sh [--quick] [--train]   # results in $OUT (the device machine's) or target/bench/gpu
 # Needs a Vulkan driver for the GPU (NVIDIA's ships one) and python3; no network where the
 # binaries are given or the crates are vendored.
@@ -38,6 +40,13 @@ if [ "$train" = 1 ]; then
   fi
   devices=cpu,wgpu
   if "$tbin" train-scene --help | grep -q "cuda"; then devices=cpu,wgpu,cuda; fi
+  kbin=${MESH2NERF_KERNELS_BIN:-}
+  if [ -z "$kbin" ]; then
+    cargo bench --locked --bench gpu_kernels --target-dir target/gpu-bench-train -- --json "$out/gpu_kernels.json" \
+      | tee -a "$out/gpu.md"
+  else
+    "$kbin" --json "$out/gpu_kernels.json" | tee -a "$out/gpu.md"
+  fi
   python3 benches/gpu/train_bench.py --bin "$tbin" --out "$out" --devices "$devices" "${quick[@]}" \
     | tee -a "$out/gpu.md"
 fi

@@ -8,8 +8,8 @@ procedural cars of the varied family (`mesh2nerf generate --family varied`), bak
 generator's car set is (SRN normalisation, 50 random views at 2.6, 128 x 128).
 
   ngp        `train-scene --supervision mesh` on one car for the same wall-clock cap on each
-             device (its default model and samples): steps/s, rays/s and the held-out PSNR the
-             cap bought. instant-ngp's published anchor is 33.18 dB in 5 minutes on
+             device (its default model and samples), and on the GPUs once more with the hash
+             grid's plain twin: steps/s, rays/s and the held-out PSNR the cap bought. instant-ngp's published anchor is 33.18 dB in 5 minutes on
              NeRF-synthetic, a dataset this script cannot fetch: the numbers here are this
              car's.
   generator  `train-cars --supervision mesh` at the paper's shapes (manifests/generator/paper.json:
@@ -72,17 +72,23 @@ def bake_manifest(path, names, data, out):
     })
 
 
-def ngp(bin_, scene, device, seconds, work):
-    out = work / f"ngp-{device}"
+def ngp(bin_, scene, device, seconds, work, encoding="fused"):
+    """`encoding` "plain": the hash grid's plain burn twin instead of the fused kernel (on a GPU
+    the plain twin's gradient is burn's serial select_assign; the fused one CubeCL's)."""
+    out = work / f"ngp-{device}-{encoding}"
     shutil.rmtree(out, ignore_errors=True)
+    extra = []
+    if encoding != "fused":
+        extra = ["--config", write_json(work / f"ngp-{encoding}.json", {"encoding": encoding})]
     wall = run([bin_, "train-scene", "--scene", scene, "--supervision", "mesh", "--seconds", seconds,
-                "--out", out, "--device", device, "--quiet"])
+                "--out", out, "--device", device, "--quiet", *extra])
     r = json.loads((out / "report.json").read_text())
     latest = (out / "checkpoints/latest").read_text().strip()
     config = json.loads((out / "checkpoints" / latest / "state.json").read_text())["config"]
     steps, t = r["steps"], r["train_seconds"]
     return {
         "device": device,
+        "encoding": encoding,
         "seconds_cap": seconds,
         "steps": steps,
         "train_seconds": t,
@@ -151,8 +157,10 @@ def main():
     seconds = 20 if a.quick else 60
     result = {"quick": a.quick, "ngp": [], "generator": []}
     for d in devices:
-        log(f"ngp on {d} ({seconds} s)")
-        result["ngp"].append(ngp(a.bin, scene, d, seconds, work))
+        # On the GPUs also the plain twin, which is what the GPU ran before its fused kernels.
+        for encoding in ["fused"] + (["plain"] if d != "cpu" else []):
+            log(f"ngp on {d}, {encoding} hash grid ({seconds} s)")
+            result["ngp"].append(ngp(a.bin, scene, d, seconds, work, encoding))
     if a.quick:
         # A smoke test (lavapipe runs the plan's U-Net at minutes an iteration): tiny shapes,
         # one scene and view scored at the end.
@@ -175,7 +183,8 @@ def main():
     print("| NGP step | steps/s | rays/s | held-out PSNR after the cap |")
     print("|---|---:|---:|---:|")
     for r in result["ngp"]:
-        print(f"| {r['device']}, {r['seconds_cap']} s | {r['steps_per_s']:.2f} | {r['rays_per_s']:,.0f} | "
+        print(f"| {r['device']}, {r['encoding']} hash grid, {r['seconds_cap']} s | {r['steps_per_s']:.2f} | "
+              f"{r['rays_per_s']:,.0f} | "
               f"{r['psnr']:.2f} dB |")
     print()
     print("| generator iteration | device | s/iteration |")

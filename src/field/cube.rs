@@ -554,7 +554,7 @@ pub fn triplane_backward_with(
     grad
 }
 
-#[cfg(test)]
+#[cfg(all(test, feature = "gpu-train"))]
 mod tests {
     //! Each GPU kernel against its CPU kernel, values and gradients, on whatever adapter wgpu
     //! finds (lavapipe in `make test`); both backward paths, atomic and host, where the device

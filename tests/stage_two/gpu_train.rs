@@ -1,8 +1,8 @@
 //! `train-scene`, `eval` and `render` with `--device wgpu` (feature `gpu-train`: burn's wgpu
 //! backend), on any adapter, Mesa's lavapipe included (see tests/stage_one/gpu.rs for how
-//! `make test` provides one). On the GPU the fused CPU kernels give way to their plain burn
-//! twins, so the run is checked against the CPU's run of the plain twin: the same function in
-//! another backend's float arithmetic, close but not equal.
+//! `make test` provides one). Each run is checked against the CPU's run of the same encoding:
+//! the fused kernels (CubeCL's on the GPU, `field::cube`) and the plain burn twins, the same
+//! function in another backend's float arithmetic, close but not equal.
 
 use std::path::Path;
 
@@ -56,7 +56,8 @@ fn train_scene_on_cuda_follows_the_cpus_plain_twin_or_says_why_not() {
     }
 }
 
-/// 10 steps of each supervision on `device` against the CPU's run of the plain twin.
+/// 10 steps of each supervision on `device` against the CPU's run, with the fused hash grid
+/// (both supervisions) and its plain twin (mesh supervision).
 fn follows_the_cpus_plain_twin(device: &str) {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("data");
@@ -70,21 +71,23 @@ fn follows_the_cpus_plain_twin(device: &str) {
     );
     bake_ok(&manifest, Some(&tmp.path().join("out")), &[]);
     let scene = tmp.path().join("out/cube");
-    let cfg = tmp.path().join("small.json");
-    std::fs::write(
-        &cfg,
-        r#"{"model": {"explicit": {"finest_resolution": 32, "log2_table": 12}}, "encoding": "plain",
-            "batch_rays": 128, "n_strat": 16, "n_shell": 16, "n_front": 8, "surface_points": 512,
-            "image_samples": 32, "eval_samples": 64, "test_every": 5, "steps": 10,
-            "occupancy": {"warmup_steps": 10, "update_every": 10, "resolution": 16}}"#,
-    )
-    .unwrap();
-    for sup in ["mesh", "image"] {
+    for (encoding, sup) in [("fused", "mesh"), ("fused", "image"), ("plain", "mesh")] {
+        let cfg = tmp.path().join(format!("small_{encoding}.json"));
+        std::fs::write(
+            &cfg,
+            r#"{"model": {"explicit": {"finest_resolution": 32, "log2_table": 12}}, "encoding": "ENCODING",
+                "batch_rays": 128, "n_strat": 16, "n_shell": 16, "n_front": 8, "surface_points": 512,
+                "image_samples": 32, "eval_samples": 64, "test_every": 5, "steps": 10,
+                "occupancy": {"warmup_steps": 10, "update_every": 10, "resolution": 16}}"#
+                .replace("ENCODING", encoding),
+        )
+        .unwrap();
+        let sup_name = format!("{sup} ({encoding})");
         let run_on = |device: &str| {
-            let out = tmp.path().join(format!("{sup}_{device}"));
+            let out = tmp.path().join(format!("{sup}_{encoding}_{device}"));
             let o = train_scene(&scene, &cfg, &out, &["--supervision", sup, "--device", device]);
-            assert!(o.status.success(), "{sup} on {device}: {}", stderr(&o));
-            (out, report(&tmp.path().join(format!("{sup}_{device}"))))
+            assert!(o.status.success(), "{sup_name} on {device}: {}", stderr(&o));
+            (out, report(&tmp.path().join(format!("{sup}_{encoding}_{device}"))))
         };
         let (_, cpu) = run_on("cpu");
         let (gpu_out, gpu) = run_on(device);
@@ -96,7 +99,7 @@ fn follows_the_cpus_plain_twin(device: &str) {
         let psnr = |r: &serde_json::Value| r["eval"]["psnr"].as_f64().unwrap();
         let first = gpu["history"][0]["loss"]["total"].as_f64().unwrap();
         eprintln!(
-            "{sup}: loss cpu {} gpu {} (first {first}); PSNR cpu {} gpu {}",
+            "{sup_name}: loss cpu {} gpu {} (first {first}); PSNR cpu {} gpu {}",
             loss(&cpu),
             loss(&gpu),
             psnr(&cpu),
@@ -104,20 +107,20 @@ fn follows_the_cpus_plain_twin(device: &str) {
         );
         assert!(
             loss(&gpu) < first,
-            "{sup}: the GPU run's loss must fall: {first} -> {}",
+            "{sup_name}: the GPU run's loss must fall: {first} -> {}",
             loss(&gpu)
         );
         // On lavapipe the two agree to 1e-5 of the loss and 1e-5 dB; a GPU's float arithmetic
         // (fused multiply-adds, other reduction orders) may move them more.
         assert!(
             (loss(&gpu) - loss(&cpu)).abs() <= 0.01 * loss(&cpu),
-            "{sup}: final loss {} on the GPU, {} on the CPU",
+            "{sup_name}: final loss {} on the GPU, {} on the CPU",
             loss(&gpu),
             loss(&cpu)
         );
         assert!(
             (psnr(&gpu) - psnr(&cpu)).abs() <= 0.1,
-            "{sup}: PSNR {} against {}",
+            "{sup_name}: PSNR {} against {}",
             psnr(&gpu),
             psnr(&cpu)
         );
@@ -138,7 +141,7 @@ fn follows_the_cpus_plain_twin(device: &str) {
             let p = ej["psnr"].as_f64().unwrap();
             assert!(
                 (p - psnr(&gpu)).abs() <= 0.05,
-                "{sup}: eval on {device} {p} against the run's {}",
+                "{sup_name}: eval on {device} {p} against the run's {}",
                 psnr(&gpu)
             );
         }
@@ -191,8 +194,9 @@ fn the_generator_trains_reconstructs_and_samples_on_the_gpu() {
     let unet = rel(&cu.0, &gu.0);
     let codes = rel(&cpu.3.concat(), &gpu.3.concat());
     eprintln!("relative distance GPU to CPU after 8 iterations: decoder {decoder:.2e}, its average {average:.2e}, U-Net {unet:.2e}, codes {codes:.2e}");
-    // The GPU runs the plain twin of the CPU's fused triplane kernel and its own reductions:
-    // the same function, other roundings, which Adam's normalised steps carry along.
+    // The GPU runs CubeCL's triplane lookup with burn's decoder where the CPU runs one fused
+    // kernel of both: the same function, other roundings (atomic sums in any order), which
+    // Adam's normalised steps carry along.
     for (what, d) in [
         ("decoder", decoder),
         ("decoder average", average),
