@@ -165,7 +165,17 @@ enum Store {
         dir: PathBuf,
         latest: Vec<Option<u64>>,
     },
+    /// A read-only view of a run's codes on disk ([`CodeCache::at`]), read whole when it was
+    /// made, so that the run pruning those versions later cannot take them away. The values
+    /// only: the Adam moments are not kept.
+    Pinned(Vec<Code>),
 }
+
+/// The most code values, in bytes, that a read-only view of codes on disk reads into memory
+/// when it is made (2 GiB: 29,000 scenes of the plan's triplanes, 1,800 of the paper's). Past
+/// it the view reads each code when asked, and a run still training can prune the version it
+/// wanted: the reader then stops with the missing file named.
+const PIN_LIMIT_BYTES: u64 = 2 << 30;
 
 fn version_name(iteration: u64) -> String {
     format!("{iteration:012}.code")
@@ -215,7 +225,8 @@ impl CodeCache {
 
     /// The codes of the checkpoint `ck` after `iteration`, for reading only (nothing is
     /// removed or created): in memory, its `codes/`; on disk, each scene's newest version at or
-    /// before `iteration` under `dir`, which must exist.
+    /// before `iteration` under `dir`, which must exist, read now (up to [`PIN_LIMIT_BYTES`]),
+    /// so that a run still training cannot prune them from under the reader.
     pub fn at(
         storage: CodeStorage,
         dir: &Path,
@@ -242,9 +253,25 @@ impl CodeCache {
                          read away from its run folder?)",
                     ));
                 }
-                Store::Disk {
+                let disk = Store::Disk {
                     dir: dir.to_path_buf(),
                     latest: newest_versions(dir, keys, iteration)?,
+                };
+                if keys.len() as u64 * len as u64 * 4 <= PIN_LIMIT_BYTES {
+                    let view = CodeCache {
+                        keys: keys.to_vec(),
+                        len,
+                        seed,
+                        store: disk,
+                        sums: Vec::new(),
+                    };
+                    Store::Pinned(
+                        (0..keys.len())
+                            .map(|i| Ok(Code::from_raw(view.get(i)?.raw)))
+                            .collect::<Result<_, TrainError>>()?,
+                    )
+                } else {
+                    disk
                 }
             }
         };
@@ -262,7 +289,7 @@ impl CodeCache {
     pub fn storage(&self) -> CodeStorage {
         match self.store {
             Store::Memory(_) => CodeStorage::Memory,
-            Store::Disk { .. } => CodeStorage::Disk,
+            Store::Disk { .. } | Store::Pinned(_) => CodeStorage::Disk,
         }
     }
 
@@ -277,7 +304,7 @@ impl CodeCache {
     /// Scene `i`'s code.
     pub fn get(&self, i: usize) -> Result<Code, TrainError> {
         match &self.store {
-            Store::Memory(c) => Ok(c[i].clone()),
+            Store::Memory(c) | Store::Pinned(c) => Ok(c[i].clone()),
             Store::Disk { dir, latest } => match latest[i] {
                 None => Ok(Code::new(self.len, self.seed, self.keys[i])),
                 Some(it) => Code::read(&dir.join(key_name(self.keys[i])).join(version_name(it)), self.len),
@@ -311,7 +338,7 @@ impl CodeCache {
             *s += fixed(n) - fixed(o);
         }
         match &mut self.store {
-            Store::Memory(c) => c[i] = code,
+            Store::Memory(c) | Store::Pinned(c) => c[i] = code,
             Store::Disk { dir, latest } => {
                 let d = dir.join(key_name(self.keys[i]));
                 std::fs::create_dir_all(&d).map_err(io(&d))?;
@@ -359,6 +386,12 @@ impl CodeCache {
     /// it; on disk, each scene's newest version at or before `iteration`, later ones removed.
     pub fn restore(&mut self, ck: &Path, iteration: u64) -> Result<(), TrainError> {
         match &mut self.store {
+            Store::Pinned(_) => {
+                return Err(input(
+                    ck,
+                    "a read-only view of a run's codes cannot be taken back to a checkpoint",
+                ))
+            }
             Store::Memory(c) => {
                 let d = ck.join("codes");
                 for (code, &key) in c.iter_mut().zip(&self.keys) {
@@ -482,10 +515,19 @@ mod tests {
         // The running mean went back with them, to the bit (it moved in between).
         let bits = |v: Vec<f32>| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
         assert_eq!(bits(cache.mean_planes()), bits(mean_at_1.clone()));
-        // A read-only view of the same checkpoint sees the same codes and removes nothing.
+        // A read-only view of the same checkpoint sees the same codes (their values; a view
+        // keeps no Adam moments) and removes nothing.
         let view = CodeCache::at(CodeStorage::Disk, &dir, &[10, 20], 4, 0, tmp.path(), 1).unwrap();
-        assert_eq!(view.get(0).unwrap(), at_1.0);
-        assert_eq!(bits(view.mean_planes()), bits(mean_at_1));
+        assert_eq!(view.get(0).unwrap().raw, at_1.0.raw);
+        assert_eq!(bits(view.mean_planes()), bits(mean_at_1.clone()));
+        assert_eq!(view.storage(), CodeStorage::Disk);
+        // The run going on prunes the versions the view was made from: the view still reads
+        // them (it read them when it was made).
+        let pruned = dir.join(key_name(10)).join(version_name(1));
+        let kept = std::fs::read(&pruned).unwrap();
+        std::fs::remove_file(&pruned).unwrap();
+        assert_eq!(view.get(0).unwrap().raw, at_1.0.raw);
+        std::fs::write(&pruned, kept).unwrap();
         assert!(CodeCache::at(
             CodeStorage::Disk,
             &tmp.path().join("nowhere"),
