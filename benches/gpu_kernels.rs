@@ -93,7 +93,7 @@ fn main() {
             plain: Box::new(move |p, pl| lookup_plain(p, pl, tri)),
         });
     }
-    println!("batch {n} points; median of {reps} after a warm-up; forward + backward, gradient read back");
+    println!("batch {n} points; median of {reps} after a warm-up; forward + backward, the gradient's sum read back");
     println!("| kernel | device | plain ms | fused ms | fused M points/s | plain / fused |");
     println!("|---|---|---:|---:|---:|---:|");
     let mut rows = Vec::new();

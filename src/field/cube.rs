@@ -14,7 +14,8 @@
 //!   (the CPU kernel is deterministic).
 //! - Where the device cannot add f32 atomically (WebGPU without `SHADER_FLOAT32_ATOMIC`), the
 //!   backward reads the points and the output gradient back and runs the CPU kernel: the same
-//!   gradient, deterministic, at the cost of two copies.
+//!   gradient, deterministic, at the cost of two copies. A hash grid of more than 32 levels
+//!   (none that this program makes) runs both passes so.
 
 use burn::tensor::{DType, TensorData};
 use burn_cubecl::ops::into_data_sync;
@@ -145,8 +146,15 @@ struct LevelArgs {
     hashed: u32,
 }
 
+/// The most levels the GPU kernels compile in (the hashed ones are a 32-bit mask); a grid with
+/// more runs the CPU kernel on host copies.
+const MAX_GPU_LEVELS: usize = 32;
+
 fn level_args(grid: &HashGrid) -> LevelArgs {
-    assert!(grid.levels.len() <= 32, "the GPU hash grid takes at most 32 levels");
+    assert!(
+        grid.levels.len() <= MAX_GPU_LEVELS,
+        "the GPU hash grid takes at most 32 levels"
+    );
     let mut args = LevelArgs {
         scales: SequenceArg::new(),
         resolutions: SequenceArg::new(),
@@ -265,6 +273,13 @@ pub fn hashgrid_forward(points: CubeTensor, table: CubeTensor, config: HashGridC
     if n == 0 {
         return out;
     }
+    if grid.levels.len() > MAX_GPU_LEVELS {
+        let like = points.clone();
+        let (p, t) = (host(points), host(table));
+        let mut out = vec![0.0f32; n * grid.n_output_dims()];
+        grid.forward(bytemuck::cast_slice(&p), &t, &mut out);
+        return upload(out, [n, grid.n_output_dims()], &like);
+    }
     let args = level_args(&grid);
     let (count, dim) = launch_shape(&points, n);
     hashgrid_forward_kernel::launch(
@@ -311,7 +326,7 @@ pub fn hashgrid_backward_with(
         "output gradient has the wrong size"
     );
     let shape = [grid.n_entries as usize, f];
-    if !atomics.unwrap_or_else(|| adds_f32_atomically(&points)) {
+    if !atomics.unwrap_or_else(|| adds_f32_atomically(&points)) || grid.levels.len() > MAX_GPU_LEVELS {
         let like = points.clone();
         let p = host(points);
         let g = host(grad_out);
@@ -631,11 +646,13 @@ mod tests {
         let Some((device, cube)) = gpu("the_gpu_hash_grid_matches_the_cpu_kernel_in_values_and_gradients") else {
             return;
         };
-        // Dense and hashed levels, 2 and 4 features, points on, inside and outside the cube.
+        // Dense and hashed levels, 2 and 4 features, points on, inside and outside the cube; 40
+        // levels, past what the kernels compile in, through the host.
         for (config, seed) in [
             (HashGridConfig::with_finest(8, 2, 12, 4, 128.0), 1),
             (HashGridConfig::with_finest(5, 4, 10, 8, 64.0), 2),
             (HashGridConfig::ngp(512.0), 3),
+            (HashGridConfig::with_finest(40, 2, 10, 2, 256.0), 4),
         ] {
             let grid = HashGrid::new(config);
             assert!(grid.levels.iter().any(|l| l.hashed) && grid.levels.iter().any(|l| !l.hashed));
