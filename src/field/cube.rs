@@ -369,8 +369,10 @@ fn plane_taps(a: f32, b: f32, resolution: u32) -> ((u32, u32, u32, u32), (f32, f
     let v = (((b + 1.0) * r - 1.0) / 2.0).clamp(0.0, r - 1.0);
     let (u0, v0) = (u.floor(), v.floor());
     let (wu, wv) = (u - u0, v - v0);
-    let (c0, r0) = (u32::cast_from(u0), u32::cast_from(v0));
     let last = resolution - 1;
+    // Clamped again, so that a NaN coordinate (which survives `clamp`, and whose cast each
+    // target defines its own way) still reads a texel of the plane.
+    let (c0, r0) = (min(u32::cast_from(u0), last), min(u32::cast_from(v0), last));
     let (c1, r1) = (min(c0 + 1, last), min(r0 + 1, last));
     (
         (
