@@ -6,8 +6,8 @@
 //! of a few repetitions after a warm-up that compiles the kernels, and ends with the sum of the
 //! gradient read back, so a GPU's queue is drained inside it.
 //!
-//! `make bench-gpu-kernels`; BENCH_GPU_KERNELS_POINTS sets the batch (default 65,536 points: the plain twin's serial
-//! gradient takes about half a minute a step on lavapipe);
+//! `make bench-gpu-kernels`; BENCH_GPU_KERNELS_POINTS sets the batch (default 65,536 points: the
+//! plain twin's serial gradient takes about 14 s a step there on lavapipe);
 //! `--json FILE` writes the rows.
 
 use burn::tensor::{Device, DeviceKind, Tensor, TensorData};

@@ -309,7 +309,7 @@ pub fn hashgrid_backward(points: CubeTensor, grad_out: CubeTensor, config: HashG
 
 /// [`hashgrid_backward`] with the atomic path forced on or off (`None`: as the device allows);
 /// the tests run both.
-pub fn hashgrid_backward_with(
+fn hashgrid_backward_with(
     points: CubeTensor,
     grad_out: CubeTensor,
     config: HashGridConfig,
@@ -326,6 +326,9 @@ pub fn hashgrid_backward_with(
         "output gradient has the wrong size"
     );
     let shape = [grid.n_entries as usize, f];
+    if n == 0 {
+        return zeros(points.device.clone(), shape.into(), DType::F32);
+    }
     if !atomics.unwrap_or_else(|| adds_f32_atomically(&points)) || grid.levels.len() > MAX_GPU_LEVELS {
         let like = points.clone();
         let p = host(points);
@@ -335,9 +338,6 @@ pub fn hashgrid_backward_with(
         return upload(grad, shape, &like);
     }
     let grad = zeros(points.device.clone(), shape.into(), DType::F32);
-    if n == 0 {
-        return grad;
-    }
     let args = level_args(&grid);
     let (count, dim) = launch_shape(&points, n);
     hashgrid_backward_kernel::launch(
@@ -526,7 +526,7 @@ pub fn triplane_backward(points: CubeTensor, grad_out: CubeTensor, tri: Triplane
 }
 
 /// [`triplane_backward`] with the atomic path forced on or off (`None`: as the device allows).
-pub fn triplane_backward_with(
+fn triplane_backward_with(
     points: CubeTensor,
     grad_out: CubeTensor,
     tri: Triplane,
@@ -543,6 +543,9 @@ pub fn triplane_backward_with(
     );
     let shape = [scenes, tri.scene_len()];
     let m = per_scene(tri, n, &shape, scenes);
+    if n == 0 {
+        return zeros(points.device.clone(), shape.into(), DType::F32);
+    }
     if !atomics.unwrap_or_else(|| adds_f32_atomically(&points)) {
         let like = points.clone();
         let p = host(points);
@@ -552,9 +555,6 @@ pub fn triplane_backward_with(
         return upload(grad, shape, &like);
     }
     let grad = zeros(points.device.clone(), shape.into(), DType::F32);
-    if n == 0 {
-        return grad;
-    }
     let (count, dim) = launch_shape(&points, n);
     triplane_backward_kernel::launch(
         &points.client.clone(),
@@ -608,6 +608,17 @@ mod tests {
         }
     }
 
+    /// The backward paths to test on `cube`: the host's, and the atomic one where the device
+    /// has f32 atomic add (said on stderr where it has not).
+    fn backward_paths(cube: &cubecl::Device) -> Vec<bool> {
+        if adds_f32_atomically(&up(&[0.0; 3], [1, 3], cube)) {
+            vec![false, true]
+        } else {
+            eprintln!("this device has no f32 atomic add: its atomic backward path is not tested");
+            vec![false]
+        }
+    }
+
     fn random(n: usize, seed: u64, lo: f32, hi: f32) -> Vec<f32> {
         let s = Stream::new(seed, 0, 0, 0);
         (0..n).map(|i| lo + (hi - lo) * s.uniform(i as u64)).collect()
@@ -638,7 +649,12 @@ mod tests {
         let device = device.clone().autodiff();
         let t = |(v, s): (&[f32], [usize; 2])| Tensor::<2>::from_data(TensorData::new(v.to_vec(), s), &device);
         let p = t(params).require_grad();
-        let out = f(t(points), p.clone());
+        // The points as a transposed view of a [3, N] tensor (strides 1 and N), so that the
+        // kernels' stride arithmetic is exercised, not only the contiguous layout.
+        let (v, [n, _]) = points;
+        let columns: Vec<f32> = (0..3).flat_map(|d| (0..n).map(move |i| v[3 * i + d])).collect();
+        let points = Tensor::<2>::from_data(TensorData::new(columns, [3, n]), &device).swap_dims(0, 1);
+        let out = f(points, p.clone());
         let grads = (out.clone() * t(g)).sum().backward();
         (to_vec(out.inner()), to_vec(p.grad(&grads).expect("differentiated")))
     }
@@ -648,13 +664,15 @@ mod tests {
         let Some((device, cube)) = gpu("the_gpu_hash_grid_matches_the_cpu_kernel_in_values_and_gradients") else {
             return;
         };
-        // Dense and hashed levels, 2 and 4 features, points on, inside and outside the cube; 40
-        // levels, past what the kernels compile in, through the host.
+        // Dense and hashed levels, 2 and 4 features, points on, inside and outside the cube; 32
+        // levels (the hashed mask's last bit), and 40, past what the kernels compile in, which
+        // run on the host.
         for (config, seed) in [
             (HashGridConfig::with_finest(8, 2, 12, 4, 128.0), 1),
             (HashGridConfig::with_finest(5, 4, 10, 8, 64.0), 2),
             (HashGridConfig::ngp(512.0), 3),
-            (HashGridConfig::with_finest(40, 2, 10, 2, 256.0), 4),
+            (HashGridConfig::with_finest(32, 2, 10, 2, 256.0), 4),
+            (HashGridConfig::with_finest(40, 2, 10, 2, 256.0), 5),
         ] {
             let grid = HashGrid::new(config);
             assert!(grid.levels.iter().any(|l| l.hashed) && grid.levels.iter().any(|l| !l.hashed));
@@ -679,21 +697,33 @@ mod tests {
                 config,
             ));
             assert!(worst(&out, &want_out) <= 1e-5, "forward: {}", worst(&out, &want_out));
-            let atomic = adds_f32_atomically(&up(&points, [n, 3], &cube));
-            eprintln!("f32 atomic add on this device: {atomic}");
-            for path in [Some(false), atomic.then_some(true)].into_iter().flatten() {
+            for atomics in backward_paths(&cube) {
                 let grad = host(hashgrid_backward_with(
                     up(&points, [n, 3], &cube),
                     up(&g, [n, dims], &cube),
                     config,
-                    Some(path),
+                    Some(atomics),
                 ));
-                assert!(
-                    worst(&grad, &want_grad) <= 1e-5,
-                    "backward (atomics {path}): {}",
-                    worst(&grad, &want_grad)
-                );
+                if atomics && grid.levels.len() <= MAX_GPU_LEVELS {
+                    assert!(
+                        worst(&grad, &want_grad) <= 1e-5,
+                        "backward (atomics): {}",
+                        worst(&grad, &want_grad)
+                    );
+                } else {
+                    // The host runs the CPU kernel itself: the same bits.
+                    assert!(grad == want_grad, "backward on the host");
+                }
             }
+            // No points: no features, and a zero gradient.
+            let none = hashgrid_forward(up(&[], [0, 3], &cube), up(&table, tshape, &cube), config);
+            assert_eq!((none.meta.shape()[0], none.meta.shape()[1]), (0, dims));
+            let zero = host(hashgrid_backward(
+                up(&[], [0, 3], &cube),
+                up(&[], [0, dims], &cube),
+                config,
+            ));
+            assert!(zero.len() == grid.n_params() && zero.iter().all(|v| *v == 0.0));
             // Through burn's dispatch and autodiff, as the NGP field calls it.
             let (out, grad) = autodiff(
                 |p, t| encode(p, t, config),
@@ -749,18 +779,21 @@ mod tests {
                 scenes,
             ));
             assert!(worst(&out, &want_out) <= 1e-5, "forward: {}", worst(&out, &want_out));
-            let atomic = adds_f32_atomically(&up(&points, [n, 3], &cube));
-            for path in [Some(false), atomic.then_some(true)].into_iter().flatten() {
+            for atomics in backward_paths(&cube) {
                 let grad = host(triplane_backward_with(
                     up(&points, [n, 3], &cube),
                     up(&g, [n, nf], &cube),
                     tri,
                     scenes,
-                    Some(path),
+                    Some(atomics),
                 ));
                 assert!(
+                    atomics || grad == want_grad,
+                    "backward on the host: the CPU kernel's bits"
+                );
+                assert!(
                     worst(&grad, &want_grad) <= 1e-5,
-                    "backward (atomics {path}): {}",
+                    "backward (atomics {atomics}): {}",
                     worst(&grad, &want_grad)
                 );
             }

@@ -1,7 +1,8 @@
 //! The hash-grid encoding as burn operations, in two versions that must agree:
-//! - [`encode`]: the fused CPU kernel of [`super::hashgrid`], registered as a backend extension
-//!   with its own backward pass on `Autodiff<Flex>` (forward writes the features, backward
-//!   scatters the output gradient into the table, one level per task);
+//! - [`encode`]: the fused kernel, registered as a backend extension with its own backward pass
+//!   on `Autodiff` (forward writes the features, backward scatters the output gradient into the
+//!   table): the CPU kernel of [`super::hashgrid`] on burn-flex, one level per task, and
+//!   CubeCL's on a GPU ([`super::cube`]);
 //! - [`encode_plain`]: the same function written with stock burn tensor ops (gathers by index,
 //!   trilinear weights), whose gradient burn's autodiff derives. It is the twin the kernel is
 //!   tested against and the baseline the training benchmark compares with.

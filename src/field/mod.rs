@@ -3,7 +3,9 @@
 //! its own backward pass ([`hashgrid`]), the same encoding as burn operations, fused and plain
 //! ([`encoding`]), and the NGP model built on it ([`ngp`]); SSDNeRF's triplane lookup the same
 //! way ([`triplane`], [`triplane_ops`]), its decoder ([`triplane_field`]) and both fused in one
-//! kernel ([`decoder_kernel`]). The one device choice of the program is [`DeviceChoice`].
+//! CPU kernel ([`decoder_kernel`]); the fused hash grid and lookup on a GPU, in CubeCL (`cube`,
+//! with the `gpu-train` or `gpu-cuda` feature). The one device choice of the program is
+//! [`DeviceChoice`].
 
 #[cfg(any(feature = "gpu-train", feature = "gpu-cuda"))]
 pub mod cube;

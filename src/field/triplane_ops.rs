@@ -1,11 +1,15 @@
 //! The triplane lookup as burn operations, in two versions that must agree (as the hash grid
 //! has, [`super::encoding`]):
-//! - [`lookup`]: the fused CPU kernel of [`super::triplane`], a backend extension with its own
-//!   backward pass on `Autodiff<Flex>`;
+//! - [`lookup`]: the fused kernel, a backend extension with its own backward pass on
+//!   `Autodiff`: the CPU kernel of [`super::triplane`] on burn-flex, CubeCL's on a GPU
+//!   ([`super::cube`]);
 //! - [`lookup_plain`]: the same function in stock burn ops (gathers of the four texels,
 //!   bilinear weights), whose gradient autodiff derives. burn's `grid_sample_2d` would do the
 //!   forward, but its backward is a slow composed fallback; this twin is what the kernel is
 //!   tested against.
+//!
+//! - [`field`]: the lookup and the decoder fused in one CPU kernel ([`super::decoder_kernel`]),
+//!   an extension of its own (`TriplaneFieldBackend`), on burn-flex only.
 //!
 //! Planes are [S, 3·C·R²] (a batch of S scenes' [3, C, R, R] triplanes, flattened) and points
 //! [S·M, 3], M per scene in order; the output is [S·M, 3·C].

@@ -146,6 +146,8 @@ pub struct CodeCache {
     len: usize,
     seed: u64,
     store: Store,
+    /// A view of a checkpoint ([`CodeCache::at`]): `put`, `prune` and `restore` refuse.
+    read_only: bool,
     /// Per value, the sum over scenes of the planes in fixed point ([`fixed`]): exact, so the
     /// running sum that `put` keeps equals a fresh count in any order, and a resumed run's
     /// mean is the killed run's to the bit.
@@ -166,9 +168,9 @@ enum Store {
         latest: Vec<Option<u64>>,
     },
     /// A read-only view of a run's codes on disk ([`CodeCache::at`]), read whole when it was
-    /// made, so that the run pruning those versions later cannot take them away. The values
-    /// only: the Adam moments are not kept.
-    Pinned(Vec<Code>),
+    /// made, so that the run pruning those versions later cannot take them away. The raw
+    /// values only (4 bytes each); the Adam moments are not kept.
+    Pinned(Vec<Vec<f32>>),
 }
 
 /// The most code values, in bytes, that a read-only view of codes on disk reads into memory
@@ -217,6 +219,7 @@ impl CodeCache {
             len,
             seed,
             store,
+            read_only: false,
             sums: Vec::new(),
         };
         cache.recount()?;
@@ -263,11 +266,12 @@ impl CodeCache {
                         len,
                         seed,
                         store: disk,
+                        read_only: true,
                         sums: Vec::new(),
                     };
                     Store::Pinned(
                         (0..keys.len())
-                            .map(|i| Ok(Code::from_raw(view.get(i)?.raw)))
+                            .map(|i| Ok(view.get(i)?.raw))
                             .collect::<Result<_, TrainError>>()?,
                     )
                 } else {
@@ -280,10 +284,23 @@ impl CodeCache {
             len,
             seed,
             store,
+            read_only: true,
             sums: Vec::new(),
         };
         cache.recount()?;
         Ok(cache)
+    }
+
+    /// Refuses a change to a read-only view.
+    fn writable(&self, what: &str) -> Result<(), TrainError> {
+        if self.read_only {
+            let at = match &self.store {
+                Store::Disk { dir, .. } => dir.clone(),
+                _ => PathBuf::from("codes"),
+            };
+            return Err(input(&at, &format!("a read-only view of a run's codes cannot {what}")));
+        }
+        Ok(())
     }
 
     pub fn storage(&self) -> CodeStorage {
@@ -304,7 +321,8 @@ impl CodeCache {
     /// Scene `i`'s code.
     pub fn get(&self, i: usize) -> Result<Code, TrainError> {
         match &self.store {
-            Store::Memory(c) | Store::Pinned(c) => Ok(c[i].clone()),
+            Store::Memory(c) => Ok(c[i].clone()),
+            Store::Pinned(raw) => Ok(Code::from_raw(raw[i].clone())),
             Store::Disk { dir, latest } => match latest[i] {
                 None => Ok(Code::new(self.len, self.seed, self.keys[i])),
                 Some(it) => Code::read(&dir.join(key_name(self.keys[i])).join(version_name(it)), self.len),
@@ -332,13 +350,15 @@ impl CodeCache {
 
     /// Stores scene `i`'s code as it is after `iteration`.
     pub fn put(&mut self, i: usize, code: Code, iteration: u64) -> Result<(), TrainError> {
+        self.writable("be written")?;
         assert_eq!(code.raw.len(), self.len, "a code of this run's length");
         let old = self.get(i)?.planes();
         for ((s, o), n) in self.sums.iter_mut().zip(old).zip(code.planes()) {
             *s += fixed(n) - fixed(o);
         }
         match &mut self.store {
-            Store::Memory(c) | Store::Pinned(c) => c[i] = code,
+            Store::Memory(c) => c[i] = code,
+            Store::Pinned(_) => unreachable!("a pinned view is read-only, refused above"),
             Store::Disk { dir, latest } => {
                 let d = dir.join(key_name(self.keys[i]));
                 std::fs::create_dir_all(&d).map_err(io(&d))?;
@@ -367,6 +387,7 @@ impl CodeCache {
     /// Once the checkpoint after `iteration` is the run's latest: on disk, removes each scene's
     /// versions that it no longer needs (all before the newest at or before `iteration`).
     pub fn prune(&self, iteration: u64) -> Result<(), TrainError> {
+        self.writable("prune versions")?;
         if let Store::Disk { dir, .. } = &self.store {
             for &key in &self.keys {
                 let d = dir.join(key_name(key));
@@ -385,13 +406,9 @@ impl CodeCache {
     /// Back to the codes of checkpoint `ck`, written after `iteration`: in memory, read from
     /// it; on disk, each scene's newest version at or before `iteration`, later ones removed.
     pub fn restore(&mut self, ck: &Path, iteration: u64) -> Result<(), TrainError> {
+        self.writable("be taken back to a checkpoint")?;
         match &mut self.store {
-            Store::Pinned(_) => {
-                return Err(input(
-                    ck,
-                    "a read-only view of a run's codes cannot be taken back to a checkpoint",
-                ))
-            }
+            Store::Pinned(_) => unreachable!("a pinned view is read-only, refused above"),
             Store::Memory(c) => {
                 let d = ck.join("codes");
                 for (code, &key) in c.iter_mut().zip(&self.keys) {
@@ -528,6 +545,15 @@ mod tests {
         std::fs::remove_file(&pruned).unwrap();
         assert_eq!(view.get(0).unwrap().raw, at_1.0.raw);
         std::fs::write(&pruned, kept).unwrap();
+        // And it changes nothing: writes, pruning and restoring are refused by name.
+        let mut view = view;
+        for e in [
+            view.put(0, at_1.0.clone(), 9).unwrap_err(),
+            view.prune(9).unwrap_err(),
+            view.restore(tmp.path(), 1).unwrap_err(),
+        ] {
+            assert!(e.to_string().contains("read-only view"), "{e}");
+        }
         assert!(CodeCache::at(
             CodeStorage::Disk,
             &tmp.path().join("nowhere"),

@@ -13,11 +13,11 @@ fn report(out: &Path) -> serde_json::Value {
 }
 
 #[test]
-fn train_scene_on_the_gpu_follows_the_cpus_plain_twin() {
-    if gpu_or_skip("train_scene_on_the_gpu_follows_the_cpus_plain_twin").is_none() {
+fn train_scene_on_the_gpu_follows_the_cpu() {
+    if gpu_or_skip("train_scene_on_the_gpu_follows_the_cpu").is_none() {
         return;
     }
-    follows_the_cpus_plain_twin("wgpu");
+    follows_the_cpu("wgpu");
 }
 
 /// `--device cuda` (feature `gpu-cuda`): where the CUDA driver, NVRTC and a device are there,
@@ -25,11 +25,11 @@ fn train_scene_on_the_gpu_follows_the_cpus_plain_twin() {
 /// says which part is missing.
 #[cfg(feature = "gpu-cuda")]
 #[test]
-fn train_scene_on_cuda_follows_the_cpus_plain_twin_or_says_why_not() {
+fn train_scene_on_cuda_follows_the_cpu_or_says_why_not() {
     match mesh2nerf::field::cuda::probe() {
         Ok(name) => {
             eprintln!("CUDA device: {name}");
-            follows_the_cpus_plain_twin("cuda");
+            follows_the_cpu("cuda");
         }
         Err(why) => {
             // The device is asked for before the scene is read: no scene is needed to see it.
@@ -58,7 +58,7 @@ fn train_scene_on_cuda_follows_the_cpus_plain_twin_or_says_why_not() {
 
 /// 10 steps of each supervision on `device` against the CPU's run, with the fused hash grid
 /// (both supervisions) and its plain twin (mesh supervision).
-fn follows_the_cpus_plain_twin(device: &str) {
+fn follows_the_cpu(device: &str) {
     let tmp = tempfile::tempdir().unwrap();
     let data = tmp.path().join("data");
     assert!(run(&["generate", "--out", data.to_str().unwrap()]).status.success());
