@@ -359,11 +359,14 @@ fn hashgrid_backward_with(
     grad
 }
 
+/// Four texel indices and their four weights.
+type Taps = ((u32, u32, u32, u32), (f32, f32, f32, f32));
+
 /// The four taps of plane coordinates (a, b) on an R-texel plane, as
 /// [`Triplane::taps`] computes them: (row · R + column, weight), the second tap clamped to the
 /// last texel.
 #[cube]
-fn plane_taps(a: f32, b: f32, resolution: u32) -> ((u32, u32, u32, u32), (f32, f32, f32, f32)) {
+fn plane_taps(a: f32, b: f32, resolution: u32) -> Taps {
     let r = f32::cast_from(resolution);
     let u = (((a + 1.0) * r - 1.0) / 2.0).clamp(0.0, r - 1.0);
     let v = (((b + 1.0) * r - 1.0) / 2.0).clamp(0.0, r - 1.0);
@@ -480,7 +483,7 @@ fn triplane_backward_kernel(
 fn per_scene(tri: Triplane, n_points: usize, planes_shape: &[usize], scenes: usize) -> usize {
     assert_eq!(planes_shape, [scenes, tri.scene_len()], "planes must be [S, 3·C·R²]");
     assert!(
-        scenes > 0 && n_points % scenes == 0,
+        scenes > 0 && n_points.is_multiple_of(scenes),
         "{n_points} points do not split evenly over {scenes} scenes"
     );
     (n_points / scenes).max(1)
