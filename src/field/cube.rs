@@ -199,15 +199,21 @@ fn hashgrid_forward_kernel(
     for l in 0..n_levels {
         let is_hashed = comptime!((hashed >> l) & 1 == 1);
         let (base, frac) = cell(x, scales[l]);
+        // Each corner once, its weight applied to every feature (zeroed registers, summed in the
+        // CPU kernel's corner order).
+        let mut acc = Array::<f32>::new(n_features);
+        #[unroll]
+        for c in 0..8u32 {
+            let (entry, w) = corner(base, frac, resolutions[l], masks[l], offsets[l], c, is_hashed);
+            let row = entry as usize * table.stride(0);
+            #[unroll]
+            for k in 0..n_features {
+                acc[k] += w * table[row + k * table.stride(1)];
+            }
+        }
         #[unroll]
         for k in 0..n_features {
-            let mut acc = 0.0f32;
-            #[unroll]
-            for c in 0..8u32 {
-                let (entry, w) = corner(base, frac, resolutions[l], masks[l], offsets[l], c, is_hashed);
-                acc += w * table[entry as usize * table.stride(0) + k * table.stride(1)];
-            }
-            out[n * out_row + (l * n_features + k) * out_col] = acc;
+            out[n * out_row + (l * n_features + k) * out_col] = acc[k];
         }
     }
 }
@@ -238,13 +244,18 @@ fn hashgrid_backward_kernel(
     for l in 0..n_levels {
         let is_hashed = comptime!((hashed >> l) & 1 == 1);
         let (base, frac) = cell(x, scales[l]);
+        let mut go = Array::<f32>::new(n_features);
+        #[unroll]
+        for k in 0..n_features {
+            go[k] = grad_out[n * grad_out.stride(0) + (l * n_features + k) * grad_out.stride(1)];
+        }
         #[unroll]
         for c in 0..8u32 {
             let (entry, w) = corner(base, frac, resolutions[l], masks[l], offsets[l], c, is_hashed);
+            let row = entry as usize * grad_table.stride(0);
             #[unroll]
             for k in 0..n_features {
-                let go = grad_out[n * grad_out.stride(0) + (l * n_features + k) * grad_out.stride(1)];
-                grad_table[entry as usize * grad_table.stride(0) + k * grad_table.stride(1)].fetch_add(w * go);
+                grad_table[row + k * grad_table.stride(1)].fetch_add(w * go[k]);
             }
         }
     }
