@@ -89,11 +89,24 @@ fn follows_the_cpu(device: &str) {
             assert!(o.status.success(), "{sup_name} on {device}: {}", stderr(&o));
             (out, report(&tmp.path().join(format!("{sup}_{encoding}_{device}"))))
         };
-        let (_, cpu) = run_on("cpu");
+        let (cpu_out, cpu) = run_on("cpu");
         let (gpu_out, gpu) = run_on(device);
         assert_eq!(
             (cpu["device"].as_str(), gpu["device"].as_str()),
             (Some("cpu"), Some(device))
+        );
+        // The hash tables the two runs trained, read back on the CPU: the encoding's gradient
+        // is what moves them, so a wrong GPU gradient (an index, a weight) moves them elsewhere
+        // by about their own size, where the same function in other roundings stays close.
+        let table = |out: &Path| {
+            let ck = mesh2nerf::train::checkpoint::load_checkpoint(out, &burn::tensor::Device::flex()).unwrap();
+            mesh2nerf::field::to_vec(ck.model.table.val())
+        };
+        let tables = rel(&table(&cpu_out), &table(&gpu_out));
+        eprintln!("{sup_name}: hash table, GPU from CPU (relative L2): {tables:.2e}");
+        assert!(
+            tables < 0.05,
+            "{sup_name}: the GPU's table is {tables:.3e} (relative) from the CPU's"
         );
         let loss = |r: &serde_json::Value| r["final_loss"]["total"].as_f64().unwrap();
         let psnr = |r: &serde_json::Value| r["eval"]["psnr"].as_f64().unwrap();
