@@ -58,11 +58,22 @@ fn host(t: CubeTensor) -> Vec<f32> {
         .expect("f32 data")
 }
 
-fn upload(values: Vec<f32>, shape: [usize; 2], like: &CubeTensor) -> CubeTensor {
+/// The fallback of the module docs: `cpu` (a CPU kernel) run on host copies of `a` and `b`,
+/// its zeroed output of `shape` uploaded to their device.
+fn on_host(
+    a: CubeTensor,
+    b: CubeTensor,
+    shape: [usize; 2],
+    cpu: impl FnOnce(&[[f32; 3]], &[f32], &mut [f32]),
+) -> CubeTensor {
     use burn::backend::ops::FloatTensorOps;
+    let device = a.device.clone();
+    let (a, b) = (host(a), host(b));
+    let mut out = vec![0.0f32; shape[0] * shape[1]];
+    cpu(bytemuck::cast_slice(&a), &b, &mut out);
     <burn_cubecl::CubeBackend as FloatTensorOps<burn_cubecl::CubeBackend>>::float_from_data(
-        TensorData::new(values, shape),
-        &like.device,
+        TensorData::new(out, shape),
+        &device,
     )
 }
 
@@ -119,6 +130,14 @@ fn corner(
         w2 = f2;
     }
     (vertex_entry(v0, v1, v2, resolution, mask, offset, hashed), w0 * w1 * w2)
+}
+
+/// Point `n` of a [N, 3] tensor, read through its strides.
+#[cube]
+fn load_point(points: &Tensor<f32>, n: usize) -> (f32, f32, f32) {
+    let at = n * points.stride(0);
+    let col = points.stride(1);
+    (points[at], points[at + col], points[at + 2 * col])
 }
 
 /// A point's cell on a level of scale `scale`: x clamped to [0, 1], x · scale + 0.5, its floor
@@ -191,10 +210,8 @@ fn hashgrid_forward_kernel(
     if n >= n_points {
         terminate!();
     }
-    let at = n * points.stride(0);
-    let col = points.stride(1);
     let (out_row, out_col) = (out.stride(0), out.stride(1));
-    let x = (points[at], points[at + col], points[at + 2 * col]);
+    let x = load_point(points, n);
     #[unroll]
     for l in 0..n_levels {
         let is_hashed = comptime!((hashed >> l) & 1 == 1);
@@ -237,9 +254,7 @@ fn hashgrid_backward_kernel(
     if n >= n_points {
         terminate!();
     }
-    let at = n * points.stride(0);
-    let col = points.stride(1);
-    let x = (points[at], points[at + col], points[at + 2 * col]);
+    let x = load_point(points, n);
     #[unroll]
     for l in 0..n_levels {
         let is_hashed = comptime!((hashed >> l) & 1 == 1);
@@ -285,11 +300,9 @@ pub fn hashgrid_forward(points: CubeTensor, table: CubeTensor, config: HashGridC
         return out;
     }
     if grid.levels.len() > MAX_GPU_LEVELS {
-        let like = points.clone();
-        let (p, t) = (host(points), host(table));
-        let mut out = vec![0.0f32; n * grid.n_output_dims()];
-        grid.forward(bytemuck::cast_slice(&p), &t, &mut out);
-        return upload(out, [n, grid.n_output_dims()], &like);
+        return on_host(points, table, [n, grid.n_output_dims()], |p, t, out| {
+            grid.forward(p, t, out)
+        });
     }
     let args = level_args(&grid);
     let (count, dim) = launch_shape(&points, n);
@@ -341,12 +354,7 @@ fn hashgrid_backward_with(
         return zeros(points.device.clone(), shape.into(), DType::F32);
     }
     if !atomics.unwrap_or_else(|| adds_f32_atomically(&points)) || grid.levels.len() > MAX_GPU_LEVELS {
-        let like = points.clone();
-        let p = host(points);
-        let g = host(grad_out);
-        let mut grad = vec![0.0f32; grid.n_params()];
-        grid.backward(bytemuck::cast_slice(&p), &g, &mut grad);
-        return upload(grad, shape, &like);
+        return on_host(points, grad_out, shape, |p, g, grad| grid.backward(p, g, grad));
     }
     let grad = zeros(points.device.clone(), shape.into(), DType::F32);
     let args = level_args(&grid);
@@ -427,10 +435,8 @@ fn triplane_forward_kernel(
     if n >= n_points {
         terminate!();
     }
-    let at = n * points.stride(0);
-    let col = points.stride(1);
     let (out_row, out_col) = (out.stride(0), out.stride(1));
-    let x = (points[at], points[at + col], points[at + 2 * col]);
+    let x = load_point(points, n);
     let rr = resolution as usize * resolution as usize;
     let scene = planes.stride(0) * (n / per_scene);
     let inner = planes.stride(1);
@@ -467,9 +473,7 @@ fn triplane_backward_kernel(
     if n >= n_points {
         terminate!();
     }
-    let at = n * points.stride(0);
-    let col = points.stride(1);
-    let x = (points[at], points[at + col], points[at + 2 * col]);
+    let x = load_point(points, n);
     let rr = resolution as usize * resolution as usize;
     let scene = grad_planes.stride(0) * (n / per_scene);
     let inner = grad_planes.stride(1);
@@ -561,12 +565,7 @@ fn triplane_backward_with(
         return zeros(points.device.clone(), shape.into(), DType::F32);
     }
     if !atomics.unwrap_or_else(|| adds_f32_atomically(&points)) {
-        let like = points.clone();
-        let p = host(points);
-        let g = host(grad_out);
-        let mut grad = vec![0.0f32; scenes * tri.scene_len()];
-        tri.backward(bytemuck::cast_slice(&p), &g, &mut grad);
-        return upload(grad, shape, &like);
+        return on_host(points, grad_out, shape, |p, g, grad| tri.backward(p, g, grad));
     }
     let grad = zeros(points.device.clone(), shape.into(), DType::F32);
     let (count, dim) = launch_shape(&points, n);

@@ -90,7 +90,7 @@ impl DeviceChoice {
 
 /// Whether `device` runs the whole triplane field (lookup and decoder) as one fused kernel: the
 /// CPU backend does ([`decoder_kernel`]). The hash grid and the triplane lookup are fused on
-/// every device (CubeCL kernels on a GPU, [`cube`]); on a GPU the decoder's matrix products
+/// every device (CubeCL kernels on a GPU, `cube`); on a GPU the decoder's matrix products
 /// are burn's own.
 pub fn fuses_triplane_field(device: &Device) -> bool {
     *device == Device::flex()

@@ -146,8 +146,9 @@ pub struct CodeCache {
     len: usize,
     seed: u64,
     store: Store,
-    /// A view of a checkpoint ([`CodeCache::at`]): `put`, `prune` and `restore` refuse.
-    read_only: bool,
+    /// A view of a checkpoint ([`CodeCache::at`]), with the folder it reads: `put`, `prune`
+    /// and `restore` refuse, naming it.
+    read_only: Option<PathBuf>,
     /// Per value, the sum over scenes of the planes in fixed point ([`fixed`]): exact, so the
     /// running sum that `put` keeps equals a fresh count in any order, and a resumed run's
     /// mean is the killed run's to the bit.
@@ -219,7 +220,7 @@ impl CodeCache {
             len,
             seed,
             store,
-            read_only: false,
+            read_only: None,
             sums: Vec::new(),
         };
         cache.recount()?;
@@ -256,35 +257,32 @@ impl CodeCache {
                          read away from its run folder?)",
                     ));
                 }
-                let disk = Store::Disk {
-                    dir: dir.to_path_buf(),
-                    latest: newest_versions(dir, keys, iteration)?,
-                };
+                let latest = newest_versions(dir, keys, iteration)?;
                 if keys.len() as u64 * len as u64 * 4 <= PIN_LIMIT_BYTES {
-                    let view = CodeCache {
-                        keys: keys.to_vec(),
-                        len,
-                        seed,
-                        store: disk,
-                        read_only: true,
-                        sums: Vec::new(),
-                    };
                     Store::Pinned(
-                        (0..keys.len())
-                            .map(|i| Ok(view.get(i)?.raw))
+                        keys.iter()
+                            .zip(&latest)
+                            .map(|(&key, &version)| Ok(disk_code(dir, key, version, len, seed)?.raw))
                             .collect::<Result<_, TrainError>>()?,
                     )
                 } else {
-                    disk
+                    Store::Disk {
+                        dir: dir.to_path_buf(),
+                        latest,
+                    }
                 }
             }
+        };
+        let folder = match storage {
+            CodeStorage::Memory => ck.join("codes"),
+            CodeStorage::Disk => dir.to_path_buf(),
         };
         let mut cache = CodeCache {
             keys: keys.to_vec(),
             len,
             seed,
             store,
-            read_only: true,
+            read_only: Some(folder),
             sums: Vec::new(),
         };
         cache.recount()?;
@@ -293,14 +291,13 @@ impl CodeCache {
 
     /// Refuses a change to a read-only view.
     fn writable(&self, what: &str) -> Result<(), TrainError> {
-        if self.read_only {
-            let at = match &self.store {
-                Store::Disk { dir, .. } => dir.clone(),
-                _ => PathBuf::from("codes"),
-            };
-            return Err(input(&at, &format!("a read-only view of a run's codes cannot {what}")));
+        match &self.read_only {
+            Some(folder) => Err(input(
+                folder,
+                format!("a read-only view of a run's codes cannot {what}"),
+            )),
+            None => Ok(()),
         }
-        Ok(())
     }
 
     pub fn storage(&self) -> CodeStorage {
@@ -323,10 +320,7 @@ impl CodeCache {
         match &self.store {
             Store::Memory(c) => Ok(c[i].clone()),
             Store::Pinned(raw) => Ok(Code::from_raw(raw[i].clone())),
-            Store::Disk { dir, latest } => match latest[i] {
-                None => Ok(Code::new(self.len, self.seed, self.keys[i])),
-                Some(it) => Code::read(&dir.join(key_name(self.keys[i])).join(version_name(it)), self.len),
-            },
+            Store::Disk { dir, latest } => disk_code(dir, self.keys[i], latest[i], self.len, self.seed),
         }
     }
 
@@ -433,6 +427,15 @@ impl CodeCache {
             }
         }
         self.recount()
+    }
+}
+
+/// Scene `key`'s code on disk under `dir`: its `version` (the iterations it was written
+/// after), or, never written, a fresh one from (seed, key).
+fn disk_code(dir: &Path, key: u64, version: Option<u64>, len: usize, seed: u64) -> Result<Code, TrainError> {
+    match version {
+        None => Ok(Code::new(len, seed, key)),
+        Some(it) => Code::read(&dir.join(key_name(key)).join(version_name(it)), len),
     }
 }
 
