@@ -21,6 +21,7 @@ Standard library only.
     python3 benches/train_cars.py --bin target/release/mesh2nerf --manifest manifests/generator/cars.json
 """
 import argparse
+import concurrent.futures as cf
 import json
 import os
 import random
@@ -40,12 +41,14 @@ ap.add_argument("--seconds", type=float, help="each supervision's training cap (
 ap.add_argument("--iterations", type=int, help="an iteration cap besides")
 ap.add_argument("--cars", type=int, help="the first N cars of the split only (a quick look)")
 ap.add_argument("--chart", default=None, help="chart stem (default OUT/train-cars)")
+ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
+                help="reconstructions at a time, one thread each (default: one per core)")
 a = ap.parse_args()
 
 manifest = json.load(open(a.manifest))
 ev = {"views": [1, 2, 3, 4], "baselines": ["fit", "mean", "nearest"], "baseline_views": [1],
       "ddim_steps": 75, "rays": 16384, "samples": 64, "finetune_scale": 1.0, "score_every": 1,
-      "unconditional": 8, "guidance_scale": None, "seed": 0}
+      "unconditional": 8, "guidance_scale": None, "guidance_rays": None, "seed": 0}
 ev.update(manifest.get("evaluation", {}))
 sups = a.supervisions.split(",")
 here = os.path.dirname(os.path.abspath(a.manifest))
@@ -95,39 +98,62 @@ split = json.load(open(split_manifests[a.split]))
 split_out = os.path.normpath(os.path.join(os.path.dirname(split_manifests[a.split]), split["out"]))
 cars = [s["name"] for s in split["scenes"]][: a.cars]
 settings = [("guided", k) for k in ev["views"]] + [(m, k) for m in ev["baselines"] for k in ev["baseline_views"]]
-rows = []
-for sup in sups:
+# Reconstructions run a.jobs at a time, each process on one thread: a reconstruction's small
+# batches leave the second core mostly idle, and two at once did 1.7 times the work of one
+# on two threads (docs/bench/log/2026-12-25.md). A process's result does not depend on its
+# thread count (tests/stage_two/train_cars.rs checks a reconstruction at 1 and 2 threads).
+recon_env = dict(os.environ)
+if a.jobs > 1:
+    recon_env.setdefault("RAYON_NUM_THREADS", "1")
+
+
+def reconstruct_and_score(sup, stamp, car, method, k):
     gen = os.path.join(a.out, sup)
-    trained = json.load(open(os.path.join(gen, "report.json")))
+    srn = os.path.join(split_out, car)
+    rdir = os.path.join(a.out, "recon", a.split, sup, car, f"{method}_{k}")
+    score = os.path.join(rdir, "score.json")
+    if not os.path.exists(score) or json.load(open(score)).get("stamp") != stamp:
+        views = conditioning(k)
+        out, rsecs = sh([a.bin, "reconstruct", "--generator", gen, "--srn", srn,
+                         "--views", ",".join(map(str, views)), "--out", rdir, "--method", method,
+                         "--seed", ev["seed"], "--ddim-steps", ev["ddim_steps"], "--rays", ev["rays"],
+                         "--samples", ev["samples"], "--finetune-outer", finetune_outer(k)]
+                        + (["--guidance-scale", ev["guidance_scale"]]
+                           if method == "guided" and ev["guidance_scale"] is not None else [])
+                        + (["--guidance-rays", ev["guidance_rays"]]
+                           if method == "guided" and ev["guidance_rays"] is not None else []),
+                        env=recon_env)
+        out, esecs = sh([a.bin, "eval", "--checkpoint", rdir, "--srn", srn,
+                         "--exclude", ",".join(map(str, views)), "--every", ev["score_every"],
+                         "--samples", ev["samples"]], env=recon_env)
+        s = json.loads(out)
+        s.update({"reconstruct_seconds": rsecs, "eval_seconds": esecs, "stamp": stamp})
+        tmp = score + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump(s, f)
+        os.replace(tmp, score)
+    s = json.load(open(score))
+    print(f"{sup} {car} {method} {k}: {s['psnr']:.2f} dB, SSIM {s['ssim']:.4f}", flush=True)
+    return {"supervision": sup, "car": car, "method": method, "views": k,
+            "psnr": s["psnr"], "ssim": s["ssim"], "scored_views": s["views"],
+            "reconstruct_seconds": s["reconstruct_seconds"]}
+
+
+jobs = []
+for sup in sups:
+    trained = json.load(open(os.path.join(a.out, sup, "report.json")))
     # A cached score counts only for this generator and these settings.
     stamp = {"checkpoint": trained["checkpoint"], "iterations": trained["iterations"], "evaluation": ev}
-    for car in cars:
-        srn = os.path.join(split_out, car)
-        for method, k in settings:
-            rdir = os.path.join(a.out, "recon", a.split, sup, car, f"{method}_{k}")
-            score = os.path.join(rdir, "score.json")
-            if not os.path.exists(score) or json.load(open(score)).get("stamp") != stamp:
-                views = conditioning(k)
-                out, rsecs = sh([a.bin, "reconstruct", "--generator", gen, "--srn", srn,
-                                 "--views", ",".join(map(str, views)), "--out", rdir, "--method", method,
-                                 "--seed", ev["seed"], "--ddim-steps", ev["ddim_steps"], "--rays", ev["rays"],
-                                 "--samples", ev["samples"], "--finetune-outer", finetune_outer(k)]
-                                + (["--guidance-scale", ev["guidance_scale"]]
-                                   if method == "guided" and ev["guidance_scale"] is not None else []))
-                out, esecs = sh([a.bin, "eval", "--checkpoint", rdir, "--srn", srn,
-                                 "--exclude", ",".join(map(str, views)), "--every", ev["score_every"],
-                                 "--samples", ev["samples"]])
-                s = json.loads(out)
-                s.update({"reconstruct_seconds": rsecs, "eval_seconds": esecs, "stamp": stamp})
-                tmp = score + ".tmp"
-                with open(tmp, "w") as f:
-                    json.dump(s, f)
-                os.replace(tmp, score)
-            s = json.load(open(score))
-            rows.append({"supervision": sup, "car": car, "method": method, "views": k,
-                         "psnr": s["psnr"], "ssim": s["ssim"], "scored_views": s["views"],
-                         "reconstruct_seconds": s["reconstruct_seconds"]})
-            print(f"{sup} {car} {method} {k}: {s['psnr']:.2f} dB, SSIM {s['ssim']:.4f}", flush=True)
+    jobs += [(sup, stamp, car, method, k) for car in cars for method, k in settings]
+t_recon = time.time()
+with cf.ThreadPoolExecutor(max(1, a.jobs)) as pool:
+    futures = [pool.submit(reconstruct_and_score, *j) for j in jobs]
+    try:
+        rows = [f.result() for f in futures]
+    except BaseException:
+        pool.shutdown(cancel_futures=True)
+        raise
+print(f"reconstructions: {len(jobs)} in {time.time() - t_recon:.0f} s, {a.jobs} at a time")
 
 
 # 4. The report.

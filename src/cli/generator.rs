@@ -171,6 +171,9 @@ pub struct ReconstructArgs {
     /// Rays per guided or fine-tuning step (SSDNeRF's 16,384 by default).
     #[arg(long)]
     pub rays: Option<usize>,
+    /// Rays per guided DDIM step, where they differ from `--rays` (the fine-tuning's).
+    #[arg(long)]
+    pub guidance_rays: Option<usize>,
     /// Samples per ray across the cube (64 by default).
     #[arg(long)]
     pub samples: Option<usize>,
@@ -208,6 +211,7 @@ pub fn cmd_reconstruct(a: ReconstructArgs) -> Result<()> {
     if let Some(n) = a.rays {
         config.rays = n;
     }
+    config.guidance_rays = a.guidance_rays;
     if let Some(n) = a.samples {
         config.samples = n;
     }

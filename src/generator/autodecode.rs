@@ -75,6 +75,10 @@ pub struct AutoDecodeConfig {
     /// `n` steps of the U-Net alone on `scenes_per_iteration` codes drawn from the cache
     /// (detached: the codes are the prior's data here). Empty: none (SSDNeRF's schedule).
     pub prior_passes: Vec<[u64; 2]>,
+    /// The first iteration with the prior's part (the diffusion loss of the iteration's codes,
+    /// its U-Net step and the codes' prior gradient). Before it, codes and decoder auto-decode
+    /// alone. 0 (SSDNeRF's single stage): from the start.
+    pub prior_from: u64,
     /// Where the tensors live (how the run is carried out, not what it computes: a checkpoint
     /// made on one device resumes on another).
     pub device: DeviceChoice,
@@ -142,6 +146,7 @@ impl AutoDecodeConfig {
             prior: None,
             inner_passes: Vec::new(),
             prior_passes: Vec::new(),
+            prior_from: 0,
             device: DeviceChoice::Cpu,
         }
     }
@@ -156,8 +161,9 @@ impl AutoDecodeConfig {
         at(&self.prior_passes, it)
     }
 
-    /// How many steps the U-Net took before iteration `it`: one per iteration and its prior
-    /// passes. The moving average's ramp counts these (it is `it` without prior passes).
+    /// How many steps the U-Net took before iteration `it`: one per iteration from
+    /// `prior_from` and its prior passes. The moving average's ramp counts these (it is `it`
+    /// with neither).
     pub fn unet_steps_before(&self, it: u64) -> u64 {
         let p = &self.prior_passes;
         let extra: u64 = p
@@ -168,7 +174,7 @@ impl AutoDecodeConfig {
                 end.saturating_sub(from) * n
             })
             .sum();
-        it + extra
+        it.saturating_sub(self.prior_from) + extra
     }
 }
 
@@ -669,7 +675,10 @@ impl AutoDecoder {
                 // The U-Net's own steps come last: they read the codes just written. A pass
                 // that fails stops the run after this iteration's updates (resume goes on from
                 // the latest checkpoint).
-                let main = self.config.prior.as_ref().map(|p| prior_loss / p.weight);
+                let main = (it >= self.config.prior_from)
+                    .then_some(self.config.prior.as_ref())
+                    .flatten()
+                    .map(|p| prior_loss / p.weight);
                 self.last_diffusion = match (main, self.prior_passes(it)?) {
                     (Some(m), Some(p)) => {
                         let n = self.config.prior_passes_at(it) as f32;
@@ -691,6 +700,9 @@ impl AutoDecoder {
         let Some(pc) = self.config.prior.clone() else {
             return Ok(None);
         };
+        if it < self.config.prior_from {
+            return Ok(None);
+        }
         let (raw, planes) = self.code_tensor(codes);
         let (loss, norm) = self.diffusion_loss(planes, it, 0)?;
         let loss = loss * pc.weight;
@@ -1002,5 +1014,11 @@ mod tests {
             assert_eq!(c.unet_steps_before(it), counted(it), "iteration {it}");
         }
         assert_eq!(c.unet_steps_before(35), 35 + 10 * 2 + 5 * 5);
+        // A prior that starts at iteration 12 takes no main step before it.
+        c.prior_from = 12;
+        let counted = |it: u64| (0..it).map(|i| u64::from(i >= 12) + c.prior_passes_at(i)).sum::<u64>();
+        for it in [0, 11, 12, 13, 30, 100] {
+            assert_eq!(c.unet_steps_before(it), counted(it), "iteration {it}, prior from 12");
+        }
     }
 }

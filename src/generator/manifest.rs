@@ -48,6 +48,8 @@ pub struct Evaluation {
     /// Reconstruction settings (SSDNeRF's: 75, 16,384, 64, 1).
     pub ddim_steps: usize,
     pub rays: usize,
+    /// Rays per guided DDIM step, where they differ from `rays` (the fine-tuning's).
+    pub guidance_rays: Option<usize>,
     pub samples: usize,
     /// The fine-tuning's outer steps, as a fraction of SSDNeRF's 25 / 50 / 100.
     pub finetune_scale: f64,
@@ -73,6 +75,7 @@ impl Default for Evaluation {
             baseline_views: vec![1],
             ddim_steps: 75,
             rays: 16_384,
+            guidance_rays: None,
             samples: 64,
             finetune_scale: 1.0,
             score_every: 1,
@@ -113,6 +116,12 @@ pub struct Training {
     /// the prior more steps than the rendering iterations the time cap allows.
     #[serde(default)]
     pub prior_passes: Vec<[u64; 2]>,
+    /// The first iteration with the prior's part (its diffusion loss on the iteration's codes,
+    /// the U-Net's step, the codes' prior gradient); before it the codes and the decoder
+    /// auto-decode alone, at a quarter of the cost an iteration. 0, SSDNeRF's single stage
+    /// from the start, by default.
+    #[serde(default)]
+    pub prior_from: u64,
     /// The wall-clock cap of one supervision's training, in seconds (evaluation and
     /// checkpoints excluded); the same for both.
     pub seconds: f64,
@@ -199,6 +208,9 @@ impl GeneratorManifest {
                 path,
                 format!("evaluation.guidance_scale must be finite and not negative, not {s}"),
             ));
+        }
+        if self.evaluation.guidance_rays == Some(0) {
+            return Err(input(path, "evaluation.guidance_rays must be positive (or left out)"));
         }
         for (name, passes) in [("inner_passes", &t.inner_passes), ("prior_passes", &t.prior_passes)] {
             if passes.windows(2).any(|w| w[0][0] >= w[1][0]) {
@@ -287,6 +299,7 @@ impl GeneratorManifest {
             }),
             inner_passes: t.inner_passes.clone(),
             prior_passes: t.prior_passes.clone(),
+            prior_from: t.prior_from,
             device,
         }
     }

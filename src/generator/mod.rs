@@ -154,6 +154,11 @@ mod tests {
             e.contains("evaluation.guidance_scale must be finite and not negative"),
             "{e}"
         );
+        v["evaluation"]["guidance_scale"] = serde_json::Value::Null;
+        v["evaluation"]["guidance_rays"] = 0.into();
+        std::fs::write(&p, v.to_string()).unwrap();
+        let e = manifest::GeneratorManifest::load(&p).err().unwrap().to_string();
+        assert!(e.contains("evaluation.guidance_rays must be positive"), "{e}");
     }
 
     #[test]

@@ -85,6 +85,11 @@ pub struct ReconstructConfig {
     pub ddim_steps: usize,
     /// Rays per guided step and per fine-tuning step (SSDNeRF: 16,384).
     pub rays: usize,
+    /// Rays per guided DDIM step, where they differ from the fine-tuning's `rays` (none: the
+    /// same). The guidance gradient is the noisier of the two: on the validation cars more rays
+    /// helped it and left the fine-tuning's result where it was.
+    #[serde(default)]
+    pub guidance_rays: Option<usize>,
     /// Uniform samples per ray across the cube.
     pub samples: usize,
     pub finetune: Finetune,
@@ -121,6 +126,7 @@ impl ReconstructConfig {
             method,
             ddim_steps: 75,
             rays: 16_384,
+            guidance_rays: None,
             samples: 64,
             finetune: Finetune {
                 outer,
@@ -339,7 +345,7 @@ pub fn reconstruct(
     out: &Path,
 ) -> Result<ReconstructionState, TrainError> {
     let start = Instant::now();
-    if views.is_empty() || config.rays == 0 || config.samples == 0 {
+    if views.is_empty() || config.rays == 0 || config.samples == 0 || config.guidance_rays == Some(0) {
         return Err(input(out, "a reconstruction needs views, rays and samples"));
     }
     if let Some(s) = config.guidance_scale.filter(|s| !(s.is_finite() && *s >= 0.0)) {
@@ -401,8 +407,9 @@ pub fn reconstruct(
             let ts = ddim_timesteps(schedule.steps(), config.ddim_steps);
             let scale = config.guidance_scale.unwrap_or_else(|| area_scale(tri.resolution));
             let gain = 3.2 * 16384.0 * guide_weight * scale;
+            let guide_rays = config.guidance_rays.unwrap_or(config.rays);
             for (j, &t) in ts.iter().enumerate() {
-                let rays = cond.rays(config.rays, config.samples, bound, background, config.seed, j as u64);
+                let rays = cond.rays(guide_rays, config.samples, bound, background, config.seed, j as u64);
                 let x0 = guided_x0(
                     unet,
                     &g.decoder,

@@ -149,13 +149,15 @@ fn the_prior_trains_beside_the_codes_and_pulls_on_them() {
     use mesh2nerf::generator::autodecode::PriorConfig;
     let tmp = tempfile::tempdir().unwrap();
     let scenes = baked_scenes(tmp.path());
-    let with = |prior: Option<PriorConfig>| {
+    let with_from = |prior: Option<PriorConfig>, from: u64| {
         let mut c = config();
         c.prior = prior;
+        c.prior_from = from;
         let mut run = AutoDecoder::new(&scenes, c).unwrap();
         let losses: Vec<f32> = (0..4).map(|_| run.step().unwrap()).collect();
         (losses, run.code(0).unwrap().raw.clone(), run.unet_params())
     };
+    let with = |prior: Option<PriorConfig>| with_from(prior, 0);
     let (plain_losses, plain_code, none) = with(None);
     assert!(none.is_none());
     let (losses, code, unet) = with(Some(PriorConfig::plan()));
@@ -171,4 +173,14 @@ fn the_prior_trains_beside_the_codes_and_pulls_on_them() {
     // And the run repeats bit for bit.
     let again = with(Some(PriorConfig::plan()));
     assert_eq!((losses, code), (again.0, again.1));
+    // A prior that starts at iteration 2 leaves the first two iterations as the plain run's,
+    // to the bit, and then pulls; one that starts after the run never trains.
+    let (late, late_code, late_unet) = with_from(Some(PriorConfig::plan()), 2);
+    assert_eq!(late[..2], plain_losses[..2]);
+    assert!(late[2] > plain_losses[2], "{} vs {}", late[2], plain_losses[2]);
+    assert_ne!(late_code, plain_code);
+    assert!(late_unet.expect("a prior").0.iter().any(|w| *w != 0.0));
+    let (never, never_code, never_unet) = with_from(Some(PriorConfig::plan()), 4);
+    assert_eq!((never, never_code), (plain_losses, plain_code));
+    assert!(never_unet.expect("a prior").0.iter().all(|w| *w == 0.0));
 }

@@ -215,6 +215,18 @@ fn a_killed_generator_run_resumes_bit_exact() {
 
 /// Runs `reconstruct` with small settings.
 pub fn reconstruct(generator: &Path, srn: &Path, out: &Path, method: &str, extra: &[&str]) -> std::process::Output {
+    reconstruct_env(generator, srn, out, method, extra, &[])
+}
+
+/// [`reconstruct`] with the variables `env` set.
+pub fn reconstruct_env(
+    generator: &Path,
+    srn: &Path,
+    out: &Path,
+    method: &str,
+    extra: &[&str],
+    env: &[(&str, &str)],
+) -> std::process::Output {
     let mut args = vec![
         "reconstruct",
         "--generator",
@@ -237,7 +249,14 @@ pub fn reconstruct(generator: &Path, srn: &Path, out: &Path, method: &str, extra
         "3",
     ];
     args.extend_from_slice(extra);
-    run(&args)
+    no_panic(
+        &args,
+        Command::new(bin())
+            .args(&args)
+            .envs(env.iter().copied())
+            .output()
+            .unwrap(),
+    )
 }
 
 /// `eval --srn` of reconstruction `recon` on the views of `srn` but the conditioning view 2, at
@@ -356,6 +375,25 @@ fn reconstruct_from_one_view_of_an_srn_folder_and_score_the_others() {
         if method == "fit" {
             // Fine-tuning from SSDNeRF's start lowers the rendering loss.
             assert!(mse[1].as_f64() < mse[0].as_f64(), "{r}");
+        }
+        if method == "guided" {
+            // `make train-cars` runs reconstructions one thread each: the code is the same to
+            // the bit on one thread and on two. Guidance rays of their own change it.
+            let code = |d: &Path| std::fs::read(d.join("code.code")).unwrap();
+            for (name, threads, extra) in [
+                ("1", "1", &[][..]),
+                ("2", "2", &[][..]),
+                ("gr", "2", &["--guidance-rays", "64"][..]),
+            ] {
+                let o2 = dir.join(format!("recon-guided-{name}"));
+                let o = reconstruct_env(&generator, &only, &o2, method, extra, &[("RAYON_NUM_THREADS", threads)]);
+                assert!(o.status.success(), "{name}: {}", stderr(&o));
+                if name == "gr" {
+                    assert_ne!(code(&o2), code(&out), "--guidance-rays is used");
+                } else {
+                    assert_eq!(code(&o2), code(&out), "{threads} thread(s)");
+                }
+            }
         }
         let o = eval_srn(&out, &full, &[]);
         assert!(o.status.success(), "{method}: {}", stderr(&o));
