@@ -99,9 +99,10 @@ split_out = os.path.normpath(os.path.join(os.path.dirname(split_manifests[a.spli
 cars = [s["name"] for s in split["scenes"]][: a.cars]
 settings = [("guided", k) for k in ev["views"]] + [(m, k) for m in ev["baselines"] for k in ev["baseline_views"]]
 # Reconstructions run a.jobs at a time, each process on one thread: a reconstruction's small
-# batches leave the second core mostly idle, and two at once did 1.7 times the work of one
-# on two threads (docs/bench/log/2026-12-25.md). A process's result does not depend on its
-# thread count (tests/stage_two/train_cars.rs checks a reconstruction at 1 and 2 threads).
+# batches leave the second core mostly idle, and two at once did 1.57 times the work of one
+# on two threads (docs/bench/log/2026-12-25.md#parallel-reconstructions). A process's result
+# does not depend on its thread count (tests/stage_two/train_cars.rs checks a reconstruction
+# at 1 and 2 threads).
 recon_env = dict(os.environ)
 if a.jobs > 1:
     recon_env.setdefault("RAYON_NUM_THREADS", "1")
