@@ -619,7 +619,9 @@ impl AutoDecoder {
         let len = self.config.triplane.scene_len();
         let mut codes: Vec<Code> = scenes.iter().map(|&s| self.codes.get(s)).collect::<Result<_, _>>()?;
         let mut prior = self.prior_step(it, &codes)?;
-        let prior_loss = prior.as_ref().map_or(0.0, |p| p.loss);
+        // The weighted diffusion loss of this iteration's codes; none without a prior's part.
+        let main_loss = prior.as_ref().map(|p| p.loss);
+        let prior_loss = main_loss.unwrap_or(0.0);
         let prior_grad = prior.as_ref().map(|p| p.code_grad.clone());
         let add_prior = |g: &mut [f32]| {
             if let Some(p) = &prior_grad {
@@ -675,10 +677,7 @@ impl AutoDecoder {
                 // The U-Net's own steps come last: they read the codes just written. A pass
                 // that fails stops the run after this iteration's updates (resume goes on from
                 // the latest checkpoint).
-                let main = (it >= self.config.prior_from)
-                    .then_some(self.config.prior.as_ref())
-                    .flatten()
-                    .map(|p| prior_loss / p.weight);
+                let main = main_loss.zip(self.config.prior.as_ref()).map(|(l, p)| l / p.weight);
                 self.last_diffusion = match (main, self.prior_passes(it)?) {
                     (Some(m), Some(p)) => {
                         let n = self.config.prior_passes_at(it) as f32;
