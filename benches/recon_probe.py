@@ -1,14 +1,16 @@
 """Reconstruction settings probed on a split's cars with one trained generator (issue 24's
 tuning on the validation cars): every (label, method, extra reconstruct arguments) of a JSON
-list, 1 view unless the entry says, scored as `make train-cars` scores (`eval --srn` on every
-N-th other view). Jobs run `--jobs` at a time, each process on `RAYON_NUM_THREADS` threads
-(`--threads`), so that a machine whose reconstructions leave a core idle can be filled.
+list, 1 view unless the entry says. Each reconstruction gets what `make train-cars` gives it
+from the manifest's `evaluation` (benches/cars_eval.py), the entry's arguments replacing the
+same flags, and is scored as `make train-cars` scores it. Jobs run `--jobs` at a time, each
+process on `RAYON_NUM_THREADS` threads (`--threads`), so that a machine whose reconstructions
+leave a core idle can be filled.
 
-    python3 benches/recon_probe.py --bin target/release/mesh2nerf --generator RUN/mesh \\
+    python3 benches/recon_probe.py --bin target/release/mesh2nerf --generator RUN/mesh \
         --cars out/generator-cars/val --out /tmp/probe --settings '[["guided", "guided", []]]'
 
 Prints one line per car and setting, then each setting's mean PSNR and SSIM and its difference
-from the first setting's; writes OUT/probe.json. Standard library only.
+from the first setting's; writes OUT/probe.json. Standard library only (and `cars_eval.py`).
 """
 import argparse
 import concurrent.futures as cf
@@ -18,6 +20,8 @@ import statistics
 import subprocess
 import sys
 import time
+
+import cars_eval
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--bin", required=True)
@@ -29,27 +33,19 @@ ap.add_argument("--settings", required=True,
 ap.add_argument("--n-cars", type=int)
 ap.add_argument("--jobs", type=int, default=1)
 ap.add_argument("--threads", type=int, help="RAYON_NUM_THREADS per job (default: rayon's)")
-ap.add_argument("--every", type=int, default=25)
 ap.add_argument("--reuse", action="store_true",
                 help="score reconstruction folders already there instead of making them again")
-ap.add_argument("--samples", type=int, default=48)
-ap.add_argument("--base", default='["--ddim-steps", "25", "--rays", "1024", "--samples", "48", '
-                '"--finetune-outer", "6", "--guidance-scale", "0.25"]',
-                help="arguments every reconstruction gets first (cars.json's evaluation)")
+ap.add_argument("--manifest", default="manifests/generator/cars.json",
+                help="the generator manifest whose `evaluation` every reconstruction starts from")
 a = ap.parse_args()
 
-VIEWS = {1: [64], 2: [64, 104]}
 settings = json.loads(a.settings)
-base = json.loads(a.base)
+ev = cars_eval.evaluation(json.load(open(a.manifest)))
 cars = sorted(d for d in os.listdir(a.cars)
               if not d.startswith(".") and os.path.isfile(os.path.join(a.cars, d, "intrinsics.txt")))[: a.n_cars]
 env = dict(os.environ)
 if a.threads:
     env["RAYON_NUM_THREADS"] = str(a.threads)
-
-
-def views_of(k):
-    return VIEWS.get(k) or [round(250 * i / (k - 1)) for i in range(k)]
 
 
 def run(args):
@@ -61,16 +57,19 @@ def run(args):
 
 def job(car, setting):
     label, method, extra = setting[0], setting[1], setting[2]
-    views = views_of(setting[3] if len(setting) > 3 else 1)
+    k = setting[3] if len(setting) > 3 else 1
+    views = cars_eval.conditioning(k)
     rdir = os.path.join(a.out, label, car)
     srn = os.path.join(a.cars, car)
-    # A flag in the setting's arguments replaces the same flag of the base's.
+    # A flag in the setting's arguments replaces the same flag of the manifest's.
+    base = cars_eval.reconstruct_args(ev, method, k)
     mine = set(x for x in extra if str(x).startswith("--"))
     kept = [x for i in range(0, len(base), 2) if base[i] not in mine for x in base[i:i + 2]]
     args = [a.bin, "reconstruct", "--generator", a.generator, "--srn", srn, "--views",
             ",".join(map(str, views)), "--out", rdir, "--method", method] + kept + extra
     # A score is reused only for the same reconstruction arguments and the same scoring.
-    stamp = {"args": [str(x) for x in args], "every": a.every, "samples": a.samples}
+    scoring = cars_eval.eval_args(ev, views)
+    stamp = {"args": [str(x) for x in args], "scoring": [str(x) for x in scoring]}
     cached = os.path.join(a.out, label, f"{car}.score.json")
     if os.path.exists(cached):
         r = json.load(open(cached))
@@ -83,8 +82,7 @@ def job(car, setting):
         t = time.time()
         run(args)
         secs = time.time() - t
-    s = json.loads(run([a.bin, "eval", "--checkpoint", rdir, "--srn", srn, "--exclude",
-                        ",".join(map(str, views)), "--every", a.every, "--samples", a.samples]))
+    s = json.loads(run([a.bin, "eval", "--checkpoint", rdir, "--srn", srn] + scoring))
     r = {"label": label, "car": car, "psnr": s["psnr"], "ssim": s["ssim"], "seconds": secs, "stamp": stamp}
     with open(cached + ".tmp", "w") as f:
         json.dump(r, f)
@@ -116,5 +114,5 @@ for s in settings:
 print(f"wall {wall:.0f} s, {a.jobs} jobs, threads {a.threads or 'default'}")
 os.makedirs(a.out, exist_ok=True)
 with open(os.path.join(a.out, "probe.json"), "w") as f:
-    json.dump({"generator": a.generator, "cars": cars, "base": base, "settings": settings, "jobs": a.jobs,
+    json.dump({"generator": a.generator, "cars": cars, "evaluation": ev, "settings": settings, "jobs": a.jobs,
                "threads": a.threads, "wall_seconds": wall, "rows": rows, "summary": summary}, f, indent=1)

@@ -16,7 +16,7 @@ again; `train-cars --resume` continues a killed run bit for bit):
 5. the charts (CHART-curve: held-out PSNR of training cars against training time;
    CHART-views: PSNR against conditioning views), and `sample` turntables of each generator.
 
-Standard library only.
+Standard library only (and `cars_eval.py` beside it).
 
     python3 benches/train_cars.py --bin target/release/mesh2nerf --manifest manifests/generator/cars.json
 """
@@ -29,6 +29,8 @@ import statistics
 import subprocess
 import sys
 import time
+
+import cars_eval
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--bin", required=True)
@@ -46,10 +48,7 @@ ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
 a = ap.parse_args()
 
 manifest = json.load(open(a.manifest))
-ev = {"views": [1, 2, 3, 4], "baselines": ["fit", "mean", "nearest"], "baseline_views": [1],
-      "ddim_steps": 75, "rays": 16384, "samples": 64, "finetune_scale": 1.0, "score_every": 1,
-      "unconditional": 8, "guidance_scale": None, "guidance_rays": None, "seed": 0}
-ev.update(manifest.get("evaluation", {}))
+ev = cars_eval.evaluation(manifest)
 sups = a.supervisions.split(",")
 here = os.path.dirname(os.path.abspath(a.manifest))
 split_manifests = {k: os.path.join(here, v) for k, v in manifest["splits"].items()}
@@ -63,19 +62,6 @@ def sh(args, **kw):
     if r.returncode != 0:
         sys.exit(f"{' '.join(map(str, args))} failed:\n{r.stderr}")
     return r.stdout, time.time() - t
-
-
-def conditioning(k):
-    """SSDNeRF's conditioning views of the 251-view spiral."""
-    if k == 1:
-        return [64]
-    if k == 2:
-        return [64, 104]
-    return [round(250 * i / (k - 1)) for i in range(k)]
-
-
-def finetune_outer(k):
-    return max(1, round({1: 25, 2: 50, 3: 50}.get(k, 100) * ev["finetune_scale"]))
 
 
 # 1. The bakes.
@@ -114,19 +100,12 @@ def reconstruct_and_score(sup, stamp, car, method, k):
     rdir = os.path.join(a.out, "recon", a.split, sup, car, f"{method}_{k}")
     score = os.path.join(rdir, "score.json")
     if not os.path.exists(score) or json.load(open(score)).get("stamp") != stamp:
-        views = conditioning(k)
+        views = cars_eval.conditioning(k)
         out, rsecs = sh([a.bin, "reconstruct", "--generator", gen, "--srn", srn,
-                         "--views", ",".join(map(str, views)), "--out", rdir, "--method", method,
-                         "--seed", ev["seed"], "--ddim-steps", ev["ddim_steps"], "--rays", ev["rays"],
-                         "--samples", ev["samples"], "--finetune-outer", finetune_outer(k)]
-                        + (["--guidance-scale", ev["guidance_scale"]]
-                           if method == "guided" and ev["guidance_scale"] is not None else [])
-                        + (["--guidance-rays", ev["guidance_rays"]]
-                           if method == "guided" and ev["guidance_rays"] is not None else []),
+                         "--views", ",".join(map(str, views)), "--out", rdir, "--method", method]
+                        + cars_eval.reconstruct_args(ev, method, k), env=recon_env)
+        out, esecs = sh([a.bin, "eval", "--checkpoint", rdir, "--srn", srn] + cars_eval.eval_args(ev, views),
                         env=recon_env)
-        out, esecs = sh([a.bin, "eval", "--checkpoint", rdir, "--srn", srn,
-                         "--exclude", ",".join(map(str, views)), "--every", ev["score_every"],
-                         "--samples", ev["samples"]], env=recon_env)
         s = json.loads(out)
         s.update({"reconstruct_seconds": rsecs, "eval_seconds": esecs, "stamp": stamp})
         tmp = score + ".tmp"
