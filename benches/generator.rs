@@ -1,6 +1,7 @@
 //! What one iteration of the car generator costs on this CPU, part by part, before anything is
 //! sized (issue 24, docs/generator.md): the 2-core plan's U-Net (forward alone, and a training
-//! step on 16 codes: forward, v-loss, backward, Adam), its rate against this CPU's matmul rate
+//! step on 16 and on 4 codes: forward, v-loss, backward, Adam; through the convolution kernel of
+//! `generator::conv` and through burn's `Conv2d`, its twin), its rate against this CPU's matmul rate
 //! on a convolution's shapes, one rendering pass (16 scenes' triplanes through the decoder,
 //! forward and backward, with the fused field kernel and with its plain burn twin), and one
 //! guided DDIM step (the U-Net and a 2^14-ray rendering loss differentiated back to x_t).
@@ -11,6 +12,7 @@ use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Device, Tensor, TensorData};
 use mesh2nerf::field::triplane::Triplane;
 use mesh2nerf::field::triplane_field::{LookupImpl, TriplaneDecoder};
+use mesh2nerf::generator::conv::ConvImpl;
 use mesh2nerf::generator::diffusion::{q_sample, v_target, x0_from_v, DiffusionLoss, Schedule};
 use mesh2nerf::generator::unet::{Unet, UnetConfig};
 use mesh2nerf::rng::Stream;
@@ -63,35 +65,37 @@ fn unet_macs() -> Option<f64> {
         .map(|g| g * 1e9)
 }
 
-fn codes(device: &Device, seed: u64) -> Tensor<4> {
+fn codes(device: &Device, seed: u64, n_codes: usize) -> Tensor<4> {
     let c = UnetConfig::plan();
-    let shape = [CODES, c.in_channels, c.side, c.side];
+    let shape = [n_codes, c.in_channels, c.side, c.side];
     let n = shape.iter().product();
     Tensor::from_data(TensorData::new(random(n, seed, -1.0, 1.0), shape), device)
 }
 
-/// (forward alone, training step) seconds of the plan's U-Net on 16 codes.
-fn unet_seconds() -> (f64, f64) {
+/// (forward alone, training step) seconds of the plan's U-Net on `n_codes` codes, with the
+/// convolutions `how` says.
+fn unet_seconds(n_codes: usize, how: ConvImpl) -> (f64, f64) {
     let schedule = Schedule::ssdnerf();
     let infer = Device::flex();
     let unet = Unet::new(UnetConfig::plan(), 0, &infer);
-    let x = codes(&infer, 3);
-    let t: Vec<usize> = (0..CODES).map(|i| 37 + 61 * i).collect();
-    let forward = median(3, || {
-        let v = unet.forward(x.clone(), &t);
+    let x = codes(&infer, 3, n_codes);
+    let t: Vec<usize> = (0..n_codes).map(|i| 37 + 61 * i).collect();
+    let reps = if n_codes < CODES { 7 } else { 3 };
+    let forward = median(reps, || {
+        let v = unet.forward_traced(x.clone(), &t, how, &mut |_, _| {});
         let _ = v.slice([0..1, 0..1, 0..1, 0..1]).into_scalar::<f32>();
     });
     let device = Device::flex().autodiff();
     let mut unet = Unet::new(UnetConfig::plan(), 0, &device);
     let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
-    let x0 = codes(&device, 4);
+    let x0 = codes(&device, 4, n_codes);
     let shape = x0.dims();
     let eps = Tensor::<4>::from_data(TensorData::new(normal(shape.iter().product(), 5), shape), &device);
     let loss_fn = DiffusionLoss::default();
-    let step = median(3, || {
+    let step = median(reps, || {
         let xt = q_sample(&schedule, x0.clone(), eps.clone(), &t);
         let v = v_target(&schedule, x0.clone(), eps.clone(), &t);
-        let loss = loss_fn.loss(&schedule, unet.forward(xt, &t), v, &t);
+        let loss = loss_fn.loss(&schedule, unet.forward_traced(xt, &t, how, &mut |_, _| {}), v, &t);
         let grads = GradientsParams::from_grads(loss.backward(), &unet);
         unet = optim.step(1e-4, unet.clone(), grads);
         let _ = unet
@@ -177,7 +181,6 @@ fn guided_seconds() -> f64 {
 fn main() {
     let rate = matmul_rate();
     let macs = unet_macs();
-    let (forward, step) = unet_seconds();
     println!(
         "flex matmul on a 3x3 conv's im2col shapes [16384, 576] x [576, 64]: {:.1} GFLOP/s",
         rate / 1e9
@@ -191,22 +194,26 @@ fn main() {
             100.0 * flops / secs / rate
         )
     };
-    match macs {
-        Some(m) => {
-            let fwd_flops = 2.0 * m * CODES as f64;
-            println!(
-                "| U-Net forward, 16 codes | {forward:.3} | {} |",
-                share(fwd_flops, forward)
-            );
+    // 16 codes (SSDNeRF's batch) and 4 (cars.json's), through the conv kernel and through
+    // burn's Conv2d, alternated so the machine's drift touches both.
+    for n_codes in [CODES, 4] {
+        let (forward, step) = unet_seconds(n_codes, ConvImpl::Fused);
+        let (forward_plain, step_plain) = unet_seconds(n_codes, ConvImpl::Plain);
+        let rows = [
+            ("forward", forward, forward_plain, 1.0),
             // The backward pass costs about twice the forward's multiply-adds.
+            ("training step (forward, v-loss, backward, Adam)", step, step_plain, 3.0),
+        ];
+        for (what, fused, plain, factor) in rows {
+            let rate = match macs {
+                Some(m) => share(factor * 2.0 * m * n_codes as f64, fused),
+                None => "(generator_sizing.py not run) |".into(),
+            };
+            println!("| U-Net {what}, {n_codes} codes, conv kernel | {fused:.3} | {rate} |");
             println!(
-                "| U-Net training step, 16 codes (forward, backward, Adam) | {step:.3} | {} |",
-                share(3.0 * fwd_flops, step)
+                "| the same, burn's Conv2d | {plain:.3} | {:.2}x the kernel's time | |",
+                plain / fused
             );
-        }
-        None => {
-            println!("| U-Net forward, 16 codes | {forward:.3} | (generator_sizing.py not run) | |");
-            println!("| U-Net training step, 16 codes | {step:.3} | | |");
         }
     }
     for rays in [256, 1024] {

@@ -7,6 +7,7 @@
 
 pub mod autodecode;
 pub mod codes;
+pub mod conv;
 pub mod diffusion;
 pub mod ema;
 pub mod guidance;

@@ -22,6 +22,7 @@ use burn::tensor::activation::{silu, softmax};
 use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
+use super::conv::ConvImpl;
 use crate::rng::Stream;
 
 /// The U-Net's shape.
@@ -204,12 +205,12 @@ impl ResBlock {
     }
 
     /// `x` [S, C_in, H, W]; `emb` the SiLU of the time embedding [S, 4·base].
-    fn forward(&self, x: Tensor<4>, emb: Tensor<2>) -> Tensor<4> {
+    fn forward(&self, x: Tensor<4>, emb: Tensor<2>, how: ConvImpl) -> Tensor<4> {
         let skip = match &self.shortcut {
-            Some(s) => s.forward(x.clone()),
+            Some(s) => how.conv(s, x.clone()),
             None => x.clone(),
         };
-        let h = self.conv_1.forward(silu(self.norm_1.forward(x)));
+        let h = how.conv(&self.conv_1, silu(self.norm_1.forward(x)));
         let [s, c, _, _] = h.dims();
         let e = self.embedding.forward(emb).reshape([s, 2 * c, 1, 1]);
         let (scale, shift) = (e.clone().narrow(1, 0, c), e.narrow(1, c, c));
@@ -217,7 +218,7 @@ impl ResBlock {
         if let Some(d) = &self.dropout {
             h = d.forward(h);
         }
-        self.conv_2.forward(h) + skip
+        how.conv(&self.conv_2, h) + skip
     }
 }
 
@@ -246,12 +247,11 @@ impl Attention {
         }
     }
 
-    fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+    fn forward(&self, x: Tensor<4>, how: ConvImpl) -> Tensor<4> {
         let [s, c, h, w] = x.dims();
         let (t, d) = (h * w, c / self.heads);
-        let qkv = self
-            .qkv
-            .forward(self.norm.forward(x.clone()))
+        let qkv = how
+            .conv(&self.qkv, self.norm.forward(x.clone()))
             .reshape([s * self.heads, 3 * d, t]);
         // mmgen scales q and k by d^(−1/4) each.
         let scale = 1.0 / (d as f32).sqrt().sqrt();
@@ -261,7 +261,7 @@ impl Attention {
         // weight[b, t, s] = Σ_c q[b, c, t] k[b, c, s], softmax over s; out[b, c, t] = Σ_s weight[b, t, s] v[b, c, s].
         let weight = softmax(q.swap_dims(1, 2).matmul(k), 2);
         let out = v.matmul(weight.swap_dims(1, 2)).reshape([s, c, h, w]);
-        self.proj.forward(out) + x
+        how.conv(&self.proj, out) + x
     }
 }
 
@@ -273,10 +273,10 @@ pub struct Block {
 }
 
 impl Block {
-    fn forward(&self, x: Tensor<4>, emb: Tensor<2>) -> Tensor<4> {
-        let h = self.res.forward(x, emb);
+    fn forward(&self, x: Tensor<4>, emb: Tensor<2>, how: ConvImpl) -> Tensor<4> {
+        let h = self.res.forward(x, emb, how);
         match &self.attention {
-            Some(a) => a.forward(h),
+            Some(a) => a.forward(h, how),
             None => h,
         }
     }
@@ -418,11 +418,18 @@ impl Unet {
 
     /// The prediction (v) for codes `x` [S, C, side, side] at timesteps `t` (one per code).
     pub fn forward(&self, x: Tensor<4>, t: &[usize]) -> Tensor<4> {
-        self.forward_traced(x, t, &mut |_, _| {})
+        self.forward_traced(x, t, ConvImpl::Fused, &mut |_, _| {})
     }
 
-    /// [`Unet::forward`], calling `trace(name, dims)` after every block (the shape test).
-    pub fn forward_traced(&self, x: Tensor<4>, t: &[usize], trace: &mut dyn FnMut(&str, [usize; 4])) -> Tensor<4> {
+    /// [`Unet::forward`] with the convolutions `how` says, calling `trace(name, dims)` after
+    /// every block (the shape test).
+    pub fn forward_traced(
+        &self,
+        x: Tensor<4>,
+        t: &[usize],
+        how: ConvImpl,
+        trace: &mut dyn FnMut(&str, [usize; 4]),
+    ) -> Tensor<4> {
         let c = &self.config;
         assert_eq!(x.dims()[0], t.len(), "one timestep per code");
         let device = x.device();
@@ -433,38 +440,39 @@ impl Unet {
             .forward(silu(self.time_1.forward(timestep_embedding(&ts, c.base, &device))));
         // Every block's scale-and-shift layer starts with a SiLU of the embedding.
         let emb = silu(emb);
-        let mut h = self.conv_in.forward(x);
+        let mut h = how.conv(&self.conv_in, x);
         trace("in", h.dims());
         let mut skips = vec![h.clone()];
         for (l, level) in self.down.iter().enumerate() {
             for (b, block) in level.blocks.iter().enumerate() {
-                h = block.forward(h, emb.clone());
+                h = block.forward(h, emb.clone(), how);
                 trace(&format!("down {l} block {b}"), h.dims());
                 skips.push(h.clone());
             }
             if let Some(step) = &level.step {
-                h = step.forward(h);
+                h = how.conv(step, h);
                 trace(&format!("down {l} step"), h.dims());
                 skips.push(h.clone());
             }
         }
         h = self.mid_2.forward(
-            self.mid_attention.forward(self.mid_1.forward(h, emb.clone())),
+            self.mid_attention.forward(self.mid_1.forward(h, emb.clone(), how), how),
             emb.clone(),
+            how,
         );
         trace("mid", h.dims());
         for (l, level) in self.up.iter().enumerate() {
             for (b, block) in level.blocks.iter().enumerate() {
                 let skip = skips.pop().expect("one skip per block");
-                h = block.forward(Tensor::cat(vec![h, skip], 1), emb.clone());
+                h = block.forward(Tensor::cat(vec![h, skip], 1), emb.clone(), how);
                 trace(&format!("up {l} block {b}"), h.dims());
             }
             if let Some(step) = &level.step {
-                h = step.forward(upsample(h));
+                h = how.conv(step, upsample(h));
                 trace(&format!("up {l} step"), h.dims());
             }
         }
-        let out = self.conv_out.forward(silu(self.norm_out.forward(h)));
+        let out = how.conv(&self.conv_out, silu(self.norm_out.forward(h)));
         trace("out", out.dims());
         out
     }
@@ -489,7 +497,9 @@ mod tests {
         let unet = Unet::new(UnetConfig::plan(), 1, &device);
         let x = Tensor::<4>::ones([2, 18, 32, 32], &device);
         let mut seen = Vec::new();
-        let out = unet.forward_traced(x, &[10, 900], &mut |name, dims| seen.push((name.to_string(), dims)));
+        let out = unet.forward_traced(x, &[10, 900], ConvImpl::Fused, &mut |name, dims| {
+            seen.push((name.to_string(), dims))
+        });
         assert_eq!(out.dims(), [2, 18, 32, 32]);
         let want: Vec<(&str, [usize; 4])> = vec![
             ("in", [2, 32, 32, 32]),
@@ -576,6 +586,58 @@ mod tests {
             .try_into_vec()
             .unwrap();
         assert!(g.iter().any(|g| *g != 0.0), "the input layer's gradient");
+    }
+
+    #[test]
+    fn the_unet_with_the_conv_kernel_matches_the_unet_with_burns_conv2d() {
+        // The whole plan U-Net, trained a little so no layer is zero, through the kernel and
+        // through burn's Conv2d: the same prediction and the same gradient for the input (what
+        // guidance differentiates) to 1e-5 of their scale.
+        let device = Device::flex().autodiff();
+        let mut unet = Unet::new(UnetConfig::plan(), 3, &device);
+        let dims = unet.conv_out.weight.val().dims();
+        let w: Vec<f32> = (0..dims.iter().product::<usize>())
+            .map(|i| ((i % 11) as f32 - 5.0) * 0.01)
+            .collect();
+        unet.conv_out.weight = Param::from_tensor(Tensor::from_data(TensorData::new(w, dims), &device));
+        for r in unet
+            .down
+            .iter_mut()
+            .flat_map(|l| l.blocks.iter_mut())
+            .map(|b| &mut b.res)
+        {
+            let dims = r.conv_2.weight.val().dims();
+            let w: Vec<f32> = (0..dims.iter().product::<usize>())
+                .map(|i| ((i % 13) as f32 - 6.0) * 0.002)
+                .collect();
+            r.conv_2.weight = Param::from_tensor(Tensor::from_data(TensorData::new(w, dims), &device));
+        }
+        let n = 2 * 18 * 32 * 32;
+        let x: Vec<f32> = (0..n).map(|i| ((i * 7919 % 1000) as f32 / 500.0) - 1.0).collect();
+        let run = |how: ConvImpl| {
+            let x = Tensor::<4>::from_data(TensorData::new(x.clone(), [2, 18, 32, 32]), &device).require_grad();
+            let out = unet.forward_traced(x.clone(), &[10, 900], how, &mut |_, _| {});
+            let grads = (out.clone() * out.clone()).sum().backward();
+            let to = |t: Tensor<4>| t.into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
+            (to(out.inner()), to(x.grad(&grads).unwrap()))
+        };
+        let (out, grad) = run(ConvImpl::Fused);
+        let (out_twin, grad_twin) = run(ConvImpl::Plain);
+        let rel = |a: &[f32], b: &[f32]| {
+            let scale = b.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            assert!(scale > 0.0, "a test of zeros");
+            a.iter().zip(b).fold(0.0f32, |m, (x, y)| m.max((x - y).abs())) / scale
+        };
+        assert!(
+            rel(&out, &out_twin) < 1e-5,
+            "predictions differ by {}",
+            rel(&out, &out_twin)
+        );
+        assert!(
+            rel(&grad, &grad_twin) < 1e-5,
+            "input gradients differ by {}",
+            rel(&grad, &grad_twin)
+        );
     }
 
     #[test]
