@@ -39,8 +39,8 @@ pub trait HashGridBackend: Backend {
 }
 
 /// A flex tensor's f32 values, borrowed where they are contiguous (the fused kernels' input).
-pub(super) fn flex_f32(t: &burn::backend::flex::FlexTensor) -> std::borrow::Cow<'_, [f32]> {
-    assert_eq!(t.dtype(), DType::F32, "the hash-grid kernel works in f32");
+pub(crate) fn flex_f32(t: &burn::backend::flex::FlexTensor) -> std::borrow::Cow<'_, [f32]> {
+    assert_eq!(t.dtype(), DType::F32, "the fused kernels work in f32");
     match t.as_slice::<f32>() {
         Some(s) => std::borrow::Cow::Borrowed(s),
         None => std::borrow::Cow::Owned(t.to_contiguous().as_slice::<f32>().expect("contiguous").to_vec()),

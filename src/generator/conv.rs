@@ -27,6 +27,8 @@ use burn::nn::PaddingConfig2d;
 use burn::tensor::{Device, Tensor, TensorData};
 use rayon::prelude::*;
 
+use crate::field::encoding::flex_f32;
+
 /// One convolution's shapes: `batch` inputs [C_in, h, w], a square kernel `k` with `stride`
 /// and zero padding `pad` on every side, no dilation, no groups.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -288,18 +290,6 @@ pub trait ConvBackend: Backend {
         grad_out: FloatTensor<Self>,
         shape: ConvShape,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
-}
-
-fn flex_f32(t: &burn::backend::flex::FlexTensor) -> std::borrow::Cow<'_, [f32]> {
-    assert_eq!(
-        t.dtype(),
-        burn::tensor::DType::F32,
-        "the convolution kernel works in f32"
-    );
-    match t.as_slice::<f32>() {
-        Some(s) => std::borrow::Cow::Borrowed(s),
-        None => std::borrow::Cow::Owned(t.to_contiguous().as_slice::<f32>().expect("contiguous").to_vec()),
-    }
 }
 
 fn flex_tensor<const D: usize>(v: Vec<f32>, shape: [usize; D]) -> burn::backend::flex::FlexTensor {
