@@ -179,40 +179,27 @@ pub fn im2col(s: &ConvShape, x: &[f32]) -> Vec<f32> {
 pub fn col2im(s: &ConvShape, col: &[f32]) -> Vec<f32> {
     let (ho, wo, so, cols) = (s.h_out(), s.w_out(), s.spatial_out(), s.cols());
     assert_eq!(col.len(), s.rows() * cols);
-    // Per channel [S, h, w], then into [S, C_in, h, w].
-    let per_channel: Vec<Vec<f32>> = (0..s.c_in)
-        .into_par_iter()
-        .map(|c| {
-            let mut g = vec![0.0f32; s.batch * s.h * s.w];
-            let rows = &col[c * s.k * s.k * cols..][..s.k * s.k * cols];
-            for ky in 0..s.k {
-                let oys = s.valid(ky, s.h, ho);
-                for kx in 0..s.k {
-                    let oxs = s.valid(kx, s.w, wo);
-                    let row = &rows[(ky * s.k + kx) * cols..][..cols];
-                    for b in 0..s.batch {
-                        let plane = &mut g[b * s.h * s.w..][..s.h * s.w];
-                        let src = &row[b * so..][..so];
-                        for oy in oys.clone() {
-                            let dst = &mut plane[(oy * s.stride + ky - s.pad) * s.w..][..s.w];
-                            let ix0 = oxs.start * s.stride + kx - s.pad;
-                            for (j, ox) in oxs.clone().enumerate() {
-                                dst[ix0 + j * s.stride] += src[oy * wo + ox];
-                            }
-                        }
+    let hw = s.h * s.w;
+    // One task per input plane (b, c), summing what its channel's rows read from it.
+    let mut dx = vec![0.0f32; s.batch * s.c_in * hw];
+    dx.par_chunks_mut(hw).enumerate().for_each(|(i, plane)| {
+        let (b, c) = (i / s.c_in, i % s.c_in);
+        let rows = &col[c * s.k * s.k * cols..][..s.k * s.k * cols];
+        for ky in 0..s.k {
+            let oys = s.valid(ky, s.h, ho);
+            for kx in 0..s.k {
+                let oxs = s.valid(kx, s.w, wo);
+                let src = &rows[(ky * s.k + kx) * cols + b * so..][..so];
+                for oy in oys.clone() {
+                    let dst = &mut plane[(oy * s.stride + ky - s.pad) * s.w..][..s.w];
+                    let ix0 = oxs.start * s.stride + kx - s.pad;
+                    for (j, ox) in oxs.clone().enumerate() {
+                        dst[ix0 + j * s.stride] += src[oy * wo + ox];
                     }
                 }
             }
-            g
-        })
-        .collect();
-    let hw = s.h * s.w;
-    let mut dx = vec![0.0f32; s.batch * s.c_in * hw];
-    for (c, g) in per_channel.iter().enumerate() {
-        for b in 0..s.batch {
-            dx[(b * s.c_in + c) * hw..][..hw].copy_from_slice(&g[b * hw..][..hw]);
         }
-    }
+    });
     dx
 }
 
@@ -283,12 +270,13 @@ pub trait ConvBackend: Backend {
         bias: FloatTensor<Self>,
         shape: ConvShape,
     ) -> FloatTensor<Self>;
-    /// (∂x, ∂weight, ∂bias) from ∂y.
+    /// (∂x, ∂weight, ∂bias) from ∂y; ∂x only when `want_x` (else an empty tensor).
     fn unet_conv_backward(
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
         grad_out: FloatTensor<Self>,
         shape: ConvShape,
+        want_x: bool,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>);
 }
 
@@ -312,10 +300,12 @@ impl ConvBackend for Flex {
         weight: FloatTensor<Self>,
         grad_out: FloatTensor<Self>,
         s: ConvShape,
+        want_x: bool,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
-        let (dx, dw, db) = backward(&s, &flex_f32(&x), &flex_f32(&weight), &flex_f32(&grad_out), true);
+        let (dx, dw, db) = backward(&s, &flex_f32(&x), &flex_f32(&weight), &flex_f32(&grad_out), want_x);
+        let dx_shape = if want_x { [s.batch, s.c_in, s.h, s.w] } else { [0; 4] };
         (
-            flex_tensor(dx, [s.batch, s.c_in, s.h, s.w]),
+            flex_tensor(dx, dx_shape),
             flex_tensor(dw, [s.c_out, s.c_in, s.k, s.k]),
             flex_tensor(db, [s.c_out]),
         )
@@ -340,7 +330,9 @@ impl<B: Backend + ConvBackend, C: CheckpointStrategy> ConvBackend for Autodiff<B
                 let (x, weight, shape) = ops.state;
                 let grad = grads.consume::<B>(&ops.node);
                 let [x_node, w_node, b_node] = ops.parents;
-                let (gx, gw, gb) = B::unet_conv_backward(x, weight, grad, shape);
+                // An input that is not tracked (the codes in the U-Net's own training) needs no
+                // ∂x: no Wᵀ·∂y product, no col2im.
+                let (gx, gw, gb) = B::unet_conv_backward(x, weight, grad, shape, x_node.is_some());
                 if let Some(node) = x_node {
                     grads.register::<B>(node.id, gx);
                 }
@@ -372,6 +364,7 @@ impl<B: Backend + ConvBackend, C: CheckpointStrategy> ConvBackend for Autodiff<B
         weight: FloatTensor<Self>,
         grad_out: FloatTensor<Self>,
         shape: ConvShape,
+        want_x: bool,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
         // Not differentiable itself: computed on the inner backend, returned as constants.
         let (gx, gw, gb) = B::unet_conv_backward(
@@ -379,6 +372,7 @@ impl<B: Backend + ConvBackend, C: CheckpointStrategy> ConvBackend for Autodiff<B
             weight.into_primitive(),
             grad_out.into_primitive(),
             shape,
+            want_x,
         );
         (
             <Self as burn::backend::AutodiffBackend>::from_inner(gx),
@@ -447,7 +441,7 @@ pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use burn::nn::conv::Conv2dConfig;
     use burn::tensor::Tensor;
@@ -463,10 +457,11 @@ mod tests {
         t.into_data().convert::<f32>().try_into_vec().unwrap()
     }
 
-    /// The largest |a − b| relative to the largest |b|.
-    fn rel_err(a: &[f32], b: &[f32]) -> f32 {
+    /// The largest |a − b| relative to the largest |b| (the U-Net's twin test uses it too).
+    pub(crate) fn rel_err(a: &[f32], b: &[f32]) -> f32 {
         assert_eq!(a.len(), b.len());
-        let scale = b.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-12);
+        let scale = b.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+        assert!(scale > 0.0, "a comparison of zeros tests nothing");
         a.iter().zip(b).fold(0.0f32, |m, (x, y)| m.max((x - y).abs())) / scale
     }
 
@@ -538,6 +533,23 @@ mod tests {
                 assert!(e < 1e-5, "{what}: ∂{name} differs by {e}");
             }
         }
+    }
+
+    #[test]
+    fn an_untracked_input_still_gives_the_weight_and_bias_gradients() {
+        // The U-Net's own steps differentiate its weights only (the codes are constants): the
+        // backward then skips ∂x, and ∂W and ∂b are the twin's.
+        let device = Device::flex().autodiff();
+        let c = conv(5, 7, 3, 1, &device);
+        let x_data = TensorData::new(values(2 * 5 * 6 * 6, 7), [2, 5, 6, 6]);
+        let x = Tensor::<4>::from_data(x_data, &device);
+        let wts = Tensor::<4>::from_data(TensorData::new(values(2 * 7 * 36, 8), [2, 7, 6, 6]), &device);
+        let g = (conv2d(&c, x.clone()) * wts.clone()).sum().backward();
+        let g_twin = (c.forward(x) * wts).sum().backward();
+        let weight = |g| to_vec(c.weight.val().grad(g).unwrap());
+        let bias = |g| to_vec(c.bias.as_ref().unwrap().val().grad(g).unwrap());
+        assert!(rel_err(&weight(&g), &weight(&g_twin)) < 1e-5);
+        assert!(rel_err(&bias(&g), &bias(&g_twin)) < 1e-5);
     }
 
     #[test]

@@ -590,8 +590,9 @@ mod tests {
 
     #[test]
     fn the_unet_with_the_conv_kernel_matches_the_unet_with_burns_conv2d() {
-        // The whole plan U-Net, trained a little so no layer is zero, through the kernel and
-        // through burn's Conv2d: the same prediction and the same gradient for the input (what
+        // The whole plan U-Net, with the output conv and the down path's second convs (zero at
+        // the start) given weights so no layer is zero, through the kernel and through burn's
+        // Conv2d: the same prediction and the same gradient for the input (what
         // guidance differentiates) to 1e-5 of their scale.
         let device = Device::flex().autodiff();
         let mut unet = Unet::new(UnetConfig::plan(), 3, &device);
@@ -623,11 +624,7 @@ mod tests {
         };
         let (out, grad) = run(ConvImpl::Fused);
         let (out_twin, grad_twin) = run(ConvImpl::Plain);
-        let rel = |a: &[f32], b: &[f32]| {
-            let scale = b.iter().fold(0.0f32, |m, v| m.max(v.abs()));
-            assert!(scale > 0.0, "a test of zeros");
-            a.iter().zip(b).fold(0.0f32, |m, (x, y)| m.max((x - y).abs())) / scale
-        };
+        let rel = crate::generator::conv::tests::rel_err;
         assert!(
             rel(&out, &out_twin) < 1e-5,
             "predictions differ by {}",
