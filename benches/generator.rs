@@ -1,7 +1,8 @@
 //! What one iteration of the car generator costs on this CPU, part by part, before anything is
 //! sized (issue 24, docs/generator.md): the 2-core plan's U-Net (forward alone, and a training
 //! step on 16 and on 4 codes: forward, v-loss, backward, Adam; through the convolution kernel of
-//! `generator::conv` and through burn's `Conv2d`, its twin), its rate against this CPU's matmul rate
+//! `generator::conv` and through burn's `Conv2d`, its twin), cars.json's smaller one on 4 codes
+//! (the plan at base 16), their rate against this CPU's matmul rate
 //! on a convolution's shapes, one rendering pass (16 scenes' triplanes through the decoder,
 //! forward and backward, with the fused field kernel and with its plain burn twin), and one
 //! guided DDIM step (the U-Net and a 2^14-ray rendering loss differentiated back to x_t).
@@ -50,8 +51,8 @@ fn matmul_rate() -> f64 {
     2.0 * (m * k * n) as f64 / t
 }
 
-/// The plan's U-Net multiply-adds per forward pass and sample, from generator_sizing.py.
-fn unet_macs() -> Option<f64> {
+/// A U-Net's multiply-adds per forward pass and sample, from generator_sizing.py's row `name`.
+fn unet_macs(name: &str) -> Option<f64> {
     let out = std::process::Command::new("python3")
         .args(["benches/generator_sizing.py", "--json"])
         .output()
@@ -60,7 +61,7 @@ fn unet_macs() -> Option<f64> {
     v["unets"]
         .as_array()?
         .iter()
-        .find(|u| u["unet"] == "2-core plan")
+        .find(|u| u["unet"] == name)
         .and_then(|u| u["gmac_forward_per_sample"].as_f64())
         .map(|g| g * 1e9)
 }
@@ -72,12 +73,12 @@ fn codes(device: &Device, seed: u64, n_codes: usize) -> Tensor<4> {
     Tensor::from_data(TensorData::new(random(n, seed, -1.0, 1.0), shape), device)
 }
 
-/// (forward alone, training step) seconds of the plan's U-Net on `n_codes` codes, with the
+/// (forward alone, training step) seconds of the U-Net `config` on `n_codes` codes, with the
 /// convolutions `how` says.
-fn unet_seconds(n_codes: usize, how: ConvImpl) -> (f64, f64) {
+fn unet_seconds(config: &UnetConfig, n_codes: usize, how: ConvImpl) -> (f64, f64) {
     let schedule = Schedule::ssdnerf();
     let infer = Device::flex();
-    let unet = Unet::new(UnetConfig::plan(), 0, &infer);
+    let unet = Unet::new(config.clone(), 0, &infer);
     let x = codes(&infer, 3, n_codes);
     let t: Vec<usize> = (0..n_codes).map(|i| 37 + 61 * i).collect();
     let reps = if n_codes < CODES { 7 } else { 3 };
@@ -86,7 +87,7 @@ fn unet_seconds(n_codes: usize, how: ConvImpl) -> (f64, f64) {
         let _ = v.slice([0..1, 0..1, 0..1, 0..1]).into_scalar::<f32>();
     });
     let device = Device::flex().autodiff();
-    let mut unet = Unet::new(UnetConfig::plan(), 0, &device);
+    let mut unet = Unet::new(config.clone(), 0, &device);
     let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
     let x0 = codes(&device, 4, n_codes);
     let shape = x0.dims();
@@ -180,7 +181,6 @@ fn guided_seconds() -> f64 {
 
 fn main() {
     let rate = matmul_rate();
-    let macs = unet_macs();
     println!(
         "flex matmul on a 3x3 conv's im2col shapes [16384, 576] x [576, 64]: {:.1} GFLOP/s",
         rate / 1e9
@@ -194,11 +194,18 @@ fn main() {
             100.0 * flops / secs / rate
         )
     };
-    // 16 codes (SSDNeRF's batch) and 4 (cars.json's), through the conv kernel and through
-    // burn's Conv2d, alternated so the machine's drift touches both.
-    for n_codes in [CODES, 4] {
-        let (forward, step) = unet_seconds(n_codes, ConvImpl::Fused);
-        let (forward_plain, step_plain) = unet_seconds(n_codes, ConvImpl::Plain);
+    // The plan's U-Net on 16 codes (SSDNeRF's batch) and 4 (cars.json's), then cars.json's
+    // U-Net on 4, each through the conv kernel and through burn's Conv2d, alternated so the
+    // machine's drift touches both.
+    let runs = [
+        ("2-core plan", UnetConfig::plan(), CODES),
+        ("2-core plan", UnetConfig::plan(), 4),
+        ("cars.json (the plan at base 16)", UnetConfig::cars(), 4),
+    ];
+    for (name, config, n_codes) in runs {
+        let macs = unet_macs(name);
+        let (forward, step) = unet_seconds(&config, n_codes, ConvImpl::Fused);
+        let (forward_plain, step_plain) = unet_seconds(&config, n_codes, ConvImpl::Plain);
         let rows = [
             ("forward", forward, forward_plain, 1.0),
             // The backward pass costs about twice the forward's multiply-adds.
@@ -209,7 +216,8 @@ fn main() {
                 Some(m) => share(factor * 2.0 * m * n_codes as f64, fused),
                 None => "(generator_sizing.py not run) |".into(),
             };
-            println!("| U-Net {what}, {n_codes} codes, conv kernel | {fused:.3} | {rate} |");
+            let base = config.base;
+            println!("| U-Net base {base} {what}, {n_codes} codes, conv kernel | {fused:.3} | {rate} |");
             println!(
                 "| the same, burn's Conv2d | {plain:.3} | {:.2}x the kernel's time | |",
                 plain / fused

@@ -24,6 +24,7 @@ import struct
 UNETS = [
     ("paper (SSDNeRF cars)", 128, 18, 128, [1, 2, 2, 4, 4], 2, [32, 16, 8]),
     ("2-core plan", 32, 18, 32, [1, 2, 2, 4], 2, [8, 4]),
+    ("cars.json (the plan at base 16)", 32, 18, 16, [1, 2, 2, 4], 2, [8, 4]),
 ]
 
 

@@ -99,7 +99,7 @@ mod tests {
     fn the_car_generators_manifest_loads_and_its_splits_are_disjoint() {
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("manifests/generator/cars.json");
         let m = manifest::GeneratorManifest::load(&path).unwrap();
-        assert_eq!(m.model.unet, unet::UnetConfig::plan());
+        assert_eq!(m.model.unet, unet::UnetConfig::cars());
         let splits = m.resolve(&path).unwrap();
         assert_eq!(
             (splits.train.1.len(), splits.val.1.len(), splits.test.1.len()),

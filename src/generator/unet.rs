@@ -82,6 +82,17 @@ impl UnetConfig {
         }
     }
 
+    /// `manifests/generator/cars.json`'s U-Net: the plan at base 16, 1,226,786 parameters. On
+    /// the validation cars, at the same 1,050 s of training, it made 2.5 times the plan's U-Net
+    /// steps and gave guided reconstruction 0.66 dB more from one view (base 8: no faster an
+    /// iteration, 0.60 dB below it; docs/bench/log/2026-12-25.md#unet-base).
+    pub fn cars() -> UnetConfig {
+        UnetConfig {
+            base: 16,
+            ..UnetConfig::plan()
+        }
+    }
+
     fn embedding(&self) -> usize {
         4 * self.base
     }
@@ -485,9 +496,10 @@ mod tests {
     #[test]
     fn both_unets_have_the_parameter_counts_of_generator_sizing_py() {
         // benches/generator_sizing.py walks SSDNeRF's layers by arithmetic: 122,434,194 for the
-        // paper's cars U-Net, 4,873,266 for the 2-core plan.
+        // paper's cars U-Net, 4,873,266 for the 2-core plan, 1,226,786 for cars.json's.
         let device = Device::flex();
         assert_eq!(Unet::new(UnetConfig::plan(), 0, &device).num_params(), 4_873_266);
+        assert_eq!(Unet::new(UnetConfig::cars(), 0, &device).num_params(), 1_226_786);
         assert_eq!(Unet::new(UnetConfig::paper(), 0, &device).num_params(), 122_434_194);
     }
 
@@ -590,12 +602,19 @@ mod tests {
 
     #[test]
     fn the_unet_with_the_conv_kernel_matches_the_unet_with_burns_conv2d() {
-        // The whole plan U-Net, with the output conv and the down path's second convs (zero at
+        // The whole U-Net (the plan's and cars.json's), with the output conv and the down path's second convs (zero at
         // the start) given weights so no layer is zero, through the kernel and through burn's
         // Conv2d: the same prediction and the same gradient for the input (what
         // guidance differentiates) to 1e-5 of their scale.
+        for config in [UnetConfig::plan(), UnetConfig::cars()] {
+            twin_check(config);
+        }
+    }
+
+    fn twin_check(config: UnetConfig) {
+        let base = config.base;
         let device = Device::flex().autodiff();
-        let mut unet = Unet::new(UnetConfig::plan(), 3, &device);
+        let mut unet = Unet::new(config, 3, &device);
         let dims = unet.conv_out.weight.val().dims();
         let w: Vec<f32> = (0..dims.iter().product::<usize>())
             .map(|i| ((i % 11) as f32 - 5.0) * 0.01)
@@ -627,12 +646,12 @@ mod tests {
         let rel = crate::generator::conv::tests::rel_err;
         assert!(
             rel(&out, &out_twin) < 1e-5,
-            "predictions differ by {}",
+            "base {base}: predictions differ by {}",
             rel(&out, &out_twin)
         );
         assert!(
             rel(&grad, &grad_twin) < 1e-5,
-            "input gradients differ by {}",
+            "base {base}: input gradients differ by {}",
             rel(&grad, &grad_twin)
         );
     }
