@@ -51,23 +51,32 @@ fn matmul_rate() -> f64 {
     2.0 * (m * k * n) as f64 / t
 }
 
-/// A U-Net's multiply-adds per forward pass and sample, from generator_sizing.py's row `name`.
-fn unet_macs(name: &str) -> Option<f64> {
-    let out = std::process::Command::new("python3")
-        .args(["benches/generator_sizing.py", "--json"])
-        .output()
-        .ok()?;
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).ok()?;
-    v["unets"]
-        .as_array()?
-        .iter()
-        .find(|u| u["unet"] == name)
-        .and_then(|u| u["gmac_forward_per_sample"].as_f64())
-        .map(|g| g * 1e9)
+/// Each U-Net's multiply-adds per forward pass and sample, by generator_sizing.py's row name
+/// (the script run once; empty where it cannot run).
+fn unet_macs() -> std::collections::HashMap<String, f64> {
+    let rows = || -> Option<std::collections::HashMap<String, f64>> {
+        let out = std::process::Command::new("python3")
+            .args(["benches/generator_sizing.py", "--json"])
+            .output()
+            .ok()?;
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).ok()?;
+        Some(
+            v["unets"]
+                .as_array()?
+                .iter()
+                .filter_map(|u| {
+                    Some((
+                        u["unet"].as_str()?.to_string(),
+                        u["gmac_forward_per_sample"].as_f64()? * 1e9,
+                    ))
+                })
+                .collect(),
+        )
+    };
+    rows().unwrap_or_default()
 }
 
-fn codes(device: &Device, seed: u64, n_codes: usize) -> Tensor<4> {
-    let c = UnetConfig::plan();
+fn codes(c: &UnetConfig, device: &Device, seed: u64, n_codes: usize) -> Tensor<4> {
     let shape = [n_codes, c.in_channels, c.side, c.side];
     let n = shape.iter().product();
     Tensor::from_data(TensorData::new(random(n, seed, -1.0, 1.0), shape), device)
@@ -79,7 +88,7 @@ fn unet_seconds(config: &UnetConfig, n_codes: usize, how: ConvImpl) -> (f64, f64
     let schedule = Schedule::ssdnerf();
     let infer = Device::flex();
     let unet = Unet::new(config.clone(), 0, &infer);
-    let x = codes(&infer, 3, n_codes);
+    let x = codes(config, &infer, 3, n_codes);
     let t: Vec<usize> = (0..n_codes).map(|i| 37 + 61 * i).collect();
     let reps = if n_codes < CODES { 7 } else { 3 };
     let forward = median(reps, || {
@@ -89,7 +98,7 @@ fn unet_seconds(config: &UnetConfig, n_codes: usize, how: ConvImpl) -> (f64, f64
     let device = Device::flex().autodiff();
     let mut unet = Unet::new(config.clone(), 0, &device);
     let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
-    let x0 = codes(&device, 4, n_codes);
+    let x0 = codes(config, &device, 4, n_codes);
     let shape = x0.dims();
     let eps = Tensor::<4>::from_data(TensorData::new(normal(shape.iter().product(), 5), shape), &device);
     let loss_fn = DiffusionLoss::default();
@@ -181,6 +190,7 @@ fn guided_seconds() -> f64 {
 
 fn main() {
     let rate = matmul_rate();
+    let macs = unet_macs();
     println!(
         "flex matmul on a 3x3 conv's im2col shapes [16384, 576] x [576, 64]: {:.1} GFLOP/s",
         rate / 1e9
@@ -203,7 +213,6 @@ fn main() {
         ("cars.json (the plan at base 16)", UnetConfig::cars(), 4),
     ];
     for (name, config, n_codes) in runs {
-        let macs = unet_macs(name);
         let (forward, step) = unet_seconds(&config, n_codes, ConvImpl::Fused);
         let (forward_plain, step_plain) = unet_seconds(&config, n_codes, ConvImpl::Plain);
         let rows = [
@@ -212,7 +221,7 @@ fn main() {
             ("training step (forward, v-loss, backward, Adam)", step, step_plain, 3.0),
         ];
         for (what, fused, plain, factor) in rows {
-            let rate = match macs {
+            let rate = match macs.get(name) {
                 Some(m) => share(factor * 2.0 * m * n_codes as f64, fused),
                 None => "(generator_sizing.py not run) |".into(),
             };

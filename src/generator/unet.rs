@@ -494,7 +494,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn both_unets_have_the_parameter_counts_of_generator_sizing_py() {
+    fn the_unets_have_the_parameter_counts_of_generator_sizing_py() {
         // benches/generator_sizing.py walks SSDNeRF's layers by arithmetic: 122,434,194 for the
         // paper's cars U-Net, 4,873,266 for the 2-core plan, 1,226,786 for cars.json's.
         let device = Device::flex();
