@@ -6,7 +6,8 @@ tried on the validation cars), so that a probe runs what the table runs. Standar
 # `evaluation`'s fields where the manifest leaves them out (SSDNeRF's settings).
 DEFAULTS = {"views": [1, 2, 3, 4], "baselines": ["fit", "mean", "nearest"], "baseline_views": [1],
             "ddim_steps": 75, "rays": 16384, "samples": 64, "finetune_scale": 1.0, "score_every": 1,
-            "unconditional": 8, "guidance_scale": None, "guidance_rays": None, "seed": 0}
+            "unconditional": 8, "guidance_scale": None, "guidance_rays": None, "draws": 1, "pick": "best",
+            "seed": 0}
 
 
 def evaluation(manifest):
@@ -36,6 +37,8 @@ def reconstruct_args(ev, method, k):
         args += ["--guidance-scale", ev["guidance_scale"]]
     if method == "guided" and ev["guidance_rays"] is not None:
         args += ["--guidance-rays", ev["guidance_rays"]]
+    if method == "guided" and ev["draws"] != 1:
+        args += ["--draws", ev["draws"], "--pick", ev["pick"]]
     return args
 
 

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Result};
 use indicatif::ProgressBar;
 
-use mesh2nerf::generator::reconstruct::{reconstruct, Generator, Method, ReconstructConfig};
+use mesh2nerf::generator::reconstruct::{reconstruct, Generator, Method, Pick, ReconstructConfig};
 use mesh2nerf::generator::run::{train_cars, CarsOptions, CarsProgress, GeneratorHistory, GeneratorReport};
 use mesh2nerf::train::config::Supervision;
 use mesh2nerf::train::fit::ExistingRun;
@@ -192,8 +192,22 @@ pub struct ReconstructArgs {
     /// space: with a prior_space scale s, the planes move s² times as far.
     #[arg(long)]
     pub guidance_scale: Option<f64>,
+    /// Guided DDIM runs from independent noise (SSDNeRF's 1); `--pick` chooses the start that
+    /// the fine-tuning takes among them.
+    #[arg(long, default_value_t = 1)]
+    pub draws: usize,
+    /// With several draws: `best`, the draw whose renders best match the views, or `mean`,
+    /// the draws' planes averaged.
+    #[arg(long, value_enum, default_value = "best")]
+    pub pick: PickArg,
     #[command(flatten)]
     pub device: DeviceOpt,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+pub enum PickArg {
+    Best,
+    Mean,
 }
 
 pub fn cmd_reconstruct(a: ReconstructArgs) -> Result<()> {
@@ -232,19 +246,28 @@ pub fn cmd_reconstruct(a: ReconstructArgs) -> Result<()> {
         config.prior_scale = w;
     }
     config.guidance_scale = a.guidance_scale;
+    if a.draws == 0 {
+        bail!("--draws must be at least 1");
+    }
+    config.draws = a.draws;
+    config.pick = match a.pick {
+        PickArg::Best => Pick::Best,
+        PickArg::Mean => Pick::Mean,
+    };
     let g = Generator::load(&a.generator, a.device.checked()?)?;
     let state = reconstruct(&g, &a.srn, &a.views, &config, &a.out)?;
-    println!(
-        "{}",
-        serde_json::json!({
-            "method": method.name(),
-            "views": state.views,
-            "nearest": state.nearest,
-            "mse": state.mse,
-            "seconds": state.seconds,
-            "out": a.out,
-        })
-    );
+    let mut line = serde_json::json!({
+        "method": method.name(),
+        "views": state.views,
+        "nearest": state.nearest,
+        "mse": state.mse,
+        "seconds": state.seconds,
+        "out": a.out,
+    });
+    if !state.draw_mse.is_empty() {
+        line["draw_mse"] = state.draw_mse.clone().into();
+    }
+    println!("{line}");
     Ok(())
 }
 

@@ -60,6 +60,10 @@ pub struct Evaluation {
     /// The guidance gain as a multiple of SSDNeRF's (none: `reconstruct`'s default, the gain
     /// per unit of plane area).
     pub guidance_scale: Option<f64>,
+    /// Guided DDIM draws per reconstruction (`reconstruct --draws`; SSDNeRF: 1) and how the
+    /// fine-tuning's start is made of them (`--pick`).
+    pub draws: usize,
+    pub pick: super::reconstruct::Pick,
     pub seed: u64,
 }
 
@@ -81,6 +85,8 @@ impl Default for Evaluation {
             score_every: 1,
             unconditional: 8,
             guidance_scale: None,
+            draws: 1,
+            pick: super::reconstruct::Pick::Best,
             seed: 0,
         }
     }
@@ -211,6 +217,9 @@ impl GeneratorManifest {
         }
         if self.evaluation.guidance_rays == Some(0) {
             return Err(input(path, "evaluation.guidance_rays must be positive (or left out)"));
+        }
+        if self.evaluation.draws == 0 {
+            return Err(input(path, "evaluation.draws must be at least 1"));
         }
         for (name, passes) in [("inner_passes", &t.inner_passes), ("prior_passes", &t.prior_passes)] {
             if passes.windows(2).any(|w| w[0][0] >= w[1][0]) {

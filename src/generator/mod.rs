@@ -160,6 +160,11 @@ mod tests {
         std::fs::write(&p, v.to_string()).unwrap();
         let e = manifest::GeneratorManifest::load(&p).err().unwrap().to_string();
         assert!(e.contains("evaluation.guidance_rays must be positive"), "{e}");
+        v["evaluation"]["guidance_rays"] = serde_json::Value::Null;
+        v["evaluation"]["draws"] = 0.into();
+        std::fs::write(&p, v.to_string()).unwrap();
+        let e = manifest::GeneratorManifest::load(&p).err().unwrap().to_string();
+        assert!(e.contains("evaluation.draws must be at least 1"), "{e}");
     }
 
     #[test]

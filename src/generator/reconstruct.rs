@@ -99,7 +99,30 @@ pub struct ReconstructConfig {
     /// generator's triplane).
     #[serde(default)]
     pub guidance_scale: Option<f64>,
+    /// Guided DDIM runs from independent noise (SSDNeRF: 1); `pick` says which start the
+    /// fine-tuning takes when there are more.
+    #[serde(default = "one")]
+    pub draws: usize,
+    #[serde(default)]
+    pub pick: Pick,
     pub seed: u64,
+}
+
+fn one() -> usize {
+    1
+}
+
+/// The fine-tuning's start among several guided draws.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Pick {
+    /// The draw whose renders best match the conditioning views (the rendering loss on the
+    /// fixed probe rays that `mse` reports): a sample of the posterior, chosen by the views.
+    #[default]
+    Best,
+    /// The draws' planes averaged: an estimate of the posterior's mean, which is what a
+    /// squared error (and so PSNR) on the unseen views rewards.
+    Mean,
 }
 
 /// SSDNeRF's guidance gain is set for 128² planes. The rendering loss's gradient on one plane
@@ -136,6 +159,8 @@ impl ReconstructConfig {
             },
             prior_scale: 1.0,
             guidance_scale: None,
+            draws: 1,
+            pick: Pick::Best,
             seed: 0,
         }
     }
@@ -333,6 +358,9 @@ pub struct ReconstructionState {
     /// The rendering loss (MSE) on one fixed draw of the views' rays before and after the
     /// fine-tuning.
     pub mse: [f64; 2],
+    /// With several guided draws: each draw's rendering loss on those rays, before fine-tuning.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub draw_mse: Vec<f64>,
     pub seconds: f64,
 }
 
@@ -345,8 +373,13 @@ pub fn reconstruct(
     out: &Path,
 ) -> Result<ReconstructionState, TrainError> {
     let start = Instant::now();
-    if views.is_empty() || config.rays == 0 || config.samples == 0 || config.guidance_rays == Some(0) {
-        return Err(input(out, "a reconstruction needs views, rays and samples"));
+    if views.is_empty()
+        || config.rays == 0
+        || config.samples == 0
+        || config.guidance_rays == Some(0)
+        || config.draws == 0
+    {
+        return Err(input(out, "a reconstruction needs views, rays, samples and draws"));
     }
     if let Some(s) = config.guidance_scale.filter(|s| !(s.is_finite() && *s >= 0.0)) {
         return Err(input(out, format!("a guidance scale of {s}: finite and not negative")));
@@ -365,7 +398,22 @@ pub fn reconstruct(
     let guide_weight = weight(pixels.min(16384.0));
     let shape = [1, tri.n_features(), tri.resolution, tri.resolution];
     let len = tri.scene_len();
+    // The rendering loss before and after fine-tuning (and of each guided draw), on one fixed
+    // draw of rays.
+    let probe = cond.rays(
+        config.rays,
+        config.samples,
+        bound,
+        background,
+        config.seed,
+        u64::MAX - 1,
+    );
+    let planes_mse = |planes: Vec<f32>| {
+        render_loss(&g.decoder, t2(planes, [1, len], device), &probe, device).into_scalar::<f32>() as f64
+    };
+    let probe_mse = |code: &Code| planes_mse(code.planes());
     let mut nearest = None;
+    let mut draw_mse = Vec::new();
     let use_prior = config.method != Method::Fit && g.unet.is_some();
     let planes: Vec<f32> = match config.method {
         Method::Fit => Code::new(len, config.seed, 0).planes(),
@@ -398,33 +446,58 @@ pub fn reconstruct(
                 )
             })?;
             let schedule = Schedule::ssdnerf();
-            let noise = Stream::new(config.seed, 0x6e6f_6973_65, 0, 1);
             let n: usize = shape.iter().product();
-            let mut xt = Tensor::<4>::from_data(
-                TensorData::new((0..n).map(|i| noise.normal(i as u64)).collect::<Vec<f32>>(), shape),
-                device,
-            );
             let ts = ddim_timesteps(schedule.steps(), config.ddim_steps);
             let scale = config.guidance_scale.unwrap_or_else(|| area_scale(tri.resolution));
             let gain = 3.2 * 16384.0 * guide_weight * scale;
             let guide_rays = config.guidance_rays.unwrap_or(config.rays);
-            for (j, &t) in ts.iter().enumerate() {
-                let rays = cond.rays(guide_rays, config.samples, bound, background, config.seed, j as u64);
-                let x0 = guided_x0(
-                    unet,
-                    &g.decoder,
-                    &schedule,
-                    &g.norm,
-                    xt.clone(),
-                    t,
-                    &rays,
-                    gain,
-                    0.5,
-                    2.0,
+            // Draw d's noise and guidance rays are its own streams; draw 0's are the one-draw
+            // reconstruction's. (One batch of D codes through the U-Net was no faster a draw on
+            // one thread, and changes draw 0's bits.)
+            let d = config.draws;
+            let draw = |draw: u64| {
+                let noise = Stream::new(config.seed, 0x6e6f_6973_65, draw, 1);
+                let mut xt = Tensor::<4>::from_data(
+                    TensorData::new((0..n).map(|i| noise.normal(i as u64)).collect::<Vec<f32>>(), shape),
+                    device,
                 );
-                xt = ddim_step(&schedule, xt, x0, t, ts.get(j + 1).copied()).detach();
+                for (j, &t) in ts.iter().enumerate() {
+                    let step = draw << 48 | j as u64;
+                    let rays = cond.rays(guide_rays, config.samples, bound, background, config.seed, step);
+                    let x0 = guided_x0(
+                        unet,
+                        &g.decoder,
+                        &schedule,
+                        &g.norm,
+                        xt.clone(),
+                        t,
+                        &rays,
+                        gain,
+                        0.5,
+                        2.0,
+                    );
+                    xt = ddim_step(&schedule, xt, x0, t, ts.get(j + 1).copied()).detach();
+                }
+                to_vec(g.norm.planes_of(xt, 2.0))
+            };
+            let planes: Vec<f32> = (0..d as u64).flat_map(draw).collect();
+            if d == 1 {
+                planes
+            } else {
+                let all: Vec<&[f32]> = planes.chunks_exact(len).collect();
+                draw_mse = all.iter().map(|p| planes_mse(p.to_vec())).collect();
+                match config.pick {
+                    Pick::Best => {
+                        let best = (0..d)
+                            .min_by(|&a, &b| draw_mse[a].total_cmp(&draw_mse[b]))
+                            .expect("at least one draw");
+                        all[best].to_vec()
+                    }
+                    Pick::Mean => (0..len)
+                        .map(|i| all.iter().map(|p| p[i]).sum::<f32>() / d as f32)
+                        .collect(),
+                }
             }
-            to_vec(g.norm.planes_of(xt, 2.0))
         }
     };
     // The raw code whose planes these are (2·tanh(raw) = planes, inside the open range).
@@ -437,18 +510,6 @@ pub fn reconstruct(
     let schedule = Schedule::ssdnerf();
     let code_l2 = g.state.manifest.training.code_l2;
     let ft = &config.finetune;
-    // The rendering loss before and after fine-tuning, on one fixed draw of rays.
-    let probe = cond.rays(
-        config.rays,
-        config.samples,
-        bound,
-        background,
-        config.seed,
-        u64::MAX - 1,
-    );
-    let probe_mse = |code: &Code| {
-        render_loss(&g.decoder, t2(code.planes(), [1, len], device), &probe, device).into_scalar::<f32>() as f64
-    };
     let mut mse = [probe_mse(&code), f64::NAN];
     let mut step = 0u64;
     for outer in 0..ft.outer {
@@ -535,6 +596,7 @@ pub fn reconstruct(
         background,
         nearest,
         mse,
+        draw_mse,
         seconds: start.elapsed().as_secs_f64(),
     };
     let sp = tmp.join("reconstruction.json");

@@ -394,6 +394,41 @@ fn reconstruct_from_one_view_of_an_srn_folder_and_score_the_others() {
                     assert_eq!(code(&o2), code(&out), "{threads} thread(s)");
                 }
             }
+            // Several draws: draw 0 is the one-draw reconstruction's start, `best` starts the
+            // fine-tuning from the draw of lowest loss, `mean` from none of them.
+            let close = |a: f64, b: f64| (a - b).abs() <= 1e-4 * b.abs().max(1e-6);
+            let mse0 = mse[0].as_f64().unwrap();
+            let mut starts = Vec::new();
+            for pick in ["best", "mean"] {
+                let o2 = dir.join(format!("recon-guided-{pick}3"));
+                let o = reconstruct(&generator, &only, &o2, method, &["--draws", "3", "--pick", pick]);
+                assert!(o.status.success(), "{pick}: {}", stderr(&o));
+                let r: serde_json::Value = serde_json::from_str(stdout(&o).trim()).unwrap();
+                let draws: Vec<f64> = r["draw_mse"]
+                    .as_array()
+                    .unwrap_or_else(|| panic!("{r}"))
+                    .iter()
+                    .map(|v| v.as_f64().unwrap())
+                    .collect();
+                assert_eq!(draws.len(), 3, "{r}");
+                assert!(close(draws[0], mse0), "draw 0 {} against {mse0}", draws[0]);
+                assert!(draws.iter().any(|&d| d != draws[0]), "the draws are one: {draws:?}");
+                let start = r["mse"][0].as_f64().unwrap();
+                if pick == "best" {
+                    let best = draws.iter().copied().fold(f64::INFINITY, f64::min);
+                    assert!(close(start, best), "best: {start} against {draws:?}");
+                }
+                starts.push(start);
+            }
+            assert_ne!(starts[0], starts[1], "best and mean start from one code");
+            let o = reconstruct(
+                &generator,
+                &only,
+                &dir.join("recon-guided-d0"),
+                method,
+                &["--draws", "0"],
+            );
+            assert!(!o.status.success() && stderr(&o).contains("--draws"), "{}", stderr(&o));
         }
         let o = eval_srn(&out, &full, &[]);
         assert!(o.status.success(), "{method}: {}", stderr(&o));
